@@ -1,0 +1,1 @@
+//! The run (placeholder until the loop lands).
