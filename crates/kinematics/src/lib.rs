@@ -27,6 +27,7 @@ mod ik;
 mod ik_cases;
 mod joint;
 mod model_file;
+mod perturb;
 mod poe;
 
 pub use dh::{DhChain, DhJoint};
@@ -38,6 +39,7 @@ pub use ik::{effective_bounds, solve_ik, IkObjective, IkOptions, IkSolution};
 pub use ik_cases::{ik_statistics, random_ik_cases, IkCase, IkStats};
 pub use joint::{joint_pattern, parse_joint_pattern, JointKind, JointLimits};
 pub use model_file::{LimitsFile, ModelFile};
+pub use perturb::{perturbed_model, Perturbation};
 pub use poe::PoeModel;
 
 /// Which dVRK arm.
