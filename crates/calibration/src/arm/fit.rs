@@ -75,15 +75,16 @@ pub struct FitReport {
 /// Samples that belong to each joint's sweep: the other readings are (near) zero. The sample
 /// with all readings at zero belongs to every sweep.
 pub fn find_sweeps(samples: &[Sample], dof: usize) -> Vec<Vec<usize>> {
-    let mut span = vec![0.0f64; dof];
-    for i in 0..dof {
-        let lo = samples.iter().map(|s| s.q[i]).fold(f64::INFINITY, f64::min);
-        let hi = samples
-            .iter()
-            .map(|s| s.q[i])
-            .fold(f64::NEG_INFINITY, f64::max);
-        span[i] = (hi - lo).max(1e-9);
-    }
+    let span: Vec<f64> = (0..dof)
+        .map(|i| {
+            let lo = samples.iter().map(|s| s.q[i]).fold(f64::INFINITY, f64::min);
+            let hi = samples
+                .iter()
+                .map(|s| s.q[i])
+                .fold(f64::NEG_INFINITY, f64::max);
+            (hi - lo).max(1e-9)
+        })
+        .collect();
     (0..dof)
         .map(|i| {
             (0..samples.len())
