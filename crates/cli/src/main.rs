@@ -1,1 +1,113 @@
-fn main() {}
+//! `dissect`: autonomous energy delivery along a tissue boundary with a dVRK.
+//!
+//! A thin command over the library crates: argument parsing, output formats and exit codes.
+//! Every error is printed with its chain of causes and exits with status 1 (2 for bad usage).
+
+use std::process::ExitCode;
+
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+
+mod bench;
+mod calib;
+mod kin;
+mod parse;
+
+/// dissect: autonomous dissection along tissue boundaries with the da Vinci Research Kit.
+#[derive(Parser, Debug)]
+#[command(
+    name = "dissect",
+    version,
+    about = "dissect: autonomous energy delivery along tissue boundaries with the da Vinci Research Kit"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the main job on the built-in simulator and write a report.
+    ///
+    /// Today: arm calibration of a PSM and an ECM from simulated marker sweeps, and the
+    /// camera-frame chain; the closed dissection loop replaces it as it lands.
+    Run(RunArgs),
+    /// Kinematics: forward and inverse kinematics of dVRK arms.
+    #[command(subcommand)]
+    Kin(kin::KinCommand),
+    /// Calibration: simulate marker sweeps, fit calibrated arm models.
+    #[command(subcommand)]
+    Calib(calib::CalibCommand),
+    /// Benchmarks of the figures users care about (IK solves per second, fit time).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+#[derive(clap::Args, Debug)]
+struct RunArgs {
+    /// Seed of the simulated world; the same seed reproduces the run exactly.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Folder for report.json, report.md and the fitted models.
+    #[arg(long, default_value = "dissect-report")]
+    out: std::path::PathBuf,
+    /// Marker position noise per frame, millimetres (per axis).
+    #[arg(long, default_value_t = 0.5)]
+    noise_mm: f64,
+    /// Marker rotation noise per frame, degrees (per axis).
+    #[arg(long, default_value_t = 0.3)]
+    noise_deg: f64,
+}
+
+fn run(args: RunArgs) -> anyhow::Result<()> {
+    parse::check_noise(args.noise_mm, args.noise_deg)?;
+    let settings = app::arm_demo::DemoSettings {
+        seed: args.seed,
+        noise_mm: args.noise_mm,
+        noise_deg: args.noise_deg,
+        out: args.out.clone(),
+    };
+    let report = app::arm_demo::run_arm_demo(&settings)?;
+    println!("{}", report.markdown());
+    println!(
+        "Report written to {}/report.md and report.json",
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Every leaf command with its one-line summary, so `dissect --help` shows the whole tree.
+fn command_tree(cmd: &clap::Command, prefix: &str, out: &mut String) {
+    for sub in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+        let name = format!("{prefix} {}", sub.get_name());
+        if sub.has_subcommands() {
+            command_tree(sub, &name, out);
+        } else {
+            let about = sub.get_about().map(|a| a.to_string()).unwrap_or_default();
+            let first = about.split(". ").next().unwrap_or("").trim_end_matches('.');
+            out.push_str(&format!("  {name:<26} {first}\n"));
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let mut tree = String::from("All commands:\n");
+    command_tree(&Cli::command(), "dissect", &mut tree);
+    let matches = Cli::command().after_help(tree).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
+    let result = match cli.command {
+        Command::Run(args) => run(args),
+        Command::Kin(cmd) => kin::run(cmd),
+        Command::Calib(cmd) => calib::run(cmd),
+        Command::Bench(cmd) => bench::run(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

@@ -1,0 +1,102 @@
+//! `dissect bench ...`: the speed figures users care about, measured here and now.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use calibration::arm::fit::{fit_arm, FitOptions};
+use calibration::arm::simulate::{simulate_sweeps, SweepSettings};
+use clap::Subcommand;
+use geometry::{Pose, Vector3};
+use kinematics::{
+    ik_statistics, psm_nominal, random_ik_cases, solve_ik, ArmKind, IkOptions, PsmTool,
+};
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// IK convergence rate and solve time on random reachable targets.
+    Ik {
+        #[arg(long, default_value_t = 10_000)]
+        count: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Arm calibration fit time on the default simulated sweeps.
+    Calib {
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Ik { count, seed } => {
+            let [x, y, z] = kinematics::HOOK_WORKING_POINT_M;
+            let model = psm_nominal(PsmTool::Hook)
+                .to_poe()
+                .with_tip_offset(Pose::from_translation(Vector3::new(x, y, z)));
+            let options = IkOptions::default();
+            let cases = random_ik_cases(&model, &options, count, 0.2, 0.01, seed);
+            let stats = ik_statistics(&model, &options, &cases);
+            let mut times = Vec::with_capacity(cases.len());
+            for case in &cases {
+                let start = Instant::now();
+                let result = solve_ik(&model, &case.target, &case.seed, &options);
+                times.push(start.elapsed().as_secs_f64());
+                std::hint::black_box(result.ok());
+            }
+            let total: f64 = times.iter().sum();
+            times.sort_by(f64::total_cmp);
+            println!("IK, PSM with cautery hook, {count} random reachable targets, seeds within 0.2 rad / 10 mm");
+            println!(
+                "converged (< 1e-6 m, < 1e-5 rad, in limits): {} / {} = {:.4}%",
+                stats.converged,
+                stats.cases,
+                100.0 * stats.rate()
+            );
+            println!(
+                "worst errors: {:.2e} m, {:.2e} rad; mean iterations {:.2}",
+                stats.max_position_error_m, stats.max_rotation_error_rad, stats.mean_iterations
+            );
+            println!(
+                "solve time: median {:.2} us, p99 {:.2} us; {:.0} solves per second (one core)",
+                percentile(&times, 0.5) * 1e6,
+                percentile(&times, 0.99) * 1e6,
+                count as f64 / total
+            );
+            Ok(())
+        }
+        BenchCommand::Calib { repeats } => {
+            for arm in [ArmKind::Psm, ArmKind::Ecm] {
+                let data = simulate_sweeps(&SweepSettings::new(arm, 1));
+                let mut times = Vec::new();
+                for _ in 0..repeats.max(1) {
+                    let report = fit_arm(&data, &FitOptions::default())?;
+                    times.push(report.fit_seconds);
+                }
+                times.sort_by(f64::total_cmp);
+                println!(
+                    "{} calibration fit, {} samples: median {:.3} s over {} runs ({} threads)",
+                    arm.name().to_uppercase(),
+                    data.samples.len(),
+                    percentile(&times, 0.5),
+                    times.len(),
+                    rayon_threads()
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}

@@ -1,0 +1,172 @@
+//! `dissect calib arm-sim|arm`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use calibration::arm::dataset::DatasetFile;
+use calibration::arm::evaluate::{evaluate, AxisErrors};
+use calibration::arm::fit::{fit_arm, FitOptions};
+use calibration::arm::simulate::{simulate_sweeps, SweepSettings};
+use clap::Subcommand;
+use kinematics::ModelFile;
+use serde_json::json;
+
+use crate::parse;
+
+#[derive(Subcommand, Debug)]
+pub enum CalibCommand {
+    /// Simulate the paper's calibration sweeps and held-out motions of a random true arm.
+    ///
+    /// The markers are placed arbitrarily; DATA.json carries the truth too.
+    ArmSim {
+        #[arg(long)]
+        arm: String,
+        /// PSM instrument: lnd, hook or fbf.
+        #[arg(long, default_value = "hook")]
+        tool: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Marker position noise per frame, mm (per axis).
+        #[arg(long, default_value_t = 0.5)]
+        noise_mm: f64,
+        /// Marker rotation noise per frame, degrees (per axis).
+        #[arg(long, default_value_t = 0.3)]
+        noise_deg: f64,
+        /// Sweep samples in all (default 1950 for a PSM, 1700 for the ECM).
+        #[arg(long)]
+        samples: Option<usize>,
+        /// Held-out random motions.
+        #[arg(long, default_value_t = 200)]
+        heldout: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Fit a calibrated arm model to DATA.json and print the evaluation table.
+    ///
+    /// Writes MODEL.json.
+    Arm {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Huber threshold on the pose distance (m + rad) to down-weight outlier frames.
+        #[arg(long)]
+        huber: Option<f64>,
+        /// Print a JSON summary instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn row(name: &str, e: &AxisErrors) {
+    println!(
+        "{name:<28} mean X/Y/Z {:7.3} {:7.3} {:7.3} mm   std {:7.3} {:7.3} {:7.3} mm   max {:7.3} mm",
+        e.mean_mm[0], e.mean_mm[1], e.mean_mm[2], e.std_mm[0], e.std_mm[1], e.std_mm[2], e.max_mm
+    );
+}
+
+pub fn run(cmd: CalibCommand) -> Result<()> {
+    match cmd {
+        CalibCommand::ArmSim {
+            arm,
+            tool,
+            seed,
+            noise_mm,
+            noise_deg,
+            samples,
+            heldout,
+            out,
+        } => {
+            let arm = parse::arm(&arm)?;
+            parse::check_noise(noise_mm, noise_deg)?;
+            let mut settings = SweepSettings::new(arm, seed);
+            settings.tool = parse::tool(&tool)?;
+            settings.noise_mm = noise_mm;
+            settings.noise_deg = noise_deg;
+            if let Some(n) = samples {
+                if n < 2 * arm.joint_pattern().len() {
+                    bail!(
+                        "--samples: {n} is too few for {} sweeps",
+                        arm.joint_pattern().len()
+                    );
+                }
+                settings.samples = n;
+            }
+            settings.heldout = heldout;
+            let data = simulate_sweeps(&settings);
+            app::io::write_atomic(&out, data.to_file().to_json().as_bytes())?;
+            eprintln!(
+                "{} sweep samples and {} held-out motions written to {}",
+                data.samples.len(),
+                data.heldout.len(),
+                out.display()
+            );
+            Ok(())
+        }
+        CalibCommand::Arm {
+            data,
+            out,
+            huber,
+            json,
+        } => {
+            if let Some(k) = huber {
+                if !(k.is_finite() && k > 0.0) {
+                    bail!("--huber: {k} must be a positive number");
+                }
+            }
+            let text = app::io::read_text(&data)?;
+            let dataset = DatasetFile::from_json(&text)
+                .and_then(|f| f.validate())
+                .with_context(|| format!("{}", data.display()))?;
+            let options = FitOptions {
+                huber,
+                ..FitOptions::default()
+            };
+            let report =
+                fit_arm(&dataset, &options).with_context(|| format!("{}", data.display()))?;
+            let table = evaluate(&dataset, &report)?;
+            let model = ModelFile::from_model(dataset.arm, dataset.tool, &report.model);
+            app::io::write_atomic(&out, model.to_json().as_bytes())?;
+            if json {
+                let summary = json!({
+                    "arm": dataset.arm.name(),
+                    "samples": dataset.samples.len(),
+                    "heldout": table.motions,
+                    "calibrated": table.calibrated,
+                    "nominal": table.nominal,
+                    "calibrated_vs_truth": table.calibrated_vs_truth,
+                    "predicted_tip_std_mm": table.predicted_tip_std_mm,
+                    "objective_msd": report.objective_msd,
+                    "initial_msd": report.initial_msd,
+                    "outliers": report.outliers,
+                    "iterations": report.iterations,
+                    "fit_seconds": report.fit_seconds,
+                });
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                println!(
+                    "{} calibration: {} samples, fit in {:.2} s ({} iterations), mean squared pose distance {:.3e} (start {:.3e})",
+                    dataset.arm.name().to_uppercase(),
+                    dataset.samples.len(),
+                    report.fit_seconds,
+                    report.iterations,
+                    report.objective_msd,
+                    report.initial_msd
+                );
+                println!("Position error on {} held-out motions:", table.motions);
+                row("dVRK (registered) vs markers", &table.nominal);
+                row("calibrated vs markers", &table.calibrated);
+                if let Some(t) = &table.calibrated_vs_truth {
+                    row("calibrated vs truth", t);
+                }
+                let p = table.predicted_tip_std_mm;
+                println!(
+                    "predicted tip std X/Y/Z     {:7.3} {:7.3} {:7.3} mm",
+                    p[0], p[1], p[2]
+                );
+                println!("model written to {}", out.display());
+            }
+            Ok(())
+        }
+    }
+}

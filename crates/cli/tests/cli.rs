@@ -1,0 +1,274 @@
+//! The command contract: outputs scripts depend on, and clear errors with a non-zero exit.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn dissect(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dissect"))
+        .args(args)
+        .output()
+        .expect("dissect runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dissect-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn help_lists_every_subcommand() {
+    let o = dissect(&["--help"]);
+    assert!(o.status.success());
+    let text = stdout(&o);
+    for cmd in [
+        "run",
+        "kin",
+        "calib",
+        "bench",
+        "kin fk",
+        "kin ik",
+        "calib arm-sim",
+        "calib arm",
+    ] {
+        assert!(text.contains(cmd), "--help lacks '{cmd}':\n{text}");
+    }
+}
+
+#[test]
+fn fk_json_matches_the_dvrk_check_value_with_negative_values() {
+    for args in [
+        vec![
+            "kin",
+            "fk",
+            "--arm",
+            "psm",
+            "--tool",
+            "lnd",
+            "--q=0.2,-0.3,0.15,0.4,0.3,-0.2",
+            "--json",
+        ],
+        vec![
+            "kin",
+            "fk",
+            "--arm",
+            "psm",
+            "--tool",
+            "lnd",
+            "--q",
+            "0.2,-0.3,0.15,0.4,0.3,-0.2",
+            "--json",
+        ],
+    ] {
+        let o = dissect(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        let p: Vec<f64> = v["position"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        for (a, b) in p.iter().zip([0.026278, 0.039921, -0.134903]) {
+            assert!((a - b).abs() < 1e-5, "{p:?}");
+        }
+        assert!((v["rotation"][2][2].as_f64().unwrap() - (-0.990262)).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn bad_arguments_are_named_and_fail() {
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["kin", "fk", "--arm", "psm", "--q", "0,0"],
+            "expected 6 joint values",
+        ),
+        (&["kin", "fk", "--arm", "mtm", "--q", "0"], "--arm: 'mtm'"),
+        (
+            &["kin", "fk", "--arm", "psm", "--q", "0,0,x,0,0,0"],
+            "--q: 'x' is not a number",
+        ),
+        (
+            &[
+                "calib",
+                "arm",
+                "--data",
+                "/nonexistent/data.json",
+                "--out",
+                "/tmp/m.json",
+            ],
+            "/nonexistent/data.json",
+        ),
+    ];
+    for (args, message) in cases {
+        let o = dissect(args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(stderr(&o).contains(message), "{args:?}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn calibration_round_trip_through_files() {
+    let dir = scratch("calib");
+    let data = dir.join("data.json");
+    let model = dir.join("model.json");
+    let o = dissect(&[
+        "calib",
+        "arm-sim",
+        "--arm",
+        "ecm",
+        "--seed",
+        "3",
+        "--samples",
+        "400",
+        "--heldout",
+        "50",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dissect(&[
+        "calib",
+        "arm",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    for axis in 0..3 {
+        let cal = v["calibrated"]["mean_mm"][axis].as_f64().unwrap();
+        let nom = v["nominal"]["mean_mm"][axis].as_f64().unwrap();
+        assert!(cal < 0.3 && nom > cal, "{v}");
+    }
+    assert!(v["fit_seconds"].as_f64().unwrap() > 0.0);
+    // The fitted model drives fk.
+    let o = dissect(&[
+        "kin",
+        "fk",
+        "--arm",
+        "ecm",
+        "--model",
+        model.to_str().unwrap(),
+        "--q",
+        "0.1,0.2,0.1,0.3",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A corrupted sample is named by index and field, and the old model file survives.
+    let before = std::fs::read_to_string(&model).unwrap();
+    let text = std::fs::read_to_string(&data).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    json["samples"][5]["q"] = serde_json::json!([0.1, 0.2]);
+    std::fs::write(&data, json.to_string()).unwrap();
+    let o = dissect(&[
+        "calib",
+        "arm",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("samples[5].q"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&model).unwrap(), before);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn ik_lines_in_lines_out_with_typed_unreachable() {
+    let dir = scratch("ik");
+    let targets = dir.join("targets.jsonl");
+    let out = dir.join("out.jsonl");
+    let o = dissect(&[
+        "kin",
+        "fk",
+        "--arm",
+        "psm",
+        "--tool",
+        "hook",
+        "--q=0.3,-0.2,0.14,0.5,-0.3,0.2",
+        "--json",
+    ]);
+    let mut reachable: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    reachable["seed"] = serde_json::json!([0.25, -0.1, 0.13, 0.4, -0.2, 0.1]);
+    let far = serde_json::json!({"position":[0.0,0.0,-1.0],"rotation":[[1,0,0],[0,1,0],[0,0,1]],"seed":[0,0,0.1,0,0,0]});
+    std::fs::write(&targets, format!("{reachable}\n{far}\n")).unwrap();
+    let o = dissect(&[
+        "kin",
+        "ik",
+        "--arm",
+        "psm",
+        "--tool",
+        "hook",
+        "--targets",
+        targets.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert_eq!(lines[0]["converged"], true);
+    for (q, expected) in lines[0]["q"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip([0.3, -0.2, 0.14, 0.5, -0.3, 0.2])
+    {
+        assert!((q.as_f64().unwrap() - expected).abs() < 1e-6);
+    }
+    assert_eq!(lines[1]["error"], "unreachable");
+    // A malformed line fails the run, names the line, and writes nothing.
+    std::fs::remove_file(&out).unwrap();
+    std::fs::write(
+        &targets,
+        format!("{reachable}\n{{\"position\":[0,0],\"seed\":[1]}}\n"),
+    )
+    .unwrap();
+    let o = dissect(&[
+        "kin",
+        "ik",
+        "--arm",
+        "psm",
+        "--tool",
+        "hook",
+        "--targets",
+        targets.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("line 2"), "{}", stderr(&o));
+    assert!(!out.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn run_writes_a_report() {
+    let dir = scratch("run");
+    let o = dissect(&["run", "--out", dir.to_str().unwrap(), "--seed", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["arms"].as_array().unwrap().len(), 2);
+    assert!(std::fs::read_to_string(dir.join("report.md"))
+        .unwrap()
+        .contains("calibrated vs markers"));
+    assert!(dir.join("psm_model.json").exists() && dir.join("ecm_model.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
