@@ -26,7 +26,7 @@ mod error;
 mod ik;
 mod ik_cases;
 mod joint;
-mod model_file;
+pub mod model_file;
 mod perturb;
 mod poe;
 

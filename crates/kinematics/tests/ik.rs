@@ -111,3 +111,29 @@ proptest! {
         prop_assert!(model.limits.contains(&sol.q, 0.0));
     }
 }
+
+#[test]
+fn calibrated_and_ecm_models_solve_too() {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let truth = kinematics::perturbed_model(
+        &hook_model(),
+        &kinematics::Perturbation::default().scaled(2.0),
+        &mut rng,
+    );
+    let options = IkOptions::default();
+    let stats = ik_statistics(
+        &truth,
+        &options,
+        &random_ik_cases(&truth, &options, 500, 0.2, 0.01, 5),
+    );
+    assert!(stats.rate() >= 0.998, "calibrated PSM: {stats:?}");
+
+    let ecm = kinematics::ecm_nominal(kinematics::EcmScope::Up30).to_poe();
+    let stats = ik_statistics(
+        &ecm,
+        &options,
+        &random_ik_cases(&ecm, &options, 500, 0.2, 0.01, 6),
+    );
+    assert!(stats.rate() >= 0.998, "ECM: {stats:?}");
+}
