@@ -1,0 +1,1 @@
+//! Simulated arms, energy switch and clock (being built, issue 3).
