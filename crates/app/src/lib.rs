@@ -10,4 +10,6 @@
 //! ```
 
 pub mod arm_demo;
+pub mod images;
 pub mod io;
+pub mod sim_render;

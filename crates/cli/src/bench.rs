@@ -25,6 +25,15 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
+    /// Simulator: milliseconds per rendered stereo pair with ground truth.
+    Render {
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 512)]
+        height: usize,
+        #[arg(long, default_value_t = 20)]
+        frames: usize,
+    },
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -72,6 +81,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             );
             Ok(())
         }
+        BenchCommand::Render { width, height, frames } => bench_render(width, height, frames),
         BenchCommand::Calib { repeats } => {
             for arm in [ArmKind::Psm, ArmKind::Ecm] {
                 let data = simulate_sweeps(&SweepSettings::new(arm, 1));
@@ -99,4 +109,38 @@ fn rayon_threads() -> usize {
     std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
+}
+
+/// Median milliseconds per stereo pair (with ground truth) over `frames` renders of one scene.
+pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
+    use sim::render::{render, RawMaps, RenderOptions};
+    let request = app::sim_render::RenderRequest {
+        scene: sim::scene::SceneKind::Liver,
+        seed: 1,
+        width,
+        height,
+        instrument: Some(sim::instrument::InstrumentKind::Pch),
+    };
+    let setup_start = Instant::now();
+    let r = app::sim_render::render_request(&request)?;
+    let maps = RawMaps::new(&r.rig);
+    let setup_s = setup_start.elapsed().as_secs_f64();
+    let (g_wc, instruments) = (r.setup.g_wc(), r.setup.instruments());
+    let mut times = Vec::new();
+    for k in 0..frames.max(1) {
+        let start = Instant::now();
+        let frame = render(&r.scene, &r.rig, &maps, &g_wc, &instruments, &RenderOptions::default(), k as u64);
+        times.push(start.elapsed().as_secs_f64());
+        std::hint::black_box(frame);
+    }
+    times.sort_by(f64::total_cmp);
+    println!(
+        "render {width}x{height} stereo pair (raw + rectified + ground truth): median {:.1} ms, p90 {:.1} ms over {} frames ({} threads); scene + rig setup {:.0} ms",
+        percentile(&times, 0.5) * 1e3,
+        percentile(&times, 0.9) * 1e3,
+        times.len(),
+        rayon_threads(),
+        setup_s * 1e3
+    );
+    Ok(())
 }

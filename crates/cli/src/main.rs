@@ -11,6 +11,7 @@ mod bench;
 mod calib;
 mod kin;
 mod parse;
+mod simcmd;
 
 /// dissect: autonomous dissection along tissue boundaries with the da Vinci Research Kit.
 #[derive(Parser, Debug)]
@@ -37,6 +38,9 @@ enum Command {
     /// Calibration: simulate marker sweeps, fit calibrated arm models.
     #[command(subcommand)]
     Calib(calib::CalibCommand),
+    /// The simulated world: render frames with ground truth.
+    #[command(subcommand)]
+    Sim(simcmd::SimCommand),
     /// Benchmarks of the figures users care about (IK solves per second, fit time).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -101,6 +105,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run(args),
         Command::Kin(cmd) => kin::run(cmd),
         Command::Calib(cmd) => calib::run(cmd),
+        Command::Sim(cmd) => simcmd::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     };
     match result {

@@ -140,11 +140,8 @@ impl PoeModel {
     /// RCM along the insertion direction is `s_0 + th_3`, linear in the insertion angle.
     /// Returns `None` for other joint patterns.
     pub fn rcm_insertion_lower_bound(&self, min_shaft_end_m: f64) -> Option<f64> {
-        if self.pattern() != "RRPRRR" {
-            return None;
-        }
-        let rcm = closest_point_between_lines(&self.twists[0], &self.twists[1]);
-        let shaft_end = closest_point_between_lines(&self.twists[4], &self.twists[3]);
+        let rcm = self.rcm_point()?;
+        let shaft_end = self.shaft_end_at_zero()?;
         let v3 = self.twists[2].v.normalize();
         let s_0 = (shaft_end - rcm).dot(&v3);
         let theta_min = min_shaft_end_m - s_0;
@@ -155,6 +152,30 @@ impl PoeModel {
         } else {
             f64::NEG_INFINITY
         })
+    }
+}
+
+impl PoeModel {
+    /// The remote centre of motion: where the axes of joints 1 and 2 meet (closest point).
+    /// `None` unless the first two joints are revolute.
+    pub fn rcm_point(&self) -> Option<Vector3<f64>> {
+        (self.dof() >= 2 && self.kinds[0] == JointKind::Revolute && self.kinds[1] == JointKind::Revolute)
+            .then(|| closest_point_between_lines(&self.twists[0], &self.twists[1]))
+    }
+
+    fn shaft_end_at_zero(&self) -> Option<Vector3<f64>> {
+        (self.pattern() == "RRPRRR").then(|| closest_point_between_lines(&self.twists[4], &self.twists[3]))
+    }
+
+    /// For a PSM (`RRPRRR`), the end of the shaft (where the wrist-pitch axis meets the roll
+    /// axis) in the base frame for readings `q`. Only joints 1-3 move it.
+    pub fn shaft_end_point(&self, q: &[f64]) -> Option<Vector3<f64>> {
+        let s0 = self.shaft_end_at_zero()?;
+        let mut g = Pose::identity();
+        for i in 0..3 {
+            g = g * self.twists[i].exp(self.theta(i, q[i]));
+        }
+        Some(g.transform_point(&s0))
     }
 }
 

@@ -1,0 +1,59 @@
+//! Image and ground-truth files: PNG (8-bit RGB, 16-bit labels) and Middlebury PFM.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+
+use crate::io::write_atomic;
+
+fn encode_png(width: usize, height: usize, color: image::ExtendedColorType, bytes: &[u8]) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out)
+        .write_image(bytes, width as u32, height as u32, color)
+        .context("PNG encoding failed")?;
+    Ok(out)
+}
+
+/// Writes an 8-bit RGB image (row-major) as PNG.
+pub fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
+    if rgb.len() != width * height * 3 {
+        bail!("{}: {} bytes for a {width}x{height} RGB image", path.display(), rgb.len());
+    }
+    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::Rgb8, rgb)?)
+}
+
+/// Writes a 16-bit grey image (row-major) as PNG (big-endian samples, as PNG stores them).
+pub fn write_gray16_png(path: &Path, width: usize, height: usize, values: &[u16]) -> Result<()> {
+    if values.len() != width * height {
+        bail!("{}: {} values for a {width}x{height} image", path.display(), values.len());
+    }
+    // The encoder takes native-endian u16 samples as bytes.
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?)
+}
+
+/// Middlebury PFM: `Pf`, size, scale -1 (little endian), rows bottom to top, float32.
+pub fn pfm_bytes(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
+    let mut out = format!("Pf\n{width} {height}\n-1.0\n").into_bytes();
+    for y in (0..height).rev() {
+        for v in &values[y * width..(y + 1) * width] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+pub fn write_pfm(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
+    if values.len() != width * height {
+        bail!("{}: {} values for a {width}x{height} image", path.display(), values.len());
+    }
+    write_atomic(path, &pfm_bytes(width, height, values))
+}
+
+/// Reads an 8-bit RGB image (PNG or JPEG), naming the file on error.
+pub fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
+    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let rgb = img.to_rgb8();
+    Ok((rgb.width() as usize, rgb.height() as usize, rgb.into_raw()))
+}

@@ -1,0 +1,632 @@
+//! The stereo renderer: rasterises the tissue map and ray-casts the instruments into a
+//! G-buffer per rectified view, shades it with the endoscope's own light (concentrated at the
+//! image centre, falling off to the edges, wet specular highlights), resamples the raw views
+//! through each raw camera's rotation and distortion, adds sensor noise, and reads the ground
+//! truth off the same buffers: depth, disparity (occlusions marked), instance labels,
+//! keypoints with visibility and the boundary line.
+//!
+//! Everything is a pure function of its inputs and `frame_seed`.
+
+use geometry::{Pose, Vector3};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::camera::StereoRig;
+use crate::instrument::{Instrument, PartMaterial, KEYPOINT_NAMES};
+use crate::noise::NoiseStream;
+use crate::scene::Scene;
+
+/// An 8-bit RGB image, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    pub fn pixel(&self, u: usize, v: usize) -> [u8; 3] {
+        let k = 3 * (v * self.width + u);
+        [self.data[k], self.data[k + 1], self.data[k + 2]]
+    }
+}
+
+/// Instance ids in the label image: 0 none, then the two tissues, then instruments in order.
+pub const BACKGROUND_TISSUE_ID: u16 = 1;
+pub const RAISED_TISSUE_ID: u16 = 2;
+pub const FIRST_INSTRUMENT_ID: u16 = 3;
+
+/// Light, exposure and noise.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderOptions {
+    /// Standard deviation of the sensor noise, in 8-bit grey levels.
+    pub noise_levels: f32,
+    /// Angle (rad) at which the endoscope light falls to 1/e of its centre value.
+    pub light_falloff_rad: f32,
+    pub ambient: f32,
+    /// Brightness at the working distance.
+    pub exposure: f32,
+    /// Working distance at which `exposure` applies (inverse-square falloff around it).
+    pub working_distance_m: f32,
+    /// Extra border rendered around the rectified views so the raw views resample real
+    /// content, as a fraction of the width.
+    pub margin_frac: f32,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self {
+            noise_levels: 2.0,
+            light_falloff_rad: 0.55,
+            ambient: 0.06,
+            exposure: 1.25,
+            working_distance_m: 0.08,
+            margin_frac: 0.08,
+        }
+    }
+}
+
+/// One instrument's keypoints in the left rectified view.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Keypoints {
+    pub instrument: &'static str,
+    pub instance_id: u16,
+    pub names: [&'static str; 5],
+    pub uv: Vec<[f64; 2]>,
+    pub xyz_c: Vec<[f64; 3]>,
+    pub visible: Vec<bool>,
+}
+
+/// The true boundary line in the left rectified camera frame C and in the left image.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Boundary {
+    pub xyz_c: Vec<[f64; 3]>,
+    pub uv: Vec<[f64; 2]>,
+}
+
+/// A rendered stereo frame with its ground truth (all of it in the left rectified view).
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub left_raw: RgbImage,
+    pub right_raw: RgbImage,
+    pub left_rect: RgbImage,
+    pub right_rect: RgbImage,
+    /// Depth along the optical axis, metres; +inf where nothing was hit.
+    pub depth_m: Vec<f32>,
+    /// `fx * baseline / depth`, pixels; +inf where unknown or occluded in the right view.
+    pub disparity_px: Vec<f32>,
+    /// Instance ids (see the constants); 0 where nothing was hit.
+    pub labels: Vec<u16>,
+    pub keypoints: Vec<Keypoints>,
+    pub boundary: Boundary,
+}
+
+/// What a G-buffer pixel holds. Tissue pixels keep only where they hit the tissue map
+/// (deferred texturing: attributes are fetched once per visible pixel in the parallel shading
+/// pass); instrument pixels keep their normal.
+#[derive(Clone, Copy)]
+struct Sample {
+    z: f32,
+    /// Tissue: fractional map coordinates (i, j); instruments: the view-frame normal.
+    attr: [f32; 3],
+    /// Instance id for instruments (tissue ids are resolved when shading).
+    label: u16,
+    material: u8,
+}
+
+// Sample materials.
+const NOTHING: u8 = 0;
+const TISSUE: u8 = 1;
+const SHAFT: u8 = 2;
+const METAL: u8 = 3;
+
+const EMPTY: Sample = Sample {
+    z: f32::INFINITY,
+    attr: [0.0; 3],
+    label: 0,
+    material: NOTHING,
+};
+
+/// One view's buffers at the rendered (margin-extended) size.
+struct View {
+    width: usize,
+    height: usize,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    buffer: Vec<Sample>,
+}
+
+impl View {
+    fn ray(&self, u: f32, v: f32) -> Vector3<f64> {
+        Vector3::new(((u - self.cx) / self.fx) as f64, ((v - self.cy) / self.fy) as f64, 1.0)
+    }
+}
+
+/// The tissue mesh uses every `MESH_STRIDE`-th map point; the map's own resolution carries
+/// the texture, normals and the boundary.
+const MESH_STRIDE: usize = 2;
+/// Mesh cells per culling block (each way).
+const BLOCK: usize = 8;
+
+fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
+    let map = &scene.map;
+    let (fx, fy, cx, cy) = (view.fx, view.fy, view.cx, view.cy);
+    let r = g_vw.rotation.cast::<f32>();
+    let t = g_vw.translation.cast::<f32>();
+    // Mesh vertex (mi, mj) is map point (mi * stride, mj * stride), clamped to the map.
+    let (mnx, mny) = ((map.nx - 1).div_ceil(MESH_STRIDE) + 1, (map.ny - 1).div_ceil(MESH_STRIDE) + 1);
+    let map_ij = |mi: usize, mj: usize| ((mi * MESH_STRIDE).min(map.nx - 1), (mj * MESH_STRIDE).min(map.ny - 1));
+    // (u, v, 1/z, i, j); 1/z <= 0 marks a vertex behind the camera.
+    let project = |mi: usize, mj: usize| -> [f32; 5] {
+        let (i, j) = map_ij(mi, mj);
+        let p = nalgebra::Vector3::new(
+            (map.x0 + i as f64 * map.step_m) as f32,
+            (map.y0 + j as f64 * map.step_m) as f32,
+            map.height[j * map.nx + i],
+        );
+        let q = r * p + t;
+        if q.z <= 1e-3 {
+            [0.0, 0.0, -1.0, i as f32, j as f32]
+        } else {
+            let iz = 1.0 / q.z;
+            [fx * q.x * iz + cx, fy * q.y * iz + cy, iz, i as f32, j as f32]
+        }
+    };
+    let (w, h) = (view.width as i32, view.height as i32);
+    let buffer = &mut view.buffer;
+    let mut triangle = |a: [f32; 5], b: [f32; 5], c: [f32; 5]| {
+        if a[2] <= 0.0 || b[2] <= 0.0 || c[2] <= 0.0 {
+            return;
+        }
+        let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+        if area.abs() < 1e-12 {
+            return;
+        }
+        let x0 = a[0].min(b[0]).min(c[0]).ceil().max(0.0) as i32;
+        let x1 = (a[0].max(b[0]).max(c[0]).floor() as i32).min(w - 1);
+        let y0 = a[1].min(b[1]).min(c[1]).ceil().max(0.0) as i32;
+        let y1 = (a[1].max(b[1]).max(c[1]).floor() as i32).min(h - 1);
+        if x0 > x1 || y0 > y1 {
+            return;
+        }
+        let inv_area = 1.0 / area;
+        for y in y0..=y1 {
+            let py = y as f32;
+            for x in x0..=x1 {
+                let px = x as f32;
+                let w0 = ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
+                let w1 = ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
+                let w2 = 1.0 - w0 - w1;
+                if w0 < -1e-6 || w1 < -1e-6 || w2 < -1e-6 {
+                    continue;
+                }
+                let iz = w0 * a[2] + w1 * b[2] + w2 * c[2];
+                let z = 1.0 / iz;
+                let slot = &mut buffer[(y * w + x) as usize];
+                if z >= slot.z {
+                    continue;
+                }
+                // perspective-correct weights for the map coordinates
+                let (p0, p1, p2) = (w0 * a[2] * z, w1 * b[2] * z, w2 * c[2] * z);
+                *slot = Sample {
+                    z,
+                    attr: [p0 * a[3] + p1 * b[3] + p2 * c[3], p0 * a[4] + p1 * b[4] + p2 * c[4], 0.0],
+                    label: 0,
+                    material: TISSUE,
+                };
+            }
+        }
+    };
+    // Cull in blocks of cells: a block is drawn when the box around its projected corners
+    // (padded for the relief inside it) meets the image. Most of the map is out of view.
+    let pad = 24.0;
+    let mut local = Vec::with_capacity((BLOCK + 1) * (BLOCK + 1));
+    for bj in 0..(mny - 1).div_ceil(BLOCK) {
+        for bi in 0..(mnx - 1).div_ceil(BLOCK) {
+            let (i0, j0) = (bi * BLOCK, bj * BLOCK);
+            let (i1, j1) = ((i0 + BLOCK).min(mnx - 1), (j0 + BLOCK).min(mny - 1));
+            let corners = [project(i0, j0), project(i1, j0), project(i0, j1), project(i1, j1)];
+            let in_front = corners.iter().filter(|c| c[2] > 0.0).count();
+            if in_front == 0 {
+                continue;
+            }
+            if in_front == 4 {
+                let u0 = corners.iter().map(|c| c[0]).fold(f32::MAX, f32::min) - pad;
+                let u1 = corners.iter().map(|c| c[0]).fold(f32::MIN, f32::max) + pad;
+                let v0 = corners.iter().map(|c| c[1]).fold(f32::MAX, f32::min) - pad;
+                let v1 = corners.iter().map(|c| c[1]).fold(f32::MIN, f32::max) + pad;
+                if u1 < 0.0 || v1 < 0.0 || u0 >= w as f32 || v0 >= h as f32 {
+                    continue;
+                }
+            }
+            let stride = i1 - i0 + 1;
+            local.clear();
+            for mj in j0..=j1 {
+                for mi in i0..=i1 {
+                    local.push(project(mi, mj));
+                }
+            }
+            for lj in 0..j1 - j0 {
+                for li in 0..i1 - i0 {
+                    let a = lj * stride + li;
+                    let (b, c, d) = (a + 1, a + stride, a + stride + 1);
+                    triangle(local[a], local[b], local[d]);
+                    triangle(local[a], local[d], local[c]);
+                }
+            }
+        }
+    }
+}
+
+fn raycast_instruments(instruments: &[Instrument], g_vw: &Pose, view: &mut View) {
+    for (n, inst) in instruments.iter().enumerate() {
+        let id = FIRST_INSTRUMENT_ID + n as u16;
+        for part in &inst.parts {
+            let cap = part.transformed(g_vw);
+            // Screen bounds from points along the segment (clipped to the front), padded.
+            let (mut u0, mut u1, mut v0, mut v1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+            let mut any = false;
+            for s in 0..=16 {
+                let p = cap.a + (cap.b - cap.a) * (s as f64 / 16.0);
+                if p.z <= cap.radius_m + 1e-3 {
+                    continue;
+                }
+                any = true;
+                let pad_u = view.fx * (cap.radius_m / (p.z - cap.radius_m)) as f32 + 2.0;
+                let pad_v = view.fy * (cap.radius_m / (p.z - cap.radius_m)) as f32 + 2.0;
+                let u = view.fx * (p.x / p.z) as f32 + view.cx;
+                let v = view.fy * (p.y / p.z) as f32 + view.cy;
+                u0 = u0.min(u - pad_u);
+                u1 = u1.max(u + pad_u);
+                v0 = v0.min(v - pad_v);
+                v1 = v1.max(v + pad_v);
+            }
+            if !any || u1 < 0.0 || v1 < 0.0 {
+                continue;
+            }
+            let x0 = u0.floor().max(0.0) as usize;
+            let y0 = v0.floor().max(0.0) as usize;
+            let x1 = (u1.ceil() as usize).min(view.width - 1);
+            let y1 = (v1.ceil() as usize).min(view.height - 1);
+            if x0 > x1 || y0 > y1 {
+                continue;
+            }
+            let material = match part.material {
+                PartMaterial::Shaft => SHAFT,
+                PartMaterial::Metal => METAL,
+            };
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    let dir = view.ray(x as f32, y as f32);
+                    if let Some(t) = cap.intersect(&dir) {
+                        let z = t as f32; // dir.z = 1, so t is the depth
+                        let slot = &mut view.buffer[y * view.width + x];
+                        if z < slot.z {
+                            let n = cap.normal_at(&(dir * t));
+                            *slot = Sample {
+                                z,
+                                attr: [n.x as f32, n.y as f32, n.z as f32],
+                                label: id,
+                                material,
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Bilinear fetch of tissue attributes at fractional map coordinates: albedo, world normal and
+/// signed distance to the boundary.
+fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> ([f32; 3], [f32; 3], f32) {
+    let i0 = (fi.floor().max(0.0) as usize).min(map.nx - 2);
+    let j0 = (fj.floor().max(0.0) as usize).min(map.ny - 2);
+    let (ti, tj) = ((fi - i0 as f32).clamp(0.0, 1.0), (fj - j0 as f32).clamp(0.0, 1.0));
+    let k = j0 * map.nx + i0;
+    let ks = [k, k + 1, k + map.nx, k + map.nx + 1];
+    let ws = [(1.0 - ti) * (1.0 - tj), ti * (1.0 - tj), (1.0 - ti) * tj, ti * tj];
+    let (mut albedo, mut normal, mut sd) = ([0.0f32; 3], [0.0f32; 3], 0.0f32);
+    for (k, w) in ks.iter().zip(ws) {
+        for c in 0..3 {
+            albedo[c] += w * map.albedo[*k][c];
+            normal[c] += w * map.normal[*k][c];
+        }
+        sd += w * map.signed_distance[*k];
+    }
+    (albedo, normal, sd)
+}
+
+/// Shades a view into linear-light RGB (f32) and resolves its instance labels; the light sits
+/// at `light_v` in view coordinates and `r_vw` turns world normals into the view.
+fn shade(
+    view: &View,
+    scene: &Scene,
+    r_vw: &nalgebra::Matrix3<f32>,
+    light_v: [f32; 3],
+    options: &RenderOptions,
+) -> (Vec<[f32; 3]>, Vec<u16>) {
+    let specular = [
+        (scene.materials[0].specular, scene.materials[0].shininess),
+        (scene.materials[1].specular, scene.materials[1].shininess),
+        (0.25, 30.0),
+        (0.9, 40.0),
+    ];
+    let falloff2 = options.light_falloff_rad * options.light_falloff_rad;
+    let wd2 = options.working_distance_m * options.working_distance_m;
+    let mut rgb_out = vec![[0.0f32; 3]; view.buffer.len()];
+    let mut labels = vec![0u16; view.buffer.len()];
+    rgb_out
+        .par_chunks_mut(view.width)
+        .zip(labels.par_chunks_mut(view.width))
+        .enumerate()
+        .for_each(|(y, (rgb_row, label_row))| {
+            let row = &view.buffer[y * view.width..(y + 1) * view.width];
+            for (x, s) in row.iter().enumerate() {
+                if s.material == NOTHING {
+                    continue;
+                }
+                let (albedo, nn, class) = if s.material == TISSUE {
+                    let (albedo, n_w, sd) = fetch_tissue(&scene.map, s.attr[0], s.attr[1]);
+                    let n = r_vw * nalgebra::Vector3::new(n_w[0], n_w[1], n_w[2]);
+                    let raised = sd > 0.0;
+                    label_row[x] = if raised { RAISED_TISSUE_ID } else { BACKGROUND_TISSUE_ID };
+                    (albedo, [n.x, n.y, n.z], usize::from(raised))
+                } else {
+                    label_row[x] = s.label;
+                    let albedo = if s.material == SHAFT { [0.05, 0.05, 0.055] } else { [0.55, 0.55, 0.58] };
+                    (albedo, s.attr, s.material as usize)
+                };
+                let p = [(x as f32 - view.cx) / view.fx * s.z, (y as f32 - view.cy) / view.fy * s.z, s.z];
+                let l = [light_v[0] - p[0], light_v[1] - p[1], light_v[2] - p[2]];
+                let dist2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
+                let inv = dist2.sqrt().recip();
+                let l = [l[0] * inv, l[1] * inv, l[2] * inv];
+                let nlen = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]).sqrt().max(1e-6);
+                let mut n = [nn[0] / nlen, nn[1] / nlen, nn[2] / nlen];
+                // Surfaces face the camera (a normal pointing away is the back of a thin part).
+                let vlen = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                let v = [-p[0] / vlen, -p[1] / vlen, -p[2] / vlen];
+                if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 {
+                    n = [-n[0], -n[1], -n[2]];
+                }
+                let diffuse = (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]).max(0.0);
+                // Spot along +z of the endoscope: exp(-angle^2 / falloff^2), with the small-angle
+                // form angle^2 ~ 2 (1 - cos angle).
+                let cos_axis = -l[2];
+                let spot = (-2.0 * (1.0 - cos_axis) / falloff2).exp();
+                let irradiance = options.exposure * spot * (wd2 / dist2).min(4.0);
+                let hv = [l[0] + v[0], l[1] + v[1], l[2] + v[2]];
+                let hlen = (hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2]).sqrt().max(1e-6);
+                let nh = ((n[0] * hv[0] + n[1] * hv[1] + n[2] * hv[2]) / hlen).max(0.0);
+                let (ks, shininess) = specular[class];
+                // nh^shininess is negligible below 0.8 for the exponents used (>= 30).
+                let spec = if nh > 0.8 { ks * (shininess * nh.ln()).exp() * irradiance } else { 0.0 };
+                for c in 0..3 {
+                    rgb_row[x][c] = albedo[c] * (options.ambient + diffuse * irradiance) + spec;
+                }
+            }
+        });
+    (rgb_out, labels)
+}
+
+const GAMMA_STEPS: usize = 4096;
+
+/// Display gamma 1/2.2 sampled on `GAMMA_STEPS` levels of linear light, in grey levels.
+fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
+    static TABLE: std::sync::OnceLock<[f32; GAMMA_STEPS + 1]> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| std::array::from_fn(|i| (i as f32 / GAMMA_STEPS as f32).powf(1.0 / 2.2) * 255.0))
+}
+
+/// Linear light to 8-bit with a display gamma, plus sensor noise.
+fn to_u8(linear: &[[f32; 3]], noise_levels: f32, seed: u64) -> Vec<u8> {
+    let gamma = gamma_table();
+    let mut out = vec![0u8; linear.len() * 3];
+    out.par_chunks_mut(3 * 1024).enumerate().for_each(|(chunk, dst)| {
+        let mut noise = NoiseStream::new(seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9));
+        for (k, px) in dst.chunks_mut(3).enumerate() {
+            let rgb = linear[chunk * 1024 + k];
+            for c in 0..3 {
+                let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
+                px[c] = (g + noise.gaussian() * noise_levels + 0.5).clamp(0.0, 255.0) as u8;
+            }
+        }
+    });
+    out
+}
+
+fn bilinear(img: &[[f32; 3]], width: usize, height: usize, u: f32, v: f32) -> [f32; 3] {
+    if !(u >= 0.0 && v >= 0.0 && u <= (width - 1) as f32 && v <= (height - 1) as f32) {
+        return [0.0; 3];
+    }
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (fx, fy) = (u - x0 as f32, v - y0 as f32);
+    let p = |x: usize, y: usize| img[y * width + x];
+    let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
+    let mut out = [0.0; 3];
+    for k in 0..3 {
+        let top = a[k] + (b[k] - a[k]) * fx;
+        let bottom = c[k] + (d[k] - c[k]) * fx;
+        out[k] = top + (bottom - top) * fy;
+    }
+    out
+}
+
+/// Precomputed raw-to-rectified sampling maps of a rig (they depend on the rig only).
+#[derive(Clone, Debug)]
+pub struct RawMaps {
+    pub left: Vec<(f32, f32)>,
+    pub right: Vec<(f32, f32)>,
+}
+
+impl RawMaps {
+    pub fn new(rig: &StereoRig) -> Self {
+        Self {
+            left: rig.raw_to_rectified_map(&rig.left),
+            right: rig.raw_to_rectified_map(&rig.right),
+        }
+    }
+}
+
+/// Renders the stereo pair seen from the left rectified camera pose `g_wc`.
+pub fn render(
+    scene: &Scene,
+    rig: &StereoRig,
+    maps: &RawMaps,
+    g_wc: &Pose,
+    instruments: &[Instrument],
+    options: &RenderOptions,
+    frame_seed: u64,
+) -> Frame {
+    let margin = (options.margin_frac * rig.width as f32).round() as usize;
+    let (w, h) = (rig.width, rig.height);
+    let (wm, hm) = (w + 2 * margin, h + 2 * margin);
+    let k = rig.rectified;
+    let new_view = || View {
+        width: wm,
+        height: hm,
+        fx: k.fx as f32,
+        fy: k.fy as f32,
+        cx: (k.cx + margin as f64) as f32,
+        cy: (k.cy + margin as f64) as f32,
+        buffer: vec![EMPTY; wm * hm],
+    };
+    let g_cw = g_wc.inverse();
+    let g_rw = rig.g_c_right().inverse() * g_cw;
+    let b = rig.baseline_m as f32;
+    let (mut left, mut right) = (new_view(), new_view());
+    let (left_lin, right_lin) = rayon::join(
+        || {
+            rasterise_tissue(scene, &g_cw, &mut left);
+            raycast_instruments(instruments, &g_cw, &mut left);
+            let lin = shade(&left, scene, &g_cw.rotation.cast::<f32>(), [0.5 * b, 0.0, 0.0], options);
+            (left, lin)
+        },
+        || {
+            rasterise_tissue(scene, &g_rw, &mut right);
+            raycast_instruments(instruments, &g_rw, &mut right);
+            let lin = shade(&right, scene, &g_rw.rotation.cast::<f32>(), [-0.5 * b, 0.0, 0.0], options);
+            (right, lin)
+        },
+    );
+    let ((left, (left_lin, left_labels)), (right, (right_lin, _))) = (left_lin, right_lin);
+
+    // Rectified outputs: the central crop.
+    let crop = |lin: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        (0..h).flat_map(|y| lin[(y + margin) * wm + margin..(y + margin) * wm + margin + w].iter().copied()).collect()
+    };
+    let raw = |lin: &[[f32; 3]], map: &[(f32, f32)]| -> Vec<[f32; 3]> {
+        map.par_iter()
+            .map(|&(u, v)| bilinear(lin, wm, hm, u + margin as f32, v + margin as f32))
+            .collect()
+    };
+    let image = |data: Vec<u8>| RgbImage {
+        width: w,
+        height: h,
+        data,
+    };
+    let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
+    let left_rect = image(to_u8(&crop(&left_lin), options.noise_levels, s ^ 1));
+    let right_rect = image(to_u8(&crop(&right_lin), options.noise_levels, s ^ 2));
+    let left_raw = image(to_u8(&raw(&left_lin, &maps.left), options.noise_levels, s ^ 3));
+    let right_raw = image(to_u8(&raw(&right_lin, &maps.right), options.noise_levels, s ^ 4));
+
+    // Ground truth in the left rectified view.
+    let fxb = (k.fx * rig.baseline_m) as f32;
+    let mut depth_m = vec![f32::INFINITY; w * h];
+    let mut disparity_px = vec![f32::INFINITY; w * h];
+    let mut labels = vec![0u16; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let s = left.buffer[(y + margin) * wm + x + margin];
+            let i = y * w + x;
+            labels[i] = left_labels[(y + margin) * wm + x + margin];
+            if !s.z.is_finite() {
+                continue;
+            }
+            depth_m[i] = s.z;
+            let d = fxb / s.z;
+            // Visible in the right view at x - d (nearest pixel, both neighbours checked)?
+            let xr = x as f32 - d;
+            if xr < 0.0 || xr > (w - 1) as f32 {
+                continue;
+            }
+            let xa = xr.floor() as usize;
+            let tol = 0.0015 + 0.01 * s.z;
+            let visible = [xa, (xa + 1).min(w - 1)]
+                .iter()
+                .any(|&xi| (right.buffer[(y + margin) * wm + xi + margin].z - s.z).abs() < tol);
+            if visible {
+                disparity_px[i] = d;
+            }
+        }
+    }
+    let keypoints = instruments
+        .iter()
+        .enumerate()
+        .map(|(n, inst)| {
+            let mut set = Keypoints {
+                instrument: inst.kind.category(),
+                instance_id: FIRST_INSTRUMENT_ID + n as u16,
+                names: KEYPOINT_NAMES,
+                uv: Vec::new(),
+                xyz_c: Vec::new(),
+                visible: Vec::new(),
+            };
+            for (p_w, tol) in inst.keypoints_w.iter().zip(inst.keypoint_depth_m) {
+                let p = g_cw.transform_point(p_w);
+                let (u, v) = rig.project_rectified(&p);
+                let inside = p.z > 0.0 && u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
+                let unoccluded = inside && {
+                    let i = v.round() as usize * w + u.round() as usize;
+                    (depth_m[i] as f64) > p.z - tol - 0.0005 && labels[i] == set.instance_id
+                };
+                set.uv.push([u, v]);
+                set.xyz_c.push([p.x, p.y, p.z]);
+                set.visible.push(inside && unoccluded);
+            }
+            set
+        })
+        .collect();
+    let boundary = boundary_in_view(scene, rig, &g_cw);
+    Frame {
+        left_raw,
+        right_raw,
+        left_rect,
+        right_rect,
+        depth_m,
+        disparity_px,
+        labels,
+        keypoints,
+        boundary,
+    }
+}
+
+/// The boundary line sampled every 0.5 mm, kept where it projects inside the left image.
+fn boundary_in_view(scene: &Scene, rig: &StereoRig, g_cw: &Pose) -> Boundary {
+    let map = &scene.map;
+    let half = (map.nx.max(map.ny) as f64) * map.step_m;
+    let mut b = Boundary::default();
+    let n = (2.0 * half / 0.0005) as i64;
+    for i in 0..=n {
+        let along = -half + i as f64 * 0.0005;
+        let [x, y, z] = scene.shape.boundary_point(along);
+        let inside_map = x > map.x0 && y > map.y0 && x < -map.x0 && y < -map.y0;
+        if !inside_map {
+            continue;
+        }
+        let p = g_cw.transform_point(&Vector3::new(x, y, z));
+        if p.z <= 0.0 {
+            continue;
+        }
+        let (u, v) = rig.project_rectified(&p);
+        if u >= 0.0 && v >= 0.0 && u <= (rig.width - 1) as f64 && v <= (rig.height - 1) as f64 {
+            b.xyz_c.push([p.x, p.y, p.z]);
+            b.uv.push([u, v]);
+        }
+    }
+    b
+}
