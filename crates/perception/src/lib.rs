@@ -1,5 +1,8 @@
-//! Tissue segmentation and instrument keypoint detection (training, inference, weights I/O),
-//! plus COCO dataset I/O and COCO evaluation (bbox, segm, keypoints) matching pycocotools.
-//!
-//! Status: not built yet; see issue 5. The crate exists so that the workspace shows its
-//! layers and dependency direction from the start (ARCHITECTURE.md).
+//! Tissue segmentation and instrument keypoints for dissect: this crate owns the COCO dataset
+//! and result formats (reading, validating, writing) and COCO evaluation (`bbox`, `segm`,
+//! `keypoints`) that reproduces pycocotools' `COCOeval` numbers.
+
+pub mod coco;
+mod error;
+
+pub use error::{PerceptionError, Result};

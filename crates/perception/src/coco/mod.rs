@@ -1,0 +1,4 @@
+//! COCO datasets, result files and evaluation, numerically identical to pycocotools.
+
+pub mod polygon;
+pub mod rle;
