@@ -356,8 +356,9 @@ def bench(directory):
             e.accumulate()
             e.summarize()
         t2 = time.perf_counter()
-        print("pycocotools %-9s load %.3f s, evaluate+accumulate+summarize %.3f s, AP %.4f"
-              % (iou_type, t1 - t0, t2 - t1, e.stats[0]))
+        print("pycocotools %-9s load %.3f s, evaluate+accumulate+summarize %.3f s"
+              % (iou_type, t1 - t0, t2 - t1))
+        print("          stats [%s]" % ", ".join("%.6f" % s for s in e.stats))
 
 
 if __name__ == "__main__":
