@@ -1,6 +1,49 @@
-//! Tissue segmentation and instrument keypoints for dissect: this crate owns the COCO dataset
-//! and result formats (reading, validating, writing) and COCO evaluation (`bbox`, `segm`,
-//! `keypoints`) that reproduces pycocotools' `COCOeval` numbers.
+//! Tissue segmentation and instrument keypoints for dissect. So far this crate owns the COCO
+//! side of perception: reading, validating and writing COCO datasets and result files
+//! ([`coco::CocoDataset`], [`coco::Detection`]), the mask maths behind them ([`coco::Rle`],
+//! [`coco::polygon`]), and COCO evaluation for `bbox`, `segm` and `keypoints`
+//! ([`coco::evaluate`]) that reproduces pycocotools' `COCOeval` numbers, as the seed paper's
+//! per-category AP table reports them. The segmentation/keypoint model itself (training,
+//! inference, weights I/O) is still to come.
+//!
+//! Conventions: pixel coordinates as COCO (x right, y down, pixel `(0, 0)` covers
+//! `[0, 1) x [0, 1)`, boxes `[x, y, w, h]`); masks column-major as pycocotools; one error type,
+//! [`PerceptionError`], whose messages name the offending item and field (`annotation 17: field
+//! "bbox": expected 4 numbers, got 3`); nothing read from outside is unwrapped; results are
+//! deterministic (parallel work is collected in a fixed order; ties in scores keep file order
+//! as pycocotools' stable sort does); files are written to a temporary file, then renamed.
+//!
+//! The project's categories are the tissues `chicken_meat`, `chicken_skin`, `pig_liver`,
+//! `pig_gallbladder` (masks only) and the instruments `LND`, `FBF`, `PCH` with five keypoints
+//! each (`TipLeft`, `TipRight`, `TipCenter`, `Edge`, `Head`).
+//!
+//! ```
+//! use perception::coco::{evaluate_summary, parse_detections, CocoDataset, EvalParams, IouType};
+//!
+//! let gt = CocoDataset::from_json_str(r#"{
+//!     "images": [{"id": 1, "width": 640, "height": 480}],
+//!     "categories": [{"id": 2, "name": "chicken_skin"}],
+//!     "annotations": [
+//!         {"id": 1, "image_id": 1, "category_id": 2, "bbox": [10, 10, 50, 50], "area": 2500,
+//!          "segmentation": [[10, 10, 60, 10, 60, 60, 10, 60]]},
+//!         {"id": 2, "image_id": 1, "category_id": 2, "bbox": [200, 100, 80, 80], "area": 6400,
+//!          "segmentation": [[200, 100, 280, 100, 280, 180, 200, 180]]}
+//!     ]}"#, "gt.json")?;
+//! // A hit, a false positive, then the second hit.
+//! let dt = parse_detections(r#"[
+//!     {"image_id": 1, "category_id": 2, "score": 0.9, "bbox": [10, 10, 50, 50]},
+//!     {"image_id": 1, "category_id": 2, "score": 0.8, "bbox": [400, 300, 50, 50]},
+//!     {"image_id": 1, "category_id": 2, "score": 0.7, "bbox": [200, 100, 80, 80]}
+//! ]"#, "dt.json", &gt)?;
+//! let summary = evaluate_summary(&gt, &dt, &EvalParams::new(IouType::Bbox))?;
+//! // Interpolated precision is 1 up to recall 0.5 (51 of 101 recall points), 2/3 above.
+//! let ap = (51.0 + 50.0 * 2.0 / 3.0) / 101.0;
+//! assert!((summary.stats[0].value - ap).abs() < 1e-12);
+//! assert_eq!(summary.stats[3].value, -1.0); // no small objects
+//! assert_eq!(summary.per_category[0].name, "chicken_skin");
+//! println!("{summary}");
+//! # Ok::<(), perception::PerceptionError>(())
+//! ```
 
 pub mod coco;
 mod error;

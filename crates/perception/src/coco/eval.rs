@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use super::dataset::{segmentation_mask, CocoDataset};
 use super::polygon::bbox_to_rle;
-use super::results::Detection;
+use super::results::{validate_detections, Detection};
 use super::rle::{bbox_iou, mask_iou, BoxedRle};
 use super::{Keypoint, Segmentation};
 use crate::error::{PerceptionError, Result};
@@ -235,14 +235,16 @@ fn keypoint_extent(k: &[Keypoint]) -> [f64; 4] {
 
 /// Matches detections to ground truth image by image (pycocotools' `COCOeval.evaluate`).
 ///
-/// `detections` should have passed [`super::validate_detections`] against `gt` (reading them
-/// with [`super::read_detections`] does that); ids they refer to that `gt` lacks are errors.
+/// Both sides are validated first (see [`CocoDataset::validate`] and
+/// [`validate_detections`]), so data built in memory gets the same checks as files.
 pub fn evaluate(
     gt: &CocoDataset,
     detections: &[Detection],
     params: &EvalParams,
 ) -> Result<Evaluation> {
     params.check()?;
+    gt.validate()?;
+    validate_detections(detections, gt)?;
     let mut params = params.clone();
     params.max_detections.sort_unstable();
     let iou_type = params.iou_type;
@@ -271,11 +273,11 @@ pub fn evaluate(
     let images = gt.image_index();
     let categories = gt.category_index();
 
-    // OKS variances per category, (2 sigma)^2 as pycocotools.
+    // OKS variances per keypoint category, (2 sigma)^2 as pycocotools.
     let variances: BTreeMap<i64, Vec<f64>> = gt
         .categories
         .iter()
-        .filter(|c| !c.keypoints.is_empty())
+        .filter(|c| iou_type == IouType::Keypoints && !c.keypoints.is_empty())
         .map(|c| {
             let n = c.keypoints.len();
             let sigmas = match &params.keypoint_sigmas {
@@ -292,9 +294,7 @@ pub fn evaluate(
             Ok((c.id, sigmas.iter().map(|s| (s * 2.0).powi(2)).collect()))
         })
         .collect::<Result<_>>()?;
-    if iou_type != IouType::Keypoints {
-        // Only keypoint evaluation reads them; a wrong count elsewhere is harmless.
-    } else if variances.is_empty() {
+    if iou_type == IouType::Keypoints && variances.is_empty() {
         return Err(PerceptionError::Evaluation(
             "keypoint evaluation, but no category defines keypoints".into(),
         ));

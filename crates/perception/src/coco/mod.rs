@@ -1,4 +1,16 @@
 //! COCO datasets, result files and evaluation, numerically identical to pycocotools.
+//!
+//! - [`rle`]: run-length masks (pycocotools' layout and compressed strings), area, box, IoU;
+//! - [`polygon`]: polygon to mask rasterisation, pixel for pixel as pycocotools' `frPoly`;
+//! - [`dataset`]: ground truth (images, categories with keypoints and skeleton, annotations);
+//! - [`results`]: result files (detections with score, box, mask, keypoints);
+//! - [`eval`]: `evaluate` and `accumulate` of pycocotools' `COCOeval`;
+//! - [`summary`]: its `summarize` statistics and per-category AP.
+//!
+//! A CLI runs, for `--gt GT.json --dt DT.json --iou-type T [--kpt-sigmas ...]`:
+//! [`CocoDataset::read`], [`read_detections`], [`EvalParams::new`] (and
+//! [`EvalParams::with_keypoint_sigmas`]), [`evaluate_summary`]; then prints the [`Summary`]
+//! (its `Display` is pycocotools' printout) or serialises it with `serde_json`.
 
 pub mod dataset;
 pub mod eval;

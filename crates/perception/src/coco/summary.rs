@@ -33,6 +33,8 @@ pub struct CategoryAp {
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Summary {
     pub iou_type: &'static str,
+    /// First and last IoU threshold, the range averaged over where a statistic has none.
+    pub iou_range: [f64; 2],
     /// 12 statistics (10 for keypoints) in pycocotools' order.
     pub stats: Vec<SummaryStat>,
     pub per_category: Vec<CategoryAp>,
@@ -169,8 +171,13 @@ impl Accumulation {
                 ap: self.category_ap(k),
             })
             .collect();
+        let iou_range = [
+            p.iou_thresholds.first().copied().unwrap_or(f64::NAN),
+            p.iou_thresholds.last().copied().unwrap_or(f64::NAN),
+        ];
         Summary {
             iou_type: p.iou_type.name(),
+            iou_range,
             stats,
             per_category,
         }
@@ -188,7 +195,7 @@ impl fmt::Display for Summary {
             };
             let iou = match s.iou_threshold {
                 Some(t) => format!("{t:.2}"),
-                None => "0.50:0.95".to_string(),
+                None => format!("{:.2}:{:.2}", self.iou_range[0], self.iou_range[1]),
             };
             writeln!(
                 f,
