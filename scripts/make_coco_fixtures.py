@@ -224,6 +224,41 @@ def make_dataset(rng, n_images, cat_names, tissues_per_image, instruments_per_im
     return gt, dets
 
 
+def crowded_dataset(rng):
+    cats = categories(["pig_liver", "LND"])
+    images, anns, dets = [], [], []
+    ann_id = 1
+    for i in range(3):
+        img_id = i + 1
+        images.append({"id": img_id, "width": W, "height": H, "file_name": "crowd_%d.png" % i})
+        for _ in range(3):
+            a, d, ann_id = tissue_objects(rng, img_id, ann_id, [3], 12)
+            anns += a
+            dets += d
+        for _ in range(110):
+            drle = rle_of([blob(rng, rng.uniform(0, W), rng.uniform(0, H), float(rng.choice([6, 12, 30])))])
+            if mask_utils.area(drle) == 0:
+                continue
+            dets.append({"image_id": img_id, "category_id": 3, "segmentation": compressed(drle),
+                         "bbox": [float(v) for v in mask_utils.toBbox(drle)],
+                         "score": score(rng, 0.5)})
+        a, d, ann_id = instrument_objects(rng, img_id, ann_id, [5], 10)
+        anns += a
+        dets += d
+        for _ in range(4):  # repeated guesses around every instrument
+            for g in a:
+                x, y, w, h = g["bbox"]
+                k = [round(float(v + rng.normal(0, 4)), 2) if j % 3 != 2 else 1.0
+                     for j, v in enumerate(g["keypoints"])]
+                dets.append({"image_id": img_id, "category_id": 5,
+                             "bbox": [x + float(rng.normal(0, 3)), y, w, h], "keypoints": k,
+                             "segmentation": compressed(rle_of([[x, y, x + w, y, x + w, y + h, x, y + h]])),
+                             "score": score(rng, 0.5)})
+    # Shuffle so that per-image order comes only from the score sort.
+    dets = [dets[i] for i in rng.permutation(len(dets))]
+    return {"images": images, "categories": cats, "annotations": anns}, dets
+
+
 def run_eval(gt_path, dt_path, iou_type, sigmas=None):
     with contextlib.redirect_stdout(io.StringIO()):
         gt = COCO(gt_path)
@@ -328,8 +363,24 @@ def make_fixtures():
     for d in dets[::5]:
         if "keypoints" not in d:
             d["category_id"] = gall  # detections of a category without ground truth
+    for a in gt["annotations"][1::6]:
+        a["ignore"] = 1  # pycocotools overwrites this with iscrowd, so it must change nothing
+    for d in dets[1::7]:
+        s = d["segmentation"]
+        d["segmentation"] = uncompressed({"size": s["size"], "counts": s["counts"].encode()})
+    for d in dets[2::7]:
+        x, y, w, h = d["bbox"]
+        d["segmentation"] = [[x, y, x + w, y, x + w, y + h, x, y + h]]  # polygon results
+    order = rng.permutation(len(gt["images"]))
+    gt["images"] = [gt["images"][i] for i in order]  # ids are sorted by the evaluation, not here
+    gt["categories"] = gt["categories"][::-1]
     add("mixed", gt, {"dt_all.json": dets}, {"dt_all.json": ["bbox", "segm", "keypoints"]},
         sigmas=[0.025, 0.025, 0.035, 0.05, 0.06])
+
+    # 4. Crowded frames: more than 100 mask detections and more than 20 keypoint detections
+    #    per image and category, so the maxDets cut-offs (1, 10, 100; 20) matter.
+    gt, dets = crowded_dataset(rng)
+    add("crowded", gt, {"dt_many.json": dets}, {"dt_many.json": ["bbox", "segm", "keypoints"]})
 
     write(os.path.join(OUT, "expected.json"), {
         "generator": "scripts/make_coco_fixtures.py",
