@@ -151,3 +151,23 @@ fn evaluation_errors_say_what_is_missing() {
     );
     assert!("mask".parse::<IouType>().is_err());
 }
+
+#[test]
+fn the_first_detection_sets_the_area_rule_for_all() {
+    let gt = gt();
+    let dt = parse_detections(
+        r#"[{"image_id": 1, "category_id": 3, "score": 0.9, "bbox": [0, 0, 40, 40]},
+            {"image_id": 1, "category_id": 3, "score": 0.8,
+             "segmentation": [[0, 0, 10, 0, 10, 10, 0, 10]]}]"#,
+        "dt",
+        &gt,
+    )
+    .unwrap();
+    let e = evaluate_summary(&gt, &dt, &EvalParams::new(IouType::Segm)).unwrap_err();
+    assert!(
+        e.to_string().starts_with(
+            r#"detections[1]: field "bbox": missing, but the file's first detection has one"#
+        ),
+        "{e}"
+    );
+}

@@ -333,16 +333,13 @@ pub fn evaluate(
                     let n = categories
                         .get(&a.category_id)
                         .map_or(0, |c| c.keypoints.len());
-                    let kpts = a.keypoints.clone().unwrap_or_else(|| {
-                        vec![
-                            Keypoint {
-                                x: 0.0,
-                                y: 0.0,
-                                v: 0.0
-                            };
-                            n
-                        ]
-                    });
+                    // Unlabelled: pycocotools would fail; all-zero keypoints mean the same.
+                    let unlabelled = Keypoint {
+                        x: 0.0,
+                        y: 0.0,
+                        v: 0.0,
+                    };
+                    let kpts = a.keypoints.clone().unwrap_or_else(|| vec![unlabelled; n]);
                     Shape::Keypoints(kpts, a.bbox.ok_or_else(|| missing(item(), "bbox"))?)
                 }
             };
@@ -360,8 +357,18 @@ pub fn evaluate(
                 },
             ))
         })
-        .collect::<Result<_>>()?;
+        .collect::<Vec<Result<_>>>()
+        .into_iter()
+        .collect::<Result<_>>()?; // the first error in file order, whatever the scheduling
 
+    // loadRes picks one area rule for the whole file, from its first detection.
+    let rule_missing = |item: String, field: &str| PerceptionError::InvalidField {
+        item,
+        field: field.into(),
+        problem: "missing, but the file's first detection has one, so COCO takes every \
+                  detection's area from it"
+            .into(),
+    };
     let rule = match detections.first() {
         Some(d) if d.bbox.is_some() => AreaRule::Bbox,
         Some(d) if d.segmentation.is_some() => AreaRule::Mask,
@@ -385,7 +392,7 @@ pub fn evaluate(
             };
             let (area, bbox, seg): (f64, Option<[f64; 4]>, Option<BoxedRle>) = match rule {
                 AreaRule::Bbox => {
-                    let b = d.bbox.ok_or_else(|| missing(item(), "bbox"))?;
+                    let b = d.bbox.ok_or_else(|| rule_missing(item(), "bbox"))?;
                     let seg = match (iou_type, &d.segmentation) {
                         (IouType::Segm, Some(s)) => Some(mask(s)?),
                         (IouType::Segm, None) => {
@@ -399,7 +406,7 @@ pub fn evaluate(
                     let m = mask(
                         d.segmentation
                             .as_ref()
-                            .ok_or_else(|| missing(item(), "segmentation"))?,
+                            .ok_or_else(|| rule_missing(item(), "segmentation"))?,
                     )?;
                     (m.area as f64, Some(d.bbox.unwrap_or(m.bbox)), Some(m))
                 }
@@ -434,6 +441,8 @@ pub fn evaluate(
                 },
             ))
         })
+        .collect::<Vec<Result<_>>>()
+        .into_iter()
         .collect::<Result<_>>()?;
 
     // Group by (category, image), keeping file order inside each cell.
