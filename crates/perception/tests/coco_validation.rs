@@ -227,3 +227,13 @@ fn write_then_read_gives_the_same_dataset_and_detections() {
     assert_eq!(names, ["dt.json", "gt.json"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn absurd_polygon_coordinates_are_rejected() {
+    let mut v = valid();
+    v["annotations"][0]["segmentation"] = json!([[1, 1, 4e9, 1, 4, 3]]);
+    assert_eq!(
+        error_of(&v),
+        r#"annotation 17: field "segmentation": polygon 0: coordinate 4000000000 is not finite or beyond +-1e6 pixels"#
+    );
+}

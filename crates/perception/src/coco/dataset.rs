@@ -329,11 +329,14 @@ pub(crate) fn check_geometry(
                         ),
                     ));
                 }
-                if p.iter().any(|x| !x.is_finite()) {
+                if let Some(v) = p
+                    .iter()
+                    .find(|v| !v.is_finite() || v.abs() > polygon::MAX_COORDINATE)
+                {
                     return Err(invalid(
                         item(),
                         "segmentation",
-                        format!("polygon {i}: non-finite coordinate"),
+                        format!("polygon {i}: coordinate {v} is not finite or beyond +-1e6 pixels"),
                     ));
                 }
             }

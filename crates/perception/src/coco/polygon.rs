@@ -12,9 +12,13 @@
 //!    lengths, with coincident boundaries cancelling in pairs.
 
 use super::rle::Rle;
-use crate::error::Result;
+use crate::error::{PerceptionError, Result};
 
 const SCALE: f64 = 5.0;
+
+/// Largest coordinate magnitude rasterised. The boundary walk visits every sub-pixel along each
+/// edge, so absurd coordinates would take forever (and overflow pycocotools' `int`s).
+pub const MAX_COORDINATE: f64 = 1.0e6;
 
 /// Rasterises one closed polygon given as `[x0, y0, x1, y1, ...]` in pixel coordinates
 /// (pixel `(0, 0)` covers `[0, 1) x [0, 1)`). A trailing odd number is ignored.
@@ -22,6 +26,14 @@ pub fn polygon_to_rle(xy: &[f64], height: u32, width: u32) -> Result<Rle> {
     let k = xy.len() / 2;
     if k == 0 {
         return Rle::empty(height, width);
+    }
+    if let Some(v) = xy
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE)
+    {
+        return Err(PerceptionError::InvalidRle(format!(
+            "polygon coordinate {v} is not finite or beyond +-{MAX_COORDINATE} pixels"
+        )));
     }
     // C's `(int)` truncates toward zero; `as i64` does the same (and saturates).
     let xs: Vec<i64> = (0..=k)
@@ -155,6 +167,12 @@ mod tests {
         let r = polygon_to_rle(&[1.0, 1.0, 5.0, 1.0, 3.0, 4.0], 6, 7).unwrap();
         assert_eq!(r.to_compressed(), "7151O00O<");
         assert_eq!(r.area(), 6);
+    }
+
+    #[test]
+    fn absurd_coordinates_are_refused_not_walked() {
+        assert!(polygon_to_rle(&[0.0, 0.0, 1e12, 0.0, 0.0, 5.0], 6, 7).is_err());
+        assert!(polygon_to_rle(&[0.0, 0.0, f64::NAN, 0.0, 0.0, 5.0], 6, 7).is_err());
     }
 
     #[test]
