@@ -327,7 +327,9 @@ pub fn evaluate(
                         .segmentation
                         .as_ref()
                         .ok_or_else(|| missing(item(), "segmentation"))?;
-                    Shape::Mask(segmentation_mask(s, image.height, image.width)?.into())
+                    let m = segmentation_mask(s, image.height, image.width)
+                        .map_err(|e| in_field(item(), "segmentation", e))?;
+                    Shape::Mask(m.into())
                 }
                 IouType::Keypoints => {
                     let n = categories
@@ -388,7 +390,9 @@ pub fn evaluate(
                 .get(&d.image_id)
                 .ok_or_else(|| missing(item(), "image_id"))?;
             let mask = |s: &Segmentation| -> Result<BoxedRle> {
-                Ok(segmentation_mask(s, image.height, image.width)?.into())
+                segmentation_mask(s, image.height, image.width)
+                    .map(BoxedRle::from)
+                    .map_err(|e| in_field(item(), "segmentation", e))
             };
             let (area, bbox, seg): (f64, Option<[f64; 4]>, Option<BoxedRle>) = match rule {
                 AreaRule::Bbox => {
@@ -396,7 +400,9 @@ pub fn evaluate(
                     let seg = match (iou_type, &d.segmentation) {
                         (IouType::Segm, Some(s)) => Some(mask(s)?),
                         (IouType::Segm, None) => {
-                            Some(bbox_to_rle(&b, image.height, image.width)?.into())
+                            let m = bbox_to_rle(&b, image.height, image.width)
+                                .map_err(|e| in_field(item(), "bbox", e))?;
+                            Some(m.into())
                         }
                         _ => None,
                     };
@@ -492,6 +498,18 @@ pub fn evaluate(
         image_ids,
         per_category,
     })
+}
+
+/// Puts an item and field on a mask error.
+fn in_field(item: String, field: &str, e: PerceptionError) -> PerceptionError {
+    match e {
+        PerceptionError::InvalidRle(problem) => PerceptionError::InvalidField {
+            item,
+            field: field.into(),
+            problem,
+        },
+        other => other,
+    }
 }
 
 /// `ious[d * G + g]`, ground truth in file order; empty when either side is.
