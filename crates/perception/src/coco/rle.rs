@@ -401,6 +401,90 @@ mod tests {
         assert_eq!(mask_iou(&dt, &gt, true), 1.0);
     }
 
+    /// Random blocky masks from a fixed seed (xorshift), so failures reproduce.
+    fn random_masks(seed: u64, n: usize) -> Vec<(u32, u32, Vec<bool>)> {
+        let mut state = seed;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        (0..n)
+            .map(|_| {
+                let (h, w) = (1 + (next() % 12) as u32, 1 + (next() % 12) as u32);
+                let density = next() % 4;
+                let mask = (0..h * w).map(|_| next() % 4 < density).collect();
+                (h, w, mask)
+            })
+            .collect()
+    }
+
+    fn mask_bbox(h: u32, w: u32, m: &[bool]) -> [f64; 4] {
+        let on: Vec<(u32, u32)> = (0..w)
+            .flat_map(|x| (0..h).map(move |y| (x, y)))
+            .filter(|&(x, y)| m[(x * h + y) as usize])
+            .collect();
+        if on.is_empty() {
+            return [0.0; 4];
+        }
+        let (x0, x1) = (
+            on.iter().map(|p| p.0).min().unwrap(),
+            on.iter().map(|p| p.0).max().unwrap(),
+        );
+        let (y0, y1) = (
+            on.iter().map(|p| p.1).min().unwrap(),
+            on.iter().map(|p| p.1).max().unwrap(),
+        );
+        // pycocotools widens to the full height when one run of 1s spans two columns.
+        let wraps = (1..on.len()).any(|i| {
+            let (a, b) = (on[i - 1], on[i]);
+            b.0 == a.0 + 1 && a.1 == h - 1 && b.1 == 0
+        });
+        let (y0, y1) = if wraps { (0, h - 1) } else { (y0, y1) };
+        [
+            x0 as f64,
+            y0 as f64,
+            (x1 - x0 + 1) as f64,
+            (y1 - y0 + 1) as f64,
+        ]
+    }
+
+    #[test]
+    fn random_masks_round_trip_and_agree_with_pixel_counting() {
+        let masks = random_masks(0x5eed, 400);
+        for pair in masks.windows(2) {
+            let (h, w, m) = &pair[0];
+            let r = Rle::from_mask(*h, *w, m).unwrap();
+            assert_eq!(&r.to_mask(), m);
+            assert_eq!(Rle::from_compressed(*h, *w, &r.to_compressed()).unwrap(), r);
+            assert_eq!(r.area(), m.iter().filter(|&&b| b).count() as u64);
+            assert_eq!(r.bbox(), mask_bbox(*h, *w, m), "{h}x{w} {:?}", r.counts);
+            // Same-size partner: a shifted copy, to compare IoU and merges with pixel maths.
+            let other: Vec<bool> = m.iter().cycle().skip(3).take(m.len()).copied().collect();
+            let o = Rle::from_mask(*h, *w, &other).unwrap();
+            let inter = m.iter().zip(&other).filter(|(a, b)| **a && **b).count();
+            let union = m.iter().zip(&other).filter(|(a, b)| **a || **b).count();
+            let u = Rle::merge(&[r.clone(), o.clone()], false).unwrap();
+            let i = Rle::merge(&[r.clone(), o.clone()], true).unwrap();
+            assert_eq!(u.area() as usize, union);
+            assert_eq!(i.area() as usize, inter);
+            let (a, b): (BoxedRle, BoxedRle) = (r.into(), o.into());
+            let want = if inter == 0 {
+                0.0
+            } else {
+                inter as f64 / union as f64
+            };
+            assert_eq!(mask_iou(&a, &b, false), want);
+            let crowd = if inter == 0 {
+                0.0
+            } else {
+                inter as f64 / a.area as f64
+            };
+            assert_eq!(mask_iou(&a, &b, true), crowd);
+        }
+    }
+
     #[test]
     fn merge_unions_and_intersects() {
         let a = Rle::from_mask(2, 2, &[true, true, false, false]).unwrap();
