@@ -139,7 +139,7 @@ pub(crate) struct Item<'a> {
 }
 
 impl<'a> Item<'a> {
-    /// `kind` names the item when the value is not an object (`annotations[4]`).
+    /// `name` is how errors call the item (`annotations[4]` until its id is known).
     pub fn new(value: &'a Value, name: String) -> Result<Self> {
         match value {
             Value::Object(obj) => Ok(Self { name, obj }),
