@@ -23,6 +23,7 @@ With --bench DIR it instead times pycocotools on DIR/gt.json with DIR/dt.json (a
 import argparse
 import contextlib
 import copy
+import importlib.metadata
 import io
 import json
 import os
@@ -384,7 +385,7 @@ def make_fixtures():
 
     write(os.path.join(OUT, "expected.json"), {
         "generator": "scripts/make_coco_fixtures.py",
-        "pycocotools": __import__("pycocotools").__version__ if hasattr(__import__("pycocotools"), "__version__") else "unknown",
+        "pycocotools": importlib.metadata.version("pycocotools"),
         "numpy": np.__version__,
         "cases": cases})
     print("wrote %d cases to %s" % (len(cases), os.path.normpath(OUT)))
