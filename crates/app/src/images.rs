@@ -6,7 +6,12 @@ use anyhow::{bail, Context, Result};
 
 use crate::io::write_atomic;
 
-fn encode_png(width: usize, height: usize, color: image::ExtendedColorType, bytes: &[u8]) -> Result<Vec<u8>> {
+fn encode_png(
+    width: usize,
+    height: usize,
+    color: image::ExtendedColorType,
+    bytes: &[u8],
+) -> Result<Vec<u8>> {
     use image::ImageEncoder;
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
@@ -18,19 +23,33 @@ fn encode_png(width: usize, height: usize, color: image::ExtendedColorType, byte
 /// Writes an 8-bit RGB image (row-major) as PNG.
 pub fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
     if rgb.len() != width * height * 3 {
-        bail!("{}: {} bytes for a {width}x{height} RGB image", path.display(), rgb.len());
+        bail!(
+            "{}: {} bytes for a {width}x{height} RGB image",
+            path.display(),
+            rgb.len()
+        );
     }
-    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::Rgb8, rgb)?)
+    write_atomic(
+        path,
+        &encode_png(width, height, image::ExtendedColorType::Rgb8, rgb)?,
+    )
 }
 
 /// Writes a 16-bit grey image (row-major) as PNG (big-endian samples, as PNG stores them).
 pub fn write_gray16_png(path: &Path, width: usize, height: usize, values: &[u16]) -> Result<()> {
     if values.len() != width * height {
-        bail!("{}: {} values for a {width}x{height} image", path.display(), values.len());
+        bail!(
+            "{}: {} values for a {width}x{height} image",
+            path.display(),
+            values.len()
+        );
     }
     // The encoder takes native-endian u16 samples as bytes.
     let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?)
+    write_atomic(
+        path,
+        &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?,
+    )
 }
 
 /// Middlebury PFM: `Pf`, size, scale -1 (little endian), rows bottom to top, float32.
@@ -46,7 +65,11 @@ pub fn pfm_bytes(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
 
 pub fn write_pfm(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
     if values.len() != width * height {
-        bail!("{}: {} values for a {width}x{height} image", path.display(), values.len());
+        bail!(
+            "{}: {} values for a {width}x{height} image",
+            path.display(),
+            values.len()
+        );
     }
     write_atomic(path, &pfm_bytes(width, height, values))
 }

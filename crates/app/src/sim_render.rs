@@ -35,7 +35,11 @@ pub struct Rendered {
 /// Renders one frame (deterministic in the request).
 pub fn render_request(req: &RenderRequest) -> Result<Rendered> {
     if !(64..=1920).contains(&req.width) || !(64..=1080).contains(&req.height) {
-        bail!("image size {}x{} is outside 64x64 .. 1920x1080", req.width, req.height);
+        bail!(
+            "image size {}x{} is outside 64x64 .. 1920x1080",
+            req.width,
+            req.height
+        );
     }
     let rig = StereoRig::new(
         &RigOptions {
@@ -50,7 +54,14 @@ pub fn render_request(req: &RenderRequest) -> Result<Rendered> {
         rig.width as f64 / 2.0 / rig.rectified.fx,
         rig.height as f64 / 2.0 / rig.rectified.fy,
     );
-    let setup = Setup::draw(&scene, req.instrument, rig.baseline_m, fov, &SetupOptions::default(), req.seed);
+    let setup = Setup::draw(
+        &scene,
+        req.instrument,
+        rig.baseline_m,
+        fov,
+        &SetupOptions::default(),
+        req.seed,
+    );
     let frame = render(
         &scene,
         &rig,
@@ -87,7 +98,13 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
     let rig = &r.rig;
     let raw = |cam: &sim::camera::RawCamera| {
         let mut v = intrinsics_json(&cam.intrinsics);
-        v["distortion"] = json!([cam.distortion.k1, cam.distortion.k2, cam.distortion.p1, cam.distortion.p2, cam.distortion.k3]);
+        v["distortion"] = json!([
+            cam.distortion.k1,
+            cam.distortion.k2,
+            cam.distortion.p1,
+            cam.distortion.p2,
+            cam.distortion.k3
+        ]);
         v["width"] = json!(rig.width);
         v["height"] = json!(rig.height);
         v
@@ -105,11 +122,10 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
         instances.push(json!({"id": k.instance_id, "category": k.instrument}));
     }
     let g_wc = r.setup.g_wc();
-    let g_ct = r
-        .setup
-        .psm
-        .as_ref()
-        .map(|(_, arm, _)| PoseFile::from(g_wc.inverse() * arm.g_wb * arm.true_model.fk(&arm.q)));
+    let g_ct =
+        r.setup.psm.as_ref().map(|(_, arm, _)| {
+            PoseFile::from(g_wc.inverse() * arm.g_wb * arm.true_model.fk(&arm.q))
+        });
     json!({
         "scene": r.scene.kind.name(),
         "seed": r.scene.seed,
@@ -140,6 +156,9 @@ pub fn write_rendered(out: &Path, r: &Rendered) -> Result<()> {
     write_pfm(&out.join("disparity.pfm"), w, h, &f.disparity_px)?;
     write_pfm(&out.join("depth.pfm"), w, h, &f.depth_m)?;
     write_gray16_png(&out.join("labels.png"), w, h, &f.labels)?;
-    write_atomic(&out.join("scene.json"), serde_json::to_string_pretty(&scene_json(r))?.as_bytes())?;
+    write_atomic(
+        &out.join("scene.json"),
+        serde_json::to_string_pretty(&scene_json(r))?.as_bytes(),
+    )?;
     Ok(())
 }

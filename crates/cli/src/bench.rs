@@ -81,7 +81,11 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             );
             Ok(())
         }
-        BenchCommand::Render { width, height, frames } => bench_render(width, height, frames),
+        BenchCommand::Render {
+            width,
+            height,
+            frames,
+        } => bench_render(width, height, frames),
         BenchCommand::Calib { repeats } => {
             for arm in [ArmKind::Psm, ArmKind::Ecm] {
                 let data = simulate_sweeps(&SweepSettings::new(arm, 1));
@@ -129,7 +133,15 @@ pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
     let mut times = Vec::new();
     for k in 0..frames.max(1) {
         let start = Instant::now();
-        let frame = render(&r.scene, &r.rig, &maps, &g_wc, &instruments, &RenderOptions::default(), k as u64);
+        let frame = render(
+            &r.scene,
+            &r.rig,
+            &maps,
+            &g_wc,
+            &instruments,
+            &RenderOptions::default(),
+            k as u64,
+        );
         times.push(start.elapsed().as_secs_f64());
         std::hint::black_box(frame);
     }

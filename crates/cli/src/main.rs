@@ -12,6 +12,7 @@ mod calib;
 mod kin;
 mod parse;
 mod simcmd;
+mod vision;
 
 /// dissect: autonomous dissection along tissue boundaries with the da Vinci Research Kit.
 #[derive(Parser, Debug)]
@@ -41,6 +42,9 @@ enum Command {
     /// The simulated world: render frames with ground truth.
     #[command(subcommand)]
     Sim(simcmd::SimCommand),
+    /// Perception: COCO evaluation of detections.
+    #[command(subcommand)]
+    Vision(vision::VisionCommand),
     /// Benchmarks of the figures users care about (IK solves per second, fit time).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -106,6 +110,7 @@ fn main() -> ExitCode {
         Command::Kin(cmd) => kin::run(cmd),
         Command::Calib(cmd) => calib::run(cmd),
         Command::Sim(cmd) => simcmd::run(cmd),
+        Command::Vision(cmd) => vision::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     };
     match result {

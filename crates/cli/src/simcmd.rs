@@ -66,7 +66,10 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let rendered = app::sim_render::render_request(&request)?;
             let ms = start.elapsed().as_secs_f64() * 1e3;
             app::sim_render::write_rendered(&out, &rendered)?;
-            eprintln!("rendered {width}x{height} {scene} scene {seed} in {ms:.1} ms; written to {}", out.display());
+            eprintln!(
+                "rendered {width}x{height} {scene} scene {seed} in {ms:.1} ms; written to {}",
+                out.display()
+            );
             Ok(())
         }
     }

@@ -272,3 +272,65 @@ fn run_writes_a_report() {
     assert!(dir.join("psm_model.json").exists() && dir.join("ecm_model.json").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn vision_eval_json_matches_the_pycocotools_fixtures() {
+    let root =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../perception/tests/data/coco");
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("expected.json")).unwrap())
+            .unwrap();
+    let mut checked = 0;
+    for case in expected["cases"].as_array().unwrap() {
+        let fixture = case["fixture"].as_str().unwrap();
+        let gt = root.join(fixture).join("gt.json");
+        let dt = root.join(fixture).join(case["dt"].as_str().unwrap());
+        let mut args = vec![
+            "vision".to_string(),
+            "eval".into(),
+            "--gt".into(),
+            gt.to_string_lossy().into_owned(),
+            "--dt".into(),
+            dt.to_string_lossy().into_owned(),
+            "--iou-type".into(),
+            case["iou_type"].as_str().unwrap().into(),
+            "--json".into(),
+        ];
+        if let Some(sigmas) = case["kpt_sigmas"].as_array() {
+            let s: Vec<String> = sigmas.iter().map(|v| v.to_string()).collect();
+            args.push(format!("--kpt-sigmas={}", s.join(",")));
+        }
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = dissect(&refs);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let got: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        let (a, b) = (
+            got["stats"].as_array().unwrap(),
+            case["stats"].as_array().unwrap(),
+        );
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!(
+                (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-4,
+                "{fixture} {case}: {got}"
+            );
+        }
+        checked += 1;
+    }
+    assert!(checked >= 3);
+    let o = dissect(&[
+        "vision",
+        "eval",
+        "--gt",
+        "/nonexistent.json",
+        "--dt",
+        "x.json",
+        "--iou-type",
+        "bbox",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("/nonexistent.json"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -159,12 +159,15 @@ impl PoeModel {
     /// The remote centre of motion: where the axes of joints 1 and 2 meet (closest point).
     /// `None` unless the first two joints are revolute.
     pub fn rcm_point(&self) -> Option<Vector3<f64>> {
-        (self.dof() >= 2 && self.kinds[0] == JointKind::Revolute && self.kinds[1] == JointKind::Revolute)
+        (self.dof() >= 2
+            && self.kinds[0] == JointKind::Revolute
+            && self.kinds[1] == JointKind::Revolute)
             .then(|| closest_point_between_lines(&self.twists[0], &self.twists[1]))
     }
 
     fn shaft_end_at_zero(&self) -> Option<Vector3<f64>> {
-        (self.pattern() == "RRPRRR").then(|| closest_point_between_lines(&self.twists[4], &self.twists[3]))
+        (self.pattern() == "RRPRRR")
+            .then(|| closest_point_between_lines(&self.twists[4], &self.twists[3]))
     }
 
     /// For a PSM (`RRPRRR`), the end of the shaft (where the wrist-pitch axis meets the roll

@@ -142,7 +142,13 @@ pub struct Instrument {
 impl Instrument {
     /// Builds the instrument from its shaft (a point far back along it, and its end) and the
     /// dVRK tip frame `g_wt` (origin on the wrist-yaw axis, z along the jaws), all in W.
-    pub fn new(kind: InstrumentKind, shaft_back_w: Vector3<f64>, shaft_end_w: Vector3<f64>, g_wt: &Pose, jaw_rad: f64) -> Self {
+    pub fn new(
+        kind: InstrumentKind,
+        shaft_back_w: Vector3<f64>,
+        shaft_end_w: Vector3<f64>,
+        g_wt: &Pose,
+        jaw_rad: f64,
+    ) -> Self {
         let mut parts = vec![
             Capsule {
                 a: shaft_back_w,
@@ -178,7 +184,11 @@ impl Instrument {
                 (tip, bend)
             }
             InstrumentKind::Lnd | InstrumentKind::Fbf => {
-                let length = if kind == InstrumentKind::Lnd { 0.0095 } else { 0.0105 };
+                let length = if kind == InstrumentKind::Lnd {
+                    0.0095
+                } else {
+                    0.0105
+                };
                 let half = 0.5 * jaw_rad.max(0.0);
                 let jaw1 = local(0.0, length * half.sin(), length * half.cos());
                 let jaw2 = local(0.0, -length * half.sin(), length * half.cos());
@@ -206,7 +216,13 @@ impl Instrument {
 
     /// Places the instrument from a PSM's TRUE model and joint readings, with the arm's base
     /// at `g_wb` in the world (ground truth: the renderer draws what really is there).
-    pub fn from_arm(kind: InstrumentKind, true_model: &PoeModel, q: &[f64], g_wb: &Pose, jaw_rad: f64) -> Option<Self> {
+    pub fn from_arm(
+        kind: InstrumentKind,
+        true_model: &PoeModel,
+        q: &[f64],
+        g_wb: &Pose,
+        jaw_rad: f64,
+    ) -> Option<Self> {
         let rcm = true_model.rcm_point()?;
         let shaft_end = true_model.shaft_end_point(q)?;
         let g_bt = true_model.clone().with_tip_offset(Pose::identity()).fk(q);
@@ -249,7 +265,8 @@ mod tests {
     fn hook_keypoints_sit_on_the_hook() {
         let model = kinematics::psm_nominal(kinematics::PsmTool::Hook).to_poe();
         let q = [0.1, -0.2, 0.12, 0.3, 0.2, -0.1];
-        let inst = Instrument::from_arm(InstrumentKind::Pch, &model, &q, &Pose::identity(), 0.0).unwrap();
+        let inst =
+            Instrument::from_arm(InstrumentKind::Pch, &model, &q, &Pose::identity(), 0.0).unwrap();
         let [wx, wy, wz] = kinematics::HOOK_WORKING_POINT_M;
         let working = model
             .clone()

@@ -164,7 +164,11 @@ impl TissueMap {
 
     pub fn position(&self, i: usize, j: usize) -> [f64; 3] {
         let k = self.index(i, j);
-        [self.x0 + i as f64 * self.step_m, self.y0 + j as f64 * self.step_m, self.height[k] as f64]
+        [
+            self.x0 + i as f64 * self.step_m,
+            self.y0 + j as f64 * self.step_m,
+            self.height[k] as f64,
+        ]
     }
 }
 
@@ -262,7 +266,12 @@ fn shape(kind: SceneKind, rng: &mut ChaCha8Rng) -> Shape {
         .map(|_| {
             let k = rng.random_range(20.0..60.0);
             let dir: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            [rng.random_range(0.0003..0.0012), k * dir.cos(), k * dir.sin(), rng.random_range(0.0..6.3)]
+            [
+                rng.random_range(0.0003..0.0012),
+                k * dir.cos(),
+                k * dir.sin(),
+                rng.random_range(0.0..6.3),
+            ]
         })
         .collect();
     let boundary_waves = (0..2)
@@ -291,7 +300,12 @@ fn shape(kind: SceneKind, rng: &mut ChaCha8Rng) -> Shape {
     Shape {
         curvature: [rng.random_range(2.0..8.0), rng.random_range(2.0..8.0)],
         waves,
-        boundary_angle: rng.random_range(-0.6..0.6) + if rng.random() { 0.0 } else { std::f64::consts::FRAC_PI_2 },
+        boundary_angle: rng.random_range(-0.6..0.6)
+            + if rng.random() {
+                0.0
+            } else {
+                std::f64::consts::FRAC_PI_2
+            },
         boundary_offset: rng.random_range(-0.008..0.008),
         boundary_waves,
         step_height: step,
@@ -342,7 +356,12 @@ impl Scene {
     }
 }
 
-fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, seed: u64) -> TissueMap {
+fn sample_map(
+    shape: &Shape,
+    materials: &[Material; 2],
+    options: &SceneOptions,
+    seed: u64,
+) -> TissueMap {
     use rayon::prelude::*;
     let step = options.step_m;
     let nx = (2.0 * options.half_extent_m[0] / step).ceil() as usize + 1;
@@ -361,8 +380,18 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
                     let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
                     let sd = shape.signed_distance(x, y);
                     let tissue = usize::from(sd > 0.0);
-                    let albedo = albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101));
-                    (z as f32, [n.x as f32, n.y as f32, n.z as f32], albedo, sd as f32)
+                    let albedo = albedo_at(
+                        &materials[tissue],
+                        x,
+                        y,
+                        seed.wrapping_add(tissue as u64 * 101),
+                    );
+                    (
+                        z as f32,
+                        [n.x as f32, n.y as f32, n.z as f32],
+                        albedo,
+                        sd as f32,
+                    )
                 })
                 .collect()
         })
@@ -394,7 +423,8 @@ fn albedo_at(m: &Material, x: f64, y: f64, seed: u64) -> [f32; 3] {
     let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0); // millimetres
     let mottle = fbm(xs * 0.12, ys * 0.12, 4, seed) - 0.5;
     let fine = fbm(xs * 0.9, ys * 0.9, 2, seed ^ 0xF1E) - 0.5;
-    let vessel = ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6.0, seed ^ 0xBEEF) * m.vessel_strength;
+    let vessel =
+        ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6.0, seed ^ 0xBEEF) * m.vessel_strength;
     let mut rgb = [0.0f32; 3];
     for c in 0..3 {
         let base = m.base_rgb[c] * (1.0 + m.mottling * 2.0 * mottle + 0.25 * fine);

@@ -86,18 +86,34 @@ impl Setup {
         // Camera: above a point near the boundary, looking down with a little tilt and roll.
         let along = rng.random_range(-0.01..0.01);
         let [bx, by, _] = scene.shape.boundary_point(along);
-        let (cx, cy) = (bx + rng.random_range(-0.006..0.006), by + rng.random_range(-0.006..0.006));
+        let (cx, cy) = (
+            bx + rng.random_range(-0.006..0.006),
+            by + rng.random_range(-0.006..0.006),
+        );
         let ground = scene.shape.height(cx, cy);
         let distance = rng.random_range(options.distance_m.0..options.distance_m.1);
         let look_down = Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
-        let tilt = so3_exp(&Vector3::new(rng.random_range(-0.15..0.15), rng.random_range(-0.15..0.15), 0.0));
+        let tilt = so3_exp(&Vector3::new(
+            rng.random_range(-0.15..0.15),
+            rng.random_range(-0.15..0.15),
+            0.0,
+        ));
         let roll = so3_exp(&Vector3::new(0.0, 0.0, rng.random_range(-0.5..0.5)));
         let rotation = tilt * look_down * roll;
         let centre = Vector3::new(cx, cy, ground);
         let g_wc = Pose::new(rotation, centre - rotation.column(2) * distance);
 
-        let ecm_true = perturbed_model(&ecm_nominal(EcmScope::Straight).to_poe(), &perturbation, &mut rng);
-        let q_ecm = vec![rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(0.06..0.12), rng.random_range(-0.3..0.3)];
+        let ecm_true = perturbed_model(
+            &ecm_nominal(EcmScope::Straight).to_poe(),
+            &perturbation,
+            &mut rng,
+        );
+        let q_ecm = vec![
+            rng.random_range(-0.3..0.3),
+            rng.random_range(-0.3..0.3),
+            rng.random_range(0.06..0.12),
+            rng.random_range(-0.3..0.3),
+        ];
         let g_be = ecm_true.fk(&q_ecm);
         let g_w_ecm = g_wc * (g_be * g_ec(baseline_m)).inverse();
         let ecm = PlacedArm {
@@ -139,13 +155,21 @@ impl Setup {
             // Shaft direction: coming down from the side, 25-60 degrees from vertical.
             let azimuth: f64 = rng.random_range(0.0..std::f64::consts::TAU);
             let polar: f64 = rng.random_range(0.45..1.05);
-            let shaft_w = Vector3::new(polar.sin() * azimuth.cos(), polar.sin() * azimuth.sin(), -polar.cos());
+            let shaft_w = Vector3::new(
+                polar.sin() * azimuth.cos(),
+                polar.sin() * azimuth.sin(),
+                -polar.cos(),
+            );
             let rcm = model.rcm_point().expect("a PSM has an RCM");
             let end = model.shaft_end_point(&q).expect("a PSM has a shaft");
             let shaft_b = (end - rcm).normalize();
             let spin = so3_exp(&(shaft_w * rng.random_range(-3.1..3.1)));
             let r_wb = spin * rotation_between(&shaft_b, &shaft_w);
-            let tip_b = model.clone().with_tip_offset(Pose::identity()).fk(&q).translation;
+            let tip_b = model
+                .clone()
+                .with_tip_offset(Pose::identity())
+                .fk(&q)
+                .translation;
             let g_wb = Pose::new(r_wb, target - r_wb * tip_b);
             (
                 kind,
@@ -157,7 +181,11 @@ impl Setup {
                 jaw,
             )
         });
-        Setup { ecm, psm, baseline_m }
+        Setup {
+            ecm,
+            psm,
+            baseline_m,
+        }
     }
 
     /// The left rectified camera pose from the ECM's true kinematics.
@@ -169,7 +197,9 @@ impl Setup {
     pub fn instruments(&self) -> Vec<Instrument> {
         self.psm
             .iter()
-            .filter_map(|(kind, arm, jaw)| Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw))
+            .filter_map(|(kind, arm, jaw)| {
+                Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw)
+            })
             .collect()
     }
 }
