@@ -106,8 +106,7 @@ pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
     let mut arms = Vec::new();
     let mut fitted = Vec::new();
     for (k, arm) in [ArmKind::Psm, ArmKind::Ecm].into_iter().enumerate() {
-        let mut sweep =
-            SweepSettings::new(arm, settings.seed.wrapping_mul(2).wrapping_add(k as u64));
+        let mut sweep = SweepSettings::new(arm, settings.seed.wrapping_mul(2).wrapping_add(k as u64));
         sweep.noise_mm = settings.noise_mm;
         sweep.noise_deg = settings.noise_deg;
         let data = simulate_sweeps(&sweep);
@@ -148,16 +147,10 @@ pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
         psm_data.truth.as_ref().expect("simulated"),
         ecm_data.truth.as_ref().expect("simulated"),
     );
-    let camera_frame_tip = AxisErrors::from_pairs(
-        psm_data
-            .heldout
-            .iter()
-            .zip(&ecm_data.heldout)
-            .map(|(p, e)| {
-                let truth = ecm_truth.g_rt(&e.q).inverse() * g_sh * g_hr * psm_truth.g_rt(&p.q);
-                (chain.g_et(&e.q, &p.q).translation, truth.translation)
-            }),
-    );
+    let camera_frame_tip = AxisErrors::from_pairs(psm_data.heldout.iter().zip(&ecm_data.heldout).map(|(p, e)| {
+        let truth = ecm_truth.g_rt(&e.q).inverse() * g_sh * g_hr * psm_truth.g_rt(&p.q);
+        (chain.g_et(&e.q, &p.q).translation, truth.translation)
+    }));
     let report = DemoReport {
         seed: settings.seed,
         noise_mm: settings.noise_mm,

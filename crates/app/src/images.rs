@@ -6,12 +6,7 @@ use anyhow::{bail, Context, Result};
 
 use crate::io::write_atomic;
 
-fn encode_png(
-    width: usize,
-    height: usize,
-    color: image::ExtendedColorType,
-    bytes: &[u8],
-) -> Result<Vec<u8>> {
+fn encode_png(width: usize, height: usize, color: image::ExtendedColorType, bytes: &[u8]) -> Result<Vec<u8>> {
     use image::ImageEncoder;
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
@@ -29,10 +24,7 @@ pub fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Re
             rgb.len()
         );
     }
-    write_atomic(
-        path,
-        &encode_png(width, height, image::ExtendedColorType::Rgb8, rgb)?,
-    )
+    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::Rgb8, rgb)?)
 }
 
 /// Writes a 16-bit grey image (row-major) as PNG (big-endian samples, as PNG stores them).
@@ -46,10 +38,7 @@ pub fn write_gray16_png(path: &Path, width: usize, height: usize, values: &[u16]
     }
     // The encoder takes native-endian u16 samples as bytes.
     let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    write_atomic(
-        path,
-        &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?,
-    )
+    write_atomic(path, &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?)
 }
 
 /// Middlebury PFM: `Pf`, size, scale -1 (little endian), rows bottom to top, float32.

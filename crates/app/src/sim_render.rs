@@ -35,11 +35,7 @@ pub struct Rendered {
 /// Renders one frame (deterministic in the request).
 pub fn render_request(req: &RenderRequest) -> Result<Rendered> {
     if !(64..=1920).contains(&req.width) || !(64..=1080).contains(&req.height) {
-        bail!(
-            "image size {}x{} is outside 64x64 .. 1920x1080",
-            req.width,
-            req.height
-        );
+        bail!("image size {}x{} is outside 64x64 .. 1920x1080", req.width, req.height);
     }
     let rig = StereoRig::new(
         &RigOptions {
@@ -122,10 +118,11 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
         instances.push(json!({"id": k.instance_id, "category": k.instrument}));
     }
     let g_wc = r.setup.g_wc();
-    let g_ct =
-        r.setup.psm.as_ref().map(|(_, arm, _)| {
-            PoseFile::from(g_wc.inverse() * arm.g_wb * arm.true_model.fk(&arm.q))
-        });
+    let g_ct = r
+        .setup
+        .psm
+        .as_ref()
+        .map(|(_, arm, _)| PoseFile::from(g_wc.inverse() * arm.g_wb * arm.true_model.fk(&arm.q)));
     json!({
         "scene": r.scene.kind.name(),
         "seed": r.scene.seed,

@@ -8,10 +8,7 @@ use calibration::arm::simulate::{simulate_sweeps, SweepSettings};
 use geometry::{Pose, Vector3};
 use kinematics::ArmKind;
 
-fn fit_and_evaluate(
-    data: &Dataset,
-    options: &FitOptions,
-) -> calibration::arm::evaluate::Evaluation {
+fn fit_and_evaluate(data: &Dataset, options: &FitOptions) -> calibration::arm::evaluate::Evaluation {
     let report = fit_arm(data, options).unwrap();
     evaluate(data, &report).unwrap()
 }
@@ -38,16 +35,8 @@ fn psm_default_noise_meets_the_accuracy_target() {
 fn ecm_default_noise_meets_the_accuracy_target() {
     let data = simulate_sweeps(&SweepSettings::new(ArmKind::Ecm, 2));
     let table = fit_and_evaluate(&data, &FitOptions::default());
-    assert!(
-        table.calibrated.mean_mm.iter().all(|e| *e <= 0.25),
-        "{table:#?}"
-    );
-    assert!(table
-        .calibrated_vs_truth
-        .unwrap()
-        .mean_mm
-        .iter()
-        .all(|e| *e < 0.1));
+    assert!(table.calibrated.mean_mm.iter().all(|e| *e <= 0.25), "{table:#?}");
+    assert!(table.calibrated_vs_truth.unwrap().mean_mm.iter().all(|e| *e < 0.1));
 }
 
 #[test]
@@ -137,11 +126,7 @@ fn dataset_files_round_trip_and_bad_fields_are_named() {
 
     let mut file = data.to_file();
     file.samples[2].q[1] = f64::NAN;
-    assert!(file
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("samples[2].q[1]"));
+    assert!(file.validate().unwrap_err().to_string().contains("samples[2].q[1]"));
 
     let mut file = data.to_file();
     file.arm = "mtm".into();
@@ -160,9 +145,7 @@ fn missing_sweeps_are_reported() {
     let mut data = simulate_sweeps(&settings);
     // Drop the insertion sweep.
     data.samples.retain(|s| s.q[2] == 0.0);
-    let err = fit_arm(&data, &FitOptions::default())
-        .unwrap_err()
-        .to_string();
+    let err = fit_arm(&data, &FitOptions::default()).unwrap_err().to_string();
     assert!(err.contains("joint 3"), "{err}");
 }
 
@@ -182,12 +165,7 @@ fn helper_frame_chain_puts_the_psm_tip_in_the_camera_frame() {
         geometry::so3_exp(&Vector3::new(-0.3, 0.2, 0.9)),
         Vector3::new(-0.1, 0.25, 0.02),
     );
-    let chain = CameraChain {
-        ecm,
-        g_sh,
-        g_hr,
-        psm,
-    };
+    let chain = CameraChain { ecm, g_sh, g_hr, psm };
     let (psm_truth, ecm_truth) = (psm_data.truth.unwrap(), ecm_data.truth.unwrap());
     let mut worst: f64 = 0.0;
     for (s_psm, s_ecm) in psm_data.heldout.iter().zip(&ecm_data.heldout).take(50) {

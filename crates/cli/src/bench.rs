@@ -7,9 +7,7 @@ use calibration::arm::fit::{fit_arm, FitOptions};
 use calibration::arm::simulate::{simulate_sweeps, SweepSettings};
 use clap::Subcommand;
 use geometry::{Pose, Vector3};
-use kinematics::{
-    ik_statistics, psm_nominal, random_ik_cases, solve_ik, ArmKind, IkOptions, PsmTool,
-};
+use kinematics::{ik_statistics, psm_nominal, random_ik_cases, solve_ik, ArmKind, IkOptions, PsmTool};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -81,11 +79,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             );
             Ok(())
         }
-        BenchCommand::Render {
-            width,
-            height,
-            frames,
-        } => bench_render(width, height, frames),
+        BenchCommand::Render { width, height, frames } => bench_render(width, height, frames),
         BenchCommand::Calib { repeats } => {
             for arm in [ArmKind::Psm, ArmKind::Ecm] {
                 let data = simulate_sweeps(&SweepSettings::new(arm, 1));
@@ -110,9 +104,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 }
 
 fn rayon_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
 /// Median milliseconds per stereo pair (with ground truth) over `frames` renders of one scene.

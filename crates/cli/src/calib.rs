@@ -85,10 +85,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
             settings.noise_deg = noise_deg;
             if let Some(n) = samples {
                 if n < 2 * arm.joint_pattern().len() {
-                    bail!(
-                        "--samples: {n} is too few for {} sweeps",
-                        arm.joint_pattern().len()
-                    );
+                    bail!("--samples: {n} is too few for {} sweeps", arm.joint_pattern().len());
                 }
                 settings.samples = n;
             }
@@ -103,12 +100,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
             );
             Ok(())
         }
-        CalibCommand::Arm {
-            data,
-            out,
-            huber,
-            json,
-        } => {
+        CalibCommand::Arm { data, out, huber, json } => {
             if let Some(k) = huber {
                 if !(k.is_finite() && k > 0.0) {
                     bail!("--huber: {k} must be a positive number");
@@ -122,8 +114,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
                 huber,
                 ..FitOptions::default()
             };
-            let report =
-                fit_arm(&dataset, &options).with_context(|| format!("{}", data.display()))?;
+            let report = fit_arm(&dataset, &options).with_context(|| format!("{}", data.display()))?;
             let table = evaluate(&dataset, &report)?;
             let model = ModelFile::from_model(dataset.arm, dataset.tool, &report.model);
             app::io::write_atomic(&out, model.to_json().as_bytes())?;
@@ -160,10 +151,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
                     row("calibrated vs truth", t);
                 }
                 let p = table.predicted_tip_std_mm;
-                println!(
-                    "predicted tip std X/Y/Z     {:7.3} {:7.3} {:7.3} mm",
-                    p[0], p[1], p[2]
-                );
+                println!("predicted tip std X/Y/Z     {:7.3} {:7.3} {:7.3} mm", p[0], p[1], p[2]);
                 println!("model written to {}", out.display());
             }
             Ok(())

@@ -99,12 +99,7 @@ pub fn run(cmd: KinCommand) -> Result<()> {
             q,
             json,
         } => {
-            let (_, m) = parse::model(
-                &arm,
-                tool.as_deref(),
-                model.as_deref(),
-                tip_offset.as_deref(),
-            )?;
+            let (_, m) = parse::model(&arm, tool.as_deref(), model.as_deref(), tip_offset.as_deref())?;
             let q = parse::numbers(&q, "--q")?;
             m.check_q(&q).context("--q")?;
             let g = m.fk(&q);
@@ -133,12 +128,7 @@ pub fn run(cmd: KinCommand) -> Result<()> {
             position_only,
             min_shaft_end_mm,
         } => {
-            let (_, m) = parse::model(
-                &arm,
-                tool.as_deref(),
-                model.as_deref(),
-                tip_offset.as_deref(),
-            )?;
+            let (_, m) = parse::model(&arm, tool.as_deref(), model.as_deref(), tip_offset.as_deref())?;
             if !(min_shaft_end_mm.is_finite() && min_shaft_end_mm >= 0.0) {
                 bail!("--min-shaft-end-mm: {min_shaft_end_mm} must be a non-negative number");
             }
@@ -194,11 +184,7 @@ pub fn run(cmd: KinCommand) -> Result<()> {
                         ResultLine::Failed {
                             error: "unreachable",
                             position_error_m,
-                            rotation_error_rad: if position_only {
-                                0.0
-                            } else {
-                                rotation_error_rad
-                            },
+                            rotation_error_rad: if position_only { 0.0 } else { rotation_error_rad },
                             q_best,
                         }
                     }
@@ -208,10 +194,7 @@ pub fn run(cmd: KinCommand) -> Result<()> {
                 lines_out.push('\n');
             }
             app::io::write_atomic(&out, lines_out.as_bytes())?;
-            eprintln!(
-                "{solved} solved, {failed} unreachable; written to {}",
-                out.display()
-            );
+            eprintln!("{solved} solved, {failed} unreachable; written to {}", out.display());
             Ok(())
         }
     }

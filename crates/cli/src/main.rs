@@ -76,10 +76,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     let report = app::arm_demo::run_arm_demo(&settings)?;
     println!("{}", report.markdown());
-    println!(
-        "Report written to {}/report.md and report.json",
-        args.out.display()
-    );
+    println!("Report written to {}/report.md and report.json", args.out.display());
     Ok(())
 }
 

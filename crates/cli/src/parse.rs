@@ -11,9 +11,7 @@ pub fn numbers(text: &str, what: &str) -> Result<Vec<f64>> {
     text.split(',')
         .map(|t| {
             let t = t.trim();
-            let v: f64 = t
-                .parse()
-                .with_context(|| format!("{what}: '{t}' is not a number"))?;
+            let v: f64 = t.parse().with_context(|| format!("{what}: '{t}' is not a number"))?;
             if !v.is_finite() {
                 bail!("{what}: '{t}' is not finite");
             }
@@ -75,10 +73,7 @@ pub fn model(
     if let Some(text) = tip_offset {
         let v = numbers(text, "--tip-offset")?;
         if v.len() != 3 {
-            bail!(
-                "--tip-offset: expected x,y,z in metres, got {} values",
-                v.len()
-            );
+            bail!("--tip-offset: expected x,y,z in metres, got {} values", v.len());
         }
         m = m.with_tip_offset(Pose::from_translation(Vector3::new(v[0], v[1], v[2])));
     }

@@ -87,10 +87,7 @@ fn fk_json_matches_the_dvrk_check_value_with_negative_values() {
 #[test]
 fn bad_arguments_are_named_and_fail() {
     let cases: [(&[&str], &str); 4] = [
-        (
-            &["kin", "fk", "--arm", "psm", "--q", "0,0"],
-            "expected 6 joint values",
-        ),
+        (&["kin", "fk", "--arm", "psm", "--q", "0,0"], "expected 6 joint values"),
         (&["kin", "fk", "--arm", "mtm", "--q", "0"], "--arm: 'mtm'"),
         (
             &["kin", "fk", "--arm", "psm", "--q", "0,0,x,0,0,0"],
@@ -202,7 +199,8 @@ fn ik_lines_in_lines_out_with_typed_unreachable() {
     ]);
     let mut reachable: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     reachable["seed"] = serde_json::json!([0.25, -0.1, 0.13, 0.4, -0.2, 0.1]);
-    let far = serde_json::json!({"position":[0.0,0.0,-1.0],"rotation":[[1,0,0],[0,1,0],[0,0,1]],"seed":[0,0,0.1,0,0,0]});
+    let far =
+        serde_json::json!({"position":[0.0,0.0,-1.0],"rotation":[[1,0,0],[0,1,0],[0,0,1]],"seed":[0,0,0.1,0,0,0]});
     std::fs::write(&targets, format!("{reachable}\n{far}\n")).unwrap();
     let o = dissect(&[
         "kin",
@@ -235,11 +233,7 @@ fn ik_lines_in_lines_out_with_typed_unreachable() {
     assert_eq!(lines[1]["error"], "unreachable");
     // A malformed line fails the run, names the line, and writes nothing.
     std::fs::remove_file(&out).unwrap();
-    std::fs::write(
-        &targets,
-        format!("{reachable}\n{{\"position\":[0,0],\"seed\":[1]}}\n"),
-    )
-    .unwrap();
+    std::fs::write(&targets, format!("{reachable}\n{{\"position\":[0,0],\"seed\":[1]}}\n")).unwrap();
     let o = dissect(&[
         "kin",
         "ik",
@@ -275,11 +269,9 @@ fn run_writes_a_report() {
 
 #[test]
 fn vision_eval_json_matches_the_pycocotools_fixtures() {
-    let root =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../perception/tests/data/coco");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../perception/tests/data/coco");
     let expected: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root.join("expected.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(root.join("expected.json")).unwrap()).unwrap();
     let mut checked = 0;
     for case in expected["cases"].as_array().unwrap() {
         let fixture = case["fixture"].as_str().unwrap();
@@ -304,10 +296,7 @@ fn vision_eval_json_matches_the_pycocotools_fixtures() {
         let o = dissect(&refs);
         assert!(o.status.success(), "{}", stderr(&o));
         let got: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-        let (a, b) = (
-            got["stats"].as_array().unwrap(),
-            case["stats"].as_array().unwrap(),
-        );
+        let (a, b) = (got["stats"].as_array().unwrap(), case["stats"].as_array().unwrap());
         assert_eq!(a.len(), b.len());
         for (x, y) in a.iter().zip(b) {
             assert!(

@@ -29,9 +29,7 @@ mod quaternion;
 mod so3;
 mod twist;
 
-pub use pose::{
-    nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT,
-};
+pub use pose::{nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 pub use quaternion::{quaternion_from_rotation, rotation_angle_between};
 pub use so3::{hat, so3_exp, so3_log, tangent_basis};
 pub use twist::{product_of_exponentials, Adjoint, Twist};
@@ -45,9 +43,7 @@ pub enum GeometryError {
     #[error("{field}: value {value} is not finite")]
     NotFinite { field: String, value: f64 },
     /// A rotation matrix that is not orthonormal with determinant +1.
-    #[error(
-        "{field}: not a rotation matrix (|R^T R - I| = {orthogonality_error:.3e}, det = {det:.6})"
-    )]
+    #[error("{field}: not a rotation matrix (|R^T R - I| = {orthogonality_error:.3e}, det = {det:.6})")]
     NotARotation {
         field: String,
         orthogonality_error: f64,

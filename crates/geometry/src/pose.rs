@@ -51,10 +51,7 @@ impl Pose {
     }
 
     pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
-        Self {
-            rotation,
-            translation,
-        }
+        Self { rotation, translation }
     }
 
     pub fn from_translation(translation: Vector3<f64>) -> Self {
@@ -175,8 +172,7 @@ impl Pose {
                 }
             }
         }
-        let orthogonality_error =
-            (self.rotation.transpose() * self.rotation - Matrix3::identity()).norm();
+        let orthogonality_error = (self.rotation.transpose() * self.rotation - Matrix3::identity()).norm();
         let det = self.rotation.determinant();
         if orthogonality_error > tol || (det - 1.0).abs() > tol {
             return Err(GeometryError::NotARotation {
@@ -282,20 +278,14 @@ mod tests {
             let g = sample_pose(s);
             let back = g.log().exp(1.0);
             assert!((back.rotation - g.rotation).norm() < 1e-12, "seed {s}");
-            assert!(
-                (back.translation - g.translation).norm() < 1e-12,
-                "seed {s}"
-            );
+            assert!((back.translation - g.translation).norm() < 1e-12, "seed {s}");
         }
     }
 
     #[test]
     fn pose_distance_weights_translation_and_rotation() {
         let a = Pose::identity();
-        let b = Pose::new(
-            so3_exp(&Vector3::new(0.0, 0.0, 0.5)),
-            Vector3::new(0.03, 0.04, 0.0),
-        );
+        let b = Pose::new(so3_exp(&Vector3::new(0.0, 0.0, 0.5)), Vector3::new(0.03, 0.04, 0.0));
         let d = pose_distance(&a, &b);
         assert!((d - (0.7 * 0.05 + 0.3 * 0.5)).abs() < 1e-12);
         assert_eq!(pose_distance(&b, &b), 0.0);
@@ -320,10 +310,7 @@ mod tests {
         assert!(f.to_pose("g").is_ok());
         f.rotation[0][0] = 2.0;
         let err = f.to_pose("samples[3].g_rt").unwrap_err();
-        assert!(
-            err.to_string().contains("samples[3].g_rt.rotation"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("samples[3].g_rt.rotation"), "{err}");
         let mut f = PoseFile::from(&sample_pose(1.0));
         f.position[1] = f64::NAN;
         let err = f.to_pose("g").unwrap_err();

@@ -83,14 +83,7 @@ mod tests {
             Vector3::z(),
             Vector3::new(1.0, -2.0, 0.3).normalize(),
         ] {
-            for &theta in &[
-                0.0,
-                0.1,
-                1.5,
-                3.0,
-                std::f64::consts::PI - 1e-9,
-                std::f64::consts::PI,
-            ] {
+            for &theta in &[0.0, 0.1, 1.5, 3.0, std::f64::consts::PI - 1e-9, std::f64::consts::PI] {
                 let rot = so3_exp(&(axis * theta));
                 let q = quaternion_from_rotation(&rot);
                 let back = q.to_rotation_matrix().into_inner();

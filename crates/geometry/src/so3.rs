@@ -89,10 +89,7 @@ mod tests {
             for &theta in &[0.0, 1e-9, 1e-5, 0.3, 2.0, 3.1, std::f64::consts::PI - 1e-7] {
                 let r = axis * theta;
                 let back = so3_log(&so3_exp(&r));
-                assert!(
-                    (back - r).norm() < 1e-8,
-                    "axis {axis:?} theta {theta}: {back:?}"
-                );
+                assert!((back - r).norm() < 1e-8, "axis {axis:?} theta {theta}: {back:?}");
             }
         }
     }

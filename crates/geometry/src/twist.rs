@@ -35,10 +35,7 @@ impl Twist {
     }
 
     pub fn from_vector(x: &Vector6<f64>) -> Self {
-        Self::new(
-            Vector3::new(x[0], x[1], x[2]),
-            Vector3::new(x[3], x[4], x[5]),
-        )
+        Self::new(Vector3::new(x[0], x[1], x[2]), Vector3::new(x[3], x[4], x[5]))
     }
 
     pub fn to_vector(&self) -> Vector6<f64> {
@@ -129,10 +126,7 @@ mod tests {
 
     #[test]
     fn murray_formula_matches_general_exponential_for_unit_axes() {
-        let xi = Twist::new(
-            Vector3::new(0.01, -0.2, 0.05),
-            Vector3::new(0.3, 0.4, -0.2).normalize(),
-        );
+        let xi = Twist::new(Vector3::new(0.01, -0.2, 0.05), Vector3::new(0.3, 0.4, -0.2).normalize());
         for &theta in &[-2.0, -0.1, 0.0, 0.5, 3.0] {
             let g = xi.exp(theta);
             let r = so3_exp(&(xi.w * theta));
@@ -159,10 +153,7 @@ mod tests {
     #[test]
     fn adjoint_conjugates_the_exponential() {
         // g exp(xi th) g^-1 = exp(Ad_g xi th)
-        let g = Pose::new(
-            so3_exp(&Vector3::new(0.2, -0.5, 0.9)),
-            Vector3::new(0.3, 0.1, -0.2),
-        );
+        let g = Pose::new(so3_exp(&Vector3::new(0.2, -0.5, 0.9)), Vector3::new(0.3, 0.1, -0.2));
         let xi = Twist::new(Vector3::new(0.02, 0.1, -0.3), Vector3::new(0.0, 0.6, 0.8));
         let lhs = g * xi.exp(0.7) * g.inverse();
         let rhs = g.adjoint(&xi).exp(0.7);

@@ -91,15 +91,7 @@ pub fn psm_nominal(tool: PsmTool) -> DhChain {
     };
     DhChain {
         joints: vec![
-            joint(
-                "yaw",
-                Revolute,
-                FRAC_PI_2,
-                0.0,
-                0.0,
-                OFFSET_90,
-                (-1.588, 1.588),
-            ),
+            joint("yaw", Revolute, FRAC_PI_2, 0.0, 0.0, OFFSET_90, (-1.588, 1.588)),
             joint(
                 "pitch",
                 Revolute,
@@ -109,15 +101,7 @@ pub fn psm_nominal(tool: PsmTool) -> DhChain {
                 -OFFSET_90,
                 (-0.925025, 0.925025),
             ),
-            joint(
-                "insertion",
-                Prismatic,
-                FRAC_PI_2,
-                0.0,
-                0.0,
-                -0.4318,
-                (0.0, 0.24),
-            ),
+            joint("insertion", Prismatic, FRAC_PI_2, 0.0, 0.0, -0.4318, (0.0, 0.24)),
             joint("roll", Revolute, 0.0, 0.0, 0.4162, 0.0, (-roll, roll)),
             joint(
                 "wrist_pitch",
@@ -128,15 +112,7 @@ pub fn psm_nominal(tool: PsmTool) -> DhChain {
                 -OFFSET_90,
                 (-pitch, pitch),
             ),
-            joint(
-                "wrist_yaw",
-                Revolute,
-                -FRAC_PI_2,
-                wrist_a,
-                0.0,
-                -OFFSET_90,
-                (-yaw, yaw),
-            ),
+            joint("wrist_yaw", Revolute, -FRAC_PI_2, wrist_a, 0.0, -OFFSET_90, (-yaw, yaw)),
         ],
         tool: Pose::from_rotation(Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.0)),
     }
@@ -153,33 +129,9 @@ pub fn ecm_nominal(scope: EcmScope) -> DhChain {
     let rot_x = geometry::so3_exp(&(Vector3::x() * tilt));
     DhChain {
         joints: vec![
-            joint(
-                "yaw",
-                Revolute,
-                FRAC_PI_2,
-                0.0,
-                0.0,
-                OFFSET_90,
-                (-1.5708, 1.5708),
-            ),
-            joint(
-                "pitch",
-                Revolute,
-                -FRAC_PI_2,
-                0.0,
-                0.0,
-                -OFFSET_90,
-                (-0.76794, 1.1344),
-            ),
-            joint(
-                "insertion",
-                Prismatic,
-                FRAC_PI_2,
-                0.0,
-                0.0,
-                -0.3822,
-                (0.0, 0.255),
-            ),
+            joint("yaw", Revolute, FRAC_PI_2, 0.0, 0.0, OFFSET_90, (-1.5708, 1.5708)),
+            joint("pitch", Revolute, -FRAC_PI_2, 0.0, 0.0, -OFFSET_90, (-0.76794, 1.1344)),
+            joint("insertion", Prismatic, FRAC_PI_2, 0.0, 0.0, -0.3822, (0.0, 0.255)),
             joint("roll", Revolute, 0.0, 0.0, 0.3829, 0.0, (-1.552, 1.552)),
         ],
         tool: Pose::from_rotation(base_tip * rot_x),
@@ -269,11 +221,7 @@ mod tests {
             }
             assert!((xi.w - w).norm() < 1e-5, "joint {} axis {:?}", i + 1, xi.w);
             // the axis passes through p: w x (p - point) = 0
-            assert!(
-                xi.w.cross(&(xi.axis_point() - p)).norm() < 1e-5,
-                "joint {} line",
-                i + 1
-            );
+            assert!(xi.w.cross(&(xi.axis_point() - p)).norm() < 1e-5, "joint {} line", i + 1);
         }
         assert_pose(
             &poe.g_0,

@@ -40,9 +40,7 @@ pub struct IkOptions {
 impl Default for IkOptions {
     fn default() -> Self {
         Self {
-            objective: IkObjective::Pose {
-                rotation_scale_m: 0.05,
-            },
+            objective: IkObjective::Pose { rotation_scale_m: 0.05 },
             position_tolerance_m: 1e-7,
             rotation_tolerance_rad: 1e-6,
             max_iterations: 100,
@@ -86,10 +84,7 @@ pub fn solve_ik(
     if let Some(i) = (0..n).find(|&i| lower[i] > upper[i]) {
         return Err(KinematicsError::BadModel {
             field: format!("limits[{i}]"),
-            message: format!(
-                "empty joint range [{}, {}] after the RCM rule",
-                lower[i], upper[i]
-            ),
+            message: format!("empty joint range [{}, {}] after the RCM rule", lower[i], upper[i]),
         });
     }
     let (rows, scale) = match options.objective {
@@ -114,9 +109,8 @@ pub fn solve_ik(
         let e = g.error_to(target);
         (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm())
     };
-    let converged = |(ep, er): (f64, f64)| {
-        ep < options.position_tolerance_m && (rows == 3 || er < options.rotation_tolerance_rad)
-    };
+    let converged =
+        |(ep, er): (f64, f64)| ep < options.position_tolerance_m && (rows == 3 || er < options.rotation_tolerance_rad);
 
     let (mut g, mut jac) = model.fk_point_jacobian(&q);
     let mut e = residual(&g);
@@ -173,9 +167,7 @@ pub fn solve_ik(
                 continue;
             };
             let step = chol.solve(&b);
-            let q_new: Vec<f64> = (0..n)
-                .map(|i| (q[i] + step[i]).clamp(lower[i], upper[i]))
-                .collect();
+            let q_new: Vec<f64> = (0..n).map(|i| (q[i] + step[i]).clamp(lower[i], upper[i])).collect();
             let (g_new, jac_new) = model.fk_point_jacobian(&q_new);
             let e_new = residual(&g_new);
             let cost_new = cost_of(&e_new);

@@ -85,11 +85,7 @@ pub fn ik_statistics(model: &PoeModel, options: &IkOptions, cases: &[IkCase]) ->
             let e = g.error_to(&case.target);
             let ep = e.fixed_rows::<3>(0).norm();
             let er = e.fixed_rows::<3>(3).norm();
-            let in_limits = sol
-                .q
-                .iter()
-                .enumerate()
-                .all(|(i, q)| *q >= lower[i] && *q <= upper[i]);
+            let in_limits = sol.q.iter().enumerate().all(|(i, q)| *q >= lower[i] && *q <= upper[i]);
             if ep < 1e-6 && er < 1e-5 && in_limits {
                 stats.converged += 1;
             }

@@ -102,24 +102,18 @@ impl ModelFile {
 
     /// Validates and converts to a model, naming the offending field on error.
     pub fn to_model(&self) -> Result<(ArmKind, Option<PsmTool>, PoeModel), KinematicsError> {
-        let arm = ArmKind::parse(&self.arm)
-            .ok_or_else(|| bad("arm", format!("'{}' is not 'psm' or 'ecm'", self.arm)))?;
+        let arm =
+            ArmKind::parse(&self.arm).ok_or_else(|| bad("arm", format!("'{}' is not 'psm' or 'ecm'", self.arm)))?;
         let tool = match &self.tool {
             None => None,
-            Some(t) => Some(
-                PsmTool::parse(t)
-                    .ok_or_else(|| bad("tool", format!("'{t}' is not lnd, hook or fbf")))?,
-            ),
+            Some(t) => Some(PsmTool::parse(t).ok_or_else(|| bad("tool", format!("'{t}' is not lnd, hook or fbf")))?),
         };
         let kinds = parse_joint_pattern(&self.joints)?;
         let expected = arm.joint_pattern();
         if self.joints != expected {
             return Err(bad(
                 "joints",
-                format!(
-                    "'{}' for a {} (expected '{expected}')",
-                    self.joints, self.arm
-                ),
+                format!("'{}' for a {} (expected '{expected}')", self.joints, self.arm),
             ));
         }
         let n = kinds.len();
@@ -149,7 +143,11 @@ impl ModelFile {
                 JointKind::Prismatic if w.norm() > 1e-9 || (v.norm() - 1.0).abs() > 1e-6 => {
                     return Err(bad(
                         format!("twists[{i}]"),
-                        format!("prismatic joint needs w = 0 and |v| = 1, got |w| = {:.3e}, |v| = {:.9}", w.norm(), v.norm()),
+                        format!(
+                            "prismatic joint needs w = 0 and |v| = 1, got |w| = {:.3e}, |v| = {:.9}",
+                            w.norm(),
+                            v.norm()
+                        ),
                     ));
                 }
                 _ => {}
@@ -157,10 +155,7 @@ impl ModelFile {
             twists.push(Twist::new(v, w));
         }
         if let Some((i, a)) = self.alpha.iter().enumerate().find(|(_, a)| a.abs() < 1e-6) {
-            return Err(bad(
-                format!("alpha[{i}]"),
-                format!("joint scale {a} is zero"),
-            ));
+            return Err(bad(format!("alpha[{i}]"), format!("joint scale {a} is zero")));
         }
         let g_0 = self.g_0.to_pose("g_0")?;
         let tip_offset = match &self.tip_offset {
@@ -222,10 +217,7 @@ mod tests {
         let mut f = file.clone();
         f.twists[1][3] = 2.0;
         let err = f.to_model().unwrap_err().to_string();
-        assert!(
-            err.contains("twists[1]") && err.contains("|w| = 1"),
-            "{err}"
-        );
+        assert!(err.contains("twists[1]") && err.contains("|w| = 1"), "{err}");
 
         let mut f = file.clone();
         f.alpha.pop();
@@ -239,9 +231,7 @@ mod tests {
         f.joints = "RRRRRR".into();
         assert!(f.to_model().unwrap_err().to_string().contains("joints"));
 
-        let err = ModelFile::from_json("{\"arm\":\"psm\"}")
-            .unwrap_err()
-            .to_string();
+        let err = ModelFile::from_json("{\"arm\":\"psm\"}").unwrap_err().to_string();
         assert!(err.contains("missing field"), "{err}");
     }
 }

@@ -73,11 +73,7 @@ fn tilt<R: Rng + ?Sized>(axis: &Vector3<f64>, sigma: f64, rng: &mut R) -> Vector
 }
 
 /// A random "true" arm around `nominal` (which should have `alpha = 1`, `beta = 0`).
-pub fn perturbed_model<R: Rng + ?Sized>(
-    nominal: &PoeModel,
-    p: &Perturbation,
-    rng: &mut R,
-) -> PoeModel {
+pub fn perturbed_model<R: Rng + ?Sized>(nominal: &PoeModel, p: &Perturbation, rng: &mut R) -> PoeModel {
     let mut model = nominal.clone();
     let shift = normal(p.axis_shift_m);
     for i in 0..model.dof() {

@@ -159,15 +159,12 @@ impl PoeModel {
     /// The remote centre of motion: where the axes of joints 1 and 2 meet (closest point).
     /// `None` unless the first two joints are revolute.
     pub fn rcm_point(&self) -> Option<Vector3<f64>> {
-        (self.dof() >= 2
-            && self.kinds[0] == JointKind::Revolute
-            && self.kinds[1] == JointKind::Revolute)
+        (self.dof() >= 2 && self.kinds[0] == JointKind::Revolute && self.kinds[1] == JointKind::Revolute)
             .then(|| closest_point_between_lines(&self.twists[0], &self.twists[1]))
     }
 
     fn shaft_end_at_zero(&self) -> Option<Vector3<f64>> {
-        (self.pattern() == "RRPRRR")
-            .then(|| closest_point_between_lines(&self.twists[4], &self.twists[3]))
+        (self.pattern() == "RRPRRR").then(|| closest_point_between_lines(&self.twists[4], &self.twists[3]))
     }
 
     /// For a PSM (`RRPRRR`), the end of the shaft (where the wrist-pitch axis meets the roll
@@ -218,10 +215,7 @@ mod tests {
             let poe = dh.to_poe();
             for q in q_samples() {
                 let (a, b) = (dh.fk(&q), poe.fk(&q));
-                assert!(
-                    (a.translation - b.translation).norm() < 1e-12,
-                    "{tool:?} {q:?}"
-                );
+                assert!((a.translation - b.translation).norm() < 1e-12, "{tool:?} {q:?}");
                 assert!((a.rotation - b.rotation).norm() < 1e-12, "{tool:?} {q:?}");
             }
         }
@@ -275,10 +269,7 @@ mod tests {
                 let point_fd = (gp.translation - gm.translation) / (2.0 * h);
                 assert!((jb.column(i) - body_fd).norm() < 1e-6, "body col {i}");
                 assert!((js.column(i) - spatial_fd).norm() < 1e-6, "space col {i}");
-                assert!(
-                    (jp.fixed_view::<3, 1>(0, i) - point_fd).norm() < 1e-7,
-                    "point col {i}"
-                );
+                assert!((jp.fixed_view::<3, 1>(0, i) - point_fd).norm() < 1e-7, "point col {i}");
                 assert!((jp.fixed_view::<3, 1>(3, i) - js.fixed_view::<3, 1>(3, i)).norm() < 1e-15);
             }
         }

@@ -2,8 +2,7 @@
 
 use geometry::{Pose, Vector3};
 use kinematics::{
-    ik_statistics, psm_nominal, random_ik_cases, solve_ik, IkObjective, IkOptions, KinematicsError,
-    PsmTool,
+    ik_statistics, psm_nominal, random_ik_cases, solve_ik, IkObjective, IkOptions, KinematicsError, PsmTool,
 };
 use proptest::prelude::*;
 
@@ -122,18 +121,10 @@ fn calibrated_and_ecm_models_solve_too() {
         &mut rng,
     );
     let options = IkOptions::default();
-    let stats = ik_statistics(
-        &truth,
-        &options,
-        &random_ik_cases(&truth, &options, 500, 0.2, 0.01, 5),
-    );
+    let stats = ik_statistics(&truth, &options, &random_ik_cases(&truth, &options, 500, 0.2, 0.01, 5));
     assert!(stats.rate() >= 0.998, "calibrated PSM: {stats:?}");
 
     let ecm = kinematics::ecm_nominal(kinematics::EcmScope::Up30).to_poe();
-    let stats = ik_statistics(
-        &ecm,
-        &options,
-        &random_ik_cases(&ecm, &options, 500, 0.2, 0.01, 6),
-    );
+    let stats = ik_statistics(&ecm, &options, &random_ik_cases(&ecm, &options, 500, 0.2, 0.01, 6));
     assert!(stats.rate() >= 0.998, "ECM: {stats:?}");
 }

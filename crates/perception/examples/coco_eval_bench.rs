@@ -13,20 +13,15 @@
 use std::time::Instant;
 
 use perception::coco::{
-    detections_to_json, evaluate, parse_detections, polygon, Annotation, Category, CocoDataset,
-    Detection, EvalParams, Image, IouType, Keypoint, Segmentation,
+    detections_to_json, evaluate, parse_detections, polygon, Annotation, Category, CocoDataset, Detection, EvalParams,
+    Image, IouType, Keypoint, Segmentation,
 };
 
 const IMAGES: usize = 500;
 const DETECTIONS_PER_IMAGE: usize = 10;
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;
-const TISSUES: [&str; 4] = [
-    "chicken_meat",
-    "chicken_skin",
-    "pig_liver",
-    "pig_gallbladder",
-];
+const TISSUES: [&str; 4] = ["chicken_meat", "chicken_skin", "pig_liver", "pig_gallbladder"];
 const INSTRUMENTS: [&str; 3] = ["LND", "FBF", "PCH"];
 const KEYPOINTS: [&str; 5] = ["TipLeft", "TipRight", "TipCenter", "Edge", "Head"];
 
@@ -51,14 +46,9 @@ impl Rng {
 
 /// A star-shaped polygon of radius about `r` somewhere on the frame.
 fn blob(rng: &mut Rng, r: f64) -> Vec<f64> {
-    let (cx, cy) = (
-        rng.uniform(0.0, WIDTH as f64),
-        rng.uniform(0.0, HEIGHT as f64),
-    );
+    let (cx, cy) = (rng.uniform(0.0, WIDTH as f64), rng.uniform(0.0, HEIGHT as f64));
     let n = 8 + rng.below(12);
-    let mut angles: Vec<f64> = (0..n)
-        .map(|_| rng.uniform(0.0, std::f64::consts::TAU))
-        .collect();
+    let mut angles: Vec<f64> = (0..n).map(|_| rng.uniform(0.0, std::f64::consts::TAU)).collect();
     angles.sort_by(f64::total_cmp);
     angles
         .iter()
@@ -73,23 +63,14 @@ fn jitter(rng: &mut Rng, xy: &[f64], s: f64) -> Vec<f64> {
     xy.iter().map(|v| v + rng.uniform(-s, s)).collect()
 }
 
-fn mask_detection(
-    rng: &mut Rng,
-    image_id: i64,
-    category_id: i64,
-    poly: &[f64],
-    score: f64,
-) -> Detection {
+fn mask_detection(rng: &mut Rng, image_id: i64, category_id: i64, poly: &[f64], score: f64) -> Detection {
     let rle = polygon::polygon_to_rle(poly, HEIGHT, WIDTH).expect("valid size");
     Detection {
         image_id,
         category_id,
         score: (score + rng.uniform(-0.1, 0.1)).clamp(0.01, 1.0),
         bbox: Some(rle.bbox()),
-        segmentation: Some(Segmentation::Rle {
-            rle,
-            compressed: true,
-        }),
+        segmentation: Some(Segmentation::Rle { rle, compressed: true }),
         keypoints: None,
     }
 }
@@ -102,14 +83,7 @@ fn build() -> (CocoDataset, Vec<Detection>, Vec<Detection>) {
         gt.categories.push(Category {
             id: i as i64 + 1,
             name: name.to_string(),
-            supercategory: Some(
-                if is_instrument {
-                    "instrument"
-                } else {
-                    "tissue"
-                }
-                .into(),
-            ),
+            supercategory: Some(if is_instrument { "instrument" } else { "tissue" }.into()),
             keypoints: if is_instrument {
                 KEYPOINTS.iter().map(|k| k.to_string()).collect()
             } else {
@@ -158,10 +132,7 @@ fn build() -> (CocoDataset, Vec<Detection>, Vec<Detection>) {
         for _ in 0..2 {
             let category_id = 1 + (TISSUES.len() + rng.below(INSTRUMENTS.len())) as i64;
             let (w, h) = (rng.uniform(40.0, 200.0), rng.uniform(30.0, 150.0));
-            let (x, y) = (
-                rng.uniform(0.0, WIDTH as f64 - w),
-                rng.uniform(0.0, HEIGHT as f64 - h),
-            );
+            let (x, y) = (rng.uniform(0.0, WIDTH as f64 - w), rng.uniform(0.0, HEIGHT as f64 - h));
             let kpts: Vec<Keypoint> = (0..5)
                 .map(|_| Keypoint {
                     x: x + rng.uniform(0.0, w),
@@ -169,16 +140,7 @@ fn build() -> (CocoDataset, Vec<Detection>, Vec<Detection>) {
                     v: [0.0, 1.0, 2.0, 2.0][rng.below(4)],
                 })
                 .collect();
-            let poly = vec![
-                x,
-                y + h / 2.0,
-                x + w / 2.0,
-                y,
-                x + w,
-                y + h / 2.0,
-                x + w / 2.0,
-                y + h,
-            ];
+            let poly = vec![x, y + h / 2.0, x + w / 2.0, y, x + w, y + h / 2.0, x + w / 2.0, y + h];
             gt.annotations.push(Annotation {
                 id: next_id,
                 image_id,
@@ -240,10 +202,7 @@ fn build() -> (CocoDataset, Vec<Detection>, Vec<Detection>) {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    let write_dir = args
-        .iter()
-        .position(|a| a == "--write")
-        .and_then(|i| args.get(i + 1));
+    let write_dir = args.iter().position(|a| a == "--write").and_then(|i| args.get(i + 1));
 
     let (gt, dets, kpt_dets) = build();
     let gt_text = gt.to_json().to_string();

@@ -165,9 +165,8 @@ fn the_first_detection_sets_the_area_rule_for_all() {
     .unwrap();
     let e = evaluate_summary(&gt, &dt, &EvalParams::new(IouType::Segm)).unwrap_err();
     assert!(
-        e.to_string().starts_with(
-            r#"detections[1]: field "bbox": missing, but the file's first detection has one"#
-        ),
+        e.to_string()
+            .starts_with(r#"detections[1]: field "bbox": missing, but the file's first detection has one"#),
         "{e}"
     );
 }

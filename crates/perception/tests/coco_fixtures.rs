@@ -4,9 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use perception::coco::{
-    evaluate_summary, polygon, read_detections, CocoDataset, EvalParams, IouType,
-};
+use perception::coco::{evaluate_summary, polygon, read_detections, CocoDataset, EvalParams, IouType};
 use serde_json::Value;
 
 const TOLERANCE: f64 = 1e-4;
@@ -69,13 +67,8 @@ fn evaluation_matches_pycocotools_on_every_fixture() {
                 failures.push(format!("{label}: stat {i}: got {g}, pycocotools {w}"));
             }
         }
-        let want_cats: Vec<(i64, f64)> =
-            serde_json::from_value(case["per_category"].clone()).unwrap();
-        assert_eq!(
-            summary.per_category.len(),
-            want_cats.len(),
-            "{label}: categories"
-        );
+        let want_cats: Vec<(i64, f64)> = serde_json::from_value(case["per_category"].clone()).unwrap();
+        assert_eq!(summary.per_category.len(), want_cats.len(), "{label}: categories");
         for (c, (id, ap)) in summary.per_category.iter().zip(&want_cats) {
             assert_eq!(c.category_id, *id, "{label}: category order");
             if (c.ap - ap).abs() > TOLERANCE {

@@ -56,10 +56,7 @@ fn wrong_bbox_length_names_annotation_and_field() {
 #[test]
 fn missing_fields_are_named() {
     let mut v = valid();
-    v["annotations"][1]
-        .as_object_mut()
-        .unwrap()
-        .remove("image_id");
+    v["annotations"][1].as_object_mut().unwrap().remove("image_id");
     assert_eq!(error_of(&v), r#"annotation 18: field "image_id": missing"#);
     let mut v = valid();
     v["annotations"][0].as_object_mut().unwrap().remove("id");
@@ -69,10 +66,7 @@ fn missing_fields_are_named() {
     assert_eq!(error_of(&v), r#"image 1: field "height": missing"#);
     let mut v = valid();
     v.as_object_mut().unwrap().remove("categories");
-    assert_eq!(
-        error_of(&v),
-        r#"test.json: dataset: field "categories": missing"#
-    );
+    assert_eq!(error_of(&v), r#"test.json: dataset: field "categories": missing"#);
 }
 
 #[test]
@@ -96,33 +90,18 @@ fn non_finite_numbers_are_rejected_where_they_are() {
     let text = valid()
         .to_string()
         .replace(r#""bbox":[1,1,3,2]"#, r#""bbox":[1,NaN,3,2]"#);
-    let e = CocoDataset::from_json_str(&text, "t")
-        .unwrap_err()
-        .to_string();
-    assert_eq!(
-        e,
-        r#"annotation 17: field "bbox": element 1: non-finite number NaN"#
-    );
-    let text = valid()
-        .to_string()
-        .replace(r#""area":16"#, r#""area":-Infinity"#);
-    let e = CocoDataset::from_json_str(&text, "t")
-        .unwrap_err()
-        .to_string();
-    assert_eq!(
-        e,
-        r#"annotation 18: field "area": non-finite number -Infinity"#
-    );
+    let e = CocoDataset::from_json_str(&text, "t").unwrap_err().to_string();
+    assert_eq!(e, r#"annotation 17: field "bbox": element 1: non-finite number NaN"#);
+    let text = valid().to_string().replace(r#""area":16"#, r#""area":-Infinity"#);
+    let e = CocoDataset::from_json_str(&text, "t").unwrap_err().to_string();
+    assert_eq!(e, r#"annotation 18: field "area": non-finite number -Infinity"#);
 }
 
 #[test]
 fn unknown_image_and_category_ids_are_rejected() {
     let mut v = valid();
     v["annotations"][0]["image_id"] = json!(7);
-    assert_eq!(
-        error_of(&v),
-        r#"annotation 17: field "image_id": unknown image id 7"#
-    );
+    assert_eq!(error_of(&v), r#"annotation 17: field "image_id": unknown image id 7"#);
     let mut v = valid();
     v["annotations"][2]["category_id"] = json!(3);
     assert_eq!(
@@ -151,19 +130,14 @@ fn bad_rle_is_rejected() {
     assert!(error_of(&v).contains("differs from image 1"));
     let mut v = valid();
     v["annotations"][0]["segmentation"] = json!([[1, 1, 4, 1]]);
-    assert!(
-        error_of(&v).contains("polygon 0: expected an even number (>= 6) of coordinates, got 4")
-    );
+    assert!(error_of(&v).contains("polygon 0: expected an even number (>= 6) of coordinates, got 4"));
 }
 
 #[test]
 fn duplicates_and_non_json_are_rejected() {
     let mut v = valid();
     v["annotations"][1]["id"] = json!(17);
-    assert_eq!(
-        error_of(&v),
-        r#"annotation 17: field "id": duplicate annotation id"#
-    );
+    assert_eq!(error_of(&v), r#"annotation 17: field "id": duplicate annotation id"#);
     let e = CocoDataset::from_json_str("{\"images\": [", "broken.json").unwrap_err();
     assert!(matches!(e, PerceptionError::Json { .. }));
     assert!(e.to_string().starts_with("broken.json: not valid JSON"));
@@ -174,15 +148,8 @@ fn detections_are_checked_against_the_dataset() {
     let gt = parse(&valid()).unwrap();
     let ok = json!([{"image_id": 1, "category_id": 5, "score": 0.5, "bbox": [0, 0, 2, 2],
                      "keypoints": [0, 0, 1, 1, 1, 1, 2, 2, 1, 3, 3, 1, 4, 4, 1]}]);
-    assert_eq!(
-        parse_detections(&ok.to_string(), "dt", &gt).unwrap().len(),
-        1
-    );
-    let bad = |v: Value| {
-        parse_detections(&v.to_string(), "dt", &gt)
-            .unwrap_err()
-            .to_string()
-    };
+    assert_eq!(parse_detections(&ok.to_string(), "dt", &gt).unwrap().len(), 1);
+    let bad = |v: Value| parse_detections(&v.to_string(), "dt", &gt).unwrap_err().to_string();
     assert_eq!(
         bad(json!([{"image_id": 2, "category_id": 1, "score": 0.5, "bbox": [0, 0, 1, 1]}])),
         r#"detections[0]: field "image_id": unknown image id 2"#

@@ -135,11 +135,7 @@ impl StereoRig {
             };
             let r_rect_raw = if options.misalignment {
                 let d = 0.4f64.to_radians();
-                so3_exp(&Vector3::new(
-                    jitter(rng, d),
-                    jitter(rng, d),
-                    jitter(rng, d),
-                ))
+                so3_exp(&Vector3::new(jitter(rng, d), jitter(rng, d), jitter(rng, d)))
             } else {
                 Matrix3::identity()
             };
@@ -225,11 +221,7 @@ mod tests {
     #[test]
     fn default_rig_is_a_realistic_endoscope() {
         let rig = StereoRig::new(&RigOptions::default(), 1);
-        assert!(
-            (400.0..=550.0).contains(&rig.rectified.fx),
-            "{}",
-            rig.rectified.fx
-        );
+        assert!((400.0..=550.0).contains(&rig.rectified.fx), "{}", rig.rectified.fx);
         assert!((0.004..=0.005).contains(&rig.baseline_m));
         // the raw pair is not rectified: a point seen by both has a vertical offset
         let p = Vector3::new(0.01, 0.005, 0.08);
@@ -239,13 +231,7 @@ mod tests {
             cam.intrinsics.fy * yd + cam.intrinsics.cy
         };
         let vl = proj(&rig.left, Pose::from_rotation(rig.left.r_rect_raw));
-        let vr = proj(
-            &rig.right,
-            rig.g_c_right() * Pose::from_rotation(rig.right.r_rect_raw),
-        );
-        assert!(
-            (vl - vr).abs() > 0.3,
-            "raw views are already aligned: {vl} {vr}"
-        );
+        let vr = proj(&rig.right, rig.g_c_right() * Pose::from_rotation(rig.right.r_rect_raw));
+        assert!((vl - vr).abs() > 0.3, "raw views are already aligned: {vl} {vr}");
     }
 }

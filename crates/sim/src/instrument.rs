@@ -184,11 +184,7 @@ impl Instrument {
                 (tip, bend)
             }
             InstrumentKind::Lnd | InstrumentKind::Fbf => {
-                let length = if kind == InstrumentKind::Lnd {
-                    0.0095
-                } else {
-                    0.0105
-                };
+                let length = if kind == InstrumentKind::Lnd { 0.0095 } else { 0.0105 };
                 let half = 0.5 * jaw_rad.max(0.0);
                 let jaw1 = local(0.0, length * half.sin(), length * half.cos());
                 let jaw2 = local(0.0, -length * half.sin(), length * half.cos());
@@ -216,13 +212,7 @@ impl Instrument {
 
     /// Places the instrument from a PSM's TRUE model and joint readings, with the arm's base
     /// at `g_wb` in the world (ground truth: the renderer draws what really is there).
-    pub fn from_arm(
-        kind: InstrumentKind,
-        true_model: &PoeModel,
-        q: &[f64],
-        g_wb: &Pose,
-        jaw_rad: f64,
-    ) -> Option<Self> {
+    pub fn from_arm(kind: InstrumentKind, true_model: &PoeModel, q: &[f64], g_wb: &Pose, jaw_rad: f64) -> Option<Self> {
         let rcm = true_model.rcm_point()?;
         let shaft_end = true_model.shaft_end_point(q)?;
         let g_bt = true_model.clone().with_tip_offset(Pose::identity()).fk(q);
@@ -265,8 +255,7 @@ mod tests {
     fn hook_keypoints_sit_on_the_hook() {
         let model = kinematics::psm_nominal(kinematics::PsmTool::Hook).to_poe();
         let q = [0.1, -0.2, 0.12, 0.3, 0.2, -0.1];
-        let inst =
-            Instrument::from_arm(InstrumentKind::Pch, &model, &q, &Pose::identity(), 0.0).unwrap();
+        let inst = Instrument::from_arm(InstrumentKind::Pch, &model, &q, &Pose::identity(), 0.0).unwrap();
         let [wx, wy, wz] = kinematics::HOOK_WORKING_POINT_M;
         let working = model
             .clone()

@@ -15,11 +15,7 @@ pub fn hash64(mut x: u64) -> u64 {
 /// Uniform value in `[0, 1)` for a lattice point.
 #[inline]
 fn lattice(ix: i64, iy: i64, seed: u64) -> f32 {
-    let h = hash64(
-        seed ^ hash64(
-            (ix as u64).wrapping_mul(0x1656_67B1) ^ (iy as u64).wrapping_mul(0x27D4_EB2F),
-        ),
-    );
+    let h = hash64(seed ^ hash64((ix as u64).wrapping_mul(0x1656_67B1) ^ (iy as u64).wrapping_mul(0x27D4_EB2F)));
     (h >> 40) as f32 / (1u64 << 24) as f32
 }
 
@@ -110,9 +106,6 @@ mod tests {
         let xs: Vec<f32> = (0..100_000).map(|_| s.gaussian()).collect();
         let mean = xs.iter().sum::<f32>() / xs.len() as f32;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / xs.len() as f32;
-        assert!(
-            mean.abs() < 0.02 && (var - 1.0).abs() < 0.03,
-            "{mean} {var}"
-        );
+        assert!(mean.abs() < 0.02 && (var - 1.0).abs() < 0.03, "{mean} {var}");
     }
 }

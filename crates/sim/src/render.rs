@@ -140,11 +140,7 @@ struct View {
 
 impl View {
     fn ray(&self, u: f32, v: f32) -> Vector3<f64> {
-        Vector3::new(
-            ((u - self.cx) / self.fx) as f64,
-            ((v - self.cy) / self.fy) as f64,
-            1.0,
-        )
+        Vector3::new(((u - self.cx) / self.fx) as f64, ((v - self.cy) / self.fy) as f64, 1.0)
     }
 }
 
@@ -164,12 +160,7 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
         (map.nx - 1).div_ceil(MESH_STRIDE) + 1,
         (map.ny - 1).div_ceil(MESH_STRIDE) + 1,
     );
-    let map_ij = |mi: usize, mj: usize| {
-        (
-            (mi * MESH_STRIDE).min(map.nx - 1),
-            (mj * MESH_STRIDE).min(map.ny - 1),
-        )
-    };
+    let map_ij = |mi: usize, mj: usize| ((mi * MESH_STRIDE).min(map.nx - 1), (mj * MESH_STRIDE).min(map.ny - 1));
     // (u, v, 1/z, i, j); 1/z <= 0 marks a vertex behind the camera.
     let project = |mi: usize, mj: usize| -> [f32; 5] {
         let (i, j) = map_ij(mi, mj);
@@ -183,13 +174,7 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
             [0.0, 0.0, -1.0, i as f32, j as f32]
         } else {
             let iz = 1.0 / q.z;
-            [
-                fx * q.x * iz + cx,
-                fy * q.y * iz + cy,
-                iz,
-                i as f32,
-                j as f32,
-            ]
+            [fx * q.x * iz + cx, fy * q.y * iz + cy, iz, i as f32, j as f32]
         }
     };
     let (w, h) = (view.width as i32, view.height as i32);
@@ -249,12 +234,7 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
         for bi in 0..(mnx - 1).div_ceil(BLOCK) {
             let (i0, j0) = (bi * BLOCK, bj * BLOCK);
             let (i1, j1) = ((i0 + BLOCK).min(mnx - 1), (j0 + BLOCK).min(mny - 1));
-            let corners = [
-                project(i0, j0),
-                project(i1, j0),
-                project(i0, j1),
-                project(i1, j1),
-            ];
+            let corners = [project(i0, j0), project(i1, j0), project(i0, j1), project(i1, j1)];
             let in_front = corners.iter().filter(|c| c[2] > 0.0).count();
             if in_front == 0 {
                 continue;
@@ -346,32 +326,38 @@ fn raycast_instruments(instruments: &[Instrument], g_vw: &Pose, view: &mut View)
     }
 }
 
-/// Bilinear fetch of tissue attributes at fractional map coordinates: albedo, world normal and
-/// signed distance to the boundary.
-fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> ([f32; 3], [f32; 3], f32) {
+/// Tissue attributes at a pixel: albedo, world normal, signed distance to the boundary and
+/// wetness.
+struct TissueSample {
+    albedo: [f32; 3],
+    normal_w: [f32; 3],
+    signed_distance: f32,
+    wetness: f32,
+}
+
+/// Bilinear fetch of tissue attributes at fractional map coordinates.
+fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> TissueSample {
     let i0 = (fi.floor().max(0.0) as usize).min(map.nx - 2);
     let j0 = (fj.floor().max(0.0) as usize).min(map.ny - 2);
-    let (ti, tj) = (
-        (fi - i0 as f32).clamp(0.0, 1.0),
-        (fj - j0 as f32).clamp(0.0, 1.0),
-    );
+    let (ti, tj) = ((fi - i0 as f32).clamp(0.0, 1.0), (fj - j0 as f32).clamp(0.0, 1.0));
     let k = j0 * map.nx + i0;
     let ks = [k, k + 1, k + map.nx, k + map.nx + 1];
-    let ws = [
-        (1.0 - ti) * (1.0 - tj),
-        ti * (1.0 - tj),
-        (1.0 - ti) * tj,
-        ti * tj,
-    ];
-    let (mut albedo, mut normal, mut sd) = ([0.0f32; 3], [0.0f32; 3], 0.0f32);
+    let ws = [(1.0 - ti) * (1.0 - tj), ti * (1.0 - tj), (1.0 - ti) * tj, ti * tj];
+    let mut t = TissueSample {
+        albedo: [0.0; 3],
+        normal_w: [0.0; 3],
+        signed_distance: 0.0,
+        wetness: 0.0,
+    };
     for (k, w) in ks.iter().zip(ws) {
         for c in 0..3 {
-            albedo[c] += w * map.albedo[*k][c];
-            normal[c] += w * map.normal[*k][c];
+            t.albedo[c] += w * map.albedo[*k][c];
+            t.normal_w[c] += w * map.normal[*k][c];
         }
-        sd += w * map.signed_distance[*k];
+        t.signed_distance += w * map.signed_distance[*k];
+        t.wetness += w * map.wetness[*k];
     }
-    (albedo, normal, sd)
+    t
 }
 
 /// Shades a view into linear-light RGB (f32) and resolves its instance labels; the light sits
@@ -403,16 +389,12 @@ fn shade(
                 if s.material == NOTHING {
                     continue;
                 }
-                let (albedo, nn, class) = if s.material == TISSUE {
-                    let (albedo, n_w, sd) = fetch_tissue(&scene.map, s.attr[0], s.attr[1]);
-                    let n = r_vw * nalgebra::Vector3::new(n_w[0], n_w[1], n_w[2]);
-                    let raised = sd > 0.0;
-                    label_row[x] = if raised {
-                        RAISED_TISSUE_ID
-                    } else {
-                        BACKGROUND_TISSUE_ID
-                    };
-                    (albedo, [n.x, n.y, n.z], usize::from(raised))
+                let (albedo, nn, class, wet) = if s.material == TISSUE {
+                    let t = fetch_tissue(&scene.map, s.attr[0], s.attr[1]);
+                    let n = r_vw * nalgebra::Vector3::new(t.normal_w[0], t.normal_w[1], t.normal_w[2]);
+                    let raised = t.signed_distance > 0.0;
+                    label_row[x] = if raised { RAISED_TISSUE_ID } else { BACKGROUND_TISSUE_ID };
+                    (t.albedo, [n.x, n.y, n.z], usize::from(raised), t.wetness)
                 } else {
                     label_row[x] = s.label;
                     let albedo = if s.material == SHAFT {
@@ -420,7 +402,7 @@ fn shade(
                     } else {
                         [0.55, 0.55, 0.58]
                     };
-                    (albedo, s.attr, s.material as usize)
+                    (albedo, s.attr, s.material as usize, 1.0)
                 };
                 let p = [
                     (x as f32 - view.cx) / view.fx * s.z,
@@ -431,9 +413,7 @@ fn shade(
                 let dist2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
                 let inv = dist2.sqrt().recip();
                 let l = [l[0] * inv, l[1] * inv, l[2] * inv];
-                let nlen = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2])
-                    .sqrt()
-                    .max(1e-6);
+                let nlen = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]).sqrt().max(1e-6);
                 let mut n = [nn[0] / nlen, nn[1] / nlen, nn[2] / nlen];
                 // Surfaces face the camera (a normal pointing away is the back of a thin part).
                 let vlen = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
@@ -448,14 +428,12 @@ fn shade(
                 let spot = (-2.0 * (1.0 - cos_axis) / falloff2).exp();
                 let irradiance = options.exposure * spot * (wd2 / dist2).min(4.0);
                 let hv = [l[0] + v[0], l[1] + v[1], l[2] + v[2]];
-                let hlen = (hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2])
-                    .sqrt()
-                    .max(1e-6);
+                let hlen = (hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2]).sqrt().max(1e-6);
                 let nh = ((n[0] * hv[0] + n[1] * hv[1] + n[2] * hv[2]) / hlen).max(0.0);
                 let (ks, shininess) = specular[class];
                 // nh^shininess is negligible below 0.8 for the exponents used (>= 30).
                 let spec = if nh > 0.8 {
-                    ks * (shininess * nh.ln()).exp() * irradiance
+                    wet * ks * (shininess * nh.ln()).exp() * irradiance
                 } else {
                     0.0
                 };
@@ -472,27 +450,23 @@ const GAMMA_STEPS: usize = 4096;
 /// Display gamma 1/2.2 sampled on `GAMMA_STEPS` levels of linear light, in grey levels.
 fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
     static TABLE: std::sync::OnceLock<[f32; GAMMA_STEPS + 1]> = std::sync::OnceLock::new();
-    TABLE.get_or_init(|| {
-        std::array::from_fn(|i| (i as f32 / GAMMA_STEPS as f32).powf(1.0 / 2.2) * 255.0)
-    })
+    TABLE.get_or_init(|| std::array::from_fn(|i| (i as f32 / GAMMA_STEPS as f32).powf(1.0 / 2.2) * 255.0))
 }
 
 /// Linear light to 8-bit with a display gamma, plus sensor noise.
 fn to_u8(linear: &[[f32; 3]], noise_levels: f32, seed: u64) -> Vec<u8> {
     let gamma = gamma_table();
     let mut out = vec![0u8; linear.len() * 3];
-    out.par_chunks_mut(3 * 1024)
-        .enumerate()
-        .for_each(|(chunk, dst)| {
-            let mut noise = NoiseStream::new(seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9));
-            for (k, px) in dst.chunks_mut(3).enumerate() {
-                let rgb = linear[chunk * 1024 + k];
-                for c in 0..3 {
-                    let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
-                    px[c] = (g + noise.gaussian() * noise_levels + 0.5).clamp(0.0, 255.0) as u8;
-                }
+    out.par_chunks_mut(3 * 1024).enumerate().for_each(|(chunk, dst)| {
+        let mut noise = NoiseStream::new(seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9));
+        for (k, px) in dst.chunks_mut(3).enumerate() {
+            let rgb = linear[chunk * 1024 + k];
+            for c in 0..3 {
+                let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
+                px[c] = (g + noise.gaussian() * noise_levels + 0.5).clamp(0.0, 255.0) as u8;
             }
-        });
+        }
+    });
     out
 }
 
@@ -561,13 +535,7 @@ pub fn render(
         || {
             rasterise_tissue(scene, &g_cw, &mut left);
             raycast_instruments(instruments, &g_cw, &mut left);
-            let lin = shade(
-                &left,
-                scene,
-                &g_cw.rotation.cast::<f32>(),
-                [0.5 * b, 0.0, 0.0],
-                options,
-            );
+            let lin = shade(&left, scene, &g_cw.rotation.cast::<f32>(), [0.5 * b, 0.0, 0.0], options);
             (left, lin)
         },
         || {
@@ -608,16 +576,8 @@ pub fn render(
     let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
     let left_rect = image(to_u8(&crop(&left_lin), options.noise_levels, s ^ 1));
     let right_rect = image(to_u8(&crop(&right_lin), options.noise_levels, s ^ 2));
-    let left_raw = image(to_u8(
-        &raw(&left_lin, &maps.left),
-        options.noise_levels,
-        s ^ 3,
-    ));
-    let right_raw = image(to_u8(
-        &raw(&right_lin, &maps.right),
-        options.noise_levels,
-        s ^ 4,
-    ));
+    let left_raw = image(to_u8(&raw(&left_lin, &maps.left), options.noise_levels, s ^ 3));
+    let right_raw = image(to_u8(&raw(&right_lin, &maps.right), options.noise_levels, s ^ 4));
 
     // Ground truth in the left rectified view.
     let fxb = (k.fx * rig.baseline_m) as f32;
@@ -664,8 +624,7 @@ pub fn render(
             for (p_w, tol) in inst.keypoints_w.iter().zip(inst.keypoint_depth_m) {
                 let p = g_cw.transform_point(p_w);
                 let (u, v) = rig.project_rectified(&p);
-                let inside =
-                    p.z > 0.0 && u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
+                let inside = p.z > 0.0 && u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
                 let unoccluded = inside && {
                     let i = v.round() as usize * w + u.round() as usize;
                     (depth_m[i] as f64) > p.z - tol - 0.0005 && labels[i] == set.instance_id

@@ -155,6 +155,8 @@ pub struct TissueMap {
     pub albedo: Vec<[f32; 3]>,
     /// Signed distance to the boundary line, metres: positive on the raised tissue.
     pub signed_distance: Vec<f32>,
+    /// How wet (specular) the surface is, 0 (dry, charred) to about 1.5 (a film of fluid).
+    pub wetness: Vec<f32>,
 }
 
 impl TissueMap {
@@ -300,12 +302,7 @@ fn shape(kind: SceneKind, rng: &mut ChaCha8Rng) -> Shape {
     Shape {
         curvature: [rng.random_range(2.0..8.0), rng.random_range(2.0..8.0)],
         waves,
-        boundary_angle: rng.random_range(-0.6..0.6)
-            + if rng.random() {
-                0.0
-            } else {
-                std::f64::consts::FRAC_PI_2
-            },
+        boundary_angle: rng.random_range(-0.6..0.6) + if rng.random() { 0.0 } else { std::f64::consts::FRAC_PI_2 },
         boundary_offset: rng.random_range(-0.008..0.008),
         boundary_waves,
         step_height: step,
@@ -345,29 +342,25 @@ impl Scene {
                 let d = ((px - x).powi(2) + (py - y).powi(2)).sqrt();
                 if d <= radius_m {
                     let k = m.index(i as usize, j as usize);
-                    let w = (1.0 - d / radius_m) as f32 * 0.8 + 0.1;
-                    let charred = [0.12, 0.08, 0.05];
+                    let w = (1.0 - d / radius_m) as f32 * 0.6 + 0.35;
+                    let charred = [0.04, 0.03, 0.025];
                     for c in 0..3 {
                         m.albedo[k][c] = m.albedo[k][c] * (1.0 - w) + charred[c] * w;
                     }
+                    m.wetness[k] *= 1.0 - w; // charred tissue is dry and matte
                 }
             }
         }
     }
 }
 
-fn sample_map(
-    shape: &Shape,
-    materials: &[Material; 2],
-    options: &SceneOptions,
-    seed: u64,
-) -> TissueMap {
+fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, seed: u64) -> TissueMap {
     use rayon::prelude::*;
     let step = options.step_m;
     let nx = (2.0 * options.half_extent_m[0] / step).ceil() as usize + 1;
     let ny = (2.0 * options.half_extent_m[1] / step).ceil() as usize + 1;
     let (x0, y0) = (-options.half_extent_m[0], -options.half_extent_m[1]);
-    let rows: Vec<Vec<(f32, [f32; 3], [f32; 3], f32)>> = (0..ny)
+    let rows: Vec<Vec<(f32, [f32; 3], [f32; 3], f32, f32)>> = (0..ny)
         .into_par_iter()
         .map(|j| {
             (0..nx)
@@ -380,18 +373,10 @@ fn sample_map(
                     let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
                     let sd = shape.signed_distance(x, y);
                     let tissue = usize::from(sd > 0.0);
-                    let albedo = albedo_at(
-                        &materials[tissue],
-                        x,
-                        y,
-                        seed.wrapping_add(tissue as u64 * 101),
-                    );
-                    (
-                        z as f32,
-                        [n.x as f32, n.y as f32, n.z as f32],
-                        albedo,
-                        sd as f32,
-                    )
+                    let albedo = albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101));
+                    let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0);
+                    let wet = 0.3 + 1.2 * fbm(xs * 0.05, ys * 0.05, 3, seed ^ 0x3E7);
+                    (z as f32, [n.x as f32, n.y as f32, n.z as f32], albedo, sd as f32, wet)
                 })
                 .collect()
         })
@@ -406,9 +391,11 @@ fn sample_map(
         normal: Vec::with_capacity(nx * ny),
         albedo: Vec::with_capacity(nx * ny),
         signed_distance: Vec::with_capacity(nx * ny),
+        wetness: Vec::with_capacity(nx * ny),
     };
     for row in rows {
-        for (z, n, a, sd) in row {
+        for (z, n, a, sd, wet) in row {
+            map.wetness.push(wet);
             map.height.push(z);
             map.normal.push(n);
             map.albedo.push(a);
@@ -423,8 +410,7 @@ fn albedo_at(m: &Material, x: f64, y: f64, seed: u64) -> [f32; 3] {
     let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0); // millimetres
     let mottle = fbm(xs * 0.12, ys * 0.12, 4, seed) - 0.5;
     let fine = fbm(xs * 0.9, ys * 0.9, 2, seed ^ 0xF1E) - 0.5;
-    let vessel =
-        ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6.0, seed ^ 0xBEEF) * m.vessel_strength;
+    let vessel = ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6.0, seed ^ 0xBEEF) * m.vessel_strength;
     let mut rgb = [0.0f32; 3];
     for c in 0..3 {
         let base = m.base_rgb[c] * (1.0 + m.mottling * 2.0 * mottle + 0.25 * fine);

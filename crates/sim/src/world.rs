@@ -103,11 +103,7 @@ impl Setup {
         let centre = Vector3::new(cx, cy, ground);
         let g_wc = Pose::new(rotation, centre - rotation.column(2) * distance);
 
-        let ecm_true = perturbed_model(
-            &ecm_nominal(EcmScope::Straight).to_poe(),
-            &perturbation,
-            &mut rng,
-        );
+        let ecm_true = perturbed_model(&ecm_nominal(EcmScope::Straight).to_poe(), &perturbation, &mut rng);
         let q_ecm = vec![
             rng.random_range(-0.3..0.3),
             rng.random_range(-0.3..0.3),
@@ -155,21 +151,13 @@ impl Setup {
             // Shaft direction: coming down from the side, 25-60 degrees from vertical.
             let azimuth: f64 = rng.random_range(0.0..std::f64::consts::TAU);
             let polar: f64 = rng.random_range(0.45..1.05);
-            let shaft_w = Vector3::new(
-                polar.sin() * azimuth.cos(),
-                polar.sin() * azimuth.sin(),
-                -polar.cos(),
-            );
+            let shaft_w = Vector3::new(polar.sin() * azimuth.cos(), polar.sin() * azimuth.sin(), -polar.cos());
             let rcm = model.rcm_point().expect("a PSM has an RCM");
             let end = model.shaft_end_point(&q).expect("a PSM has a shaft");
             let shaft_b = (end - rcm).normalize();
             let spin = so3_exp(&(shaft_w * rng.random_range(-3.1..3.1)));
             let r_wb = spin * rotation_between(&shaft_b, &shaft_w);
-            let tip_b = model
-                .clone()
-                .with_tip_offset(Pose::identity())
-                .fk(&q)
-                .translation;
+            let tip_b = model.clone().with_tip_offset(Pose::identity()).fk(&q).translation;
             let g_wb = Pose::new(r_wb, target - r_wb * tip_b);
             (
                 kind,
@@ -181,11 +169,7 @@ impl Setup {
                 jaw,
             )
         });
-        Setup {
-            ecm,
-            psm,
-            baseline_m,
-        }
+        Setup { ecm, psm, baseline_m }
     }
 
     /// The left rectified camera pose from the ECM's true kinematics.
@@ -197,9 +181,7 @@ impl Setup {
     pub fn instruments(&self) -> Vec<Instrument> {
         self.psm
             .iter()
-            .filter_map(|(kind, arm, jaw)| {
-                Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw)
-            })
+            .filter_map(|(kind, arm, jaw)| Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw))
             .collect()
     }
 }

@@ -107,11 +107,7 @@ fn bad(field: String, message: impl Into<String>) -> CalibrationError {
     }
 }
 
-fn validate_samples(
-    set: &str,
-    samples: &[SampleFile],
-    dof: usize,
-) -> Result<Vec<Sample>, CalibrationError> {
+fn validate_samples(set: &str, samples: &[SampleFile], dof: usize) -> Result<Vec<Sample>, CalibrationError> {
     samples
         .iter()
         .enumerate()
@@ -123,16 +119,10 @@ fn validate_samples(
                 ));
             }
             if let Some((i, v)) = s.q.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(bad(
-                    format!("{set}[{k}].q[{i}]"),
-                    format!("value {v} is not finite"),
-                ));
+                return Err(bad(format!("{set}[{k}].q[{i}]"), format!("value {v} is not finite")));
             }
             let g_rt = s.g_rt.to_pose(&format!("{set}[{k}].g_rt"))?;
-            Ok(Sample {
-                q: s.q.clone(),
-                g_rt,
-            })
+            Ok(Sample { q: s.q.clone(), g_rt })
         })
         .collect()
 }
@@ -148,17 +138,12 @@ impl DatasetFile {
 
     /// Validates every field, naming the sample index and field of the first problem.
     pub fn validate(&self) -> Result<Dataset, CalibrationError> {
-        let arm = ArmKind::parse(&self.arm).ok_or_else(|| {
-            bad(
-                "arm".into(),
-                format!("'{}' is not 'psm' or 'ecm'", self.arm),
-            )
-        })?;
+        let arm = ArmKind::parse(&self.arm)
+            .ok_or_else(|| bad("arm".into(), format!("'{}' is not 'psm' or 'ecm'", self.arm)))?;
         let tool = match &self.tool {
-            Some(t) if arm == ArmKind::Psm => Some(
-                PsmTool::parse(t)
-                    .ok_or_else(|| bad("tool".into(), format!("'{t}' is not lnd, hook or fbf")))?,
-            ),
+            Some(t) if arm == ArmKind::Psm => {
+                Some(PsmTool::parse(t).ok_or_else(|| bad("tool".into(), format!("'{t}' is not lnd, hook or fbf")))?)
+            }
             _ => None,
         };
         let dof = arm.joint_pattern().len();

@@ -29,11 +29,7 @@ impl AxisErrors {
         let mut std = [0.0; 3];
         for axis in 0..3 {
             mean[axis] = errors.iter().map(|e| e[axis].abs()).sum::<f64>() / n;
-            let var = errors
-                .iter()
-                .map(|e| (e[axis].abs() - mean[axis]).powi(2))
-                .sum::<f64>()
-                / n;
+            let var = errors.iter().map(|e| (e[axis].abs() - mean[axis]).powi(2)).sum::<f64>() / n;
             std[axis] = var.sqrt();
         }
         let max_mm = errors.iter().map(|e| e.norm()).fold(0.0, f64::max);
@@ -163,12 +159,7 @@ pub fn register_nominal(
     })
 }
 
-fn closest_point(
-    pa: Vector3<f64>,
-    da: Vector3<f64>,
-    pb: Vector3<f64>,
-    db: Vector3<f64>,
-) -> Vector3<f64> {
+fn closest_point(pa: Vector3<f64>, da: Vector3<f64>, pb: Vector3<f64>, db: Vector3<f64>) -> Vector3<f64> {
     let (da, db) = (da.normalize(), db.normalize());
     let r = pa - pb;
     let ab = da.dot(&db);
@@ -197,10 +188,7 @@ pub struct Evaluation {
 }
 
 /// Evaluates on `data.heldout` (or on the samples when there are no held-out motions).
-pub fn evaluate(
-    data: &Dataset,
-    report: &crate::arm::fit::FitReport,
-) -> Result<Evaluation, CalibrationError> {
+pub fn evaluate(data: &Dataset, report: &crate::arm::fit::FitReport) -> Result<Evaluation, CalibrationError> {
     let motions = if data.heldout.is_empty() {
         &data.samples
     } else {
@@ -214,11 +202,7 @@ pub fn evaluate(
             .iter()
             .map(|s| (registered.g_rt(&s.q).translation, s.g_rt.translation)),
     );
-    let calibrated = AxisErrors::from_pairs(
-        motions
-            .iter()
-            .map(|s| (model.fk(&s.q).translation, s.g_rt.translation)),
-    );
+    let calibrated = AxisErrors::from_pairs(motions.iter().map(|s| (model.fk(&s.q).translation, s.g_rt.translation)));
     let calibrated_vs_truth = data.truth.as_ref().map(|truth| {
         AxisErrors::from_pairs(
             motions

@@ -22,9 +22,7 @@
 
 use std::time::Instant;
 
-use geometry::{
-    nearest_rotation, tangent_basis, Pose, Twist, Vector3, ROTATION_WEIGHT, TRANSLATION_WEIGHT,
-};
+use geometry::{nearest_rotation, tangent_basis, Pose, Twist, Vector3, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 use kinematics::{JointKind, PoeModel};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector6};
 use rayon::prelude::*;
@@ -78,10 +76,7 @@ pub fn find_sweeps(samples: &[Sample], dof: usize) -> Vec<Vec<usize>> {
     let span: Vec<f64> = (0..dof)
         .map(|i| {
             let lo = samples.iter().map(|s| s.q[i]).fold(f64::INFINITY, f64::min);
-            let hi = samples
-                .iter()
-                .map(|s| s.q[i])
-                .fold(f64::NEG_INFINITY, f64::max);
+            let hi = samples.iter().map(|s| s.q[i]).fold(f64::NEG_INFINITY, f64::max);
             (hi - lo).max(1e-9)
         })
         .collect();
@@ -105,9 +100,7 @@ fn init_joint(
     let reference = *sweep
         .iter()
         .min_by(|&&a, &&b| samples[a].q[i].abs().total_cmp(&samples[b].q[i].abs()))
-        .ok_or_else(|| {
-            CalibrationError::Insufficient(format!("joint {} was never swept", i + 1))
-        })?;
+        .ok_or_else(|| CalibrationError::Insufficient(format!("joint {} was never swept", i + 1)))?;
     let g_r = samples[reference].g_rt;
     // A first, small-angle estimate from neighbours orders the sweep and bounds the angles.
     let mut order: Vec<usize> = sweep.to_vec();
@@ -122,10 +115,7 @@ fn init_joint(
     };
     let coarse = regress(&mut order.windows(2).map(|w| {
         let (a, b) = (&samples[w[0]], &samples[w[1]]);
-        (
-            (b.g_rt * a.g_rt.inverse()).log().to_vector(),
-            b.q[i] - a.q[i],
-        )
+        ((b.g_rt * a.g_rt.inverse()).log().to_vector(), b.q[i] - a.q[i])
     }));
     let coarse_rate = coarse.map(|s| match kind {
         JointKind::Revolute => s.fixed_rows::<3>(3).norm(),
@@ -138,13 +128,8 @@ fn init_joint(
         }
         Some(((samples[k].g_rt * g_r.inverse()).log().to_vector(), dq))
     }))
-    .ok_or_else(|| {
-        CalibrationError::Insufficient(format!("joint {} sweep has no motion", i + 1))
-    })?;
-    let (v, w) = (
-        Vector3::new(s[0], s[1], s[2]),
-        Vector3::new(s[3], s[4], s[5]),
-    );
+    .ok_or_else(|| CalibrationError::Insufficient(format!("joint {} sweep has no motion", i + 1)))?;
+    let (v, w) = (Vector3::new(s[0], s[1], s[2]), Vector3::new(s[3], s[4], s[5]));
     let alpha = match kind {
         JointKind::Revolute => w.norm(),
         JointKind::Prismatic => v.norm(),
@@ -211,10 +196,7 @@ pub fn apply_update(model: &PoeModel, delta: &[f64]) -> PoeModel {
             }
             JointKind::Prismatic => {
                 let (b1, b2) = tangent_basis(&xi.v);
-                m.twists[i] = Twist::new(
-                    (xi.v + b1 * delta[k] + b2 * delta[k + 1]).normalize(),
-                    Vector3::zeros(),
-                );
+                m.twists[i] = Twist::new((xi.v + b1 * delta[k] + b2 * delta[k + 1]).normalize(), Vector3::zeros());
                 m.alpha[i] += delta[k + 2];
                 k += 3;
             }
@@ -306,9 +288,7 @@ fn levenberg_marquardt(
         }
     }
     if !cost.is_finite() {
-        return Err(CalibrationError::Numerical(
-            "the residual became non-finite".into(),
-        ));
+        return Err(CalibrationError::Numerical("the residual became non-finite".into()));
     }
     Ok((model, cost, iterations))
 }
@@ -405,8 +385,7 @@ pub fn fit_arm(data: &Dataset, options: &FitOptions) -> Result<FitReport, Calibr
         .iter()
         .map(|h| (TRANSLATION_WEIGHT * h.sqrt(), ROTATION_WEIGHT * h.sqrt()))
         .collect();
-    let (m1, _, mut iterations) =
-        levenberg_marquardt(model, samples, &weights, options.max_iterations)?;
+    let (m1, _, mut iterations) = levenberg_marquardt(model, samples, &weights, options.max_iterations)?;
     model = m1;
 
     // Stage 2: reweighting whose fixed point is a stationary point of sum d_k^2 (Huber'd).
@@ -423,8 +402,7 @@ pub fn fit_arm(data: &Dataset, options: &FitOptions) -> Result<FitReport, Calibr
                 (wt.sqrt(), wr.sqrt())
             })
             .collect();
-        let (m2, _, it) =
-            levenberg_marquardt(model.clone(), samples, &weights, options.max_iterations)?;
+        let (m2, _, it) = levenberg_marquardt(model.clone(), samples, &weights, options.max_iterations)?;
         iterations += it;
         let current = msd(&m2);
         let better = options.huber.is_some() || current <= previous;

@@ -59,9 +59,7 @@ impl SweepSettings {
 fn random_pose<R: Rng + ?Sized>(rng: &mut R, reach_m: f64) -> Pose {
     // Uniform rotation from a normalised 4D Gaussian (a uniform unit quaternion).
     let q: [f64; 4] = std::array::from_fn(|_| StandardNormal.sample(rng));
-    let quat = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        q[0], q[1], q[2], q[3],
-    ));
+    let quat = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
     let t = Vector3::new(
         rng.random_range(-reach_m..reach_m),
         rng.random_range(-reach_m..reach_m),
@@ -83,10 +81,7 @@ fn measure<R: Rng + ?Sized>(g: &Pose, settings: &SweepSettings, rng: &mut R) -> 
         p_sum += g.translation + dp;
         r_sum += g.rotation * so3_exp(&dr);
     }
-    Pose::new(
-        nearest_rotation(&(r_sum / frames as f64)),
-        p_sum / frames as f64,
-    )
+    Pose::new(nearest_rotation(&(r_sum / frames as f64)), p_sum / frames as f64)
 }
 
 /// Readings of the sweeps: joint i from its minimum to its maximum with the others at zero.
@@ -126,10 +121,7 @@ pub fn simulate_sweeps(settings: &SweepSettings) -> Dataset {
     let ranges = calibration_sweep_ranges(settings.arm);
     let heldout = (0..settings.heldout)
         .map(|_| {
-            let q: Vec<f64> = ranges
-                .iter()
-                .map(|(lo, hi)| rng.random_range(*lo..=*hi))
-                .collect();
+            let q: Vec<f64> = ranges.iter().map(|(lo, hi)| rng.random_range(*lo..=*hi)).collect();
             let g_rt = measure(&truth.g_rt(&q), settings, &mut rng);
             Sample { q, g_rt }
         })

@@ -6,9 +6,7 @@ use std::path::Path;
 
 use serde_json::{json, Map, Value};
 
-use super::json::{
-    keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item,
-};
+use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item};
 use super::rle::Rle;
 use super::{polygon, Keypoint, Segmentation};
 use crate::error::{PerceptionError, Result};
@@ -127,14 +125,9 @@ impl CocoDataset {
         let mut image_ids = HashSet::new();
         for im in &self.images {
             if !image_ids.insert(im.id) {
-                return Err(invalid(
-                    format!("image {}", im.id),
-                    "id",
-                    "duplicate image id",
-                ));
+                return Err(invalid(format!("image {}", im.id), "id", "duplicate image id"));
             }
-            Rle::empty(im.height, im.width)
-                .map_err(|e| invalid(format!("image {}", im.id), "width", e.to_string()))?;
+            Rle::empty(im.height, im.width).map_err(|e| invalid(format!("image {}", im.id), "width", e.to_string()))?;
         }
         let mut category_ids = HashSet::new();
         for c in &self.categories {
@@ -143,11 +136,7 @@ impl CocoDataset {
                 return Err(invalid(item, "id", "duplicate category id"));
             }
             let k = c.keypoints.len() as u32;
-            if let Some(limb) = c
-                .skeleton
-                .iter()
-                .find(|l| l.iter().any(|&j| j == 0 || j > k))
-            {
+            if let Some(limb) = c.skeleton.iter().find(|l| l.iter().any(|&j| j == 0 || j > k)) {
                 return Err(invalid(
                     item,
                     "skeleton",
@@ -163,13 +152,9 @@ impl CocoDataset {
             if !annotation_ids.insert(a.id) {
                 return Err(invalid(item, "id", "duplicate annotation id"));
             }
-            let image = *images.get(&a.image_id).ok_or_else(|| {
-                invalid(
-                    item.clone(),
-                    "image_id",
-                    format!("unknown image id {}", a.image_id),
-                )
-            })?;
+            let image = *images
+                .get(&a.image_id)
+                .ok_or_else(|| invalid(item.clone(), "image_id", format!("unknown image id {}", a.image_id)))?;
             let category = *categories.get(&a.category_id).ok_or_else(|| {
                 invalid(
                     item.clone(),
@@ -301,18 +286,10 @@ pub(crate) fn check_geometry(
     let item = || item.to_string();
     if let Some(b) = bbox {
         if b.iter().any(|x| !x.is_finite()) {
-            return Err(invalid(
-                item(),
-                "bbox",
-                format!("non-finite number in {b:?}"),
-            ));
+            return Err(invalid(item(), "bbox", format!("non-finite number in {b:?}")));
         }
         if b[2] < 0.0 || b[3] < 0.0 {
-            return Err(invalid(
-                item(),
-                "bbox",
-                format!("negative width or height in {b:?}"),
-            ));
+            return Err(invalid(item(), "bbox", format!("negative width or height in {b:?}")));
         }
     }
     match segmentation {
@@ -329,10 +306,7 @@ pub(crate) fn check_geometry(
                         ),
                     ));
                 }
-                if let Some(v) = p
-                    .iter()
-                    .find(|v| !v.is_finite() || v.abs() > polygon::MAX_COORDINATE)
-                {
+                if let Some(v) = p.iter().find(|v| !v.is_finite() || v.abs() > polygon::MAX_COORDINATE) {
                     return Err(invalid(
                         item(),
                         "segmentation",
@@ -354,11 +328,7 @@ pub(crate) fn check_geometry(
             }
             let total: u64 = rle.counts.iter().map(|&c| c as u64).sum();
             if total != rle.height as u64 * rle.width as u64 {
-                return Err(invalid(
-                    item(),
-                    "segmentation",
-                    "RLE counts do not cover the image",
-                ));
+                return Err(invalid(item(), "segmentation", "RLE counts do not cover the image"));
             }
         }
         None => {}
@@ -433,10 +403,7 @@ fn parse_category(index: usize, v: &Value) -> Result<Category> {
                     [a, b] if a.fract() == 0.0 && b.fract() == 0.0 && *a >= 0.0 && *b >= 0.0 => {
                         Ok([*a as u32, *b as u32])
                     }
-                    _ => Err(item.err(
-                        "skeleton",
-                        format!("limb {i}: expected two keypoint numbers"),
-                    )),
+                    _ => Err(item.err("skeleton", format!("limb {i}: expected two keypoint numbers"))),
                 }
             })
             .collect::<Result<_>>()?,

@@ -219,14 +219,15 @@ enum AreaRule {
 
 fn keypoint_extent(k: &[Keypoint]) -> [f64; 4] {
     let fold = |f: fn(&Keypoint) -> f64, min: bool| {
-        k.iter().map(f).fold(
-            if min {
-                f64::INFINITY
-            } else {
-                f64::NEG_INFINITY
-            },
-            |a, b| if min { a.min(b) } else { a.max(b) },
-        )
+        k.iter()
+            .map(f)
+            .fold(if min { f64::INFINITY } else { f64::NEG_INFINITY }, |a, b| {
+                if min {
+                    a.min(b)
+                } else {
+                    a.max(b)
+                }
+            })
     };
     let (x0, x1) = (fold(|k| k.x, true), fold(|k| k.x, false));
     let (y0, y1) = (fold(|k| k.y, true), fold(|k| k.y, false));
@@ -237,11 +238,7 @@ fn keypoint_extent(k: &[Keypoint]) -> [f64; 4] {
 ///
 /// Both sides are validated first (see [`CocoDataset::validate`] and
 /// [`validate_detections`]), so data built in memory gets the same checks as files.
-pub fn evaluate(
-    gt: &CocoDataset,
-    detections: &[Detection],
-    params: &EvalParams,
-) -> Result<Evaluation> {
+pub fn evaluate(gt: &CocoDataset, detections: &[Detection], params: &EvalParams) -> Result<Evaluation> {
     params.check()?;
     gt.validate()?;
     validate_detections(detections, gt)?;
@@ -260,16 +257,8 @@ pub fn evaluate(
     let mut image_ids: Vec<i64> = gt.images.iter().map(|i| i.id).collect();
     image_ids.sort_unstable();
     image_ids.dedup();
-    let cat_index: BTreeMap<i64, usize> = category_ids
-        .iter()
-        .enumerate()
-        .map(|(k, &c)| (c, k))
-        .collect();
-    let img_index: BTreeMap<i64, usize> = image_ids
-        .iter()
-        .enumerate()
-        .map(|(i, &id)| (id, i))
-        .collect();
+    let cat_index: BTreeMap<i64, usize> = category_ids.iter().enumerate().map(|(k, &c)| (c, k)).collect();
+    let img_index: BTreeMap<i64, usize> = image_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
     let images = gt.image_index();
     let categories = gt.category_index();
 
@@ -317,36 +306,24 @@ pub fn evaluate(
         })
         .map(|(k, i, a)| {
             let item = || format!("annotation {}", a.id);
-            let image = images
-                .get(&a.image_id)
-                .ok_or_else(|| missing(item(), "image_id"))?;
+            let image = images.get(&a.image_id).ok_or_else(|| missing(item(), "image_id"))?;
             let shape = match iou_type {
                 IouType::Bbox => Shape::Box(a.bbox.ok_or_else(|| missing(item(), "bbox"))?),
                 IouType::Segm => {
-                    let s = a
-                        .segmentation
-                        .as_ref()
-                        .ok_or_else(|| missing(item(), "segmentation"))?;
+                    let s = a.segmentation.as_ref().ok_or_else(|| missing(item(), "segmentation"))?;
                     let m = segmentation_mask(s, image.height, image.width)
                         .map_err(|e| in_field(item(), "segmentation", e))?;
                     Shape::Mask(m.into())
                 }
                 IouType::Keypoints => {
-                    let n = categories
-                        .get(&a.category_id)
-                        .map_or(0, |c| c.keypoints.len());
+                    let n = categories.get(&a.category_id).map_or(0, |c| c.keypoints.len());
                     // Unlabelled: pycocotools would fail; all-zero keypoints mean the same.
-                    let unlabelled = Keypoint {
-                        x: 0.0,
-                        y: 0.0,
-                        v: 0.0,
-                    };
+                    let unlabelled = Keypoint { x: 0.0, y: 0.0, v: 0.0 };
                     let kpts = a.keypoints.clone().unwrap_or_else(|| vec![unlabelled; n]);
                     Shape::Keypoints(kpts, a.bbox.ok_or_else(|| missing(item(), "bbox"))?)
                 }
             };
-            let ignore =
-                a.iscrowd || (iou_type == IouType::Keypoints && a.labelled_keypoints() == 0);
+            let ignore = a.iscrowd || (iou_type == IouType::Keypoints && a.labelled_keypoints() == 0);
             Ok((
                 (k, i),
                 Object {
@@ -386,9 +363,7 @@ pub fn evaluate(
         })
         .map(|(n, k, i, d)| {
             let item = || format!("detections[{n}]");
-            let image = images
-                .get(&d.image_id)
-                .ok_or_else(|| missing(item(), "image_id"))?;
+            let image = images.get(&d.image_id).ok_or_else(|| missing(item(), "image_id"))?;
             let mask = |s: &Segmentation| -> Result<BoxedRle> {
                 segmentation_mask(s, image.height, image.width)
                     .map(BoxedRle::from)
@@ -400,8 +375,8 @@ pub fn evaluate(
                     let seg = match (iou_type, &d.segmentation) {
                         (IouType::Segm, Some(s)) => Some(mask(s)?),
                         (IouType::Segm, None) => {
-                            let m = bbox_to_rle(&b, image.height, image.width)
-                                .map_err(|e| in_field(item(), "bbox", e))?;
+                            let m =
+                                bbox_to_rle(&b, image.height, image.width).map_err(|e| in_field(item(), "bbox", e))?;
                             Some(m.into())
                         }
                         _ => None,
@@ -417,10 +392,7 @@ pub fn evaluate(
                     (m.area as f64, Some(d.bbox.unwrap_or(m.bbox)), Some(m))
                 }
                 AreaRule::Keypoints => {
-                    let kp = d
-                        .keypoints
-                        .as_ref()
-                        .ok_or_else(|| missing(item(), "keypoints"))?;
+                    let kp = d.keypoints.as_ref().ok_or_else(|| missing(item(), "keypoints"))?;
                     let e = keypoint_extent(kp);
                     (e[2] * e[3], Some(e), None)
                 }
@@ -429,9 +401,7 @@ pub fn evaluate(
                 IouType::Bbox => Shape::Box(bbox.ok_or_else(|| missing(item(), "bbox"))?),
                 IouType::Segm => Shape::Mask(seg.ok_or_else(|| missing(item(), "segmentation"))?),
                 IouType::Keypoints => Shape::Keypoints(
-                    d.keypoints
-                        .clone()
-                        .ok_or_else(|| missing(item(), "keypoints"))?,
+                    d.keypoints.clone().ok_or_else(|| missing(item(), "keypoints"))?,
                     bbox.unwrap_or([0.0; 4]),
                 ),
             };
@@ -466,23 +436,11 @@ pub fn evaluate(
         .map(|((k, i), (gts, mut dts))| {
             dts.sort_by(|a, b| b.score.partial_cmp(&a.score).unwrap_or(Ordering::Equal));
             dts.truncate(max_det);
-            let ious = similarities(
-                &gts,
-                &dts,
-                variances.get(&category_ids[k]).map(Vec::as_slice),
-            );
+            let ious = similarities(&gts, &dts, variances.get(&category_ids[k]).map(Vec::as_slice));
             let per_area = params
                 .area_ranges
                 .iter()
-                .map(|range| {
-                    Some(evaluate_image(
-                        &gts,
-                        &dts,
-                        &ious,
-                        range,
-                        &params.iou_thresholds,
-                    ))
-                })
+                .map(|range| Some(evaluate_image(&gts, &dts, &ious, range, &params.iou_thresholds)))
                 .collect();
             ((k, i), per_area)
         })
@@ -535,13 +493,7 @@ fn similarities(gts: &[Object], dts: &[Object], variances: Option<&[f64]>) -> Ve
 
 /// Object keypoint similarity as pycocotools' `computeOks`. Without labelled ground-truth
 /// keypoints, distance is measured to a box twice the ground-truth box's size.
-fn oks(
-    dt: &[Keypoint],
-    gt: &[Keypoint],
-    gt_bbox: &[f64; 4],
-    gt_area: f64,
-    variances: &[f64],
-) -> f64 {
+fn oks(dt: &[Keypoint], gt: &[Keypoint], gt_bbox: &[f64; 4], gt_area: f64, variances: &[f64]) -> f64 {
     let labelled = gt.iter().filter(|k| k.v > 0.0).count();
     let [bx, by, bw, bh] = *gt_bbox;
     let (x0, x1, y0, y1) = (bx - bw, bx + bw * 2.0, by - bh, by + bh * 2.0);
@@ -570,20 +522,11 @@ fn oks(
 }
 
 /// Greedy matching of one image and category at one area range (pycocotools' `evaluateImg`).
-fn evaluate_image(
-    gts: &[Object],
-    dts: &[Object],
-    ious: &[f64],
-    range: &AreaRange,
-    thresholds: &[f64],
-) -> ImageEval {
+fn evaluate_image(gts: &[Object], dts: &[Object], ious: &[f64], range: &AreaRange, thresholds: &[f64]) -> ImageEval {
     let g_n = gts.len();
     let d_n = dts.len();
     // Ground truth in ignore-last order (stable).
-    let flags: Vec<bool> = gts
-        .iter()
-        .map(|g| g.ignore || range.excludes(g.area))
-        .collect();
+    let flags: Vec<bool> = gts.iter().map(|g| g.ignore || range.excludes(g.area)).collect();
     let mut order: Vec<usize> = (0..g_n).collect();
     order.sort_by_key(|&g| flags[g]);
     let gt_ignore: Vec<bool> = order.iter().map(|&g| flags[g]).collect();
@@ -668,11 +611,7 @@ impl Accumulation {
     /// Recall at IoU threshold `t`, category `k`, area `a`, max detections `m` (all indices).
     pub fn recall_at(&self, t: usize, k: usize, a: usize, m: usize) -> f64 {
         let p = &self.params;
-        let (k_n, a_n, m_n) = (
-            self.category_ids.len(),
-            p.area_ranges.len(),
-            p.max_detections.len(),
-        );
+        let (k_n, a_n, m_n) = (self.category_ids.len(), p.area_ranges.len(), p.max_detections.len());
         self.recall[((t * k_n + k) * a_n + a) * m_n + m]
     }
 }
@@ -697,8 +636,7 @@ impl Evaluation {
                 let mut precision = vec![-1.0; t_n * r_n * a_n * m_n];
                 let mut recall = vec![-1.0; t_n * a_n * m_n];
                 for a in 0..a_n {
-                    let evals: Vec<&ImageEval> =
-                        images.iter().filter_map(|(_, e)| e[a].as_ref()).collect();
+                    let evals: Vec<&ImageEval> = images.iter().filter_map(|(_, e)| e[a].as_ref()).collect();
                     if evals.is_empty() {
                         continue;
                     }
@@ -748,8 +686,7 @@ impl Evaluation {
                             }
                             for (r, &threshold) in p.recall_thresholds.iter().enumerate() {
                                 let pi = rc.partition_point(|&x| x < threshold);
-                                precision[((t * r_n + r) * a_n + a) * m_n + m] =
-                                    if pi < nd { pr[pi] } else { 0.0 };
+                                precision[((t * r_n + r) * a_n + a) * m_n + m] = if pi < nd { pr[pi] } else { 0.0 };
                             }
                         }
                     }

@@ -223,10 +223,7 @@ impl<'a> Item<'a> {
     /// A list of finite numbers.
     pub fn numbers_in(&self, field: &str, v: &Value) -> Result<Vec<f64>> {
         let Value::Array(items) = v else {
-            return Err(self.err(
-                field,
-                format!("expected a list of numbers, got {}", kind(v)),
-            ));
+            return Err(self.err(field, format!("expected a list of numbers, got {}", kind(v))));
         };
         items
             .iter()
@@ -302,19 +299,14 @@ impl<'a> Item<'a> {
                 Ok(Some(Segmentation::Polygons(polygons)))
             }
             Value::Object(obj) => {
-                let size = obj
-                    .get("size")
-                    .ok_or_else(|| self.err(F, "RLE without \"size\""))?;
+                let size = obj.get("size").ok_or_else(|| self.err(F, "RLE without \"size\""))?;
                 let size = self
                     .numbers_in(F, size)
                     .map_err(|e| self.err(F, format!("\"size\": {}", problem_of(e))))?;
                 let [h, w] = size.as_slice() else {
                     return Err(self.err(
                         F,
-                        format!(
-                            "\"size\": expected [height, width], got {} numbers",
-                            size.len()
-                        ),
+                        format!("\"size\": expected [height, width], got {} numbers", size.len()),
                     ));
                 };
                 if h.fract() != 0.0
@@ -324,10 +316,7 @@ impl<'a> Item<'a> {
                     || *h > u32::MAX as f64
                     || *w > u32::MAX as f64
                 {
-                    return Err(self.err(
-                        F,
-                        format!("\"size\": expected positive integers, got [{h}, {w}]"),
-                    ));
+                    return Err(self.err(F, format!("\"size\": expected positive integers, got [{h}, {w}]")));
                 }
                 let (h, w) = (*h as u32, *w as u32);
                 let bad = |e: PerceptionError| self.err(F, problem_of(e));
@@ -342,7 +331,13 @@ impl<'a> Item<'a> {
                             .enumerate()
                             .map(|(i, c)| match c.as_u64().and_then(|c| u32::try_from(c).ok()) {
                                 Some(c) => Ok(c),
-                                None => Err(self.err(F, format!("\"counts\" element {i}: expected a non-negative integer, got {}", kind(c)))),
+                                None => Err(self.err(
+                                    F,
+                                    format!(
+                                        "\"counts\" element {i}: expected a non-negative integer, got {}",
+                                        kind(c)
+                                    ),
+                                )),
                             })
                             .collect::<Result<Vec<u32>>>()?;
                         Ok(Some(Segmentation::Rle {
@@ -352,18 +347,12 @@ impl<'a> Item<'a> {
                     }
                     Some(other) => Err(self.err(
                         F,
-                        format!(
-                            "\"counts\": expected a string or a list, got {}",
-                            kind(other)
-                        ),
+                        format!("\"counts\": expected a string or a list, got {}", kind(other)),
                     )),
                     None => Err(self.err(F, "RLE without \"counts\"")),
                 }
             }
-            other => Err(self.err(
-                F,
-                format!("expected polygons or an RLE object, got {}", kind(other)),
-            )),
+            other => Err(self.err(F, format!("expected polygons or an RLE object, got {}", kind(other)))),
         }
     }
 }
@@ -406,9 +395,6 @@ mod tests {
         let v = parse_json(t, "test").unwrap();
         assert_eq!(as_number(&v["a"]).unwrap_err(), "non-finite number NaN");
         assert_eq!(v["b"], "NaN \" Infinity");
-        assert_eq!(
-            as_number(&v["c"][0]).unwrap_err(),
-            "non-finite number -Infinity"
-        );
+        assert_eq!(as_number(&v["c"][0]).unwrap_err(), "non-finite number -Infinity");
     }
 }

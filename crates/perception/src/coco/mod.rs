@@ -21,22 +21,15 @@ pub mod rle;
 pub mod summary;
 
 pub use dataset::{Annotation, Category, CocoDataset, Image};
-pub use eval::{
-    evaluate, Accumulation, AreaRange, EvalParams, Evaluation, IouType, DEFAULT_KEYPOINT_SIGMA,
-};
+pub use eval::{evaluate, Accumulation, AreaRange, EvalParams, Evaluation, IouType, DEFAULT_KEYPOINT_SIGMA};
 pub use results::{
-    detections_to_json, parse_detections, read_detections, validate_detections, write_detections,
-    Detection,
+    detections_to_json, parse_detections, read_detections, validate_detections, write_detections, Detection,
 };
 pub use rle::Rle;
 pub use summary::{CategoryAp, Summary, SummaryStat};
 
 /// Evaluates, accumulates and summarises in one call (what `dissect vision eval` runs).
-pub fn evaluate_summary(
-    gt: &CocoDataset,
-    detections: &[Detection],
-    params: &EvalParams,
-) -> crate::Result<Summary> {
+pub fn evaluate_summary(gt: &CocoDataset, detections: &[Detection], params: &EvalParams) -> crate::Result<Summary> {
     Ok(evaluate(gt, detections, params)?.accumulate().summarize(gt))
 }
 

@@ -27,21 +27,14 @@ pub fn polygon_to_rle(xy: &[f64], height: u32, width: u32) -> Result<Rle> {
     if k == 0 {
         return Rle::empty(height, width);
     }
-    if let Some(v) = xy
-        .iter()
-        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE)
-    {
+    if let Some(v) = xy.iter().find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE) {
         return Err(PerceptionError::InvalidRle(format!(
             "polygon coordinate {v} is not finite or beyond +-{MAX_COORDINATE} pixels"
         )));
     }
     // C's `(int)` truncates toward zero; `as i64` does the same (and saturates).
-    let xs: Vec<i64> = (0..=k)
-        .map(|j| (SCALE * xy[2 * (j % k)] + 0.5) as i64)
-        .collect();
-    let ys: Vec<i64> = (0..=k)
-        .map(|j| (SCALE * xy[2 * (j % k) + 1] + 0.5) as i64)
-        .collect();
+    let xs: Vec<i64> = (0..=k).map(|j| (SCALE * xy[2 * (j % k)] + 0.5) as i64).collect();
+    let ys: Vec<i64> = (0..=k).map(|j| (SCALE * xy[2 * (j % k) + 1] + 0.5) as i64).collect();
     let h = height as i64;
     let w = width as i64;
 
@@ -82,11 +75,7 @@ pub fn polygon_to_rle(xy: &[f64], height: u32, width: u32) -> Result<Rle> {
         if dx >= dy {
             // dx == dy == 0 is a repeated vertex: its single point shares its column with both
             // neighbours, so it never makes a boundary and the slope does not matter.
-            let s = if dx == 0 {
-                0.0
-            } else {
-                (y1 - y0) as f64 / dx as f64
-            };
+            let s = if dx == 0 { 0.0 } else { (y1 - y0) as f64 / dx as f64 };
             for d in 0..=dx {
                 let t = if flip { dx - d } else { d };
                 visit(t + x0, (y0 as f64 + s * t as f64 + 0.5) as i64);

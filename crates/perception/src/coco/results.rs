@@ -5,9 +5,7 @@ use std::path::Path;
 use serde_json::{json, Value};
 
 use super::dataset::{check_geometry, invalid, CocoDataset};
-use super::json::{
-    keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item,
-};
+use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item};
 use super::{Keypoint, Segmentation};
 use crate::error::{PerceptionError, Result};
 
@@ -68,13 +66,9 @@ pub fn validate_detections(detections: &[Detection], gt: &CocoDataset) -> Result
     let categories = gt.category_index();
     for (i, d) in detections.iter().enumerate() {
         let item = format!("detections[{i}]");
-        let image = images.get(&d.image_id).ok_or_else(|| {
-            invalid(
-                item.clone(),
-                "image_id",
-                format!("unknown image id {}", d.image_id),
-            )
-        })?;
+        let image = images
+            .get(&d.image_id)
+            .ok_or_else(|| invalid(item.clone(), "image_id", format!("unknown image id {}", d.image_id)))?;
         let category = categories.get(&d.category_id).ok_or_else(|| {
             invalid(
                 item.clone(),
@@ -83,11 +77,7 @@ pub fn validate_detections(detections: &[Detection], gt: &CocoDataset) -> Result
             )
         })?;
         if !d.score.is_finite() {
-            return Err(invalid(
-                item,
-                "score",
-                format!("non-finite number {}", d.score),
-            ));
+            return Err(invalid(item, "score", format!("non-finite number {}", d.score)));
         }
         check_geometry(
             &item,
@@ -124,17 +114,11 @@ pub fn detections_to_json(detections: &[Detection]) -> Value {
 }
 
 /// Validates, then writes a result file (temporary file, then rename).
-pub fn write_detections(
-    path: impl AsRef<Path>,
-    detections: &[Detection],
-    gt: &CocoDataset,
-) -> Result<()> {
+pub fn write_detections(path: impl AsRef<Path>, detections: &[Detection], gt: &CocoDataset) -> Result<()> {
     validate_detections(detections, gt)?;
-    let text = serde_json::to_vec(&detections_to_json(detections)).map_err(|source| {
-        PerceptionError::Json {
-            origin: path.as_ref().display().to_string(),
-            source,
-        }
+    let text = serde_json::to_vec(&detections_to_json(detections)).map_err(|source| PerceptionError::Json {
+        origin: path.as_ref().display().to_string(),
+        source,
     })?;
     write_atomically(path.as_ref(), &text)
 }

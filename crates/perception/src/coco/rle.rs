@@ -41,11 +41,7 @@ impl Rle {
                 "run lengths add up to {total}, but a {height}x{width} mask has {pixels} pixels"
             )));
         }
-        Ok(Self {
-            height,
-            width,
-            counts,
-        })
+        Ok(Self { height, width, counts })
     }
 
     /// The all-background mask.
@@ -79,11 +75,7 @@ impl Rle {
             run += 1;
         }
         counts.push(run);
-        Ok(Self {
-            height,
-            width,
-            counts,
-        })
+        Ok(Self { height, width, counts })
     }
 
     /// Decodes into a column-major mask (`mask[x * height + y]`).
@@ -97,12 +89,7 @@ impl Rle {
 
     /// Number of foreground pixels.
     pub fn area(&self) -> u64 {
-        self.counts
-            .iter()
-            .skip(1)
-            .step_by(2)
-            .map(|&c| c as u64)
-            .sum()
+        self.counts.iter().skip(1).step_by(2).map(|&c| c as u64).sum()
     }
 
     /// Tight bounding box `[x, y, w, h]` of the foreground, `[0, 0, 0, 0]` when empty.
@@ -207,10 +194,7 @@ impl Rle {
                 x += counts[counts.len() - 2] as i64;
             }
             let count = u32::try_from(x).map_err(|_| {
-                PerceptionError::InvalidRle(format!(
-                    "run {} decodes to {x}, outside 0..=4294967295",
-                    counts.len()
-                ))
+                PerceptionError::InvalidRle(format!("run {} decodes to {x}, outside 0..=4294967295", counts.len()))
             })?;
             counts.push(count);
         }
@@ -391,12 +375,8 @@ mod tests {
 
     #[test]
     fn crowd_iou_divides_by_detection_area() {
-        let gt: BoxedRle = Rle::from_mask(2, 2, &[true, true, true, true])
-            .unwrap()
-            .into();
-        let dt: BoxedRle = Rle::from_mask(2, 2, &[true, false, false, false])
-            .unwrap()
-            .into();
+        let gt: BoxedRle = Rle::from_mask(2, 2, &[true, true, true, true]).unwrap().into();
+        let dt: BoxedRle = Rle::from_mask(2, 2, &[true, false, false, false]).unwrap().into();
         assert_eq!(mask_iou(&dt, &gt, false), 0.25);
         assert_eq!(mask_iou(&dt, &gt, true), 1.0);
     }
@@ -442,12 +422,7 @@ mod tests {
             b.0 == a.0 + 1 && a.1 == h - 1 && b.1 == 0
         });
         let (y0, y1) = if wraps { (0, h - 1) } else { (y0, y1) };
-        [
-            x0 as f64,
-            y0 as f64,
-            (x1 - x0 + 1) as f64,
-            (y1 - y0 + 1) as f64,
-        ]
+        [x0 as f64, y0 as f64, (x1 - x0 + 1) as f64, (y1 - y0 + 1) as f64]
     }
 
     #[test]
@@ -470,17 +445,9 @@ mod tests {
             assert_eq!(u.area() as usize, union);
             assert_eq!(i.area() as usize, inter);
             let (a, b): (BoxedRle, BoxedRle) = (r.into(), o.into());
-            let want = if inter == 0 {
-                0.0
-            } else {
-                inter as f64 / union as f64
-            };
+            let want = if inter == 0 { 0.0 } else { inter as f64 / union as f64 };
             assert_eq!(mask_iou(&a, &b, false), want);
-            let crowd = if inter == 0 {
-                0.0
-            } else {
-                inter as f64 / a.area as f64
-            };
+            let crowd = if inter == 0 { 0.0 } else { inter as f64 / a.area as f64 };
             assert_eq!(mask_iou(&a, &b, true), crowd);
         }
     }

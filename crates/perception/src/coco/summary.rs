@@ -63,13 +63,7 @@ fn mean_of_present(values: impl Iterator<Item = f64>) -> f64 {
 
 impl Accumulation {
     /// One statistic: AP (`ap == true`) or AR, at one IoU threshold or averaged over all.
-    pub fn statistic(
-        &self,
-        ap: bool,
-        iou_threshold: Option<f64>,
-        area: &str,
-        max_detections: usize,
-    ) -> f64 {
+    pub fn statistic(&self, ap: bool, iou_threshold: Option<f64>, area: &str, max_detections: usize) -> f64 {
         let p = &self.params;
         let ts: Vec<usize> = (0..p.iou_thresholds.len())
             .filter(|&t| iou_threshold.is_none_or(|x| p.iou_thresholds[t] == x))
@@ -87,10 +81,7 @@ impl Accumulation {
                 for &a in &areas {
                     for &m in &ms {
                         if ap {
-                            values.extend(
-                                (0..p.recall_thresholds.len())
-                                    .map(|r| self.precision_at(t, r, k, a, m)),
-                            );
+                            values.extend((0..p.recall_thresholds.len()).map(|r| self.precision_at(t, r, k, a, m)));
                         } else {
                             values.push(self.recall_at(t, k, a, m));
                         }
