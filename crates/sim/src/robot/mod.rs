@@ -7,8 +7,10 @@
 //! controller sees only the [`devices`] traits.
 
 mod arm;
+mod energy;
 mod trajectory;
 
 pub use arm::{SimArm, SimArmConfig};
 pub use devices::SimClock;
+pub use energy::{CauteryMark, Delivery, SimEnergyConfig, SimEnergySwitch};
 pub use trajectory::JointTrajectory;
