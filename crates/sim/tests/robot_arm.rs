@@ -414,3 +414,34 @@ fn nominal_fk_of_the_readings_misses_the_true_tip_realistically() {
     println!("on the arm: {errors:?}");
     assert!((0.002..0.08).contains(&mean_m), "{errors:?}");
 }
+
+#[test]
+fn hold_freezes_the_setpoint_where_the_arm_is() {
+    let config = SimArmConfig::psm("PSM1", 6);
+    let (v_max, latency_s) = (config.velocity_limits.clone(), config.latency_s);
+    let q0 = [-0.5, 0.0, 0.05, 0.0, 0.0, 0.0];
+    let goal = [0.7, 0.4, 0.2, 1.0, 0.0, 0.0];
+    let (mut arm, clock) = ready_arm(config, &q0);
+    arm.move_jp(&goal).unwrap();
+    clock.advance(0.4);
+    let at_call = arm.measured_js().unwrap().position;
+    arm.hold().unwrap();
+    clock.advance(latency_s + 0.005);
+    let state = arm.operating_state().unwrap();
+    assert!(!state.is_busy, "hold ends the trajectory");
+    let held = arm.setpoint_js().unwrap().position;
+    for i in 0..6 {
+        let drift = (held[i] - at_call[i]).abs();
+        assert!(
+            drift <= v_max[i] * (latency_s + 0.002),
+            "joint {i} drifted {drift}"
+        );
+    }
+    assert!(
+        held[0] > q0[0] + 0.05 && held[0] < goal[0] - 0.3,
+        "stopped mid-way: {held:?}"
+    );
+    settle(&mut arm, &clock, 1.0);
+    assert_eq!(arm.setpoint_js().unwrap().position, held);
+    assert!(max_abs_diff(&arm.measured_js().unwrap().position, &held) < 1e-6);
+}

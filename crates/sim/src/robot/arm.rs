@@ -47,7 +47,8 @@ pub struct SimArmConfig {
     pub tip_offset: Pose,
     /// Time constant of the first-order joint tracking, seconds.
     pub tracking_time_constant_s: f64,
-    /// Delay between a motion command and the arm acting on it, seconds.
+    /// Delay between a motion command (`servo_jp`, `move_jp`, `hold`) and the arm acting on
+    /// it, seconds. State commands (`enable`, `disable`, `home`) act at once.
     pub latency_s: f64,
     /// Period of the simulated joint controller, seconds.
     pub tick_s: f64,
