@@ -445,3 +445,32 @@ fn hold_freezes_the_setpoint_where_the_arm_is() {
     assert_eq!(arm.setpoint_js().unwrap().position, held);
     assert!(max_abs_diff(&arm.measured_js().unwrap().position, &held) < 1e-6);
 }
+
+#[test]
+fn true_joint_twists_are_the_current_axes() {
+    // Turning joint i by d moves the tip as exp(xi_i' d) with xi_i' the reported current twist.
+    let config = SimArmConfig::psm("PSM1", 8);
+    let q = [0.3, -0.2, 0.12, 0.5, 0.2, -0.3];
+    let (mut arm, _clock) = ready_arm(config, &q);
+    let q = arm.measured_js().unwrap().position;
+    let twists = arm.true_joint_twists();
+    let model = arm.true_model().clone();
+    let g = model.fk(&q);
+    for (i, xi) in twists.iter().enumerate() {
+        let d = 1e-3;
+        let mut q2 = q.clone();
+        q2[i] += d / model.alpha[i];
+        let moved = model.fk(&q2);
+        let predicted = xi.exp(d) * g;
+        assert!(
+            (moved.translation - predicted.translation).norm() < 1e-12,
+            "joint {i}"
+        );
+        assert!(
+            (moved.rotation - predicted.rotation).norm() < 1e-12,
+            "joint {i}"
+        );
+    }
+    // the first axis does not depend on the configuration
+    assert_eq!(twists[0], model.twists[0]);
+}

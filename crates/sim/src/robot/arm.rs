@@ -19,7 +19,7 @@ use devices::{
     check_joint_goal, seconds_to_ns, Arm, CrtkState, DeviceError, JointState, OperatingState,
     SimClock,
 };
-use geometry::{Pose, Vector3};
+use geometry::{Adjoint, Pose, Twist, Vector3};
 use kinematics::{
     ecm_nominal, perturbed_model, psm_nominal, ArmKind, DhChain, EcmScope, Perturbation, PoeModel,
     PsmTool, HOOK_WORKING_POINT_M,
@@ -322,6 +322,21 @@ impl SimArm {
         (0..self.q.len())
             .map(|i| self.true_model.theta(i, self.q[i]))
             .collect()
+    }
+
+    /// GROUND TRUTH, for rendering the instrument and for tests only. Each joint's true axis
+    /// at the current configuration, as a twist in the base frame (`[v; w]`; for a revolute
+    /// joint `w` is the axis direction and `axis_point()` a point on it, e.g. the PSM shaft
+    /// runs along joint 4's axis from the RCM to the wrist).
+    pub fn true_joint_twists(&mut self) -> Vec<Twist> {
+        self.update();
+        let mut g = Pose::identity();
+        let mut twists = Vec::with_capacity(self.q.len());
+        for (i, xi) in self.true_model.twists.iter().enumerate() {
+            twists.push(g.adjoint(xi));
+            g = g * xi.exp(self.true_model.theta(i, self.q[i]));
+        }
+        twists
     }
 
     fn now_s(&self) -> f64 {
