@@ -5,11 +5,11 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use geometry::PoseFile;
 use serde_json::json;
-use sim::camera::{RigOptions, StereoRig};
+use sim::camera::RigOptions;
 use sim::instrument::InstrumentKind;
-use sim::render::{render, Frame, RawMaps, RenderOptions, BACKGROUND_TISSUE_ID, RAISED_TISSUE_ID};
-use sim::scene::{Scene, SceneKind, SceneOptions};
-use sim::world::{Setup, SetupOptions};
+use sim::render::{Frame, BACKGROUND_TISSUE_ID, RAISED_TISSUE_ID};
+use sim::scene::SceneKind;
+use sim::world::{SimWorld, WorldOptions};
 
 use crate::images::{write_gray16_png, write_pfm, write_rgb_png};
 use crate::io::write_atomic;
@@ -24,65 +24,37 @@ pub struct RenderRequest {
     pub instrument: Option<InstrumentKind>,
 }
 
-/// A rendered frame with the scene and rig that made it.
+/// A rendered frame with the world that made it.
 pub struct Rendered {
-    pub scene: Scene,
-    pub rig: StereoRig,
-    pub setup: Setup,
+    pub world: SimWorld,
     pub frame: Frame,
+}
+
+impl RenderRequest {
+    pub fn world_options(&self) -> Result<WorldOptions> {
+        if !(64..=1920).contains(&self.width) || !(64..=1080).contains(&self.height) {
+            bail!(
+                "image size {}x{} is outside 64x64 .. 1920x1080",
+                self.width,
+                self.height
+            );
+        }
+        let mut options = WorldOptions::new(self.scene, self.seed);
+        options.rig = RigOptions {
+            width: self.width,
+            height: self.height,
+            ..RigOptions::default()
+        };
+        options.instrument = self.instrument;
+        Ok(options)
+    }
 }
 
 /// Renders one frame (deterministic in the request).
 pub fn render_request(req: &RenderRequest) -> Result<Rendered> {
-    if !(64..=1920).contains(&req.width) || !(64..=1080).contains(&req.height) {
-        bail!("image size {}x{} is outside 64x64 .. 1920x1080", req.width, req.height);
-    }
-    let rig = StereoRig::new(
-        &RigOptions {
-            width: req.width,
-            height: req.height,
-            ..RigOptions::default()
-        },
-        req.seed,
-    );
-    let scene = Scene::generate(req.scene, req.seed, &scene_options_for(&rig));
-    let fov = (
-        rig.width as f64 / 2.0 / rig.rectified.fx,
-        rig.height as f64 / 2.0 / rig.rectified.fy,
-    );
-    let setup = Setup::draw(
-        &scene,
-        req.instrument,
-        rig.baseline_m,
-        fov,
-        &SetupOptions::default(),
-        req.seed,
-    );
-    let frame = render(
-        &scene,
-        &rig,
-        &RawMaps::new(&rig),
-        &setup.g_wc(),
-        &setup.instruments(),
-        &RenderOptions::default(),
-        req.seed,
-    );
-    Ok(Rendered {
-        scene,
-        rig,
-        setup,
-        frame,
-    })
-}
-
-/// A tissue map fine enough for the rig (one grid step per 2 pixels at 80 mm) and wide enough
-/// for any drawn view, margins and tilt included.
-pub fn scene_options_for(rig: &StereoRig) -> SceneOptions {
-    let step = (2.0 * 0.08 / rig.rectified.fx).clamp(0.0001, 0.001);
-    SceneOptions {
-        half_extent_m: [0.13, 0.11],
-        step_m: step,
-    }
+    let mut world = SimWorld::new(&req.world_options()?)?;
+    let frame = world.camera.render_now();
+    Ok(Rendered { world, frame })
 }
 
 fn intrinsics_json(k: &sim::camera::Intrinsics) -> serde_json::Value {
@@ -90,8 +62,16 @@ fn intrinsics_json(k: &sim::camera::Intrinsics) -> serde_json::Value {
 }
 
 /// The `scene.json` ground-truth document.
-pub fn scene_json(r: &Rendered) -> serde_json::Value {
-    let rig = &r.rig;
+pub fn scene_json(r: &mut Rendered) -> serde_json::Value {
+    let g_tc = r.world.camera.g_tissue_c();
+    let tip = r.world.psm.as_ref().map(|arm| arm.with(|a| a.true_tip_pose()));
+    let g_ct = r
+        .world
+        .camera
+        .psm_base_in_tissue()
+        .zip(tip)
+        .map(|(g_tb, g_bt)| PoseFile::from(g_tc.inv_mul(&(g_tb * g_bt))));
+    let rig = r.world.camera.rig();
     let raw = |cam: &sim::camera::RawCamera| {
         let mut v = intrinsics_json(&cam.intrinsics);
         v["distortion"] = json!([
@@ -109,7 +89,8 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
     rectified["baseline_m"] = json!(rig.baseline_m);
     rectified["width"] = json!(rig.width);
     rectified["height"] = json!(rig.height);
-    let [background, raised] = r.scene.kind.categories();
+    let scene = r.world.camera.scene();
+    let [background, raised] = scene.kind.categories();
     let mut instances = vec![
         json!({"id": BACKGROUND_TISSUE_ID, "category": background}),
         json!({"id": RAISED_TISSUE_ID, "category": raised}),
@@ -117,15 +98,9 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
     for k in &r.frame.keypoints {
         instances.push(json!({"id": k.instance_id, "category": k.instrument}));
     }
-    let g_wc = r.setup.g_wc();
-    let g_ct = r
-        .setup
-        .psm
-        .as_ref()
-        .map(|(_, arm, _)| PoseFile::from(g_wc.inverse() * arm.g_wb * arm.true_model.fk(&arm.q)));
     json!({
-        "scene": r.scene.kind.name(),
-        "seed": r.scene.seed,
+        "scene": scene.kind.name(),
+        "seed": scene.seed,
         "rectified": rectified,
         "raw": {
             "left": raw(&rig.left),
@@ -137,14 +112,14 @@ pub fn scene_json(r: &Rendered) -> serde_json::Value {
         "instances": instances,
         "keypoints": r.frame.keypoints,
         "boundary": r.frame.boundary,
-        "g_wc": PoseFile::from(g_wc),
+        "g_tissue_c": PoseFile::from(g_tc),
         "g_ct": g_ct,
     })
 }
 
 /// Writes the frame's files into `out`.
-pub fn write_rendered(out: &Path, r: &Rendered) -> Result<()> {
-    let (w, h) = (r.rig.width, r.rig.height);
+pub fn write_rendered(out: &Path, r: &mut Rendered) -> Result<()> {
+    let (w, h) = (r.world.camera.rig().width, r.world.camera.rig().height);
     let f = &r.frame;
     write_rgb_png(&out.join("left.png"), w, h, &f.left_raw.data)?;
     write_rgb_png(&out.join("right.png"), w, h, &f.right_raw.data)?;

@@ -107,9 +107,8 @@ fn rayon_threads() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
-/// Median milliseconds per stereo pair (with ground truth) over `frames` renders of one scene.
+/// Median milliseconds per stereo pair (with ground truth) over `frames` renders of one world.
 pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
-    use sim::render::{render, RawMaps, RenderOptions};
     let request = app::sim_render::RenderRequest {
         scene: sim::scene::SceneKind::Liver,
         seed: 1,
@@ -118,28 +117,18 @@ pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
         instrument: Some(sim::instrument::InstrumentKind::Pch),
     };
     let setup_start = Instant::now();
-    let r = app::sim_render::render_request(&request)?;
-    let maps = RawMaps::new(&r.rig);
+    let mut world = sim::world::SimWorld::new(&request.world_options()?)?;
     let setup_s = setup_start.elapsed().as_secs_f64();
-    let (g_wc, instruments) = (r.setup.g_wc(), r.setup.instruments());
     let mut times = Vec::new();
-    for k in 0..frames.max(1) {
+    for _ in 0..frames.max(1) {
         let start = Instant::now();
-        let frame = render(
-            &r.scene,
-            &r.rig,
-            &maps,
-            &g_wc,
-            &instruments,
-            &RenderOptions::default(),
-            k as u64,
-        );
+        let frame = world.camera.render_now();
         times.push(start.elapsed().as_secs_f64());
         std::hint::black_box(frame);
     }
     times.sort_by(f64::total_cmp);
     println!(
-        "render {width}x{height} stereo pair (raw + rectified + ground truth): median {:.1} ms, p90 {:.1} ms over {} frames ({} threads); scene + rig setup {:.0} ms",
+        "render {width}x{height} stereo pair (raw + rectified + ground truth): median {:.1} ms, p90 {:.1} ms over {} frames ({} threads); world setup {:.0} ms",
         percentile(&times, 0.5) * 1e3,
         percentile(&times, 0.9) * 1e3,
         times.len(),

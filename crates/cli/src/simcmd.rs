@@ -63,11 +63,11 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 instrument: instrument(&inst)?,
             };
             let start = Instant::now();
-            let rendered = app::sim_render::render_request(&request)?;
+            let mut rendered = app::sim_render::render_request(&request)?;
             let ms = start.elapsed().as_secs_f64() * 1e3;
-            app::sim_render::write_rendered(&out, &rendered)?;
+            app::sim_render::write_rendered(&out, &mut rendered)?;
             eprintln!(
-                "rendered {width}x{height} {scene} scene {seed} in {ms:.1} ms; written to {}",
+                "rendered {width}x{height} {scene} scene {seed} in {ms:.1} ms (world setup included); written to {}",
                 out.display()
             );
             Ok(())

@@ -117,12 +117,7 @@ impl<A: Arm + ?Sized> Arm for Box<A> {
 
 /// Checks a joint goal's length and finiteness before it is sent, naming the bad joint.
 /// `joint_names` may be shorter than the goal (missing names read as `"?"`).
-pub fn check_joint_goal(
-    device: &str,
-    joint_names: &[&str],
-    dof: usize,
-    goal: &[f64],
-) -> Result<(), DeviceError> {
+pub fn check_joint_goal(device: &str, joint_names: &[&str], dof: usize, goal: &[f64]) -> Result<(), DeviceError> {
     if goal.len() != dof {
         return Err(DeviceError::JointCount {
             device: device.to_string(),

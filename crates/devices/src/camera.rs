@@ -25,15 +25,8 @@ impl Image {
 
     /// Wraps `data`, checking that its length matches the size (it comes from outside: a
     /// decoder, a ROS message, a renderer).
-    pub fn from_data(
-        width: usize,
-        height: usize,
-        channels: usize,
-        data: Vec<u8>,
-    ) -> Result<Self, DeviceError> {
-        let expected = width
-            .checked_mul(height)
-            .and_then(|n| n.checked_mul(channels));
+    pub fn from_data(width: usize, height: usize, channels: usize, data: Vec<u8>) -> Result<Self, DeviceError> {
+        let expected = width.checked_mul(height).and_then(|n| n.checked_mul(channels));
         if expected != Some(data.len()) || channels == 0 {
             return Err(DeviceError::Link {
                 device: "image".into(),

@@ -39,9 +39,7 @@ pub struct SystemClock {
 
 impl SystemClock {
     pub fn new() -> Self {
-        Self {
-            start: Instant::now(),
-        }
+        Self { start: Instant::now() }
     }
 }
 
@@ -128,11 +126,7 @@ mod tests {
         }
         assert_eq!(shared.now_ns(), 1_000_000_000);
         shared.sleep_until(0.5);
-        assert_eq!(
-            clock.now_ns(),
-            1_000_000_000,
-            "waiting for the past does nothing"
-        );
+        assert_eq!(clock.now_ns(), 1_000_000_000, "waiting for the past does nothing");
         clock.sleep_s(0.25);
         assert_eq!(clock.now_s(), 1.25);
         clock.advance(-1.0);

@@ -1,9 +1,7 @@
 //! `wait_while_busy` on simulated time: returns when the arm becomes idle, times out, and
 //! reports a fault.
 
-use devices::{
-    wait_while_busy, Arm, Clock, CrtkState, DeviceError, JointState, OperatingState, SimClock,
-};
+use devices::{wait_while_busy, Arm, Clock, CrtkState, DeviceError, JointState, OperatingState, SimClock};
 
 /// An arm that is busy until `busy_until_s` on `clock`, and can be made to fault.
 struct Timed {

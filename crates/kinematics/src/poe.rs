@@ -172,8 +172,8 @@ impl PoeModel {
     pub fn shaft_end_point(&self, q: &[f64]) -> Option<Vector3<f64>> {
         let s0 = self.shaft_end_at_zero()?;
         let mut g = Pose::identity();
-        for i in 0..3 {
-            g = g * self.twists[i].exp(self.theta(i, q[i]));
+        for (i, (xi, q_i)) in self.twists.iter().zip(q).take(3).enumerate() {
+            g = g * xi.exp(self.theta(i, *q_i));
         }
         Some(g.transform_point(&s0))
     }

@@ -227,7 +227,7 @@ mod tests {
         let p = Vector3::new(0.01, 0.005, 0.08);
         let proj = |cam: &RawCamera, g_c_cam: Pose| {
             let q = g_c_cam.inverse().transform_point(&p);
-            let (xd, yd) = cam.distortion.apply(q.x / q.z, q.y / q.z);
+            let (_, yd) = cam.distortion.apply(q.x / q.z, q.y / q.z);
             cam.intrinsics.fy * yd + cam.intrinsics.cy
         };
         let vl = proj(&rig.left, Pose::from_rotation(rig.left.r_rect_raw));

@@ -20,6 +20,9 @@
 //! assert!(frame.depth_m.iter().any(|z| z.is_finite()));
 //! ```
 
+// Colour and geometry loops index several arrays by channel or axis; ranges read clearer.
+#![allow(clippy::needless_range_loop)]
+
 pub mod camera;
 pub mod instrument;
 pub mod noise;

@@ -315,7 +315,7 @@ fn shape(kind: SceneKind, rng: &mut ChaCha8Rng) -> Shape {
 impl Scene {
     /// A scene drawn from `seed`.
     pub fn generate(kind: SceneKind, seed: u64, options: &SceneOptions) -> Scene {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7155_0E);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0071_550E);
         let materials = materials(kind, &mut rng);
         let shape = shape(kind, &mut rng);
         let texture_seed: u64 = rng.random();
@@ -360,7 +360,9 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
     let nx = (2.0 * options.half_extent_m[0] / step).ceil() as usize + 1;
     let ny = (2.0 * options.half_extent_m[1] / step).ceil() as usize + 1;
     let (x0, y0) = (-options.half_extent_m[0], -options.half_extent_m[1]);
-    let rows: Vec<Vec<(f32, [f32; 3], [f32; 3], f32, f32)>> = (0..ny)
+    // Per grid point: height, normal, albedo, signed distance, wetness.
+    type Point = (f32, [f32; 3], [f32; 3], f32, f32);
+    let rows: Vec<Vec<Point>> = (0..ny)
         .into_par_iter()
         .map(|j| {
             (0..nx)

@@ -6,7 +6,7 @@
 //! and places the arm bases so that the arms, at their drawn joint readings, produce it.
 
 use geometry::{so3_exp, Pose, Vector3};
-use kinematics::{ecm_nominal, perturbed_model, psm_nominal, EcmScope, Perturbation, PoeModel};
+use kinematics::PoeModel;
 use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -72,17 +72,18 @@ impl Default for SetupOptions {
 }
 
 impl Setup {
-    /// Draws a camera view of `scene` and an instrument (if `instrument` is given) from `seed`.
+    /// Draws a camera view of `scene` and an instrument pose (if a PSM is given) from `seed`,
+    /// and places the arms (with their TRUE models) so that they produce them.
     pub fn draw(
         scene: &Scene,
-        instrument: Option<InstrumentKind>,
+        ecm_true: &PoeModel,
+        psm_true: Option<(InstrumentKind, &PoeModel)>,
         baseline_m: f64,
         fov_half_tan: (f64, f64),
         options: &SetupOptions,
         seed: u64,
     ) -> Setup {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5E7_0F);
-        let perturbation = Perturbation::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_E70F);
         // Camera: above a point near the boundary, looking down with a little tilt and roll.
         let along = rng.random_range(-0.01..0.01);
         let [bx, by, _] = scene.shape.boundary_point(along);
@@ -103,7 +104,7 @@ impl Setup {
         let centre = Vector3::new(cx, cy, ground);
         let g_wc = Pose::new(rotation, centre - rotation.column(2) * distance);
 
-        let ecm_true = perturbed_model(&ecm_nominal(EcmScope::Straight).to_poe(), &perturbation, &mut rng);
+        let ecm_true = ecm_true.clone();
         let q_ecm = vec![
             rng.random_range(-0.3..0.3),
             rng.random_range(-0.3..0.3),
@@ -118,9 +119,8 @@ impl Setup {
             q: q_ecm,
         };
 
-        let psm = instrument.map(|kind| {
-            let nominal = psm_nominal(kind.tool()).to_poe();
-            let model = perturbed_model(&nominal, &perturbation, &mut rng);
+        let psm = psm_true.map(|(kind, model)| {
+            let model = model.clone();
             let lim = &model.limits;
             let q: Vec<f64> = (0..6)
                 .map(|i| {
@@ -183,5 +183,379 @@ impl Setup {
             .iter()
             .filter_map(|(kind, arm, jaw)| Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw))
             .collect()
+    }
+}
+
+/// A slow periodic displacement of the whole tissue (off by default), so that later work can
+/// track a moving boundary.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TissueMotion {
+    pub amplitude_m: [f64; 3],
+    pub period_s: f64,
+}
+
+impl TissueMotion {
+    /// Pose of the tissue in the world at time `t_s`.
+    pub fn g_w_tissue(&self, t_s: f64) -> Pose {
+        let s = (std::f64::consts::TAU * t_s / self.period_s).sin();
+        Pose::from_translation(Vector3::new(self.amplitude_m[0], self.amplitude_m[1], self.amplitude_m[2]) * s)
+    }
+}
+
+/// Everything that defines a simulated world.
+#[derive(Clone, Debug)]
+pub struct WorldOptions {
+    pub scene: crate::scene::SceneKind,
+    pub seed: u64,
+    pub rig: crate::camera::RigOptions,
+    /// The tissue map; `None` chooses one fine enough for the rig.
+    pub scene_options: Option<crate::scene::SceneOptions>,
+    pub instrument: Option<InstrumentKind>,
+    pub setup: SetupOptions,
+    pub render: crate::render::RenderOptions,
+    pub motion: Option<TissueMotion>,
+    pub energy: crate::robot::SimEnergyConfig,
+}
+
+impl WorldOptions {
+    pub fn new(scene: crate::scene::SceneKind, seed: u64) -> Self {
+        Self {
+            scene,
+            seed,
+            rig: crate::camera::RigOptions::default(),
+            scene_options: None,
+            instrument: Some(InstrumentKind::Pch),
+            setup: SetupOptions::default(),
+            render: crate::render::RenderOptions::default(),
+            motion: None,
+            energy: crate::robot::SimEnergyConfig::default(),
+        }
+    }
+}
+
+/// A tissue map fine enough for a rig (one grid step per 2 pixels at 80 mm) and wide enough for
+/// any drawn view, margins and tilt included.
+pub fn scene_options_for(rig: &crate::camera::StereoRig) -> crate::scene::SceneOptions {
+    crate::scene::SceneOptions {
+        half_extent_m: [0.13, 0.11],
+        step_m: (2.0 * 0.08 / rig.rectified.fx).clamp(0.0001, 0.001),
+    }
+}
+
+type Shared<T> = std::sync::Arc<std::sync::Mutex<T>>;
+
+fn lock<T>(shared: &Shared<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic while holding the lock leaves the device as it was; keep using it.
+    shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// A simulated arm shared between the controller (through [`devices::Arm`]) and the camera
+/// that draws it.
+#[derive(Clone, Debug)]
+pub struct SharedArm(Shared<crate::robot::SimArm>);
+
+impl SharedArm {
+    /// GROUND TRUTH access for metrics and tests.
+    pub fn with<R>(&self, f: impl FnOnce(&mut crate::robot::SimArm) -> R) -> R {
+        f(&mut lock(&self.0))
+    }
+}
+
+impl devices::Arm for SharedArm {
+    fn name(&self) -> &str {
+        "simulated arm"
+    }
+    fn dof(&self) -> usize {
+        lock(&self.0).dof()
+    }
+    fn measured_js(&mut self) -> Result<devices::JointState, devices::DeviceError> {
+        lock(&self.0).measured_js()
+    }
+    fn setpoint_js(&mut self) -> Result<devices::JointState, devices::DeviceError> {
+        lock(&self.0).setpoint_js()
+    }
+    fn servo_jp(&mut self, goal: &[f64]) -> Result<(), devices::DeviceError> {
+        lock(&self.0).servo_jp(goal)
+    }
+    fn move_jp(&mut self, goal: &[f64]) -> Result<(), devices::DeviceError> {
+        lock(&self.0).move_jp(goal)
+    }
+    fn operating_state(&mut self) -> Result<devices::OperatingState, devices::DeviceError> {
+        lock(&self.0).operating_state()
+    }
+    fn enable(&mut self) -> Result<(), devices::DeviceError> {
+        lock(&self.0).enable()
+    }
+    fn disable(&mut self) -> Result<(), devices::DeviceError> {
+        lock(&self.0).disable()
+    }
+    fn home(&mut self) -> Result<(), devices::DeviceError> {
+        lock(&self.0).home()
+    }
+    fn hold(&mut self) -> Result<(), devices::DeviceError> {
+        lock(&self.0).hold()
+    }
+}
+
+/// The simulated energy switch, shared between the controller and the world.
+#[derive(Clone, Debug)]
+pub struct SharedEnergy(Shared<crate::robot::SimEnergySwitch>);
+
+impl SharedEnergy {
+    /// GROUND TRUTH access (the delivery log) for metrics and tests.
+    pub fn with<R>(&self, f: impl FnOnce(&mut crate::robot::SimEnergySwitch) -> R) -> R {
+        f(&mut lock(&self.0))
+    }
+}
+
+impl devices::EnergySwitch for SharedEnergy {
+    fn name(&self) -> &str {
+        "simulated energy switch"
+    }
+    fn set(&mut self, mode: Option<devices::EnergyMode>) -> Result<(), devices::DeviceError> {
+        lock(&self.0).set(mode)
+    }
+    fn state(&mut self) -> Result<Option<devices::EnergyMode>, devices::DeviceError> {
+        lock(&self.0).state()
+    }
+    fn fault(&mut self) -> Option<String> {
+        lock(&self.0).fault()
+    }
+}
+
+/// The simulated endoscope: renders what the arms' true states show, applies cautery to the
+/// tissue, and keeps the ground truth of the last frame for metrics.
+pub struct SimCamera {
+    scene: Scene,
+    rig: crate::camera::StereoRig,
+    maps: crate::render::RawMaps,
+    ecm: SharedArm,
+    g_w_ecm: Pose,
+    psm: Option<(InstrumentKind, SharedArm, Pose, f64)>,
+    energy: SharedEnergy,
+    clock: devices::SimClock,
+    render: crate::render::RenderOptions,
+    motion: Option<TissueMotion>,
+    /// Radius at which each energy mark was last applied to the tissue.
+    applied_marks: Vec<f64>,
+    truth: Option<crate::render::Frame>,
+}
+
+/// Everything a simulated run needs: the devices and the clock they share.
+pub struct SimWorld {
+    pub camera: SimCamera,
+    pub ecm: SharedArm,
+    pub psm: Option<SharedArm>,
+    pub energy: SharedEnergy,
+    pub clock: devices::SimClock,
+}
+
+impl SimWorld {
+    /// Builds the world from `options`; deterministic in `options.seed`.
+    pub fn new(options: &WorldOptions) -> Result<SimWorld, devices::DeviceError> {
+        use crate::robot::{SimArm, SimArmConfig, SimEnergySwitch};
+        let rig = crate::camera::StereoRig::new(&options.rig, options.seed);
+        let scene_options = options.scene_options.clone().unwrap_or_else(|| scene_options_for(&rig));
+        let scene = Scene::generate(options.scene, options.seed, &scene_options);
+        let clock = devices::SimClock::new();
+        let mut ecm_config = SimArmConfig::ecm("ECM", options.seed.wrapping_mul(3).wrapping_add(1));
+        let mut psm_config = options.instrument.map(|kind| {
+            let mut c = SimArmConfig::psm("PSM1", options.seed.wrapping_mul(3).wrapping_add(2));
+            c.tool = kind.tool();
+            c
+        });
+        let fov = (
+            rig.width as f64 / 2.0 / rig.rectified.fx,
+            rig.height as f64 / 2.0 / rig.rectified.fy,
+        );
+        let ecm_true = ecm_config.true_model();
+        let psm_true = psm_config.as_ref().map(|c| c.true_model());
+        let setup = Setup::draw(
+            &scene,
+            &ecm_true,
+            options.instrument.zip(psm_true.as_ref()),
+            rig.baseline_m,
+            fov,
+            &options.setup,
+            options.seed,
+        );
+        ecm_config.initial_q = setup.ecm.q.clone();
+        ecm_config.home_q = setup.ecm.q.clone();
+        let ecm = SharedArm(std::sync::Arc::new(std::sync::Mutex::new(SimArm::new(
+            ecm_config,
+            clock.clone(),
+        )?)));
+        let psm = match (setup.psm.as_ref(), psm_config.as_mut()) {
+            (Some((kind, placed, jaw)), Some(config)) => {
+                config.initial_q = placed.q.clone();
+                config.home_q = placed.q.clone();
+                let arm = SharedArm(std::sync::Arc::new(std::sync::Mutex::new(SimArm::new(
+                    config.clone(),
+                    clock.clone(),
+                )?)));
+                Some((*kind, arm, placed.g_wb, *jaw))
+            }
+            _ => None,
+        };
+        let energy = SharedEnergy(std::sync::Arc::new(std::sync::Mutex::new(SimEnergySwitch::new(
+            options.energy.clone(),
+        )?)));
+        let camera = SimCamera {
+            maps: crate::render::RawMaps::new(&rig),
+            scene,
+            rig,
+            ecm: ecm.clone(),
+            g_w_ecm: setup.ecm.g_wb,
+            psm: psm.clone(),
+            energy: energy.clone(),
+            clock: clock.clone(),
+            render: options.render.clone(),
+            motion: options.motion.clone(),
+            applied_marks: Vec::new(),
+            truth: None,
+        };
+        Ok(SimWorld {
+            camera,
+            ecm,
+            psm: psm.map(|(_, arm, _, _)| arm),
+            energy,
+            clock,
+        })
+    }
+}
+
+impl SimCamera {
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// The scene, to change it (e.g. cauterise by hand in tests).
+    pub fn scene_mut(&mut self) -> &mut Scene {
+        &mut self.scene
+    }
+
+    pub fn rig(&self) -> &crate::camera::StereoRig {
+        &self.rig
+    }
+
+    /// The tissue's pose in the world now.
+    fn g_w_tissue(&self) -> Pose {
+        self.motion
+            .as_ref()
+            .map_or(Pose::identity(), |m| m.g_w_tissue(devices::Clock::now_s(&self.clock)))
+    }
+
+    /// GROUND TRUTH: the left rectified camera pose in the tissue frame, from the ECM's
+    /// true kinematics.
+    pub fn g_tissue_c(&mut self) -> Pose {
+        let q = self
+            .ecm
+            .with(|arm| devices::Arm::measured_js(arm).map(|js| js.position));
+        let q = q.unwrap_or_else(|_| self.ecm.with(|arm| arm.config().initial_q.clone()));
+        let g_wc = self.g_w_ecm * self.ecm.with(|arm| arm.true_model().fk(&q)) * g_ec(self.rig.baseline_m);
+        self.g_w_tissue().inv_mul(&g_wc)
+    }
+
+    /// GROUND TRUTH: the PSM base in the tissue frame.
+    pub fn psm_base_in_tissue(&self) -> Option<Pose> {
+        let (_, _, g_wb, _) = self.psm.as_ref()?;
+        Some(self.g_w_tissue().inv_mul(g_wb))
+    }
+
+    /// GROUND TRUTH: the PSM tip (working point) in the tissue frame.
+    pub fn tip_in_tissue(&mut self) -> Option<Vector3<f64>> {
+        let (_, arm, g_wb, _) = self.psm.as_ref()?;
+        let g_wt = *g_wb * arm.with(|a| a.true_tip_pose());
+        Some(self.g_w_tissue().inv_mul(&g_wt).translation)
+    }
+
+    /// Lets the energy switch see where the tip is (distance to the tissue surface along the
+    /// vertical, scaled by the surface normal), and burns new or grown marks into the tissue.
+    pub fn tick_energy(&mut self) {
+        let now = devices::Clock::now_s(&self.clock);
+        if let Some(tip) = self.tip_in_tissue() {
+            let h = self.scene.shape.height(tip.x, tip.y);
+            let e = 1e-4;
+            let dx =
+                (self.scene.shape.height(tip.x + e, tip.y) - self.scene.shape.height(tip.x - e, tip.y)) / (2.0 * e);
+            let dy =
+                (self.scene.shape.height(tip.x, tip.y + e) - self.scene.shape.height(tip.x, tip.y - e)) / (2.0 * e);
+            let distance = (tip.z - h) / (1.0 + dx * dx + dy * dy).sqrt();
+            let g_w_tissue = self.g_w_tissue();
+            let tip_w = g_w_tissue.transform_point(&tip);
+            self.energy.with(|e| e.tick(now, tip_w, distance));
+            let marks = self.energy.with(|e| e.marks().to_vec());
+            for (k, mark) in marks.iter().enumerate() {
+                let applied = self.applied_marks.get(k).copied().unwrap_or(0.0);
+                if mark.radius_m > applied + 1e-4 {
+                    let c = g_w_tissue
+                        .inv_mul(&Pose::from_translation(Vector3::from(mark.center_w)))
+                        .translation;
+                    self.scene.cauterise(c.x, c.y, mark.radius_m);
+                    if k < self.applied_marks.len() {
+                        self.applied_marks[k] = mark.radius_m;
+                    } else {
+                        self.applied_marks.push(mark.radius_m);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Renders the current state of the world (ground truth included).
+    pub fn render_now(&mut self) -> crate::render::Frame {
+        let g_tc = self.g_tissue_c();
+        let g_w_tissue = self.g_w_tissue();
+        let instruments: Vec<Instrument> = match &self.psm {
+            Some((kind, arm, g_wb, jaw)) => {
+                let (model, q) = arm.with(|a| {
+                    let q = devices::Arm::measured_js(a).map(|js| js.position).unwrap_or_default();
+                    (a.true_model().clone(), q)
+                });
+                let g_tissue_b = g_w_tissue.inv_mul(g_wb);
+                Instrument::from_arm(*kind, &model, &q, &g_tissue_b, *jaw)
+                    .into_iter()
+                    .collect()
+            }
+            None => Vec::new(),
+        };
+        // Sensor noise is a function of the scene and the capture time: re-rendering the same
+        // instant gives the same bytes, and a run is reproducible from its seed.
+        let seed = crate::noise::hash64(self.scene.seed ^ crate::noise::hash64(self.clock.now_ns()));
+        crate::render::render(
+            &self.scene,
+            &self.rig,
+            &self.maps,
+            &g_tc,
+            &instruments,
+            &self.render,
+            seed,
+        )
+    }
+
+    /// Ground truth of the last captured frame.
+    pub fn truth(&self) -> Option<&crate::render::Frame> {
+        self.truth.as_ref()
+    }
+}
+
+impl devices::StereoCamera for SimCamera {
+    fn name(&self) -> &str {
+        "simulated endoscope"
+    }
+
+    fn capture(&mut self) -> Result<devices::StereoFrame, devices::DeviceError> {
+        self.tick_energy();
+        let frame = self.render_now();
+        let stamp_s = devices::Clock::now_s(&self.clock);
+        let image =
+            |img: &crate::render::RgbImage| devices::Image::from_data(img.width, img.height, 3, img.data.clone());
+        let out = devices::StereoFrame {
+            stamp_s,
+            left: image(&frame.left_raw)?,
+            right: image(&frame.right_raw)?,
+        };
+        self.truth = Some(frame);
+        Ok(out)
     }
 }

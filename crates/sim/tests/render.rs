@@ -3,52 +3,37 @@
 use geometry::{Pose, Vector3};
 use sim::camera::{RigOptions, StereoRig};
 use sim::instrument::InstrumentKind;
-use sim::render::{render, Frame, RawMaps, RenderOptions, BACKGROUND_TISSUE_ID, FIRST_INSTRUMENT_ID, RAISED_TISSUE_ID};
-use sim::scene::{Scene, SceneKind, SceneOptions};
-use sim::world::{Setup, SetupOptions};
+use sim::render::{Frame, BACKGROUND_TISSUE_ID, FIRST_INSTRUMENT_ID, RAISED_TISSUE_ID};
+use sim::scene::{SceneKind, SceneOptions};
+use sim::world::{SimWorld, WorldOptions};
 
 struct Rendered {
     rig: StereoRig,
-    scene: Scene,
-    setup: Setup,
+    world: SimWorld,
     frame: Frame,
 }
 
+fn world(kind: SceneKind, seed: u64, instrument: Option<InstrumentKind>) -> SimWorld {
+    let mut options = WorldOptions::new(kind, seed);
+    options.rig = RigOptions {
+        width: 320,
+        height: 256,
+        ..RigOptions::default()
+    };
+    options.scene_options = Some(SceneOptions {
+        half_extent_m: [0.13, 0.11],
+        step_m: 0.0006,
+    });
+    options.instrument = instrument;
+    SimWorld::new(&options).unwrap()
+}
+
 fn rendered(kind: SceneKind, seed: u64, instrument: Option<InstrumentKind>) -> Rendered {
-    let rig = StereoRig::new(
-        &RigOptions {
-            width: 320,
-            height: 256,
-            ..RigOptions::default()
-        },
-        seed,
-    );
-    let scene = Scene::generate(
-        kind,
-        seed,
-        &SceneOptions {
-            half_extent_m: [0.13, 0.11],
-            step_m: 0.0006,
-        },
-    );
-    let fov = (
-        rig.width as f64 / 2.0 / rig.rectified.fx,
-        rig.height as f64 / 2.0 / rig.rectified.fy,
-    );
-    let setup = Setup::draw(&scene, instrument, rig.baseline_m, fov, &SetupOptions::default(), seed);
-    let frame = render(
-        &scene,
-        &rig,
-        &RawMaps::new(&rig),
-        &setup.g_wc(),
-        &setup.instruments(),
-        &RenderOptions::default(),
-        seed,
-    );
+    let mut world = world(kind, seed, instrument);
+    let frame = world.camera.render_now();
     Rendered {
-        rig,
-        scene,
-        setup,
+        rig: world.camera.rig().clone(),
+        world,
         frame,
     }
 }
@@ -224,10 +209,92 @@ fn raw_views_need_rectification() {
 }
 
 #[test]
+fn energy_marks_the_tissue_only_where_the_tip_touched_with_energy_on() {
+    use devices::{Arm, Clock, EnergyMode, EnergySwitch, StereoCamera};
+    let mut world = world(SceneKind::Liver, 9, Some(InstrumentKind::Pch));
+    let before = world.camera.render_now();
+    // The tip hovers 2-8 mm above the tissue: energy on there marks nothing.
+    world.energy.set(Some(EnergyMode::Monopolar)).unwrap();
+    world.camera.capture().unwrap();
+    assert!(world.energy.with(|e| e.deliveries().is_empty()));
+    world.energy.set(None).unwrap();
+    // Lower the tip onto the tissue along the shaft (insertion), energy still off: no mark.
+    let mut psm = world.psm.clone().unwrap();
+    psm.enable().unwrap();
+    psm.home().unwrap();
+    devices::wait_while_busy(&mut psm, &world.clock, 0.01, 5.0).unwrap();
+    let touch = |world: &mut SimWorld, psm: &mut sim::world::SharedArm| {
+        let start = psm.measured_js().unwrap().position;
+        for k in 1..=400 {
+            let mut q = start.clone();
+            q[2] += 0.00005 * k as f64;
+            psm.servo_jp(&q).unwrap();
+            world.clock.advance(0.002);
+            world.camera.tick_energy();
+            let tip = world.camera.tip_in_tissue().unwrap();
+            if tip.z - world.camera.scene().shape.height(tip.x, tip.y) < 0.0003 {
+                break;
+            }
+        }
+    };
+    touch(&mut world, &mut psm);
+    assert!(
+        world.energy.with(|e| e.deliveries().is_empty()),
+        "a mark without energy"
+    );
+    // Back off, switch energy on, touch again: exactly one delivery, where the tip is.
+    let q_touch = psm.measured_js().unwrap().position;
+    let mut q_back = q_touch.clone();
+    q_back[2] -= 0.006;
+    psm.move_jp(&q_back).unwrap();
+    devices::wait_while_busy(&mut psm, &world.clock, 0.01, 5.0).unwrap();
+    world.energy.set(Some(EnergyMode::Monopolar)).unwrap();
+    touch(&mut world, &mut psm);
+    for _ in 0..50 {
+        world.clock.advance(0.002);
+        world.camera.tick_energy();
+    }
+    world.energy.set(None).unwrap();
+    let deliveries = world.energy.with(|e| e.deliveries().to_vec());
+    assert_eq!(deliveries.len(), 1, "{deliveries:?}");
+    let tip = world.camera.tip_in_tissue().unwrap();
+    let d = &deliveries[0];
+    assert!((Vector3::from(d.position_w) - tip).norm() < 0.002, "{d:?} vs {tip:?}");
+    assert!(d.duration_s > 0.05, "{d:?}");
+    // The tissue is darker there from then on, and unchanged far away.
+    let after = world.camera.render_now();
+    let g_tc = world.camera.g_tissue_c();
+    let p = g_tc.inv_mul(&Pose::from_translation(tip)).translation;
+    let (u, v) = world.camera.rig().project_rectified(&p);
+    let (u, v) = (u.round() as usize, v.round() as usize);
+    let w = world.camera.rig().width;
+    let _ = Clock::now_s(&world.clock);
+    // Compare albedo-driven brightness next to the tip (the instrument itself may cover it).
+    let mut darker = 0;
+    let mut compared = 0;
+    for dv in -6i64..=6 {
+        for du in -6i64..=6 {
+            let (x, y) = ((u as i64 + du) as usize, (v as i64 + dv) as usize);
+            let i = y * w + x;
+            if after.labels[i] < FIRST_INSTRUMENT_ID && before.labels[i] < FIRST_INSTRUMENT_ID {
+                compared += 1;
+                if grey(&after.left_rect, x, y) < 0.8 * grey(&before.left_rect, x, y) {
+                    darker += 1;
+                }
+            }
+        }
+    }
+    assert!(
+        compared > 10 && darker * 3 > compared,
+        "{darker} of {compared} pixels darker"
+    );
+}
+
+#[test]
 fn cautery_darkens_only_where_it_was_applied() {
     let mut r = rendered(SceneKind::Liver, 9, None);
     let (w, h) = (r.rig.width, r.rig.height);
-    let g_wc = r.setup.g_wc();
+    let g_wc = r.world.camera.g_tissue_c();
     // Burn the tissue seen at the image centre.
     let (u, v) = (w / 2, h / 2);
     let z = r.frame.depth_m[v * w + u] as f64;
@@ -237,16 +304,8 @@ fn cautery_darkens_only_where_it_was_applied() {
         1.0,
     );
     let p_w = g_wc.transform_point(&(ray * z));
-    r.scene.cauterise(p_w.x, p_w.y, 0.002);
-    let after = render(
-        &r.scene,
-        &r.rig,
-        &RawMaps::new(&r.rig),
-        &g_wc,
-        &[],
-        &RenderOptions::default(),
-        9,
-    );
+    r.world.camera.scene_mut().cauterise(p_w.x, p_w.y, 0.002);
+    let after = r.world.camera.render_now();
     let before = &r.frame;
     let window = |img: &sim::render::RgbImage| {
         let mut sum = 0.0;

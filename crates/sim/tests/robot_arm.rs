@@ -30,10 +30,7 @@ fn settle(arm: &mut SimArm, clock: &SimClock, duration_s: f64) {
 }
 
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
 
 #[test]
@@ -47,28 +44,16 @@ fn no_motion_before_enable_and_home() {
     let state = arm.operating_state().unwrap();
     assert_eq!(state.state, CrtkState::Disabled);
     assert!(!state.is_homed && !state.is_busy);
-    assert!(matches!(
-        arm.servo_jp(&goal),
-        Err(DeviceError::NotEnabled { .. })
-    ));
-    assert!(matches!(
-        arm.move_jp(&goal),
-        Err(DeviceError::NotEnabled { .. })
-    ));
+    assert!(matches!(arm.servo_jp(&goal), Err(DeviceError::NotEnabled { .. })));
+    assert!(matches!(arm.move_jp(&goal), Err(DeviceError::NotEnabled { .. })));
     assert!(matches!(arm.home(), Err(DeviceError::NotEnabled { .. })));
     assert!(matches!(arm.hold(), Err(DeviceError::NotEnabled { .. })));
     settle(&mut arm, &clock, 1.0);
     assert_eq!(arm.measured_js().unwrap().position, config.initial_q);
 
     arm.enable().unwrap();
-    assert!(matches!(
-        arm.servo_jp(&goal),
-        Err(DeviceError::NotHomed { .. })
-    ));
-    assert!(matches!(
-        arm.move_jp(&goal),
-        Err(DeviceError::NotHomed { .. })
-    ));
+    assert!(matches!(arm.servo_jp(&goal), Err(DeviceError::NotHomed { .. })));
+    assert!(matches!(arm.move_jp(&goal), Err(DeviceError::NotHomed { .. })));
     settle(&mut arm, &clock, 1.0);
     assert_eq!(arm.measured_js().unwrap().position, config.initial_q);
 
@@ -90,10 +75,7 @@ fn no_motion_before_enable_and_home() {
     assert!(max_abs_diff(&arm.measured_js().unwrap().position, &goal) < 1e-6);
 
     arm.disable().unwrap();
-    assert!(matches!(
-        arm.servo_jp(&goal),
-        Err(DeviceError::NotEnabled { .. })
-    ));
+    assert!(matches!(arm.servo_jp(&goal), Err(DeviceError::NotEnabled { .. })));
     assert!(matches!(
         arm.servo_jp(&[0.0; 5]),
         Err(DeviceError::JointCount {
@@ -103,9 +85,7 @@ fn no_motion_before_enable_and_home() {
         })
     ));
     match arm.servo_jp(&[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0]) {
-        Err(DeviceError::BadCommand {
-            joint, joint_name, ..
-        }) => {
+        Err(DeviceError::BadCommand { joint, joint_name, .. }) => {
             assert_eq!((joint, joint_name.as_str()), (2, "insertion"))
         }
         other => panic!("expected a bad command, got {other:?}"),
@@ -151,11 +131,7 @@ fn tracking_reaches_goals_no_faster_than_the_velocity_limits() {
             v_max[i]
         );
     }
-    assert!(
-        peak[0] > 0.9 * v_max[0],
-        "yaw is limited by its velocity: {}",
-        peak[0]
-    );
+    assert!(peak[0] > 0.9 * v_max[0], "yaw is limited by its velocity: {}", peak[0]);
 
     // servo_jp of 0.3 rad (below the 0.5 rad fault threshold) is velocity-limited too.
     let mut goal2 = goal;
@@ -164,11 +140,7 @@ fn tracking_reaches_goals_no_faster_than_the_velocity_limits() {
     let (t, peak) = time_to_reach(&mut arm, &clock, &goal2, 1e-4);
     assert!(t >= 0.3 / v_max[0] + 0.01, "{t}");
     assert!(t < 0.3 / v_max[0] + 0.2, "{t}");
-    assert!(
-        (peak[0] - v_max[0]).abs() < 1e-9,
-        "servo jump saturates: {}",
-        peak[0]
-    );
+    assert!((peak[0] - v_max[0]).abs() < 1e-9, "servo jump saturates: {}", peak[0]);
     assert_eq!(arm.operating_state().unwrap().state, CrtkState::Enabled);
 
     // ECM insertion 0.15 m at 60 mm/s.
@@ -230,10 +202,7 @@ fn tracking_error_faults_power_off_and_refuse_commands() {
         }
     }
     let fault_s = fault_s.expect("no tracking-error fault");
-    assert!(
-        (latency_s..latency_s + 0.003).contains(&fault_s),
-        "{fault_s}"
-    );
+    assert!((latency_s..latency_s + 0.003).contains(&fault_s), "{fault_s}");
     assert!(arm.fault_reason().unwrap().contains("yaw"));
     assert!(matches!(arm.servo_jp(&q0), Err(DeviceError::Fault { .. })));
     assert!(matches!(arm.move_jp(&q0), Err(DeviceError::Fault { .. })));
@@ -258,11 +227,7 @@ fn tracking_error_faults_power_off_and_refuse_commands() {
         if arm.operating_state().unwrap().state == CrtkState::Fault {
             let q = arm.measured_js().unwrap().position[2];
             assert!((q - 0.1).abs() < 1e-9, "the blocked joint moved to {q}");
-            assert!(
-                (sp - q - 0.05).abs() < 2e-3,
-                "fault at an error of {}",
-                sp - q
-            );
+            assert!((sp - q - 0.05).abs() < 2e-3, "fault at an error of {}", sp - q);
             faulted = true;
             break;
         }
@@ -347,10 +312,7 @@ fn mean_nominal_error_m(config: &SimArmConfig, samples: usize, rng: &mut ChaCha8
     let ranges = calibration_sweep_ranges(config.kind);
     let total: f64 = (0..samples)
         .map(|_| {
-            let q: Vec<f64> = ranges
-                .iter()
-                .map(|(lo, hi)| rng.random_range(*lo..=*hi))
-                .collect();
+            let q: Vec<f64> = ranges.iter().map(|(lo, hi)| rng.random_range(*lo..=*hi)).collect();
             (nominal.fk(&q).translation - truth.fk(&q).translation).norm()
         })
         .sum();
@@ -361,16 +323,9 @@ fn mean_nominal_error_m(config: &SimArmConfig, samples: usize, rng: &mut ChaCha8
 fn nominal_fk_of_the_readings_misses_the_true_tip_realistically() {
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     for seed in 0..5 {
-        for config in [
-            SimArmConfig::psm("PSM1", seed),
-            SimArmConfig::ecm("ECM", seed),
-        ] {
+        for config in [SimArmConfig::psm("PSM1", seed), SimArmConfig::ecm("ECM", seed)] {
             let mean_m = mean_nominal_error_m(&config, 200, &mut rng);
-            println!(
-                "{:?} seed {seed}: mean error {:.1} mm",
-                config.kind,
-                mean_m * 1e3
-            );
+            println!("{:?} seed {seed}: mean error {:.1} mm", config.kind, mean_m * 1e3);
             assert!(
                 (0.003..0.08).contains(&mean_m),
                 "{:?} seed {seed}: mean error {:.1} mm",
@@ -388,10 +343,7 @@ fn nominal_fk_of_the_readings_misses_the_true_tip_realistically() {
     let (mut arm, clock) = ready_arm(config, &[0.0, 0.0, 0.1, 0.0, 0.0, 0.0]);
     let mut errors = vec![];
     for _ in 0..4 {
-        let goal: Vec<f64> = ranges
-            .iter()
-            .map(|(lo, hi)| rng.random_range(*lo..=*hi))
-            .collect();
+        let goal: Vec<f64> = ranges.iter().map(|(lo, hi)| rng.random_range(*lo..=*hi)).collect();
         arm.move_jp(&goal).unwrap();
         wait_while_busy(&mut arm, &clock, 0.01, 20.0).unwrap();
         settle(&mut arm, &clock, 0.2);
@@ -403,10 +355,7 @@ fn nominal_fk_of_the_readings_misses_the_true_tip_realistically() {
         for i in 0..6 {
             let reading = (theta[i] - model.beta[i]) / model.alpha[i];
             assert!((reading - q[i]).abs() < 1e-12, "joint {i}");
-            assert!(
-                (theta[i] - q[i]).abs() > 1e-6,
-                "joint {i} reads its true angle"
-            );
+            assert!((theta[i] - q[i]).abs() > 1e-6, "joint {i} reads its true angle");
         }
         errors.push((nominal.fk(&q).translation - g_rt.translation).norm());
     }
@@ -432,10 +381,7 @@ fn hold_freezes_the_setpoint_where_the_arm_is() {
     let held = arm.setpoint_js().unwrap().position;
     for i in 0..6 {
         let drift = (held[i] - at_call[i]).abs();
-        assert!(
-            drift <= v_max[i] * (latency_s + 0.002),
-            "joint {i} drifted {drift}"
-        );
+        assert!(drift <= v_max[i] * (latency_s + 0.002), "joint {i} drifted {drift}");
     }
     assert!(
         held[0] > q0[0] + 0.05 && held[0] < goal[0] - 0.3,
@@ -462,14 +408,8 @@ fn true_joint_twists_are_the_current_axes() {
         q2[i] += d / model.alpha[i];
         let moved = model.fk(&q2);
         let predicted = xi.exp(d) * g;
-        assert!(
-            (moved.translation - predicted.translation).norm() < 1e-12,
-            "joint {i}"
-        );
-        assert!(
-            (moved.rotation - predicted.rotation).norm() < 1e-12,
-            "joint {i}"
-        );
+        assert!((moved.translation - predicted.translation).norm() < 1e-12, "joint {i}");
+        assert!((moved.rotation - predicted.rotation).norm() < 1e-12, "joint {i}");
     }
     // the first axis does not depend on the configuration
     assert_eq!(twists[0], model.twists[0]);

@@ -78,14 +78,8 @@ fn deliveries_are_merged_per_contact_with_true_position_and_duration() {
         (c.mark_radius_m + c.spread_m_per_sqrt_s * dwell.sqrt()).min(c.max_mark_radius_m) + dist
     };
     assert!((marks[0].dwell_s - 0.2).abs() < 1e-9);
-    assert!(
-        (marks[0].radius_m - grown(0.2, 0.0005)).abs() < 1e-9,
-        "{marks:?}"
-    );
-    assert!(
-        (marks[1].radius_m - grown(0.05, 0.0)).abs() < 1e-9,
-        "{marks:?}"
-    );
+    assert!((marks[0].radius_m - grown(0.2, 0.0005)).abs() < 1e-9, "{marks:?}");
+    assert!((marks[1].radius_m - grown(0.05, 0.0)).abs() < 1e-9, "{marks:?}");
 
     // switching mode while in contact starts a new delivery
     energy.set(Some(EnergyMode::Bipolar)).unwrap();
@@ -111,11 +105,7 @@ fn a_moving_stroke_is_one_delivery_with_a_trail_of_marks() {
     ticks(&mut energy, &mut t, 1, tip, |_| 0.01);
     let d = energy.deliveries();
     assert_eq!(d.len(), 1);
-    assert!(
-        (d[0].path_length_m - 0.005).abs() < 1e-9,
-        "{}",
-        d[0].path_length_m
-    );
+    assert!((d[0].path_length_m - 0.005).abs() < 1e-9, "{}", d[0].path_length_m);
     assert!(
         (d[0].position_w[0] - 0.0025).abs() < 1e-9,
         "mean position {:?}",
@@ -124,11 +114,7 @@ fn a_moving_stroke_is_one_delivery_with_a_trail_of_marks() {
     assert!((d[0].duration_s - 0.501).abs() < 1e-9);
     let marks = energy.marks();
     let spacing = 0.5 * energy.config().mark_radius_m;
-    assert!(
-        marks.len() >= 9 && marks.len() <= 11,
-        "{} marks",
-        marks.len()
-    );
+    assert!(marks.len() >= 9 && marks.len() <= 11, "{} marks", marks.len());
     for pair in marks.windows(2) {
         let gap = (Vector3::from(pair[1].center_w) - Vector3::from(pair[0].center_w)).norm();
         assert!(gap <= spacing + 1e-4, "{gap}");

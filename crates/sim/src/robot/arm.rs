@@ -15,14 +15,11 @@
 
 use std::collections::VecDeque;
 
-use devices::{
-    check_joint_goal, seconds_to_ns, Arm, CrtkState, DeviceError, JointState, OperatingState,
-    SimClock,
-};
+use devices::{check_joint_goal, seconds_to_ns, Arm, CrtkState, DeviceError, JointState, OperatingState, SimClock};
 use geometry::{Adjoint, Pose, Twist, Vector3};
 use kinematics::{
-    ecm_nominal, perturbed_model, psm_nominal, ArmKind, DhChain, EcmScope, Perturbation, PoeModel,
-    PsmTool, HOOK_WORKING_POINT_M,
+    ecm_nominal, perturbed_model, psm_nominal, ArmKind, DhChain, EcmScope, Perturbation, PoeModel, PsmTool,
+    HOOK_WORKING_POINT_M,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -69,14 +66,7 @@ impl SimArmConfig {
     /// A PSM carrying the cautery hook, with dVRK's motion limits and fault thresholds.
     pub fn psm(name: impl Into<String>, seed: u64) -> Self {
         let deg = f64::to_radians;
-        let velocity_limits = vec![
-            deg(90.0),
-            deg(90.0),
-            0.2,
-            deg(1080.0),
-            deg(1080.0),
-            deg(1080.0),
-        ];
+        let velocity_limits = vec![deg(90.0), deg(90.0), 0.2, deg(1080.0), deg(1080.0), deg(1080.0)];
         Self {
             name: name.into(),
             kind: ArmKind::Psm,
@@ -130,9 +120,7 @@ impl SimArmConfig {
     /// The nominal model with this configuration's tip offset: what a controller without
     /// calibration would use. Not ground truth.
     pub fn nominal_model(&self) -> PoeModel {
-        self.nominal_chain()
-            .to_poe()
-            .with_tip_offset(self.tip_offset)
+        self.nominal_chain().to_poe().with_tip_offset(self.tip_offset)
     }
 
     /// The true model this configuration's seed draws.
@@ -157,10 +145,7 @@ impl SimArmConfig {
         positive("tracking_time_constant_s", self.tracking_time_constant_s)?;
         positive("tick_s", self.tick_s)?;
         if seconds_to_ns(self.tick_s) == 0 {
-            return Err(bad(
-                "tick_s",
-                format!("{} is below a nanosecond", self.tick_s),
-            ));
+            return Err(bad("tick_s", format!("{} is below a nanosecond", self.tick_s)));
         }
         if !(self.latency_s.is_finite() && self.latency_s >= 0.0) {
             return Err(bad("latency_s", format!("{} must be >= 0", self.latency_s)));
@@ -171,10 +156,7 @@ impl SimArmConfig {
             ("tracking_error_limits", &self.tracking_error_limits),
         ] {
             if values.len() != dof {
-                return Err(bad(
-                    field,
-                    format!("{} values for {dof} joints", values.len()),
-                ));
+                return Err(bad(field, format!("{} values for {dof} joints", values.len())));
             }
             for v in values {
                 positive(field, *v)?;
@@ -319,9 +301,7 @@ impl SimArm {
     /// `theta = alpha q + beta` behind the reported readings `q`.
     pub fn true_joint_angles(&mut self) -> Vec<f64> {
         self.update();
-        (0..self.q.len())
-            .map(|i| self.true_model.theta(i, self.q[i]))
-            .collect()
+        (0..self.q.len()).map(|i| self.true_model.theta(i, self.q[i])).collect()
     }
 
     /// GROUND TRUTH, for rendering the instrument and for tests only. Each joint's true axis
@@ -376,15 +356,12 @@ impl SimArm {
             }
             let target = self.setpoint[i];
             let step_max = self.config.velocity_limits[i] * dt;
-            let step =
-                ((target + (self.q[i] - target) * decay) - self.q[i]).clamp(-step_max, step_max);
+            let step = ((target + (self.q[i] - target) * decay) - self.q[i]).clamp(-step_max, step_max);
             self.q[i] += step;
             self.qd[i] = step / dt;
         }
         let limits = &self.config.tracking_error_limits;
-        if let Some(i) =
-            (0..self.q.len()).find(|&i| (self.q[i] - self.setpoint[i]).abs() > limits[i])
-        {
+        if let Some(i) = (0..self.q.len()).find(|&i| (self.q[i] - self.setpoint[i]).abs() > limits[i]) {
             let reason = format!(
                 "tracking error on joint {i} ({}): |{:.4} - {:.4}| > {} at t = {:.3} s",
                 self.joint_names[i], self.q[i], self.setpoint[i], limits[i], t_s
@@ -442,10 +419,7 @@ impl SimArm {
             CrtkState::Enabled => Ok(()),
             CrtkState::Fault => Err(DeviceError::Fault {
                 device: self.config.name.clone(),
-                reason: self
-                    .fault_reason
-                    .clone()
-                    .unwrap_or_else(|| "in FAULT".into()),
+                reason: self.fault_reason.clone().unwrap_or_else(|| "in FAULT".into()),
             }),
             state => Err(DeviceError::NotEnabled {
                 device: self.config.name.clone(),
@@ -516,10 +490,7 @@ impl Arm for SimArm {
 
     fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
         self.update();
-        let move_pending = self
-            .pending
-            .iter()
-            .any(|(_, c)| matches!(c, Command::Move(_)));
+        let move_pending = self.pending.iter().any(|(_, c)| matches!(c, Command::Move(_)));
         Ok(OperatingState {
             state: self.state,
             is_homed: self.is_homed,

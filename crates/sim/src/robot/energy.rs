@@ -177,8 +177,7 @@ impl SimEnergySwitch {
     }
 
     fn deliver(&mut self, now_s: f64, tip_w: Vector3<f64>, distance_m: f64, mode: EnergyMode) {
-        let continues =
-            self.open.is_some() && self.deliveries.last().is_some_and(|d| d.mode == mode);
+        let continues = self.open.is_some() && self.deliveries.last().is_some_and(|d| d.mode == mode);
         if !continues {
             self.deliveries.push(Delivery {
                 start_s: now_s,
@@ -230,8 +229,7 @@ impl SimEnergySwitch {
             return;
         };
         let c = &self.config;
-        let footprint = (c.mark_radius_m + c.spread_m_per_sqrt_s * mark.dwell_s.sqrt())
-            .min(c.max_mark_radius_m);
+        let footprint = (c.mark_radius_m + c.spread_m_per_sqrt_s * mark.dwell_s.sqrt()).min(c.max_mark_radius_m);
         mark.radius_m = footprint.max(c.mark_radius_m) + open.mark_distance_m;
     }
 

@@ -69,12 +69,7 @@ impl JointTrajectory {
             .zip(&self.goal)
             .map(|(a, b)| a + (b - a) * s)
             .collect();
-        let velocity = self
-            .start
-            .iter()
-            .zip(&self.goal)
-            .map(|(a, b)| (b - a) * ds)
-            .collect();
+        let velocity = self.start.iter().zip(&self.goal).map(|(a, b)| (b - a) * ds).collect();
         (position, velocity)
     }
 }
@@ -102,10 +97,7 @@ mod tests {
             }
             t += 1e-3;
         }
-        assert!(
-            peak[0] > 0.999,
-            "the limiting joint reaches its limit: {peak:?}"
-        );
+        assert!(peak[0] > 0.999, "the limiting joint reaches its limit: {peak:?}");
         assert_eq!(peak[1], 0.0);
         assert_eq!(traj.sample(1.0).0, start.to_vec());
         assert_eq!(traj.sample(10.0).0, goal.to_vec());
@@ -115,9 +107,7 @@ mod tests {
     fn short_moves_are_bounded_by_acceleration() {
         let traj = JointTrajectory::new(&[0.0], &[0.001], 0.0, &[1.0], &[5.0]);
         // velocity alone would allow 1.875 ms; acceleration needs sqrt(5.77e-3 / 5) = 34 ms
-        assert!(
-            (traj.duration_s() - (QUINTIC_PEAK_ACCELERATION * 0.001 / 5.0).sqrt()).abs() < 1e-12
-        );
+        assert!((traj.duration_s() - (QUINTIC_PEAK_ACCELERATION * 0.001 / 5.0).sqrt()).abs() < 1e-12);
         let zero = JointTrajectory::new(&[0.3], &[0.3], 0.0, &[1.0], &[5.0]);
         assert_eq!(zero.duration_s(), 0.0);
         assert_eq!(zero.sample(0.0), (vec![0.3], vec![0.0]));
