@@ -6,18 +6,23 @@
 //! tests.
 //!
 //! ```
-//! use sim::{camera::{RigOptions, StereoRig}, render::{render, RawMaps, RenderOptions}};
-//! use sim::scene::{Scene, SceneKind, SceneOptions};
-//! use sim::world::{Setup, SetupOptions};
-//! use sim::instrument::InstrumentKind;
+//! use devices::{Arm, StereoCamera};
+//! use sim::camera::RigOptions;
+//! use sim::scene::{SceneKind, SceneOptions};
+//! use sim::world::{SimWorld, WorldOptions};
 //!
-//! let rig = StereoRig::new(&RigOptions { width: 160, height: 128, ..RigOptions::default() }, 1);
-//! let scene = Scene::generate(SceneKind::Liver, 1, &SceneOptions { step_m: 0.001, ..SceneOptions::default() });
-//! let fov = (rig.width as f64 / 2.0 / rig.rectified.fx, rig.height as f64 / 2.0 / rig.rectified.fy);
-//! let setup = Setup::draw(&scene, Some(InstrumentKind::Pch), rig.baseline_m, fov, &SetupOptions::default(), 1);
-//! let frame = render(&scene, &rig, &RawMaps::new(&rig), &setup.g_wc(), &setup.instruments(), &RenderOptions::default(), 1);
-//! assert_eq!(frame.left_rect.data.len(), 160 * 128 * 3);
-//! assert!(frame.depth_m.iter().any(|z| z.is_finite()));
+//! let mut options = WorldOptions::new(SceneKind::Liver, 1);
+//! options.rig = RigOptions { width: 160, height: 128, ..RigOptions::default() };
+//! options.scene_options = Some(SceneOptions { step_m: 0.001, ..SceneOptions::default() });
+//! let mut world = SimWorld::new(&options).unwrap();
+//! // What the controller sees: raw stereo frames and joint readings...
+//! let frame = world.camera.capture().unwrap();
+//! assert_eq!(frame.left.data.len(), 160 * 128 * 3);
+//! let q = world.psm.as_mut().unwrap().measured_js().unwrap().position;
+//! assert_eq!(q.len(), 6);
+//! // ...and what only metrics may read: the ground truth of that frame.
+//! let truth = world.camera.truth().unwrap();
+//! assert!(truth.depth_m.iter().any(|z| z.is_finite()));
 //! ```
 
 // Colour and geometry loops index several arrays by channel or axis; ranges read clearer.
