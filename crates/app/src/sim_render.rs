@@ -121,8 +121,12 @@ pub fn scene_json(r: &mut Rendered) -> serde_json::Value {
 pub fn write_rendered(out: &Path, r: &mut Rendered) -> Result<()> {
     let (w, h) = (r.world.camera.rig().width, r.world.camera.rig().height);
     let f = &r.frame;
-    write_rgb_png(&out.join("left.png"), w, h, &f.left_raw.data)?;
-    write_rgb_png(&out.join("right.png"), w, h, &f.right_raw.data)?;
+    let (left_raw, right_raw) = match (&f.left_raw, &f.right_raw) {
+        (Some(l), Some(r)) => (l, r),
+        _ => bail!("the frame was rendered without its raw views"),
+    };
+    write_rgb_png(&out.join("left.png"), w, h, &left_raw.data)?;
+    write_rgb_png(&out.join("right.png"), w, h, &right_raw.data)?;
     write_rgb_png(&out.join("left_rect.png"), w, h, &f.left_rect.data)?;
     write_rgb_png(&out.join("right_rect.png"), w, h, &f.right_rect.data)?;
     write_pfm(&out.join("disparity.pfm"), w, h, &f.disparity_px)?;

@@ -87,8 +87,9 @@ pub struct Boundary {
 /// A rendered stereo frame with its ground truth (all of it in the left rectified view).
 #[derive(Clone, Debug)]
 pub struct Frame {
-    pub left_raw: RgbImage,
-    pub right_raw: RgbImage,
+    /// The raw views (as the cameras deliver them), when raw maps were given.
+    pub left_raw: Option<RgbImage>,
+    pub right_raw: Option<RgbImage>,
     pub left_rect: RgbImage,
     pub right_rect: RgbImage,
     /// Depth along the optical axis, metres; +inf where nothing was hit.
@@ -508,7 +509,7 @@ impl RawMaps {
 pub fn render(
     scene: &Scene,
     rig: &StereoRig,
-    maps: &RawMaps,
+    maps: Option<&RawMaps>,
     g_wc: &Pose,
     instruments: &[Instrument],
     options: &RenderOptions,
@@ -576,8 +577,8 @@ pub fn render(
     let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
     let left_rect = image(to_u8(&crop(&left_lin), options.noise_levels, s ^ 1));
     let right_rect = image(to_u8(&crop(&right_lin), options.noise_levels, s ^ 2));
-    let left_raw = image(to_u8(&raw(&left_lin, &maps.left), options.noise_levels, s ^ 3));
-    let right_raw = image(to_u8(&raw(&right_lin, &maps.right), options.noise_levels, s ^ 4));
+    let left_raw = maps.map(|m| image(to_u8(&raw(&left_lin, &m.left), options.noise_levels, s ^ 3)));
+    let right_raw = maps.map(|m| image(to_u8(&raw(&right_lin, &m.right), options.noise_levels, s ^ 4)));
 
     // Ground truth in the left rectified view.
     let fxb = (k.fx * rig.baseline_m) as f32;
@@ -652,14 +653,16 @@ pub fn render(
 
 /// The boundary line sampled every 0.5 mm, kept where it projects inside the left image.
 fn boundary_in_view(scene: &Scene, rig: &StereoRig, g_cw: &Pose) -> Boundary {
-    let map = &scene.map;
-    let half = (map.nx.max(map.ny) as f64) * map.step_m;
+    let (x_min, y_min, x_max, y_max) = scene.map.bounds();
+    // The boundary's parameter is its position along its direction: cover the map's corners.
+    let reach = [x_min.abs(), x_max.abs()].iter().fold(0.0f64, |a, b| a.max(*b))
+        + [y_min.abs(), y_max.abs()].iter().fold(0.0f64, |a, b| a.max(*b));
     let mut b = Boundary::default();
-    let n = (2.0 * half / 0.0005) as i64;
+    let n = (2.0 * reach / 0.0005) as i64;
     for i in 0..=n {
-        let along = -half + i as f64 * 0.0005;
+        let along = -reach + i as f64 * 0.0005;
         let [x, y, z] = scene.shape.boundary_point(along);
-        let inside_map = x > map.x0 && y > map.y0 && x < -map.x0 && y < -map.y0;
+        let inside_map = x > x_min && y > y_min && x < x_max && y < y_max;
         if !inside_map {
             continue;
         }

@@ -164,6 +164,16 @@ impl TissueMap {
         j * self.nx + i
     }
 
+    /// The sampled area: `(x_min, y_min, x_max, y_max)`, metres.
+    pub fn bounds(&self) -> (f64, f64, f64, f64) {
+        (
+            self.x0,
+            self.y0,
+            self.x0 + (self.nx - 1) as f64 * self.step_m,
+            self.y0 + (self.ny - 1) as f64 * self.step_m,
+        )
+    }
+
     pub fn position(&self, i: usize, j: usize) -> [f64; 3] {
         let k = self.index(i, j);
         [
@@ -183,12 +193,15 @@ pub struct Scene {
     /// Background tissue and raised tissue.
     pub materials: [Material; 2],
     pub map: TissueMap,
+    texture_seed: u64,
 }
 
 /// Options of [`Scene::generate`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct SceneOptions {
-    /// Half extent of the sampled area around the origin, metres.
+    /// Centre of the sampled area, metres (world x, y).
+    pub centre_m: [f64; 2],
+    /// Half extent of the sampled area around the centre, metres.
     pub half_extent_m: [f64; 2],
     /// Grid spacing, metres.
     pub step_m: f64,
@@ -197,6 +210,7 @@ pub struct SceneOptions {
 impl Default for SceneOptions {
     fn default() -> Self {
         Self {
+            centre_m: [0.0, 0.0],
             half_extent_m: [0.09, 0.075],
             step_m: 0.0003,
         }
@@ -315,18 +329,38 @@ fn shape(kind: SceneKind, rng: &mut ChaCha8Rng) -> Shape {
 impl Scene {
     /// A scene drawn from `seed`.
     pub fn generate(kind: SceneKind, seed: u64, options: &SceneOptions) -> Scene {
+        let mut scene = Self::describe(kind, seed);
+        scene.sample(options);
+        scene
+    }
+
+    /// The scene's shape and materials with a tiny placeholder map: enough to plan a view
+    /// before sampling the map where the view needs it ([`Scene::sample`]).
+    pub fn describe(kind: SceneKind, seed: u64) -> Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0071_550E);
         let materials = materials(kind, &mut rng);
         let shape = shape(kind, &mut rng);
         let texture_seed: u64 = rng.random();
-        let map = sample_map(&shape, &materials, options, texture_seed);
+        let placeholder = SceneOptions {
+            centre_m: [0.0, 0.0],
+            half_extent_m: [0.001, 0.001],
+            step_m: 0.001,
+        };
+        let map = sample_map(&shape, &materials, &placeholder, texture_seed);
         Scene {
             kind,
             seed,
             shape,
             materials,
             map,
+            texture_seed,
         }
+    }
+
+    /// Samples the tissue map over `options` (the texture is a function of position, so any
+    /// area shows the same tissue). Cautery marks made before are lost.
+    pub fn sample(&mut self, options: &SceneOptions) {
+        self.map = sample_map(&self.shape, &self.materials, options, self.texture_seed);
     }
 
     /// Darkens the tissue within `radius_m` of a point (cautery): albedo towards a charred
@@ -359,7 +393,10 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
     let step = options.step_m;
     let nx = (2.0 * options.half_extent_m[0] / step).ceil() as usize + 1;
     let ny = (2.0 * options.half_extent_m[1] / step).ceil() as usize + 1;
-    let (x0, y0) = (-options.half_extent_m[0], -options.half_extent_m[1]);
+    let (x0, y0) = (
+        options.centre_m[0] - options.half_extent_m[0],
+        options.centre_m[1] - options.half_extent_m[1],
+    );
     // Per grid point: height, normal, albedo, signed distance, wetness.
     type Point = (f32, [f32; 3], [f32; 3], f32, f32);
     let rows: Vec<Vec<Point>> = (0..ny)
@@ -446,6 +483,7 @@ mod tests {
     #[test]
     fn scenes_are_deterministic_and_vary_with_seed() {
         let opts = SceneOptions {
+            centre_m: [0.0, 0.0],
             half_extent_m: [0.02, 0.02],
             step_m: 0.0005,
         };

@@ -233,12 +233,37 @@ impl WorldOptions {
     }
 }
 
-/// A tissue map fine enough for a rig (one grid step per 2 pixels at 80 mm) and wide enough for
-/// any drawn view, margins and tilt included.
-pub fn scene_options_for(rig: &crate::camera::StereoRig) -> crate::scene::SceneOptions {
+/// A tissue map fine enough for a rig (one grid step per 2 pixels at 80 mm, at most 0.25 mm)
+/// covering what the
+/// camera at `g_wc` sees (render margin included) plus 15 mm for motion.
+pub fn scene_options_for(
+    rig: &crate::camera::StereoRig,
+    scene: &Scene,
+    g_wc: &Pose,
+    render: &crate::render::RenderOptions,
+) -> crate::scene::SceneOptions {
+    let k = &rig.rectified;
+    let margin = render.margin_frac as f64 * rig.width as f64 + 2.0;
+    let (u0, v0) = (-margin, -margin);
+    let (u1, v1) = (rig.width as f64 + margin, rig.height as f64 + margin);
+    let ground = scene.shape.height(g_wc.translation.x, g_wc.translation.y) - 0.03;
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for (u, v) in [(u0, v0), (u1, v0), (u0, v1), (u1, v1), (k.cx, k.cy)] {
+        let ray = g_wc.rotation * Vector3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0);
+        // Where the ray meets a plane below the tissue (capped for near-horizontal rays).
+        let t = ((g_wc.translation.z - ground) / (-ray.z).max(0.2)).min(0.3);
+        let p = g_wc.translation + ray * t;
+        x0 = x0.min(p.x);
+        y0 = y0.min(p.y);
+        x1 = x1.max(p.x);
+        y1 = y1.max(p.y);
+    }
+    let pad = 0.015;
     crate::scene::SceneOptions {
-        half_extent_m: [0.13, 0.11],
-        step_m: (2.0 * 0.08 / rig.rectified.fx).clamp(0.0001, 0.001),
+        centre_m: [0.5 * (x0 + x1), 0.5 * (y0 + y1)],
+        half_extent_m: [0.5 * (x1 - x0) + pad, 0.5 * (y1 - y0) + pad],
+        // Fine enough for the relief too: the ridge along the boundary is 1-2 mm wide.
+        step_m: (2.0 * 0.08 / rig.rectified.fx).clamp(0.0001, 0.00025),
     }
 }
 
@@ -328,7 +353,8 @@ impl devices::EnergySwitch for SharedEnergy {
 pub struct SimCamera {
     scene: Scene,
     rig: crate::camera::StereoRig,
-    maps: crate::render::RawMaps,
+    /// Computed on first use: datasets of rectified views never need them.
+    maps: std::sync::OnceLock<crate::render::RawMaps>,
     ecm: SharedArm,
     g_w_ecm: Pose,
     psm: Option<(InstrumentKind, SharedArm, Pose, f64)>,
@@ -355,8 +381,7 @@ impl SimWorld {
     pub fn new(options: &WorldOptions) -> Result<SimWorld, devices::DeviceError> {
         use crate::robot::{SimArm, SimArmConfig, SimEnergySwitch};
         let rig = crate::camera::StereoRig::new(&options.rig, options.seed);
-        let scene_options = options.scene_options.clone().unwrap_or_else(|| scene_options_for(&rig));
-        let scene = Scene::generate(options.scene, options.seed, &scene_options);
+        let mut scene = Scene::describe(options.scene, options.seed);
         let clock = devices::SimClock::new();
         let mut ecm_config = SimArmConfig::ecm("ECM", options.seed.wrapping_mul(3).wrapping_add(1));
         let mut psm_config = options.instrument.map(|kind| {
@@ -379,6 +404,11 @@ impl SimWorld {
             &options.setup,
             options.seed,
         );
+        let scene_options = match &options.scene_options {
+            Some(o) => o.clone(),
+            None => scene_options_for(&rig, &scene, &setup.g_wc(), &options.render),
+        };
+        scene.sample(&scene_options);
         ecm_config.initial_q = setup.ecm.q.clone();
         ecm_config.home_q = setup.ecm.q.clone();
         let ecm = SharedArm(std::sync::Arc::new(std::sync::Mutex::new(SimArm::new(
@@ -401,7 +431,7 @@ impl SimWorld {
             options.energy.clone(),
         )?)));
         let camera = SimCamera {
-            maps: crate::render::RawMaps::new(&rig),
+            maps: std::sync::OnceLock::new(),
             scene,
             rig,
             ecm: ecm.clone(),
@@ -502,8 +532,13 @@ impl SimCamera {
         }
     }
 
-    /// Renders the current state of the world (ground truth included).
+    /// Renders the current state of the world (ground truth included), raw views too.
     pub fn render_now(&mut self) -> crate::render::Frame {
+        self.render_with(true)
+    }
+
+    /// Renders the current state, the raw views only when `raw_views`.
+    pub fn render_with(&mut self, raw_views: bool) -> crate::render::Frame {
         let g_tc = self.g_tissue_c();
         let g_w_tissue = self.g_w_tissue();
         let instruments: Vec<Instrument> = match &self.psm {
@@ -522,15 +557,8 @@ impl SimCamera {
         // Sensor noise is a function of the scene and the capture time: re-rendering the same
         // instant gives the same bytes, and a run is reproducible from its seed.
         let seed = crate::noise::hash64(self.scene.seed ^ crate::noise::hash64(self.clock.now_ns()));
-        crate::render::render(
-            &self.scene,
-            &self.rig,
-            &self.maps,
-            &g_tc,
-            &instruments,
-            &self.render,
-            seed,
-        )
+        let maps = raw_views.then(|| self.maps.get_or_init(|| crate::render::RawMaps::new(&self.rig)));
+        crate::render::render(&self.scene, &self.rig, maps, &g_tc, &instruments, &self.render, seed)
     }
 
     /// Ground truth of the last captured frame.
@@ -548,8 +576,13 @@ impl devices::StereoCamera for SimCamera {
         self.tick_energy();
         let frame = self.render_now();
         let stamp_s = devices::Clock::now_s(&self.clock);
-        let image =
-            |img: &crate::render::RgbImage| devices::Image::from_data(img.width, img.height, 3, img.data.clone());
+        let image = |img: &Option<crate::render::RgbImage>| match img {
+            Some(img) => devices::Image::from_data(img.width, img.height, 3, img.data.clone()),
+            None => Err(devices::DeviceError::Link {
+                device: "simulated endoscope".into(),
+                message: "rendered without raw views".into(),
+            }),
+        };
         let out = devices::StereoFrame {
             stamp_s,
             left: image(&frame.left_raw)?,

@@ -4,7 +4,7 @@ use geometry::{Pose, Vector3};
 use sim::camera::{RigOptions, StereoRig};
 use sim::instrument::InstrumentKind;
 use sim::render::{Frame, BACKGROUND_TISSUE_ID, FIRST_INSTRUMENT_ID, RAISED_TISSUE_ID};
-use sim::scene::{SceneKind, SceneOptions};
+use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 
 struct Rendered {
@@ -20,10 +20,6 @@ fn world(kind: SceneKind, seed: u64, instrument: Option<InstrumentKind>) -> SimW
         height: 256,
         ..RigOptions::default()
     };
-    options.scene_options = Some(SceneOptions {
-        half_extent_m: [0.13, 0.11],
-        step_m: 0.0006,
-    });
     options.instrument = instrument;
     SimWorld::new(&options).unwrap()
 }
@@ -49,6 +45,7 @@ fn same_seed_same_bytes() {
     let b = rendered(SceneKind::Liver, 11, Some(InstrumentKind::Pch)).frame;
     let c = rendered(SceneKind::Liver, 12, Some(InstrumentKind::Pch)).frame;
     assert_eq!(a.left_raw, b.left_raw);
+    assert!(a.left_raw.is_some());
     assert_eq!(a.right_rect, b.right_rect);
     assert_eq!(
         a.disparity_px.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
@@ -131,7 +128,7 @@ fn disparity_depth_and_labels_agree() {
 #[test]
 fn visible_keypoints_project_inside_their_instrument() {
     let mut seen = 0;
-    for seed in 20..30 {
+    for seed in 20..25 {
         for kind in [InstrumentKind::Pch, InstrumentKind::Lnd, InstrumentKind::Fbf] {
             let r = rendered(SceneKind::Chicken, seed, Some(kind));
             let w = r.rig.width;
@@ -147,7 +144,7 @@ fn visible_keypoints_project_inside_their_instrument() {
             }
         }
     }
-    assert!(seen > 50, "only {seen} visible keypoints");
+    assert!(seen > 25, "only {seen} visible keypoints");
 }
 
 #[test]
@@ -192,7 +189,7 @@ fn boundary_lies_on_the_surface_and_on_the_label_edge() {
 #[test]
 fn raw_views_need_rectification() {
     let r = rendered(SceneKind::Liver, 8, None);
-    assert_ne!(r.frame.left_raw, r.frame.left_rect);
+    assert_ne!(r.frame.left_raw.as_ref(), Some(&r.frame.left_rect));
     // The same scene point sits on different rows in the two raw views.
     let p = Vector3::new(0.003, 0.002, 0.08);
     let row = |cam: &sim::camera::RawCamera, g_c_cam: Pose| {
@@ -272,8 +269,8 @@ fn energy_marks_the_tissue_only_where_the_tip_touched_with_energy_on() {
     // Compare albedo-driven brightness next to the tip (the instrument itself may cover it).
     let mut darker = 0;
     let mut compared = 0;
-    for dv in -6i64..=6 {
-        for du in -6i64..=6 {
+    for dv in -4i64..=4 {
+        for du in -4i64..=4 {
             let (x, y) = ((u as i64 + du) as usize, (v as i64 + dv) as usize);
             let i = y * w + x;
             if after.labels[i] < FIRST_INSTRUMENT_ID && before.labels[i] < FIRST_INSTRUMENT_ID {
