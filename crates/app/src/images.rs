@@ -9,9 +9,14 @@ use crate::io::write_atomic;
 fn encode_png(width: usize, height: usize, color: image::ExtendedColorType, bytes: &[u8]) -> Result<Vec<u8>> {
     use image::ImageEncoder;
     let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(bytes, width as u32, height as u32, color)
-        .context("PNG encoding failed")?;
+    // Fast compression: datasets write thousands of frames; the files stay lossless.
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(bytes, width as u32, height as u32, color)
+    .context("PNG encoding failed")?;
     Ok(out)
 }
 

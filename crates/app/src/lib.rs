@@ -12,4 +12,6 @@
 pub mod arm_demo;
 pub mod images;
 pub mod io;
+pub mod progress;
+pub mod sim_dataset;
 pub mod sim_render;

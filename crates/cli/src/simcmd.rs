@@ -30,6 +30,30 @@ pub enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write a COCO dataset of simulated frames with depth and disparity ground truth.
+    ///
+    /// DIR/images/NNNNNN.png (rectified left views), NNNNNN_depth.pfm, NNNNNN_disparity.pfm,
+    /// and DIR/annotations.json.
+    Dataset {
+        /// liver, chicken or both.
+        #[arg(long, default_value = "both")]
+        scene: String,
+        #[arg(long)]
+        count: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 512)]
+        height: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn scene_choice(name: &str) -> Result<app::sim_dataset::SceneChoice> {
+    app::sim_dataset::SceneChoice::parse(name)
+        .with_context(|| format!("--scene: '{name}' is not liver, chicken or both"))
 }
 
 pub fn scene_kind(name: &str) -> Result<SceneKind> {
@@ -47,6 +71,44 @@ pub fn instrument(name: &str) -> Result<Option<InstrumentKind>> {
 
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
+        SimCommand::Dataset {
+            scene,
+            count,
+            seed,
+            width,
+            height,
+            out,
+        } => {
+            if count == 0 {
+                anyhow::bail!("--count: 0 images is no dataset");
+            }
+            let request = app::sim_dataset::DatasetRequest {
+                scenes: scene_choice(&scene)?,
+                count,
+                seed,
+                width,
+                height,
+            };
+            // Validate the size before rendering anything.
+            app::sim_render::RenderRequest {
+                scene: SceneKind::Liver,
+                seed,
+                width,
+                height,
+                instrument: None,
+            }
+            .world_options()?;
+            let start = Instant::now();
+            let dataset = app::sim_dataset::write_dataset(&out, &request)?;
+            eprintln!(
+                "{} images, {} annotations in {:.1} s; written to {}",
+                dataset.images.len(),
+                dataset.annotations.len(),
+                start.elapsed().as_secs_f64(),
+                out.display()
+            );
+            Ok(())
+        }
         SimCommand::Render {
             scene,
             seed,

@@ -120,6 +120,13 @@ impl Capsule {
         best
     }
 
+    /// True when `p` lies inside the capsule (or on its surface).
+    pub fn contains(&self, p: &Vector3<f64>) -> bool {
+        let ba = self.b - self.a;
+        let t = ((p - self.a).dot(&ba) / ba.norm_squared()).clamp(0.0, 1.0);
+        (p - (self.a + ba * t)).norm() <= self.radius_m + 1e-9
+    }
+
     /// Outward normal at a point on the surface.
     pub fn normal_at(&self, p: &Vector3<f64>) -> Vector3<f64> {
         let ba = self.b - self.a;
@@ -135,8 +142,6 @@ pub struct Instrument {
     pub parts: Vec<Capsule>,
     /// Keypoints in the world frame, in [`KEYPOINT_NAMES`] order.
     pub keypoints_w: [Vector3<f64>; 5],
-    /// How far inside the visible surface each keypoint may lie (the radius of its part).
-    pub keypoint_depth_m: [f64; 5],
 }
 
 impl Instrument {
@@ -201,12 +206,10 @@ impl Instrument {
         };
         let axis = (shaft_end_w - shaft_back_w).normalize();
         let head = shaft_end_w - axis * 0.010;
-        let tip_radius = parts.last().map(|p| p.radius_m).unwrap_or(0.001);
         Instrument {
             kind,
             parts,
             keypoints_w: [tip_left, tip_right, g_wt.translation, shaft_end_w, head],
-            keypoint_depth_m: [tip_radius, tip_radius, 0.0028, 0.0042, 0.0042],
         }
     }
 

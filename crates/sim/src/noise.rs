@@ -12,11 +12,26 @@ pub fn hash64(mut x: u64) -> u64 {
     x ^ (x >> 31)
 }
 
-/// Uniform value in `[0, 1)` for a lattice point.
+/// Uniform value in `[0, 1)` for a lattice point (one multiply-xorshift mix: the texture
+/// needs decorrelated lattice values, not cryptographic ones).
 #[inline]
 fn lattice(ix: i64, iy: i64, seed: u64) -> f32 {
-    let h = hash64(seed ^ hash64((ix as u64).wrapping_mul(0x1656_67B1) ^ (iy as u64).wrapping_mul(0x27D4_EB2F)));
+    let mut h =
+        seed ^ (ix as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (iy as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    h = (h ^ (h >> 32)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
+    h ^= h >> 29;
     (h >> 40) as f32 / (1u64 << 24) as f32
+}
+
+/// `floor` without a libm call (x86-64's baseline has no rounding instruction).
+#[inline]
+fn fast_floor(x: f32) -> i64 {
+    let i = x as i64;
+    if (i as f32) > x {
+        i - 1
+    } else {
+        i
+    }
 }
 
 #[inline]
@@ -27,9 +42,8 @@ fn fade(t: f32) -> f32 {
 /// Smooth value noise in `[0, 1)` with unit lattice spacing.
 #[inline]
 pub fn value_noise(x: f32, y: f32, seed: u64) -> f32 {
-    let (fx, fy) = (x.floor(), y.floor());
-    let (ix, iy) = (fx as i64, fy as i64);
-    let (tx, ty) = (fade(x - fx), fade(y - fy));
+    let (ix, iy) = (fast_floor(x), fast_floor(y));
+    let (tx, ty) = (fade(x - ix as f32), fade(y - iy as f32));
     let a = lattice(ix, iy, seed);
     let b = lattice(ix + 1, iy, seed);
     let c = lattice(ix, iy + 1, seed);
@@ -51,11 +65,12 @@ pub fn fbm(x: f32, y: f32, octaves: u32, seed: u64) -> f32 {
     sum / norm
 }
 
-/// Thin network of lines (vessels, fibres): near 1 on the zero set of a noise field, 0 elsewhere.
-pub fn ridges(x: f32, y: f32, sharpness: f32, seed: u64) -> f32 {
+/// Thin network of lines (vessels, fibres): near 1 on the zero set of a noise field, 0
+/// elsewhere; `sharpness` (an integer power) thins the lines.
+pub fn ridges(x: f32, y: f32, sharpness: i32, seed: u64) -> f32 {
     let n = fbm(x, y, 3, seed);
     let r = 1.0 - (2.0 * n - 1.0).abs();
-    r.powf(sharpness)
+    r.powi(sharpness)
 }
 
 /// A fast stream of approximately Gaussian numbers (Irwin-Hall of 4 uniforms) for sensor

@@ -622,13 +622,30 @@ pub fn render(
                 xyz_c: Vec::new(),
                 visible: Vec::new(),
             };
-            for (p_w, tol) in inst.keypoints_w.iter().zip(inst.keypoint_depth_m) {
+            let parts_c: Vec<_> = inst.parts.iter().map(|part| part.transformed(&g_cw)).collect();
+            for p_w in &inst.keypoints_w {
                 let p = g_cw.transform_point(p_w);
                 let (u, v) = rig.project_rectified(&p);
                 let inside = p.z > 0.0 && u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
+                // Visible when the first surface along the pixel's ray is a part that holds the
+                // keypoint: nothing (tissue, another part) lies in front of it.
                 let unoccluded = inside && {
-                    let i = v.round() as usize * w + u.round() as usize;
-                    (depth_m[i] as f64) > p.z - tol - 0.0005 && labels[i] == set.instance_id
+                    let (ur, vr) = (u.round(), v.round());
+                    let i = vr as usize * w + ur as usize;
+                    let ray = Vector3::new((ur - k.cx) / k.fx, (vr - k.cy) / k.fy, 1.0);
+                    let exact = Vector3::new(p.x / p.z, p.y / p.z, 1.0);
+                    let first_hit = |dir: &Vector3<f64>| {
+                        parts_c
+                            .iter()
+                            .filter(|part| part.contains(&p))
+                            .filter_map(|part| part.intersect(dir))
+                            .fold(f64::INFINITY, f64::min)
+                    };
+                    let mut t = first_hit(&ray);
+                    if !t.is_finite() {
+                        t = first_hit(&exact); // a part thinner than a pixel
+                    }
+                    labels[i] == set.instance_id && (depth_m[i] as f64 - t).abs() < 0.001
                 };
                 set.uv.push([u, v]);
                 set.xyz_c.push([p.x, p.y, p.z]);

@@ -117,6 +117,11 @@ impl Shape {
 
     /// Height of the surface at `(x, y)`, metres.
     pub fn height(&self, x: f64, y: f64) -> f64 {
+        self.height_and_signed_distance(x, y).0
+    }
+
+    /// Height and signed distance to the boundary at `(x, y)`, evaluated together.
+    pub fn height_and_signed_distance(&self, x: f64, y: f64) -> (f64, f64) {
         let mut z = -0.5 * (self.curvature[0] * x * x + self.curvature[1] * y * y);
         for [a, kx, ky, ph] in &self.waves {
             z += a * (kx * x + ky * y + ph).sin();
@@ -130,7 +135,7 @@ impl Shape {
         } else {
             0.0
         };
-        z + self.step_height * rise + self.ridge_height * ridge + dome
+        (z + self.step_height * rise + self.ridge_height * ridge + dome, sd)
     }
 
     /// A point of the boundary line (on the surface) at parameter `along` (m).
@@ -397,50 +402,50 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
         options.centre_m[0] - options.half_extent_m[0],
         options.centre_m[1] - options.half_extent_m[1],
     );
-    // Per grid point: height, normal, albedo, signed distance, wetness.
-    type Point = (f32, [f32; 3], [f32; 3], f32, f32);
-    let rows: Vec<Vec<Point>> = (0..ny)
+    // Pass 1: the geometry (height and signed distance), one evaluation per point.
+    let geometry: Vec<(f64, f64)> = (0..ny)
         .into_par_iter()
-        .map(|j| {
-            (0..nx)
-                .map(|i| {
-                    let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
-                    let z = shape.height(x, y);
-                    let e = step * 0.5;
-                    let dzdx = (shape.height(x + e, y) - shape.height(x - e, y)) / (2.0 * e);
-                    let dzdy = (shape.height(x, y + e) - shape.height(x, y - e)) / (2.0 * e);
-                    let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
-                    let sd = shape.signed_distance(x, y);
-                    let tissue = usize::from(sd > 0.0);
-                    let albedo = albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101));
-                    let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0);
-                    let wet = 0.3 + 1.2 * fbm(xs * 0.05, ys * 0.05, 3, seed ^ 0x3E7);
-                    (z as f32, [n.x as f32, n.y as f32, n.z as f32], albedo, sd as f32, wet)
-                })
-                .collect()
+        .flat_map_iter(|j| {
+            (0..nx).map(move |i| {
+                let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
+                shape.height_and_signed_distance(x, y)
+            })
         })
         .collect();
+    // Pass 2: normals from the grid's central differences, texture.
     let mut map = TissueMap {
         x0,
         y0,
         step_m: step,
         nx,
         ny,
-        height: Vec::with_capacity(nx * ny),
-        normal: Vec::with_capacity(nx * ny),
-        albedo: Vec::with_capacity(nx * ny),
-        signed_distance: Vec::with_capacity(nx * ny),
-        wetness: Vec::with_capacity(nx * ny),
+        height: geometry.iter().map(|g| g.0 as f32).collect(),
+        normal: vec![[0.0; 3]; nx * ny],
+        albedo: vec![[0.0; 3]; nx * ny],
+        signed_distance: geometry.iter().map(|g| g.1 as f32).collect(),
+        wetness: vec![0.0; nx * ny],
     };
-    for row in rows {
-        for (z, n, a, sd, wet) in row {
-            map.wetness.push(wet);
-            map.height.push(z);
-            map.normal.push(n);
-            map.albedo.push(a);
-            map.signed_distance.push(sd);
-        }
-    }
+    let z = |i: usize, j: usize| geometry[j * nx + i].0;
+    map.normal
+        .par_chunks_mut(nx)
+        .zip(map.albedo.par_chunks_mut(nx))
+        .zip(map.wetness.par_chunks_mut(nx))
+        .enumerate()
+        .for_each(|(j, ((normals, albedos), wets))| {
+            let (ja, jb) = (j.saturating_sub(1), (j + 1).min(ny - 1));
+            for i in 0..nx {
+                let (ia, ib) = (i.saturating_sub(1), (i + 1).min(nx - 1));
+                let dzdx = (z(ib, j) - z(ia, j)) / ((ib - ia).max(1) as f64 * step);
+                let dzdy = (z(i, jb) - z(i, ja)) / ((jb - ja).max(1) as f64 * step);
+                let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
+                normals[i] = [n.x as f32, n.y as f32, n.z as f32];
+                let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
+                let tissue = usize::from(geometry[j * nx + i].1 > 0.0);
+                albedos[i] = albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101));
+                let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0);
+                wets[i] = 0.3 + 1.2 * fbm(xs * 0.05, ys * 0.05, 3, seed ^ 0x3E7);
+            }
+        });
     map
 }
 
@@ -449,7 +454,7 @@ fn albedo_at(m: &Material, x: f64, y: f64, seed: u64) -> [f32; 3] {
     let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0); // millimetres
     let mottle = fbm(xs * 0.12, ys * 0.12, 4, seed) - 0.5;
     let fine = fbm(xs * 0.9, ys * 0.9, 2, seed ^ 0xF1E) - 0.5;
-    let vessel = ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6.0, seed ^ 0xBEEF) * m.vessel_strength;
+    let vessel = ridges(xs * 0.08 * m.fibre_stretch, ys * 0.08, 6, seed ^ 0xBEEF) * m.vessel_strength;
     let mut rgb = [0.0f32; 3];
     for c in 0..3 {
         let base = m.base_rgb[c] * (1.0 + m.mottling * 2.0 * mottle + 0.25 * fine);
