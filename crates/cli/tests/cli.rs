@@ -323,3 +323,75 @@ fn vision_eval_json_matches_the_pycocotools_fixtures() {
         stderr(&o)
     );
 }
+
+#[test]
+fn sim_render_writes_every_ground_truth_file() {
+    let dir = scratch("render");
+    let o = dissect(&[
+        "sim",
+        "render",
+        "--scene",
+        "chicken",
+        "--seed",
+        "4",
+        "--width",
+        "160",
+        "--height",
+        "128",
+        "--instrument",
+        "fbf",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in [
+        "left.png",
+        "right.png",
+        "left_rect.png",
+        "right_rect.png",
+        "disparity.pfm",
+        "depth.pfm",
+        "labels.png",
+        "scene.json",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let pfm = std::fs::read(dir.join("disparity.pfm")).unwrap();
+    assert!(pfm.starts_with(b"Pf\n160 128\n-1.0\n"));
+    assert_eq!(pfm.len(), b"Pf\n160 128\n-1.0\n".len() + 160 * 128 * 4);
+    let scene: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("scene.json")).unwrap()).unwrap();
+    for key in ["rectified", "raw", "instances", "keypoints", "boundary", "g_ct"] {
+        assert!(!scene[key].is_null(), "scene.json lacks {key}");
+    }
+    assert_eq!(scene["rectified"]["width"], 160);
+    assert!(scene["rectified"]["baseline_m"].as_f64().unwrap() > 0.004);
+    assert_eq!(scene["keypoints"][0]["instrument"], "FBF");
+    assert_eq!(scene["keypoints"][0]["names"].as_array().unwrap().len(), 5);
+    let categories: Vec<&str> = scene["instances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i["category"].as_str().unwrap())
+        .collect();
+    assert_eq!(categories, ["chicken_meat", "chicken_skin", "FBF"]);
+    // Bad values are named.
+    let o = dissect(&["sim", "render", "--scene", "heart", "--out", dir.to_str().unwrap()]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--scene: 'heart'"),
+        "{}",
+        stderr(&o)
+    );
+    let o = dissect(&[
+        "sim",
+        "render",
+        "--scene",
+        "liver",
+        "--width",
+        "4000",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("4000"), "{}", stderr(&o));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

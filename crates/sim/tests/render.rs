@@ -318,3 +318,36 @@ fn cautery_darkens_only_where_it_was_applied() {
     // Far away (the same noise seed): unchanged.
     assert_eq!(after.left_rect.pixel(5, 5), before.left_rect.pixel(5, 5));
 }
+
+#[test]
+fn tissue_motion_moves_the_boundary_in_the_camera_frame() {
+    use sim::world::TissueMotion;
+    let mut options = WorldOptions::new(SceneKind::Liver, 13);
+    options.rig = RigOptions {
+        width: 160,
+        height: 128,
+        ..RigOptions::default()
+    };
+    options.instrument = None;
+    options.motion = Some(TissueMotion {
+        amplitude_m: [0.002, 0.0, 0.0],
+        period_s: 4.0,
+    });
+    let mut world = SimWorld::new(&options).unwrap();
+    let at_rest = world.camera.render_now();
+    world.clock.advance(1.0); // a quarter period: displaced by the full amplitude
+    let moved = world.camera.render_now();
+    let g_tc = world.camera.g_tissue_c();
+    assert!(at_rest.boundary.xyz_c.len() > 5 && moved.boundary.xyz_c.len() > 5);
+    // The same tissue point, seen from the camera, moved by the amplitude along world x.
+    let shift = g_tc.rotation.transpose() * Vector3::new(0.002, 0.0, 0.0);
+    let p0 = Vector3::from(at_rest.boundary.xyz_c[0]);
+    let nearest = moved
+        .boundary
+        .xyz_c
+        .iter()
+        .map(|p| (Vector3::from(*p) - (p0 + shift)).norm())
+        .fold(f64::INFINITY, f64::min);
+    assert!(nearest < 0.0004, "boundary did not follow the tissue: {nearest}");
+    assert_ne!(at_rest.left_rect, moved.left_rect);
+}
