@@ -151,6 +151,28 @@ const MESH_STRIDE: usize = 2;
 /// Mesh cells per culling block (each way).
 const BLOCK: usize = 8;
 
+/// `floor` and `ceil` to integers without libm calls (x86-64's baseline has no rounding
+/// instruction, and these run for every triangle).
+#[inline]
+fn floor_i32(x: f32) -> i32 {
+    let i = x as i32;
+    if (i as f32) > x {
+        i - 1
+    } else {
+        i
+    }
+}
+
+#[inline]
+fn ceil_i32(x: f32) -> i32 {
+    let i = x as i32;
+    if (i as f32) < x {
+        i + 1
+    } else {
+        i
+    }
+}
+
 fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
     let map = &scene.map;
     let (fx, fy, cx, cy) = (view.fx, view.fy, view.cx, view.cy);
@@ -188,10 +210,10 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
         if area.abs() < 1e-12 {
             return;
         }
-        let x0 = a[0].min(b[0]).min(c[0]).ceil().max(0.0) as i32;
-        let x1 = (a[0].max(b[0]).max(c[0]).floor() as i32).min(w - 1);
-        let y0 = a[1].min(b[1]).min(c[1]).ceil().max(0.0) as i32;
-        let y1 = (a[1].max(b[1]).max(c[1]).floor() as i32).min(h - 1);
+        let x0 = ceil_i32(a[0].min(b[0]).min(c[0])).max(0);
+        let x1 = floor_i32(a[0].max(b[0]).max(c[0])).min(w - 1);
+        let y0 = ceil_i32(a[1].min(b[1]).min(c[1])).max(0);
+        let y1 = floor_i32(a[1].max(b[1]).max(c[1])).min(h - 1);
         if x0 > x1 || y0 > y1 {
             return;
         }
@@ -352,11 +374,11 @@ fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> TissueSample
     };
     for (k, w) in ks.iter().zip(ws) {
         for c in 0..3 {
-            t.albedo[c] += w * map.albedo[*k][c];
-            t.normal_w[c] += w * map.normal[*k][c];
+            t.albedo[c] += w * map.surface[*k].albedo[c];
+            t.normal_w[c] += w * map.surface[*k].normal[c];
         }
-        t.signed_distance += w * map.signed_distance[*k];
-        t.wetness += w * map.wetness[*k];
+        t.signed_distance += w * map.surface[*k].signed_distance;
+        t.wetness += w * map.surface[*k].wetness;
     }
     t
 }
@@ -377,6 +399,11 @@ fn shade(
         (0.9, 40.0),
     ];
     let falloff2 = options.light_falloff_rad * options.light_falloff_rad;
+    // Spot along +z of the endoscope: exp(-angle^2 / falloff^2), with the small-angle form
+    // angle^2 ~ 2 (1 - cos angle), tabulated over 1 - cos angle in [0, 1].
+    let spot_table: Vec<f32> = (0..=SPOT_STEPS)
+        .map(|i| (-2.0 * (i as f32 / SPOT_STEPS as f32) / falloff2).exp())
+        .collect();
     let wd2 = options.working_distance_m * options.working_distance_m;
     let mut rgb_out = vec![[0.0f32; 3]; view.buffer.len()];
     let mut labels = vec![0u16; view.buffer.len()];
@@ -423,10 +450,7 @@ fn shade(
                     n = [-n[0], -n[1], -n[2]];
                 }
                 let diffuse = (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]).max(0.0);
-                // Spot along +z of the endoscope: exp(-angle^2 / falloff^2), with the small-angle
-                // form angle^2 ~ 2 (1 - cos angle).
-                let cos_axis = -l[2];
-                let spot = (-2.0 * (1.0 - cos_axis) / falloff2).exp();
+                let spot = spot_table[((1.0 + l[2]).clamp(0.0, 1.0) * SPOT_STEPS as f32) as usize];
                 let irradiance = options.exposure * spot * (wd2 / dist2).min(4.0);
                 let hv = [l[0] + v[0], l[1] + v[1], l[2] + v[2]];
                 let hlen = (hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2]).sqrt().max(1e-6);
@@ -447,6 +471,7 @@ fn shade(
 }
 
 const GAMMA_STEPS: usize = 4096;
+const SPOT_STEPS: usize = 1024;
 
 /// Display gamma 1/2.2 sampled on `GAMMA_STEPS` levels of linear light, in grey levels.
 fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
@@ -455,13 +480,14 @@ fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
 }
 
 /// Linear light to 8-bit with a display gamma, plus sensor noise.
-fn to_u8(linear: &[[f32; 3]], noise_levels: f32, seed: u64) -> Vec<u8> {
+/// `pixels` values of `linear(i)` (linear light of output pixel `i`), straight to 8 bits.
+fn to_u8(pixels: usize, linear: impl Fn(usize) -> [f32; 3] + Sync, noise_levels: f32, seed: u64) -> Vec<u8> {
     let gamma = gamma_table();
-    let mut out = vec![0u8; linear.len() * 3];
+    let mut out = vec![0u8; pixels * 3];
     out.par_chunks_mut(3 * 1024).enumerate().for_each(|(chunk, dst)| {
         let mut noise = NoiseStream::new(seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9));
         for (k, px) in dst.chunks_mut(3).enumerate() {
-            let rgb = linear[chunk * 1024 + k];
+            let rgb = linear(chunk * 1024 + k);
             for c in 0..3 {
                 let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
                 px[c] = (g + noise.gaussian() * noise_levels + 0.5).clamp(0.0, 255.0) as u8;
@@ -475,7 +501,7 @@ fn bilinear(img: &[[f32; 3]], width: usize, height: usize, u: f32, v: f32) -> [f
     if !(u >= 0.0 && v >= 0.0 && u <= (width - 1) as f32 && v <= (height - 1) as f32) {
         return [0.0; 3];
     }
-    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x0, y0) = (u as usize, v as usize); // non-negative: truncation is floor
     let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
     let (fx, fy) = (u - x0 as f32, v - y0 as f32);
     let p = |x: usize, y: usize| img[y * width + x];
@@ -554,31 +580,20 @@ pub fn render(
     );
     let ((left, (left_lin, left_labels)), (right, (right_lin, _))) = (left_lin, right_lin);
 
-    // Rectified outputs: the central crop.
-    let crop = |lin: &[[f32; 3]]| -> Vec<[f32; 3]> {
-        (0..h)
-            .flat_map(|y| {
-                lin[(y + margin) * wm + margin..(y + margin) * wm + margin + w]
-                    .iter()
-                    .copied()
-            })
-            .collect()
-    };
-    let raw = |lin: &[[f32; 3]], map: &[(f32, f32)]| -> Vec<[f32; 3]> {
-        map.par_iter()
-            .map(|&(u, v)| bilinear(lin, wm, hm, u + margin as f32, v + margin as f32))
-            .collect()
-    };
+    // Rectified outputs: the central crop; raw outputs: resampled through each raw camera.
     let image = |data: Vec<u8>| RgbImage {
         width: w,
         height: h,
         data,
     };
     let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
-    let left_rect = image(to_u8(&crop(&left_lin), options.noise_levels, s ^ 1));
-    let right_rect = image(to_u8(&crop(&right_lin), options.noise_levels, s ^ 2));
-    let left_raw = maps.map(|m| image(to_u8(&raw(&left_lin, &m.left), options.noise_levels, s ^ 3)));
-    let right_raw = maps.map(|m| image(to_u8(&raw(&right_lin, &m.right), options.noise_levels, s ^ 4)));
+    let (n, noise) = (w * h, options.noise_levels);
+    let crop_index = |i: usize| (i / w + margin) * wm + margin + i % w;
+    let resample = |lin: &[[f32; 3]], (u, v): (f32, f32)| bilinear(lin, wm, hm, u + margin as f32, v + margin as f32);
+    let left_rect = image(to_u8(n, |i| left_lin[crop_index(i)], noise, s ^ 1));
+    let right_rect = image(to_u8(n, |i| right_lin[crop_index(i)], noise, s ^ 2));
+    let left_raw = maps.map(|m| image(to_u8(n, |i| resample(&left_lin, m.left[i]), noise, s ^ 3)));
+    let right_raw = maps.map(|m| image(to_u8(n, |i| resample(&right_lin, m.right[i]), noise, s ^ 4)));
 
     // Ground truth in the left rectified view.
     let fxb = (k.fx * rig.baseline_m) as f32;

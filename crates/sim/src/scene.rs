@@ -155,13 +155,22 @@ pub struct TissueMap {
     pub step_m: f64,
     pub nx: usize,
     pub ny: usize,
+    /// Heights, metres (apart: the rasteriser reads only these).
     pub height: Vec<f32>,
-    pub normal: Vec<[f32; 3]>,
-    pub albedo: Vec<[f32; 3]>,
+    /// Everything shading reads, together in one cache line per point.
+    pub surface: Vec<SurfacePoint>,
+}
+
+/// What a tissue map point looks like.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SurfacePoint {
+    pub albedo: [f32; 3],
+    /// Unit normal in the tissue (world) frame.
+    pub normal: [f32; 3],
     /// Signed distance to the boundary line, metres: positive on the raised tissue.
-    pub signed_distance: Vec<f32>,
+    pub signed_distance: f32,
     /// How wet (specular) the surface is, 0 (dry, charred) to about 1.5 (a film of fluid).
-    pub wetness: Vec<f32>,
+    pub wetness: f32,
 }
 
 impl TissueMap {
@@ -383,10 +392,11 @@ impl Scene {
                     let k = m.index(i as usize, j as usize);
                     let w = (1.0 - d / radius_m) as f32 * 0.6 + 0.35;
                     let charred = [0.04, 0.03, 0.025];
+                    let point = &mut m.surface[k];
                     for c in 0..3 {
-                        m.albedo[k][c] = m.albedo[k][c] * (1.0 - w) + charred[c] * w;
+                        point.albedo[c] = point.albedo[c] * (1.0 - w) + charred[c] * w;
                     }
-                    m.wetness[k] *= 1.0 - w; // charred tissue is dry and matte
+                    point.wetness *= 1.0 - w; // charred tissue is dry and matte
                 }
             }
         }
@@ -420,32 +430,28 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
         nx,
         ny,
         height: geometry.iter().map(|g| g.0 as f32).collect(),
-        normal: vec![[0.0; 3]; nx * ny],
-        albedo: vec![[0.0; 3]; nx * ny],
-        signed_distance: geometry.iter().map(|g| g.1 as f32).collect(),
-        wetness: vec![0.0; nx * ny],
+        surface: vec![SurfacePoint::default(); nx * ny],
     };
     let z = |i: usize, j: usize| geometry[j * nx + i].0;
-    map.normal
-        .par_chunks_mut(nx)
-        .zip(map.albedo.par_chunks_mut(nx))
-        .zip(map.wetness.par_chunks_mut(nx))
-        .enumerate()
-        .for_each(|(j, ((normals, albedos), wets))| {
-            let (ja, jb) = (j.saturating_sub(1), (j + 1).min(ny - 1));
-            for i in 0..nx {
-                let (ia, ib) = (i.saturating_sub(1), (i + 1).min(nx - 1));
-                let dzdx = (z(ib, j) - z(ia, j)) / ((ib - ia).max(1) as f64 * step);
-                let dzdy = (z(i, jb) - z(i, ja)) / ((jb - ja).max(1) as f64 * step);
-                let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
-                normals[i] = [n.x as f32, n.y as f32, n.z as f32];
-                let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
-                let tissue = usize::from(geometry[j * nx + i].1 > 0.0);
-                albedos[i] = albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101));
-                let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0);
-                wets[i] = 0.3 + 1.2 * fbm(xs * 0.05, ys * 0.05, 3, seed ^ 0x3E7);
-            }
-        });
+    map.surface.par_chunks_mut(nx).enumerate().for_each(|(j, points)| {
+        let (ja, jb) = (j.saturating_sub(1), (j + 1).min(ny - 1));
+        for i in 0..nx {
+            let (ia, ib) = (i.saturating_sub(1), (i + 1).min(nx - 1));
+            let dzdx = (z(ib, j) - z(ia, j)) / ((ib - ia).max(1) as f64 * step);
+            let dzdy = (z(i, jb) - z(i, ja)) / ((jb - ja).max(1) as f64 * step);
+            let n = nalgebra::Vector3::new(-dzdx, -dzdy, 1.0).normalize();
+            let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
+            let sd = geometry[j * nx + i].1;
+            let tissue = usize::from(sd > 0.0);
+            let (xs, ys) = (x as f32 * 1000.0, y as f32 * 1000.0);
+            points[i] = SurfacePoint {
+                albedo: albedo_at(&materials[tissue], x, y, seed.wrapping_add(tissue as u64 * 101)),
+                normal: [n.x as f32, n.y as f32, n.z as f32],
+                signed_distance: sd as f32,
+                wetness: 0.3 + 1.2 * fbm(xs * 0.05, ys * 0.05, 3, seed ^ 0x3E7),
+            };
+        }
+    });
     map
 }
 
@@ -481,7 +487,7 @@ mod tests {
         assert!(z_in > z_out + 0.5 * s.step_height, "{z_in} {z_out}");
         assert!(s.signed_distance(bx, by).abs() < 1e-6);
         assert!((bz - s.height(bx, by)).abs() < 1e-12);
-        let sd = &scene.map.signed_distance;
+        let sd: Vec<f32> = scene.map.surface.iter().map(|p| p.signed_distance).collect();
         assert!(sd.iter().any(|d| *d < 0.0) && sd.iter().any(|d| *d > 0.0));
     }
 
@@ -495,8 +501,8 @@ mod tests {
         let a = Scene::generate(SceneKind::Chicken, 8, &opts);
         let b = Scene::generate(SceneKind::Chicken, 8, &opts);
         let c = Scene::generate(SceneKind::Chicken, 9, &opts);
-        assert_eq!(a.map.albedo, b.map.albedo);
+        assert_eq!(a.map.surface, b.map.surface);
         assert_eq!(a.map.height, b.map.height);
-        assert_ne!(a.map.albedo, c.map.albedo);
+        assert_ne!(a.map.surface, c.map.surface);
     }
 }
