@@ -541,7 +541,12 @@ pub fn render(
     options: &RenderOptions,
     frame_seed: u64,
 ) -> Frame {
-    let margin = (options.margin_frac * rig.width as f32).round() as usize;
+    // The border only feeds the raw views; without them, render just the rectified image.
+    let margin = if maps.is_some() {
+        (options.margin_frac * rig.width as f32).round() as usize
+    } else {
+        0
+    };
     let (w, h) = (rig.width, rig.height);
     let (wm, hm) = (w + 2 * margin, h + 2 * margin);
     let k = rig.rectified;
