@@ -23,9 +23,10 @@ fn lattice(ix: i64, iy: i64, seed: u64) -> f32 {
     (h >> 40) as f32 / (1u64 << 24) as f32
 }
 
-/// `floor` without a libm call (x86-64's baseline has no rounding instruction).
+/// `floor` without a libm call (x86-64's baseline has no rounding instruction, and this runs
+/// per texture sample and per triangle).
 #[inline]
-fn fast_floor(x: f32) -> i64 {
+pub fn fast_floor(x: f32) -> i64 {
     let i = x as i64;
     if (i as f32) > x {
         i - 1

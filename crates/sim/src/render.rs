@@ -151,26 +151,14 @@ const MESH_STRIDE: usize = 2;
 /// Mesh cells per culling block (each way).
 const BLOCK: usize = 8;
 
-/// `floor` and `ceil` to integers without libm calls (x86-64's baseline has no rounding
-/// instruction, and these run for every triangle).
 #[inline]
 fn floor_i32(x: f32) -> i32 {
-    let i = x as i32;
-    if (i as f32) > x {
-        i - 1
-    } else {
-        i
-    }
+    crate::noise::fast_floor(x) as i32
 }
 
 #[inline]
 fn ceil_i32(x: f32) -> i32 {
-    let i = x as i32;
-    if (i as f32) < x {
-        i + 1
-    } else {
-        i
-    }
+    -(crate::noise::fast_floor(-x) as i32)
 }
 
 fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
