@@ -1,0 +1,148 @@
+//! Benchmark and accuracy of our SGM on Middlebury Aloe.
+//!
+//! ```text
+//! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--prefilter] [--fill]
+//! ```
+//! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
+//! the last run, and the share of ground-truth pixels missing or off by more than 2 px.
+//! `--dump DIR` writes the resized inputs (`left.png`, `right.png`) and ground truth
+//! (`gt.pfm`) plus our disparities (`sgm8.pfm`, `sgm4.pfm`) so that `bench/compare_sgm.sh` can
+//! run OpenCV on exactly the same pixels.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+use stereo::{
+    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, PathMode, SgmMatcher,
+    SgmParams,
+};
+
+struct Args {
+    size: (usize, usize),
+    runs: usize,
+    dump: Option<PathBuf>,
+    params: SgmParams,
+    data: PathBuf,
+}
+
+fn parse() -> Result<Args, String> {
+    let mut a = Args {
+        size: (640, 480),
+        runs: 7,
+        dump: None,
+        params: SgmParams::default(),
+        data: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/middlebury_aloe"),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut val = || it.next().ok_or_else(|| format!("{flag} needs a value"));
+        let num = |s: String| s.parse::<f64>().map_err(|e| format!("{flag}: {e}"));
+        match flag.as_str() {
+            "--size" => {
+                let v = val()?;
+                a.size = if v == "half" {
+                    (641, 555)
+                } else {
+                    let (w, h) = v.split_once('x').ok_or("--size wants WxH or half")?;
+                    (
+                        w.parse().map_err(|_| "bad width")?,
+                        h.parse().map_err(|_| "bad height")?,
+                    )
+                };
+            }
+            "--runs" => a.runs = num(val()?)?.max(1.0) as usize,
+            "--dump" => a.dump = Some(PathBuf::from(val()?)),
+            "--data" => a.data = PathBuf::from(val()?),
+            "--p1" => a.params.p1 = num(val()?)? as u16,
+            "--p2" => a.params.p2 = num(val()?)? as u16,
+            "--gamma" => {
+                let v = val()?;
+                a.params.p2_intensity_scale = if v == "none" {
+                    None
+                } else {
+                    Some(num(v)? as f32)
+                };
+            }
+            "--uniq" => a.params.uniqueness_ratio = num(val()?)? as u8,
+            "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
+            "--no-median" => a.params.median = false,
+            "--prefilter" => a.params.prefilter = Some(BilateralParams::default()),
+            "--fill" => a.params.fill_invalid = true,
+            other => return Err(format!("unknown argument {other}")),
+        }
+    }
+    Ok(a)
+}
+
+fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
+    let (w, h) = a.size;
+    let left = load_gray(a.data.join("aloeL.jpg"))?.resize_area(w, h)?;
+    let right = load_gray(a.data.join("aloeR.jpg"))?.resize_area(w, h)?;
+    let gt = load_middlebury_gt(a.data.join("aloeGT.png"), w, h)?;
+    if let Some(dir) = &a.dump {
+        std::fs::create_dir_all(dir)?;
+        stereo::image::save_gray_png(dir.join("left.png"), &left)?;
+        stereo::image::save_gray_png(dir.join("right.png"), &right)?;
+        write_pfm(dir.join("gt.pfm"), &gt)?;
+    }
+    println!(
+        "Aloe {w}x{h}, disparities {}..{}, {} runs, threads {}",
+        a.params.min_disp,
+        a.params.min_disp + a.params.num_disp as i32,
+        a.runs,
+        rayon::current_num_threads()
+    );
+    for (name, mode) in [("sgm8", PathMode::Eight), ("sgm4", PathMode::Four)] {
+        let mut matcher = SgmMatcher::new(SgmParams {
+            paths: mode,
+            ..a.params.clone()
+        })?;
+        let mut times = Vec::with_capacity(a.runs);
+        let mut disp = matcher.compute(&left, &right)?; // warm-up: buffers, page faults
+        for _ in 0..a.runs {
+            let t = Instant::now();
+            disp = matcher.compute(&left, &right)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let median_ms = times[times.len() / 2];
+        let acc = evaluate(&disp, &gt, 2.0)?;
+        let st = matcher.last_stage_times();
+        println!(
+            "RESULT {name} ms_per_frame {median_ms:.1} bad2_percent {:.2} density_percent {:.2} bad2_filled_percent {:.2}",
+            100.0 * acc.bad_fraction,
+            100.0 * acc.density,
+            100.0 * acc.bad_fraction_of_filled
+        );
+        println!(
+            "  stages ms: prefilter {:.1} census+cost {:.1} aggregation {:.1} wta {:.1} post {:.1}",
+            st.prefilter.as_secs_f64() * 1e3,
+            st.census_and_cost.as_secs_f64() * 1e3,
+            st.aggregation.as_secs_f64() * 1e3,
+            st.winner_take_all.as_secs_f64() * 1e3,
+            st.post_filter.as_secs_f64() * 1e3
+        );
+        if let Some(dir) = &a.dump {
+            write_pfm(dir.join(format!("{name}.pfm")), &disp)?;
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args = match parse() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("sgm_compare: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sgm_compare: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

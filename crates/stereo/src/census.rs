@@ -1,0 +1,53 @@
+//! Census transform and its Hamming matching cost.
+//!
+//! Census compares each neighbour with the window centre and keeps only the order, so the cost
+//! is unaffected by the gain and offset differences between the two endoscope cameras.
+
+use crate::image::GrayImage;
+use rayon::prelude::*;
+
+/// Census window width (odd); 9x7 gives 62 comparison bits, which fit one `u64`.
+pub const CENSUS_WIDTH: usize = 9;
+/// Census window height (odd).
+pub const CENSUS_HEIGHT: usize = 7;
+/// Largest possible Hamming distance between two census codes.
+pub const MAX_CENSUS_COST: u8 = (CENSUS_WIDTH * CENSUS_HEIGHT - 1) as u8;
+
+/// 9x7 census codes, one `u64` per pixel; bit set where the neighbour is darker than the
+/// centre. Borders replicate the edge pixels.
+pub fn census_transform(img: &GrayImage) -> Vec<u64> {
+    let (w, h) = img.size();
+    let mut out = vec![0u64; w * h];
+    if w == 0 {
+        return out;
+    }
+    let (rx, ry) = (CENSUS_WIDTH / 2, CENSUS_HEIGHT / 2);
+    // Pad once so the inner loop has no clamping.
+    let pw = w + 2 * rx;
+    let ph = h + 2 * ry;
+    let mut padded = vec![0u8; pw * ph];
+    for py in 0..ph {
+        let sy = py.saturating_sub(ry).min(h - 1);
+        let src = img.row(sy);
+        let dst = &mut padded[py * pw..(py + 1) * pw];
+        for (px, v) in dst.iter_mut().enumerate() {
+            *v = src[px.saturating_sub(rx).min(w - 1)];
+        }
+    }
+    // Vectorises over x: one pass over the row per neighbour offset.
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let centre = &padded[(y + ry) * pw + rx..(y + ry) * pw + rx + w];
+        for dy in 0..CENSUS_HEIGHT {
+            for dx in 0..CENSUS_WIDTH {
+                if dy == ry && dx == rx {
+                    continue;
+                }
+                let line = &padded[(y + dy) * pw + dx..(y + dy) * pw + dx + w];
+                for ((code, &v), &c) in row.iter_mut().zip(line).zip(centre) {
+                    *code = (*code << 1) | u64::from(v < c);
+                }
+            }
+        }
+    });
+    out
+}

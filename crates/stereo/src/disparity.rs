@@ -1,0 +1,77 @@
+//! Disparity maps: left-view disparity `d = x_left - x_right` in pixels, `f32`, `+inf` where
+//! no reliable match exists.
+
+use crate::error::{Result, StereoError};
+
+/// A left-view disparity map, row-major `data[y * width + x]`; invalid pixels hold `+inf`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Disparity {
+    width: usize,
+    height: usize,
+    data: Vec<f32>,
+}
+
+impl Disparity {
+    /// Wraps a buffer; any non-finite value is normalised to `+inf` (the invalid marker).
+    pub fn new(width: usize, height: usize, mut data: Vec<f32>) -> Result<Self> {
+        if width.checked_mul(height) != Some(data.len()) {
+            return Err(StereoError::BufferLength {
+                width,
+                height,
+                channels: 1,
+                expected: width.saturating_mul(height),
+                got: data.len(),
+            });
+        }
+        for v in &mut data {
+            if !v.is_finite() {
+                *v = f32::INFINITY;
+            }
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// A map with every pixel invalid.
+    pub fn invalid(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![f32::INFINITY; width * height],
+        }
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Raw values, `+inf` where invalid.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Disparity in pixels at `(x, y)`, or `None` where invalid.
+    pub fn get(&self, x: usize, y: usize) -> Option<f32> {
+        let v = self.data[y * self.width + x];
+        v.is_finite().then_some(v)
+    }
+
+    /// Fraction of pixels holding a valid disparity.
+    pub fn density(&self) -> f64 {
+        if self.data.is_empty() {
+            return 0.0;
+        }
+        self.data.iter().filter(|v| v.is_finite()).count() as f64 / self.data.len() as f64
+    }
+}

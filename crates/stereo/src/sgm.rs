@@ -1,0 +1,890 @@
+//! Semi-Global Matching (Hirschmüller 2008) on census costs.
+//!
+//! Pipeline: optional bilateral prefilter -> 9x7 census -> Hamming cost volume (`u8`) ->
+//! path aggregation with P1/P2 smoothness (P2 adapted to the image gradient along each path)
+//! over 8 or 4 directions -> winner-take-all with uniqueness ratio and parabola subpixel ->
+//! left-right consistency -> 3x3 median -> speckle filter -> optional background fill.
+//!
+//! Aggregation runs as two sweeps over the image: a forward sweep (rows top to bottom, pixels
+//! left to right) carrying the left-to-right, top-to-bottom and both downward diagonal paths,
+//! and a backward sweep carrying the four opposite paths. Both sweeps run at once on two threads:
+//! each first stores its partial sums on its own half of the image, then continues into the
+//! other half adding onto what the other sweep stored there, so one `i16` volume suffices and
+//! every value is computed in the same order regardless of thread count (deterministic).
+//! Path costs are `i16` with bounded range (at most `P2 + max cost`), so no saturation is needed
+//! and the disparity loops vectorise (16 lanes with AVX2, chosen at run time).
+
+use crate::bilateral::{bilateral_filter, BilateralParams};
+use crate::census::{census_transform, MAX_CENSUS_COST};
+use crate::disparity::Disparity;
+use crate::error::{invalid, Result, StereoError};
+use crate::image::GrayImage;
+use rayon::prelude::*;
+use std::time::{Duration, Instant};
+
+/// Number of aggregation directions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PathMode {
+    /// Horizontal, vertical and both diagonals, both ways (Hirschmüller's full SGM).
+    Eight,
+    /// Horizontal and vertical only: about twice as fast, slightly streakier.
+    Four,
+}
+
+/// Matcher settings. Disparities searched are `min_disp .. min_disp + num_disp`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SgmParams {
+    /// Smallest disparity searched, in pixels; may be negative.
+    pub min_disp: i32,
+    /// Number of disparities searched; a positive multiple of 16.
+    pub num_disp: u32,
+    pub paths: PathMode,
+    /// Penalty for a one-pixel disparity change between path neighbours (census cost units).
+    pub p1: u16,
+    /// Penalty for a larger disparity jump; must exceed `p1`, at most 1000.
+    pub p2: u16,
+    /// If set, the jump penalty at a pixel is `max(p1 + 1, p2 * g / (g + |dI|))` with `g` this
+    /// value and `dI` the intensity step along the path, so depth edges may follow image edges.
+    pub p2_intensity_scale: Option<f32>,
+    /// Reject a match unless the best cost beats every non-neighbouring disparity by this
+    /// percentage (0 disables), as OpenCV's `uniquenessRatio`.
+    pub uniqueness_ratio: u8,
+    /// Largest allowed difference in pixels between the left disparity and the right-view
+    /// disparity it points at; `None` skips the left-right check.
+    pub lr_max_diff_px: Option<u32>,
+    /// Parabola subpixel refinement of the winning disparity.
+    pub subpixel: bool,
+    /// 3x3 median of the valid disparities (removes isolated single-pixel outliers).
+    pub median: bool,
+    /// Connected regions (4-neighbours within `speckle_range_px`) smaller than this many
+    /// pixels are invalidated; 0 disables.
+    pub speckle_window_px: usize,
+    pub speckle_range_px: f32,
+    /// Fill invalid pixels along each row with the smaller (farther) of the nearest valid
+    /// disparities on either side: occlusions take the background's depth. Off by default
+    /// because downstream 3D sampling prefers "unknown" over "guessed".
+    pub fill_invalid: bool,
+    /// Bilateral prefilter applied to both views before the census transform.
+    pub prefilter: Option<BilateralParams>,
+}
+
+impl Default for SgmParams {
+    fn default() -> Self {
+        Self {
+            min_disp: 0,
+            num_disp: 128,
+            paths: PathMode::Eight,
+            p1: 10,
+            p2: 120,
+            p2_intensity_scale: Some(8.0),
+            uniqueness_ratio: 5,
+            lr_max_diff_px: Some(1),
+            subpixel: true,
+            median: true,
+            speckle_window_px: 100,
+            speckle_range_px: 2.0,
+            fill_invalid: false,
+            prefilter: None,
+        }
+    }
+}
+
+impl SgmParams {
+    /// Checks every field; the matcher relies on these bounds to avoid overflow.
+    pub fn validate(&self) -> Result<()> {
+        if self.num_disp == 0 || self.num_disp % 16 != 0 {
+            return Err(invalid(
+                "num_disp",
+                format!("must be a positive multiple of 16, got {}", self.num_disp),
+            ));
+        }
+        if self.num_disp > 4096 {
+            return Err(invalid("num_disp", "must be at most 4096"));
+        }
+        if self.min_disp.unsigned_abs() > 1 << 20 {
+            return Err(invalid("min_disp", "magnitude must be below 2^20"));
+        }
+        if self.p1 == 0 {
+            return Err(invalid("p1", "must be positive"));
+        }
+        if self.p2 <= self.p1 || self.p2 > 1000 {
+            return Err(invalid(
+                "p2",
+                format!("must be in p1+1..=1000 (p1 = {}), got {}", self.p1, self.p2),
+            ));
+        }
+        if let Some(g) = self.p2_intensity_scale {
+            if !(g.is_finite() && g > 0.0) {
+                return Err(invalid("p2_intensity_scale", "must be a positive number"));
+            }
+        }
+        if self.uniqueness_ratio >= 100 {
+            return Err(invalid(
+                "uniqueness_ratio",
+                "must be a percentage below 100",
+            ));
+        }
+        if !(self.speckle_range_px.is_finite() && self.speckle_range_px >= 0.0) {
+            return Err(invalid("speckle_range_px", "must be a non-negative number"));
+        }
+        if let Some(b) = &self.prefilter {
+            b.validate()?;
+        }
+        Ok(())
+    }
+
+    /// Jump penalty for each absolute intensity step 0..=255.
+    fn p2_table(&self) -> [i16; 256] {
+        let mut t = [self.p2 as i16; 256];
+        if let Some(g) = self.p2_intensity_scale {
+            for (di, v) in t.iter_mut().enumerate() {
+                let p2 = (self.p2 as f32 * g / (g + di as f32)).round() as i16;
+                *v = p2.max(self.p1 as i16 + 1);
+            }
+        }
+        t
+    }
+}
+
+/// Wall-clock time of each stage of the last [`SgmMatcher::compute`] call (for profiling).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    pub prefilter: Duration,
+    pub census_and_cost: Duration,
+    pub aggregation: Duration,
+    pub winner_take_all: Duration,
+    pub post_filter: Duration,
+}
+
+/// Reusable matcher: keeps its large buffers between frames so a video stream does not pay for
+/// allocating (and page-faulting) a 50-100 MB volume each frame.
+#[derive(Debug)]
+pub struct SgmMatcher {
+    params: SgmParams,
+    p2_table: [i16; 256],
+    cost: Vec<u8>,
+    sum: Vec<i16>,
+    times: StageTimes,
+}
+
+/// Marks "no neighbour" in path buffers; small enough that adding `p1` cannot overflow.
+const SENTINEL: i16 = 0x3FFF;
+/// Cost of disparities whose right-image match falls outside the image.
+const OUT_OF_VIEW_COST: u8 = MAX_CENSUS_COST;
+/// SIMD chunk of disparities (num_disp is a multiple of it).
+const LANES: usize = 16;
+
+impl SgmMatcher {
+    /// Validates `params` once for all later frames.
+    pub fn new(params: SgmParams) -> Result<Self> {
+        params.validate()?;
+        Ok(Self {
+            p2_table: params.p2_table(),
+            params,
+            cost: Vec::new(),
+            sum: Vec::new(),
+            times: StageTimes::default(),
+        })
+    }
+
+    pub fn params(&self) -> &SgmParams {
+        &self.params
+    }
+
+    /// Stage timings of the last successful call to [`SgmMatcher::compute`].
+    pub fn last_stage_times(&self) -> StageTimes {
+        self.times
+    }
+
+    /// Left-view disparity of a rectified pair (rows of the two images must correspond).
+    pub fn compute(&mut self, left: &GrayImage, right: &GrayImage) -> Result<Disparity> {
+        if left.size() != right.size() {
+            return Err(StereoError::SizeMismatch {
+                left: left.size(),
+                right: right.size(),
+            });
+        }
+        let (w, h) = left.size();
+        if w == 0 || h == 0 {
+            return Err(invalid("image size", "images must not be empty"));
+        }
+        let d = self.params.num_disp as usize;
+        let n = w
+            .checked_mul(h)
+            .and_then(|n| n.checked_mul(d))
+            .filter(|&n| n <= 1 << 34)
+            .ok_or_else(|| invalid("image size", "cost volume would not fit in memory"))?;
+        let mut times = StageTimes::default();
+
+        let t = Instant::now();
+        let (left_f, right_f);
+        let (left, right) = match &self.params.prefilter {
+            Some(b) => {
+                let (l, r) =
+                    rayon::join(|| bilateral_filter(left, b), || bilateral_filter(right, b));
+                left_f = l?;
+                right_f = r?;
+                (&left_f, &right_f)
+            }
+            None => (left, right),
+        };
+        times.prefilter = t.elapsed();
+
+        let t = Instant::now();
+        let (census_l, census_r) =
+            rayon::join(|| census_transform(left), || census_transform(right));
+        self.cost.resize(n, 0);
+        cost_volume(
+            &census_l,
+            &census_r,
+            w,
+            d,
+            self.params.min_disp,
+            &mut self.cost,
+        );
+        times.census_and_cost = t.elapsed();
+
+        let t = Instant::now();
+        self.sum.resize(n, 0);
+        aggregate(
+            &self.cost,
+            left,
+            d,
+            self.params.paths,
+            self.params.p1 as i16,
+            &self.p2_table,
+            &mut self.sum,
+        );
+        times.aggregation = t.elapsed();
+
+        let t = Instant::now();
+        let mut disp = winner_take_all(&self.sum, w, h, d, &self.params);
+        times.winner_take_all = t.elapsed();
+
+        let t = Instant::now();
+        if self.params.median {
+            disp = median3x3_valid(&disp, w, h);
+        }
+        if self.params.speckle_window_px > 0 {
+            filter_speckles(
+                &mut disp,
+                w,
+                h,
+                self.params.speckle_window_px,
+                self.params.speckle_range_px,
+            );
+        }
+        if self.params.fill_invalid {
+            fill_background(&mut disp, w);
+        }
+        times.post_filter = t.elapsed();
+        self.times = times;
+        Disparity::new(w, h, disp)
+    }
+}
+
+/// One-shot convenience: left-view disparity of a rectified pair.
+pub fn compute_disparity(
+    left: &GrayImage,
+    right: &GrayImage,
+    params: &SgmParams,
+) -> Result<Disparity> {
+    SgmMatcher::new(params.clone())?.compute(left, right)
+}
+
+// ---------------------------------------------------------------- cost volume
+
+/// `cost[(y*w + x)*d + k]` = Hamming distance between left census at `x` and right census at
+/// `x - (min_disp + k)`, or [`OUT_OF_VIEW_COST`] where that column is outside the image.
+fn cost_volume(cl: &[u64], cr: &[u64], w: usize, d: usize, min_disp: i32, cost: &mut [u8]) {
+    cost.par_chunks_mut(w * d).enumerate().for_each(|(y, out)| {
+        // Right row reversed so that increasing disparity walks forward in memory.
+        let mut rev: Vec<u64> = cr[y * w..(y + 1) * w].to_vec();
+        rev.reverse();
+        let left_row = &cl[y * w..(y + 1) * w];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("popcnt")
+            {
+                // SAFETY: both CPU features were detected just above.
+                unsafe { cost_row_avx2(left_row, &rev, d, min_disp, out) };
+                return;
+            }
+        }
+        cost_row(left_row, &rev, d, min_disp, out);
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,popcnt")]
+unsafe fn cost_row_avx2(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
+    cost_row(left_row, rev, d, min_disp, out)
+}
+
+#[inline(always)]
+fn cost_row(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
+    let w = left_row.len() as i64;
+    for (x, (&c, px)) in left_row.iter().zip(out.chunks_exact_mut(d)).enumerate() {
+        // Right column x - min_disp - k lives at rev[j0 + k], j0 = w - 1 - x + min_disp.
+        let j0 = w - 1 - x as i64 + min_disp as i64;
+        let k_lo = (-j0).clamp(0, d as i64) as usize;
+        let k_hi = (w - j0).clamp(0, d as i64) as usize;
+        px[..k_lo].fill(OUT_OF_VIEW_COST);
+        px[k_hi.max(k_lo)..].fill(OUT_OF_VIEW_COST);
+        if k_hi > k_lo {
+            let start = (j0 + k_lo as i64) as usize;
+            let r = &rev[start..start + (k_hi - k_lo)];
+            for (o, &rc) in px[k_lo..k_hi].iter_mut().zip(r) {
+                *o = (c ^ rc).count_ones() as u8;
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------- aggregation
+
+/// State of one sweep (forward or backward) across the image.
+struct Sweep {
+    w: usize,
+    d: usize,
+    forward: bool,
+    diagonals: bool,
+    p1: i16,
+    p2_table: [i16; 256],
+    /// Path costs on the previous row, per row direction: vertical, diagonal from the pixel
+    /// behind (in scan order), diagonal from the pixel ahead. Each pixel has `d + 2` entries
+    /// with sentinels at both ends so neighbours `k - 1`, `k + 1` need no bounds tests.
+    prev: [Vec<i16>; 3],
+    cur: [Vec<i16>; 3],
+    prev_min: [Vec<i16>; 3],
+    cur_min: [Vec<i16>; 3],
+    horiz_prev: Vec<i16>,
+    horiz_cur: Vec<i16>,
+    zero: Vec<i16>,
+    has_prev_row: bool,
+    prev_image_row: Vec<u8>,
+}
+
+fn padded_path_buffer(pixels: usize, d: usize) -> Vec<i16> {
+    let mut v = vec![0i16; pixels * (d + 2)];
+    for px in v.chunks_exact_mut(d + 2) {
+        px[0] = SENTINEL;
+        px[d + 1] = SENTINEL;
+    }
+    v
+}
+
+impl Sweep {
+    fn new(
+        w: usize,
+        d: usize,
+        forward: bool,
+        diagonals: bool,
+        p1: i16,
+        p2_table: &[i16; 256],
+    ) -> Self {
+        let rows = if diagonals { 3 } else { 1 };
+        let buf = |n: usize| padded_path_buffer(n, d);
+        let mk = |i: usize| if i < rows { buf(w) } else { Vec::new() };
+        let mins = |i: usize| if i < rows { vec![0i16; w] } else { Vec::new() };
+        Self {
+            w,
+            d,
+            forward,
+            diagonals,
+            p1,
+            p2_table: *p2_table,
+            prev: [mk(0), mk(1), mk(2)],
+            cur: [mk(0), mk(1), mk(2)],
+            prev_min: [mins(0), mins(1), mins(2)],
+            cur_min: [mins(0), mins(1), mins(2)],
+            horiz_prev: buf(1),
+            horiz_cur: buf(1),
+            zero: buf(1),
+            has_prev_row: false,
+            prev_image_row: vec![0; w],
+        }
+    }
+
+    /// Runs the sweep over `rows` (in sweep order); `sums` holds those rows' sums contiguously
+    /// starting at image row `first_row`. `accumulate` adds onto stored sums instead of
+    /// overwriting them.
+    fn run(
+        &mut self,
+        rows: &[usize],
+        first_row: usize,
+        cost: &[u8],
+        img: &GrayImage,
+        sums: &mut [i16],
+        accumulate: bool,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 was detected just above.
+                unsafe { self.run_avx2(rows, first_row, cost, img, sums, accumulate) };
+                return;
+            }
+        }
+        self.run_impl(rows, first_row, cost, img, sums, accumulate)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(
+        &mut self,
+        rows: &[usize],
+        first_row: usize,
+        cost: &[u8],
+        img: &GrayImage,
+        sums: &mut [i16],
+        accumulate: bool,
+    ) {
+        self.run_impl(rows, first_row, cost, img, sums, accumulate)
+    }
+
+    #[inline(always)]
+    fn run_impl(
+        &mut self,
+        rows: &[usize],
+        first_row: usize,
+        cost: &[u8],
+        img: &GrayImage,
+        sums: &mut [i16],
+        accumulate: bool,
+    ) {
+        let wd = self.w * self.d;
+        for &y in rows {
+            let cost_row = &cost[y * wd..(y + 1) * wd];
+            let sum_row = &mut sums[(y - first_row) * wd..(y - first_row + 1) * wd];
+            if self.diagonals {
+                self.row::<4>(cost_row, img.row(y), sum_row, accumulate);
+            } else {
+                self.row::<2>(cost_row, img.row(y), sum_row, accumulate);
+            }
+            self.prev_image_row.copy_from_slice(img.row(y));
+            self.has_prev_row = true;
+        }
+    }
+
+    /// One image row: `N` = 2 (horizontal + vertical) or 4 (plus both diagonals).
+    #[inline(always)]
+    fn row<const N: usize>(
+        &mut self,
+        cost_row: &[u8],
+        img_row: &[u8],
+        sum_row: &mut [i16],
+        accumulate: bool,
+    ) {
+        let (w, d) = (self.w, self.d);
+        let s = d + 2;
+        let step: isize = if self.forward { 1 } else { -1 };
+        let [prev_v, prev_a, prev_b] = &self.prev;
+        let [cur_v, cur_a, cur_b] = &mut self.cur;
+        let [pmin_v, pmin_a, pmin_b] = &self.prev_min;
+        let [cmin_v, cmin_a, cmin_b] = &mut self.cur_min;
+        let zero = &self.zero[..];
+        let has_prev = self.has_prev_row;
+        let prev_img = &self.prev_image_row;
+        let mut horiz_min = 0i16;
+        for i in 0..w {
+            let x = if self.forward { i } else { w - 1 - i };
+            let ix = img_row[x];
+            let c = &cost_row[x * d..(x + 1) * d];
+            let sum = &mut sum_row[x * d..(x + 1) * d];
+
+            // Horizontal path from the previous pixel in scan order.
+            let (h_prev, h_min, h_p2) = if i == 0 {
+                (zero, 0, 0)
+            } else {
+                let xb = (x as isize - step) as usize;
+                (
+                    &self.horiz_prev[..],
+                    horiz_min,
+                    self.p2_table[ix.abs_diff(img_row[xb]) as usize],
+                )
+            };
+            // Vertical path from the previous row.
+            let (v_prev, v_min, v_p2) = if has_prev {
+                (
+                    &prev_v[x * s..(x + 1) * s],
+                    pmin_v[x],
+                    self.p2_table[ix.abs_diff(prev_img[x]) as usize],
+                )
+            } else {
+                (zero, 0, 0)
+            };
+            let out_v = &mut cur_v[x * s..(x + 1) * s];
+            let mins: [i16; N];
+            if N == 4 {
+                let xa = x as isize - step;
+                let xb = x as isize + step;
+                let p2_table = &self.p2_table;
+                let ctx = DiagContext {
+                    has_prev,
+                    w,
+                    s,
+                    zero,
+                    p2_table,
+                    prev_img,
+                    ix,
+                };
+                let (a_prev, a_min, a_p2) = ctx.prev(prev_a, pmin_a, xa);
+                let (b_prev, b_min, b_p2) = ctx.prev(prev_b, pmin_b, xb);
+                let out_a = &mut cur_a[x * s..(x + 1) * s];
+                let out_b = &mut cur_b[x * s..(x + 1) * s];
+                let m = update_paths::<4>(
+                    c,
+                    [h_prev, v_prev, a_prev, b_prev],
+                    [h_min, v_min, a_min, b_min],
+                    [h_p2, v_p2, a_p2, b_p2],
+                    self.p1,
+                    [&mut self.horiz_cur, out_v, out_a, out_b],
+                    sum,
+                    accumulate,
+                );
+                cmin_a[x] = m[2];
+                cmin_b[x] = m[3];
+                mins = std::array::from_fn(|j| m[j]);
+            } else {
+                let m = update_paths::<2>(
+                    c,
+                    [h_prev, v_prev],
+                    [h_min, v_min],
+                    [h_p2, v_p2],
+                    self.p1,
+                    [&mut self.horiz_cur, out_v],
+                    sum,
+                    accumulate,
+                );
+                mins = std::array::from_fn(|j| m[j]);
+            }
+            horiz_min = mins[0];
+            cmin_v[x] = mins[1];
+            std::mem::swap(&mut self.horiz_prev, &mut self.horiz_cur);
+        }
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        std::mem::swap(&mut self.prev_min, &mut self.cur_min);
+    }
+}
+
+/// What a diagonal path needs to find its predecessor on the previous row.
+struct DiagContext<'a> {
+    has_prev: bool,
+    w: usize,
+    s: usize,
+    zero: &'a [i16],
+    p2_table: &'a [i16; 256],
+    prev_img: &'a [u8],
+    ix: u8,
+}
+
+impl<'a> DiagContext<'a> {
+    /// Predecessor path costs, their minimum and the jump penalty; a path start (outside the
+    /// image) gets the zero buffer.
+    #[inline(always)]
+    fn prev(&self, buf: &'a [i16], pmin: &[i16], xn: isize) -> (&'a [i16], i16, i16) {
+        if self.has_prev && xn >= 0 && (xn as usize) < self.w {
+            let xn = xn as usize;
+            let p2 = self.p2_table[self.ix.abs_diff(self.prev_img[xn]) as usize];
+            (&buf[xn * self.s..(xn + 1) * self.s], pmin[xn], p2)
+        } else {
+            (self.zero, 0, 0)
+        }
+    }
+}
+
+/// Hirschmüller's recursion for `N` paths at one pixel:
+/// `L(k) = C(k) + min(Lp(k), Lp(k±1) + P1, min Lp + P2) - min Lp`, summed into `sum`.
+/// Path start pixels pass an all-zero `prev` with `prev_min = 0`, which yields `L = C`.
+/// Returns each path's minimum over disparities (needed by the next pixel on that path).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn update_paths<const N: usize>(
+    cost: &[u8],
+    prev: [&[i16]; N],
+    prev_min: [i16; N],
+    p2: [i16; N],
+    p1: i16,
+    out: [&mut [i16]; N],
+    sum: &mut [i16],
+    accumulate: bool,
+) -> [i16; N] {
+    let d = cost.len();
+    let mut mins = [[i16::MAX; LANES]; N];
+    for c0 in (0..d).step_by(LANES) {
+        let cst: &[u8; LANES] = cost[c0..c0 + LANES].try_into().expect("lane chunk");
+        let mut acc = [0i16; LANES];
+        if accumulate {
+            acc.copy_from_slice(&sum[c0..c0 + LANES]);
+        }
+        for j in 0..N {
+            let p: &[i16; LANES + 2] = prev[j][c0..c0 + LANES + 2].try_into().expect("lane chunk");
+            let base = prev_min[j].wrapping_add(p2[j]);
+            let o: &mut [i16; LANES] = (&mut out[j][c0 + 1..c0 + 1 + LANES])
+                .try_into()
+                .expect("lane chunk");
+            let mj = &mut mins[j];
+            for k in 0..LANES {
+                let m = p[k + 1]
+                    .min(p[k].wrapping_add(p1))
+                    .min(p[k + 2].wrapping_add(p1))
+                    .min(base);
+                let v = m.wrapping_sub(prev_min[j]).wrapping_add(cst[k] as i16);
+                o[k] = v;
+                acc[k] = acc[k].wrapping_add(v);
+                mj[k] = mj[k].min(v);
+            }
+        }
+        sum[c0..c0 + LANES].copy_from_slice(&acc);
+    }
+    std::array::from_fn(|j| mins[j].iter().copied().fold(i16::MAX, i16::min))
+}
+
+/// Fills `sum` with the aggregated cost over all paths of `mode`.
+fn aggregate(
+    cost: &[u8],
+    img: &GrayImage,
+    d: usize,
+    mode: PathMode,
+    p1: i16,
+    p2_table: &[i16; 256],
+    sum: &mut [i16],
+) {
+    let (w, h) = img.size();
+    let diagonals = mode == PathMode::Eight;
+    let mid = h / 2;
+    let mut fwd = Sweep::new(w, d, true, diagonals, p1, p2_table);
+    let mut bwd = Sweep::new(w, d, false, diagonals, p1, p2_table);
+    let (top, bottom) = sum.split_at_mut(mid * w * d);
+    let fwd_first: Vec<usize> = (0..mid).collect();
+    let fwd_second: Vec<usize> = (mid..h).collect();
+    let bwd_first: Vec<usize> = (mid..h).rev().collect();
+    let bwd_second: Vec<usize> = (0..mid).rev().collect();
+    // Phase 1: each sweep stores sums on its own half.
+    rayon::join(
+        || fwd.run(&fwd_first, 0, cost, img, top, false),
+        || bwd.run(&bwd_first, mid, cost, img, bottom, false),
+    );
+    // Phase 2: each continues into the other half, adding.
+    rayon::join(
+        || fwd.run(&fwd_second, mid, cost, img, bottom, true),
+        || bwd.run(&bwd_second, 0, cost, img, top, true),
+    );
+}
+
+// ---------------------------------------------------------------- winner take all
+
+/// Per row: best disparity with uniqueness test and subpixel, right-view best disparity, and
+/// the left-right check. Returns disparities in pixels, `+inf` where invalid.
+fn winner_take_all(sum: &[i16], w: usize, h: usize, d: usize, params: &SgmParams) -> Vec<f32> {
+    let mut out = vec![f32::INFINITY; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, out_row)| {
+        let s = &sum[y * w * d..(y + 1) * w * d];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 was detected just above.
+                unsafe { wta_row_avx2(s, w, d, params, out_row) };
+                return;
+            }
+        }
+        wta_row(s, w, d, params, out_row);
+    });
+    let _ = h;
+    out
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn wta_row_avx2(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32]) {
+    wta_row(s, w, d, params, out_row)
+}
+
+#[inline(always)]
+fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32]) {
+    let min_disp = params.min_disp as i64;
+    // Right-view winners, indexed by reversed right column j = w - 1 - xr so that for a left
+    // pixel x the disparities k map to consecutive j.
+    let mut r_cost = vec![i16::MAX; w];
+    let mut r_k = vec![u16::MAX; w];
+    let mut left_k = vec![u16::MAX; w];
+    let uniq = params.uniqueness_ratio as i32;
+    for x in 0..w {
+        let px = &s[x * d..(x + 1) * d];
+        let best_cost = px.iter().copied().fold(i16::MAX, i16::min);
+        let best = px.iter().position(|&v| v == best_cost).unwrap_or(0);
+        // Uniqueness: every disparity away from the winner must be clearly worse.
+        let unique = if uniq > 0 {
+            let lo = px[..best.saturating_sub(1)]
+                .iter()
+                .copied()
+                .fold(i16::MAX, i16::min);
+            let hi = px[(best + 2).min(d)..]
+                .iter()
+                .copied()
+                .fold(i16::MAX, i16::min);
+            let second = lo.min(hi) as i32;
+            second == i16::MAX as i32 || second * (100 - uniq) >= best_cost as i32 * 100
+        } else {
+            true
+        };
+        if unique {
+            left_k[x] = best as u16;
+            let mut disp = (min_disp + best as i64) as f32;
+            if params.subpixel && best > 0 && best + 1 < d {
+                let (a, b, c) = (px[best - 1] as f32, px[best] as f32, px[best + 1] as f32);
+                let denom = a + c - 2.0 * b;
+                if denom > 0.0 {
+                    disp += (a - c) / (2.0 * denom);
+                }
+            }
+            out_row[x] = disp;
+        }
+        if params.lr_max_diff_px.is_some() {
+            // Candidates k in [k_lo, k_hi) have right column inside the image.
+            let j0 = w as i64 - 1 - x as i64 + min_disp;
+            let k_lo = (-j0).clamp(0, d as i64) as usize;
+            let k_hi = (w as i64 - j0).clamp(0, d as i64) as usize;
+            if k_hi > k_lo {
+                let start = (j0 + k_lo as i64) as usize;
+                let rc = &mut r_cost[start..start + (k_hi - k_lo)];
+                let rk = &mut r_k[start..start + (k_hi - k_lo)];
+                for (k, ((&v, c), kk)) in px[k_lo..k_hi]
+                    .iter()
+                    .zip(rc.iter_mut())
+                    .zip(rk.iter_mut())
+                    .enumerate()
+                {
+                    let better = v < *c;
+                    *c = if better { v } else { *c };
+                    *kk = if better { (k + k_lo) as u16 } else { *kk };
+                }
+            }
+        }
+    }
+    if let Some(max_diff) = params.lr_max_diff_px {
+        for x in 0..w {
+            let k = left_k[x];
+            if k == u16::MAX {
+                continue;
+            }
+            let xr = x as i64 - (min_disp + k as i64);
+            let consistent = xr >= 0 && xr < w as i64 && {
+                let kr = r_k[w - 1 - xr as usize];
+                kr != u16::MAX && (kr as i64 - k as i64).unsigned_abs() <= max_diff as u64
+            };
+            if !consistent {
+                out_row[x] = f32::INFINITY;
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------- post filters
+
+/// 3x3 median over the valid values of each valid pixel's neighbourhood; invalid stays invalid.
+fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let mut out = vec![f32::INFINITY; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let mut vals = [0f32; 9];
+        for (x, o) in row.iter_mut().enumerate() {
+            let centre = disp[y * w + x];
+            if !centre.is_finite() {
+                continue;
+            }
+            let mut n = 0;
+            for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                    let v = disp[yy * w + xx];
+                    if v.is_finite() {
+                        vals[n] = v;
+                        n += 1;
+                    }
+                }
+            }
+            let v = &mut vals[..n];
+            v.sort_unstable_by(f32::total_cmp);
+            *o = if n % 2 == 1 {
+                v[n / 2]
+            } else {
+                0.5 * (v[n / 2 - 1] + v[n / 2])
+            };
+        }
+    });
+    out
+}
+
+/// Invalidates 4-connected regions of similar disparity smaller than `max_size` pixels.
+fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_px: f32) {
+    const UNSEEN: u32 = u32::MAX;
+    let mut label = vec![UNSEEN; w * h];
+    let mut stack = Vec::new();
+    let mut region = Vec::new();
+    let mut next_label = 0u32;
+    for start in 0..w * h {
+        if label[start] != UNSEEN || !disp[start].is_finite() {
+            continue;
+        }
+        label[start] = next_label;
+        stack.push(start);
+        region.clear();
+        while let Some(p) = stack.pop() {
+            region.push(p);
+            let (x, y) = (p % w, p / w);
+            let v = disp[p];
+            let mut visit = |q: usize| {
+                if label[q] == UNSEEN && disp[q].is_finite() && (disp[q] - v).abs() <= range_px {
+                    label[q] = next_label;
+                    stack.push(q);
+                }
+            };
+            if x > 0 {
+                visit(p - 1);
+            }
+            if x + 1 < w {
+                visit(p + 1);
+            }
+            if y > 0 {
+                visit(p - w);
+            }
+            if y + 1 < h {
+                visit(p + w);
+            }
+        }
+        if region.len() < max_size {
+            for &p in &region {
+                disp[p] = f32::INFINITY;
+            }
+        }
+        next_label += 1;
+    }
+}
+
+/// Fills each run of invalid pixels in a row with the smaller of the valid values bounding it.
+fn fill_background(disp: &mut [f32], w: usize) {
+    for row in disp.chunks_exact_mut(w) {
+        let mut x = 0;
+        while x < w {
+            if row[x].is_finite() {
+                x += 1;
+                continue;
+            }
+            let start = x;
+            while x < w && !row[x].is_finite() {
+                x += 1;
+            }
+            let left = if start > 0 {
+                row[start - 1]
+            } else {
+                f32::INFINITY
+            };
+            let right = if x < w { row[x] } else { f32::INFINITY };
+            let fill = left.min(right);
+            if fill.is_finite() {
+                row[start..x].fill(fill);
+            }
+        }
+    }
+}

@@ -1,0 +1,241 @@
+//! SGM on synthetic pairs with known disparity, including negative ranges, and input errors.
+
+use stereo::{compute_disparity, GrayImage, PathMode, SgmMatcher, SgmParams, StereoError};
+
+/// Deterministic random texture, blurred a little so subpixel interpolation has slopes.
+fn texture(w: usize, h: usize, seed: u32) -> Vec<u8> {
+    let mut s = seed;
+    let raw: Vec<u8> = (0..w * h)
+        .map(|_| {
+            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            (s >> 24) as u8
+        })
+        .collect();
+    (0..w * h)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let mut acc = 0u32;
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                acc += raw[((y + dy) % h) * w + (x + dx) % w] as u32;
+            }
+            (acc / 4) as u8
+        })
+        .collect()
+}
+
+/// Left and right views of a fronto-parallel textured plane with disparity `shift_px`
+/// (`x_right = x_left - shift_px`).
+fn shifted_pair(w: usize, h: usize, shift_px: i32) -> (GrayImage, GrayImage) {
+    let pad = 64usize;
+    let tw = w + 2 * pad;
+    let tex = texture(tw, h, 7);
+    let view = |offset: i32| {
+        let data = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (x, y)))
+            .map(|(x, y)| tex[y * tw + (x as i32 + pad as i32 + offset) as usize])
+            .collect();
+        GrayImage::new(w, h, data).unwrap()
+    };
+    // Right pixel x_r shows the texture point that the left shows at x_r + shift.
+    (view(0), view(shift_px))
+}
+
+fn share_near(disp: &stereo::Disparity, expected: f32, tol: f32) -> (f64, f64) {
+    let valid: Vec<f32> = disp
+        .data()
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
+    let good = valid
+        .iter()
+        .filter(|v| (**v - expected).abs() <= tol)
+        .count();
+    (disp.density(), good as f64 / valid.len().max(1) as f64)
+}
+
+#[test]
+fn negative_disparity_range_finds_negative_shift() {
+    let (l, r) = shifted_pair(160, 80, -8);
+    for paths in [PathMode::Eight, PathMode::Four] {
+        let params = SgmParams {
+            min_disp: -16,
+            num_disp: 32,
+            paths,
+            ..SgmParams::default()
+        };
+        let disp = compute_disparity(&l, &r, &params).unwrap();
+        let (density, good) = share_near(&disp, -8.0, 0.25);
+        assert!(density > 0.85, "{paths:?}: density {density}");
+        assert!(good > 0.99, "{paths:?}: share within 0.25 px of -8: {good}");
+        // The right-hand border where x - d leaves the right image must not be matched.
+        assert!(disp.get(159, 40).is_none());
+    }
+}
+
+#[test]
+fn positive_shift_with_offset_range() {
+    let (l, r) = shifted_pair(160, 80, 21);
+    let params = SgmParams {
+        min_disp: 10,
+        num_disp: 16,
+        ..SgmParams::default()
+    };
+    let disp = compute_disparity(&l, &r, &params).unwrap();
+    let (density, good) = share_near(&disp, 21.0, 0.25);
+    assert!(
+        density > 0.8 && good > 0.99,
+        "density {density}, good {good}"
+    );
+    // Pixels with x < d have no match in the right view.
+    assert!((0..10).all(|x| disp.get(x, 40).is_none()));
+}
+
+#[test]
+fn shift_outside_range_is_not_reported_as_a_match_inside_it() {
+    // True disparity 40, searched 0..16: whatever survives must not claim 40 and the
+    // consistency checks should reject most pixels.
+    let (l, r) = shifted_pair(160, 80, 40);
+    let disp = compute_disparity(
+        &l,
+        &r,
+        &SgmParams {
+            num_disp: 16,
+            ..SgmParams::default()
+        },
+    )
+    .unwrap();
+    assert!(disp.density() < 0.2, "density {}", disp.density());
+}
+
+#[test]
+fn results_are_deterministic_and_matcher_reuse_is_exact() {
+    let (l, r) = shifted_pair(128, 64, 5);
+    let params = SgmParams {
+        num_disp: 16,
+        ..SgmParams::default()
+    };
+    let a = compute_disparity(&l, &r, &params).unwrap();
+    let mut m = SgmMatcher::new(params).unwrap();
+    let (l2, r2) = shifted_pair(96, 48, 3);
+    let _ = m.compute(&l2, &r2).unwrap();
+    let b = m.compute(&l, &r).unwrap();
+    assert_eq!(a.data().len(), b.data().len());
+    assert!(a
+        .data()
+        .iter()
+        .zip(b.data())
+        .all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
+fn size_mismatch_is_a_structured_error() {
+    let l = GrayImage::filled(64, 32, 0);
+    let r = GrayImage::filled(63, 32, 0);
+    match compute_disparity(&l, &r, &SgmParams::default()) {
+        Err(StereoError::SizeMismatch { left, right }) => {
+            assert_eq!(left, (64, 32));
+            assert_eq!(right, (63, 32));
+        }
+        other => panic!("expected SizeMismatch, got {other:?}"),
+    }
+}
+
+#[test]
+fn bad_parameters_are_rejected_by_name() {
+    let bad = [
+        (
+            SgmParams {
+                num_disp: 0,
+                ..SgmParams::default()
+            },
+            "num_disp",
+        ),
+        (
+            SgmParams {
+                num_disp: 24,
+                ..SgmParams::default()
+            },
+            "num_disp",
+        ),
+        (
+            SgmParams {
+                p1: 0,
+                ..SgmParams::default()
+            },
+            "p1",
+        ),
+        (
+            SgmParams {
+                p1: 50,
+                p2: 50,
+                ..SgmParams::default()
+            },
+            "p2",
+        ),
+        (
+            SgmParams {
+                p2: 5000,
+                ..SgmParams::default()
+            },
+            "p2",
+        ),
+        (
+            SgmParams {
+                uniqueness_ratio: 100,
+                ..SgmParams::default()
+            },
+            "uniqueness_ratio",
+        ),
+        (
+            SgmParams {
+                p2_intensity_scale: Some(-1.0),
+                ..SgmParams::default()
+            },
+            "p2_intensity_scale",
+        ),
+        (
+            SgmParams {
+                speckle_range_px: f32::NAN,
+                ..SgmParams::default()
+            },
+            "speckle_range_px",
+        ),
+    ];
+    for (params, field) in bad {
+        match SgmMatcher::new(params) {
+            Err(StereoError::InvalidParameter { name, .. }) => assert_eq!(name, field),
+            other => panic!("expected InvalidParameter({field}), got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn missing_image_file_error_names_the_file() {
+    let err = stereo::load_gray("/nonexistent/dir/left_0001.png").unwrap_err();
+    assert!(matches!(err, StereoError::ImageRead { .. }));
+    assert!(err.to_string().contains("left_0001.png"), "{err}");
+}
+
+#[test]
+fn corrupt_image_file_error_names_the_file() {
+    let dir = std::env::temp_dir().join(format!("stereo_corrupt_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("broken.png");
+    std::fs::write(&p, b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    let err = stereo::load_gray(&p).unwrap_err();
+    assert!(err.to_string().contains("broken.png"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn pixel_buffer_length_is_checked() {
+    assert!(matches!(
+        GrayImage::new(4, 4, vec![0; 15]),
+        Err(StereoError::BufferLength {
+            expected: 16,
+            got: 15,
+            ..
+        })
+    ));
+}
