@@ -6,7 +6,8 @@
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
 //! the last run, and the share of ground-truth pixels missing or off by more than 2 px.
-//! `--dump DIR` writes the resized inputs (`left.png`, `right.png`) and ground truth
+//! `--dump DIR` writes the resized inputs (`left.png`, `right.png`, and colour
+//! `left_rgb.png`, `right_rgb.png`) and ground truth
 //! (`gt.pfm`) plus our disparities (`sgm8.pfm`, `sgm4.pfm`) so that `bench/compare_sgm.sh` can
 //! run OpenCV on exactly the same pixels.
 
@@ -84,6 +85,11 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
         std::fs::create_dir_all(dir)?;
         stereo::image::save_gray_png(dir.join("left.png"), &left)?;
         stereo::image::save_gray_png(dir.join("right.png"), &right)?;
+        // Colour views too: OpenCV's reference settings (P1 = 8*3*25) are for 3 channels.
+        for (side, file) in [("left", "aloeL.jpg"), ("right", "aloeR.jpg")] {
+            let rgb = stereo::load_rgb(a.data.join(file))?.resize_area(w, h)?;
+            stereo::image::save_rgb_png(dir.join(format!("{side}_rgb.png")), &rgb)?;
+        }
         write_pfm(dir.join("gt.pfm"), &gt)?;
     }
     println!(

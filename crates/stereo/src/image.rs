@@ -260,16 +260,34 @@ pub fn load_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
 
 /// Saves a grayscale image as PNG (temp file + rename).
 pub fn save_gray_png(path: impl AsRef<Path>, img: &GrayImage) -> Result<()> {
+    save_png(
+        path.as_ref(),
+        img.data(),
+        img.size(),
+        image::ExtendedColorType::L8,
+    )
+}
+
+/// Saves an RGB image as PNG (temp file + rename).
+pub fn save_rgb_png(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
+    save_png(
+        path.as_ref(),
+        img.data(),
+        img.size(),
+        image::ExtendedColorType::Rgb8,
+    )
+}
+
+fn save_png(
+    path: &Path,
+    data: &[u8],
+    (w, h): (usize, usize),
+    colour: image::ExtendedColorType,
+) -> Result<()> {
     use image::ImageEncoder;
-    let path = path.as_ref();
     let mut bytes = Vec::new();
     image::codecs::png::PngEncoder::new(&mut bytes)
-        .write_image(
-            img.data(),
-            img.width() as u32,
-            img.height() as u32,
-            image::ExtendedColorType::L8,
-        )
+        .write_image(data, w as u32, h as u32, colour)
         .map_err(|source| StereoError::ImageWrite {
             path: path.to_path_buf(),
             source,
