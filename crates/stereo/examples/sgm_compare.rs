@@ -105,22 +105,30 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
             ..a.params.clone()
         })?;
         let mut times = Vec::with_capacity(a.runs);
+        let cpu0 = process_cpu_s();
         let mut disp = matcher.compute(&left, &right)?; // warm-up: buffers, page faults
         for _ in 0..a.runs {
             let t = Instant::now();
             disp = matcher.compute(&left, &right)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        let cpu_ms = cpu0
+            .zip(process_cpu_s())
+            .map(|(a0, a1)| (a1 - a0) * 1e3 / a.runs as f64);
         times.sort_by(f64::total_cmp);
         let median_ms = times[times.len() / 2];
+        let min_ms = times[0];
         let acc = evaluate(&disp, &gt, 2.0)?;
         let st = matcher.last_stage_times();
         println!(
-            "RESULT {name} ms_per_frame {median_ms:.1} bad2_percent {:.2} density_percent {:.2} bad2_filled_percent {:.2}",
+            "RESULT {name} ms_per_frame {median_ms:.1} min_ms {min_ms:.1} bad2_percent {:.2} density_percent {:.2} bad2_filled_percent {:.2}",
             100.0 * acc.bad_fraction,
             100.0 * acc.density,
             100.0 * acc.bad_fraction_of_filled
         );
+        if let Some(cpu) = cpu_ms {
+            println!("  cpu ms per frame (all threads): {cpu:.1}");
+        }
         println!(
             "  stages ms: prefilter {:.1} census+cost {:.1} aggregation {:.1} wta {:.1} post {:.1}",
             st.prefilter.as_secs_f64() * 1e3,
@@ -134,6 +142,19 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     Ok(())
+}
+
+/// CPU seconds spent by all threads of this process so far (Linux schedstat, ns resolution):
+/// less disturbed than wall time when other jobs share the cores. Idle rayon workers spin for
+/// a while, so with several threads this overstates the work; run with RAYON_NUM_THREADS=1
+/// to compare code versions.
+fn process_cpu_s() -> Option<f64> {
+    let mut ns = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
+        ns += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(ns as f64 * 1e-9)
 }
 
 fn main() -> ExitCode {

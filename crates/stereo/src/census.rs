@@ -34,18 +34,26 @@ pub fn census_transform(img: &GrayImage) -> Vec<u64> {
             *v = src[px.saturating_sub(rx).min(w - 1)];
         }
     }
-    // Vectorises over x: one pass over the row per neighbour offset.
+    // Vectorises over x: one pass over the row per neighbour offset, building the code in
+    // 16-bit pieces (16 lanes per AVX2 register instead of 4 for u64).
+    let offsets: Vec<(usize, usize)> = (0..CENSUS_HEIGHT)
+        .flat_map(|dy| (0..CENSUS_WIDTH).map(move |dx| (dx, dy)))
+        .filter(|&(dx, dy)| !(dx == rx && dy == ry))
+        .collect();
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let centre = &padded[(y + ry) * pw + rx..(y + ry) * pw + rx + w];
-        for dy in 0..CENSUS_HEIGHT {
-            for dx in 0..CENSUS_WIDTH {
-                if dy == ry && dx == rx {
-                    continue;
-                }
+        let mut piece = vec![0u16; w];
+        for group in offsets.chunks(16) {
+            piece.fill(0);
+            for &(dx, dy) in group {
                 let line = &padded[(y + dy) * pw + dx..(y + dy) * pw + dx + w];
-                for ((code, &v), &c) in row.iter_mut().zip(line).zip(centre) {
-                    *code = (*code << 1) | u64::from(v < c);
+                for ((p, &v), &c) in piece.iter_mut().zip(line).zip(centre) {
+                    *p = (*p << 1) | u16::from(v < c);
                 }
+            }
+            let bits = group.len() as u32;
+            for (code, &p) in row.iter_mut().zip(&piece) {
+                *code = (*code << bits) | u64::from(p);
             }
         }
     });

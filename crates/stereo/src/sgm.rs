@@ -171,8 +171,6 @@ pub struct SgmMatcher {
 const SENTINEL: i16 = 0x3FFF;
 /// Cost of disparities whose right-image match falls outside the image.
 const OUT_OF_VIEW_COST: u8 = MAX_CENSUS_COST;
-/// SIMD chunk of disparities (num_disp is a multiple of it).
-const LANES: usize = 16;
 
 impl SgmMatcher {
     /// Validates `params` once for all later frames.
@@ -611,35 +609,48 @@ fn update_paths<const N: usize>(
     sum: &mut [i16],
     accumulate: bool,
 ) -> [i16; N] {
-    let d = cost.len();
-    let mut mins = [[i16::MAX; LANES]; N];
-    for c0 in (0..d).step_by(LANES) {
-        let cst: &[u8; LANES] = cost[c0..c0 + LANES].try_into().expect("lane chunk");
-        let mut acc = [0i16; LANES];
-        if accumulate {
-            acc.copy_from_slice(&sum[c0..c0 + LANES]);
-        }
-        for j in 0..N {
-            let p: &[i16; LANES + 2] = prev[j][c0..c0 + LANES + 2].try_into().expect("lane chunk");
-            let base = prev_min[j].wrapping_add(p2[j]);
-            let o: &mut [i16; LANES] = (&mut out[j][c0 + 1..c0 + 1 + LANES])
-                .try_into()
-                .expect("lane chunk");
-            let mj = &mut mins[j];
-            for k in 0..LANES {
-                let m = p[k + 1]
-                    .min(p[k].wrapping_add(p1))
-                    .min(p[k + 2].wrapping_add(p1))
-                    .min(base);
-                let v = m.wrapping_sub(prev_min[j]).wrapping_add(cst[k] as i16);
-                o[k] = v;
-                acc[k] = acc[k].wrapping_add(v);
-                mj[k] = mj[k].min(v);
-            }
-        }
-        sum[c0..c0 + LANES].copy_from_slice(&acc);
+    let mut mins = [0i16; N];
+    for j in 0..N {
+        mins[j] = if j == 0 && !accumulate {
+            path_step::<false>(cost, prev[j], out[j], sum, prev_min[j], p1, p2[j])
+        } else {
+            path_step::<true>(cost, prev[j], out[j], sum, prev_min[j], p1, p2[j])
+        };
     }
-    std::array::from_fn(|j| mins[j].iter().copied().fold(i16::MAX, i16::min))
+    mins
+}
+
+/// One path, one pixel, all disparities: a straight loop over `k` that LLVM vectorises (every
+/// slice is cut to the same length so bounds checks vanish). `ADD` adds into `sum`, otherwise
+/// overwrites it.
+#[inline(always)]
+fn path_step<const ADD: bool>(
+    cost: &[u8],
+    prev: &[i16],
+    out: &mut [i16],
+    sum: &mut [i16],
+    prev_min: i16,
+    p1: i16,
+    p2: i16,
+) -> i16 {
+    let d = cost.len();
+    let (lo, mid, hi) = (&prev[..d], &prev[1..d + 1], &prev[2..d + 2]);
+    let out = &mut out[1..d + 1];
+    let sum = &mut sum[..d];
+    let base = prev_min.wrapping_add(p2);
+    let mut m = i16::MAX;
+    for k in 0..d {
+        let v = mid[k]
+            .min(lo[k].wrapping_add(p1))
+            .min(hi[k].wrapping_add(p1))
+            .min(base)
+            .wrapping_sub(prev_min)
+            .wrapping_add(cost[k] as i16);
+        out[k] = v;
+        sum[k] = if ADD { sum[k].wrapping_add(v) } else { v };
+        m = m.min(v);
+    }
+    m
 }
 
 /// Fills `sum` with the aggregated cost over all paths of `mode`.
@@ -707,14 +718,21 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
     let min_disp = params.min_disp as i64;
     // Right-view winners, indexed by reversed right column j = w - 1 - xr so that for a left
     // pixel x the disparities k map to consecutive j.
-    let mut r_cost = vec![i16::MAX; w];
-    let mut r_k = vec![u16::MAX; w];
+    // Winners packed as (cost << 16 | k) so that a plain min keeps the best.
+    let mut r_key = vec![u32::MAX; w];
     let mut left_k = vec![u16::MAX; w];
     let uniq = params.uniqueness_ratio as i32;
     for x in 0..w {
         let px = &s[x * d..(x + 1) * d];
-        let best_cost = px.iter().copied().fold(i16::MAX, i16::min);
-        let best = px.iter().position(|&v| v == best_cost).unwrap_or(0);
+        // Cost in the high half, index in the low half: one vectorisable min gives the lowest
+        // cost and, on ties, the smallest disparity. Sums are never negative.
+        let key = px
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| ((v as u32) << 16) | k as u32)
+            .fold(u32::MAX, u32::min);
+        let best = (key & 0xFFFF) as usize;
+        let best_cost = (key >> 16) as i16;
         // Uniqueness: every disparity away from the winner must be clearly worse.
         let unique = if uniq > 0 {
             let lo = px[..best.saturating_sub(1)]
@@ -749,17 +767,9 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
             let k_hi = (w as i64 - j0).clamp(0, d as i64) as usize;
             if k_hi > k_lo {
                 let start = (j0 + k_lo as i64) as usize;
-                let rc = &mut r_cost[start..start + (k_hi - k_lo)];
-                let rk = &mut r_k[start..start + (k_hi - k_lo)];
-                for (k, ((&v, c), kk)) in px[k_lo..k_hi]
-                    .iter()
-                    .zip(rc.iter_mut())
-                    .zip(rk.iter_mut())
-                    .enumerate()
-                {
-                    let better = v < *c;
-                    *c = if better { v } else { *c };
-                    *kk = if better { (k + k_lo) as u16 } else { *kk };
+                let rk = &mut r_key[start..start + (k_hi - k_lo)];
+                for (k, (&v, key)) in px[k_lo..k_hi].iter().zip(rk.iter_mut()).enumerate() {
+                    *key = (*key).min(((v as u32) << 16) | (k + k_lo) as u32);
                 }
             }
         }
@@ -772,8 +782,9 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
             }
             let xr = x as i64 - (min_disp + k as i64);
             let consistent = xr >= 0 && xr < w as i64 && {
-                let kr = r_k[w - 1 - xr as usize];
-                kr != u16::MAX && (kr as i64 - k as i64).unsigned_abs() <= max_diff as u64
+                let key = r_key[w - 1 - xr as usize];
+                let kr = (key & 0xFFFF) as i64;
+                key != u32::MAX && (kr - k as i64).unsigned_abs() <= max_diff as u64
             };
             if !consistent {
                 out_row[x] = f32::INFINITY;
@@ -805,7 +816,7 @@ fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
                 }
             }
             let v = &mut vals[..n];
-            v.sort_unstable_by(f32::total_cmp);
+            insertion_sort(v);
             *o = if n % 2 == 1 {
                 v[n / 2]
             } else {
@@ -814,6 +825,19 @@ fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
         }
     });
     out
+}
+
+/// Sorts at most nine finite values; faster than the general sort at this size.
+fn insertion_sort(v: &mut [f32]) {
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && v[j - 1] > x {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
+    }
 }
 
 /// Invalidates 4-connected regions of similar disparity smaller than `max_size` pixels.
