@@ -146,13 +146,13 @@ impl SgmParams {
     }
 }
 
-/// Wall-clock time of each stage of the last [`SgmMatcher::compute`] call (for profiling).
+/// Wall-clock time of each stage (aggregation includes the winner-take-all and left-right
+/// check, which run on each row as soon as its sums are complete) of the last [`SgmMatcher::compute`] call (for profiling).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
     pub prefilter: Duration,
     pub census_and_cost: Duration,
     pub aggregation: Duration,
-    pub winner_take_all: Duration,
     pub post_filter: Duration,
 }
 
@@ -244,20 +244,19 @@ impl SgmMatcher {
 
         let t = Instant::now();
         self.sum.resize(n, 0);
-        aggregate(
+        let mut disp = vec![f32::INFINITY; w * h];
+        aggregate_and_select(
             &self.cost,
             left,
             d,
             self.params.paths,
             self.params.p1 as i16,
             &self.p2_table,
+            &self.params,
             &mut self.sum,
+            &mut disp,
         );
         times.aggregation = t.elapsed();
-
-        let t = Instant::now();
-        let mut disp = winner_take_all(&self.sum, w, h, d, &self.params);
-        times.winner_take_all = t.elapsed();
 
         let t = Instant::now();
         if self.params.median {
@@ -300,6 +299,14 @@ fn cost_volume(cl: &[u64], cr: &[u64], w: usize, d: usize, min_disp: i32, cost: 
         let mut rev: Vec<u64> = cr[y * w..(y + 1) * w].to_vec();
         rev.reverse();
         let left_row = &cl[y * w..(y + 1) * w];
+        #[cfg(all(target_arch = "x86_64", stereo_avx512))]
+        {
+            if avx512_available() && std::arch::is_x86_feature_detected!("avx512vpopcntdq") {
+                // SAFETY: the AVX-512 features were detected just above.
+                unsafe { cost_row_avx512(left_row, &rev, d, min_disp, out) };
+                return;
+            }
+        }
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx2")
@@ -312,6 +319,22 @@ fn cost_volume(cl: &[u64], cr: &[u64], w: usize, d: usize, min_disp: i32, cost: 
         }
         cost_row(left_row, &rev, d, min_disp, out);
     });
+}
+
+/// AVX-512 with 16-bit lanes (BW) is used where the CPU has it: twice the lanes of AVX2.
+#[cfg(all(target_arch = "x86_64", stereo_avx512))]
+fn avx512_available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("popcnt")
+}
+
+#[cfg(all(target_arch = "x86_64", stereo_avx512))]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,popcnt")]
+unsafe fn cost_row_avx512(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
+    cost_row(left_row, rev, d, min_disp, out)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -406,8 +429,10 @@ impl Sweep {
     }
 
     /// Runs the sweep over `rows` (in sweep order); `sums` holds those rows' sums contiguously
-    /// starting at image row `first_row`. `accumulate` adds onto stored sums instead of
-    /// overwriting them.
+    /// starting at image row `first_row`. Without `finish` the sweep stores its own sums; with
+    /// it, it adds onto the sums the other sweep stored, so each row is then complete and is
+    /// turned into disparities (`finish.1` holds output rows from `first_row` on) while still
+    /// in cache.
     fn run(
         &mut self,
         rows: &[usize],
@@ -415,17 +440,39 @@ impl Sweep {
         cost: &[u8],
         img: &GrayImage,
         sums: &mut [i16],
-        accumulate: bool,
+        finish: Option<(&SgmParams, &mut [f32])>,
     ) {
+        #[cfg(all(target_arch = "x86_64", stereo_avx512))]
+        {
+            if avx512_available() {
+                // SAFETY: the AVX-512 features were detected just above.
+                unsafe { self.run_avx512(rows, first_row, cost, img, sums, finish) };
+                return;
+            }
+        }
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: AVX2 was detected just above.
-                unsafe { self.run_avx2(rows, first_row, cost, img, sums, accumulate) };
+                unsafe { self.run_avx2(rows, first_row, cost, img, sums, finish) };
                 return;
             }
         }
-        self.run_impl(rows, first_row, cost, img, sums, accumulate)
+        self.run_impl(rows, first_row, cost, img, sums, finish)
+    }
+
+    #[cfg(all(target_arch = "x86_64", stereo_avx512))]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,popcnt")]
+    unsafe fn run_avx512(
+        &mut self,
+        rows: &[usize],
+        first_row: usize,
+        cost: &[u8],
+        img: &GrayImage,
+        sums: &mut [i16],
+        finish: Option<(&SgmParams, &mut [f32])>,
+    ) {
+        self.run_impl(rows, first_row, cost, img, sums, finish)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -437,9 +484,9 @@ impl Sweep {
         cost: &[u8],
         img: &GrayImage,
         sums: &mut [i16],
-        accumulate: bool,
+        finish: Option<(&SgmParams, &mut [f32])>,
     ) {
-        self.run_impl(rows, first_row, cost, img, sums, accumulate)
+        self.run_impl(rows, first_row, cost, img, sums, finish)
     }
 
     #[inline(always)]
@@ -450,16 +497,22 @@ impl Sweep {
         cost: &[u8],
         img: &GrayImage,
         sums: &mut [i16],
-        accumulate: bool,
+        mut finish: Option<(&SgmParams, &mut [f32])>,
     ) {
-        let wd = self.w * self.d;
+        let (w, d) = (self.w, self.d);
+        let wd = w * d;
+        let accumulate = finish.is_some();
         for &y in rows {
             let cost_row = &cost[y * wd..(y + 1) * wd];
-            let sum_row = &mut sums[(y - first_row) * wd..(y - first_row + 1) * wd];
+            let r = y - first_row;
+            let sum_row = &mut sums[r * wd..(r + 1) * wd];
             if self.diagonals {
                 self.row::<4>(cost_row, img.row(y), sum_row, accumulate);
             } else {
                 self.row::<2>(cost_row, img.row(y), sum_row, accumulate);
+            }
+            if let Some((params, disp)) = finish.as_mut() {
+                wta_row(sum_row, w, d, params, &mut disp[r * w..(r + 1) * w]);
             }
             self.prev_image_row.copy_from_slice(img.row(y));
             self.has_prev_row = true;
@@ -653,15 +706,19 @@ fn path_step<const ADD: bool>(
     m
 }
 
-/// Fills `sum` with the aggregated cost over all paths of `mode`.
-fn aggregate(
+/// Aggregates costs over all paths of `mode` into `sum` and turns each completed row into
+/// disparities (`+inf` where invalid) in `disp`.
+#[allow(clippy::too_many_arguments)]
+fn aggregate_and_select(
     cost: &[u8],
     img: &GrayImage,
     d: usize,
     mode: PathMode,
     p1: i16,
     p2_table: &[i16; 256],
+    params: &SgmParams,
     sum: &mut [i16],
+    disp: &mut [f32],
 ) {
     let (w, h) = img.size();
     let diagonals = mode == PathMode::Eight;
@@ -669,50 +726,36 @@ fn aggregate(
     let mut fwd = Sweep::new(w, d, true, diagonals, p1, p2_table);
     let mut bwd = Sweep::new(w, d, false, diagonals, p1, p2_table);
     let (top, bottom) = sum.split_at_mut(mid * w * d);
+    let (disp_top, disp_bottom) = disp.split_at_mut(mid * w);
     let fwd_first: Vec<usize> = (0..mid).collect();
     let fwd_second: Vec<usize> = (mid..h).collect();
     let bwd_first: Vec<usize> = (mid..h).rev().collect();
     let bwd_second: Vec<usize> = (0..mid).rev().collect();
     // Phase 1: each sweep stores sums on its own half.
     rayon::join(
-        || fwd.run(&fwd_first, 0, cost, img, top, false),
-        || bwd.run(&bwd_first, mid, cost, img, bottom, false),
+        || fwd.run(&fwd_first, 0, cost, img, top, None),
+        || bwd.run(&bwd_first, mid, cost, img, bottom, None),
     );
-    // Phase 2: each continues into the other half, adding.
+    // Phase 2: each continues into the other half, adding, and finishes those rows.
     rayon::join(
-        || fwd.run(&fwd_second, mid, cost, img, bottom, true),
-        || bwd.run(&bwd_second, 0, cost, img, top, true),
+        || {
+            fwd.run(
+                &fwd_second,
+                mid,
+                cost,
+                img,
+                bottom,
+                Some((params, disp_bottom)),
+            )
+        },
+        || bwd.run(&bwd_second, 0, cost, img, top, Some((params, disp_top))),
     );
 }
 
 // ---------------------------------------------------------------- winner take all
 
-/// Per row: best disparity with uniqueness test and subpixel, right-view best disparity, and
-/// the left-right check. Returns disparities in pixels, `+inf` where invalid.
-fn winner_take_all(sum: &[i16], w: usize, h: usize, d: usize, params: &SgmParams) -> Vec<f32> {
-    let mut out = vec![f32::INFINITY; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, out_row)| {
-        let s = &sum[y * w * d..(y + 1) * w * d];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: AVX2 was detected just above.
-                unsafe { wta_row_avx2(s, w, d, params, out_row) };
-                return;
-            }
-        }
-        wta_row(s, w, d, params, out_row);
-    });
-    let _ = h;
-    out
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn wta_row_avx2(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32]) {
-    wta_row(s, w, d, params, out_row)
-}
-
+/// Best disparity per pixel of one row with uniqueness test and subpixel, right-view best
+/// disparity, and the left-right check; writes pixels (`+inf` where invalid) to `out_row`.
 #[inline(always)]
 fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32]) {
     let min_disp = params.min_disp as i64;
@@ -815,16 +858,53 @@ fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
                     }
                 }
             }
-            let v = &mut vals[..n];
-            insertion_sort(v);
-            *o = if n % 2 == 1 {
-                v[n / 2]
+            *o = if n == 9 {
+                median9(vals)
             } else {
-                0.5 * (v[n / 2 - 1] + v[n / 2])
+                let v = &mut vals[..n];
+                insertion_sort(v);
+                if n % 2 == 1 {
+                    v[n / 2]
+                } else {
+                    0.5 * (v[n / 2 - 1] + v[n / 2])
+                }
             };
         }
     });
     out
+}
+
+/// Median of nine values with a fixed 19-exchange network (branch-free, the common case).
+fn median9(mut p: [f32; 9]) -> f32 {
+    let mut x = |a: usize, b: usize| {
+        let (lo, hi) = (p[a].min(p[b]), p[a].max(p[b]));
+        p[a] = lo;
+        p[b] = hi;
+    };
+    for (a, b) in [
+        (1, 2),
+        (4, 5),
+        (7, 8),
+        (0, 1),
+        (3, 4),
+        (6, 7),
+        (1, 2),
+        (4, 5),
+        (7, 8),
+        (0, 3),
+        (5, 8),
+        (4, 7),
+        (3, 6),
+        (1, 4),
+        (2, 5),
+        (4, 7),
+        (4, 2),
+        (6, 4),
+        (4, 2),
+    ] {
+        x(a, b);
+    }
+    p[4]
 }
 
 /// Sorts at most nine finite values; faster than the general sort at this size.
@@ -910,5 +990,50 @@ fn fill_background(disp: &mut [f32], w: usize) {
                 row[start..x].fill(fill);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median9_network_matches_sorting() {
+        let mut state = 99u32;
+        for _ in 0..20_000 {
+            let mut v = [0f32; 9];
+            for x in &mut v {
+                state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                *x = (state >> 28) as f32; // small range: many ties
+            }
+            let mut sorted = v;
+            sorted.sort_by(f32::total_cmp);
+            assert_eq!(median9(v), sorted[4], "{v:?}");
+        }
+    }
+
+    #[test]
+    fn fill_background_takes_the_farther_side() {
+        let mut row = vec![
+            f32::INFINITY,
+            5.0,
+            f32::INFINITY,
+            f32::INFINITY,
+            9.0,
+            f32::INFINITY,
+        ];
+        fill_background(&mut row, 6);
+        assert_eq!(row, vec![5.0, 5.0, 5.0, 5.0, 9.0, 9.0]);
+    }
+
+    #[test]
+    fn speckles_below_size_are_removed() {
+        let (w, h) = (10, 10);
+        let mut d = vec![1.0f32; w * h];
+        d[55] = 30.0;
+        d[56] = 30.5;
+        filter_speckles(&mut d, w, h, 3, 1.0);
+        assert!(!d[55].is_finite() && !d[56].is_finite());
+        assert_eq!(d.iter().filter(|v| v.is_finite()).count(), 98);
     }
 }
