@@ -153,7 +153,10 @@ pub struct StageTimes {
     pub prefilter: Duration,
     pub census_and_cost: Duration,
     pub aggregation: Duration,
+    /// Median, speckle filter and fill together.
     pub post_filter: Duration,
+    /// The median's share of `post_filter`.
+    pub median: Duration,
 }
 
 /// Reusable matcher: keeps its large buffers between frames so a video stream does not pay for
@@ -262,6 +265,7 @@ impl SgmMatcher {
         if self.params.median {
             disp = median3x3_valid(&disp, w, h);
         }
+        times.median = t.elapsed();
         if self.params.speckle_window_px > 0 {
             filter_speckles(
                 &mut disp,
@@ -842,10 +846,48 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
 fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut out = vec![f32::INFINITY; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let interior = y > 0 && y + 1 < h && w >= 3;
+        // Fast path, vectorised over x: the network on every interior pixel. Its result is
+        // used only where all nine values are valid (counted next).
+        let mut invalid_near = vec![9u8; w];
+        if interior {
+            let (a, b, c) = (
+                &disp[(y - 1) * w..y * w],
+                &disp[y * w..(y + 1) * w],
+                &disp[(y + 1) * w..(y + 2) * w],
+            );
+            for x in 1..w - 1 {
+                row[x] = median9([
+                    a[x - 1],
+                    a[x],
+                    a[x + 1],
+                    b[x - 1],
+                    b[x],
+                    b[x + 1],
+                    c[x - 1],
+                    c[x],
+                    c[x + 1],
+                ]);
+            }
+            let col: Vec<u8> = (0..w)
+                .map(|x| {
+                    u8::from(!a[x].is_finite())
+                        + u8::from(!b[x].is_finite())
+                        + u8::from(!c[x].is_finite())
+                })
+                .collect();
+            for x in 1..w - 1 {
+                invalid_near[x] = col[x - 1] + col[x] + col[x + 1];
+            }
+        }
         let mut vals = [0f32; 9];
         for (x, o) in row.iter_mut().enumerate() {
             let centre = disp[y * w + x];
             if !centre.is_finite() {
+                *o = f32::INFINITY;
+                continue;
+            }
+            if invalid_near[x] == 0 {
                 continue;
             }
             let mut n = 0;
@@ -858,53 +900,57 @@ fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
                     }
                 }
             }
-            *o = if n == 9 {
-                median9(vals)
+            let v = &mut vals[..n];
+            insertion_sort(v);
+            *o = if n % 2 == 1 {
+                v[n / 2]
             } else {
-                let v = &mut vals[..n];
-                insertion_sort(v);
-                if n % 2 == 1 {
-                    v[n / 2]
-                } else {
-                    0.5 * (v[n / 2 - 1] + v[n / 2])
-                }
+                0.5 * (v[n / 2 - 1] + v[n / 2])
             };
         }
     });
     out
 }
 
-/// Median of nine values with a fixed 19-exchange network (branch-free, the common case).
-fn median9(mut p: [f32; 9]) -> f32 {
-    let mut x = |a: usize, b: usize| {
-        let (lo, hi) = (p[a].min(p[b]), p[a].max(p[b]));
-        p[a] = lo;
-        p[b] = hi;
-    };
-    for (a, b) in [
-        (1, 2),
-        (4, 5),
-        (7, 8),
-        (0, 1),
-        (3, 4),
-        (6, 7),
-        (1, 2),
-        (4, 5),
-        (7, 8),
-        (0, 3),
-        (5, 8),
-        (4, 7),
-        (3, 6),
-        (1, 4),
-        (2, 5),
-        (4, 7),
-        (4, 2),
-        (6, 4),
-        (4, 2),
-    ] {
-        x(a, b);
+/// Median of nine values with a fixed 19-exchange network (branch-free, the common case);
+/// written on scalars so that LLVM vectorises the caller's loop over pixels.
+#[inline(always)]
+fn median9(p: [f32; 9]) -> f32 {
+    let [mut p0, mut p1, mut p2, mut p3, mut p4, mut p5, mut p6, mut p7, mut p8] = p;
+    macro_rules! cx {
+        ($a:ident, $b:ident) => {
+            // Plain compares (inputs are finite here) map to single min/max instructions.
+            let lo = if $a < $b { $a } else { $b };
+            let hi = if $a < $b { $b } else { $a };
+            $a = lo;
+            $b = hi;
+        };
     }
-    p[4]
+    cx!(p1, p2);
+    cx!(p4, p5);
+    cx!(p7, p8);
+    cx!(p0, p1);
+    cx!(p3, p4);
+    cx!(p6, p7);
+    cx!(p1, p2);
+    cx!(p4, p5);
+    cx!(p7, p8);
+    cx!(p0, p3);
+    cx!(p5, p8);
+    cx!(p4, p7);
+    cx!(p3, p6);
+    cx!(p1, p4);
+    cx!(p2, p5);
+    cx!(p4, p7);
+    cx!(p4, p2);
+    cx!(p6, p4);
+    // Last exchange: only its low side (the median) is needed.
+    let _ = (p0, p1, p3, p5, p6, p7, p8);
+    if p4 < p2 {
+        p4
+    } else {
+        p2
+    }
 }
 
 /// Sorts at most nine finite values; faster than the general sort at this size.
