@@ -86,7 +86,10 @@ PYEOF
 echo
 echo "== side by side (Aloe 640x480, 128 disparities, median of $RUNS runs, $(nproc) cores)"
 awk '
-  $1 == "RESULT" { ms[$2] = $4; bad[$2] = $6; dens[$2] = $8; order[n++] = $2 }
+  $1 == "RESULT" {
+    for (i = 3; i < NF; i += 2) f[$i] = $(i + 1)
+    ms[$2] = f["ms_per_frame"]; bad[$2] = f["bad2_percent"]; dens[$2] = f["density_percent"]; order[n++] = $2
+  }
   END {
     printf "%-18s %10s %10s %10s %14s %14s\n", "method", "ms/frame", "bad2 %", "density %", "speed vs SGBM", "speed vs HH"
     for (i = 0; i < n; i++) {

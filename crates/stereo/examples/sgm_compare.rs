@@ -130,9 +130,9 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
             println!("  cpu ms per frame (all threads): {cpu:.1}");
         }
         println!(
-            "  stages ms: prefilter {:.1} census+cost {:.1} aggregation+wta {:.1} post {:.1} (median {:.1})",
+            "  stages ms: prefilter {:.1} census {:.1} aggregation+wta {:.1} post {:.1} (median {:.1})",
             st.prefilter.as_secs_f64() * 1e3,
-            st.census_and_cost.as_secs_f64() * 1e3,
+            st.census.as_secs_f64() * 1e3,
             st.aggregation.as_secs_f64() * 1e3,
             st.post_filter.as_secs_f64() * 1e3,
             st.median.as_secs_f64() * 1e3

@@ -1,6 +1,6 @@
 //! Semi-Global Matching (Hirschmüller 2008) on census costs.
 //!
-//! Pipeline: optional bilateral prefilter -> 9x7 census -> Hamming cost volume (`u8`) ->
+//! Pipeline: optional bilateral prefilter -> 9x7 census -> Hamming costs (`u8`, per row) ->
 //! path aggregation with P1/P2 smoothness (P2 adapted to the image gradient along each path)
 //! over 8 or 4 directions -> winner-take-all with uniqueness ratio and parabola subpixel ->
 //! left-right consistency -> 3x3 median -> speckle filter -> optional background fill.
@@ -151,7 +151,7 @@ impl SgmParams {
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
     pub prefilter: Duration,
-    pub census_and_cost: Duration,
+    pub census: Duration,
     pub aggregation: Duration,
     /// Median, speckle filter and fill together.
     pub post_filter: Duration,
@@ -165,7 +165,6 @@ pub struct StageTimes {
 pub struct SgmMatcher {
     params: SgmParams,
     p2_table: [i16; 256],
-    cost: Vec<u8>,
     sum: Vec<i16>,
     times: StageTimes,
 }
@@ -182,7 +181,6 @@ impl SgmMatcher {
         Ok(Self {
             p2_table: params.p2_table(),
             params,
-            cost: Vec::new(),
             sum: Vec::new(),
             times: StageTimes::default(),
         })
@@ -234,22 +232,21 @@ impl SgmMatcher {
         let t = Instant::now();
         let (census_l, census_r) =
             rayon::join(|| census_transform(left), || census_transform(right));
-        self.cost.resize(n, 0);
-        cost_volume(
-            &census_l,
-            &census_r,
-            w,
-            d,
-            self.params.min_disp,
-            &mut self.cost,
-        );
-        times.census_and_cost = t.elapsed();
+        let census = CensusPair {
+            left: census_l,
+            right_rev: census_r
+                .chunks_exact(w)
+                .flat_map(|row| row.iter().rev().copied())
+                .collect(),
+            min_disp: self.params.min_disp,
+        };
+        times.census = t.elapsed();
 
         let t = Instant::now();
         self.sum.resize(n, 0);
         let mut disp = vec![f32::INFINITY; w * h];
         aggregate_and_select(
-            &self.cost,
+            &census,
             left,
             d,
             self.params.paths,
@@ -295,58 +292,29 @@ pub fn compute_disparity(
 
 // ---------------------------------------------------------------- cost volume
 
-/// `cost[(y*w + x)*d + k]` = Hamming distance between left census at `x` and right census at
-/// `x - (min_disp + k)`, or [`OUT_OF_VIEW_COST`] where that column is outside the image.
-fn cost_volume(cl: &[u64], cr: &[u64], w: usize, d: usize, min_disp: i32, cost: &mut [u8]) {
-    cost.par_chunks_mut(w * d).enumerate().for_each(|(y, out)| {
-        // Right row reversed so that increasing disparity walks forward in memory.
-        let mut rev: Vec<u64> = cr[y * w..(y + 1) * w].to_vec();
-        rev.reverse();
-        let left_row = &cl[y * w..(y + 1) * w];
-        #[cfg(all(target_arch = "x86_64", stereo_avx512))]
-        {
-            if avx512_available() && std::arch::is_x86_feature_detected!("avx512vpopcntdq") {
-                // SAFETY: the AVX-512 features were detected just above.
-                unsafe { cost_row_avx512(left_row, &rev, d, min_disp, out) };
-                return;
-            }
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("popcnt")
-            {
-                // SAFETY: both CPU features were detected just above.
-                unsafe { cost_row_avx2(left_row, &rev, d, min_disp, out) };
-                return;
-            }
-        }
-        cost_row(left_row, &rev, d, min_disp, out);
-    });
-}
-
 /// AVX-512 with 16-bit lanes (BW) is used where the CPU has it: twice the lanes of AVX2.
 #[cfg(all(target_arch = "x86_64", stereo_avx512))]
 fn avx512_available() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512bw")
         && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
         && std::arch::is_x86_feature_detected!("avx2")
         && std::arch::is_x86_feature_detected!("popcnt")
 }
 
-#[cfg(all(target_arch = "x86_64", stereo_avx512))]
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,popcnt")]
-unsafe fn cost_row_avx512(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
-    cost_row(left_row, rev, d, min_disp, out)
+/// Census codes of both views, the right one reversed per row (see [`cost_row`]).
+struct CensusPair {
+    left: Vec<u64>,
+    right_rev: Vec<u64>,
+    min_disp: i32,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,popcnt")]
-unsafe fn cost_row_avx2(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
-    cost_row(left_row, rev, d, min_disp, out)
-}
-
+/// One row of matching costs: `out[x*d + k]` = Hamming distance between the left census at
+/// `x` and the right census at `x - (min_disp + k)`, or [`OUT_OF_VIEW_COST`] where that column
+/// is outside the image. `rev` is the right census row reversed so that increasing disparity
+/// walks forward in memory. Computed inside each sweep rather than stored as a volume: with
+/// hardware popcount it is cheaper to recompute than to stream 40 MB through memory twice.
 #[inline(always)]
 fn cost_row(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
     let w = left_row.len() as i64;
@@ -389,6 +357,8 @@ struct Sweep {
     zero: Vec<i16>,
     has_prev_row: bool,
     prev_image_row: Vec<u8>,
+    /// Matching costs of the current row, `w * d`.
+    cost_buf: Vec<u8>,
 }
 
 fn padded_path_buffer(pixels: usize, d: usize) -> Vec<i16> {
@@ -429,6 +399,7 @@ impl Sweep {
             zero: buf(1),
             has_prev_row: false,
             prev_image_row: vec![0; w],
+            cost_buf: vec![0; w * d],
         }
     }
 
@@ -441,7 +412,7 @@ impl Sweep {
         &mut self,
         rows: &[usize],
         first_row: usize,
-        cost: &[u8],
+        cost: &CensusPair,
         img: &GrayImage,
         sums: &mut [i16],
         finish: Option<(&SgmParams, &mut [f32])>,
@@ -456,8 +427,10 @@ impl Sweep {
         }
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: AVX2 was detected just above.
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("popcnt")
+            {
+                // SAFETY: AVX2 and POPCNT were detected just above.
                 unsafe { self.run_avx2(rows, first_row, cost, img, sums, finish) };
                 return;
             }
@@ -466,12 +439,12 @@ impl Sweep {
     }
 
     #[cfg(all(target_arch = "x86_64", stereo_avx512))]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,popcnt")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,popcnt")]
     unsafe fn run_avx512(
         &mut self,
         rows: &[usize],
         first_row: usize,
-        cost: &[u8],
+        cost: &CensusPair,
         img: &GrayImage,
         sums: &mut [i16],
         finish: Option<(&SgmParams, &mut [f32])>,
@@ -480,12 +453,12 @@ impl Sweep {
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,popcnt")]
     unsafe fn run_avx2(
         &mut self,
         rows: &[usize],
         first_row: usize,
-        cost: &[u8],
+        cost: &CensusPair,
         img: &GrayImage,
         sums: &mut [i16],
         finish: Option<(&SgmParams, &mut [f32])>,
@@ -498,7 +471,7 @@ impl Sweep {
         &mut self,
         rows: &[usize],
         first_row: usize,
-        cost: &[u8],
+        cost: &CensusPair,
         img: &GrayImage,
         sums: &mut [i16],
         mut finish: Option<(&SgmParams, &mut [f32])>,
@@ -507,14 +480,22 @@ impl Sweep {
         let wd = w * d;
         let accumulate = finish.is_some();
         for &y in rows {
-            let cost_row = &cost[y * wd..(y + 1) * wd];
+            let mut cost_buf = std::mem::take(&mut self.cost_buf);
+            cost_row(
+                &cost.left[y * w..(y + 1) * w],
+                &cost.right_rev[y * w..(y + 1) * w],
+                d,
+                cost.min_disp,
+                &mut cost_buf,
+            );
             let r = y - first_row;
             let sum_row = &mut sums[r * wd..(r + 1) * wd];
             if self.diagonals {
-                self.row::<4>(cost_row, img.row(y), sum_row, accumulate);
+                self.row::<4>(&cost_buf, img.row(y), sum_row, accumulate);
             } else {
-                self.row::<2>(cost_row, img.row(y), sum_row, accumulate);
+                self.row::<2>(&cost_buf, img.row(y), sum_row, accumulate);
             }
+            self.cost_buf = cost_buf;
             if let Some((params, disp)) = finish.as_mut() {
                 wta_row(sum_row, w, d, params, &mut disp[r * w..(r + 1) * w]);
             }
@@ -714,7 +695,7 @@ fn path_step<const ADD: bool>(
 /// disparities (`+inf` where invalid) in `disp`.
 #[allow(clippy::too_many_arguments)]
 fn aggregate_and_select(
-    cost: &[u8],
+    cost: &CensusPair,
     img: &GrayImage,
     d: usize,
     mode: PathMode,
