@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
-//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--prefilter] [--fill]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--speckle N] [--no-median]
+//!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill] [--kernel auto|avx2|portable]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
 //! the last run, and the share of ground-truth pixels missing or off by more than 2 px.
@@ -15,8 +16,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 use stereo::{
-    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, PathMode, SgmMatcher,
-    SgmParams,
+    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode,
+    SgmMatcher, SgmParams,
 };
 
 struct Args {
@@ -25,6 +26,7 @@ struct Args {
     dump: Option<PathBuf>,
     params: SgmParams,
     data: PathBuf,
+    kernel: Kernel,
 }
 
 fn parse() -> Result<Args, String> {
@@ -34,6 +36,7 @@ fn parse() -> Result<Args, String> {
         dump: None,
         params: SgmParams::default(),
         data: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/middlebury_aloe"),
+        kernel: Kernel::Auto,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -69,7 +72,31 @@ fn parse() -> Result<Args, String> {
             "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
             "--no-median" => a.params.median = false,
             "--prefilter" => a.params.prefilter = Some(BilateralParams::default()),
+            "--bilateral" => {
+                // radius,sigma_space,sigma_range
+                let v = val()?;
+                let f: Vec<f64> = v
+                    .split(',')
+                    .map(|x| x.parse::<f64>().map_err(|e| format!("--bilateral: {e}")))
+                    .collect::<Result<_, _>>()?;
+                if f.len() != 3 {
+                    return Err("--bilateral wants radius,sigma_space,sigma_range".into());
+                }
+                a.params.prefilter = Some(BilateralParams {
+                    radius_px: f[0] as usize,
+                    sigma_space_px: f[1] as f32,
+                    sigma_range: f[2] as f32,
+                });
+            }
             "--fill" => a.params.fill_invalid = true,
+            "--kernel" => {
+                a.kernel = match val()?.as_str() {
+                    "auto" => Kernel::Auto,
+                    "avx2" => Kernel::Avx2,
+                    "portable" => Kernel::Portable,
+                    other => return Err(format!("--kernel: auto|avx2|portable, not {other}")),
+                }
+            }
             other => return Err(format!("unknown argument {other}")),
         }
     }
@@ -104,6 +131,7 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
             paths: mode,
             ..a.params.clone()
         })?;
+        matcher.set_kernel(a.kernel);
         let mut times = Vec::with_capacity(a.runs);
         let cpu0 = process_cpu_s();
         let mut disp = matcher.compute(&left, &right)?; // warm-up: buffers, page faults

@@ -51,4 +51,4 @@ pub use ply::{write_ply, PlyFormat};
 pub use reconstruct::{
     reconstruct, sample_window, PointImage, RectifiedStereo, WindowSample, WindowSampling,
 };
-pub use sgm::{compute_disparity, PathMode, SgmMatcher, SgmParams, StageTimes};
+pub use sgm::{compute_disparity, Kernel, PathMode, SgmMatcher, SgmParams, StageTimes};

@@ -167,6 +167,20 @@ pub struct SgmMatcher {
     p2_table: [i16; 256],
     sum: Vec<i16>,
     times: StageTimes,
+    kernel: Kernel,
+}
+
+/// Which instruction set the aggregation kernels may use. All give bit-identical results
+/// (integer arithmetic, same order); only speed differs. `Auto` picks the widest the CPU
+/// has (AVX-512 BW + VPOPCNTDQ, else AVX2, else portable code).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernel {
+    #[default]
+    Auto,
+    /// At most AVX2 (useful to compare, or where AVX-512 lowers the clock).
+    Avx2,
+    /// Plain Rust, whatever the compile target's baseline allows.
+    Portable,
 }
 
 /// Marks "no neighbour" in path buffers; small enough that adding `p1` cannot overflow.
@@ -183,7 +197,13 @@ impl SgmMatcher {
             params,
             sum: Vec::new(),
             times: StageTimes::default(),
+            kernel: Kernel::Auto,
         })
+    }
+
+    /// Restricts the instruction set (see [`Kernel`]); the default is `Auto`.
+    pub fn set_kernel(&mut self, kernel: Kernel) {
+        self.kernel = kernel;
     }
 
     pub fn params(&self) -> &SgmParams {
@@ -255,6 +275,7 @@ impl SgmMatcher {
             &self.params,
             &mut self.sum,
             &mut disp,
+            self.kernel,
         );
         times.aggregation = t.elapsed();
 
@@ -359,6 +380,7 @@ struct Sweep {
     prev_image_row: Vec<u8>,
     /// Matching costs of the current row, `w * d`.
     cost_buf: Vec<u8>,
+    kernel: Kernel,
 }
 
 fn padded_path_buffer(pixels: usize, d: usize) -> Vec<i16> {
@@ -378,6 +400,7 @@ impl Sweep {
         diagonals: bool,
         p1: i16,
         p2_table: &[i16; 256],
+        kernel: Kernel,
     ) -> Self {
         let rows = if diagonals { 3 } else { 1 };
         let buf = |n: usize| padded_path_buffer(n, d);
@@ -400,6 +423,7 @@ impl Sweep {
             has_prev_row: false,
             prev_image_row: vec![0; w],
             cost_buf: vec![0; w * d],
+            kernel,
         }
     }
 
@@ -419,7 +443,7 @@ impl Sweep {
     ) {
         #[cfg(all(target_arch = "x86_64", stereo_avx512))]
         {
-            if avx512_available() {
+            if self.kernel == Kernel::Auto && avx512_available() {
                 // SAFETY: the AVX-512 features were detected just above.
                 unsafe { self.run_avx512(rows, first_row, cost, img, sums, finish) };
                 return;
@@ -427,7 +451,8 @@ impl Sweep {
         }
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2")
+            if self.kernel != Kernel::Portable
+                && std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("popcnt")
             {
                 // SAFETY: AVX2 and POPCNT were detected just above.
@@ -704,12 +729,13 @@ fn aggregate_and_select(
     params: &SgmParams,
     sum: &mut [i16],
     disp: &mut [f32],
+    kernel: Kernel,
 ) {
     let (w, h) = img.size();
     let diagonals = mode == PathMode::Eight;
     let mid = h / 2;
-    let mut fwd = Sweep::new(w, d, true, diagonals, p1, p2_table);
-    let mut bwd = Sweep::new(w, d, false, diagonals, p1, p2_table);
+    let mut fwd = Sweep::new(w, d, true, diagonals, p1, p2_table, kernel);
+    let mut bwd = Sweep::new(w, d, false, diagonals, p1, p2_table, kernel);
     let (top, bottom) = sum.split_at_mut(mid * w * d);
     let (disp_top, disp_bottom) = disp.split_at_mut(mid * w);
     let fwd_first: Vec<usize> = (0..mid).collect();

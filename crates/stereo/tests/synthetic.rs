@@ -239,3 +239,42 @@ fn pixel_buffer_length_is_checked() {
         })
     ));
 }
+
+#[test]
+fn every_kernel_gives_bit_identical_disparities() {
+    let l = stereo::load_gray(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/middlebury_aloe/aloeL.jpg"
+    ))
+    .unwrap()
+    .resize_area(320, 277)
+    .unwrap();
+    let r = stereo::load_gray(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/middlebury_aloe/aloeR.jpg"
+    ))
+    .unwrap()
+    .resize_area(320, 277)
+    .unwrap();
+    for paths in [PathMode::Eight, PathMode::Four] {
+        let params = SgmParams {
+            num_disp: 64,
+            min_disp: -4,
+            paths,
+            ..SgmParams::default()
+        };
+        let mut m = SgmMatcher::new(params).unwrap();
+        let auto = m.compute(&l, &r).unwrap();
+        assert!(auto.density() > 0.5);
+        for kernel in [stereo::Kernel::Avx2, stereo::Kernel::Portable] {
+            m.set_kernel(kernel);
+            let other = m.compute(&l, &r).unwrap();
+            let same = auto
+                .data()
+                .iter()
+                .zip(other.data())
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{kernel:?} differs from Auto ({paths:?})");
+        }
+    }
+}
