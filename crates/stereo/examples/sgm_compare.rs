@@ -3,7 +3,7 @@
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
 //!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--speckle N] [--no-median]
-//!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill] [--kernel auto|avx2|portable]
+//!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
 //! the last run, and the share of ground-truth pixels missing or off by more than 2 px.
@@ -27,6 +27,7 @@ struct Args {
     params: SgmParams,
     data: PathBuf,
     kernel: Kernel,
+    modes: Vec<(&'static str, PathMode)>,
 }
 
 fn parse() -> Result<Args, String> {
@@ -37,6 +38,7 @@ fn parse() -> Result<Args, String> {
         params: SgmParams::default(),
         data: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/middlebury_aloe"),
         kernel: Kernel::Auto,
+        modes: vec![("sgm8", PathMode::Eight), ("sgm4", PathMode::Four)],
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -89,6 +91,13 @@ fn parse() -> Result<Args, String> {
                 });
             }
             "--fill" => a.params.fill_invalid = true,
+            "--only" => {
+                a.modes = match val()?.as_str() {
+                    "8" => vec![("sgm8", PathMode::Eight)],
+                    "4" => vec![("sgm4", PathMode::Four)],
+                    other => return Err(format!("--only: 8 or 4, not {other}")),
+                }
+            }
             "--kernel" => {
                 a.kernel = match val()?.as_str() {
                     "auto" => Kernel::Auto,
@@ -126,7 +135,7 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
         a.runs,
         rayon::current_num_threads()
     );
-    for (name, mode) in [("sgm8", PathMode::Eight), ("sgm4", PathMode::Four)] {
+    for &(name, mode) in &a.modes {
         let mut matcher = SgmMatcher::new(SgmParams {
             paths: mode,
             ..a.params.clone()

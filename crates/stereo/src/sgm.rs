@@ -161,13 +161,24 @@ pub struct StageTimes {
 
 /// Reusable matcher: keeps its large buffers between frames so a video stream does not pay for
 /// allocating (and page-faulting) a 50-100 MB volume each frame.
-#[derive(Debug)]
 pub struct SgmMatcher {
     params: SgmParams,
     p2_table: [i16; 256],
     sum: Vec<i16>,
     times: StageTimes,
     kernel: Kernel,
+    /// Path buffers of the two sweeps, kept between frames of the same size.
+    sweeps: Option<(Sweep, Sweep)>,
+}
+
+impl std::fmt::Debug for SgmMatcher {
+    // Buffers are tens of megabytes: show only what configures the matcher.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SgmMatcher")
+            .field("params", &self.params)
+            .field("kernel", &self.kernel)
+            .finish_non_exhaustive()
+    }
 }
 
 /// Which instruction set the aggregation kernels may use. All give bit-identical results
@@ -198,6 +209,7 @@ impl SgmMatcher {
             sum: Vec::new(),
             times: StageTimes::default(),
             kernel: Kernel::Auto,
+            sweeps: None,
         })
     }
 
@@ -276,6 +288,7 @@ impl SgmMatcher {
             &mut self.sum,
             &mut disp,
             self.kernel,
+            &mut self.sweeps,
         );
         times.aggregation = t.elapsed();
 
@@ -730,12 +743,29 @@ fn aggregate_and_select(
     sum: &mut [i16],
     disp: &mut [f32],
     kernel: Kernel,
+    sweeps: &mut Option<(Sweep, Sweep)>,
 ) {
     let (w, h) = img.size();
     let diagonals = mode == PathMode::Eight;
     let mid = h / 2;
-    let mut fwd = Sweep::new(w, d, true, diagonals, p1, p2_table, kernel);
-    let mut bwd = Sweep::new(w, d, false, diagonals, p1, p2_table, kernel);
+    let reusable =
+        matches!(sweeps, Some((f, _)) if f.w == w && f.d == d && f.diagonals == diagonals);
+    if !reusable {
+        *sweeps = Some((
+            Sweep::new(w, d, true, diagonals, p1, p2_table, kernel),
+            Sweep::new(w, d, false, diagonals, p1, p2_table, kernel),
+        ));
+    }
+    let Some((fwd, bwd)) = sweeps.as_mut() else {
+        unreachable!("sweeps were just created")
+    };
+    for sweep in [&mut *fwd, &mut *bwd] {
+        // Buffers are fully rewritten before being read once the first row is done.
+        sweep.has_prev_row = false;
+        sweep.p1 = p1;
+        sweep.p2_table = *p2_table;
+        sweep.kernel = kernel;
+    }
     let (top, bottom) = sum.split_at_mut(mid * w * d);
     let (disp_top, disp_bottom) = disp.split_at_mut(mid * w);
     let fwd_first: Vec<usize> = (0..mid).collect();
