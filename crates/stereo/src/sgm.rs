@@ -393,6 +393,7 @@ struct Sweep {
     prev_image_row: Vec<u8>,
     /// Matching costs of the current row, `w * d`.
     cost_buf: Vec<u8>,
+    wta: WtaScratch,
     kernel: Kernel,
 }
 
@@ -436,6 +437,7 @@ impl Sweep {
             has_prev_row: false,
             prev_image_row: vec![0; w],
             cost_buf: vec![0; w * d],
+            wta: WtaScratch::default(),
             kernel,
         }
     }
@@ -535,7 +537,14 @@ impl Sweep {
             }
             self.cost_buf = cost_buf;
             if let Some((params, disp)) = finish.as_mut() {
-                wta_row(sum_row, w, d, params, &mut disp[r * w..(r + 1) * w]);
+                wta_row(
+                    sum_row,
+                    w,
+                    d,
+                    params,
+                    &mut disp[r * w..(r + 1) * w],
+                    &mut self.wta,
+                );
             }
             self.prev_image_row.copy_from_slice(img.row(y));
             self.has_prev_row = true;
@@ -798,22 +807,35 @@ fn aggregate_and_select(
 /// Best disparity per pixel of one row with uniqueness test and subpixel, right-view best
 /// disparity, and the left-right check; writes pixels (`+inf` where invalid) to `out_row`.
 #[inline(always)]
-fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32]) {
+fn wta_row(
+    s: &[i16],
+    w: usize,
+    d: usize,
+    params: &SgmParams,
+    out_row: &mut [f32],
+    scratch: &mut WtaScratch,
+) {
     let min_disp = params.min_disp as i64;
-    // Right-view winners, indexed by reversed right column j = w - 1 - xr so that for a left
-    // pixel x the disparities k map to consecutive j.
-    // Winners packed as (cost << 16 | k) so that a plain min keeps the best.
-    let mut r_key = vec![u32::MAX; w];
-    let mut left_k = vec![u16::MAX; w];
+    scratch.prepare(w, d);
+    // Everything stays in 16-bit lanes (disparity indices come from `iota`, not from a 64-bit
+    // loop counter) so the loops over disparities vectorise at full width.
+    let WtaScratch {
+        iota,
+        iota32,
+        right_cost,
+        right_k,
+        left_k,
+    } = scratch;
+    let (iota, iota32) = (&iota[..d], &iota32[..d]);
     let uniq = params.uniqueness_ratio as i32;
     for x in 0..w {
         let px = &s[x * d..(x + 1) * d];
         // Cost in the high half, index in the low half: one vectorisable min gives the lowest
-        // cost and, on ties, the smallest disparity. Sums are never negative.
+        // cost and, on ties, the smallest disparity (sums are never negative).
         let key = px
             .iter()
-            .enumerate()
-            .map(|(k, &v)| ((v as u32) << 16) | k as u32)
+            .zip(iota32)
+            .map(|(&v, &k)| ((v as u32) << 16) | k)
             .fold(u32::MAX, u32::min);
         let best = (key & 0xFFFF) as usize;
         let best_cost = (key >> 16) as i16;
@@ -845,15 +867,28 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
             out_row[x] = disp;
         }
         if params.lr_max_diff_px.is_some() {
-            // Candidates k in [k_lo, k_hi) have right column inside the image.
+            // Right-view winners are indexed by reversed right column j = w - 1 - xr, so that
+            // for a left pixel x the disparities k map to consecutive j. Candidates k in
+            // [k_lo, k_hi) have their right column inside the image. Pixels are visited with
+            // increasing x, i.e. increasing k for a fixed right column, so the strict `<`
+            // keeps the smallest disparity on ties.
             let j0 = w as i64 - 1 - x as i64 + min_disp;
             let k_lo = (-j0).clamp(0, d as i64) as usize;
             let k_hi = (w as i64 - j0).clamp(0, d as i64) as usize;
             if k_hi > k_lo {
                 let start = (j0 + k_lo as i64) as usize;
-                let rk = &mut r_key[start..start + (k_hi - k_lo)];
-                for (k, (&v, key)) in px[k_lo..k_hi].iter().zip(rk.iter_mut()).enumerate() {
-                    *key = (*key).min(((v as u32) << 16) | (k + k_lo) as u32);
+                let n = k_hi - k_lo;
+                let rc = &mut right_cost[start..start + n];
+                let rk = &mut right_k[start..start + n];
+                for (((&v, &k), c), kk) in px[k_lo..k_hi]
+                    .iter()
+                    .zip(&iota[k_lo..k_hi])
+                    .zip(rc.iter_mut())
+                    .zip(rk.iter_mut())
+                {
+                    let better = v < *c;
+                    *c = if better { v } else { *c };
+                    *kk = if better { k } else { *kk };
                 }
             }
         }
@@ -866,14 +901,39 @@ fn wta_row(s: &[i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32
             }
             let xr = x as i64 - (min_disp + k as i64);
             let consistent = xr >= 0 && xr < w as i64 && {
-                let key = r_key[w - 1 - xr as usize];
-                let kr = (key & 0xFFFF) as i64;
-                key != u32::MAX && (kr - k as i64).unsigned_abs() <= max_diff as u64
+                let kr = right_k[w - 1 - xr as usize];
+                kr != u16::MAX && (kr as i64 - k as i64).unsigned_abs() <= max_diff as u64
             };
             if !consistent {
                 out_row[x] = f32::INFINITY;
             }
         }
+    }
+}
+
+/// Per-row buffers of [`wta_row`], kept by each sweep.
+#[derive(Default)]
+struct WtaScratch {
+    /// `0, 1, .., d - 1`.
+    iota: Vec<u16>,
+    iota32: Vec<u32>,
+    right_cost: Vec<i16>,
+    right_k: Vec<u16>,
+    left_k: Vec<u16>,
+}
+
+impl WtaScratch {
+    fn prepare(&mut self, w: usize, d: usize) {
+        if self.iota.len() != d {
+            self.iota = (0..d as u16).collect();
+            self.iota32 = (0..d as u32).collect();
+        }
+        self.right_cost.clear();
+        self.right_cost.resize(w, i16::MAX);
+        self.right_k.clear();
+        self.right_k.resize(w, u16::MAX);
+        self.left_k.clear();
+        self.left_k.resize(w, u16::MAX);
     }
 }
 
