@@ -6,10 +6,16 @@
 # and is never a dependency of the crate. Set SGM_VENV=/path to reuse an existing venv that
 # already has opencv-python-headless and numpy.
 #
-# Usage: bench/compare_sgm.sh [RUNS]      (default 9 runs per method; median reported)
+# Both sides get exactly the same pixels: our example writes the resized views and ground
+# truth, OpenCV reads them. Rounds alternate ours / OpenCV so that load from other jobs on a
+# shared machine hits both alike; per method we report the median over rounds of the per-round
+# median time, and the fastest single frame seen.
+#
+# Usage: bench/compare_sgm.sh [RUNS_PER_ROUND] [ROUNDS]     (defaults 5 and 3)
 set -euo pipefail
 
-RUNS="${1:-9}"
+RUNS="${1:-5}"
+ROUNDS="${2:-3}"
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 WORK="$(mktemp -d /tmp/compare_sgm.XXXXXX)"
 cleanup() { rm -rf "$WORK"; }
@@ -26,12 +32,10 @@ fi
 
 echo "== building sgm_compare (release profile)" >&2
 (cd "$ROOT" && nice -n 10 cargo build -q --release -p dissect-stereo --example sgm_compare)
+OURS="$ROOT/target/release/examples/sgm_compare"
+"$OURS" --size 640x480 --runs 1 --dump "$WORK/data" > /dev/null
 
-echo "== our SGM" >&2
-"$ROOT/target/release/examples/sgm_compare" --size 640x480 --runs "$RUNS" --dump "$WORK/data" | tee "$WORK/ours.txt"
-
-echo "== OpenCV StereoSGBM" >&2
-"$PY" - "$WORK/data" "$RUNS" <<'PYEOF' | tee "$WORK/opencv.txt"
+cat > "$WORK/opencv_sgbm.py" <<'PYEOF'
 import sys, time
 import numpy as np
 import cv2
@@ -59,9 +63,8 @@ for name, mode, colour in [
     flag = cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE
     left = cv2.imread(f"{data}/left{suffix}.png", flag)
     right = cv2.imread(f"{data}/right{suffix}.png", flag)
-    ch = 3 if colour else 1
     # SOURCES.md settings: blockSize 5, 128 disparities, P1 = 8*3*25, P2 = 32*3*25,
-    # uniqueness 10, speckle 100/32 (P1/P2 use 3 channels as in the reference run).
+    # uniqueness 10, speckle 100/32 (P1/P2 for 3 channels, as in the reference run).
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=128, blockSize=5,
                                  P1=8 * 3 * 25, P2=32 * 3 * 25, uniquenessRatio=10,
                                  speckleWindowSize=100, speckleRange=32, mode=mode)
@@ -71,30 +74,49 @@ for name, mode, colour in [
         t = time.perf_counter()
         disp = sgbm.compute(left, right)
         times.append((time.perf_counter() - t) * 1e3)
-    ms = float(np.median(times))
     d = disp.astype(np.float32) / 16.0
     valid = disp >= 0  # invalid is (minDisparity - 1) * 16
     filled = known & valid
     bad_filled = filled & (np.abs(d - gt) > 2.0)
     n = known.sum()
     bad = (known & ~valid).sum() + bad_filled.sum()
-    print(f"RESULT {name} ms_per_frame {ms:.1f} bad2_percent {100 * bad / n:.2f} "
-          f"density_percent {100 * filled.sum() / n:.2f} "
+    print(f"RESULT {name} ms_per_frame {np.median(times):.1f} min_ms {min(times):.1f} "
+          f"bad2_percent {100 * bad / n:.2f} density_percent {100 * filled.sum() / n:.2f} "
           f"bad2_filled_percent {100 * bad_filled.sum() / max(filled.sum(), 1):.2f}")
 PYEOF
 
+for round in $(seq "$ROUNDS"); do
+  echo "== round $round/$ROUNDS: our SGM" >&2
+  "$OURS" --size 640x480 --runs "$RUNS" --fill-too | tee -a "$WORK/results.txt"
+  echo "== round $round/$ROUNDS: OpenCV StereoSGBM" >&2
+  "$PY" "$WORK/opencv_sgbm.py" "$WORK/data" "$RUNS" | tee -a "$WORK/results.txt"
+done
+
 echo
-echo "== side by side (Aloe 640x480, 128 disparities, median of $RUNS runs, $(nproc) cores)"
+echo "== side by side: Aloe 640x480, 128 disparities, $ROUNDS rounds x $RUNS frames, $(nproc) cores, $(uptime | sed 's/.*load/load/')"
 awk '
   $1 == "RESULT" {
+    delete f
     for (i = 3; i < NF; i += 2) f[$i] = $(i + 1)
-    ms[$2] = f["ms_per_frame"]; bad[$2] = f["bad2_percent"]; dens[$2] = f["density_percent"]; order[n++] = $2
+    m = $2
+    if (!(m in seen)) { seen[m] = 1; order[n++] = m; best[m] = f["min_ms"] }
+    k = cnt[m]++; med[m, k] = f["ms_per_frame"]
+    if (f["min_ms"] < best[m]) best[m] = f["min_ms"]
+    bad[m] = f["bad2_percent"]; dens[m] = f["density_percent"]
+  }
+  function median(m,    i, j, t, c, a) {
+    c = cnt[m]
+    for (i = 0; i < c; i++) a[i] = med[m, i]
+    for (i = 1; i < c; i++) { t = a[i]; for (j = i - 1; j >= 0 && a[j] > t; j--) a[j + 1] = a[j]; a[j + 1] = t }
+    return (c % 2) ? a[int(c / 2)] : (a[c / 2 - 1] + a[c / 2]) / 2
   }
   END {
-    printf "%-18s %10s %10s %10s %14s %14s\n", "method", "ms/frame", "bad2 %", "density %", "speed vs SGBM", "speed vs HH"
+    for (i = 0; i < n; i++) ms[order[i]] = median(order[i])
+    printf "%-18s %9s %9s %8s %10s %9s %9s\n", "method", "ms/frame", "fastest", "bad2 %", "density %", "vs SGBM", "vs HH"
     for (i = 0; i < n; i++) {
       m = order[i]
-      printf "%-18s %10.1f %10.2f %10.2f %13.2fx %13.2fx\n", m, ms[m], bad[m], dens[m], ms["opencv_sgbm"] / ms[m], ms["opencv_hh"] / ms[m]
+      printf "%-18s %9.1f %9.1f %8.2f %10.2f %8.2fx %8.2fx\n", m, ms[m], best[m], bad[m], dens[m], ms["opencv_sgbm"] / ms[m], ms["opencv_hh"] / ms[m]
     }
-  }' "$WORK/ours.txt" "$WORK/opencv.txt"
-echo "(speed vs X = X's ms / method's ms; above 1 means faster than X)"
+  }' "$WORK/results.txt"
+echo "(ms/frame: median over rounds of each round's median; vs X = X's ms / method's ms, above 1 = faster than X;"
+echo " bad2 %: ground-truth pixels missing or off by > 2 px; *_fill: ours with background fill of invalid pixels)"

@@ -3,7 +3,7 @@
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
 //!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--speckle N] [--no-median]
-//!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill] [--kernel auto|avx2|portable] [--only 8|4]
+//!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill | --fill-too] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
 //! the last run, and the share of ground-truth pixels missing or off by more than 2 px.
@@ -28,6 +28,7 @@ struct Args {
     data: PathBuf,
     kernel: Kernel,
     modes: Vec<(&'static str, PathMode)>,
+    fill_too: bool,
 }
 
 fn parse() -> Result<Args, String> {
@@ -39,6 +40,7 @@ fn parse() -> Result<Args, String> {
         data: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/middlebury_aloe"),
         kernel: Kernel::Auto,
         modes: vec![("sgm8", PathMode::Eight), ("sgm4", PathMode::Four)],
+        fill_too: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -91,6 +93,7 @@ fn parse() -> Result<Args, String> {
                 });
             }
             "--fill" => a.params.fill_invalid = true,
+            "--fill-too" => a.fill_too = true,
             "--only" => {
                 a.modes = match val()?.as_str() {
                     "8" => vec![("sgm8", PathMode::Eight)],
@@ -135,9 +138,22 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
         a.runs,
         rayon::current_num_threads()
     );
-    for &(name, mode) in &a.modes {
+    let mut variants: Vec<(String, PathMode, bool)> = a
+        .modes
+        .iter()
+        .map(|&(name, mode)| (name.to_string(), mode, a.params.fill_invalid))
+        .collect();
+    if a.fill_too && !a.params.fill_invalid {
+        variants.extend(
+            a.modes
+                .iter()
+                .map(|&(name, mode)| (format!("{name}_fill"), mode, true)),
+        );
+    }
+    for (name, mode, fill_invalid) in variants {
         let mut matcher = SgmMatcher::new(SgmParams {
             paths: mode,
+            fill_invalid,
             ..a.params.clone()
         })?;
         matcher.set_kernel(a.kernel);
