@@ -7,27 +7,65 @@
 //! and in PFM files). The searched range is `min_disp .. min_disp + num_disp` and `min_disp`
 //! may be negative. Points are in metres in frame C (x right, y down, z forward):
 //! `Z = fx * B / d`, `X = (u - cx) Z / fx`, `Y = (v - cy) Z / fy`. All computations are
-//! deterministic: the same input gives the same output bit for bit, whatever the thread count.
+//! deterministic: the same input gives the same output bit for bit, whatever the thread count
+//! or instruction set ([`Kernel`]). Errors are [`StereoError`]; nothing panics on bad input.
 //!
 //! ```
-//! use stereo::{compute_disparity, GrayImage, SgmParams};
+//! use stereo::{compute_disparity, reconstruct, sample_window, GrayImage, RectifiedStereo,
+//!              SgmParams, WindowSampling};
 //! // A random texture and the same texture seen 5 px further left by the right camera.
 //! let (w, h) = (96, 48);
 //! let mut state = 12345u32;
-//! let tex: Vec<u8> = (0..(w + 16) * h).map(|_| { state = state.wrapping_mul(1664525).wrapping_add(1013904223); (state >> 24) as u8 }).collect();
-//! let crop = |shift: usize| (0..h).flat_map(|y| (0..w).map(move |x| (y, x))).map(|(y, x)| tex[y * (w + 16) + x + shift]).collect::<Vec<u8>>();
+//! let tex: Vec<u8> = (0..(w + 16) * h)
+//!     .map(|_| { state = state.wrapping_mul(1664525).wrapping_add(1013904223); (state >> 24) as u8 })
+//!     .collect();
+//! let crop = |shift: usize| -> Vec<u8> {
+//!     (0..h).flat_map(|y| (0..w).map(move |x| (y, x))).map(|(y, x)| tex[y * (w + 16) + x + shift]).collect()
+//! };
 //! let left = GrayImage::new(w, h, crop(0))?;
 //! let right = GrayImage::new(w, h, crop(5))?;
 //! let params = SgmParams { num_disp: 16, ..SgmParams::default() };
 //! let disp = compute_disparity(&left, &right, &params)?;
 //! assert_eq!(disp.get(60, 24).map(f32::round), Some(5.0));
+//!
+//! // 3D: a 4 mm baseline and fx = 500 px put a 5 px disparity at Z = 0.4 m.
+//! let cam = RectifiedStereo { fx_px: 500.0, fy_px: 500.0, cx_px: 48.0, cy_px: 24.0,
+//!                             baseline_m: 0.004, doffs_px: 0.0 };
+//! let points = reconstruct(&disp, &cam)?;
+//! let sample = sample_window(&points, 60, 24, &WindowSampling::default()).expect("valid window");
+//! assert!((sample.point[2] - 0.4).abs() < 0.01);
 //! # Ok::<(), stereo::StereoError>(())
 //! ```
 //!
-//! Prefilter: the seed paper smooths both views with a bilateral filter before SGM. On the
-//! Middlebury Aloe pair (half size) it did not help our census matcher (see the crate's
-//! `examples/sgm_compare.rs` output and the README numbers), so [`SgmParams::prefilter`] is
-//! `None` by default and [`BilateralParams`] is available for noisy endoscope video.
+//! # Matcher
+//!
+//! [`SgmMatcher`] (or the one-shot [`compute_disparity`]) runs 9x7 census costs, 8-path
+//! ([`PathMode::Eight`]) or 4-path ([`PathMode::Four`]) aggregation with P1 and an
+//! intensity-adaptive P2, uniqueness ratio, parabola subpixel, left-right check, 3x3 median,
+//! speckle filter and, optionally, background fill of invalid pixels. See [`sgm`] for how the
+//! work is split over two threads and vectorised.
+//!
+//! Measured on Middlebury Aloe at half size (641x555, 128 disparities, `tests/aloe.rs`), share
+//! of ground-truth pixels missing or off by more than 2 px, default parameters:
+//!
+//! | mode | fill_invalid | bad | density |
+//! |---|---|---|---|
+//! | 8 paths | false (default) | 17.1 % | 84.1 % (1.4 % bad among filled) |
+//! | 8 paths | true | 4.45 % | 100 % |
+//! | 4 paths | true | 4.51 % | 100 % |
+//!
+//! OpenCV StereoSGBM with the settings in `shared/data/SOURCES.md` scores 33 % at 71 % density
+//! on the same pair at 640x480. Most of our invalid pixels are the left image's border strip
+//! that the right camera does not see, hence the effect of `fill_invalid`. Run
+//! `bench/compare_sgm.sh` for speed and accuracy next to OpenCV on the same machine.
+//!
+//! Prefilter: the seed paper smooths both views with a bilateral filter before SGM. On Aloe
+//! (half size, with fill) it made our census matcher worse for every setting tried: radius 2,
+//! sigma 2 px / 20 grey levels gives 5.53 % bad against 4.45 % without; (1, 1, 10) 4.68 %;
+//! (2, 2, 5) 4.59 %; (3, 3, 30) 6.95 %. Census is already insensitive to the noise the filter
+//! removes, while the filter flattens the fine texture census needs. So
+//! [`SgmParams::prefilter`] is `None` by default; [`BilateralParams`] is there for noisier
+//! endoscope video, where it should be re-measured.
 
 pub mod bilateral;
 pub mod census;
