@@ -806,9 +806,10 @@ fn aggregate_and_select(
 
 /// Best disparity per pixel of one row with uniqueness test and subpixel, right-view best
 /// disparity, and the left-right check; writes pixels (`+inf` where invalid) to `out_row`.
+/// Overwrites parts of the sums `s` (they are used up).
 #[inline(always)]
 fn wta_row(
-    s: &[i16],
+    s: &mut [i16],
     w: usize,
     d: usize,
     params: &SgmParams,
@@ -829,7 +830,7 @@ fn wta_row(
     let (iota, iota32) = (&iota[..d], &iota32[..d]);
     let uniq = params.uniqueness_ratio as i32;
     for x in 0..w {
-        let px = &s[x * d..(x + 1) * d];
+        let px = &mut s[x * d..(x + 1) * d];
         // Cost in the high half, index in the low half: one vectorisable min gives the lowest
         // cost and, on ties, the smallest disparity (sums are never negative).
         let key = px
@@ -839,33 +840,6 @@ fn wta_row(
             .fold(u32::MAX, u32::min);
         let best = (key & 0xFFFF) as usize;
         let best_cost = (key >> 16) as i16;
-        // Uniqueness: every disparity away from the winner must be clearly worse.
-        let unique = if uniq > 0 {
-            let lo = px[..best.saturating_sub(1)]
-                .iter()
-                .copied()
-                .fold(i16::MAX, i16::min);
-            let hi = px[(best + 2).min(d)..]
-                .iter()
-                .copied()
-                .fold(i16::MAX, i16::min);
-            let second = lo.min(hi) as i32;
-            second == i16::MAX as i32 || second * (100 - uniq) >= best_cost as i32 * 100
-        } else {
-            true
-        };
-        if unique {
-            left_k[x] = best as u16;
-            let mut disp = (min_disp + best as i64) as f32;
-            if params.subpixel && best > 0 && best + 1 < d {
-                let (a, b, c) = (px[best - 1] as f32, px[best] as f32, px[best + 1] as f32);
-                let denom = a + c - 2.0 * b;
-                if denom > 0.0 {
-                    disp += (a - c) / (2.0 * denom);
-                }
-            }
-            out_row[x] = disp;
-        }
         if params.lr_max_diff_px.is_some() {
             // Right-view winners are indexed by reversed right column j = w - 1 - xr, so that
             // for a left pixel x the disparities k map to consecutive j. Candidates k in
@@ -878,19 +852,35 @@ fn wta_row(
             if k_hi > k_lo {
                 let start = (j0 + k_lo as i64) as usize;
                 let n = k_hi - k_lo;
-                let rc = &mut right_cost[start..start + n];
-                let rk = &mut right_k[start..start + n];
-                for (((&v, &k), c), kk) in px[k_lo..k_hi]
-                    .iter()
-                    .zip(&iota[k_lo..k_hi])
-                    .zip(rc.iter_mut())
-                    .zip(rk.iter_mut())
-                {
-                    let better = v < *c;
-                    *c = if better { v } else { *c };
-                    *kk = if better { k } else { *kk };
-                }
+                update_right_winners(
+                    &px[k_lo..k_hi],
+                    &iota[k_lo..k_hi],
+                    &mut right_cost[start..start + n],
+                    &mut right_k[start..start + n],
+                );
             }
+        }
+        let mut disp = (min_disp + best as i64) as f32;
+        if params.subpixel && best > 0 && best + 1 < d {
+            let (a, b, c) = (px[best - 1] as f32, px[best] as f32, px[best + 1] as f32);
+            let denom = a + c - 2.0 * b;
+            if denom > 0.0 {
+                disp += (a - c) / (2.0 * denom);
+            }
+        }
+        // Uniqueness: every disparity away from the winner must be clearly worse. The row is
+        // not needed after this pixel, so the winner and its neighbours are masked in place
+        // and one full-length min (vectorised at full width) finds the runner-up.
+        let unique = if uniq > 0 {
+            px[best.saturating_sub(1)..(best + 2).min(d)].fill(i16::MAX);
+            let second = px.iter().copied().fold(i16::MAX, i16::min) as i32;
+            second == i16::MAX as i32 || second * (100 - uniq) >= best_cost as i32 * 100
+        } else {
+            true
+        };
+        if unique {
+            left_k[x] = best as u16;
+            out_row[x] = disp;
         }
     }
     if let Some(max_diff) = params.lr_max_diff_px {
@@ -908,6 +898,22 @@ fn wta_row(
                 out_row[x] = f32::INFINITY;
             }
         }
+    }
+}
+
+/// Right-view winner update for one left pixel: where `cost[i]` beats `best_cost[i]`, take it
+/// and its disparity `k[i]`. A function of its own so its slices are known not to alias, which
+/// lets the loop vectorise.
+#[inline(always)]
+fn update_right_winners(cost: &[i16], k: &[u16], best_cost: &mut [i16], best_k: &mut [u16]) {
+    let n = cost.len();
+    let (k, best_cost, best_k) = (&k[..n], &mut best_cost[..n], &mut best_k[..n]);
+    for i in 0..n {
+        // Branch-free on purpose: written as selects, LLVM turns the loop into conditional
+        // scalar stores; as a mask it vectorises.
+        let mask = 0u16.wrapping_sub(u16::from(cost[i] < best_cost[i]));
+        best_k[i] = (k[i] & mask) | (best_k[i] & !mask);
+        best_cost[i] = best_cost[i].min(cost[i]);
     }
 }
 
