@@ -1070,26 +1070,91 @@ fn insertion_sort(v: &mut [f32]) {
 }
 
 /// Invalidates 4-connected regions of similar disparity smaller than `max_size` pixels.
+///
+/// The image is cut into two strips labelled in parallel; components that meet across the cut
+/// are then joined with a union-find, so the result is exactly that of one flood fill.
 fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_px: f32) {
-    const UNSEEN: u32 = u32::MAX;
-    let mut label = vec![UNSEEN; w * h];
+    if w == 0 || h == 0 {
+        return;
+    }
+    let mid = if h >= 32 { h / 2 } else { h };
+    let strips = [(0, mid), (mid, h)];
+    let labelled: Vec<(Vec<u32>, Vec<u32>)> = strips
+        .par_iter()
+        .map(|&(y0, y1)| label_components(&disp[y0 * w..y1 * w], w, range_px))
+        .collect();
+    // Global label = strip offset + local label.
+    let offset = [0u32, labelled[0].1.len() as u32];
+    let mut size: Vec<u32> = labelled
+        .iter()
+        .flat_map(|(_, s)| s.iter().copied())
+        .collect();
+    let mut parent: Vec<u32> = (0..size.len() as u32).collect();
+    fn root(parent: &mut [u32], mut a: u32) -> u32 {
+        while parent[a as usize] != a {
+            parent[a as usize] = parent[parent[a as usize] as usize];
+            a = parent[a as usize];
+        }
+        a
+    }
+    if mid > 0 && mid < h {
+        let (above, below) = (&labelled[0].0[(mid - 1) * w..mid * w], &labelled[1].0[..w]);
+        for x in 0..w {
+            let (la, lb) = (above[x], below[x]);
+            if la == UNLABELLED || lb == UNLABELLED {
+                continue;
+            }
+            if (disp[(mid - 1) * w + x] - disp[mid * w + x]).abs() > range_px {
+                continue;
+            }
+            let (ra, rb) = (root(&mut parent, la), root(&mut parent, lb + offset[1]));
+            if ra != rb {
+                let (keep, gone) = (ra.min(rb), ra.max(rb));
+                parent[gone as usize] = keep;
+                size[keep as usize] += size[gone as usize];
+            }
+        }
+    }
+    let small: Vec<bool> = (0..size.len() as u32)
+        .map(|l| (size[root(&mut parent, l) as usize] as usize) < max_size)
+        .collect();
+    disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let (strip, y_local) = if y < mid { (0, y) } else { (1, y - mid) };
+        let labels = &labelled[strip].0[y_local * w..(y_local + 1) * w];
+        for (v, &l) in row.iter_mut().zip(labels) {
+            if l != UNLABELLED && small[(l + offset[strip]) as usize] {
+                *v = f32::INFINITY;
+            }
+        }
+    });
+}
+
+const UNLABELLED: u32 = u32::MAX;
+
+/// Flood-fill labels of the valid pixels of `disp` (rows of width `w`): 4-neighbours within
+/// `range_px` share a label. Returns the labels (`UNLABELLED` where invalid) and each label's
+/// pixel count.
+fn label_components(disp: &[f32], w: usize, range_px: f32) -> (Vec<u32>, Vec<u32>) {
+    let h = disp.len() / w;
+    let mut label = vec![UNLABELLED; w * h];
+    let mut sizes = Vec::new();
     let mut stack = Vec::new();
-    let mut region = Vec::new();
-    let mut next_label = 0u32;
     for start in 0..w * h {
-        if label[start] != UNSEEN || !disp[start].is_finite() {
+        if label[start] != UNLABELLED || !disp[start].is_finite() {
             continue;
         }
-        label[start] = next_label;
+        let next = sizes.len() as u32;
+        label[start] = next;
         stack.push(start);
-        region.clear();
+        let mut count = 0u32;
         while let Some(p) = stack.pop() {
-            region.push(p);
+            count += 1;
             let (x, y) = (p % w, p / w);
             let v = disp[p];
             let mut visit = |q: usize| {
-                if label[q] == UNSEEN && disp[q].is_finite() && (disp[q] - v).abs() <= range_px {
-                    label[q] = next_label;
+                if label[q] == UNLABELLED && disp[q].is_finite() && (disp[q] - v).abs() <= range_px
+                {
+                    label[q] = next;
                     stack.push(q);
                 }
             };
@@ -1106,13 +1171,9 @@ fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_
                 visit(p + w);
             }
         }
-        if region.len() < max_size {
-            for &p in &region {
-                disp[p] = f32::INFINITY;
-            }
-        }
-        next_label += 1;
+        sizes.push(count);
     }
+    (label, sizes)
 }
 
 /// Fills each run of invalid pixels in a row with the smaller of the valid values bounding it.
@@ -1173,6 +1234,52 @@ mod tests {
         ];
         fill_background(&mut row, 6);
         assert_eq!(row, vec![5.0, 5.0, 5.0, 5.0, 9.0, 9.0]);
+    }
+
+    /// Straightforward single flood fill, the reference for the two-strip version.
+    fn speckles_reference(disp: &mut [f32], w: usize, max_size: usize, range_px: f32) {
+        let (labels, sizes) = label_components(disp, w, range_px);
+        for (v, l) in disp.iter_mut().zip(labels) {
+            if l != UNLABELLED && (sizes[l as usize] as usize) < max_size {
+                *v = f32::INFINITY;
+            }
+        }
+    }
+
+    #[test]
+    fn two_strip_speckle_filter_equals_one_flood_fill() {
+        let (w, h) = (57, 71);
+        let mut state = 5u32;
+        let mut d: Vec<f32> = (0..w * h)
+            .map(|_| {
+                state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                match state >> 29 {
+                    0 => f32::INFINITY,
+                    v => (v / 2) as f32 * 3.0,
+                }
+            })
+            .collect();
+        // A long region crossing the cut that is only big enough as a whole.
+        for y in 20..50 {
+            d[y * w + 10] = 100.0;
+        }
+        for max_size in [1, 3, 8, 25, 40] {
+            let mut a = d.clone();
+            let mut b = d.clone();
+            filter_speckles(&mut a, w, h, max_size, 1.0);
+            speckles_reference(&mut b, w, max_size, 1.0);
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "max_size {max_size}"
+            );
+        }
+        let mut a = d.clone();
+        filter_speckles(&mut a, w, h, 25, 1.0);
+        assert_eq!(
+            a[35 * w + 10],
+            100.0,
+            "30-pixel column across the cut survives"
+        );
     }
 
     #[test]
