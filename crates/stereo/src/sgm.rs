@@ -262,14 +262,12 @@ impl SgmMatcher {
         times.prefilter = t.elapsed();
 
         let t = Instant::now();
-        let (census_l, census_r) =
+        let (census_l, mut census_r) =
             rayon::join(|| census_transform(left), || census_transform(right));
+        census_r.par_chunks_mut(w).for_each(|row| row.reverse());
         let census = CensusPair {
             left: census_l,
-            right_rev: census_r
-                .chunks_exact(w)
-                .flat_map(|row| row.iter().rev().copied())
-                .collect(),
+            right_rev: census_r,
             min_disp: self.params.min_disp,
         };
         times.census = t.elapsed();
