@@ -4,6 +4,8 @@
 //! is unaffected by the gain and offset differences between the two endoscope cameras.
 
 use crate::image::GrayImage;
+use crate::sgm::Kernel;
+use crate::simd::dispatch;
 use rayon::prelude::*;
 
 /// Census window width (odd); 9x7 gives 62 comparison bits, which fit one `u64`.
@@ -16,6 +18,11 @@ pub const MAX_CENSUS_COST: u8 = (CENSUS_WIDTH * CENSUS_HEIGHT - 1) as u8;
 /// 9x7 census codes, one `u64` per pixel; bit set where the neighbour is darker than the
 /// centre. Borders replicate the edge pixels.
 pub fn census_transform(img: &GrayImage) -> Vec<u64> {
+    census_transform_with(img, Kernel::Auto)
+}
+
+/// [`census_transform`] with a chosen instruction set (identical results).
+pub fn census_transform_with(img: &GrayImage, kernel: Kernel) -> Vec<u64> {
     let (w, h) = img.size();
     let mut out = vec![0u64; w * h];
     if w == 0 {
@@ -41,21 +48,33 @@ pub fn census_transform(img: &GrayImage) -> Vec<u64> {
         .filter(|&(dx, dy)| !(dx == rx && dy == ry))
         .collect();
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let centre = &padded[(y + ry) * pw + rx..(y + ry) * pw + rx + w];
-        let mut piece = vec![0u16; w];
-        for group in offsets.chunks(16) {
-            piece.fill(0);
-            for &(dx, dy) in group {
-                let line = &padded[(y + dy) * pw + dx..(y + dy) * pw + dx + w];
-                for ((p, &v), &c) in piece.iter_mut().zip(line).zip(centre) {
-                    *p = (*p << 1) | u16::from(v < c);
-                }
-            }
-            let bits = group.len() as u32;
-            for (code, &p) in row.iter_mut().zip(&piece) {
-                *code = (*code << bits) | u64::from(p);
-            }
-        }
+        dispatch(
+            kernel,
+            #[inline(always)]
+            || census_row(&padded, pw, &offsets, y, row),
+        )
     });
     out
+}
+
+/// Codes of image row `y` from the padded image (`pw` wide).
+#[inline(always)]
+fn census_row(padded: &[u8], pw: usize, offsets: &[(usize, usize)], y: usize, row: &mut [u64]) {
+    let (rx, ry) = (CENSUS_WIDTH / 2, CENSUS_HEIGHT / 2);
+    let w = row.len();
+    let centre = &padded[(y + ry) * pw + rx..(y + ry) * pw + rx + w];
+    let mut piece = vec![0u16; w];
+    for group in offsets.chunks(16) {
+        piece.fill(0);
+        for &(dx, dy) in group {
+            let line = &padded[(y + dy) * pw + dx..(y + dy) * pw + dx + w];
+            for ((p, &v), &c) in piece.iter_mut().zip(line).zip(centre) {
+                *p = (*p << 1) | u16::from(v < c);
+            }
+        }
+        let bits = group.len() as u32;
+        for (code, &p) in row.iter_mut().zip(&piece) {
+            *code = (*code << bits) | u64::from(p);
+        }
+    }
 }

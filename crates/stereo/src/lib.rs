@@ -78,6 +78,7 @@ pub mod pfm;
 pub mod ply;
 pub mod reconstruct;
 pub mod sgm;
+mod simd;
 
 pub use bilateral::{bilateral_filter, BilateralParams};
 pub use disparity::Disparity;

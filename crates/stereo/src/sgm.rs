@@ -15,10 +15,13 @@
 //! and the disparity loops vectorise (16 lanes with AVX2, chosen at run time).
 
 use crate::bilateral::{bilateral_filter, BilateralParams};
-use crate::census::{census_transform, MAX_CENSUS_COST};
+use crate::census::{census_transform_with, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
 use crate::image::GrayImage;
+#[cfg(all(target_arch = "x86_64", stereo_avx512))]
+use crate::simd::avx512_available;
+use crate::simd::dispatch;
 use rayon::prelude::*;
 use std::time::{Duration, Instant};
 
@@ -262,8 +265,10 @@ impl SgmMatcher {
         times.prefilter = t.elapsed();
 
         let t = Instant::now();
-        let (census_l, mut census_r) =
-            rayon::join(|| census_transform(left), || census_transform(right));
+        let (census_l, mut census_r) = rayon::join(
+            || census_transform_with(left, self.kernel),
+            || census_transform_with(right, self.kernel),
+        );
         census_r.par_chunks_mut(w).for_each(|row| row.reverse());
         let census = CensusPair {
             left: census_l,
@@ -292,7 +297,7 @@ impl SgmMatcher {
 
         let t = Instant::now();
         if self.params.median {
-            disp = median3x3_valid(&disp, w, h);
+            disp = median3x3_valid(&disp, w, h, self.kernel);
         }
         times.median = t.elapsed();
         if self.params.speckle_window_px > 0 {
@@ -323,17 +328,6 @@ pub fn compute_disparity(
 }
 
 // ---------------------------------------------------------------- cost volume
-
-/// AVX-512 with 16-bit lanes (BW) is used where the CPU has it: twice the lanes of AVX2.
-#[cfg(all(target_arch = "x86_64", stereo_avx512))]
-fn avx512_available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-        && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
-        && std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("popcnt")
-}
 
 /// Census codes of both views, the right one reversed per row (see [`cost_row`]).
 struct CensusPair {
@@ -944,9 +938,22 @@ impl WtaScratch {
 // ---------------------------------------------------------------- post filters
 
 /// 3x3 median over the valid values of each valid pixel's neighbourhood; invalid stays invalid.
-fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
+fn median3x3_valid(disp: &[f32], w: usize, h: usize, kernel: Kernel) -> Vec<f32> {
     let mut out = vec![f32::INFINITY; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        dispatch(
+            kernel,
+            #[inline(always)]
+            || median_row(disp, w, h, y, row),
+        )
+    });
+    out
+}
+
+/// Row `y` of [`median3x3_valid`].
+#[inline(always)]
+fn median_row(disp: &[f32], w: usize, h: usize, y: usize, row: &mut [f32]) {
+    {
         let interior = y > 0 && y + 1 < h && w >= 3;
         // Fast path, vectorised over x: the network on every interior pixel. Its result is
         // used only where all nine values are valid (counted next).
@@ -1009,8 +1016,7 @@ fn median3x3_valid(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
                 0.5 * (v[n / 2 - 1] + v[n / 2])
             };
         }
-    });
-    out
+    }
 }
 
 /// Median of nine values with a fixed 19-exchange network (branch-free, the common case);
