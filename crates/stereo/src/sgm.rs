@@ -19,8 +19,6 @@ use crate::census::{census_transform_with, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
 use crate::image::GrayImage;
-#[cfg(all(target_arch = "x86_64", stereo_avx512))]
-use crate::simd::avx512_available;
 use crate::simd::dispatch;
 use rayon::prelude::*;
 use std::time::{Duration, Instant};
@@ -448,54 +446,12 @@ impl Sweep {
         sums: &mut [i16],
         finish: Option<(&SgmParams, &mut [f32])>,
     ) {
-        #[cfg(all(target_arch = "x86_64", stereo_avx512))]
-        {
-            if self.kernel == Kernel::Auto && avx512_available() {
-                // SAFETY: the AVX-512 features were detected just above.
-                unsafe { self.run_avx512(rows, first_row, cost, img, sums, finish) };
-                return;
-            }
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if self.kernel != Kernel::Portable
-                && std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("popcnt")
-            {
-                // SAFETY: AVX2 and POPCNT were detected just above.
-                unsafe { self.run_avx2(rows, first_row, cost, img, sums, finish) };
-                return;
-            }
-        }
-        self.run_impl(rows, first_row, cost, img, sums, finish)
-    }
-
-    #[cfg(all(target_arch = "x86_64", stereo_avx512))]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx2,popcnt")]
-    unsafe fn run_avx512(
-        &mut self,
-        rows: &[usize],
-        first_row: usize,
-        cost: &CensusPair,
-        img: &GrayImage,
-        sums: &mut [i16],
-        finish: Option<(&SgmParams, &mut [f32])>,
-    ) {
-        self.run_impl(rows, first_row, cost, img, sums, finish)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,popcnt")]
-    unsafe fn run_avx2(
-        &mut self,
-        rows: &[usize],
-        first_row: usize,
-        cost: &CensusPair,
-        img: &GrayImage,
-        sums: &mut [i16],
-        finish: Option<(&SgmParams, &mut [f32])>,
-    ) {
-        self.run_impl(rows, first_row, cost, img, sums, finish)
+        let kernel = self.kernel;
+        dispatch(
+            kernel,
+            #[inline(always)]
+            || self.run_impl(rows, first_row, cost, img, sums, finish),
+        )
     }
 
     #[inline(always)]
