@@ -278,3 +278,39 @@ fn every_kernel_gives_bit_identical_disparities() {
         }
     }
 }
+
+#[test]
+fn tiny_and_degenerate_inputs_do_not_panic() {
+    for (w, h) in [(1, 1), (2, 1), (1, 5), (3, 2), (17, 3)] {
+        let tex = texture(w.max(2), h.max(2), 3);
+        let img = GrayImage::new(w, h, (0..w * h).map(|i| tex[i]).collect()).unwrap();
+        for paths in [PathMode::Eight, PathMode::Four] {
+            let params = SgmParams {
+                num_disp: 16,
+                min_disp: -3,
+                paths,
+                fill_invalid: true,
+                ..SgmParams::default()
+            };
+            let d = compute_disparity(&img, &img, &params).unwrap();
+            assert_eq!(d.size(), (w, h));
+        }
+    }
+    // Every searched disparity points outside the right image: nothing can be matched.
+    let (l, r) = shifted_pair(64, 32, 3);
+    let params = SgmParams {
+        min_disp: 200,
+        num_disp: 16,
+        ..SgmParams::default()
+    };
+    assert_eq!(compute_disparity(&l, &r, &params).unwrap().density(), 0.0);
+    // Empty images are rejected, not processed.
+    let empty = GrayImage::new(0, 0, vec![]).unwrap();
+    assert!(matches!(
+        compute_disparity(&empty, &empty, &SgmParams::default()),
+        Err(StereoError::InvalidParameter {
+            name: "image size",
+            ..
+        })
+    ));
+}
