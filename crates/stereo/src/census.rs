@@ -23,23 +23,37 @@ pub fn census_transform(img: &GrayImage) -> Vec<u64> {
 
 /// [`census_transform`] with a chosen instruction set (identical results).
 pub fn census_transform_with(img: &GrayImage, kernel: Kernel) -> Vec<u64> {
+    let mut out = Vec::new();
+    census_transform_into(img, kernel, &mut out, &mut Vec::new());
+    out
+}
+
+/// [`census_transform_with`] into caller-owned buffers (`out` gets `w * h` codes, `padded` is
+/// scratch), so a video stream does not allocate per frame.
+pub(crate) fn census_transform_into(
+    img: &GrayImage,
+    kernel: Kernel,
+    out: &mut Vec<u64>,
+    padded: &mut Vec<u8>,
+) {
     let (w, h) = img.size();
-    let mut out = vec![0u64; w * h];
-    if w == 0 {
-        return out;
+    // Every code is fully overwritten below, so no zeroing is needed beyond first growth.
+    out.resize(w * h, 0);
+    if w == 0 || h == 0 {
+        return;
     }
     let (rx, ry) = (CENSUS_WIDTH / 2, CENSUS_HEIGHT / 2);
     // Pad once so the inner loop has no clamping.
     let pw = w + 2 * rx;
     let ph = h + 2 * ry;
-    let mut padded = vec![0u8; pw * ph];
+    padded.resize(pw * ph, 0);
     for py in 0..ph {
         let sy = py.saturating_sub(ry).min(h - 1);
         let src = img.row(sy);
         let dst = &mut padded[py * pw..(py + 1) * pw];
-        for (px, v) in dst.iter_mut().enumerate() {
-            *v = src[px.saturating_sub(rx).min(w - 1)];
-        }
+        dst[..rx].fill(src[0]);
+        dst[rx..rx + w].copy_from_slice(src);
+        dst[rx + w..].fill(src[w - 1]);
     }
     // Vectorises over x: one pass over the row per neighbour offset, building the code in
     // 16-bit pieces (16 lanes per AVX2 register instead of 4 for u64).
@@ -47,14 +61,14 @@ pub fn census_transform_with(img: &GrayImage, kernel: Kernel) -> Vec<u64> {
         .flat_map(|dy| (0..CENSUS_WIDTH).map(move |dx| (dx, dy)))
         .filter(|&(dx, dy)| !(dx == rx && dy == ry))
         .collect();
+    let padded = &padded[..];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         dispatch(
             kernel,
             #[inline(always)]
-            || census_row(&padded, pw, &offsets, y, row),
+            || census_row(padded, pw, &offsets, y, row),
         )
     });
-    out
 }
 
 /// Codes of image row `y` from the padded image (`pw` wide).
@@ -64,6 +78,7 @@ fn census_row(padded: &[u8], pw: usize, offsets: &[(usize, usize)], y: usize, ro
     let w = row.len();
     let centre = &padded[(y + ry) * pw + rx..(y + ry) * pw + rx + w];
     let mut piece = vec![0u16; w];
+    let mut first = true;
     for group in offsets.chunks(16) {
         piece.fill(0);
         for &(dx, dy) in group {
@@ -73,8 +88,16 @@ fn census_row(padded: &[u8], pw: usize, offsets: &[(usize, usize)], y: usize, ro
             }
         }
         let bits = group.len() as u32;
-        for (code, &p) in row.iter_mut().zip(&piece) {
-            *code = (*code << bits) | u64::from(p);
+        if first {
+            // The first piece overwrites: reused buffers hold the previous frame.
+            for (code, &p) in row.iter_mut().zip(&piece) {
+                *code = u64::from(p);
+            }
+            first = false;
+        } else {
+            for (code, &p) in row.iter_mut().zip(&piece) {
+                *code = (*code << bits) | u64::from(p);
+            }
         }
     }
 }

@@ -15,7 +15,7 @@
 //! and the disparity loops vectorise (16 lanes with AVX2, chosen at run time).
 
 use crate::bilateral::{bilateral_filter, BilateralParams};
-use crate::census::{census_transform_with, MAX_CENSUS_COST};
+use crate::census::{census_transform_into, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
 use crate::image::GrayImage;
@@ -170,6 +170,11 @@ pub struct SgmMatcher {
     kernel: Kernel,
     /// Path buffers of the two sweeps, kept between frames of the same size.
     sweeps: Option<(Sweep, Sweep)>,
+    census: CensusPair,
+    padded_left: Vec<u8>,
+    padded_right: Vec<u8>,
+    /// Winner-take-all output before the post filters.
+    raw_disp: Vec<f32>,
 }
 
 impl std::fmt::Debug for SgmMatcher {
@@ -211,6 +216,10 @@ impl SgmMatcher {
             times: StageTimes::default(),
             kernel: Kernel::Auto,
             sweeps: None,
+            census: CensusPair::default(),
+            padded_left: Vec::new(),
+            padded_right: Vec::new(),
+            raw_disp: Vec::new(),
         })
     }
 
@@ -263,21 +272,29 @@ impl SgmMatcher {
         times.prefilter = t.elapsed();
 
         let t = Instant::now();
-        let (census_l, mut census_r) = rayon::join(
-            || census_transform_with(left, self.kernel),
-            || census_transform_with(right, self.kernel),
-        );
-        census_r.par_chunks_mut(w).for_each(|row| row.reverse());
-        let census = CensusPair {
-            left: census_l,
-            right_rev: census_r,
-            min_disp: self.params.min_disp,
-        };
+        let kernel = self.kernel;
+        let mut census = std::mem::take(&mut self.census);
+        {
+            let CensusPair {
+                left: cl,
+                right_rev: cr,
+                ..
+            } = &mut census;
+            let (pl, pr) = (&mut self.padded_left, &mut self.padded_right);
+            rayon::join(
+                || census_transform_into(left, kernel, cl, pl),
+                || census_transform_into(right, kernel, cr, pr),
+            );
+            cr.par_chunks_mut(w).for_each(|row| row.reverse());
+        }
+        census.min_disp = self.params.min_disp;
         times.census = t.elapsed();
 
         let t = Instant::now();
         self.sum.resize(n, 0);
-        let mut disp = vec![f32::INFINITY; w * h];
+        // Every pixel is written by the winner-take-all, so the buffer needs no reset.
+        let mut raw = std::mem::take(&mut self.raw_disp);
+        raw.resize(w * h, f32::INFINITY);
         aggregate_and_select(
             &census,
             left,
@@ -287,16 +304,20 @@ impl SgmMatcher {
             &self.p2_table,
             &self.params,
             &mut self.sum,
-            &mut disp,
+            &mut raw,
             self.kernel,
             &mut self.sweeps,
         );
+        self.census = census;
         times.aggregation = t.elapsed();
 
         let t = Instant::now();
-        if self.params.median {
-            disp = median3x3_valid(&disp, w, h, self.kernel);
-        }
+        let mut disp = if self.params.median {
+            median3x3_valid(&raw, w, h, self.kernel)
+        } else {
+            raw.clone()
+        };
+        self.raw_disp = raw;
         times.median = t.elapsed();
         if self.params.speckle_window_px > 0 {
             filter_speckles(
@@ -328,6 +349,7 @@ pub fn compute_disparity(
 // ---------------------------------------------------------------- cost volume
 
 /// Census codes of both views, the right one reversed per row (see [`cost_row`]).
+#[derive(Default)]
 struct CensusPair {
     left: Vec<u64>,
     right_rev: Vec<u64>,
@@ -826,9 +848,12 @@ fn wta_row(
         } else {
             true
         };
+        // Written unconditionally: the output buffer is reused between frames.
         if unique {
             left_k[x] = best as u16;
             out_row[x] = disp;
+        } else {
+            out_row[x] = f32::INFINITY;
         }
     }
     if let Some(max_diff) = params.lr_max_diff_px {

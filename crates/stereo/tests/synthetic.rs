@@ -110,22 +110,32 @@ fn shift_outside_range_is_not_reported_as_a_match_inside_it() {
 
 #[test]
 fn results_are_deterministic_and_matcher_reuse_is_exact() {
-    let (l, r) = shifted_pair(128, 64, 5);
     let params = SgmParams {
         num_disp: 16,
         ..SgmParams::default()
     };
-    let a = compute_disparity(&l, &r, &params).unwrap();
-    let mut m = SgmMatcher::new(params).unwrap();
-    let (l2, r2) = shifted_pair(96, 48, 3);
-    let _ = m.compute(&l2, &r2).unwrap();
-    let b = m.compute(&l, &r).unwrap();
-    assert_eq!(a.data().len(), b.data().len());
-    assert!(a
-        .data()
-        .iter()
-        .zip(b.data())
-        .all(|(x, y)| x.to_bits() == y.to_bits()));
+    let fresh = |l: &GrayImage, r: &GrayImage| compute_disparity(l, r, &params).unwrap();
+    let same = |a: &stereo::Disparity, b: &stereo::Disparity| {
+        a.size() == b.size()
+            && a.data()
+                .iter()
+                .zip(b.data())
+                .all(|(x, y)| x.to_bits() == y.to_bits())
+    };
+    // One matcher through frames that grow, shrink and change content at the same size: each
+    // result must equal a fresh matcher's, bit for bit.
+    let frames = [
+        shifted_pair(96, 48, 3),
+        shifted_pair(128, 64, 5),
+        shifted_pair(64, 40, 2),
+        shifted_pair(64, 40, 7),
+    ];
+    let mut m = SgmMatcher::new(params.clone()).unwrap();
+    for (l, r) in &frames {
+        let reused = m.compute(l, r).unwrap();
+        assert!(same(&reused, &fresh(l, r)));
+        assert!(reused.density() > 0.5);
+    }
 }
 
 #[test]
