@@ -9,10 +9,20 @@
 //! left to right) carrying the left-to-right, top-to-bottom and both downward diagonal paths,
 //! and a backward sweep carrying the four opposite paths. Both sweeps run at once on two threads:
 //! each first stores its partial sums on its own half of the image, then continues into the
-//! other half adding onto what the other sweep stored there, so one `i16` volume suffices and
-//! every value is computed in the same order regardless of thread count (deterministic).
-//! Path costs are `i16` with bounded range (at most `P2 + max cost`), so no saturation is needed
-//! and the disparity loops vectorise (16 lanes with AVX2, chosen at run time).
+//! other half adding onto what the other sweep stored there. A row is complete the moment the
+//! second sweep has added to it, so the winner-take-all and the right-view winners for the
+//! left-right check are computed right then, while the row is in cache. One `i16` volume
+//! (`w * h * num_disp`) suffices, matching costs are recomputed per row from the census codes
+//! (cheaper than streaming a stored cost volume), and every value is computed in the same
+//! order whatever the thread count (deterministic).
+//!
+//! Path costs are `i16` with a bounded range (at most `P2 + max cost`, and eight of them stay
+//! below `i16::MAX` since `P2 <= 1000`), so plain wrapping arithmetic is exact and needs no
+//! saturation; the loops over disparities are written so LLVM vectorises them, and
+//! the private `simd` module compiles them again for AVX2 and AVX-512, picked at run time ([`Kernel`]).
+//!
+//! Profile (Aloe 640x480, 128 disparities, 2 cores, AVX-512), 4-path: census 2 ms,
+//! aggregation + winner-take-all 30 ms, median + speckle 4 ms; 8-path: aggregation 40 ms.
 
 use crate::bilateral::{bilateral_filter, BilateralParams};
 use crate::census::{census_transform_into, MAX_CENSUS_COST};
