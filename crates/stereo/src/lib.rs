@@ -55,8 +55,10 @@
 //! | 4 paths | true | 4.51 % | 100 % |
 //!
 //! OpenCV StereoSGBM with the settings in `shared/data/SOURCES.md` scores 33 % at 71 % density
-//! on the same pair at 640x480. Most of our invalid pixels are the left image's border strip
-//! that the right camera does not see, hence the effect of `fill_invalid`. Run
+//! on the same pair at 640x480. Most of our invalid pixels have no true match at all: at
+//! 640x480 the 8-path default leaves 16.0 % of ground-truth pixels invalid, and 11.3 points of
+//! those are pixels the right camera cannot see (4.5 % fall outside its view, the rest are
+//! occluded), hence the effect of `fill_invalid`. Run
 //! `bench/compare_sgm.sh` for speed and accuracy next to OpenCV on the same machine.
 //!
 //! Prefilter: the seed paper smooths both views with a bilateral filter before SGM. On Aloe
