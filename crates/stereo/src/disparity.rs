@@ -2,6 +2,7 @@
 //! no reliable match exists.
 
 use crate::error::{Result, StereoError};
+use crate::image::GrayImage;
 
 /// A left-view disparity map, row-major `data[y * width + x]`; invalid pixels hold `+inf`.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,6 +66,24 @@ impl Disparity {
     pub fn get(&self, x: usize, y: usize) -> Option<f32> {
         let v = self.data[y * self.width + x];
         v.is_finite().then_some(v)
+    }
+
+    /// Grey-level picture for looking at: `lo_px` maps to 1, `hi_px` to 255 (clamped), invalid
+    /// pixels to 0. Not for storing data (use PFM).
+    pub fn to_gray_image(&self, lo_px: f32, hi_px: f32) -> GrayImage {
+        let span = (hi_px - lo_px).max(f32::MIN_POSITIVE);
+        let data = self
+            .data
+            .iter()
+            .map(|&v| {
+                if v.is_finite() {
+                    (1.0 + 254.0 * ((v - lo_px) / span).clamp(0.0, 1.0)).round() as u8
+                } else {
+                    0
+                }
+            })
+            .collect();
+        GrayImage::from_parts(self.width, self.height, data)
     }
 
     /// Fraction of pixels holding a valid disparity.

@@ -50,6 +50,16 @@ impl GrayImage {
         })
     }
 
+    /// For buffers whose length is right by construction.
+    pub(crate) fn from_parts(width: usize, height: usize, data: Vec<u8>) -> Self {
+        debug_assert_eq!(data.len(), width * height);
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
     /// Image filled with one value.
     pub fn filled(width: usize, height: usize, value: u8) -> Self {
         Self {
@@ -249,6 +259,21 @@ pub fn load_gray(path: impl AsRef<Path>) -> Result<GrayImage> {
     let img = open(path.as_ref())?.into_luma8();
     let (w, h) = (img.width() as usize, img.height() as usize);
     GrayImage::new(w, h, img.into_raw())
+}
+
+/// Loads a rectified left/right pair as grayscale, rejecting pairs of different sizes.
+pub fn load_gray_pair(
+    left: impl AsRef<Path>,
+    right: impl AsRef<Path>,
+) -> Result<(GrayImage, GrayImage)> {
+    let (l, r) = (load_gray(left)?, load_gray(right)?);
+    if l.size() != r.size() {
+        return Err(StereoError::SizeMismatch {
+            left: l.size(),
+            right: r.size(),
+        });
+    }
+    Ok((l, r))
 }
 
 /// Loads a PNG or JPEG as 8-bit RGB (grayscale is replicated).

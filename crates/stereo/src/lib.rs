@@ -86,7 +86,9 @@ pub use bilateral::{bilateral_filter, BilateralParams};
 pub use disparity::Disparity;
 pub use error::{Result, StereoError};
 pub use eval::{evaluate, load_middlebury_gt, Accuracy};
-pub use image::{load_gray, load_rgb, GrayImage, RgbImage};
+pub use image::{
+    load_gray, load_gray_pair, load_rgb, save_gray_png, save_rgb_png, GrayImage, RgbImage,
+};
 pub use pfm::{read_pfm, write_pfm};
 pub use ply::{write_ply, PlyFormat};
 pub use reconstruct::{
