@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
-//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--speckle N] [--no-median]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--lr N|none] [--speckle N] [--no-median]
 //!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill | --fill-too] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
@@ -73,6 +73,14 @@ fn parse() -> Result<Args, String> {
                 };
             }
             "--uniq" => a.params.uniqueness_ratio = num(val()?)? as u8,
+            "--lr" => {
+                let v = val()?;
+                a.params.lr_max_diff_px = if v == "none" {
+                    None
+                } else {
+                    Some(num(v)? as u32)
+                };
+            }
             "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
             "--no-median" => a.params.median = false,
             "--prefilter" => a.params.prefilter = Some(BilateralParams::default()),

@@ -324,3 +324,44 @@ fn tiny_and_degenerate_inputs_do_not_panic() {
         })
     ));
 }
+
+#[test]
+fn thread_count_does_not_change_the_result() {
+    let l = stereo::load_gray(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/middlebury_aloe/aloeL.jpg"
+    ))
+    .unwrap()
+    .resize_area(200, 173)
+    .unwrap();
+    let r = stereo::load_gray(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/middlebury_aloe/aloeR.jpg"
+    ))
+    .unwrap()
+    .resize_area(200, 173)
+    .unwrap();
+    let params = SgmParams {
+        num_disp: 48,
+        ..SgmParams::default()
+    };
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| compute_disparity(&l, &r, &params).unwrap())
+    };
+    let one = run(1);
+    assert!(one.density() > 0.5);
+    for threads in [2, 3, 5] {
+        let many = run(threads);
+        assert!(
+            one.data()
+                .iter()
+                .zip(many.data())
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{threads} threads differ from 1"
+        );
+    }
+}
