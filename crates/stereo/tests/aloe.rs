@@ -79,3 +79,15 @@ fn four_paths_with_fill() {
     });
     assert!(acc.bad_fraction <= 0.055, "{acc:?}");
 }
+
+#[test]
+fn four_paths_without_fill() {
+    // Measured 17.3 % missing-or-bad at 83.9 % density; 1.4 % bad among filled pixels.
+    let acc = run(SgmParams {
+        paths: PathMode::Four,
+        ..SgmParams::default()
+    });
+    assert!(acc.bad_fraction <= 0.18, "{acc:?}");
+    assert!(acc.density >= 0.83, "{acc:?}");
+    assert!(acc.bad_fraction_of_filled <= 0.02, "{acc:?}");
+}
