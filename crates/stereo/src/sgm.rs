@@ -579,8 +579,8 @@ impl Sweep {
                 (zero, 0, 0)
             };
             let out_v = &mut cur_v[x * s..(x + 1) * s];
-            let mins: [i16; N];
-            if N == 4 {
+            // New minima of the horizontal and vertical paths at this pixel.
+            let (h_new_min, v_new_min) = if N == 4 {
                 let xa = x as isize - step;
                 let xb = x as isize + step;
                 let p2_table = &self.p2_table;
@@ -609,7 +609,7 @@ impl Sweep {
                 );
                 cmin_a[x] = m[2];
                 cmin_b[x] = m[3];
-                mins = std::array::from_fn(|j| m[j]);
+                (m[0], m[1])
             } else {
                 let m = update_paths::<2>(
                     c,
@@ -621,10 +621,10 @@ impl Sweep {
                     sum,
                     accumulate,
                 );
-                mins = std::array::from_fn(|j| m[j]);
-            }
-            horiz_min = mins[0];
-            cmin_v[x] = mins[1];
+                (m[0], m[1])
+            };
+            horiz_min = h_new_min;
+            cmin_v[x] = v_new_min;
             std::mem::swap(&mut self.horiz_prev, &mut self.horiz_cur);
         }
         std::mem::swap(&mut self.prev, &mut self.cur);
