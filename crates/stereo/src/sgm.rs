@@ -372,20 +372,20 @@ struct CensusPair {
 /// walks forward in memory. Computed inside each sweep rather than stored as a volume: with
 /// hardware popcount it is cheaper to recompute than to stream 40 MB through memory twice.
 #[inline(always)]
-fn cost_row(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [u8]) {
+fn cost_row(left_row: &[u64], rev: &[u64], d: usize, min_disp: i32, out: &mut [i16]) {
     let w = left_row.len() as i64;
     for (x, (&c, px)) in left_row.iter().zip(out.chunks_exact_mut(d)).enumerate() {
         // Right column x - min_disp - k lives at rev[j0 + k], j0 = w - 1 - x + min_disp.
         let j0 = w - 1 - x as i64 + min_disp as i64;
         let k_lo = (-j0).clamp(0, d as i64) as usize;
         let k_hi = (w - j0).clamp(0, d as i64) as usize;
-        px[..k_lo].fill(OUT_OF_VIEW_COST);
-        px[k_hi.max(k_lo)..].fill(OUT_OF_VIEW_COST);
+        px[..k_lo].fill(OUT_OF_VIEW_COST as i16);
+        px[k_hi.max(k_lo)..].fill(OUT_OF_VIEW_COST as i16);
         if k_hi > k_lo {
             let start = (j0 + k_lo as i64) as usize;
             let r = &rev[start..start + (k_hi - k_lo)];
             for (o, &rc) in px[k_lo..k_hi].iter_mut().zip(r) {
-                *o = (c ^ rc).count_ones() as u8;
+                *o = (c ^ rc).count_ones() as i16;
             }
         }
     }
@@ -414,7 +414,7 @@ struct Sweep {
     has_prev_row: bool,
     prev_image_row: Vec<u8>,
     /// Matching costs of the current row, `w * d`.
-    cost_buf: Vec<u8>,
+    cost_buf: Vec<i16>,
     wta: WtaScratch,
     kernel: Kernel,
 }
@@ -535,7 +535,7 @@ impl Sweep {
     #[inline(always)]
     fn row<const N: usize>(
         &mut self,
-        cost_row: &[u8],
+        cost_row: &[i16],
         img_row: &[u8],
         sum_row: &mut [i16],
         accumulate: bool,
@@ -665,7 +665,7 @@ impl<'a> DiagContext<'a> {
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn update_paths<const N: usize>(
-    cost: &[u8],
+    cost: &[i16],
     prev: [&[i16]; N],
     prev_min: [i16; N],
     p2: [i16; N],
@@ -690,7 +690,7 @@ fn update_paths<const N: usize>(
 /// overwrites it.
 #[inline(always)]
 fn path_step<const ADD: bool>(
-    cost: &[u8],
+    cost: &[i16],
     prev: &[i16],
     out: &mut [i16],
     sum: &mut [i16],
@@ -705,12 +705,12 @@ fn path_step<const ADD: bool>(
     let base = prev_min.wrapping_add(p2);
     let mut m = i16::MAX;
     for k in 0..d {
+        // min(lo + P1, hi + P1) = min(lo, hi) + P1: one add fewer per disparity.
         let v = mid[k]
-            .min(lo[k].wrapping_add(p1))
-            .min(hi[k].wrapping_add(p1))
+            .min(lo[k].min(hi[k]).wrapping_add(p1))
             .min(base)
             .wrapping_sub(prev_min)
-            .wrapping_add(cost[k] as i16);
+            .wrapping_add(cost[k]);
         out[k] = v;
         sum[k] = if ADD { sum[k].wrapping_add(v) } else { v };
         m = m.min(v);
