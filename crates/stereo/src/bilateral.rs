@@ -5,7 +5,8 @@ use crate::image::GrayImage;
 use rayon::prelude::*;
 
 /// Bilateral filter settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct BilateralParams {
     /// Window radius in pixels (window is `2r+1` square).
     pub radius_px: usize,

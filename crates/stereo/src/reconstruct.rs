@@ -5,7 +5,8 @@ use crate::disparity::Disparity;
 use crate::error::{invalid, Result};
 
 /// Geometry of a rectified stereo pair (both views share `fx`, `fy`, rows).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RectifiedStereo {
     pub fx_px: f64,
     pub fy_px: f64,
@@ -100,7 +101,8 @@ pub fn reconstruct(disp: &Disparity, cam: &RectifiedStereo) -> Result<PointImage
 }
 
 /// Window sampling settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct WindowSampling {
     /// Window side in pixels (the paper uses 10). For even sizes the window spans
     /// `u - size/2 ..= u + size/2 - 1`.

@@ -34,7 +34,8 @@ use rayon::prelude::*;
 use std::time::{Duration, Instant};
 
 /// Number of aggregation directions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PathMode {
     /// Horizontal, vertical and both diagonals, both ways (Hirschmüller's full SGM).
     Eight,
@@ -43,7 +44,8 @@ pub enum PathMode {
 }
 
 /// Matcher settings. Disparities searched are `min_disp .. min_disp + num_disp`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SgmParams {
     /// Smallest disparity searched, in pixels; may be negative.
     pub min_disp: i32,
@@ -200,7 +202,8 @@ impl std::fmt::Debug for SgmMatcher {
 /// Which instruction set the aggregation kernels may use. All give bit-identical results
 /// (integer arithmetic, same order); only speed differs. `Auto` picks the widest the CPU
 /// has (AVX-512 BW + VPOPCNTDQ, else AVX2, else portable code).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Kernel {
     #[default]
     Auto,

@@ -365,3 +365,20 @@ fn thread_count_does_not_change_the_result() {
         );
     }
 }
+
+#[test]
+fn params_come_from_config_with_defaults_and_reject_typos() {
+    // Partial config: unspecified fields take the defaults.
+    let p: SgmParams =
+        serde_json::from_str(r#"{"num_disp": 64, "min_disp": -8, "paths": "four"}"#).unwrap();
+    assert_eq!((p.num_disp, p.min_disp, p.paths), (64, -8, PathMode::Four));
+    assert_eq!(p.p2, SgmParams::default().p2);
+    // Round trip.
+    let back: SgmParams = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+    assert_eq!(back, p);
+    // A misspelt key is an error, not silently ignored.
+    assert!(serde_json::from_str::<SgmParams>(r#"{"num_disps": 64}"#).is_err());
+    assert!(
+        serde_json::from_str::<stereo::WindowSampling>(r#"{"size_px": 10, "mad": 3}"#).is_err()
+    );
+}
