@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
-//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--uniq N] [--lr N|none] [--speckle N] [--no-median]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--num-disp N] [--min-disp N] [--uniq N] [--lr N|none] [--speckle N] [--no-median]
 //!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill | --fill-too] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
@@ -73,6 +73,8 @@ fn parse() -> Result<Args, String> {
                 };
             }
             "--uniq" => a.params.uniqueness_ratio = num(val()?)? as u8,
+            "--num-disp" => a.params.num_disp = num(val()?)? as u32,
+            "--min-disp" => a.params.min_disp = num(val()?)? as i32,
             "--lr" => {
                 let v = val()?;
                 a.params.lr_max_diff_px = if v == "none" {
