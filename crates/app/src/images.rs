@@ -46,26 +46,13 @@ pub fn write_gray16_png(path: &Path, width: usize, height: usize, values: &[u16]
     write_atomic(path, &encode_png(width, height, image::ExtendedColorType::L16, &bytes)?)
 }
 
-/// Middlebury PFM: `Pf`, size, scale -1 (little endian), rows bottom to top, float32.
-pub fn pfm_bytes(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
-    let mut out = format!("Pf\n{width} {height}\n-1.0\n").into_bytes();
-    for y in (0..height).rev() {
-        for v in &values[y * width..(y + 1) * width] {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    out
-}
-
+/// Writes a float image (disparity in pixels or depth in metres, +inf where unknown) as a
+/// Middlebury PFM, through the stereo crate's writer.
 pub fn write_pfm(path: &Path, width: usize, height: usize, values: &[f32]) -> Result<()> {
-    if values.len() != width * height {
-        bail!(
-            "{}: {} values for a {width}x{height} image",
-            path.display(),
-            values.len()
-        );
-    }
-    write_atomic(path, &pfm_bytes(width, height, values))
+    let image =
+        stereo::Disparity::new(width, height, values.to_vec()).with_context(|| format!("{}", path.display()))?;
+    stereo::write_pfm(path, &image)?;
+    Ok(())
 }
 
 /// Reads an 8-bit RGB image (PNG or JPEG), naming the file on error.

@@ -12,6 +12,7 @@ mod calib;
 mod kin;
 mod parse;
 mod simcmd;
+mod stereocmd;
 mod vision;
 
 /// dissect: autonomous dissection along tissue boundaries with the da Vinci Research Kit.
@@ -42,6 +43,9 @@ enum Command {
     /// The simulated world: render frames with ground truth.
     #[command(subcommand)]
     Sim(simcmd::SimCommand),
+    /// Stereo endoscope: disparity by Semi-Global Matching.
+    #[command(subcommand)]
+    Stereo(stereocmd::StereoCommand),
     /// Perception: COCO evaluation of detections.
     #[command(subcommand)]
     Vision(vision::VisionCommand),
@@ -107,6 +111,7 @@ fn main() -> ExitCode {
         Command::Kin(cmd) => kin::run(cmd),
         Command::Calib(cmd) => calib::run(cmd),
         Command::Sim(cmd) => simcmd::run(cmd),
+        Command::Stereo(cmd) => stereocmd::run(cmd),
         Command::Vision(cmd) => vision::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     };

@@ -16,8 +16,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 use stereo::{
-    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode,
-    SgmMatcher, SgmParams,
+    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode, SgmMatcher, SgmParams,
 };
 
 struct Args {
@@ -66,22 +65,14 @@ fn parse() -> Result<Args, String> {
             "--p2" => a.params.p2 = num(val()?)? as u16,
             "--gamma" => {
                 let v = val()?;
-                a.params.p2_intensity_scale = if v == "none" {
-                    None
-                } else {
-                    Some(num(v)? as f32)
-                };
+                a.params.p2_intensity_scale = if v == "none" { None } else { Some(num(v)? as f32) };
             }
             "--uniq" => a.params.uniqueness_ratio = num(val()?)? as u8,
             "--num-disp" => a.params.num_disp = num(val()?)? as u32,
             "--min-disp" => a.params.min_disp = num(val()?)? as i32,
             "--lr" => {
                 let v = val()?;
-                a.params.lr_max_diff_px = if v == "none" {
-                    None
-                } else {
-                    Some(num(v)? as u32)
-                };
+                a.params.lr_max_diff_px = if v == "none" { None } else { Some(num(v)? as u32) };
             }
             "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
             "--no-median" => a.params.median = false,
@@ -154,11 +145,7 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
         .map(|&(name, mode)| (name.to_string(), mode, a.params.fill_invalid))
         .collect();
     if a.fill_too && !a.params.fill_invalid {
-        variants.extend(
-            a.modes
-                .iter()
-                .map(|&(name, mode)| (format!("{name}_fill"), mode, true)),
-        );
+        variants.extend(a.modes.iter().map(|&(name, mode)| (format!("{name}_fill"), mode, true)));
     }
     for (name, mode, fill_invalid) in variants {
         let mut matcher = SgmMatcher::new(SgmParams {

@@ -59,31 +59,28 @@ pub fn bilateral_filter(img: &GrayImage, params: &BilateralParams) -> Result<Gra
         .collect();
     let src = img.data();
     let mut out = vec![0u8; w * h];
-    out.par_chunks_mut(w.max(1))
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (x, o) in row.iter_mut().enumerate() {
-                let c = src[y * w + x];
-                let (mut num, mut den) = (0f32, 0f32);
-                for dy in -r..=r {
-                    let yy = y as isize + dy;
-                    if yy < 0 || yy >= h as isize {
+    out.par_chunks_mut(w.max(1)).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let c = src[y * w + x];
+            let (mut num, mut den) = (0f32, 0f32);
+            for dy in -r..=r {
+                let yy = y as isize + dy;
+                if yy < 0 || yy >= h as isize {
+                    continue;
+                }
+                for dx in -r..=r {
+                    let xx = x as isize + dx;
+                    if xx < 0 || xx >= w as isize {
                         continue;
                     }
-                    for dx in -r..=r {
-                        let xx = x as isize + dx;
-                        if xx < 0 || xx >= w as isize {
-                            continue;
-                        }
-                        let v = src[yy as usize * w + xx as usize];
-                        let wgt = space[((dy + r) as usize) * side + (dx + r) as usize]
-                            * range_lut[v.abs_diff(c) as usize];
-                        num += wgt * v as f32;
-                        den += wgt;
-                    }
+                    let v = src[yy as usize * w + xx as usize];
+                    let wgt = space[((dy + r) as usize) * side + (dx + r) as usize] * range_lut[v.abs_diff(c) as usize];
+                    num += wgt * v as f32;
+                    den += wgt;
                 }
-                *o = (num / den).round().clamp(0.0, 255.0) as u8;
             }
-        });
+            *o = (num / den).round().clamp(0.0, 255.0) as u8;
+        }
+    });
     GrayImage::new(w, h, out)
 }

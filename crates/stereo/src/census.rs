@@ -30,12 +30,7 @@ pub fn census_transform_with(img: &GrayImage, kernel: Kernel) -> Vec<u64> {
 
 /// [`census_transform_with`] into caller-owned buffers (`out` gets `w * h` codes, `padded` is
 /// scratch), so a video stream does not allocate per frame.
-pub(crate) fn census_transform_into(
-    img: &GrayImage,
-    kernel: Kernel,
-    out: &mut Vec<u64>,
-    padded: &mut Vec<u8>,
-) {
+pub(crate) fn census_transform_into(img: &GrayImage, kernel: Kernel, out: &mut Vec<u64>, padded: &mut Vec<u8>) {
     let (w, h) = img.size();
     // Every code is fully overwritten below, so no zeroing is needed beyond first growth.
     out.resize(w * h, 0);

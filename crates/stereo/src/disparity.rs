@@ -29,11 +29,7 @@ impl Disparity {
                 *v = f32::INFINITY;
             }
         }
-        Ok(Self {
-            width,
-            height,
-            data,
-        })
+        Ok(Self { width, height, data })
     }
 
     /// A map with every pixel invalid.

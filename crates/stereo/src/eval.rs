@@ -52,11 +52,7 @@ pub fn evaluate(disp: &Disparity, gt: &Disparity, threshold_px: f32) -> Result<A
 /// Loads an 8-bit Middlebury ground-truth PNG (value = disparity at full size, 0 = unknown)
 /// resampled to `width x height` by nearest neighbour, with disparities scaled by the
 /// horizontal size ratio.
-pub fn load_middlebury_gt(
-    path: impl AsRef<Path>,
-    width: usize,
-    height: usize,
-) -> Result<Disparity> {
+pub fn load_middlebury_gt(path: impl AsRef<Path>, width: usize, height: usize) -> Result<Disparity> {
     let full = load_gray(path)?;
     let (fw, fh) = full.size();
     let sx = fw as f64 / width as f64;

@@ -43,21 +43,13 @@ impl GrayImage {
     /// Wraps a pixel buffer; fails if its length is not `width * height`.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
         check_len(width, height, 1, data.len())?;
-        Ok(Self {
-            width,
-            height,
-            data,
-        })
+        Ok(Self { width, height, data })
     }
 
     /// For buffers whose length is right by construction.
     pub(crate) fn from_parts(width: usize, height: usize, data: Vec<u8>) -> Self {
         debug_assert_eq!(data.len(), width * height);
-        Self {
-            width,
-            height,
-            data,
-        }
+        Self { width, height, data }
     }
 
     /// Image filled with one value.
@@ -103,12 +95,7 @@ impl GrayImage {
     /// of the input area it covers), which is what keeps texture statistics honest when
     /// shrinking; a factor-2 shrink is exactly the mean of 2x2 blocks.
     pub fn resize_area(&self, new_width: usize, new_height: usize) -> Result<Self> {
-        let plane = resize_area_plane(
-            &self.data,
-            1,
-            (self.width, self.height),
-            (new_width, new_height),
-        )?;
+        let plane = resize_area_plane(&self.data, 1, (self.width, self.height), (new_width, new_height))?;
         Ok(Self {
             width: new_width,
             height: new_height,
@@ -121,11 +108,7 @@ impl RgbImage {
     /// Wraps an interleaved RGB buffer; fails if its length is not `3 * width * height`.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
         check_len(width, height, 3, data.len())?;
-        Ok(Self {
-            width,
-            height,
-            data,
-        })
+        Ok(Self { width, height, data })
     }
 
     pub fn width(&self) -> usize {
@@ -169,12 +152,7 @@ impl RgbImage {
 
     /// Area-averaging resize, as [`GrayImage::resize_area`].
     pub fn resize_area(&self, new_width: usize, new_height: usize) -> Result<Self> {
-        let plane = resize_area_plane(
-            &self.data,
-            3,
-            (self.width, self.height),
-            (new_width, new_height),
-        )?;
+        let plane = resize_area_plane(&self.data, 3, (self.width, self.height), (new_width, new_height))?;
         Ok(Self {
             width: new_width,
             height: new_height,
@@ -226,10 +204,7 @@ fn resize_area_plane(
         let dst = &mut tmp[y * nw * channels..(y + 1) * nw * channels];
         for (ox, taps) in wx.iter().enumerate() {
             for c in 0..channels {
-                dst[ox * channels + c] = taps
-                    .iter()
-                    .map(|&(ix, wgt)| src[ix * channels + c] as f32 * wgt)
-                    .sum();
+                dst[ox * channels + c] = taps.iter().map(|&(ix, wgt)| src[ix * channels + c] as f32 * wgt).sum();
             }
         }
     }
@@ -237,10 +212,7 @@ fn resize_area_plane(
     for (oy, taps) in wy.iter().enumerate() {
         let dst = &mut out[oy * nw * channels..(oy + 1) * nw * channels];
         for (i, v) in dst.iter_mut().enumerate() {
-            let s: f32 = taps
-                .iter()
-                .map(|&(iy, wgt)| tmp[iy * nw * channels + i] * wgt)
-                .sum();
+            let s: f32 = taps.iter().map(|&(iy, wgt)| tmp[iy * nw * channels + i] * wgt).sum();
             *v = s.round().clamp(0.0, 255.0) as u8;
         }
     }
@@ -262,10 +234,7 @@ pub fn load_gray(path: impl AsRef<Path>) -> Result<GrayImage> {
 }
 
 /// Loads a rectified left/right pair as grayscale, rejecting pairs of different sizes.
-pub fn load_gray_pair(
-    left: impl AsRef<Path>,
-    right: impl AsRef<Path>,
-) -> Result<(GrayImage, GrayImage)> {
+pub fn load_gray_pair(left: impl AsRef<Path>, right: impl AsRef<Path>) -> Result<(GrayImage, GrayImage)> {
     let (l, r) = (load_gray(left)?, load_gray(right)?);
     if l.size() != r.size() {
         return Err(StereoError::SizeMismatch {
@@ -285,30 +254,15 @@ pub fn load_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
 
 /// Saves a grayscale image as PNG (temp file + rename).
 pub fn save_gray_png(path: impl AsRef<Path>, img: &GrayImage) -> Result<()> {
-    save_png(
-        path.as_ref(),
-        img.data(),
-        img.size(),
-        image::ExtendedColorType::L8,
-    )
+    save_png(path.as_ref(), img.data(), img.size(), image::ExtendedColorType::L8)
 }
 
 /// Saves an RGB image as PNG (temp file + rename).
 pub fn save_rgb_png(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
-    save_png(
-        path.as_ref(),
-        img.data(),
-        img.size(),
-        image::ExtendedColorType::Rgb8,
-    )
+    save_png(path.as_ref(), img.data(), img.size(), image::ExtendedColorType::Rgb8)
 }
 
-fn save_png(
-    path: &Path,
-    data: &[u8],
-    (w, h): (usize, usize),
-    colour: image::ExtendedColorType,
-) -> Result<()> {
+fn save_png(path: &Path, data: &[u8], (w, h): (usize, usize), colour: image::ExtendedColorType) -> Result<()> {
     use image::ImageEncoder;
     let mut bytes = Vec::new();
     image::codecs::png::PngEncoder::new(&mut bytes)

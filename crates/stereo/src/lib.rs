@@ -86,12 +86,8 @@ pub use bilateral::{bilateral_filter, BilateralParams};
 pub use disparity::Disparity;
 pub use error::{Result, StereoError};
 pub use eval::{evaluate, load_middlebury_gt, Accuracy};
-pub use image::{
-    load_gray, load_gray_pair, load_rgb, save_gray_png, save_rgb_png, GrayImage, RgbImage,
-};
+pub use image::{load_gray, load_gray_pair, load_rgb, save_gray_png, save_rgb_png, GrayImage, RgbImage};
 pub use pfm::{read_pfm, write_pfm};
 pub use ply::{write_ply, PlyFormat};
-pub use reconstruct::{
-    reconstruct, sample_window, PointImage, RectifiedStereo, WindowSample, WindowSampling,
-};
+pub use reconstruct::{reconstruct, sample_window, PointImage, RectifiedStereo, WindowSample, WindowSampling};
 pub use sgm::{compute_disparity, Kernel, PathMode, SgmMatcher, SgmParams, StageTimes};

@@ -55,15 +55,9 @@ pub fn read_pfm(path: impl AsRef<Path>) -> Result<Disparity> {
         "PF" => return Err(bad("colour PFM (PF) is not a disparity map; expected Pf")),
         _ => return Err(bad("missing Pf magic")),
     }
-    let w: usize = tokens[1]
-        .parse()
-        .map_err(|_| bad("width is not a number"))?;
-    let h: usize = tokens[2]
-        .parse()
-        .map_err(|_| bad("height is not a number"))?;
-    let scale: f32 = tokens[3]
-        .parse()
-        .map_err(|_| bad("scale is not a number"))?;
+    let w: usize = tokens[1].parse().map_err(|_| bad("width is not a number"))?;
+    let h: usize = tokens[2].parse().map_err(|_| bad("height is not a number"))?;
+    let scale: f32 = tokens[3].parse().map_err(|_| bad("scale is not a number"))?;
     if scale == 0.0 || !scale.is_finite() {
         return Err(bad("scale must be a non-zero number"));
     }

@@ -45,11 +45,7 @@ impl RectifiedStereo {
             return None;
         }
         let z = self.fx_px * self.baseline_m / d;
-        Some([
-            (u - self.cx_px) * z / self.fx_px,
-            (v - self.cy_px) * z / self.fy_px,
-            z,
-        ])
+        Some([(u - self.cx_px) * z / self.fx_px, (v - self.cy_px) * z / self.fy_px, z])
     }
 }
 
@@ -142,12 +138,7 @@ pub struct WindowSample {
 /// The 3D point at pixel `(u, v)` as the mean of the valid points in a window around it,
 /// dropping unknown pixels and depth outliers (median/MAD). `None` if too few points remain
 /// or the pixel is outside the image.
-pub fn sample_window(
-    points: &PointImage,
-    u: usize,
-    v: usize,
-    cfg: &WindowSampling,
-) -> Option<WindowSample> {
+pub fn sample_window(points: &PointImage, u: usize, v: usize, cfg: &WindowSampling) -> Option<WindowSample> {
     if u >= points.width || v >= points.height || cfg.size_px == 0 {
         return None;
     }

@@ -132,10 +132,7 @@ impl SgmParams {
             }
         }
         if self.uniqueness_ratio >= 100 {
-            return Err(invalid(
-                "uniqueness_ratio",
-                "must be a percentage below 100",
-            ));
+            return Err(invalid("uniqueness_ratio", "must be a percentage below 100"));
         }
         if !(self.speckle_range_px.is_finite() && self.speckle_range_px >= 0.0) {
             return Err(invalid("speckle_range_px", "must be a non-negative number"));
@@ -274,8 +271,7 @@ impl SgmMatcher {
         let (left_f, right_f);
         let (left, right) = match &self.params.prefilter {
             Some(b) => {
-                let (l, r) =
-                    rayon::join(|| bilateral_filter(left, b), || bilateral_filter(right, b));
+                let (l, r) = rayon::join(|| bilateral_filter(left, b), || bilateral_filter(right, b));
                 left_f = l?;
                 right_f = r?;
                 (&left_f, &right_f)
@@ -351,11 +347,7 @@ impl SgmMatcher {
 }
 
 /// One-shot convenience: left-view disparity of a rectified pair.
-pub fn compute_disparity(
-    left: &GrayImage,
-    right: &GrayImage,
-    params: &SgmParams,
-) -> Result<Disparity> {
+pub fn compute_disparity(left: &GrayImage, right: &GrayImage, params: &SgmParams) -> Result<Disparity> {
     SgmMatcher::new(params.clone())?.compute(left, right)
 }
 
@@ -432,15 +424,7 @@ fn padded_path_buffer(pixels: usize, d: usize) -> Vec<i16> {
 }
 
 impl Sweep {
-    fn new(
-        w: usize,
-        d: usize,
-        forward: bool,
-        diagonals: bool,
-        p1: i16,
-        p2_table: &[i16; 256],
-        kernel: Kernel,
-    ) -> Self {
+    fn new(w: usize, d: usize, forward: bool, diagonals: bool, p1: i16, p2_table: &[i16; 256], kernel: Kernel) -> Self {
         let rows = if diagonals { 3 } else { 1 };
         let buf = |n: usize| padded_path_buffer(n, d);
         let mk = |i: usize| if i < rows { buf(w) } else { Vec::new() };
@@ -520,14 +504,7 @@ impl Sweep {
             }
             self.cost_buf = cost_buf;
             if let Some((params, disp)) = finish.as_mut() {
-                wta_row(
-                    sum_row,
-                    w,
-                    d,
-                    params,
-                    &mut disp[r * w..(r + 1) * w],
-                    &mut self.wta,
-                );
+                wta_row(sum_row, w, d, params, &mut disp[r * w..(r + 1) * w], &mut self.wta);
             }
             self.prev_image_row.copy_from_slice(img.row(y));
             self.has_prev_row = true;
@@ -536,13 +513,7 @@ impl Sweep {
 
     /// One image row: `N` = 2 (horizontal + vertical) or 4 (plus both diagonals).
     #[inline(always)]
-    fn row<const N: usize>(
-        &mut self,
-        cost_row: &[i16],
-        img_row: &[u8],
-        sum_row: &mut [i16],
-        accumulate: bool,
-    ) {
+    fn row<const N: usize>(&mut self, cost_row: &[i16], img_row: &[u8], sum_row: &mut [i16], accumulate: bool) {
         let (w, d) = (self.w, self.d);
         let s = d + 2;
         let step: isize = if self.forward { 1 } else { -1 };
@@ -740,8 +711,7 @@ fn aggregate_and_select(
     let (w, h) = img.size();
     let diagonals = mode == PathMode::Eight;
     let mid = h / 2;
-    let reusable =
-        matches!(sweeps, Some((f, _)) if f.w == w && f.d == d && f.diagonals == diagonals);
+    let reusable = matches!(sweeps, Some((f, _)) if f.w == w && f.d == d && f.diagonals == diagonals);
     if !reusable {
         *sweeps = Some((
             Sweep::new(w, d, true, diagonals, p1, p2_table, kernel),
@@ -771,16 +741,7 @@ fn aggregate_and_select(
     );
     // Phase 2: each continues into the other half, adding, and finishes those rows.
     rayon::join(
-        || {
-            fwd.run(
-                &fwd_second,
-                mid,
-                cost,
-                img,
-                bottom,
-                Some((params, disp_bottom)),
-            )
-        },
+        || fwd.run(&fwd_second, mid, cost, img, bottom, Some((params, disp_bottom))),
         || bwd.run(&bwd_second, 0, cost, img, top, Some((params, disp_top))),
     );
 }
@@ -791,14 +752,7 @@ fn aggregate_and_select(
 /// disparity, and the left-right check; writes pixels (`+inf` where invalid) to `out_row`.
 /// Overwrites parts of the sums `s` (they are used up).
 #[inline(always)]
-fn wta_row(
-    s: &mut [i16],
-    w: usize,
-    d: usize,
-    params: &SgmParams,
-    out_row: &mut [f32],
-    scratch: &mut WtaScratch,
-) {
+fn wta_row(s: &mut [i16], w: usize, d: usize, params: &SgmParams, out_row: &mut [f32], scratch: &mut WtaScratch) {
     let min_disp = params.min_disp as i64;
     scratch.prepare(w, d);
     // Everything stays in 16-bit lanes (disparity indices come from `iota`, not from a 64-bit
@@ -972,11 +926,7 @@ fn median_row(disp: &[f32], w: usize, h: usize, y: usize, row: &mut [f32]) {
                 ]);
             }
             let col: Vec<u8> = (0..w)
-                .map(|x| {
-                    u8::from(!a[x].is_finite())
-                        + u8::from(!b[x].is_finite())
-                        + u8::from(!c[x].is_finite())
-                })
+                .map(|x| u8::from(!a[x].is_finite()) + u8::from(!b[x].is_finite()) + u8::from(!c[x].is_finite()))
                 .collect();
             for x in 1..w - 1 {
                 invalid_near[x] = col[x - 1] + col[x] + col[x + 1];
@@ -1083,10 +1033,7 @@ fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_
         .collect();
     // Global label = strip offset + local label.
     let offset = [0u32, labelled[0].1.len() as u32];
-    let mut size: Vec<u32> = labelled
-        .iter()
-        .flat_map(|(_, s)| s.iter().copied())
-        .collect();
+    let mut size: Vec<u32> = labelled.iter().flat_map(|(_, s)| s.iter().copied()).collect();
     let mut parent: Vec<u32> = (0..size.len() as u32).collect();
     fn root(parent: &mut [u32], mut a: u32) -> u32 {
         while parent[a as usize] != a {
@@ -1150,8 +1097,7 @@ fn label_components(disp: &[f32], w: usize, range_px: f32) -> (Vec<u32>, Vec<u32
             let (x, y) = (p % w, p / w);
             let v = disp[p];
             let mut visit = |q: usize| {
-                if label[q] == UNLABELLED && disp[q].is_finite() && (disp[q] - v).abs() <= range_px
-                {
+                if label[q] == UNLABELLED && disp[q].is_finite() && (disp[q] - v).abs() <= range_px {
                     label[q] = next;
                     stack.push(q);
                 }
@@ -1187,11 +1133,7 @@ fn fill_background(disp: &mut [f32], w: usize) {
             while x < w && !row[x].is_finite() {
                 x += 1;
             }
-            let left = if start > 0 {
-                row[start - 1]
-            } else {
-                f32::INFINITY
-            };
+            let left = if start > 0 { row[start - 1] } else { f32::INFINITY };
             let right = if x < w { row[x] } else { f32::INFINITY };
             let fill = left.min(right);
             if fill.is_finite() {
@@ -1222,14 +1164,7 @@ mod tests {
 
     #[test]
     fn fill_background_takes_the_farther_side() {
-        let mut row = vec![
-            f32::INFINITY,
-            5.0,
-            f32::INFINITY,
-            f32::INFINITY,
-            9.0,
-            f32::INFINITY,
-        ];
+        let mut row = vec![f32::INFINITY, 5.0, f32::INFINITY, f32::INFINITY, 9.0, f32::INFINITY];
         fill_background(&mut row, 6);
         assert_eq!(row, vec![5.0, 5.0, 5.0, 5.0, 9.0, 9.0]);
     }
@@ -1273,11 +1208,7 @@ mod tests {
         }
         let mut a = d.clone();
         filter_speckles(&mut a, w, h, 25, 1.0);
-        assert_eq!(
-            a[35 * w + 10],
-            100.0,
-            "30-pixel column across the cut survives"
-        );
+        assert_eq!(a[35 * w + 10], 100.0, "30-pixel column across the cut survives");
     }
 
     #[test]

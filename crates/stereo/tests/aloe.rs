@@ -18,11 +18,7 @@ fn half_size_pair() -> (GrayImage, GrayImage, stereo::Disparity) {
     let (w, h) = (l.width() / 2, l.height() / 2);
     assert_eq!((w, h), (641, 555));
     let gt = load_middlebury_gt(data("aloeGT.png"), w, h).expect("ground truth");
-    (
-        l.resize_area(w, h).unwrap(),
-        r.resize_area(w, h).unwrap(),
-        gt,
-    )
+    (l.resize_area(w, h).unwrap(), r.resize_area(w, h).unwrap(), gt)
 }
 
 fn run(params: SgmParams) -> Accuracy {
@@ -39,12 +35,7 @@ fn ground_truth_is_decoded_at_half_scale() {
     // About 3.5 % unknown at full size; values are full-size disparities (max 211) halved.
     let unknown = 1.0 - gt.density();
     assert!((0.02..0.05).contains(&unknown), "unknown share {unknown}");
-    let max = gt
-        .data()
-        .iter()
-        .copied()
-        .filter(|v| v.is_finite())
-        .fold(0f32, f32::max);
+    let max = gt.data().iter().copied().filter(|v| v.is_finite()).fold(0f32, f32::max);
     assert!((100.0..=105.5).contains(&max), "max gt disparity {max}");
 }
 

@@ -1,9 +1,7 @@
 //! PFM and PLY files.
 
 use std::path::PathBuf;
-use stereo::{
-    read_pfm, write_pfm, write_ply, Disparity, PlyFormat, RectifiedStereo, RgbImage, StereoError,
-};
+use stereo::{read_pfm, write_pfm, write_ply, Disparity, PlyFormat, RectifiedStereo, RgbImage, StereoError};
 
 fn tmp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("stereo_{tag}_{}", std::process::id()));
@@ -88,16 +86,10 @@ fn malformed_pfm_is_rejected_with_reason() {
         let p = dir.join(name);
         std::fs::write(&p, bytes).unwrap();
         let err = read_pfm(&p).unwrap_err();
-        assert!(
-            matches!(err, StereoError::PfmFormat { .. }),
-            "{name}: {err:?}"
-        );
+        assert!(matches!(err, StereoError::PfmFormat { .. }), "{name}: {err:?}");
         assert!(err.to_string().contains(name), "{err}");
     }
-    assert!(matches!(
-        read_pfm(dir.join("absent.pfm")),
-        Err(StereoError::Io { .. })
-    ));
+    assert!(matches!(read_pfm(dir.join("absent.pfm")), Err(StereoError::Io { .. })));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -116,13 +108,7 @@ fn ply_binary_and_ascii_hold_the_known_points() {
     let pts = stereo::reconstruct(&d, &cam).unwrap();
     let known = pts.points().iter().filter(|p| p.is_some()).count();
     // Negative disparities and +inf are not triangulated.
-    assert_eq!(
-        known,
-        d.data()
-            .iter()
-            .filter(|v| v.is_finite() && **v > 0.0)
-            .count()
-    );
+    assert_eq!(known, d.data().iter().filter(|v| v.is_finite() && **v > 0.0).count());
     let colours = RgbImage::new(7, 5, (0..7 * 5 * 3).map(|i| i as u8).collect()).unwrap();
 
     let bin = dir.join("c.ply");

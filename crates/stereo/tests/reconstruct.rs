@@ -20,11 +20,7 @@ fn plane_disparity(w: usize, h: usize) -> Disparity {
     let data = (0..w * h)
         .map(|i| {
             let (u, v) = ((i % w) as f64, (i / w) as f64);
-            let r = [
-                (u - CAM.cx_px) / CAM.fx_px,
-                (v - CAM.cy_px) / CAM.fy_px,
-                1.0,
-            ];
+            let r = [(u - CAM.cx_px) / CAM.fx_px, (v - CAM.cy_px) / CAM.fy_px, 1.0];
             let z = C / (N[0] * r[0] + N[1] * r[1] + N[2] * r[2]);
             (CAM.fx_px * CAM.baseline_m / z) as f32
         })
@@ -57,26 +53,17 @@ fn invalid_and_non_positive_disparities_give_no_point() {
     let pts = reconstruct(&d, &CAM).unwrap();
     assert!(pts.points().iter().all(|p| p.is_none()));
     // With doffs, a negative disparity can still be in front of the camera.
-    let cam = RectifiedStereo {
-        doffs_px: 10.0,
-        ..CAM
-    };
+    let cam = RectifiedStereo { doffs_px: 10.0, ..CAM };
     assert!(reconstruct(&d, &cam).unwrap().get(2, 0).is_some());
 }
 
 #[test]
 fn bad_camera_is_rejected() {
     let d = plane_disparity(4, 4);
-    let cam = RectifiedStereo {
-        baseline_m: 0.0,
-        ..CAM
-    };
+    let cam = RectifiedStereo { baseline_m: 0.0, ..CAM };
     assert!(matches!(
         reconstruct(&d, &cam),
-        Err(StereoError::InvalidParameter {
-            name: "baseline_m",
-            ..
-        })
+        Err(StereoError::InvalidParameter { name: "baseline_m", .. })
     ));
 }
 
@@ -108,9 +95,8 @@ fn window_sampling_rejects_outliers_and_unknowns() {
     let mut n = 0;
     for y in 15..25 {
         for x in 25..35 {
-            let damaged = (x == 25 && y < 23)
-                || (y == 24 && (26..32).contains(&x))
-                || (y == 18 && (28..32).contains(&x));
+            let damaged =
+                (x == 25 && y < 23) || (y == 24 && (26..32).contains(&x)) || (y == 18 && (28..32).contains(&x));
             if !damaged {
                 let p = clean_pts.get(x, y).unwrap();
                 for (acc, c) in sum.iter_mut().zip(p) {

@@ -41,16 +41,8 @@ fn shifted_pair(w: usize, h: usize, shift_px: i32) -> (GrayImage, GrayImage) {
 }
 
 fn share_near(disp: &stereo::Disparity, expected: f32, tol: f32) -> (f64, f64) {
-    let valid: Vec<f32> = disp
-        .data()
-        .iter()
-        .copied()
-        .filter(|v| v.is_finite())
-        .collect();
-    let good = valid
-        .iter()
-        .filter(|v| (**v - expected).abs() <= tol)
-        .count();
+    let valid: Vec<f32> = disp.data().iter().copied().filter(|v| v.is_finite()).collect();
+    let good = valid.iter().filter(|v| (**v - expected).abs() <= tol).count();
     (disp.density(), good as f64 / valid.len().max(1) as f64)
 }
 
@@ -83,10 +75,7 @@ fn positive_shift_with_offset_range() {
     };
     let disp = compute_disparity(&l, &r, &params).unwrap();
     let (density, good) = share_near(&disp, 21.0, 0.25);
-    assert!(
-        density > 0.8 && good > 0.99,
-        "density {density}, good {good}"
-    );
+    assert!(density > 0.8 && good > 0.99, "density {density}, good {good}");
     // Pixels with x < d have no match in the right view.
     assert!((0..10).all(|x| disp.get(x, 40).is_none()));
 }
@@ -116,11 +105,7 @@ fn results_are_deterministic_and_matcher_reuse_is_exact() {
     };
     let fresh = |l: &GrayImage, r: &GrayImage| compute_disparity(l, r, &params).unwrap();
     let same = |a: &stereo::Disparity, b: &stereo::Disparity| {
-        a.size() == b.size()
-            && a.data()
-                .iter()
-                .zip(b.data())
-                .all(|(x, y)| x.to_bits() == y.to_bits())
+        a.size() == b.size() && a.data().iter().zip(b.data()).all(|(x, y)| x.to_bits() == y.to_bits())
     };
     // One matcher through frames that grow, shrink and change content at the same size: each
     // result must equal a fresh matcher's, bit for bit.
@@ -318,10 +303,7 @@ fn tiny_and_degenerate_inputs_do_not_panic() {
     let empty = GrayImage::new(0, 0, vec![]).unwrap();
     assert!(matches!(
         compute_disparity(&empty, &empty, &SgmParams::default()),
-        Err(StereoError::InvalidParameter {
-            name: "image size",
-            ..
-        })
+        Err(StereoError::InvalidParameter { name: "image size", .. })
     ));
 }
 
@@ -346,10 +328,7 @@ fn thread_count_does_not_change_the_result() {
         ..SgmParams::default()
     };
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| compute_disparity(&l, &r, &params).unwrap())
     };
     let one = run(1);
@@ -369,8 +348,7 @@ fn thread_count_does_not_change_the_result() {
 #[test]
 fn params_come_from_config_with_defaults_and_reject_typos() {
     // Partial config: unspecified fields take the defaults.
-    let p: SgmParams =
-        serde_json::from_str(r#"{"num_disp": 64, "min_disp": -8, "paths": "four"}"#).unwrap();
+    let p: SgmParams = serde_json::from_str(r#"{"num_disp": 64, "min_disp": -8, "paths": "four"}"#).unwrap();
     assert_eq!((p.num_disp, p.min_disp, p.paths), (64, -8, PathMode::Four));
     assert_eq!(p.p2, SgmParams::default().p2);
     // Round trip.
@@ -378,7 +356,5 @@ fn params_come_from_config_with_defaults_and_reject_typos() {
     assert_eq!(back, p);
     // A misspelt key is an error, not silently ignored.
     assert!(serde_json::from_str::<SgmParams>(r#"{"num_disps": 64}"#).is_err());
-    assert!(
-        serde_json::from_str::<stereo::WindowSampling>(r#"{"size_px": 10, "mad": 3}"#).is_err()
-    );
+    assert!(serde_json::from_str::<stereo::WindowSampling>(r#"{"size_px": 10, "mad": 3}"#).is_err());
 }
