@@ -395,3 +395,114 @@ fn sim_render_writes_every_ground_truth_file() {
     assert!(!o.status.success() && stderr(&o).contains("4000"), "{}", stderr(&o));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn stereo_match_on_a_simulated_pair() {
+    let dir = scratch("match");
+    let o = dissect(&[
+        "sim",
+        "render",
+        "--scene",
+        "liver",
+        "--seed",
+        "2",
+        "--width",
+        "192",
+        "--height",
+        "160",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (l, r) = (dir.join("left_rect.png"), dir.join("right_rect.png"));
+    let out = dir.join("disp.pfm");
+    let o = dissect(&[
+        "stereo",
+        "match",
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--num-disp",
+        "32",
+        "--paths",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(
+        v["density"].as_f64().unwrap() > 0.5 && v["ms"].as_f64().unwrap() > 0.0,
+        "{v}"
+    );
+    assert!(std::fs::read(&out).unwrap().starts_with(b"Pf\n192 160\n"));
+    // An image of another size, and a bad path count, are refused by name.
+    let small = dir.join("small");
+    let o = dissect(&[
+        "sim",
+        "render",
+        "--scene",
+        "liver",
+        "--seed",
+        "2",
+        "--width",
+        "160",
+        "--height",
+        "128",
+        "--out",
+        small.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dissect(&[
+        "stereo",
+        "match",
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        small.join("right_rect.png").to_str().unwrap(),
+        "--num-disp",
+        "32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("160"), "{}", stderr(&o));
+    let o = dissect(&[
+        "stereo",
+        "match",
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--num-disp",
+        "32",
+        "--paths",
+        "6",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--paths: 6"),
+        "{}",
+        stderr(&o)
+    );
+    let o = dissect(&[
+        "stereo",
+        "match",
+        "--left",
+        "/nonexistent.png",
+        "--right",
+        r.to_str().unwrap(),
+        "--num-disp",
+        "32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("/nonexistent.png"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
