@@ -478,7 +478,7 @@ fn to_u8(pixels: usize, linear: impl Fn(usize) -> [f32; 3] + Sync, noise_levels:
             let rgb = linear(chunk * 1024 + k);
             for c in 0..3 {
                 let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
-                px[c] = (g + noise.gaussian() * noise_levels + 0.5).clamp(0.0, 255.0) as u8;
+                px[c] = (g + noise.gaussian() * noise_levels + 0.5) as u8; // `as` saturates to 0..=255
             }
         }
     });
