@@ -56,6 +56,8 @@ pub struct DemoReport {
     /// PSM tip in the camera frame from the calibrated chain vs the truth, over held-out
     /// motions of both arms.
     pub camera_frame_tip: AxisErrors,
+    /// Stereo reconstruction on simulated frames of both scenes.
+    pub stereo: Vec<crate::stereo_demo::StereoReport>,
 }
 
 fn row(name: &str, e: &AxisErrors) -> String {
@@ -69,7 +71,7 @@ impl DemoReport {
     /// The report as Markdown, laid out like the seed paper's calibration table.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# dissect run: arm calibration on the simulator\n\nSeed {}, marker noise {} mm / {} deg per frame, 10 frames averaged.\n\n",
+            "# dissect run: calibration and reconstruction on the simulator\n\nSeed {}, marker noise {} mm / {} deg per frame, 10 frames averaged.\n\n",
             self.seed, self.noise_mm, self.noise_deg
         );
         for arm in &self.arms {
@@ -96,12 +98,31 @@ impl DemoReport {
         s += "## PSM tip in the camera frame (g_et = g_es g_sh g_hr g_rt)\n\n";
         s += "| position error | mean X / Y / Z (mm) | std X / Y / Z (mm) | max (mm) |\n|---|---|---|---|\n";
         s += &row("calibrated chain vs truth", &self.camera_frame_tip);
+        s += "\n## Stereo reconstruction on the simulated endoscope (SGM, 8 paths)\n\n";
+        s += "| scene | render (ms) | SGM (ms) | matched | missing or > 2 px off | bad among matched | boundary points | 3D error at boundary mean / max (mm) |\n|---|---|---|---|---|---|---|---|\n";
+        for r in &self.stereo {
+            s += &format!(
+                "| {} {}x{} | {:.1} | {:.1} | {:.1}% | {:.1}% | {:.1}% | {} | {:.2} / {:.2} |\n",
+                r.scene,
+                r.width,
+                r.height,
+                r.render_ms,
+                r.sgm_ms,
+                100.0 * r.density,
+                100.0 * r.bad_or_missing,
+                100.0 * r.bad_among_matched,
+                r.boundary_points,
+                r.boundary_error_mean_mm,
+                r.boundary_error_max_mm
+            );
+        }
         s
     }
 }
 
 /// Runs the demo and writes `report.json`, `report.md`, `psm_model.json`, `ecm_model.json`
-/// into `settings.out`.
+/// and the stereo stage's images (`liver_left.png`, `*_disparity_sgm.pfm`,
+/// `*_disparity_true.pfm`) into `settings.out`.
 pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
     let mut arms = Vec::new();
     let mut fitted = Vec::new();
@@ -151,12 +172,17 @@ pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
         let truth = ecm_truth.g_rt(&e.q).inverse() * g_sh * g_hr * psm_truth.g_rt(&p.q);
         (chain.g_et(&e.q, &p.q).translation, truth.translation)
     }));
+    let stereo = [sim::scene::SceneKind::Liver, sim::scene::SceneKind::Chicken]
+        .into_iter()
+        .map(|kind| crate::stereo_demo::run_stereo_demo(kind, settings.seed, &settings.out))
+        .collect::<Result<Vec<_>>>()?;
     let report = DemoReport {
         seed: settings.seed,
         noise_mm: settings.noise_mm,
         noise_deg: settings.noise_deg,
         arms,
         camera_frame_tip,
+        stereo,
     };
     write_report(&settings.out, &report)?;
     Ok(report)

@@ -1,0 +1,150 @@
+//! The stereo part of the main job: render the simulated endoscope, match the rectified pair
+//! with SGM, reconstruct 3D points, sample them at the true tissue boundary with the paper's
+//! 10x10 window, and measure everything against the simulator's ground truth.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use serde::Serialize;
+use sim::camera::RigOptions;
+use sim::scene::SceneKind;
+use sim::world::{SimWorld, WorldOptions};
+use stereo::{GrayImage, RectifiedStereo, SgmMatcher, SgmParams, WindowSampling};
+
+use crate::images::{write_pfm, write_rgb_png};
+
+/// What the stereo stage achieved on one simulated frame.
+#[derive(Clone, Debug, Serialize)]
+pub struct StereoReport {
+    pub scene: String,
+    pub width: usize,
+    pub height: usize,
+    pub render_ms: f64,
+    pub sgm_ms: f64,
+    /// Of the pixels with true disparity: share matched, and share missing or > 2 px off.
+    pub density: f64,
+    pub bad_or_missing: f64,
+    /// Among matched pixels with truth, share off by more than 2 px.
+    pub bad_among_matched: f64,
+    /// 3D error of window-sampled points at the visible part of the true boundary line, mm.
+    pub boundary_points: usize,
+    pub boundary_error_mean_mm: f64,
+    pub boundary_error_max_mm: f64,
+}
+
+fn grey(img: &sim::render::RgbImage) -> Result<GrayImage> {
+    let data: Vec<u8> = img
+        .data
+        .chunks(3)
+        .map(|p| ((p[0] as u32 * 77 + p[1] as u32 * 150 + p[2] as u32 * 29) >> 8) as u8)
+        .collect();
+    Ok(GrayImage::new(img.width, img.height, data)?)
+}
+
+/// Runs the stereo stage on a simulated `kind` scene and writes its images into `out`.
+pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoReport> {
+    let mut options = WorldOptions::new(kind, seed);
+    options.rig = RigOptions::default();
+    let mut world = SimWorld::new(&options)?;
+    let start = Instant::now();
+    let frame = world.camera.render_with(false);
+    let render_ms = start.elapsed().as_secs_f64() * 1e3;
+    let rig = world.camera.rig().clone();
+    let (w, h) = (rig.width, rig.height);
+    let max_disp = frame
+        .disparity_px
+        .iter()
+        .filter(|d| d.is_finite())
+        .fold(0.0f32, |a, b| a.max(*b));
+    let num_disp = ((max_disp as u32 + 8).div_ceil(16) * 16).max(16);
+    let mut matcher = SgmMatcher::new(SgmParams {
+        num_disp,
+        ..SgmParams::default()
+    })?;
+    let (left, right) = (grey(&frame.left_rect)?, grey(&frame.right_rect)?);
+    let start = Instant::now();
+    let disparity = matcher.compute(&left, &right)?;
+    let sgm_ms = start.elapsed().as_secs_f64() * 1e3;
+
+    let (mut with_truth, mut matched, mut good, mut matched_bad) = (0usize, 0usize, 0usize, 0usize);
+    for (d, t) in disparity.data().iter().zip(&frame.disparity_px) {
+        if t.is_finite() {
+            with_truth += 1;
+            if d.is_finite() {
+                matched += 1;
+                if (d - t).abs() <= 2.0 {
+                    good += 1;
+                } else {
+                    matched_bad += 1;
+                }
+            }
+        }
+    }
+    let camera = RectifiedStereo {
+        fx_px: rig.rectified.fx,
+        fy_px: rig.rectified.fy,
+        cx_px: rig.rectified.cx,
+        cy_px: rig.rectified.cy,
+        baseline_m: rig.baseline_m,
+        doffs_px: 0.0,
+    };
+    let points = stereo::reconstruct(&disparity, &camera)?;
+    let errors: Vec<f64> = frame
+        .boundary
+        .uv
+        .iter()
+        .zip(&frame.boundary.xyz_c)
+        .filter_map(|(uv, xyz)| {
+            // Only where the boundary is in sight (not behind the instrument).
+            let i = uv[1].round() as usize * w + uv[0].round() as usize;
+            let tissue = matches!(
+                frame.labels[i],
+                sim::render::BACKGROUND_TISSUE_ID | sim::render::RAISED_TISSUE_ID
+            );
+            if !tissue || (frame.depth_m[i] as f64 - xyz[2]).abs() > 0.001 {
+                return None;
+            }
+            let s = stereo::sample_window(
+                &points,
+                uv[0].round() as usize,
+                uv[1].round() as usize,
+                &WindowSampling::default(),
+            )?;
+            let d = (0..3).map(|k| (s.point[k] - xyz[k]).powi(2)).sum::<f64>().sqrt();
+            Some(d * 1e3)
+        })
+        .collect();
+    write_rgb_png(
+        &out.join(format!("{}_left.png", kind.name())),
+        w,
+        h,
+        &frame.left_rect.data,
+    )?;
+    write_pfm(
+        &out.join(format!("{}_disparity_sgm.pfm", kind.name())),
+        w,
+        h,
+        disparity.data(),
+    )?;
+    write_pfm(
+        &out.join(format!("{}_disparity_true.pfm", kind.name())),
+        w,
+        h,
+        &frame.disparity_px,
+    )?;
+    let n = errors.len().max(1) as f64;
+    Ok(StereoReport {
+        scene: kind.name().into(),
+        width: w,
+        height: h,
+        render_ms,
+        sgm_ms,
+        density: matched as f64 / with_truth.max(1) as f64,
+        bad_or_missing: 1.0 - good as f64 / with_truth.max(1) as f64,
+        bad_among_matched: matched_bad as f64 / matched.max(1) as f64,
+        boundary_points: errors.len(),
+        boundary_error_mean_mm: errors.iter().sum::<f64>() / n,
+        boundary_error_max_mm: errors.iter().cloned().fold(0.0, f64::max),
+    })
+}
