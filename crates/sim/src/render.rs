@@ -373,12 +373,15 @@ fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> TissueSample
 
 /// Shades a view into linear-light RGB (f32) and resolves its instance labels; the light sits
 /// at `light_v` in view coordinates and `r_vw` turns world normals into the view.
+/// `needed[y]` is the range of columns of row `y` that any output samples (the rest of the
+/// margin is never looked at, so it is not shaded).
 fn shade(
     view: &View,
     scene: &Scene,
     r_vw: &nalgebra::Matrix3<f32>,
     light_v: [f32; 3],
     options: &RenderOptions,
+    needed: &[(usize, usize)],
 ) -> (Vec<[f32; 3]>, Vec<u16>) {
     let specular = [
         (scene.materials[0].specular, scene.materials[0].shininess),
@@ -400,8 +403,9 @@ fn shade(
         .zip(labels.par_chunks_mut(view.width))
         .enumerate()
         .for_each(|(y, (rgb_row, label_row))| {
+            let (x0, x1) = needed[y];
             let row = &view.buffer[y * view.width..(y + 1) * view.width];
-            for (x, s) in row.iter().enumerate() {
+            for (x, s) in row.iter().enumerate().take(x1).skip(x0) {
                 if s.material == NOTHING {
                     continue;
                 }
@@ -477,7 +481,8 @@ fn to_u8(pixels: usize, linear: impl Fn(usize) -> [f32; 3] + Sync, noise_levels:
         for (k, px) in dst.chunks_mut(3).enumerate() {
             let rgb = linear(chunk * 1024 + k);
             for c in 0..3 {
-                let g = gamma[(rgb[c].clamp(0.0, 1.0) * GAMMA_STEPS as f32) as usize];
+                // `as` saturates: negative light indexes 0; over-exposure is capped at the end.
+                let g = gamma[((rgb[c] * GAMMA_STEPS as f32) as usize).min(GAMMA_STEPS)];
                 px[c] = (g + noise.gaussian() * noise_levels + 0.5) as u8; // `as` saturates to 0..=255
             }
         }
@@ -549,13 +554,52 @@ pub fn render(
     };
     let g_cw = g_wc.inverse();
     let g_rw = rig.g_c_right().inverse() * g_cw;
+    // Columns each output row needs: the central crop, plus what the raw views resample.
+    let needed = |map: Option<&[(f32, f32)]>| -> Vec<(usize, usize)> {
+        let mut rows: Vec<(usize, usize)> = (0..hm)
+            .map(|y| {
+                if y >= margin && y < margin + h {
+                    (margin, margin + w)
+                } else {
+                    (wm, 0)
+                }
+            })
+            .collect();
+        if let Some(map) = map {
+            for &(u, v) in map {
+                let (u, v) = (u + margin as f32, v + margin as f32);
+                if u < 0.0 || v < 0.0 || u > (wm - 1) as f32 || v > (hm - 1) as f32 {
+                    continue;
+                }
+                let (x, y) = (u as usize, v as usize);
+                for yy in y..(y + 2).min(hm) {
+                    let r = &mut rows[yy];
+                    *r = (r.0.min(x), r.1.max((x + 2).min(wm)));
+                }
+            }
+        }
+        rows.into_iter()
+            .map(|(a, b)| if a < b { (a, b) } else { (0, 0) })
+            .collect()
+    };
+    let (needed_left, needed_right) = (
+        needed(maps.map(|m| m.left.as_slice())),
+        needed(maps.map(|m| m.right.as_slice())),
+    );
     let b = rig.baseline_m as f32;
     let (mut left, mut right) = (new_view(), new_view());
     let (left_lin, right_lin) = rayon::join(
         || {
             rasterise_tissue(scene, &g_cw, &mut left);
             raycast_instruments(instruments, &g_cw, &mut left);
-            let lin = shade(&left, scene, &g_cw.rotation.cast::<f32>(), [0.5 * b, 0.0, 0.0], options);
+            let lin = shade(
+                &left,
+                scene,
+                &g_cw.rotation.cast::<f32>(),
+                [0.5 * b, 0.0, 0.0],
+                options,
+                &needed_left,
+            );
             (left, lin)
         },
         || {
@@ -567,6 +611,7 @@ pub fn render(
                 &g_rw.rotation.cast::<f32>(),
                 [-0.5 * b, 0.0, 0.0],
                 options,
+                &needed_right,
             );
             (right, lin)
         },
