@@ -19,6 +19,7 @@
 //! ```
 
 pub mod arm;
+pub mod aruco;
 mod error;
 
 pub use error::CalibrationError;
