@@ -87,6 +87,13 @@ impl DetectorParams {
         if self.threshold_window_step == 0 {
             return Err(p("threshold_window_step", 0, "must be positive"));
         }
+        if (self.threshold_window_max - self.threshold_window_min) / self.threshold_window_step >= 32 {
+            return Err(p(
+                "threshold_window_step",
+                self.threshold_window_step,
+                "gives more than 32 threshold windows between threshold_window_min and threshold_window_max",
+            ));
+        }
         let rates = [
             ("threshold_constant", self.threshold_constant, 0.0, 255.0),
             ("min_perimeter_rate", self.min_perimeter_rate, 0.0, 4.0),

@@ -175,13 +175,10 @@ impl Dictionary {
     }
 }
 
-/// The bits of a code as read from the image with the candidate corners shifted by one more
-/// (corner 1 taken as the top-left): `new(r, c) = old(n - 1 - c, r)`.
-///
-/// If the marker's top-left corner is candidate corner k, reading with the candidate order gives
-/// `rotate^(4-k)` of the code; equivalently the code equals the reading rotated k times the
-/// other way. `Dictionary::identify` stores `rotations[k]` such that a reading equal to it means
-/// the top-left is candidate corner k.
+/// A code turned by a quarter: the bits one reads when the candidate's corners are taken one
+/// further along (its corner 1 as the top-left), `new(r, c) = old(n - 1 - c, r)`. So a reading
+/// equal to the code turned k times means the marker's top-left corner is the candidate's
+/// corner k, which is how `Dictionary::identify` reports the rotation.
 pub(crate) fn rotate_bits(code: u64, n: usize) -> u64 {
     let mut out = 0u64;
     for r in 0..n {
