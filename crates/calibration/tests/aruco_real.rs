@@ -93,6 +93,22 @@ fn finds_the_six_markers_of_the_tutorial_photo() {
         assert!(z_axis.dot(&p.g_cm.translation) < 0.0, "marker {} faces away", p.id);
         assert!(p.rms_px < 0.5, "marker {}: rms {}", p.id, p.rms_px);
     }
+    // The markers lie on one flat sheet: their normals agree and their centres lie in the plane
+    // of the first marker.
+    let n0 = poses[0].g_cm.rotation.column(2).into_owned();
+    let mut worst_angle = 0f64;
+    let mut worst_off_plane = 0f64;
+    for p in &poses[1..] {
+        let n = p.g_cm.rotation.column(2).into_owned();
+        worst_angle = worst_angle.max(n.angle(&n0));
+        worst_off_plane = worst_off_plane.max((p.g_cm.translation - poses[0].g_cm.translation).dot(&n0).abs());
+    }
+    eprintln!(
+        "normals within {:.2} deg, centres within {:.4} of one plane",
+        worst_angle.to_degrees(),
+        worst_off_plane
+    );
+    assert!(worst_angle < 8f64.to_radians() && worst_off_plane < 0.05);
     // The JSON contract of `dissect markers detect --json`.
     let json = serde_json::to_value(marker_records(&found, Some((&cam, 0.05))).unwrap()).unwrap();
     let first = &json[0];

@@ -192,3 +192,22 @@ pub(crate) fn rotate_bits(code: u64, n: usize) -> u64 {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn four_quarter_turns_are_the_identity_and_identify_reports_them() {
+        let dict = Dictionary::builtin("DICT_5X5_250").unwrap();
+        let code = dict.code(17).unwrap();
+        let mut r = code;
+        for k in 1..4 {
+            r = rotate_bits(r, 5);
+            assert_eq!(dict.identify(r), (17, k, 0));
+        }
+        assert_eq!(rotate_bits(r, 5), code);
+        // Cell (0, 0) (top-left) goes to (0, n - 1) (top-right) in one turn.
+        assert_eq!(rotate_bits(1, 5), 1 << 4);
+    }
+}

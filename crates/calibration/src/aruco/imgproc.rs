@@ -329,6 +329,18 @@ pub(crate) fn homography4(src: &[[f64; 2]; 4], dst: &[[f64; 2]; 4]) -> Option<Ma
     };
     let ts = norm(src);
     let td = norm(dst);
+    // No three points of either set may be collinear.
+    for (t, p) in [(&ts, src), (&td, dst)] {
+        let q: Vec<Vector3<f64>> = p.iter().map(|v| t * Vector3::new(v[0], v[1], 1.0)).collect();
+        for skip in 0..4 {
+            let idx: Vec<usize> = (0..4).filter(|&i| i != skip).collect();
+            let (a, b, c) = (q[idx[0]], q[idx[1]], q[idx[2]]);
+            let area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+            if area.abs() < 1e-9 {
+                return None;
+            }
+        }
+    }
     let mut a = SMatrix::<f64, 8, 8>::zeros();
     let mut b = SVector::<f64, 8>::zeros();
     for i in 0..4 {
@@ -390,4 +402,45 @@ pub(crate) fn otsu(values: &[f64]) -> f64 {
         }
     }
     best_t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn outer_contour_of_a_tilted_square_simplifies_to_four_corners() {
+        let (w, h) = (60usize, 50usize);
+        let centre = (30.0, 25.0);
+        let (c, s) = (0.3f64.cos(), 0.3f64.sin());
+        let mut fg = vec![false; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (dx, dy) = (x as f64 - centre.0, y as f64 - centre.1);
+                let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
+                // A ring: square of half-side 15 with a hole of half-side 8.
+                fg[y * w + x] = u.abs().max(v.abs()) <= 15.0 && u.abs().max(v.abs()) > 8.0;
+            }
+        }
+        let contours = outer_contours(&fg, w, h, 10, 1000);
+        assert_eq!(contours.len(), 1);
+        let poly = approx_polygon(&contours[0], 0.03 * contours[0].len() as f64);
+        assert_eq!(poly.len(), 4, "{poly:?}");
+        for (x, y) in poly {
+            let r = ((x - centre.0).powi(2) + (y - centre.1).powi(2)).sqrt();
+            assert!((r - 15.0 * 2f64.sqrt()).abs() < 1.5, "{r}");
+        }
+    }
+
+    #[test]
+    fn homography_maps_the_four_points() {
+        let src = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        let dst = [[10.0, 12.0], [50.0, 9.0], [55.0, 60.0], [8.0, 49.0]];
+        let h = homography4(&src, &dst).unwrap();
+        for (s, d) in src.iter().zip(&dst) {
+            let (x, y) = apply_h(&h, s[0], s[1]);
+            assert!((x - d[0]).abs() < 1e-9 && (y - d[1]).abs() < 1e-9);
+        }
+        assert!(homography4(&src, &[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]).is_none());
+    }
 }
