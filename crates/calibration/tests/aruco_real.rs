@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 
 use calibration::aruco::{
-    detect_markers, estimate_poses, load_gray_image, marker_records, DetectorParams, Dictionary, MarkerCamera,
+    detect_markers, detect_records, estimate_poses, load_gray_image, marker_records, DetectorParams, Dictionary,
+    MarkerCamera,
 };
 
 fn data(name: &str) -> PathBuf {
@@ -118,6 +119,24 @@ fn finds_the_six_markers_of_the_tutorial_photo() {
     assert_eq!(first["pose"]["position"].as_array().unwrap().len(), 3);
     let no_pose = serde_json::to_value(marker_records(&found, None).unwrap()).unwrap();
     assert!(no_pose[0].get("pose").is_none());
+    // With the camera the refinement follows the (mild) distortion: the same markers, corners
+    // within a fraction of a pixel of the plain ones.
+    let records = detect_records(&img, &dict, &DetectorParams::default(), Some((&cam, 0.05))).unwrap();
+    assert_eq!(records.iter().map(|r| r.id).collect::<Vec<_>>(), ids);
+    for (r, d) in records.iter().zip(&found) {
+        for i in 0..4 {
+            assert!(
+                dist(r.corners[i], d.corners[i]) < 0.3,
+                "marker {}: {:?} vs {:?}",
+                r.id,
+                r.corners,
+                d.corners
+            );
+        }
+        assert!(r.pose.is_some());
+    }
+    let e = detect_records(&img, &dict, &DetectorParams::default(), Some((&cam, -1.0))).unwrap_err();
+    assert!(e.to_string().contains("marker_length"));
 }
 
 #[test]

@@ -1,8 +1,8 @@
 //! Markers rendered with a known pose: id, corner order and accuracy, pose, error correction.
 
 use calibration::aruco::{
-    detect_markers, draw_marker, estimate_marker_pose, marker_corners_in_marker, DetectorParams, Dictionary,
-    MarkerCamera,
+    detect_markers, detect_markers_with_camera, draw_marker, estimate_marker_pose, marker_corners_in_marker,
+    DetectorParams, Dictionary, MarkerCamera,
 };
 use geometry::{rotation_angle_between, so3_exp, Pose};
 use nalgebra::{Matrix3, Vector3};
@@ -256,4 +256,105 @@ fn many_markers_in_one_image_and_none_in_a_blank_one() {
     assert!(detect_markers(&blank, &dict, &DetectorParams::default())
         .unwrap()
         .is_empty());
+}
+
+/// Renders a marker (and a white sheet around it) through a distorted camera by casting a ray
+/// through each sub-pixel sample.
+fn render_distorted(cam: &MarkerCamera, dict: &Dictionary, id: usize, g_cm: &Pose, length: f64) -> image::GrayImage {
+    let bits = dict.bits(id).unwrap();
+    let cells = bits.len() + 2;
+    let mut img = image::GrayImage::from_pixel(W, H, image::Luma([90]));
+    let n = g_cm.rotation.column(2).into_owned();
+    let value = |px: f64, py: f64| -> f64 {
+        let d = cam.undistort([px, py]);
+        let ray = Vector3::new(d[0], d[1], 1.0);
+        let s = n.dot(&g_cm.translation) / n.dot(&ray);
+        let p_m = g_cm.rotation.transpose() * (ray * s - g_cm.translation);
+        let (u, v) = (p_m.x / length + 0.5, 0.5 - p_m.y / length);
+        if !(-0.3..1.3).contains(&u) || !(-0.3..1.3).contains(&v) {
+            return 90.0;
+        }
+        if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
+            return 235.0;
+        }
+        let (c, r) = ((u * cells as f64) as usize, (v * cells as f64) as usize);
+        if r == 0 || c == 0 || r == cells - 1 || c == cells - 1 || !bits[r - 1][c - 1] {
+            25.0
+        } else {
+            235.0
+        }
+    };
+    let corners = truth_corners(cam, g_cm, length * 1.6);
+    let x0 = corners.iter().map(|c| c[0]).fold(f64::MAX, f64::min).max(0.0) as u32;
+    let x1 = (corners.iter().map(|c| c[0]).fold(0.0, f64::max) as u32 + 1).min(W - 1);
+    let y0 = corners.iter().map(|c| c[1]).fold(f64::MAX, f64::min).max(0.0) as u32;
+    let y1 = (corners.iter().map(|c| c[1]).fold(0.0, f64::max) as u32 + 1).min(H - 1);
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            let mut acc = 0.0;
+            for j in 0..3 {
+                for i in 0..3 {
+                    acc += value(
+                        f64::from(x) - 1.0 / 3.0 + f64::from(i) / 3.0,
+                        f64::from(y) - 1.0 / 3.0 + f64::from(j) / 3.0,
+                    );
+                }
+            }
+            img.put_pixel(x, y, image::Luma([(acc / 9.0).round() as u8]));
+        }
+    }
+    img
+}
+
+#[test]
+fn markers_seen_through_lens_distortion() {
+    // The tutorial camera, with its radial distortion exaggerated fourfold.
+    let yml = include_str!("data/aruco/tutorial_camera_params.yml");
+    let mut cam = MarkerCamera::from_opencv_yaml(yml, "tutorial_camera_params.yml").unwrap();
+    cam.distortion[0] *= 4.0;
+    cam.distortion[1] *= 4.0;
+    let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
+    let length = 0.04;
+    for (k, pose) in [
+        facing_pose(0.3, -0.3, 0.5, Vector3::new(-0.13, -0.1, 0.35)),
+        facing_pose(-0.2, 0.4, 2.5, Vector3::new(0.1, 0.06, 0.3)),
+        facing_pose(0.1, 0.1, -1.0, Vector3::new(0.0, 0.0, 0.25)),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let img = blur_and_noise(
+            &render_distorted(&cam, &dict, 98, pose, length),
+            0.7,
+            2.0,
+            20 + k as u64,
+        );
+        let plain = detect_markers(&img, &dict, &DetectorParams::default()).unwrap();
+        assert_eq!(plain.iter().map(|d| d.id).collect::<Vec<_>>(), vec![98], "case {k}");
+        let found = detect_markers_with_camera(&img, &dict, &DetectorParams::default(), Some(&cam)).unwrap();
+        assert_eq!(found.iter().map(|d| d.id).collect::<Vec<_>>(), vec![98], "case {k}");
+        let truth = truth_corners(&cam, pose, length);
+        let plain_worst = (0..4)
+            .map(|i| {
+                ((plain[0].corners[i][0] - truth[i][0]).powi(2) + (plain[0].corners[i][1] - truth[i][1]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        eprintln!("distorted case {k}: corners without the camera {plain_worst:.3} px");
+        let truth = truth_corners(&cam, pose, length);
+        let worst = (0..4)
+            .map(|i| {
+                ((found[0].corners[i][0] - truth[i][0]).powi(2) + (found[0].corners[i][1] - truth[i][1]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        let (g, rms) = estimate_marker_pose(&found[0].corners, length, &cam).unwrap();
+        let rot = rotation_angle_between(&g.rotation, &pose.rotation);
+        let pos = (g.translation - pose.translation).norm() / pose.translation.norm();
+        eprintln!(
+            "distorted case {k}: corners {worst:.3} px, rms {rms:.3} px, rotation {:.3} deg, position {:.3} %",
+            rot.to_degrees(),
+            pos * 100.0
+        );
+        assert!(worst < 0.3, "case {k}: corner error {worst}");
+        assert!(rot < 2f64.to_radians() && pos < 0.01, "case {k}");
+    }
 }

@@ -4,6 +4,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::camera::MarkerCamera;
 use super::dictionary::Dictionary;
 use super::imgproc::{
     adaptive_threshold_inv, apply_h, approx_polygon, homography4, integral, otsu, outer_contours, Gray,
@@ -197,7 +198,22 @@ pub fn detect_markers(
     dictionary: &Dictionary,
     params: &DetectorParams,
 ) -> Result<Vec<MarkerDetection>, MarkerError> {
+    detect_markers_with_camera(image, dictionary, params, None)
+}
+
+/// Detects the markers of `dictionary` in a grey image; with a camera, the sub-pixel corner
+/// refinement accounts for its lens distortion (the marker's edges are straight only after
+/// undistortion), which matters for markers far from the image centre.
+pub fn detect_markers_with_camera(
+    image: &image::GrayImage,
+    dictionary: &Dictionary,
+    params: &DetectorParams,
+    camera: Option<&MarkerCamera>,
+) -> Result<Vec<MarkerDetection>, MarkerError> {
     params.validate()?;
+    if let Some(cam) = camera {
+        cam.validate()?;
+    }
     let (w, h) = (image.width() as usize, image.height() as usize);
     if w < 8 || h < 8 {
         return Err(MarkerError::BadImage {
@@ -241,7 +257,7 @@ pub fn detect_markers(
             let mut corners = [c[rot % 4], c[(rot + 1) % 4], c[(rot + 2) % 4], c[(rot + 3) % 4]];
             let perim = perimeter(&corners);
             if params.refine_corners {
-                if let Some(r) = refine_corners(&smooth, &corners) {
+                if let Some(r) = refine_corners(&smooth, &corners, camera) {
                     corners = r;
                 }
             }
@@ -400,7 +416,13 @@ fn intersect(a: &Line, b: &Line) -> Option<[f64; 2]> {
 
 /// Fits a line to the dark-to-bright edge near the side from `a` to `b` (interior on the right
 /// on screen, i.e. the quad is clockwise), searching `radius` pixels either side.
-fn fit_edge(img: &Gray, a: [f64; 2], b: [f64; 2], radius: f64) -> Option<Line> {
+fn fit_edge(
+    img: &Gray,
+    a: [f64; 2],
+    b: [f64; 2],
+    radius: f64,
+    to_ideal: &dyn Fn([f64; 2]) -> [f64; 2],
+) -> Option<Line> {
     let d = [b[0] - a[0], b[1] - a[1]];
     let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
     if len < 4.0 {
@@ -451,6 +473,9 @@ fn fit_edge(img: &Gray, a: [f64; 2], b: [f64; 2], radius: f64) -> Option<Line> {
     if pts.len() < 3 {
         return None;
     }
+    for p in pts.iter_mut() {
+        p.0 = to_ideal(p.0);
+    }
     let mut line = fit_line(&pts)?;
     // One robust pass: drop points far from the first fit.
     let res: Vec<f64> = pts.iter().map(|(p, _)| dist_to_line(&line, p)).collect();
@@ -496,8 +521,25 @@ fn fit_line(pts: &[([f64; 2], f64)]) -> Option<Line> {
     })
 }
 
-/// Refines the corners of a clockwise quad by intersecting lines fitted to its four edges.
-fn refine_corners(img: &Gray, corners: &[[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
+/// Refines the corners of a clockwise quad by intersecting lines fitted to its four edges. With
+/// a camera the lines are fitted in undistorted ("ideal") pixel coordinates, where the edges of
+/// the marker are straight, and the corners mapped back through the distortion.
+fn refine_corners(img: &Gray, corners: &[[f64; 2]; 4], camera: Option<&MarkerCamera>) -> Option<[[f64; 2]; 4]> {
+    let to_ideal = |p: [f64; 2]| match camera {
+        Some(cam) => {
+            let n = cam.undistort(p);
+            [n[0] * cam.fx + cam.cx, n[1] * cam.fy + cam.cy]
+        }
+        None => p,
+    };
+    let to_pixel = |p: [f64; 2]| match camera {
+        Some(cam) => cam.project(&nalgebra::Vector3::new(
+            (p[0] - cam.cx) / cam.fx,
+            (p[1] - cam.cy) / cam.fy,
+            1.0,
+        )),
+        None => p,
+    };
     let mut c = *corners;
     for radius in [3.0, 1.5] {
         let mut lines = [Line {
@@ -505,16 +547,16 @@ fn refine_corners(img: &Gray, corners: &[[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> 
             dir: [1.0, 0.0],
         }; 4];
         for i in 0..4 {
-            lines[i] = fit_edge(img, c[i], c[(i + 1) % 4], radius)?;
+            lines[i] = fit_edge(img, c[i], c[(i + 1) % 4], radius, &to_ideal)?;
         }
         let mut next = c;
         for i in 0..4 {
-            next[i] = intersect(&lines[(i + 3) % 4], &lines[i])?;
+            next[i] = to_pixel(intersect(&lines[(i + 3) % 4], &lines[i])?);
         }
         let side = perimeter(&c) / 4.0;
         for i in 0..4 {
             let moved = ((next[i][0] - c[i][0]).powi(2) + (next[i][1] - c[i][1]).powi(2)).sqrt();
-            if moved > (0.2 * side).max(3.0) {
+            if !moved.is_finite() || moved > (0.2 * side).max(3.0) {
                 return None;
             }
         }

@@ -40,10 +40,13 @@ mod render;
 
 pub use average::{average_marker_over_frames, average_poses, AverageOptions, AveragedPose};
 pub use camera::MarkerCamera;
-pub use detect::{decode_gray_image, detect_markers, load_gray_image, DetectorParams, MarkerDetection};
+pub use detect::{
+    decode_gray_image, detect_markers, detect_markers_with_camera, load_gray_image, DetectorParams, MarkerDetection,
+};
 pub use dictionary::{Dictionary, BUILTIN_DICTIONARIES_JSON};
 pub use error::MarkerError;
 pub use pose::{
-    estimate_marker_pose, estimate_poses, marker_corners_in_marker, marker_records, MarkerPose, MarkerRecord,
+    detect_records, estimate_marker_pose, estimate_poses, marker_corners_in_marker, marker_records, MarkerPose,
+    MarkerRecord,
 };
 pub use render::{draw_marker, marker_image};

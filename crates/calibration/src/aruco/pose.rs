@@ -236,3 +236,21 @@ pub fn marker_records(
         })
         .collect()
 }
+
+/// What `dissect markers detect` prints: detects the markers of `dictionary` in `image` and,
+/// given a camera and the marker side length, their poses (the camera's distortion is then also
+/// used by the corner refinement).
+pub fn detect_records(
+    image: &image::GrayImage,
+    dictionary: &super::Dictionary,
+    params: &super::DetectorParams,
+    camera: Option<(&MarkerCamera, f64)>,
+) -> Result<Vec<MarkerRecord>, MarkerError> {
+    if let Some((_, len)) = camera {
+        if !len.is_finite() || len <= 0.0 {
+            return Err(MarkerError::param("marker_length", len, "must be a positive length"));
+        }
+    }
+    let found = super::detect_markers_with_camera(image, dictionary, params, camera.map(|c| c.0))?;
+    marker_records(&found, camera)
+}
