@@ -1,8 +1,8 @@
 //! Markers rendered with a known pose: id, corner order and accuracy, pose, error correction.
 
 use calibration::aruco::{
-    detect_markers, detect_markers_with_camera, draw_marker, estimate_marker_pose, marker_corners_in_marker,
-    DetectorParams, Dictionary, MarkerCamera,
+    detect_markers, detect_markers_with_camera, draw_marker, estimate_marker_pose, estimate_marker_pose_solutions,
+    marker_corners_in_marker, DetectorParams, Dictionary, MarkerCamera,
 };
 use geometry::{rotation_angle_between, so3_exp, Pose};
 use nalgebra::{Matrix3, Vector3};
@@ -357,4 +357,21 @@ fn markers_seen_through_lens_distortion() {
         assert!(worst < 0.3, "case {k}: corner error {worst}");
         assert!(rot < 2f64.to_radians() && pos < 0.01, "case {k}");
     }
+}
+
+#[test]
+fn both_planar_pose_solutions_are_reported() {
+    // A small, distant, slightly tilted marker: the flipped tilt fits the corners almost as well.
+    let cam = camera();
+    let pose = facing_pose(0.15, 0.0, 0.2, Vector3::new(0.02, 0.01, 1.0));
+    let corners = truth_corners(&cam, &pose, 0.03);
+    let sols = estimate_marker_pose_solutions(&corners, 0.03, &cam).unwrap();
+    assert_eq!(sols.len(), 2);
+    assert!(
+        sols[0].1 < 1e-6 && sols[1].1 < 0.5 && sols[1].1 > sols[0].1,
+        "{:?}",
+        sols.iter().map(|s| s.1).collect::<Vec<_>>()
+    );
+    assert!(rotation_angle_between(&sols[0].0.rotation, &pose.rotation) < 1e-6);
+    assert!(rotation_angle_between(&sols[1].0.rotation, &pose.rotation) > 0.1);
 }

@@ -46,7 +46,7 @@ pub use detect::{
 pub use dictionary::{Dictionary, BUILTIN_DICTIONARIES_JSON};
 pub use error::MarkerError;
 pub use pose::{
-    detect_records, estimate_marker_pose, estimate_poses, marker_corners_in_marker, marker_records, MarkerPose,
-    MarkerRecord,
+    detect_records, estimate_marker_pose, estimate_marker_pose_solutions, estimate_poses, marker_corners_in_marker,
+    marker_records, MarkerPose, MarkerRecord,
 };
 pub use render::{draw_marker, marker_image};

@@ -131,6 +131,18 @@ pub fn estimate_marker_pose(
     marker_length: f64,
     camera: &MarkerCamera,
 ) -> Result<(Pose, f64), MarkerError> {
+    Ok(estimate_marker_pose_solutions(corners, marker_length, camera)?[0])
+}
+
+/// Both local minima of the planar pose problem (the marker's tilt can flip about the line of
+/// sight; for small or distant markers both fit the corners about equally well), each refined,
+/// best first, with their RMS reprojection errors in pixels. One entry when both starts end in
+/// the same minimum.
+pub fn estimate_marker_pose_solutions(
+    corners: &[[f64; 2]; 4],
+    marker_length: f64,
+    camera: &MarkerCamera,
+) -> Result<Vec<(Pose, f64)>, MarkerError> {
     if !marker_length.is_finite() || marker_length <= 0.0 {
         return Err(MarkerError::param(
             "marker_length",
@@ -185,17 +197,27 @@ pub fn estimate_marker_pose(
     } else {
         None
     };
-    let mut best: Option<(Pose, f64)> = None;
+    let mut solutions: Vec<(Pose, f64)> = Vec::new();
     for init in std::iter::once(first).chain(second) {
         if let Some((p, c)) = refine(&init, &obj, corners, camera) {
-            if best.as_ref().is_none_or(|b| c < b.1) {
-                best = Some((p, c));
+            let rms = (c / 4.0).sqrt();
+            // Both starts may fall into the same minimum.
+            let same = solutions.iter().any(|(q, _)| {
+                geometry::rotation_angle_between(&q.rotation, &p.rotation) < 1e-6
+                    && (q.translation - p.translation).norm() < 1e-9 * (1.0 + p.translation.norm())
+            });
+            if !same {
+                solutions.push((p, rms));
             }
         }
     }
-    let (pose, cost) = best
-        .ok_or_else(|| MarkerError::Insufficient("marker pose did not converge (corners behind the camera?)".into()))?;
-    Ok((pose, (cost / 4.0).sqrt()))
+    if solutions.is_empty() {
+        return Err(MarkerError::Insufficient(
+            "marker pose did not converge (corners behind the camera?)".into(),
+        ));
+    }
+    solutions.sort_by(|a, b| a.1.total_cmp(&b.1));
+    Ok(solutions)
 }
 
 /// Poses of all detections (markers of side `marker_length`).
