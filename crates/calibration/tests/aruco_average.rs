@@ -1,6 +1,8 @@
 //! Averaging a marker pose over frames.
 
-use calibration::aruco::{average_marker_over_frames, average_poses, AverageOptions, MarkerPose};
+use calibration::aruco::{
+    average_marker_over_frames, average_markers_over_frames, average_poses, AverageOptions, MarkerPose,
+};
 use geometry::{rotation_angle_between, so3_exp, Pose};
 use nalgebra::Vector3;
 use rand::SeedableRng;
@@ -85,6 +87,11 @@ fn averaging_over_frames_picks_the_marker() {
     let avg = average_marker_over_frames(&frames, 23, &AverageOptions::default()).unwrap();
     assert_eq!(avg.inliers, vec![0, 1, 2, 3, 5, 6, 7, 8, 9]);
     assert!((avg.pose.translation - truth().translation).norm() < 5e-4);
+    let all = average_markers_over_frames(&frames, 10, &AverageOptions::default()).unwrap();
+    assert_eq!(all.iter().map(|(id, _)| *id).collect::<Vec<_>>(), vec![7]);
+    let all = average_markers_over_frames(&frames, 9, &AverageOptions::default()).unwrap();
+    assert_eq!(all.iter().map(|(id, _)| *id).collect::<Vec<_>>(), vec![7, 23]);
+    assert_eq!(all[1].1, avg);
     let e = average_marker_over_frames(&frames, 40, &AverageOptions::default()).unwrap_err();
     assert!(e.to_string().contains("marker 40"), "{e}");
     assert!(average_poses(&[], &AverageOptions::default()).is_err());

@@ -42,6 +42,11 @@ fn malformed_dictionary_files_are_rejected() {
         .unwrap_err()
         .to_string()
         .contains("D.marker_size"));
+    let capacity = r#"{"dictionaries":{"D":{"marker_size":3,"max_correction_bits":5,"codes":["010101010"]}}}"#;
+    assert!(Dictionary::from_json(capacity, "D")
+        .unwrap_err()
+        .to_string()
+        .contains("D.max_correction_bits"));
     let e = Dictionary::from_json_file(Path::new("/nonexistent/dicts.json"), "D").unwrap_err();
     assert!(e.to_string().contains("/nonexistent/dicts.json"), "{e}");
     let dict = Dictionary::builtin("DICT_4X4_50").unwrap();

@@ -171,3 +171,23 @@ pub fn average_marker_over_frames(
     avg.inliers = avg.inliers.iter().map(|&i| frame_of[i]).collect();
     Ok(avg)
 }
+
+/// Averages every marker seen in at least `min_frames` of the frames, in id order; `inliers`
+/// index the frames.
+pub fn average_markers_over_frames(
+    frames: &[Vec<MarkerPose>],
+    min_frames: usize,
+    options: &AverageOptions,
+) -> Result<Vec<(usize, AveragedPose)>, MarkerError> {
+    let mut ids: Vec<usize> = frames.iter().flat_map(|f| f.iter().map(|m| m.id)).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    let mut out = Vec::new();
+    for id in ids {
+        let seen = frames.iter().filter(|f| f.iter().any(|m| m.id == id)).count();
+        if seen >= min_frames.max(1) {
+            out.push((id, average_marker_over_frames(frames, id, options)?));
+        }
+    }
+    Ok(out)
+}

@@ -51,6 +51,15 @@ impl Dictionary {
                 message: format!("{marker_size} is not in 2..=8"),
             });
         }
+        if max_correction_bits > marker_size * marker_size / 2 {
+            return Err(MarkerError::BadDictionary {
+                field: format!("{name}.max_correction_bits"),
+                message: format!(
+                    "{max_correction_bits} is more than half of the {} bits",
+                    marker_size * marker_size
+                ),
+            });
+        }
         if codes.is_empty() {
             return Err(MarkerError::BadDictionary {
                 field: format!("{name}.codes"),

@@ -38,7 +38,9 @@ mod imgproc;
 mod pose;
 mod render;
 
-pub use average::{average_marker_over_frames, average_poses, AverageOptions, AveragedPose};
+pub use average::{
+    average_marker_over_frames, average_markers_over_frames, average_poses, AverageOptions, AveragedPose,
+};
 pub use camera::MarkerCamera;
 pub use detect::{
     decode_gray_image, detect_markers, detect_markers_with_camera, load_gray_image, DetectorParams, MarkerDetection,
