@@ -10,6 +10,26 @@
 //! (L/2, L/2, 0), (L/2, -L/2, 0), (-L/2, -L/2, 0); a pose is `g_cm` (M in the camera frame C) in
 //! the unit of the marker length L.
 //!
+//! Pipeline ([`detect_markers`]): adaptive thresholds (box mean minus a constant, windows 3, 13
+//! and 23 px by default) give dark regions; the outer border of each 8-connected region is traced
+//! and simplified (Douglas-Peucker, 3 % of the perimeter); convex quadrilaterals of plausible size
+//! are sampled through their homography, cell by cell with a margin, and thresholded by Otsu;
+//! the black border is checked, and the data bits are matched against every code in its four
+//! rotations by Hamming distance, accepting up to the dictionary's correction capacity
+//! (`DetectorParams::error_correction_rate`, 1 by default; OpenCV uses 0.6). Corners are then
+//! refined by fitting lines to sub-pixel edge points along the four sides and intersecting them
+//! (in undistorted coordinates with [`detect_markers_with_camera`]). The pose
+//! ([`estimate_marker_pose`]) starts from the homography of the undistorted corners and from its
+//! flipped twin (the planar ambiguity), refines both by Levenberg-Marquardt on the reprojection
+//! error through the distortion, and keeps the better ([`estimate_marker_pose_solutions`] gives
+//! both). [`average_marker_over_frames`] averages a marker over frames (mean position, chordal
+//! mean rotation) after rejecting outlying frames.
+//!
+//! Measured (tests, dev profile): on OpenCV's tutorial photo (640x480) the six DICT_6X6_250
+//! markers are found in about 15-25 ms on two shared cores, their poses reproject within
+//! 0.06-0.31 px; on rendered markers 30-300 px wide with blur up to 1 px and noise, corners fall
+//! within 0.3 px of the truth (median 0.01-0.08 px).
+//!
 //! ```
 //! use calibration::aruco::{detect_markers, draw_marker, estimate_marker_pose, DetectorParams, Dictionary, MarkerCamera};
 //! use nalgebra::Matrix3;
@@ -27,6 +47,13 @@
 //! let cam = MarkerCamera::pinhole(400.0, 400.0, 119.5, 119.5);
 //! let (g_cm, rms_px) = estimate_marker_pose(&found[0].corners, 0.05, &cam).unwrap();
 //! assert!((g_cm.translation.z - 0.125).abs() < 1e-3 && rms_px < 0.5);
+//!
+//! // Ten frames of the same marker, averaged as when recording arm-calibration data.
+//! use calibration::aruco::{average_marker_over_frames, AverageOptions, MarkerPose};
+//! let frames: Vec<Vec<MarkerPose>> = (0..10).map(|_| vec![MarkerPose { id: 23, g_cm, rms_px }]).collect();
+//! let avg = average_marker_over_frames(&frames, 23, &AverageOptions::default()).unwrap();
+//! assert_eq!(avg.inliers.len(), 10);
+//! assert!((avg.pose.translation - g_cm.translation).norm() < 1e-12);
 //! ```
 
 mod average;
