@@ -172,6 +172,12 @@ fn camera_files() {
             "{back:?} vs {px:?}"
         );
     }
+    let ros = "image_width: 640\nimage_height: 480\ncamera_name: left\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0.0, 320.0, 0.0, 501.0, 240.0, 0.0, 0.0, 1.0]\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.1, -0.2, 0.001, 0.002, 0.0]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n";
+    let cam = MarkerCamera::from_opencv_yaml(ros, "ros.yaml").unwrap();
+    assert_eq!(
+        (cam.fx, cam.fy, cam.cx, cam.cy, cam.distortion[1]),
+        (500.0, 501.0, 320.0, 240.0, -0.2)
+    );
     let missing = "%YAML:1.0\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: d\n   data: [0, 0, 0, 0]\n";
     let e = MarkerCamera::from_opencv_yaml(missing, "m.yml")
         .unwrap_err()

@@ -140,7 +140,9 @@ impl MarkerCamera {
         Self::from_opencv_yaml(&text, &path.display().to_string())
     }
 
-    /// Parses the text of an OpenCV FileStorage YAML camera file; `path` names it in errors.
+    /// Parses the text of an OpenCV FileStorage YAML camera file (or a ROS camera_info YAML
+    /// file, which has the same `camera_matrix` and `distortion_coefficients` entries without
+    /// the `!!opencv-matrix` tag); `path` names it in errors.
     pub fn from_opencv_yaml(text: &str, path: &str) -> Result<Self, MarkerError> {
         let mats = parse_opencv_matrices(text, path)?;
         let bad = |field: &str, message: String| MarkerError::BadCamera {
@@ -171,7 +173,8 @@ pub(crate) struct OpenCvMatrix {
     pub data: Vec<f64>,
 }
 
-/// Reads every top-level `name: !!opencv-matrix` entry (with `rows`, `cols`, `dt`, `data`).
+/// Reads every top-level `name: !!opencv-matrix` entry (with `rows`, `cols`, `dt`, `data`), and
+/// untagged top-level mappings with `rows`, `cols` and `data` (as in ROS camera_info YAML).
 pub(crate) fn parse_opencv_matrices(text: &str, path: &str) -> Result<HashMap<String, OpenCvMatrix>, MarkerError> {
     let bad = |field: &str, message: String| MarkerError::BadCamera {
         path: path.to_string(),
@@ -192,7 +195,9 @@ pub(crate) fn parse_opencv_matrices(text: &str, path: &str) -> Result<HashMap<St
         let Some((key, rest)) = trimmed.split_once(':') else {
             continue;
         };
-        if indented || rest.trim() != "!!opencv-matrix" {
+        let tagged = rest.trim() == "!!opencv-matrix";
+        // Untagged block mappings with rows/cols/data are matrices too (ROS camera_info YAML).
+        if indented || !(tagged || rest.trim().is_empty()) {
             continue;
         }
         let name = key.trim().to_string();
@@ -237,6 +242,9 @@ pub(crate) fn parse_opencv_matrices(text: &str, path: &str) -> Result<HashMap<St
                 }
                 _ => {}
             }
+        }
+        if !tagged && (rows.is_none() || cols.is_none() || data.is_none()) {
+            continue;
         }
         let rows = rows.ok_or_else(|| bad(&format!("{name}.rows"), "missing".into()))?;
         let cols = cols.ok_or_else(|| bad(&format!("{name}.cols"), "missing".into()))?;
