@@ -375,3 +375,29 @@ fn both_planar_pose_solutions_are_reported() {
     assert!(rotation_angle_between(&sols[0].0.rotation, &pose.rotation) < 1e-6);
     assert!(rotation_angle_between(&sols[1].0.rotation, &pose.rotation) > 0.1);
 }
+
+#[test]
+fn printable_marker_turned_by_quarters_keeps_its_corner_order() {
+    let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
+    let img = calibration::aruco::marker_image(&dict, 62, 10, 1).unwrap();
+    assert_eq!(img.width(), 100);
+    // The marker spans pixels 10..=89: its edges lie at 9.5 and 89.5.
+    let (lo, hi) = (9.5, 89.5);
+    let tl_tr_br_bl = [[lo, lo], [hi, lo], [hi, hi], [lo, hi]];
+    let mut turned = img.clone();
+    for quarter in 0..4 {
+        let found = detect_markers(&turned, &dict, &DetectorParams::default()).unwrap();
+        assert_eq!(found.len(), 1, "quarter {quarter}");
+        assert_eq!(found[0].id, 62);
+        // Turning the image clockwise by a quarter moves the marker's top-left corner to the
+        // image's top-right, and so on.
+        for (i, c) in found[0].corners.iter().enumerate() {
+            let e = tl_tr_br_bl[(i + quarter) % 4];
+            assert!(
+                (c[0] - e[0]).abs() < 0.1 && (c[1] - e[1]).abs() < 0.1,
+                "quarter {quarter} corner {i}: {c:?} vs {e:?}"
+            );
+        }
+        turned = image::imageops::rotate90(&turned);
+    }
+}
