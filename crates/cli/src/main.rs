@@ -10,6 +10,7 @@ use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 mod bench;
 mod calib;
 mod kin;
+mod markers;
 mod parse;
 mod simcmd;
 mod stereocmd;
@@ -46,6 +47,9 @@ enum Command {
     /// Stereo endoscope: disparity by Semi-Global Matching.
     #[command(subcommand)]
     Stereo(stereocmd::StereoCommand),
+    /// Fiducial markers: ArUco detection and pose.
+    #[command(subcommand)]
+    Markers(markers::MarkersCommand),
     /// Perception: COCO evaluation of detections.
     #[command(subcommand)]
     Vision(vision::VisionCommand),
@@ -112,6 +116,7 @@ fn main() -> ExitCode {
         Command::Calib(cmd) => calib::run(cmd),
         Command::Sim(cmd) => simcmd::run(cmd),
         Command::Stereo(cmd) => stereocmd::run(cmd),
+        Command::Markers(cmd) => markers::run(cmd),
         Command::Vision(cmd) => vision::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     };

@@ -506,3 +506,60 @@ fn stereo_match_on_a_simulated_pair() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn markers_detect_finds_the_six_ids_on_the_real_photo() {
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../calibration/tests/data/aruco");
+    let image = data.join("singlemarkersoriginal.jpg");
+    let camera = data.join("tutorial_camera_params.yml");
+    let o = dissect(&[
+        "markers",
+        "detect",
+        "--image",
+        image.to_str().unwrap(),
+        "--dict",
+        "DICT_6X6_250",
+        "--camera",
+        camera.to_str().unwrap(),
+        "--marker-length",
+        "0.05",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let mut ids: Vec<i64> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["id"].as_i64().unwrap())
+        .collect();
+    ids.sort();
+    assert_eq!(ids, [23, 40, 62, 98, 124, 203]);
+    for m in v.as_array().unwrap() {
+        assert_eq!(m["corners"].as_array().unwrap().len(), 4);
+        assert!(m["pose"]["position"][2].as_f64().unwrap() > 0.0);
+    }
+    let o = dissect(&[
+        "markers",
+        "detect",
+        "--image",
+        image.to_str().unwrap(),
+        "--dict",
+        "DICT_9X9",
+        "--json",
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("DICT_9X9"), "{}", stderr(&o));
+    let o = dissect(&[
+        "markers",
+        "detect",
+        "--image",
+        "/nonexistent.jpg",
+        "--dict",
+        "DICT_6X6_250",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("/nonexistent.jpg"),
+        "{}",
+        stderr(&o)
+    );
+}
