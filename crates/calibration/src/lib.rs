@@ -19,6 +19,7 @@
 //! ```
 
 pub mod arm;
+pub mod camera;
 mod error;
 
 pub use error::CalibrationError;

@@ -1,0 +1,443 @@
+//! Bouguet stereo rectification (the algorithm of OpenCV's `stereoRectify`): rectifying
+//! rotations R1, R2 that split the rotation between the cameras and align the baseline with
+//! the image rows (or columns), new projection matrices P1, P2, the disparity-to-depth matrix
+//! Q, valid regions, remap tables and bilinear remapping.
+
+use geometry::{so3_exp, so3_log};
+use image::{GrayImage, RgbImage};
+use nalgebra::{Matrix3, Matrix3x4, Vector2, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::model::CameraModel;
+use super::stereo::{mat_rows, StereoCalibration};
+use super::CameraError;
+
+/// Options of the rectification.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RectifyOptions {
+    /// Give both rectified images the same principal point, so that points at infinity have
+    /// zero disparity (OpenCV's `CALIB_ZERO_DISPARITY`, default true).
+    pub zero_disparity: bool,
+    /// Free scaling: `None` keeps the focal length OpenCV picks with `alpha = -1`; `0.0`
+    /// zooms so that only valid pixels are visible, `1.0` so that all source pixels are.
+    pub alpha: Option<f64>,
+}
+
+impl Default for RectifyOptions {
+    fn default() -> Self {
+        RectifyOptions {
+            zero_disparity: true,
+            alpha: None,
+        }
+    }
+}
+
+/// A pixel rectangle `x, y, width, height`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Roi {
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// The rectification of a stereo pair (matrices row-major, as OpenCV's R1, R2, P1, P2, Q).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StereoRectification {
+    /// Rectified image size (the source size).
+    pub width: u32,
+    pub height: u32,
+    pub r1: [[f64; 3]; 3],
+    pub r2: [[f64; 3]; 3],
+    pub p1: [[f64; 4]; 3],
+    pub p2: [[f64; 4]; 3],
+    pub q: [[f64; 4]; 4],
+    /// True when the cameras sit side by side (epipolar lines are rows).
+    pub horizontal: bool,
+    /// Region of valid (source-covered) pixels in each rectified image.
+    pub roi_left: Roi,
+    pub roi_right: Roi,
+}
+
+impl StereoRectification {
+    pub fn r1(&self) -> Matrix3<f64> {
+        Matrix3::from_fn(|i, j| self.r1[i][j])
+    }
+    pub fn r2(&self) -> Matrix3<f64> {
+        Matrix3::from_fn(|i, j| self.r2[i][j])
+    }
+    pub fn p1(&self) -> Matrix3x4<f64> {
+        Matrix3x4::from_fn(|i, j| self.p1[i][j])
+    }
+    pub fn p2(&self) -> Matrix3x4<f64> {
+        Matrix3x4::from_fn(|i, j| self.p2[i][j])
+    }
+    /// Rectified focal length (px).
+    pub fn focal_px(&self) -> f64 {
+        self.p1[0][0]
+    }
+    /// Baseline in square units, positive (from P2's fourth column).
+    pub fn baseline(&self) -> f64 {
+        let k = if self.horizontal { 0 } else { 1 };
+        (self.p2[k][3] / self.p2[k][k]).abs()
+    }
+}
+
+fn p_rows(p: &Matrix3x4<f64>) -> [[f64; 4]; 3] {
+    let mut out = [[0.0; 4]; 3];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = p[(i, j)];
+        }
+    }
+    out
+}
+
+/// OpenCV's `undistortPoints` with R and P: the pixels of a camera mapped to a rectified
+/// (rotated by `r`, reprojected by the left 3x3 of `p`) view.
+pub fn rectify_points(
+    camera: &CameraModel,
+    r: &Matrix3<f64>,
+    p: &Matrix3x4<f64>,
+    pixels: &[Vector2<f64>],
+) -> Vec<Vector2<f64>> {
+    let pr = p.fixed_view::<3, 3>(0, 0) * r;
+    pixels
+        .iter()
+        .map(|px| {
+            let xn = camera.undistort_pixel(*px);
+            let q = pr * Vector3::new(xn.x, xn.y, 1.0);
+            Vector2::new(q.x / q.z, q.y / q.z)
+        })
+        .collect()
+}
+
+/// Inner (only valid pixels) and outer (all source pixels) rectangles of the rectified image,
+/// `(x0, y0, x1, y1)`, from a 9x9 grid of source pixels.
+fn rectangles(camera: &CameraModel, r: &Matrix3<f64>, p: &Matrix3x4<f64>) -> ([f64; 4], [f64; 4]) {
+    const N: usize = 9;
+    let (w, h) = (camera.width as f64, camera.height as f64);
+    let mut grid = Vec::with_capacity(N * N);
+    for i in 0..N {
+        for j in 0..N {
+            grid.push(Vector2::new(
+                j as f64 * (w - 1.0) / (N - 1) as f64,
+                i as f64 * (h - 1.0) / (N - 1) as f64,
+            ));
+        }
+    }
+    let pts = rectify_points(camera, r, p, &grid);
+    let mut inner = [f64::MIN, f64::MIN, f64::MAX, f64::MAX];
+    let mut outer = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+    for i in 0..N {
+        for j in 0..N {
+            let q = pts[i * N + j];
+            outer[0] = outer[0].min(q.x);
+            outer[1] = outer[1].min(q.y);
+            outer[2] = outer[2].max(q.x);
+            outer[3] = outer[3].max(q.y);
+            if j == 0 {
+                inner[0] = inner[0].max(q.x);
+            }
+            if j == N - 1 {
+                inner[2] = inner[2].min(q.x);
+            }
+            if i == 0 {
+                inner[1] = inner[1].max(q.y);
+            }
+            if i == N - 1 {
+                inner[3] = inner[3].min(q.y);
+            }
+        }
+    }
+    (inner, outer)
+}
+
+fn roi_of(inner: [f64; 4], width: u32, height: u32) -> Roi {
+    let x0 = inner[0].ceil().clamp(0.0, width as f64);
+    let y0 = inner[1].ceil().clamp(0.0, height as f64);
+    let x1 = inner[2].floor().clamp(0.0, width as f64);
+    let y1 = inner[3].floor().clamp(0.0, height as f64);
+    Roi {
+        x: x0 as u32,
+        y: y0 as u32,
+        width: (x1 - x0).max(0.0) as u32,
+        height: (y1 - y0).max(0.0) as u32,
+    }
+}
+
+/// Bouguet rectification of cameras related by `p_right = rotation * p_left + translation`.
+pub fn stereo_rectify(
+    left: &CameraModel,
+    right: &CameraModel,
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    options: &RectifyOptions,
+) -> Result<StereoRectification, CameraError> {
+    left.validate("left")?;
+    right.validate("right")?;
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(CameraError::SizeMismatch {
+            what: "right camera".into(),
+            expected_width: left.width,
+            expected_height: left.height,
+            got_width: right.width,
+            got_height: right.height,
+        });
+    }
+    if let Some(a) = options.alpha {
+        if !(0.0..=1.0).contains(&a) {
+            return Err(CameraError::bad("alpha", a, "must lie in [0, 1]"));
+        }
+    }
+    if !translation.iter().all(|v| v.is_finite()) || translation.norm() <= 0.0 {
+        return Err(CameraError::bad(
+            "translation",
+            format!("{translation:?}"),
+            "the cameras must have distinct centres",
+        ));
+    }
+    let om = so3_log(rotation);
+    let r_r = so3_exp(&(om * -0.5));
+    let t = r_r * translation;
+    let idx = if t.x.abs() > t.y.abs() { 0 } else { 1 };
+    let c = t[idx];
+    let nt = t.norm();
+    let mut uu = Vector3::zeros();
+    uu[idx] = if c > 0.0 { 1.0 } else { -1.0 };
+    let mut ww = t.cross(&uu);
+    let nw = ww.norm();
+    if nw > 0.0 {
+        ww *= (c.abs() / nt).clamp(-1.0, 1.0).acos() / nw;
+    }
+    let w_r = so3_exp(&ww);
+    let r1 = w_r * r_r.transpose();
+    let r2 = w_r * r_r;
+    let t_new = r2 * translation;
+
+    let (nx, ny) = (left.width as f64, left.height as f64);
+    // As OpenCV 4 and later: the mean of the two focal lengths across the baseline.
+    let mut fc_new = if idx == 0 {
+        (left.fy + right.fy) / 2.0
+    } else {
+        (left.fx + right.fx) / 2.0
+    };
+    let corners = [
+        Vector2::new(0.0, 0.0),
+        Vector2::new(nx - 1.0, 0.0),
+        Vector2::new(0.0, ny - 1.0),
+        Vector2::new(nx - 1.0, ny - 1.0),
+    ];
+    let p0 = Matrix3x4::new(fc_new, 0.0, 0.0, 0.0, 0.0, fc_new, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+    let mut cc = [Vector2::zeros(); 2];
+    for (k, (cam, r)) in [(left, &r1), (right, &r2)].into_iter().enumerate() {
+        let pts = rectify_points(cam, r, &p0, &corners);
+        let avg = pts.iter().fold(Vector2::zeros(), |a, p| a + p) / 4.0;
+        cc[k] = Vector2::new((nx - 1.0) / 2.0 - avg.x, (ny - 1.0) / 2.0 - avg.y);
+    }
+    if options.zero_disparity {
+        let m = (cc[0] + cc[1]) / 2.0;
+        cc = [m, m];
+    } else if idx == 0 {
+        let m = (cc[0].y + cc[1].y) / 2.0;
+        cc[0].y = m;
+        cc[1].y = m;
+    } else {
+        let m = (cc[0].x + cc[1].x) / 2.0;
+        cc[0].x = m;
+        cc[1].x = m;
+    }
+    let make_p = |f: f64, cc: &[Vector2<f64>; 2]| {
+        let p1 = Matrix3x4::new(f, 0.0, cc[0].x, 0.0, 0.0, f, cc[0].y, 0.0, 0.0, 0.0, 1.0, 0.0);
+        let mut p2 = Matrix3x4::new(f, 0.0, cc[1].x, 0.0, 0.0, f, cc[1].y, 0.0, 0.0, 0.0, 1.0, 0.0);
+        p2[(idx, 3)] = t_new[idx] * f;
+        (p1, p2)
+    };
+    let (mut p1, mut p2) = make_p(fc_new, &cc);
+    if let Some(alpha) = options.alpha {
+        let (in1, out1) = rectangles(left, &r1, &p1);
+        let (in2, out2) = rectangles(right, &r2, &p2);
+        let (w, h) = (nx, ny);
+        let scale_in = |inn: [f64; 4], c: Vector2<f64>| {
+            let (cx, cy) = (c.x, c.y);
+            (cx / (cx - inn[0]))
+                .max(cy / (cy - inn[1]))
+                .max((w - cx) / (inn[2] - cx))
+                .max((h - cy) / (inn[3] - cy))
+        };
+        let scale_out = |out: [f64; 4], c: Vector2<f64>| {
+            let (cx, cy) = (c.x, c.y);
+            (cx / (cx - out[0]))
+                .min(cy / (cy - out[1]))
+                .min((w - cx) / (out[2] - cx))
+                .min((h - cy) / (out[3] - cy))
+        };
+        let s0 = scale_in(in1, cc[0]).max(scale_in(in2, cc[1]));
+        let s1 = scale_out(out1, cc[0]).min(scale_out(out2, cc[1]));
+        let s = s0 * (1.0 - alpha) + s1 * alpha;
+        if !(s.is_finite() && s > 0.0) {
+            return Err(CameraError::Numerical(format!(
+                "rectification scale {s} for alpha {alpha}"
+            )));
+        }
+        fc_new *= s;
+        // As OpenCV: the principal points stay, the focal length scales.
+        let made = make_p(fc_new, &cc);
+        p1 = made.0;
+        p2 = made.1;
+    }
+    let (in1, _) = rectangles(left, &r1, &p1);
+    let (in2, _) = rectangles(right, &r2, &p2);
+    let ti = t_new[idx];
+    let dc = if idx == 0 { cc[0].x - cc[1].x } else { cc[0].y - cc[1].y };
+    let q = [
+        [1.0, 0.0, 0.0, -cc[0].x],
+        [0.0, 1.0, 0.0, -cc[0].y],
+        [0.0, 0.0, 0.0, fc_new],
+        [0.0, 0.0, -1.0 / ti, dc / ti],
+    ];
+    Ok(StereoRectification {
+        width: left.width,
+        height: left.height,
+        r1: mat_rows(&r1),
+        r2: mat_rows(&r2),
+        p1: p_rows(&p1),
+        p2: p_rows(&p2),
+        q,
+        horizontal: idx == 0,
+        roi_left: roi_of(in1, left.width, left.height),
+        roi_right: roi_of(in2, left.width, left.height),
+    })
+}
+
+/// Per-pixel source coordinates of a rectified image (OpenCV's `initUndistortRectifyMap`,
+/// float maps). `NaN` marks pixels whose source lies outside the image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RemapTable {
+    pub width: u32,
+    pub height: u32,
+    pub map_x: Vec<f32>,
+    pub map_y: Vec<f32>,
+}
+
+impl RemapTable {
+    /// The table of a camera rectified by rotation `r` and projection `p`.
+    pub fn new(camera: &CameraModel, r: &Matrix3<f64>, p: &Matrix3x4<f64>) -> Result<Self, CameraError> {
+        let pr = p.fixed_view::<3, 3>(0, 0) * r;
+        let inv = pr
+            .try_inverse()
+            .ok_or_else(|| CameraError::Numerical("rectification P*R is singular".into()))?;
+        let (w, h) = (camera.width, camera.height);
+        let (mut map_x, mut map_y) = (vec![0f32; (w * h) as usize], vec![0f32; (w * h) as usize]);
+        map_x
+            .par_chunks_mut(w as usize)
+            .zip(map_y.par_chunks_mut(w as usize))
+            .enumerate()
+            .for_each(|(v, (mx, my))| {
+                for u in 0..w as usize {
+                    let ray = inv * Vector3::new(u as f64, v as f64, 1.0);
+                    let (sx, sy) = if ray.z > 0.0 {
+                        let src = camera.to_pixel(camera.distort(Vector2::new(ray.x / ray.z, ray.y / ray.z)));
+                        (src.x, src.y)
+                    } else {
+                        (f64::NAN, f64::NAN)
+                    };
+                    let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64;
+                    mx[u] = if inside { sx as f32 } else { f32::NAN };
+                    my[u] = if inside { sy as f32 } else { f32::NAN };
+                }
+            });
+        Ok(RemapTable {
+            width: w,
+            height: h,
+            map_x,
+            map_y,
+        })
+    }
+
+    /// Whether rectified pixel (u, v) has a source pixel.
+    pub fn is_valid(&self, u: u32, v: u32) -> bool {
+        u < self.width && v < self.height && !self.map_x[(v * self.width + u) as usize].is_nan()
+    }
+
+    fn check(&self, w: u32, h: u32, what: &str) -> Result<(), CameraError> {
+        if (w, h) != (self.width, self.height) {
+            return Err(CameraError::SizeMismatch {
+                what: what.to_string(),
+                expected_width: self.width,
+                expected_height: self.height,
+                got_width: w,
+                got_height: h,
+            });
+        }
+        Ok(())
+    }
+
+    /// Bilinear remap of an RGB image; pixels without a source are black.
+    pub fn remap_rgb(&self, src: &RgbImage) -> Result<RgbImage, CameraError> {
+        self.check(src.width(), src.height(), "image to rectify")?;
+        RgbImage::from_raw(self.width, self.height, self.remap_raw::<3>(src.as_raw()))
+            .ok_or_else(|| CameraError::Numerical("remap buffer size".into()))
+    }
+
+    /// Bilinear remap of a grey image; pixels without a source are black.
+    pub fn remap_gray(&self, src: &GrayImage) -> Result<GrayImage, CameraError> {
+        self.check(src.width(), src.height(), "image to rectify")?;
+        GrayImage::from_raw(self.width, self.height, self.remap_raw::<1>(src.as_raw()))
+            .ok_or_else(|| CameraError::Numerical("remap buffer size".into()))
+    }
+
+    fn remap_raw<const C: usize>(&self, src: &[u8]) -> Vec<u8> {
+        let (w, h) = (self.width as usize, self.height as usize);
+        let mut out = vec![0u8; w * h * C];
+        out.par_chunks_mut(w * C).enumerate().for_each(|(v, row)| {
+            for u in 0..w {
+                let (sx, sy) = (self.map_x[v * w + u], self.map_y[v * w + u]);
+                if sx.is_nan() {
+                    continue;
+                }
+                let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
+                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+                for c in 0..C {
+                    let at = |x: usize, y: usize| src[(y * w + x) * C + c] as f32;
+                    let val = (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x1, y0))
+                        + fy * ((1.0 - fx) * at(x0, y1) + fx * at(x1, y1));
+                    row[u * C + c] = (val + 0.5).clamp(0.0, 255.0) as u8;
+                }
+            }
+        });
+        out
+    }
+}
+
+/// Remap tables of both cameras of a calibration, ready to rectify image pairs.
+#[derive(Clone, Debug)]
+pub struct Rectification {
+    pub params: StereoRectification,
+    pub left: RemapTable,
+    pub right: RemapTable,
+}
+
+impl Rectification {
+    pub fn new(calib: &StereoCalibration) -> Result<Self, CameraError> {
+        let p = &calib.rectification;
+        Ok(Rectification {
+            left: RemapTable::new(&calib.left, &p.r1(), &p.p1())?,
+            right: RemapTable::new(&calib.right, &p.r2(), &p.p2())?,
+            params: p.clone(),
+        })
+    }
+}
+
+/// Rectifies a pair of RGB images (each must have the calibration's size).
+pub fn rectify_pair(
+    rect: &Rectification,
+    left: &RgbImage,
+    right: &RgbImage,
+) -> Result<(RgbImage, RgbImage), CameraError> {
+    rect.left.check(left.width(), left.height(), "left image")?;
+    rect.right.check(right.width(), right.height(), "right image")?;
+    Ok((rect.left.remap_rgb(left)?, rect.right.remap_rgb(right)?))
+}

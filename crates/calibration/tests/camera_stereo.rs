@@ -1,0 +1,404 @@
+//! Camera and stereo calibration on the real OpenCV sample chessboards
+//! (`tests/data/stereo_calib`, 13 pairs, 9x6 inner corners, square = 1 unit): figures against
+//! OpenCV's, rectification, files, and rejection of bad input.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use calibration::camera::{
+    calibrate_stereo, calibrate_stereo_points, find_chessboard, load_gray, rectify_pair, rectify_points, BoardSize,
+    CameraError, ChessboardOptions, Rectification, RectifyOptions, StereoCalibration, StereoOptions, Views,
+};
+use image::RgbImage;
+use nalgebra::Vector2;
+
+/// OpenCV 4.14 / 5.1 on the same images (see tests/data/stereo_calib/SOURCES.md).
+const OPENCV_RMS_LEFT: f64 = 0.408;
+const OPENCV_RMS_RIGHT: f64 = 0.458;
+const OPENCV_RMS_STEREO: f64 = 0.447;
+const OPENCV_BASELINE: f64 = 3.345;
+
+fn data_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/stereo_calib")
+}
+
+const IDS: [u32; 13] = [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14];
+
+fn pair_paths() -> (Vec<PathBuf>, Vec<PathBuf>) {
+    let d = data_dir();
+    (
+        IDS.iter().map(|i| d.join(format!("left{i:02}.jpg"))).collect(),
+        IDS.iter().map(|i| d.join(format!("right{i:02}.jpg"))).collect(),
+    )
+}
+
+fn board() -> BoardSize {
+    BoardSize::new(9, 6).unwrap()
+}
+
+fn calibration() -> &'static StereoCalibration {
+    static CAL: OnceLock<StereoCalibration> = OnceLock::new();
+    CAL.get_or_init(|| {
+        let (l, r) = pair_paths();
+        let t = Instant::now();
+        let cal = calibrate_stereo(Views::Paths(&l), Views::Paths(&r), board(), 1.0, &StereoOptions::default())
+            .expect("calibration");
+        eprintln!(
+            "detected and calibrated in {:.2} s: rms left {:.4} right {:.4} stereo {:.4} px, baseline {:.4}, pairs {:?}",
+            t.elapsed().as_secs_f64(),
+            cal.rms_left_px,
+            cal.rms_right_px,
+            cal.rms_stereo_px,
+            cal.baseline(),
+            cal.pairs_used
+        );
+        cal
+    })
+}
+
+type Corners = Vec<Vec<Vector2<f64>>>;
+
+fn opencv_corners() -> (Corners, Corners) {
+    let text = std::fs::read_to_string(data_dir().join("opencv_corners.json")).unwrap();
+    let j: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let get = |k: &str| -> Corners {
+        j[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|v| {
+                v.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|p| Vector2::new(p[0].as_f64().unwrap(), p[1].as_f64().unwrap()))
+                    .collect()
+            })
+            .collect()
+    };
+    (get("left"), get("right"))
+}
+
+fn within(got: f64, want: f64, tol: f64) -> bool {
+    ((got - want) / want).abs() <= tol
+}
+
+#[test]
+fn calibration_maths_reproduce_opencv_on_its_corners() {
+    // OpenCV's own corners (its order: columns of 6, which our 9x6 object points read as a
+    // 6x9 board; any consistent planar numbering calibrates the same).
+    let (l, r) = opencv_corners();
+    let b = BoardSize::new(9, 6).unwrap();
+    let mut options = StereoOptions::default();
+    options.calibration.outlier_median_factor = None;
+    let cal = calibrate_stereo_points(b, 1.0, &l, &r, 640, 480, &options).unwrap();
+    eprintln!(
+        "on OpenCV's corners: rms left {:.5} right {:.5} stereo {:.5} px, baseline {:.5}",
+        cal.rms_left_px,
+        cal.rms_right_px,
+        cal.rms_stereo_px,
+        cal.baseline()
+    );
+    assert!(within(cal.rms_left_px, OPENCV_RMS_LEFT, 0.02), "{}", cal.rms_left_px);
+    assert!(within(cal.rms_right_px, OPENCV_RMS_RIGHT, 0.02), "{}", cal.rms_right_px);
+    assert!(
+        within(cal.rms_stereo_px, OPENCV_RMS_STEREO, 0.02),
+        "{}",
+        cal.rms_stereo_px
+    );
+    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.003), "{}", cal.baseline());
+    // OpenCV's rectified focal length there: 538.805 px (mean of the two fy).
+    assert!((cal.rectification.focal_px() - 538.805).abs() < 0.01);
+}
+
+#[test]
+fn end_to_end_figures_on_the_real_set() {
+    let cal = calibration();
+    assert_eq!(cal.pairs_used.len(), 13, "all 13 pairs found and kept");
+    assert!(cal.pairs_without_board.is_empty());
+    // Our corners are more precise than OpenCV's (which cornerSubPix pulls off several corners
+    // next to the board's edge by 1-6 px), so the RMS errors are well below OpenCV's.
+    assert!(cal.rms_left_px <= OPENCV_RMS_LEFT * 1.02, "{}", cal.rms_left_px);
+    assert!(cal.rms_right_px <= OPENCV_RMS_RIGHT * 1.02, "{}", cal.rms_right_px);
+    assert!(cal.rms_stereo_px <= OPENCV_RMS_STEREO * 1.02, "{}", cal.rms_stereo_px);
+    assert!(cal.rms_stereo_px < 0.3, "{}", cal.rms_stereo_px);
+    // The baseline differs from OpenCV's by about 0.5%, the effect of those corners.
+    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.01), "{}", cal.baseline());
+    assert!(cal.t().x < 0.0, "right camera sits to the right of the left one");
+    assert!(
+        cal.per_pair_rms_px.iter().all(|e| *e < 0.5),
+        "{:?}",
+        cal.per_pair_rms_px
+    );
+    for cam in [&cal.left, &cal.right] {
+        assert!(
+            (cam.fx - 535.0).abs() < 10.0 && (cam.fy - 535.0).abs() < 10.0,
+            "{cam:?}"
+        );
+        assert!(cam.distortion[0] < -0.2, "barrel distortion expected: {cam:?}");
+    }
+}
+
+#[test]
+fn rectification_makes_epipolar_lines_horizontal() {
+    let cal = calibration();
+    let rect = &cal.rectification;
+    assert!(rect.horizontal);
+    let (lp, rp) = pair_paths();
+    let opts = ChessboardOptions::default();
+    let mut worst: f64 = 0.0;
+    let mut before: f64 = 0.0;
+    let mut all_dy = Vec::new();
+    for (l, r) in lp.iter().zip(&rp) {
+        let cl = find_chessboard(&load_gray(l).unwrap(), board(), &opts, "l").unwrap();
+        let mut cr = find_chessboard(&load_gray(r).unwrap(), board(), &opts, "r").unwrap();
+        // Same physical corner in both views: pick the numbering of the right view that
+        // matches rows best (the board's 180-degree symmetry).
+        let dy = |a: &[Vector2<f64>], b: &[Vector2<f64>]| a.iter().zip(b).map(|(p, q)| (p.y - q.y).abs()).sum::<f64>();
+        let rev: Vec<_> = cr.iter().rev().copied().collect();
+        if dy(&cl, &rev) < dy(&cl, &cr) {
+            cr = rev;
+        }
+        before = before.max(cl.iter().zip(&cr).map(|(p, q)| (p.y - q.y).abs()).fold(0.0, f64::max));
+        let rl = rectify_points(&cal.left, &rect.r1(), &rect.p1(), &cl);
+        let rr = rectify_points(&cal.right, &rect.r2(), &rect.p2(), &cr);
+        let mean_signed = rl.iter().zip(&rr).map(|(p, q)| p.y - q.y).sum::<f64>() / 54.0;
+        assert!(
+            mean_signed.abs() < 0.15,
+            "{}: mean vertical disparity {mean_signed}",
+            l.display()
+        );
+        for (p, q) in rl.iter().zip(&rr) {
+            all_dy.push((p.y - q.y).abs());
+            worst = worst.max((p.y - q.y).abs());
+            assert!(p.x > q.x, "positive disparity");
+        }
+    }
+    eprintln!("vertical disparity of matched corners: raw up to {before:.2} px, rectified up to {worst:.3} px");
+    all_dy.sort_by(f64::total_cmp);
+    let n = all_dy.len();
+    let rms = (all_dy.iter().map(|d| d * d).sum::<f64>() / n as f64).sqrt();
+    let below = all_dy.iter().filter(|d| **d < 0.5).count() as f64 / n as f64;
+    eprintln!(
+        "rectified: rms {rms:.3} px, mean {:.3} px, {:.1}% of {n} corners below 0.5 px, max {worst:.3} px",
+        all_dy.iter().sum::<f64>() / n as f64,
+        below * 100.0
+    );
+    // The corners themselves are noisy (0.2 px RMS in each image), so single corners can
+    // reach 0.6-0.7 px; the epipolar geometry is judged by the bulk and the mean.
+    assert!(rms < 0.25, "{rms}");
+    assert!(below > 0.98, "{below}");
+    assert!(worst < 1.0, "{worst}");
+}
+
+#[test]
+fn rectified_images_keep_rows_and_valid_region() {
+    let cal = calibration();
+    let t = Instant::now();
+    let rect = Rectification::new(cal).unwrap();
+    let build_s = t.elapsed().as_secs_f64();
+    let l = image::open(data_dir().join("left01.jpg")).unwrap().to_rgb8();
+    let r = image::open(data_dir().join("right01.jpg")).unwrap().to_rgb8();
+    let t = Instant::now();
+    let (ol, or) = rectify_pair(&rect, &l, &r).unwrap();
+    eprintln!(
+        "remap tables {:.1} ms, rectify pair {:.1} ms",
+        build_s * 1e3,
+        t.elapsed().as_secs_f64() * 1e3
+    );
+    assert_eq!(ol.dimensions(), (640, 480));
+    let gl = image::DynamicImage::ImageRgb8(ol).to_luma8();
+    let gr = image::DynamicImage::ImageRgb8(or).to_luma8();
+    let opts = ChessboardOptions::default();
+    let cl = find_chessboard(&gl, board(), &opts, "rectified left").unwrap();
+    let cr = find_chessboard(&gr, board(), &opts, "rectified right").unwrap();
+    let mean_dy = cl.iter().zip(&cr).map(|(p, q)| (p.y - q.y).abs()).sum::<f64>() / 54.0;
+    assert!(
+        mean_dy < 0.5,
+        "corners found in the rectified images: mean |dy| {mean_dy}"
+    );
+    // Valid region: every pixel inside the ROI has a source pixel.
+    let roi = rect.params.roi_left;
+    assert!(roi.width > 500 && roi.height > 380, "{roi:?}");
+    for v in (roi.y..roi.y + roi.height).step_by(7) {
+        for u in (roi.x..roi.x + roi.width).step_by(7) {
+            assert!(rect.left.is_valid(u, v), "({u}, {v}) inside {roi:?}");
+        }
+    }
+    // Size mismatch.
+    let small = RgbImage::new(320, 240);
+    match rectify_pair(&rect, &small, &r) {
+        Err(CameraError::SizeMismatch {
+            got_width: 320,
+            expected_width: 640,
+            ..
+        }) => {}
+        other => panic!("expected a size mismatch, got {other:?}"),
+    }
+}
+
+#[test]
+fn free_scaling_alpha_zero_leaves_no_invalid_pixels() {
+    let cal = calibration();
+    let rect = calibration::camera::rectify::stereo_rectify(
+        &cal.left,
+        &cal.right,
+        &cal.r(),
+        &cal.t(),
+        &RectifyOptions {
+            zero_disparity: true,
+            alpha: Some(0.0),
+        },
+    )
+    .unwrap();
+    let mut c2 = cal.clone();
+    c2.rectification = rect;
+    let maps = Rectification::new(&c2).unwrap();
+    let invalid = maps.left.map_x.iter().filter(|v| v.is_nan()).count();
+    assert!(invalid < 640 * 480 / 200, "{invalid} invalid pixels with alpha = 0");
+    let wide = calibration::camera::rectify::stereo_rectify(
+        &cal.left,
+        &cal.right,
+        &cal.r(),
+        &cal.t(),
+        &RectifyOptions {
+            zero_disparity: true,
+            alpha: Some(1.0),
+        },
+    )
+    .unwrap();
+    assert!(wide.focal_px() < c2.rectification.focal_px());
+    assert!(calibration::camera::rectify::stereo_rectify(
+        &cal.left,
+        &cal.right,
+        &cal.r(),
+        &cal.t(),
+        &RectifyOptions {
+            zero_disparity: true,
+            alpha: Some(1.5)
+        },
+    )
+    .is_err());
+}
+
+#[test]
+fn outlier_pairs_are_dropped() {
+    let (l, mut r) = opencv_corners();
+    // Corrupt pair 4 (index 3) with 4 px errors on every other corner.
+    for (k, p) in r[3].iter_mut().enumerate() {
+        if k % 2 == 0 {
+            p.x += 4.0;
+            p.y -= 3.0;
+        }
+    }
+    let cal = calibrate_stereo_points(board(), 1.0, &l, &r, 640, 480, &StereoOptions::default()).unwrap();
+    assert!(!cal.pairs_used.contains(&3), "{:?}", cal.pairs_used);
+    // OpenCV's corners of pair 2 (index 1) include a row pulled 3-6 px off by the board's
+    // edge; rejection drops that pair too.
+    assert!(!cal.pairs_used.contains(&1), "{:?}", cal.pairs_used);
+    assert_eq!(cal.pairs_used.len(), 11);
+    assert!(cal.rms_stereo_px < OPENCV_RMS_STEREO);
+    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.01));
+}
+
+#[test]
+fn files_round_trip_and_bad_files_are_rejected() {
+    let cal = calibration();
+    let dir = std::env::temp_dir().join(format!("dissect-camera-io-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("calib.json");
+    cal.save_json(&path).unwrap();
+    let back = StereoCalibration::load_json(&path).unwrap();
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * a.abs().max(1.0);
+    assert!(close(back.baseline(), cal.baseline()));
+    assert!(close(back.left.fx, cal.left.fx) && close(back.right.distortion[4], cal.right.distortion[4]));
+    assert!(close(back.rectification.p2[0][3], cal.rectification.p2[0][3]));
+    assert_eq!(back.pairs_used, cal.pairs_used);
+    assert_eq!(back.board, cal.board);
+    let (yl, yr) = cal.write_camera_info(&dir.join("info")).unwrap();
+    let text = std::fs::read_to_string(&yr).unwrap();
+    assert!(text.contains("distortion_model: plumb_bob") && text.contains("projection_matrix:"));
+    assert!(std::fs::read_to_string(&yl).unwrap().contains("camera_name: left"));
+    // No temporary files left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty());
+
+    let text = std::fs::read_to_string(&path).unwrap();
+    let bad = dir.join("bad.json");
+    std::fs::write(&bad, text.replace("dissect-stereo-calibration", "something-else")).unwrap();
+    let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
+    assert!(e.contains("bad.json") && e.contains("format"), "{e}");
+    std::fs::write(&bad, &text[..text.len() / 2]).unwrap();
+    assert!(matches!(
+        StereoCalibration::load_json(&bad),
+        Err(CameraError::Parse { .. })
+    ));
+    let mut broken = cal.clone();
+    broken.rotation[0][0] = 3.0;
+    broken.save_json(&bad).unwrap();
+    let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
+    assert!(e.contains("rotation"), "{e}");
+    let mut broken = cal.clone();
+    broken.left.fx = -1.0;
+    broken.save_json(&bad).unwrap();
+    let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
+    assert!(e.contains("fx"), "{e}");
+    assert!(matches!(
+        StereoCalibration::load_json(&dir.join("nope.json")),
+        Err(CameraError::Io { .. })
+    ));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_parameters_and_size_mismatches_are_rejected() {
+    let (l, r) = opencv_corners();
+    let o = StereoOptions::default();
+    for square in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let e = calibrate_stereo_points(board(), square, &l, &r, 640, 480, &o).unwrap_err();
+        assert!(
+            matches!(&e, CameraError::BadParameter { name, .. } if name == "square"),
+            "{e}"
+        );
+    }
+    assert!(calibrate_stereo_points(board(), 1.0, &l, &r[..12], 640, 480, &o).is_err());
+    let mut short = r.clone();
+    short[2].pop();
+    let e = calibrate_stereo_points(board(), 1.0, &l, &short, 640, 480, &o).unwrap_err();
+    assert!(e.to_string().contains("right view 2"), "{e}");
+    assert!(calibrate_stereo_points(board(), 1.0, &l[..2], &r[..2], 640, 480, &o).is_err());
+    assert!(calibrate_stereo_points(board(), 1.0, &l, &r, 0, 480, &o).is_err());
+    let mut bad = o.clone();
+    bad.calibration.min_views = 2;
+    assert!(calibrate_stereo_points(board(), 1.0, &l, &r, 640, 480, &bad).is_err());
+    bad = o.clone();
+    bad.calibration.outlier_median_factor = Some(0.5);
+    assert!(calibrate_stereo_points(board(), 1.0, &l, &r, 640, 480, &bad).is_err());
+
+    // Images of different sizes.
+    let img = load_gray(&data_dir().join("left01.jpg")).unwrap();
+    let small = image::imageops::resize(&img, 320, 240, image::imageops::FilterType::Triangle);
+    let left = vec![img.clone(), img.clone(), img.clone()];
+    let right = vec![img.clone(), small, img.clone()];
+    match calibrate_stereo(Views::Images(&left), Views::Images(&right), board(), 1.0, &o) {
+        Err(CameraError::SizeMismatch { got_width: 320, .. }) => {}
+        other => panic!("expected a size mismatch, got {other:?}"),
+    }
+    let e = calibrate_stereo(Views::Images(&left), Views::Images(&left[..2]), board(), 1.0, &o).unwrap_err();
+    assert!(matches!(e, CameraError::BadParameter { .. }));
+    // A malformed image file among the paths.
+    let dir = std::env::temp_dir().join(format!("dissect-camera-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let junk = dir.join("junk.png");
+    std::fs::write(&junk, b"\x89PNG\r\n\x1a\n broken").unwrap();
+    let (mut lp, rp) = pair_paths();
+    lp[5] = junk.clone();
+    match calibrate_stereo(Views::Paths(&lp), Views::Paths(&rp), board(), 1.0, &o) {
+        Err(CameraError::Image { path, .. }) => assert_eq!(path, junk),
+        other => panic!("expected an image error, got {other:?}"),
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
