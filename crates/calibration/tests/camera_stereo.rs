@@ -113,6 +113,9 @@ fn calibration_maths_reproduce_opencv_on_its_corners() {
 #[test]
 fn end_to_end_figures_on_the_real_set() {
     let cal = calibration();
+    let summary = serde_json::to_value(cal.summary()).unwrap();
+    eprintln!("{summary}");
+    assert_eq!(summary["pairs_used"], 13);
     assert_eq!(cal.pairs_used.len(), 13, "all 13 pairs found and kept");
     assert!(cal.pairs_without_board.is_empty());
     // Our corners are more precise than OpenCV's (which cornerSubPix pulls off several corners
@@ -224,6 +227,16 @@ fn rectified_images_keep_rows_and_valid_region() {
             assert!(rect.left.is_valid(u, v), "({u}, {v}) inside {roi:?}");
         }
     }
+    // Files.
+    let dir = std::env::temp_dir().join(format!("dissect-camera-rect-{}", std::process::id()));
+    let (pl, pr) = rect
+        .rectify_files(&data_dir().join("left01.jpg"), &data_dir().join("right01.jpg"), &dir)
+        .unwrap();
+    assert_eq!(image::open(&pl).unwrap().to_rgb8().dimensions(), (640, 480));
+    assert!(pr.ends_with("right_rect.png"));
+    let e = rect.rectify_files(&dir.join("none.png"), &pr, &dir).unwrap_err();
+    assert!(e.to_string().contains("none.png"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
     // Size mismatch.
     let small = RgbImage::new(320, 240);
     match rectify_pair(&rect, &small, &r) {

@@ -34,5 +34,7 @@ pub use error::CameraError;
 pub use io::{read_opencv_yaml, OpencvCamera};
 pub use model::CameraModel;
 pub use rectify::{rectify_pair, rectify_points, Rectification, RectifyOptions, RemapTable, Roi, StereoRectification};
-pub use stereo::{calibrate_stereo, calibrate_stereo_points, StereoCalibration, StereoOptions, Views};
+pub use stereo::{
+    calibrate_stereo, calibrate_stereo_points, CalibrationSummary, StereoCalibration, StereoOptions, Views,
+};
 pub use zhang::{calibrate_camera, CalibrationOptions, CameraCalibration};

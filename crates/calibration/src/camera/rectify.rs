@@ -3,12 +3,15 @@
 //! the image rows (or columns), new projection matrices P1, P2, the disparity-to-depth matrix
 //! Q, valid regions, remap tables and bilinear remapping.
 
+use std::path::{Path, PathBuf};
+
 use geometry::{so3_exp, so3_log};
 use image::{GrayImage, RgbImage};
 use nalgebra::{Matrix3, Matrix3x4, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::io::write_atomic;
 use super::model::CameraModel;
 use super::stereo::{mat_rows, StereoCalibration};
 use super::CameraError;
@@ -428,6 +431,46 @@ impl Rectification {
             right: RemapTable::new(&calib.right, &p.r2(), &p.p2())?,
             params: p.clone(),
         })
+    }
+}
+
+impl Rectification {
+    /// Reads a left and a right image, rectifies them and writes `left_rect.png` and
+    /// `right_rect.png` into `out_dir` (created if needed; temp file then rename). Returns the
+    /// written paths.
+    pub fn rectify_files(&self, left: &Path, right: &Path, out_dir: &Path) -> Result<(PathBuf, PathBuf), CameraError> {
+        let read = |p: &Path| -> Result<RgbImage, CameraError> {
+            let img = image::ImageReader::open(p)
+                .map_err(|e| CameraError::io(p, e))?
+                .with_guessed_format()
+                .map_err(|e| CameraError::io(p, e))?
+                .decode()
+                .map_err(|e| CameraError::Image {
+                    path: p.to_path_buf(),
+                    message: e.to_string(),
+                })?;
+            Ok(img.to_rgb8())
+        };
+        let (l, r) = (read(left)?, read(right)?);
+        self.left.check(l.width(), l.height(), &left.display().to_string())?;
+        self.right.check(r.width(), r.height(), &right.display().to_string())?;
+        let (ol, or) = rectify_pair(self, &l, &r)?;
+        std::fs::create_dir_all(out_dir).map_err(|e| CameraError::io(out_dir, e))?;
+        let mut written = Vec::new();
+        for (img, name) in [(ol, "left_rect.png"), (or, "right_rect.png")] {
+            let path = out_dir.join(name);
+            let mut bytes = Vec::new();
+            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+                .map_err(|e| CameraError::Image {
+                    path: path.clone(),
+                    message: e.to_string(),
+                })?;
+            write_atomic(&path, &bytes)?;
+            written.push(path);
+        }
+        let right_path = written.pop().unwrap_or_default();
+        let left_path = written.pop().unwrap_or_default();
+        Ok((left_path, right_path))
     }
 }
 

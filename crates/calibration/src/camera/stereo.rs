@@ -76,6 +76,28 @@ impl StereoCalibration {
     pub fn baseline(&self) -> f64 {
         self.t().norm()
     }
+
+    /// The figures the CLI prints (`--json`).
+    pub fn summary(&self) -> CalibrationSummary {
+        CalibrationSummary {
+            rms_left: self.rms_left_px,
+            rms_right: self.rms_right_px,
+            rms_stereo: self.rms_stereo_px,
+            baseline: self.baseline(),
+            pairs_used: self.pairs_used.len(),
+        }
+    }
+}
+
+/// Headline figures of a stereo calibration: RMS reprojection errors (px), baseline (square
+/// units) and the number of pairs used.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationSummary {
+    pub rms_left: f64,
+    pub rms_right: f64,
+    pub rms_stereo: f64,
+    pub baseline: f64,
+    pub pairs_used: usize,
 }
 
 pub(crate) fn mat_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
