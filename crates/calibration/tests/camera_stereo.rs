@@ -151,6 +151,8 @@ fn rectification_makes_epipolar_lines_horizontal() {
     let mut worst: f64 = 0.0;
     let mut before: f64 = 0.0;
     let mut all_dy = Vec::new();
+    let q = nalgebra::Matrix4::from_fn(|i, j| rect.q[i][j]);
+    let mut squares = Vec::new();
     for (l, r) in lp.iter().zip(&rp) {
         let cl = find_chessboard(&load_gray(l).unwrap(), board(), &opts, "l").unwrap();
         let mut cr = find_chessboard(&load_gray(r).unwrap(), board(), &opts, "r").unwrap();
@@ -164,6 +166,19 @@ fn rectification_makes_epipolar_lines_horizontal() {
         before = before.max(cl.iter().zip(&cr).map(|(p, q)| (p.y - q.y).abs()).fold(0.0, f64::max));
         let rl = rectify_points(&cal.left, &rect.r1(), &rect.p1(), &cl);
         let rr = rectify_points(&cal.right, &rect.r2(), &rect.p2(), &cr);
+        let pts: Vec<nalgebra::Vector3<f64>> = rl
+            .iter()
+            .zip(&rr)
+            .map(|(p, r)| {
+                let h = q * nalgebra::Vector4::new(p.x, p.y, p.x - r.x, 1.0);
+                h.xyz() / h.w
+            })
+            .collect();
+        for row in 0..6 {
+            for c in 0..8 {
+                squares.push((pts[row * 9 + c + 1] - pts[row * 9 + c]).norm());
+            }
+        }
         let mean_signed = rl.iter().zip(&rr).map(|(p, q)| p.y - q.y).sum::<f64>() / 54.0;
         assert!(
             mean_signed.abs() < 0.15,
@@ -176,7 +191,12 @@ fn rectification_makes_epipolar_lines_horizontal() {
             assert!(p.x > q.x, "positive disparity");
         }
     }
+    // Q turns (x, y, disparity) into left-rectified 3D points: neighbouring corners of the
+    // last pair lie one square apart.
     eprintln!("vertical disparity of matched corners: raw up to {before:.2} px, rectified up to {worst:.3} px");
+    let mean_square = squares.iter().sum::<f64>() / squares.len() as f64;
+    eprintln!("square size triangulated through Q: {mean_square:.4} (board: 1)");
+    assert!((mean_square - 1.0).abs() < 0.01, "{mean_square}");
     all_dy.sort_by(f64::total_cmp);
     let n = all_dy.len();
     let rms = (all_dy.iter().map(|d| d * d).sum::<f64>() / n as f64).sqrt();

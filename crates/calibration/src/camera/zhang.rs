@@ -441,3 +441,94 @@ fn calibrate_views(
         rms_px: rms,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::BoardSize;
+
+    fn synthetic() -> (CameraModel, Vec<Vector3<f64>>, Vec<Pose>) {
+        let mut cam = CameraModel::pinhole(640, 480, 520.0, 523.0, 330.0, 236.0);
+        cam.distortion = [-0.25, 0.08, 0.0012, -0.0007, -0.01];
+        let object = BoardSize::new(9, 6).unwrap().object_points(0.025);
+        let mut poses = Vec::new();
+        for k in 0..8 {
+            let a = k as f64;
+            let w = Vector3::new(0.35 * (a * 0.9).sin(), 0.4 * (a * 1.3).cos(), 0.2 * (a * 0.7).sin());
+            let rot = so3_exp(&w);
+            // Centre the board in front of the camera at 0.3-0.4 m.
+            let centre = Vector3::new(0.1, 0.0625, 0.0);
+            let t = Vector3::new(0.02 * a.sin(), -0.015 * a.cos(), 0.3 + 0.015 * a) - rot * centre;
+            poses.push(Pose::new(rot, t));
+        }
+        (cam, object, poses)
+    }
+
+    #[test]
+    fn recovers_a_synthetic_camera_exactly() {
+        let (cam, object, poses) = synthetic();
+        let views: Vec<Vec<Vector2<f64>>> = poses
+            .iter()
+            .map(|g| {
+                object
+                    .iter()
+                    .map(|p| cam.project(&g.transform_point(p)).unwrap())
+                    .collect()
+            })
+            .collect();
+        let cal = calibrate_camera(&object, &views, 640, 480, &CalibrationOptions::default()).unwrap();
+        assert!(cal.rms_px < 1e-6, "{}", cal.rms_px);
+        let c = &cal.camera;
+        assert!((c.fx - cam.fx).abs() < 1e-4 && (c.fy - cam.fy).abs() < 1e-4, "{c:?}");
+        assert!((c.cx - cam.cx).abs() < 1e-4 && (c.cy - cam.cy).abs() < 1e-4, "{c:?}");
+        for (a, b) in c.distortion.iter().zip(&cam.distortion) {
+            assert!((a - b).abs() < 1e-5, "{:?}", c.distortion);
+        }
+        for (g, h) in cal.poses.iter().zip(&poses) {
+            assert!((g.translation - h.translation).norm() < 1e-7);
+        }
+    }
+
+    #[test]
+    fn homography_maps_plane_points() {
+        let h = Matrix3::new(1.2, 0.1, 30.0, -0.05, 0.9, 12.0, 1e-4, 2e-4, 1.0);
+        let plane: Vec<Vector2<f64>> = (0..20)
+            .map(|k| Vector2::new((k % 5) as f64 * 10.0, (k / 5) as f64 * 10.0))
+            .collect();
+        let image: Vec<Vector2<f64>> = plane
+            .iter()
+            .map(|p| {
+                let q = h * Vector3::new(p.x, p.y, 1.0);
+                Vector2::new(q.x / q.z, q.y / q.z)
+            })
+            .collect();
+        let est = homography(&plane, &image).unwrap();
+        assert!((est - h).amax() < 1e-8, "{est}");
+        assert!(homography(&plane[..3], &image[..3]).is_none());
+    }
+
+    #[test]
+    fn noisy_view_is_rejected_as_an_outlier() {
+        let (cam, object, poses) = synthetic();
+        let mut views: Vec<Vec<Vector2<f64>>> = poses
+            .iter()
+            .map(|g| {
+                object
+                    .iter()
+                    .map(|p| cam.project(&g.transform_point(p)).unwrap())
+                    .collect()
+            })
+            .collect();
+        // Small deterministic noise everywhere, large errors in view 5.
+        for (v, view) in views.iter_mut().enumerate() {
+            for (k, p) in view.iter_mut().enumerate() {
+                let s = if v == 5 { 6.0 } else { 0.2 };
+                p.x += s * ((k * 7 + v * 3) as f64).sin();
+                p.y += s * ((k * 5 + v * 11) as f64).cos();
+            }
+        }
+        let cal = calibrate_camera(&object, &views, 640, 480, &CalibrationOptions::default()).unwrap();
+        assert_eq!(cal.views_used, vec![0, 1, 2, 3, 4, 6, 7]);
+        assert!(cal.rms_px < 0.3, "{}", cal.rms_px);
+    }
+}
