@@ -484,3 +484,74 @@ pub fn rectify_pair(
     rect.right.check(right.width(), right.height(), "right image")?;
     Ok((rect.left.remap_rgb(left)?, rect.right.remap_rgb(right)?))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(t: Vector3<f64>, w: Vector3<f64>, along_rows: bool) {
+        let mut left = CameraModel::pinhole(640, 480, 500.0, 502.0, 318.0, 243.0);
+        left.distortion = [-0.2, 0.05, 0.001, -0.0005, 0.0];
+        let mut right = CameraModel::pinhole(640, 480, 505.0, 504.0, 325.0, 238.0);
+        right.distortion = [-0.22, 0.06, -0.0008, 0.0004, 0.0];
+        let rot = so3_exp(&w);
+        let rect = stereo_rectify(&left, &right, &rot, &t, &RectifyOptions::default()).unwrap();
+        assert_eq!(rect.horizontal, along_rows);
+        assert!((rect.baseline() - t.norm()).abs() < 1e-9);
+        let mut worst: f64 = 0.0;
+        for k in 0..50 {
+            let a = k as f64;
+            let p_l = Vector3::new(0.3 * (a * 1.7).sin(), 0.2 * (a * 0.9).cos(), 2.0 + (a * 0.3).sin());
+            let p_r = rot * p_l + t;
+            let (Some(ul), Some(ur)) = (left.project(&p_l), right.project(&p_r)) else {
+                continue;
+            };
+            let ql = rectify_points(&left, &rect.r1(), &rect.p1(), &[ul])[0];
+            let qr = rectify_points(&right, &rect.r2(), &rect.p2(), &[ur])[0];
+            let off = if along_rows { ql.y - qr.y } else { ql.x - qr.x };
+            worst = worst.max(off.abs());
+            // For a side-by-side rig, Q recovers the point in the left rectified frame.
+            if along_rows {
+                let q = nalgebra::Matrix4::from_fn(|i, j| rect.q[i][j]);
+                let h = q * nalgebra::Vector4::new(ql.x, ql.y, ql.x - qr.x, 1.0);
+                let p_rect = rect.r1() * p_l;
+                assert!((h.xyz() / h.w - p_rect).norm() < 1e-6, "{} vs {p_rect}", h.xyz() / h.w);
+            }
+        }
+        assert!(worst < 1e-6, "{worst}");
+    }
+
+    #[test]
+    fn horizontal_rig_rows_align_and_q_triangulates() {
+        check(Vector3::new(-0.1, 0.004, 0.002), Vector3::new(0.01, -0.02, 0.005), true);
+    }
+
+    #[test]
+    fn vertical_rig_columns_align() {
+        check(
+            Vector3::new(0.003, -0.1, 0.002),
+            Vector3::new(-0.01, 0.015, 0.004),
+            false,
+        );
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        let cam = CameraModel::pinhole(640, 480, 500.0, 500.0, 320.0, 240.0);
+        let other = CameraModel::pinhole(320, 240, 250.0, 250.0, 160.0, 120.0);
+        let r = Matrix3::identity();
+        let t = Vector3::new(-0.1, 0.0, 0.0);
+        let o = RectifyOptions::default();
+        assert!(matches!(
+            stereo_rectify(&cam, &other, &r, &t, &o),
+            Err(CameraError::SizeMismatch { .. })
+        ));
+        assert!(stereo_rectify(&cam, &cam, &r, &Vector3::zeros(), &o).is_err());
+        let mut bad = cam.clone();
+        bad.fx = f64::NAN;
+        assert!(matches!(
+            stereo_rectify(&bad, &cam, &r, &t, &o),
+            Err(CameraError::BadParameter { .. })
+        ));
+    }
+}
