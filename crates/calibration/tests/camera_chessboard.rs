@@ -86,7 +86,13 @@ fn subpixel_refinement_lands_on_the_saddle_of_a_synthetic_corner() {
 }
 
 fn degrade(img: &GrayImage) -> GrayImage {
-    let blurred = image::imageops::blur(img, 1.6);
+    degrade_with(img, 1.6, 1.0, 170.0)
+}
+
+/// Blur of `sigma` px, contrast scaled by `contrast` about mid-grey, then the light, a glare
+/// blob of peak `glare` grey levels and noise.
+fn degrade_with(img: &GrayImage, sigma: f32, contrast: f64, glare: f64) -> GrayImage {
+    let blurred = image::imageops::blur(img, sigma);
     let (w, h) = (img.width() as f64, img.height() as f64);
     // Deterministic noise (a fixed LCG), uneven light (dark to the left and the bottom),
     // and a saturated specular glare blob on the board.
@@ -98,8 +104,9 @@ fn degrade(img: &GrayImage) -> GrayImage {
         let noise = ((state >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 16.0;
         let light = 0.35 + 0.65 * (x as f64 / w) * (1.0 - 0.4 * y as f64 / h);
         let (gx, gy) = (x as f64 - 330.0, y as f64 - 150.0);
-        let glare = 170.0 * (-(gx * gx + gy * gy) / (2.0 * 16.0 * 16.0)).exp();
-        let v = blurred.get_pixel(x, y)[0] as f64 * light + glare + noise;
+        let glare = glare * (-(gx * gx + gy * gy) / (2.0 * 16.0 * 16.0)).exp();
+        let base = 128.0 + (blurred.get_pixel(x, y)[0] as f64 - 128.0) * contrast;
+        let v = base * light + glare + noise;
         image::Luma([v.clamp(0.0, 255.0) as u8])
     })
 }
@@ -122,6 +129,32 @@ fn finds_boards_in_blurred_glared_unevenly_lit_images() {
         );
         assert!(
             d[27] < 0.3 && d[53] < 2.0,
+            "{side}{id:02}: median {} max {}",
+            d[27],
+            d[53]
+        );
+    }
+}
+
+#[test]
+fn finds_boards_through_heavy_blur_and_low_contrast() {
+    for (side, id) in [("left", 3), ("right", 9)] {
+        let path = data_dir().join(format!("{side}{id:02}.jpg"));
+        let img = load_gray(&path).unwrap();
+        let clean = find_chessboard(&img, board(), &ChessboardOptions::default(), "clean").unwrap();
+        let bad = degrade_with(&img, 2.5, 0.4, 60.0);
+        let found = find_chessboard(&bad, board(), &ChessboardOptions::default(), "degraded")
+            .unwrap_or_else(|e| panic!("{side}{id:02}: {e}"));
+        assert_row_major(&found, "heavily degraded");
+        let mut d: Vec<f64> = clean.iter().zip(&found).map(|(a, b)| (a - b).norm()).collect();
+        d.sort_by(f64::total_cmp);
+        eprintln!(
+            "{side}{id:02} blur 2.5 px, 40% contrast: median shift {:.3} px, max {:.3} px",
+            d[27], d[53]
+        );
+        assert!(
+            // Noise on a 40%-contrast, 2.5 px-blurred board costs accuracy, not the board.
+            d[27] < 1.5 && d[53] < 6.0,
             "{side}{id:02}: median {} max {}",
             d[27],
             d[53]

@@ -130,7 +130,7 @@ pub fn find_chessboard(
     let sweep = ChessboardParams::sweep_default();
     let cfg = detect::default_chess_config();
     let mut last = String::from("no corners");
-    let mut try_image = |candidate: &GrayImage| -> Option<(Vec<Vector2<f64>>, f64)> {
+    let mut try_image = |candidate: &GrayImage, max_missing: usize| -> Option<(Vec<Vector2<f64>>, f64)> {
         match detect::detect_chessboard_best(candidate, &cfg, &sweep) {
             Ok(det) => {
                 let labelled: Vec<(i32, i32, Vector2<f64>)> = det
@@ -144,9 +144,11 @@ pub fn find_chessboard(
                         )
                     })
                     .collect();
-                match order_grid(&labelled, board) {
-                    Ok(pts) => {
-                        let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
+                let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
+                match order_grid(&labelled, board, max_missing).and_then(|slots| fill_missing(img, slots, board, cell))
+                {
+                    Ok(mut pts) => {
+                        start_top_left(&mut pts);
                         Some((pts, cell))
                     }
                     Err(m) => {
@@ -161,10 +163,23 @@ pub fn find_chessboard(
             }
         }
     };
-    let found = try_image(img)
-        .or_else(|| try_image(&detect::preprocess(img, 1.0)))
-        .or_else(|| try_image(&flatten_illumination(img)))
-        .or_else(|| try_image(&detect::preprocess(&flatten_illumination(img), 1.5)));
+    // Complete boards first, from the raw image and from each clean-up; then boards with a few
+    // corners hidden (glare) or missed, predicted from their neighbours and checked.
+    let mut found = None;
+    'outer: for max_missing in [0, MAX_MISSING] {
+        for k in 0..4 {
+            let r = match k {
+                0 => try_image(img, max_missing),
+                1 => try_image(&detect::preprocess(img, 1.0), max_missing),
+                2 => try_image(&flatten_illumination(img), max_missing),
+                _ => try_image(&detect::preprocess(&flatten_illumination(img), 1.5), max_missing),
+            };
+            if r.is_some() {
+                found = r;
+                break 'outer;
+            }
+        }
+    }
     let Some((mut pts, cell)) = found else {
         return Err(CameraError::BoardNotFound {
             view: view.to_string(),
@@ -190,16 +205,22 @@ pub fn find_chessboard(
 /// Puts labelled grid corners `(u right, v down, position)` into row-major board order. A grid
 /// that is `rows` wide and `cols` tall (board turned by about 90 degrees) is rotated, never
 /// mirrored, so the board frame stays right-handed.
-fn order_grid(labelled: &[(i32, i32, Vector2<f64>)], board: BoardSize) -> Result<Vec<Vector2<f64>>, String> {
-    if labelled.len() < board.count() {
+fn order_grid(
+    labelled: &[(i32, i32, Vector2<f64>)],
+    board: BoardSize,
+    max_missing: usize,
+) -> Result<Vec<Option<Vector2<f64>>>, String> {
+    if labelled.len() + max_missing < board.count() {
         return Err(format!("found {} of {} corners", labelled.len(), board.count()));
     }
     let umin = labelled.iter().map(|c| c.0).min().unwrap_or(0);
     let vmin = labelled.iter().map(|c| c.1).min().unwrap_or(0);
     let umax = labelled.iter().map(|c| c.0).max().unwrap_or(0);
     let vmax = labelled.iter().map(|c| c.1).max().unwrap_or(0);
-    // Windows of the board's size (either way round) that are fully labelled; more than
-    // one (a grid that runs on past the board) is ambiguous.
+    // Windows of the board's size (either way round) with the most labelled corners, at most
+    // `max_missing` short; two such windows (a grid that runs on past the board) are
+    // ambiguous.
+    let mut best = 0;
     let mut windows = Vec::new();
     for (w, h, transposed) in [(board.cols, board.rows, false), (board.rows, board.cols, true)] {
         let (w, h) = (w as i32, h as i32);
@@ -209,13 +230,18 @@ fn order_grid(labelled: &[(i32, i32, Vector2<f64>)], board: BoardSize) -> Result
                     .iter()
                     .filter(|c| c.0 >= u0 && c.0 < u0 + w && c.1 >= v0 && c.1 < v0 + h)
                     .count();
-                if inside == board.count() {
-                    windows.push((u0, v0, w, h, transposed));
+                if inside + max_missing < board.count() || inside < best {
+                    continue;
                 }
+                if inside > best {
+                    best = inside;
+                    windows.clear();
+                }
+                windows.push((u0, v0, w, h, transposed));
             }
         }
     }
-    let (umin, vmin, _, _, transposed) = match windows.as_slice() {
+    let (umin, vmin, w, h, transposed) = match windows.as_slice() {
         [one] => *one,
         [] => {
             return Err(format!(
@@ -229,20 +255,11 @@ fn order_grid(labelled: &[(i32, i32, Vector2<f64>)], board: BoardSize) -> Result
         }
         _ => return Err("grid extends past the board: which part is the board is ambiguous".into()),
     };
-    let labelled: Vec<(i32, i32, Vector2<f64>)> = labelled
-        .iter()
-        .copied()
-        .filter(|c| {
-            let (w, h) = if transposed {
-                (board.rows as i32, board.cols as i32)
-            } else {
-                (board.cols as i32, board.rows as i32)
-            };
-            c.0 >= umin && c.0 < umin + w && c.1 >= vmin && c.1 < vmin + h
-        })
-        .collect();
     let mut out = vec![None; board.count()];
-    for &(u, v, p) in &labelled {
+    for &(u, v, p) in labelled {
+        if !(u >= umin && u < umin + w && v >= vmin && v < vmin + h) {
+            continue;
+        }
         let (u, v) = ((u - umin) as usize, (v - vmin) as usize);
         // Rotation by 90 degrees: row = rows - 1 - u, col = v.
         let (r, c) = if transposed { (board.rows - 1 - u, v) } else { (v, u) };
@@ -252,19 +269,80 @@ fn order_grid(labelled: &[(i32, i32, Vector2<f64>)], board: BoardSize) -> Result
         }
         *slot = Some(p);
     }
-    let mut pts: Vec<Vector2<f64>> = out
-        .into_iter()
-        .collect::<Option<Vec<_>>>()
-        .ok_or("missing grid label")?;
-    // Start at the corner nearest the image's top-left: of the two orderings a symmetric board
-    // allows (as is and turned by 180 degrees), keep the one whose first corner has the smaller
-    // x + y.
-    let first = pts[0];
-    let last = pts[pts.len() - 1];
-    if last.x + last.y < first.x + first.y {
-        pts.reverse();
+    Ok(out)
+}
+
+/// Most corners a board may lack and still be completed by [`fill_missing`].
+const MAX_MISSING: usize = 5;
+
+/// Fills corners the detector missed (hidden by glare, too dim): each is predicted by a
+/// homography from the board grid to the image fitted to its labelled neighbours, refined,
+/// and kept only if it lands near the prediction on a real saddle (opposite quadrants alike,
+/// adjacent ones different).
+fn fill_missing(
+    img: &GrayImage,
+    slots: Vec<Option<Vector2<f64>>>,
+    board: BoardSize,
+    cell: f64,
+) -> Result<Vec<Vector2<f64>>, String> {
+    let missing: Vec<usize> = (0..slots.len()).filter(|k| slots[*k].is_none()).collect();
+    if missing.is_empty() {
+        return Ok(slots.into_iter().flatten().collect());
     }
-    Ok(pts)
+    let grid = |k: usize| Vector2::new((k % board.cols) as f64, (k / board.cols) as f64);
+    let mut filled = slots.clone();
+    for &k in &missing {
+        let g = grid(k);
+        let mut near: Vec<usize> = (0..slots.len())
+            .filter(|j| slots[*j].is_some() && (grid(*j) - g).amax() <= 2.0)
+            .collect();
+        if near.len() < 6 {
+            near = (0..slots.len()).filter(|j| slots[*j].is_some()).collect();
+        }
+        let plane: Vec<Vector2<f64>> = near.iter().map(|j| grid(*j)).collect();
+        let image: Vec<Vector2<f64>> = near.iter().filter_map(|j| slots[*j]).collect();
+        let h = super::zhang::homography(&plane, &image)
+            .ok_or_else(|| format!("corner {k} missing and not predictable"))?;
+        let map = |p: Vector2<f64>| {
+            let q = h * nalgebra::Vector3::new(p.x, p.y, 1.0);
+            Vector2::new(q.x / q.z, q.y / q.z)
+        };
+        let predicted = map(g);
+        let a = map(g + Vector2::new(1.0, 0.0)) - predicted;
+        let b = map(g + Vector2::new(0.0, 1.0)) - predicted;
+        let step = a.norm().min(b.norm()).min(cell.max(4.0));
+        let half = ((step * 0.35).floor() as usize).max(2);
+        let mut q = [predicted];
+        refine_corners(img, &mut q, half, 40, 0.001);
+        let q = q[0];
+        if (q - predicted).norm() > 0.3 * step {
+            return Err(format!("corner {k} missing; no corner where its neighbours put it"));
+        }
+        // Quadrant means at a third of a square along the diagonals.
+        let at = |d: Vector2<f64>| {
+            let p = q + d / 3.0;
+            sample(img, p.x, p.y)
+        };
+        let (i1, i2, i3, i4) = (at(a + b), at(a - b), at(-a - b), at(b - a));
+        let contrast = ((i1 + i3) - (i2 + i4)).abs() / 2.0;
+        let spread = (i1 - i3).abs().max((i2 - i4).abs());
+        if !(contrast > 6.0 && spread < 0.5 * contrast) {
+            return Err(format!("corner {k} missing; its predicted place shows no saddle"));
+        }
+        filled[k] = Some(q);
+    }
+    Ok(filled.into_iter().flatten().collect())
+}
+
+/// Starts at the corner nearest the image's top-left: of the two orderings a symmetric board
+/// allows (as is and turned by 180 degrees), keeps the one whose first corner has the smaller
+/// x + y.
+fn start_top_left(pts: &mut [Vector2<f64>]) {
+    if let (Some(first), Some(last)) = (pts.first().copied(), pts.last().copied()) {
+        if last.x + last.y < first.x + first.y {
+            pts.reverse();
+        }
+    }
 }
 
 /// Divides the image by a heavily blurred copy of itself and stretches the result: removes
@@ -359,5 +437,112 @@ pub fn refine_corners(
         if (cur - start).norm() <= hw as f64 && cur.x.is_finite() && cur.y.is_finite() {
             *q = cur;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CELL: f64 = 30.0;
+    const ORIGIN: (f64, f64) = (70.3, 60.7);
+    const ANGLE: f64 = 0.12;
+
+    /// Inner corner (c, r) of a synthetic board, 0.12 rad turned.
+    fn corner(c: f64, r: f64) -> Vector2<f64> {
+        let (s, co) = ANGLE.sin_cos();
+        let (x, y) = ((c + 1.0) * CELL, (r + 1.0) * CELL);
+        Vector2::new(ORIGIN.0 + co * x - s * y, ORIGIN.1 + s * x + co * y)
+    }
+
+    /// A 10x7-square board (9x6 inner corners), 4x4 supersampled, slightly blurred.
+    fn render() -> GrayImage {
+        let (s, co) = ANGLE.sin_cos();
+        let img = GrayImage::from_fn(480, 360, |x, y| {
+            let mut acc = 0.0;
+            for sy in 0..4 {
+                for sx in 0..4 {
+                    let px = x as f64 + (sx as f64 + 0.5) / 4.0 - 0.5 - ORIGIN.0;
+                    let py = y as f64 + (sy as f64 + 0.5) / 4.0 - 0.5 - ORIGIN.1;
+                    let (bx, by) = ((co * px + s * py) / CELL, (-s * px + co * py) / CELL);
+                    let inside = (0.0..10.0).contains(&bx) && (0.0..7.0).contains(&by);
+                    let dark = inside && (bx.floor() as i64 + by.floor() as i64) % 2 == 0;
+                    acc += if dark { 30.0 } else { 220.0 };
+                }
+            }
+            image::Luma([(acc / 16.0) as u8])
+        });
+        image::imageops::blur(&img, 0.8)
+    }
+
+    fn labelled_truth() -> Vec<(i32, i32, Vector2<f64>)> {
+        let mut out = Vec::new();
+        for r in 0..6 {
+            for c in 0..9 {
+                out.push((c + 3, r - 2, corner(c as f64, r as f64)));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn detects_and_refines_a_synthetic_board() {
+        let img = render();
+        let board = BoardSize::new(9, 6).unwrap();
+        let pts = find_chessboard(&img, board, &ChessboardOptions::default(), "synthetic").unwrap();
+        let mut worst: f64 = 0.0;
+        for r in 0..6 {
+            for c in 0..9 {
+                worst = worst.max((pts[r * 9 + c] - corner(c as f64, r as f64)).norm());
+            }
+        }
+        assert!(worst < 0.1, "{worst}");
+    }
+
+    #[test]
+    fn orders_transposed_and_oversized_grids() {
+        let board = BoardSize::new(9, 6).unwrap();
+        // A 6-wide, 9-tall labelling (the board turned by 90 degrees) is rotated, not mirrored.
+        let t: Vec<(i32, i32, Vector2<f64>)> = labelled_truth()
+            .into_iter()
+            .map(|(u, v, p)| (5 - (v + 2), u - 3, p))
+            .collect();
+        let slots = order_grid(&t, board, 0).unwrap();
+        let pts: Vec<Vector2<f64>> = slots.into_iter().flatten().collect();
+        assert_eq!(pts[0], corner(0.0, 0.0));
+        assert_eq!(pts[53], corner(8.0, 5.0));
+        // One spurious corner beyond the board: the complete 9x6 window is still unique.
+        let mut extra = labelled_truth();
+        extra.push((12, -2, corner(9.0, 0.0)));
+        let pts: Vec<Vector2<f64>> = order_grid(&extra, board, 0).unwrap().into_iter().flatten().collect();
+        assert_eq!(pts.len(), 54);
+        assert_eq!(pts[8], corner(8.0, 0.0));
+        // A whole extra row makes the board ambiguous.
+        let mut row = labelled_truth();
+        for c in 0..9 {
+            row.push((c + 3, 4, corner(c as f64, 6.0)));
+        }
+        assert!(order_grid(&row, board, 0).is_err());
+    }
+
+    #[test]
+    fn fills_a_missed_corner_and_refuses_a_hidden_one() {
+        let board = BoardSize::new(9, 6).unwrap();
+        let mut img = render();
+        let mut labelled = labelled_truth();
+        labelled.remove(20); // (r 2, c 2)
+        assert!(order_grid(&labelled, board, 0).is_err());
+        let slots = order_grid(&labelled, board, MAX_MISSING).unwrap();
+        assert!(slots[20].is_none());
+        let pts = fill_missing(&img, slots.clone(), board, CELL).unwrap();
+        assert!((pts[20] - corner(2.0, 2.0)).norm() < 0.1, "{:?}", pts[20]);
+        // Saturate the place of that corner (glare): no saddle there, so no board.
+        let p = corner(2.0, 2.0);
+        for y in (p.y as u32 - 12)..(p.y as u32 + 12) {
+            for x in (p.x as u32 - 12)..(p.x as u32 + 12) {
+                img.put_pixel(x, y, image::Luma([255]));
+            }
+        }
+        assert!(fill_missing(&img, slots, board, CELL).is_err());
     }
 }
