@@ -348,6 +348,9 @@ fn start_top_left(pts: &mut [Vector2<f64>]) {
 /// Divides the image by a heavily blurred copy of itself and stretches the result: removes
 /// slow illumination changes (vignetting, uneven light) and tames glare.
 pub fn flatten_illumination(img: &GrayImage) -> GrayImage {
+    if img.width() == 0 || img.height() == 0 {
+        return img.clone();
+    }
     let sigma = (img.width().min(img.height()) as f32 / 16.0).max(4.0);
     let background = image::imageops::blur(img, sigma);
     let mut ratio = Vec::with_capacity(img.as_raw().len());

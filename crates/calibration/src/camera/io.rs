@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
+use super::chessboard::BoardSize;
 use super::model::CameraModel;
 use super::stereo::StereoCalibration;
 use super::CameraError;
@@ -82,6 +83,13 @@ impl StereoCalibration {
             ));
         }
         let c = file.calibration;
+        BoardSize::new(c.board.cols, c.board.rows).map_err(|e| parse("calibration.board", e.to_string()))?;
+        if !(c.square.is_finite() && c.square > 0.0) {
+            return Err(parse(
+                "calibration.square",
+                format!("{} is not a positive length", c.square),
+            ));
+        }
         c.left
             .validate("left")
             .map_err(|e| parse("calibration.left", e.to_string()))?;
