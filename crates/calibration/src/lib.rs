@@ -20,6 +20,7 @@
 
 pub mod arm;
 pub mod aruco;
+pub mod camera;
 mod error;
 
 pub use error::CalibrationError;
