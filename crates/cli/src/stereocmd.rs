@@ -1,14 +1,69 @@
-//! `dissect stereo match`.
+//! `dissect stereo calibrate|rectify|match|cloud`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
+use calibration::camera::{rectify_pair, BoardSize, Rectification, StereoCalibration, StereoOptions, Views};
 use clap::Subcommand;
-use stereo::{PathMode, SgmMatcher, SgmParams};
+use stereo::{PathMode, RectifiedStereo, SgmMatcher, SgmParams};
 
 #[derive(Subcommand, Debug)]
 pub enum StereoCommand {
+    /// Calibrate the stereo endoscope from chessboard views (Zhang, then stereo, then
+    /// Bouguet rectification).
+    ///
+    /// The two globs are sorted by name and paired in order.
+    Calibrate {
+        /// e.g. 'data/left*.jpg' (quote it so the shell does not expand it).
+        #[arg(long)]
+        left: String,
+        #[arg(long)]
+        right: String,
+        /// Inner corners, columns x rows (e.g. 9x6).
+        #[arg(long)]
+        board: String,
+        /// Square side, in the unit the baseline should come out in.
+        #[arg(long)]
+        square: f64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write ROS camera_info YAML for left and right into this folder.
+        #[arg(long)]
+        camera_info: Option<PathBuf>,
+        /// Print {"rms_left","rms_right","rms_stereo","baseline","pairs_used"}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Rectify a raw stereo pair: writes DIR/left_rect.png and DIR/right_rect.png.
+    Rectify {
+        #[arg(long)]
+        calib: PathBuf,
+        #[arg(long)]
+        left: PathBuf,
+        #[arg(long)]
+        right: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Rectify, match and triangulate a raw pair into a coloured PLY point cloud.
+    ///
+    /// Points are in the left rectified camera frame C, in the calibration's length unit.
+    Cloud {
+        #[arg(long)]
+        calib: PathBuf,
+        #[arg(long)]
+        left: PathBuf,
+        #[arg(long)]
+        right: PathBuf,
+        /// Disparities searched (a multiple of 16).
+        #[arg(long, default_value_t = 128)]
+        num_disp: u32,
+        #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+        min_disp: i32,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Semi-Global Matching of a rectified pair into a left-view disparity map.
     ///
     /// Writes a Middlebury PFM (little endian, rows bottom to top, +inf where invalid).
@@ -17,6 +72,9 @@ pub enum StereoCommand {
         left: PathBuf,
         #[arg(long)]
         right: PathBuf,
+        /// Rectify the (raw) inputs with this calibration first.
+        #[arg(long)]
+        calib: Option<PathBuf>,
         /// Smallest disparity searched, pixels (may be negative).
         #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
         min_disp: i32,
@@ -42,9 +100,91 @@ pub enum StereoCommand {
 
 pub fn run(cmd: StereoCommand) -> Result<()> {
     match cmd {
+        StereoCommand::Calibrate {
+            left,
+            right,
+            board,
+            square,
+            out,
+            camera_info,
+            json,
+        } => {
+            if !(square.is_finite() && square > 0.0) {
+                bail!("--square: {square} must be a positive number");
+            }
+            let board = BoardSize::parse(&board).with_context(|| format!("--board '{board}'"))?;
+            let (lefts, rights) = (glob(&left, "--left")?, glob(&right, "--right")?);
+            if lefts.len() != rights.len() {
+                bail!(
+                    "--left matches {} files but --right matches {}: they are paired in order",
+                    lefts.len(),
+                    rights.len()
+                );
+            }
+            let calib = calibration::camera::calibrate_stereo(
+                Views::Paths(&lefts),
+                Views::Paths(&rights),
+                board,
+                square,
+                &StereoOptions::default(),
+            )?;
+            calib.save_json(&out)?;
+            if let Some(dir) = camera_info {
+                calib.write_camera_info(&dir)?;
+            }
+            let summary = calib.summary();
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+                eprintln!("calibration written to {}", out.display());
+            }
+            Ok(())
+        }
+        StereoCommand::Rectify {
+            calib,
+            left,
+            right,
+            out,
+        } => {
+            let rect = Rectification::new(&StereoCalibration::load_json(&calib)?)?;
+            let (l, r) = rect.rectify_files(&left, &right, &out)?;
+            eprintln!("written {} and {}", l.display(), r.display());
+            Ok(())
+        }
+        StereoCommand::Cloud {
+            calib,
+            left,
+            right,
+            num_disp,
+            min_disp,
+            out,
+        } => {
+            let calib = StereoCalibration::load_json(&calib)?;
+            let rect = Rectification::new(&calib)?;
+            let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
+            let (gl, gr) = (to_gray(&l)?, to_gray(&r)?);
+            let params = SgmParams {
+                min_disp,
+                num_disp,
+                ..SgmParams::default()
+            };
+            let disparity = SgmMatcher::new(params)?.compute(&gl, &gr)?;
+            let camera = rectified_camera(&rect)?;
+            let points = stereo::reconstruct(&disparity, &camera)?;
+            let colours = stereo::RgbImage::new(l.width() as usize, l.height() as usize, l.into_raw())?;
+            stereo::write_ply(&out, &points, Some(&colours), stereo::PlyFormat::BinaryLittleEndian)?;
+            eprintln!(
+                "{:.1}% of pixels triangulated; point cloud written to {}",
+                100.0 * disparity.density(),
+                out.display()
+            );
+            Ok(())
+        }
         StereoCommand::Match {
             left,
             right,
+            calib,
             min_disp,
             num_disp,
             paths,
@@ -58,7 +198,14 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 4 => PathMode::Four,
                 other => bail!("--paths: {other} is not 8 or 4"),
             };
-            let (l, r) = stereo::load_gray_pair(&left, &right)?;
+            let (l, r) = match calib {
+                None => stereo::load_gray_pair(&left, &right)?,
+                Some(path) => {
+                    let rect = Rectification::new(&StereoCalibration::load_json(&path)?)?;
+                    let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
+                    (to_gray(&l)?, to_gray(&r)?)
+                }
+            };
             let params = SgmParams {
                 min_disp,
                 num_disp,
@@ -88,5 +235,89 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+/// Files matching `pattern` (`*` and `?` in the file name only), sorted by name.
+fn glob(pattern: &str, what: &str) -> Result<Vec<PathBuf>> {
+    let path = Path::new(pattern);
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let name = path
+        .file_name()
+        .with_context(|| format!("{what}: '{pattern}' has no file name part"))?
+        .to_string_lossy()
+        .into_owned();
+    let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("{what}: cannot list {}", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter(|e| wildcard_match(name.as_bytes(), e.file_name().to_string_lossy().as_bytes()))
+        .map(|e| e.path())
+        .collect();
+    out.sort();
+    if out.is_empty() {
+        bail!("{what}: no file matches '{pattern}'");
+    }
+    Ok(out)
+}
+
+fn wildcard_match(pattern: &[u8], name: &[u8]) -> bool {
+    match (pattern.first(), name.first()) {
+        (None, None) => true,
+        (Some(b'*'), _) => {
+            wildcard_match(&pattern[1..], name) || (!name.is_empty() && wildcard_match(pattern, &name[1..]))
+        }
+        (Some(b'?'), Some(_)) => wildcard_match(&pattern[1..], &name[1..]),
+        (Some(p), Some(n)) if p == n => wildcard_match(&pattern[1..], &name[1..]),
+        _ => false,
+    }
+}
+
+fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    Ok(image::open(path)
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .to_rgb8())
+}
+
+fn to_gray(img: &image::RgbImage) -> Result<stereo::GrayImage> {
+    let grey = image::DynamicImage::ImageRgb8(img.clone()).to_luma8();
+    Ok(stereo::GrayImage::new(
+        grey.width() as usize,
+        grey.height() as usize,
+        grey.into_raw(),
+    )?)
+}
+
+/// The rectified pinhole pair: focal length and principal point from P1, baseline from P2 (in
+/// the calibration's length unit, the unit of its `--square`).
+fn rectified_camera(rect: &Rectification) -> Result<RectifiedStereo> {
+    let (p1, p2) = (&rect.params.p1, &rect.params.p2);
+    if !rect.params.horizontal {
+        bail!("the calibration's cameras are stacked vertically; only side-by-side pairs are matched");
+    }
+    let fx = p1[0][0];
+    Ok(RectifiedStereo {
+        fx_px: fx,
+        fy_px: p1[1][1],
+        cx_px: p1[0][2],
+        cy_px: p1[1][2],
+        baseline_m: (-p2[0][3] / fx).abs(),
+        doffs_px: p2[0][2] - p1[0][2],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wildcard_match;
+
+    #[test]
+    fn wildcards() {
+        assert!(wildcard_match(b"left*.jpg", b"left01.jpg"));
+        assert!(wildcard_match(b"left??.jpg", b"left01.jpg"));
+        assert!(!wildcard_match(b"left*.jpg", b"right01.jpg"));
+        assert!(!wildcard_match(b"left?.jpg", b"left01.jpg"));
+        assert!(wildcard_match(b"*", b"anything"));
     }
 }

@@ -563,3 +563,104 @@ fn markers_detect_finds_the_six_ids_on_the_real_photo() {
         stderr(&o)
     );
 }
+
+#[test]
+fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../calibration/tests/data/stereo_calib");
+    let dir = scratch("stereo-calib");
+    let calib = dir.join("calib.json");
+    let left = format!("{}/left*.jpg", data.display());
+    let right = format!("{}/right*.jpg", data.display());
+    let info = dir.join("info");
+    let o = dissect(&[
+        "stereo",
+        "calibrate",
+        "--left",
+        &left,
+        "--right",
+        &right,
+        "--board",
+        "9x6",
+        "--square",
+        "1",
+        "--out",
+        calib.to_str().unwrap(),
+        "--camera-info",
+        info.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["pairs_used"], 13);
+    assert!(v["rms_stereo"].as_f64().unwrap() < 0.456, "{v}"); // OpenCV: 0.447 (+2%)
+    assert!((v["baseline"].as_f64().unwrap() - 3.345).abs() < 0.035, "{v}");
+    assert!(info.join("left.yaml").exists() && info.join("right.yaml").exists());
+    let (l, r) = (data.join("left01.jpg"), data.join("right01.jpg"));
+    let o = dissect(&[
+        "stereo",
+        "rectify",
+        "--calib",
+        calib.to_str().unwrap(),
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(dir.join("left_rect.png").exists() && dir.join("right_rect.png").exists());
+    let ply = dir.join("cloud.ply");
+    let o = dissect(&[
+        "stereo",
+        "cloud",
+        "--calib",
+        calib.to_str().unwrap(),
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--num-disp",
+        "64",
+        "--out",
+        ply.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(std::fs::read(&ply).unwrap().starts_with(b"ply\n"));
+    // Unequal globs and a bad board are refused by name.
+    let o = dissect(&[
+        "stereo",
+        "calibrate",
+        "--left",
+        &left,
+        "--right",
+        &format!("{}/right0*.jpg", data.display()),
+        "--board",
+        "9x6",
+        "--square",
+        "1",
+        "--out",
+        calib.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("paired in order"),
+        "{}",
+        stderr(&o)
+    );
+    let o = dissect(&[
+        "stereo",
+        "calibrate",
+        "--left",
+        &left,
+        "--right",
+        &right,
+        "--board",
+        "9by6",
+        "--square",
+        "1",
+        "--out",
+        calib.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("9by6"), "{}", stderr(&o));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
