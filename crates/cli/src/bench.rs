@@ -119,21 +119,27 @@ pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
     let setup_start = Instant::now();
     let mut world = sim::world::SimWorld::new(&request.world_options()?)?;
     let setup_s = setup_start.elapsed().as_secs_f64();
-    let mut times = Vec::new();
-    for _ in 0..frames.max(1) {
-        let start = Instant::now();
-        let frame = world.camera.render_now();
-        times.push(start.elapsed().as_secs_f64());
-        std::hint::black_box(frame);
+    world.camera.render_now(); // builds the raw-view maps once, as a running camera does
+    for (raw_views, what) in [
+        (false, "rectified pair + ground truth"),
+        (true, "raw + rectified pairs + ground truth"),
+    ] {
+        let mut times = Vec::new();
+        for _ in 0..frames.max(1) {
+            let start = Instant::now();
+            let frame = world.camera.render_with(raw_views);
+            times.push(start.elapsed().as_secs_f64());
+            std::hint::black_box(frame);
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "render {width}x{height} {what}: median {:.1} ms, p90 {:.1} ms over {} frames ({} threads)",
+            percentile(&times, 0.5) * 1e3,
+            percentile(&times, 0.9) * 1e3,
+            times.len(),
+            rayon_threads(),
+        );
     }
-    times.sort_by(f64::total_cmp);
-    println!(
-        "render {width}x{height} stereo pair (raw + rectified + ground truth): median {:.1} ms, p90 {:.1} ms over {} frames ({} threads); world setup {:.0} ms",
-        percentile(&times, 0.5) * 1e3,
-        percentile(&times, 0.9) * 1e3,
-        times.len(),
-        rayon_threads(),
-        setup_s * 1e3
-    );
+    println!("world setup (scene, tissue map, arms): {:.0} ms", setup_s * 1e3);
     Ok(())
 }

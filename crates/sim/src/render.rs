@@ -205,35 +205,54 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
         if x0 > x1 || y0 > y1 {
             return;
         }
+        // Everything interpolated is an affine function of the pixel position: barycentric
+        // weights w0, w1, the inverse depth and the depth-weighted map coordinates. Evaluate
+        // each as `A x + B y + C` and step it along the row by adding A.
         let inv_area = 1.0 / area;
+        let (a0, b0, c0) = (
+            (b[1] - c[1]) * inv_area,
+            (c[0] - b[0]) * inv_area,
+            (b[0] * c[1] - b[1] * c[0]) * inv_area,
+        );
+        let (a1, b1, c1) = (
+            (c[1] - a[1]) * inv_area,
+            (a[0] - c[0]) * inv_area,
+            (c[0] * a[1] - c[1] * a[0]) * inv_area,
+        );
+        // f = w0 fa + w1 fb + (1 - w0 - w1) fc
+        let plane = |fa: f32, fb: f32, fc: f32| {
+            let (da, db) = (fa - fc, fb - fc);
+            (a0 * da + a1 * db, b0 * da + b1 * db, c0 * da + c1 * db + fc)
+        };
+        let iz_plane = plane(a[2], b[2], c[2]);
+        let u_plane = plane(a[2] * a[3], b[2] * b[3], c[2] * c[3]);
+        let v_plane = plane(a[2] * a[4], b[2] * b[4], c[2] * c[4]);
+        const EPS: f32 = -1e-6;
         for y in y0..=y1 {
-            let py = y as f32;
-            for x in x0..=x1 {
-                let px = x as f32;
-                let w0 = ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;
-                let w1 = ((c[0] - px) * (a[1] - py) - (c[1] - py) * (a[0] - px)) * inv_area;
-                let w2 = 1.0 - w0 - w1;
-                if w0 < -1e-6 || w1 < -1e-6 || w2 < -1e-6 {
-                    continue;
+            let (px, py) = (x0 as f32, y as f32);
+            let mut w0 = a0 * px + b0 * py + c0;
+            let mut w1 = a1 * px + b1 * py + c1;
+            let mut iz = iz_plane.0 * px + iz_plane.1 * py + iz_plane.2;
+            let mut un = u_plane.0 * px + u_plane.1 * py + u_plane.2;
+            let mut vn = v_plane.0 * px + v_plane.1 * py + v_plane.2;
+            let row = &mut buffer[(y * w) as usize..((y + 1) * w) as usize];
+            for slot in &mut row[x0 as usize..=x1 as usize] {
+                if w0 >= EPS && w1 >= EPS && 1.0 - w0 - w1 >= EPS {
+                    let z = 1.0 / iz;
+                    if z < slot.z {
+                        *slot = Sample {
+                            z,
+                            attr: [un * z, vn * z, 0.0],
+                            label: 0,
+                            material: TISSUE,
+                        };
+                    }
                 }
-                let iz = w0 * a[2] + w1 * b[2] + w2 * c[2];
-                let z = 1.0 / iz;
-                let slot = &mut buffer[(y * w + x) as usize];
-                if z >= slot.z {
-                    continue;
-                }
-                // perspective-correct weights for the map coordinates
-                let (p0, p1, p2) = (w0 * a[2] * z, w1 * b[2] * z, w2 * c[2] * z);
-                *slot = Sample {
-                    z,
-                    attr: [
-                        p0 * a[3] + p1 * b[3] + p2 * c[3],
-                        p0 * a[4] + p1 * b[4] + p2 * c[4],
-                        0.0,
-                    ],
-                    label: 0,
-                    material: TISSUE,
-                };
+                w0 += a0;
+                w1 += a1;
+                iz += iz_plane.0;
+                un += u_plane.0;
+                vn += v_plane.0;
             }
         }
     };
@@ -396,6 +415,7 @@ fn shade(
         .map(|i| (-2.0 * (i as f32 / SPOT_STEPS as f32) / falloff2).exp())
         .collect();
     let wd2 = options.working_distance_m * options.working_distance_m;
+    let (inv_fx, inv_fy) = (1.0 / view.fx, 1.0 / view.fy);
     let mut rgb_out = vec![[0.0f32; 3]; view.buffer.len()];
     let mut labels = vec![0u16; view.buffer.len()];
     rgb_out
@@ -425,31 +445,32 @@ fn shade(
                     (albedo, s.attr, s.material as usize, 1.0)
                 };
                 let p = [
-                    (x as f32 - view.cx) / view.fx * s.z,
-                    (y as f32 - view.cy) / view.fy * s.z,
+                    (x as f32 - view.cx) * inv_fx * s.z,
+                    (y as f32 - view.cy) * inv_fy * s.z,
                     s.z,
                 ];
                 let l = [light_v[0] - p[0], light_v[1] - p[1], light_v[2] - p[2]];
                 let dist2 = l[0] * l[0] + l[1] * l[1] + l[2] * l[2];
                 let inv = dist2.sqrt().recip();
                 let l = [l[0] * inv, l[1] * inv, l[2] * inv];
-                let nlen = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]).sqrt().max(1e-6);
-                let mut n = [nn[0] / nlen, nn[1] / nlen, nn[2] / nlen];
+                // Normals are unit already (map normals, interpolated and rotated, to < 1%).
+                let mut n = nn;
                 // Surfaces face the camera (a normal pointing away is the back of a thin part).
-                let vlen = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-                let v = [-p[0] / vlen, -p[1] / vlen, -p[2] / vlen];
-                if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0.0 {
+                if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 {
                     n = [-n[0], -n[1], -n[2]];
                 }
                 let diffuse = (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]).max(0.0);
                 let spot = spot_table[((1.0 + l[2]).clamp(0.0, 1.0) * SPOT_STEPS as f32) as usize];
                 let irradiance = options.exposure * spot * (wd2 / dist2).min(4.0);
-                let hv = [l[0] + v[0], l[1] + v[1], l[2] + v[2]];
-                let hlen = (hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2]).sqrt().max(1e-6);
-                let nh = ((n[0] * hv[0] + n[1] * hv[1] + n[2] * hv[2]) / hlen).max(0.0);
+                let inv_v = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().recip();
+                let hv = [l[0] - p[0] * inv_v, l[1] - p[1] * inv_v, l[2] - p[2] * inv_v];
+                let n_hv = n[0] * hv[0] + n[1] * hv[1] + n[2] * hv[2];
+                let hv2 = hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2];
                 let (ks, shininess) = specular[class];
-                // nh^shininess is negligible below 0.8 for the exponents used (>= 30).
-                let spec = if nh > 0.8 {
+                // nh^shininess is negligible below nh = 0.8 for the exponents used (>= 30); the
+                // test needs no square root.
+                let spec = if n_hv > 0.0 && n_hv * n_hv > 0.64 * hv2 {
+                    let nh = n_hv / hv2.sqrt();
                     wet * ks * (shininess * nh.ln()).exp() * irradiance
                 } else {
                     0.0
@@ -638,31 +659,36 @@ pub fn render(
     let mut depth_m = vec![f32::INFINITY; w * h];
     let mut disparity_px = vec![f32::INFINITY; w * h];
     let mut labels = vec![0u16; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            let s = left.buffer[(y + margin) * wm + x + margin];
-            let i = y * w + x;
-            labels[i] = left_labels[(y + margin) * wm + x + margin];
-            if !s.z.is_finite() {
-                continue;
+    depth_m
+        .par_chunks_mut(w)
+        .zip(disparity_px.par_chunks_mut(w))
+        .zip(labels.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, ((depth_row, disparity_row), label_row))| {
+            let src = (y + margin) * wm + margin;
+            label_row.copy_from_slice(&left_labels[src..src + w]);
+            for x in 0..w {
+                let z = left.buffer[src + x].z;
+                if !z.is_finite() {
+                    continue;
+                }
+                depth_row[x] = z;
+                let d = fxb / z;
+                // Visible in the right view at x - d (both neighbouring pixels checked)?
+                let xr = x as f32 - d;
+                if xr < 0.0 || xr > (w - 1) as f32 {
+                    continue;
+                }
+                let xa = xr as usize;
+                let tol = 0.0015 + 0.01 * z;
+                let visible = [xa, (xa + 1).min(w - 1)]
+                    .iter()
+                    .any(|&xi| (right.buffer[src + xi].z - z).abs() < tol);
+                if visible {
+                    disparity_row[x] = d;
+                }
             }
-            depth_m[i] = s.z;
-            let d = fxb / s.z;
-            // Visible in the right view at x - d (nearest pixel, both neighbours checked)?
-            let xr = x as f32 - d;
-            if xr < 0.0 || xr > (w - 1) as f32 {
-                continue;
-            }
-            let xa = xr.floor() as usize;
-            let tol = 0.0015 + 0.01 * s.z;
-            let visible = [xa, (xa + 1).min(w - 1)]
-                .iter()
-                .any(|&xi| (right.buffer[(y + margin) * wm + xi + margin].z - s.z).abs() < tol);
-            if visible {
-                disparity_px[i] = d;
-            }
-        }
-    }
+        });
     let keypoints = instruments
         .iter()
         .enumerate()
