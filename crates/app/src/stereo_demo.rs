@@ -33,7 +33,42 @@ pub struct StereoReport {
     pub boundary_error_max_mm: f64,
 }
 
-fn grey(img: &sim::render::RgbImage) -> Result<GrayImage> {
+/// Disparity accuracy against ground truth (+inf = unknown in both).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct DisparityAccuracy {
+    /// Of the pixels with true disparity: share matched.
+    pub density: f64,
+    /// Of the pixels with true disparity: share missing or more than 2 px off.
+    pub bad_or_missing: f64,
+    /// Among matched pixels with truth: share more than 2 px off.
+    pub bad_among_matched: f64,
+}
+
+/// Scores `estimate` against `truth` at the Middlebury threshold of 2 px.
+pub fn disparity_accuracy(estimate: &[f32], truth: &[f32]) -> DisparityAccuracy {
+    let (mut with_truth, mut matched, mut good, mut matched_bad) = (0usize, 0usize, 0usize, 0usize);
+    for (d, t) in estimate.iter().zip(truth) {
+        if t.is_finite() {
+            with_truth += 1;
+            if d.is_finite() {
+                matched += 1;
+                if (d - t).abs() <= 2.0 {
+                    good += 1;
+                } else {
+                    matched_bad += 1;
+                }
+            }
+        }
+    }
+    DisparityAccuracy {
+        density: matched as f64 / with_truth.max(1) as f64,
+        bad_or_missing: 1.0 - good as f64 / with_truth.max(1) as f64,
+        bad_among_matched: matched_bad as f64 / matched.max(1) as f64,
+    }
+}
+
+/// The grey image SGM matches (ITU-R BT.601 luma of the 8-bit RGB frame).
+pub fn grey(img: &sim::render::RgbImage) -> Result<GrayImage> {
     let data: Vec<u8> = img
         .data
         .chunks(3)
@@ -67,20 +102,7 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
     let disparity = matcher.compute(&left, &right)?;
     let sgm_ms = start.elapsed().as_secs_f64() * 1e3;
 
-    let (mut with_truth, mut matched, mut good, mut matched_bad) = (0usize, 0usize, 0usize, 0usize);
-    for (d, t) in disparity.data().iter().zip(&frame.disparity_px) {
-        if t.is_finite() {
-            with_truth += 1;
-            if d.is_finite() {
-                matched += 1;
-                if (d - t).abs() <= 2.0 {
-                    good += 1;
-                } else {
-                    matched_bad += 1;
-                }
-            }
-        }
-    }
+    let accuracy = disparity_accuracy(disparity.data(), &frame.disparity_px);
     let camera = RectifiedStereo {
         fx_px: rig.rectified.fx,
         fy_px: rig.rectified.fy,
@@ -140,9 +162,9 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
         height: h,
         render_ms,
         sgm_ms,
-        density: matched as f64 / with_truth.max(1) as f64,
-        bad_or_missing: 1.0 - good as f64 / with_truth.max(1) as f64,
-        bad_among_matched: matched_bad as f64 / matched.max(1) as f64,
+        density: accuracy.density,
+        bad_or_missing: accuracy.bad_or_missing,
+        bad_among_matched: accuracy.bad_among_matched,
         boundary_points: errors.len(),
         boundary_error_mean_mm: errors.iter().sum::<f64>() / n,
         boundary_error_max_mm: errors.iter().cloned().fold(0.0, f64::max),
