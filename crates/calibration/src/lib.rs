@@ -1,7 +1,9 @@
-//! Calibration for dissect. Today: calibration of the dVRK arms from fiducial-marker
-//! observations, fitting the seed paper's PoE model (twists plus a linear map of each joint
-//! reading) by nonlinear least squares, its evaluation against the nominal model, and the
-//! helper-frame chain to the camera. Camera, stereo and marker calibration follow (issue 4).
+//! Calibration for dissect:
+//! - [`arm`]: the dVRK arms from fiducial-marker observations, fitting the seed paper's PoE
+//!   model (twists plus a linear map of each joint reading) by nonlinear least squares, its
+//!   evaluation against the nominal model, and the helper-frame chain to the camera;
+//! - [`camera`]: chessboard detection, camera and stereo calibration, rectification;
+//! - [`aruco`]: ArUco marker detection, marker pose and pose averaging over frames.
 //!
 //! ```
 //! use calibration::arm::{fit::{fit_arm, FitOptions}, evaluate::evaluate, simulate::{simulate_sweeps, SweepSettings}};
