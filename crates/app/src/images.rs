@@ -54,10 +54,3 @@ pub fn write_pfm(path: &Path, width: usize, height: usize, values: &[f32]) -> Re
     stereo::write_pfm(path, &image)?;
     Ok(())
 }
-
-/// Reads an 8-bit RGB image (PNG or JPEG), naming the file on error.
-pub fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
-    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
-    let rgb = img.to_rgb8();
-    Ok((rgb.width() as usize, rgb.height() as usize, rgb.into_raw()))
-}

@@ -67,14 +67,9 @@ pub fn disparity_accuracy(estimate: &[f32], truth: &[f32]) -> DisparityAccuracy 
     }
 }
 
-/// The grey image SGM matches (ITU-R BT.601 luma of the 8-bit RGB frame).
+/// The grey image SGM matches (the stereo crate's BT.601 luma of the 8-bit RGB frame).
 pub fn grey(img: &sim::render::RgbImage) -> Result<GrayImage> {
-    let data: Vec<u8> = img
-        .data
-        .chunks(3)
-        .map(|p| ((p[0] as u32 * 77 + p[1] as u32 * 150 + p[2] as u32 * 29) >> 8) as u8)
-        .collect();
-    Ok(GrayImage::new(img.width, img.height, data)?)
+    Ok(stereo::RgbImage::new(img.width, img.height, img.data.clone())?.to_gray())
 }
 
 /// Runs the stereo stage on a simulated `kind` scene and writes its images into `out`.

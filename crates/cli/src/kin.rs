@@ -10,23 +10,43 @@ use serde::{Deserialize, Serialize};
 
 use crate::parse;
 
+/// Which arm model: the nominal dVRK model (tip frame as dVRK reports it) or a calibrated one.
+#[derive(clap::Args, Debug)]
+pub struct ModelArgs {
+    /// psm or ecm.
+    #[arg(long)]
+    arm: String,
+    /// PSM instrument: lnd, hook or fbf.
+    #[arg(long)]
+    tool: Option<String>,
+    /// A calibrated model (MODEL.json) instead of the nominal dVRK model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Working point in the tip frame, x,y,z metres (e.g. the hook's 0.002,-0.0035,0.015).
+    #[arg(long, allow_hyphen_values = true)]
+    tip_offset: Option<String>,
+}
+
+impl ModelArgs {
+    fn load(&self) -> Result<kinematics::PoeModel> {
+        Ok(parse::model(
+            &self.arm,
+            self.tool.as_deref(),
+            self.model.as_deref(),
+            self.tip_offset.as_deref(),
+        )?
+        .1)
+    }
+}
+
 #[derive(Subcommand, Debug)]
 pub enum KinCommand {
     /// Tip pose for joint values.
     ///
     /// Without --model and --tip-offset the tip frame is the one dVRK reports (measured_cp).
     Fk {
-        #[arg(long)]
-        arm: String,
-        /// PSM instrument: lnd, hook or fbf.
-        #[arg(long)]
-        tool: Option<String>,
-        /// A calibrated model (MODEL.json) instead of the nominal dVRK model.
-        #[arg(long)]
-        model: Option<PathBuf>,
-        /// Working point in the tip frame, x,y,z metres (e.g. the hook's 0.002,-0.0035,0.015).
-        #[arg(long, allow_hyphen_values = true)]
-        tip_offset: Option<String>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// Joint values q1,q2,... (rad; insertion in m).
         #[arg(long, allow_hyphen_values = true)]
         q: String,
@@ -39,14 +59,8 @@ pub enum KinCommand {
     /// One JSON line in, one out: {"position","rotation","seed"} -> {"q","converged","position_error_m",
     /// "rotation_error_rad"} or {"error":"unreachable",...}.
     Ik {
-        #[arg(long)]
-        arm: String,
-        #[arg(long)]
-        tool: Option<String>,
-        #[arg(long)]
-        model: Option<PathBuf>,
-        #[arg(long, allow_hyphen_values = true)]
-        tip_offset: Option<String>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// Input JSON lines.
         #[arg(long)]
         targets: PathBuf,
@@ -91,15 +105,8 @@ enum ResultLine {
 
 pub fn run(cmd: KinCommand) -> Result<()> {
     match cmd {
-        KinCommand::Fk {
-            arm,
-            tool,
-            model,
-            tip_offset,
-            q,
-            json,
-        } => {
-            let (_, m) = parse::model(&arm, tool.as_deref(), model.as_deref(), tip_offset.as_deref())?;
+        KinCommand::Fk { model, q, json } => {
+            let m = model.load()?;
             let q = parse::numbers(&q, "--q")?;
             m.check_q(&q).context("--q")?;
             let g = m.fk(&q);
@@ -119,16 +126,13 @@ pub fn run(cmd: KinCommand) -> Result<()> {
             Ok(())
         }
         KinCommand::Ik {
-            arm,
-            tool,
             model,
-            tip_offset,
             targets,
             out,
             position_only,
             min_shaft_end_mm,
         } => {
-            let (_, m) = parse::model(&arm, tool.as_deref(), model.as_deref(), tip_offset.as_deref())?;
+            let m = model.load()?;
             if !(min_shaft_end_mm.is_finite() && min_shaft_end_mm >= 0.0) {
                 bail!("--min-shaft-end-mm: {min_shaft_end_mm} must be a non-negative number");
             }

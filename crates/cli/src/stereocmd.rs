@@ -281,13 +281,9 @@ fn read_rgb(path: &Path) -> Result<image::RgbImage> {
         .to_rgb8())
 }
 
+/// The stereo crate's BT.601 luma, the same conversion everywhere SGM is fed.
 fn to_gray(img: &image::RgbImage) -> Result<stereo::GrayImage> {
-    let grey = image::DynamicImage::ImageRgb8(img.clone()).to_luma8();
-    Ok(stereo::GrayImage::new(
-        grey.width() as usize,
-        grey.height() as usize,
-        grey.into_raw(),
-    )?)
+    Ok(stereo::RgbImage::new(img.width() as usize, img.height() as usize, img.as_raw().clone())?.to_gray())
 }
 
 /// The rectified pinhole pair: focal length and principal point from P1, baseline from P2 (in

@@ -18,6 +18,26 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// A simulated liver frame (seed 2) of the given size rendered into `dir`.
+fn render_liver(dir: &std::path::Path, width: u32, height: u32) {
+    let (w, h) = (width.to_string(), height.to_string());
+    let o = dissect(&[
+        "sim",
+        "render",
+        "--scene",
+        "liver",
+        "--seed",
+        "2",
+        "--width",
+        &w,
+        "--height",
+        &h,
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dissect-cli-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -399,21 +419,7 @@ fn sim_render_writes_every_ground_truth_file() {
 #[test]
 fn stereo_match_on_a_simulated_pair() {
     let dir = scratch("match");
-    let o = dissect(&[
-        "sim",
-        "render",
-        "--scene",
-        "liver",
-        "--seed",
-        "2",
-        "--width",
-        "192",
-        "--height",
-        "160",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    render_liver(&dir, 192, 160);
     let (l, r) = (dir.join("left_rect.png"), dir.join("right_rect.png"));
     let out = dir.join("disp.pfm");
     let o = dissect(&[
@@ -440,21 +446,7 @@ fn stereo_match_on_a_simulated_pair() {
     assert!(std::fs::read(&out).unwrap().starts_with(b"Pf\n192 160\n"));
     // An image of another size, and a bad path count, are refused by name.
     let small = dir.join("small");
-    let o = dissect(&[
-        "sim",
-        "render",
-        "--scene",
-        "liver",
-        "--seed",
-        "2",
-        "--width",
-        "160",
-        "--height",
-        "128",
-        "--out",
-        small.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    render_liver(&small, 160, 128);
     let o = dissect(&[
         "stereo",
         "match",

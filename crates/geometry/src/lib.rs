@@ -29,7 +29,7 @@ mod quaternion;
 mod so3;
 mod twist;
 
-pub use pose::{nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
+pub use pose::{mean_pose, nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 pub use quaternion::{quaternion_from_rotation, rotation_angle_between};
 pub use so3::{hat, so3_exp, so3_log, tangent_basis};
 pub use twist::{product_of_exponentials, Adjoint, Twist};

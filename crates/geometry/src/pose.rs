@@ -196,6 +196,22 @@ pub fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
     u * d * v_t
 }
 
+/// Chordal mean of poses: mean position, and the rotation nearest to the mean rotation matrix
+/// (the L2 mean on SO(3), accurate for the tightly clustered poses of repeated measurements).
+/// The identity for no poses.
+pub fn mean_pose(poses: impl IntoIterator<Item = Pose>) -> Pose {
+    let (mut p, mut r, mut n) = (Vector3::zeros(), Matrix3::zeros(), 0usize);
+    for g in poses {
+        p += g.translation;
+        r += g.rotation;
+        n += 1;
+    }
+    if n == 0 {
+        return Pose::identity();
+    }
+    Pose::new(nearest_rotation(&(r / n as f64)), p / n as f64)
+}
+
 /// The seed paper's pose distance: `0.7 * |p1 - p2| + 0.3 * 2 acos(|Re(q1 * conj(q2))|)`,
 /// metres plus radians.
 pub fn pose_distance(a: &Pose, b: &Pose) -> f64 {
@@ -280,6 +296,25 @@ mod tests {
             assert!((back.rotation - g.rotation).norm() < 1e-12, "seed {s}");
             assert!((back.translation - g.translation).norm() < 1e-12, "seed {s}");
         }
+    }
+
+    #[test]
+    fn mean_pose_of_symmetric_perturbations_is_the_centre() {
+        let centre = sample_pose(0.4);
+        let d = 0.01;
+        let poses: Vec<Pose> = [-1.0, 1.0]
+            .iter()
+            .map(|s| {
+                Pose::new(
+                    so3_exp(&Vector3::new(0.0, s * d, 0.0)) * centre.rotation,
+                    centre.translation + Vector3::new(s * d, 0.0, 0.0),
+                )
+            })
+            .collect();
+        let m = mean_pose(poses);
+        assert!((m.translation - centre.translation).norm() < 1e-15);
+        assert!((m.rotation - centre.rotation).norm() < 1e-12);
+        assert_eq!(mean_pose(Vec::new()), Pose::identity());
     }
 
     #[test]

@@ -176,14 +176,6 @@ impl Setup {
     pub fn g_wc(&self) -> Pose {
         self.ecm.g_wb * self.ecm.true_model.fk(&self.ecm.q) * g_ec(self.baseline_m)
     }
-
-    /// The instruments to draw, from the PSM's true kinematics.
-    pub fn instruments(&self) -> Vec<Instrument> {
-        self.psm
-            .iter()
-            .filter_map(|(kind, arm, jaw)| Instrument::from_arm(*kind, &arm.true_model, &arm.q, &arm.g_wb, *jaw))
-            .collect()
-    }
 }
 
 /// A slow periodic displacement of the whole tissue (off by default), so that later work can

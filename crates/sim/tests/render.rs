@@ -207,7 +207,7 @@ fn raw_views_need_rectification() {
 
 #[test]
 fn energy_marks_the_tissue_only_where_the_tip_touched_with_energy_on() {
-    use devices::{Arm, Clock, EnergyMode, EnergySwitch, StereoCamera};
+    use devices::{Arm, EnergyMode, EnergySwitch, StereoCamera};
     let mut world = world(SceneKind::Liver, 9, Some(InstrumentKind::Pch));
     let before = world.camera.render_now();
     // The tip hovers 2-8 mm above the tissue: energy on there marks nothing.
@@ -265,7 +265,6 @@ fn energy_marks_the_tissue_only_where_the_tip_touched_with_energy_on() {
     let (u, v) = world.camera.rig().project_rectified(&p);
     let (u, v) = (u.round() as usize, v.round() as usize);
     let w = world.camera.rig().width;
-    let _ = Clock::now_s(&world.clock);
     // Compare albedo-driven brightness next to the tip (the instrument itself may cover it).
     let mut darker = 0;
     let mut compared = 0;

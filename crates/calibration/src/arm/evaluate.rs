@@ -88,27 +88,14 @@ pub fn register_nominal(
         })
         .collect();
     let rotation = kabsch(&dirs);
+    // Both dVRK arms start with two revolute joints whose axes meet at the RCM.
     let rcm = |m: &PoeModel| {
-        closest_point(
-            m.twists[0].axis_point(),
-            m.twists[0].w,
-            m.twists[1].axis_point(),
-            m.twists[1].w,
-        )
+        m.rcm_point()
+            .ok_or_else(|| CalibrationError::Insufficient("the arm model has no remote centre of motion".into()))
     };
-    let translation = rcm(calibrated) - rotation * rcm(&nominal);
+    let translation = rcm(calibrated)? - rotation * rcm(&nominal)?;
     let mut g_rb = Pose::new(rotation, translation);
-    let mean = |g_rb: &Pose| -> Pose {
-        let (mut p, mut r) = (Vector3::zeros(), Matrix3::zeros());
-        for s in samples {
-            let g = (g_rb * &chain.fk(&s.q)).inv_mul(&s.g_rt);
-            p += g.translation;
-            r += g.rotation;
-        }
-        let n = samples.len().max(1) as f64;
-        Pose::new(nearest_rotation(&(r / n)), p / n)
-    };
-    let mut g_dt = mean(&g_rb);
+    let mut g_dt = geometry::mean_pose(samples.iter().map(|s| (g_rb * chain.fk(&s.q)).inv_mul(&s.g_rt)));
 
     // Gauss-Newton on 12 parameters: left perturbation of g_rb, right perturbation of g_dt.
     let residuals = |g_rb: &Pose, g_dt: &Pose| -> DVector<f64> {
@@ -157,18 +144,6 @@ pub fn register_nominal(
         g_rb,
         g_dt,
     })
-}
-
-fn closest_point(pa: Vector3<f64>, da: Vector3<f64>, pb: Vector3<f64>, db: Vector3<f64>) -> Vector3<f64> {
-    let (da, db) = (da.normalize(), db.normalize());
-    let r = pa - pb;
-    let ab = da.dot(&db);
-    let denom = 1.0 - ab * ab;
-    if denom.abs() < 1e-12 {
-        return pa;
-    }
-    let s = (ab * db.dot(&r) - da.dot(&r)) / denom;
-    pa + da * s
 }
 
 /// The evaluation table.

@@ -22,9 +22,9 @@
 
 use std::time::Instant;
 
-use geometry::{nearest_rotation, tangent_basis, Pose, Twist, Vector3, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
+use geometry::{mean_pose, tangent_basis, Pose, Twist, Vector3, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 use kinematics::{JointKind, PoeModel};
-use nalgebra::{DMatrix, DVector, Matrix3, Vector6};
+use nalgebra::{DMatrix, DVector, Vector6};
 use rayon::prelude::*;
 
 use crate::arm::dataset::{Dataset, Sample};
@@ -145,17 +145,6 @@ fn init_joint(
         JointKind::Prismatic => Twist::new(v / alpha, Vector3::zeros()),
     };
     Ok((twist, alpha))
-}
-
-/// Chordal mean of poses: mean position, rotation nearest to the mean matrix.
-fn mean_pose(poses: impl Iterator<Item = Pose>) -> Pose {
-    let (mut p, mut r, mut n) = (Vector3::zeros(), Matrix3::zeros(), 0.0);
-    for g in poses {
-        p += g.translation;
-        r += g.rotation;
-        n += 1.0;
-    }
-    Pose::new(nearest_rotation(&(r / n)), p / n)
 }
 
 /// The PoE product without `g_0` (the joints' motion).

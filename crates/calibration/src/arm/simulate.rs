@@ -6,9 +6,8 @@
 //! beta) produces the poses, and the base and tip markers are placed arbitrarily, not aligned
 //! with dVRK's frames. Held-out random motions (all joints at once) are recorded the same way.
 
-use geometry::{nearest_rotation, so3_exp, Pose, Vector3};
+use geometry::{mean_pose, so3_exp, Pose, Vector3};
 use kinematics::{calibration_sweep_ranges, perturbed_model, ArmKind, Perturbation, PsmTool};
-use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
@@ -72,16 +71,14 @@ fn random_pose<R: Rng + ?Sized>(rng: &mut R, reach_m: f64) -> Pose {
 fn measure<R: Rng + ?Sized>(g: &Pose, settings: &SweepSettings, rng: &mut R) -> Pose {
     let pos = Normal::new(0.0, settings.noise_mm * 1e-3).expect("finite noise");
     let rot = Normal::new(0.0, settings.noise_deg.to_radians()).expect("finite noise");
-    let frames = settings.frames_averaged.max(1);
-    let mut p_sum = Vector3::zeros();
-    let mut r_sum = Matrix3::zeros();
-    for _ in 0..frames {
-        let dp = Vector3::new(pos.sample(rng), pos.sample(rng), pos.sample(rng));
-        let dr = Vector3::new(rot.sample(rng), rot.sample(rng), rot.sample(rng));
-        p_sum += g.translation + dp;
-        r_sum += g.rotation * so3_exp(&dr);
-    }
-    Pose::new(nearest_rotation(&(r_sum / frames as f64)), p_sum / frames as f64)
+    let frames: Vec<Pose> = (0..settings.frames_averaged.max(1))
+        .map(|_| {
+            let dp = Vector3::new(pos.sample(rng), pos.sample(rng), pos.sample(rng));
+            let dr = Vector3::new(rot.sample(rng), rot.sample(rng), rot.sample(rng));
+            Pose::new(g.rotation * so3_exp(&dr), g.translation + dp)
+        })
+        .collect();
+    mean_pose(frames)
 }
 
 /// Readings of the sweeps: joint i from its minimum to its maximum with the others at zero.
