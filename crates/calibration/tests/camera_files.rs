@@ -108,3 +108,34 @@ fn camera_info_has_the_ros_layout() {
         .unwrap();
     assert!(proj.contains("-1.7") && proj.contains("e3"), "{proj}");
 }
+
+#[test]
+fn one_reader_serves_the_calibration_and_the_marker_camera() {
+    use calibration::aruco::MarkerCamera;
+    use calibration::camera::parse_camera_yaml;
+    let p = Path::new("tutorial_camera_params.yml");
+    let file = parse_camera_yaml(TUTORIAL, p).unwrap();
+    assert_eq!(file.distortion, vec![0.0995485, -0.206384, 0.00754589, 0.00336531, 0.0]);
+    let model = parse_opencv_yaml(TUTORIAL, p).unwrap();
+    let marker = MarkerCamera::from_opencv_yaml(TUTORIAL, "tutorial_camera_params.yml").unwrap();
+    assert_eq!(model.camera_matrix, file.camera_matrix);
+    assert_eq!((marker.fx, marker.cy), (file.camera_matrix[(0, 0)], file.camera_matrix[(1, 2)]));
+    assert_eq!(marker.distortion[..5], model.distortion);
+    // Our own ROS camera_info output reads back through the same reader, size included.
+    let mut cam = CameraModel::pinhole(640, 480, 500.0, 501.0, 320.0, 240.0);
+    cam.distortion = [-0.2, 0.05, 0.001, -0.002, 0.01];
+    let eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let proj = [[510.0, 0.0, 330.0, 0.0], [0.0, 510.0, 242.0, 0.0], [0.0, 0.0, 1.0, 0.0]];
+    let yaml = camera_info_yaml("left", &cam, &eye, &proj);
+    let back = parse_opencv_yaml(&yaml, Path::new("left.yaml")).unwrap();
+    assert_eq!(back.to_model((1, 1)), cam);
+    let marker = MarkerCamera::from_opencv_yaml(&yaml, "left.yaml").unwrap();
+    assert_eq!(marker.distortion[..5], cam.distortion);
+    // Rational coefficients: the marker camera takes them, the five-coefficient model refuses.
+    let rational = TUTORIAL
+        .replace("rows: 5", "rows: 8")
+        .replace("0.00336531, 0 ]", "0.00336531, 0, 0.01, 0, 0 ]");
+    assert_eq!(MarkerCamera::from_opencv_yaml(&rational, "r.yml").unwrap().distortion[5], 0.01);
+    let e = parse_opencv_yaml(&rational, Path::new("r.yml")).unwrap_err().to_string();
+    assert!(e.contains("beyond k3"), "{e}");
+}

@@ -1,8 +1,11 @@
-//! A pinhole camera with OpenCV's distortion model, and a minimal reader of OpenCV FileStorage
-//! YAML camera files (`camera_matrix`, `distortion_coefficients` as `!!opencv-matrix`).
+//! A pinhole camera with OpenCV's distortion model (up to eight coefficients), read from OpenCV
+//! FileStorage or ROS camera_info YAML by the crate's camera-file reader
+//! ([`crate::camera::io::parse_camera_yaml`]).
 
-use std::collections::HashMap;
 use std::path::Path;
+
+use crate::camera::io::parse_camera_yaml;
+use crate::camera::CameraError;
 
 use nalgebra::{Matrix2, Matrix3, Vector2};
 
@@ -131,7 +134,8 @@ impl MarkerCamera {
         [p.x, p.y]
     }
 
-    /// Reads an OpenCV FileStorage YAML camera file.
+    /// Reads an OpenCV FileStorage YAML camera file (or ROS camera_info YAML) with the crate's
+    /// one camera-file reader, [`crate::camera::io::parse_camera_yaml`].
     pub fn from_opencv_yaml_file(path: &Path) -> Result<Self, MarkerError> {
         let text = std::fs::read_to_string(path).map_err(|source| MarkerError::Io {
             path: path.display().to_string(),
@@ -142,120 +146,18 @@ impl MarkerCamera {
 
     /// Parses the text of an OpenCV FileStorage YAML camera file (or a ROS camera_info YAML
     /// file, which has the same `camera_matrix` and `distortion_coefficients` entries without
-    /// the `!!opencv-matrix` tag); `path` names it in errors.
+    /// the `!!opencv-matrix` tag); `path` names it in errors. 0, 4, 5 or 8 distortion
+    /// coefficients.
     pub fn from_opencv_yaml(text: &str, path: &str) -> Result<Self, MarkerError> {
-        let mats = parse_opencv_matrices(text, path)?;
         let bad = |field: &str, message: String| MarkerError::BadCamera {
             path: path.to_string(),
             field: field.to_string(),
             message,
         };
-        let k = mats
-            .get("camera_matrix")
-            .ok_or_else(|| bad("camera_matrix", "missing".into()))?;
-        if (k.rows, k.cols) != (3, 3) {
-            return Err(bad("camera_matrix", format!("is {}x{}, expected 3x3", k.rows, k.cols)));
-        }
-        let km = Matrix3::from_row_slice(&k.data);
-        let d = match mats.get("distortion_coefficients") {
-            Some(d) => d.data.clone(),
-            None => Vec::new(),
-        };
-        Self::from_matrix(&km, &d).map_err(|e| bad("camera", e.to_string()))
+        let file = parse_camera_yaml(text, Path::new(path)).map_err(|e| match e {
+            CameraError::Parse { field, message, .. } => bad(&field, message),
+            other => bad("(file)", other.to_string()),
+        })?;
+        Self::from_matrix(&file.camera_matrix, &file.distortion).map_err(|e| bad("camera", e.to_string()))
     }
-}
-
-/// A matrix read from a FileStorage file.
-#[derive(Clone, Debug, PartialEq)]
-pub(crate) struct OpenCvMatrix {
-    pub rows: usize,
-    pub cols: usize,
-    pub data: Vec<f64>,
-}
-
-/// Reads every top-level `name: !!opencv-matrix` entry (with `rows`, `cols`, `dt`, `data`), and
-/// untagged top-level mappings with `rows`, `cols` and `data` (as in ROS camera_info YAML).
-pub(crate) fn parse_opencv_matrices(text: &str, path: &str) -> Result<HashMap<String, OpenCvMatrix>, MarkerError> {
-    let bad = |field: &str, message: String| MarkerError::BadCamera {
-        path: path.to_string(),
-        field: field.to_string(),
-        message,
-    };
-    let mut out = HashMap::new();
-    let lines: Vec<&str> = text.lines().collect();
-    let mut i = 0;
-    while i < lines.len() {
-        let line = lines[i];
-        i += 1;
-        let trimmed = line.trim();
-        if trimmed.is_empty() || trimmed.starts_with('%') || trimmed.starts_with('#') || trimmed == "---" {
-            continue;
-        }
-        let indented = line.starts_with(' ') || line.starts_with('\t');
-        let Some((key, rest)) = trimmed.split_once(':') else {
-            continue;
-        };
-        let tagged = rest.trim() == "!!opencv-matrix";
-        // Untagged block mappings with rows/cols/data are matrices too (ROS camera_info YAML).
-        if indented || !(tagged || rest.trim().is_empty()) {
-            continue;
-        }
-        let name = key.trim().to_string();
-        let (mut rows, mut cols, mut data): (Option<usize>, Option<usize>, Option<Vec<f64>>) = (None, None, None);
-        while i < lines.len() && (lines[i].starts_with(' ') || lines[i].starts_with('\t') || lines[i].trim().is_empty())
-        {
-            let l = lines[i].trim();
-            i += 1;
-            let Some((k, v)) = l.split_once(':') else { continue };
-            let v = v.trim();
-            match k.trim() {
-                "rows" => {
-                    rows = Some(
-                        v.parse()
-                            .map_err(|_| bad(&format!("{name}.rows"), format!("{v:?} is not a count")))?,
-                    )
-                }
-                "cols" => {
-                    cols = Some(
-                        v.parse()
-                            .map_err(|_| bad(&format!("{name}.cols"), format!("{v:?} is not a count")))?,
-                    )
-                }
-                "data" => {
-                    let mut s = v.to_string();
-                    while !s.contains(']') && i < lines.len() {
-                        s.push(' ');
-                        s.push_str(lines[i].trim());
-                        i += 1;
-                    }
-                    let inner = s.trim().trim_start_matches('[').split(']').next().unwrap_or("");
-                    let vals: Result<Vec<f64>, _> = inner
-                        .split(',')
-                        .map(str::trim)
-                        .filter(|t| !t.is_empty())
-                        .map(|t| t.parse::<f64>())
-                        .collect();
-                    data =
-                        Some(vals.map_err(|_| {
-                            bad(&format!("{name}.data"), format!("[{inner}] is not a list of numbers"))
-                        })?);
-                }
-                _ => {}
-            }
-        }
-        if !tagged && (rows.is_none() || cols.is_none() || data.is_none()) {
-            continue;
-        }
-        let rows = rows.ok_or_else(|| bad(&format!("{name}.rows"), "missing".into()))?;
-        let cols = cols.ok_or_else(|| bad(&format!("{name}.cols"), "missing".into()))?;
-        let data = data.ok_or_else(|| bad(&format!("{name}.data"), "missing".into()))?;
-        if data.len() != rows * cols {
-            return Err(bad(
-                &format!("{name}.data"),
-                format!("{} values for {rows}x{cols}", data.len()),
-            ));
-        }
-        out.insert(name, OpenCvMatrix { rows, cols, data });
-    }
-    Ok(out)
 }

@@ -202,61 +202,60 @@ impl OpencvCamera {
     }
 }
 
-/// Reads `camera_matrix` and `distortion_coefficients` (`!!opencv-matrix` nodes) and, if
-/// present, `image_width`/`image_height` from an OpenCV FileStorage YAML file.
-pub fn read_opencv_yaml(path: &Path) -> Result<OpencvCamera, CameraError> {
-    let text = std::fs::read_to_string(path).map_err(|e| CameraError::io(path, e))?;
-    parse_opencv_yaml(&text, path)
+/// A camera file as written: the camera matrix, every distortion coefficient the file lists
+/// (none when it has no `distortion_coefficients`), and the image size when it gives one.
+///
+/// This is the one reader of camera YAML files in the crate: [`parse_opencv_yaml`] (the
+/// calibration's five-coefficient [`CameraModel`]) and
+/// [`crate::aruco::MarkerCamera::from_opencv_yaml`] (up to eight coefficients) are built on it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraFile {
+    pub camera_matrix: Matrix3<f64>,
+    /// In OpenCV's order `k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]]`.
+    pub distortion: Vec<f64>,
+    /// `image_width`/`image_height` when the file has them.
+    pub image_size: Option<(u32, u32)>,
 }
 
-/// [`read_opencv_yaml`] on text; `path` names the source in errors.
-pub fn parse_opencv_yaml(text: &str, path: &Path) -> Result<OpencvCamera, CameraError> {
+/// Reads a camera YAML file with [`parse_camera_yaml`].
+pub fn read_camera_yaml(path: &Path) -> Result<CameraFile, CameraError> {
+    let text = std::fs::read_to_string(path).map_err(|e| CameraError::io(path, e))?;
+    parse_camera_yaml(&text, path)
+}
+
+/// Parses the text of an OpenCV FileStorage YAML camera file (`%YAML` header, `camera_matrix`
+/// and `distortion_coefficients` as `!!opencv-matrix` nodes) or of a ROS `camera_info` YAML
+/// file (the same entries as untagged `rows`/`cols`/`data` mappings, no header); `path` names
+/// the source in errors. Checks shapes and that every value is a finite number, not what the
+/// values mean (see the two camera types for that).
+pub fn parse_camera_yaml(text: &str, path: &Path) -> Result<CameraFile, CameraError> {
     let err = |field: &str, message: String| CameraError::Parse {
         path: path.to_path_buf(),
         field: field.into(),
         message,
     };
-    if !text.trim_start().starts_with("%YAML") {
+    let mats = parse_matrices(text, path)?;
+    if mats.iter().any(|m| m.tagged) && !text.trim_start().starts_with("%YAML") {
         return Err(err(
             "(file)",
-            "not an OpenCV FileStorage YAML file (no %YAML header)".into(),
+            "has !!opencv-matrix nodes but is not an OpenCV FileStorage YAML file (no %YAML header)".into(),
         ));
     }
-    let k = matrix_node(text, "camera_matrix").map_err(|m| err("camera_matrix", m))?;
-    if (k.0, k.1) != (3, 3) {
-        return Err(err("camera_matrix", format!("is {}x{}, expected 3x3", k.0, k.1)));
+    let get = |name: &str| mats.iter().find(|m| m.name == name);
+    let k = get("camera_matrix").ok_or_else(|| err("camera_matrix", "missing".into()))?;
+    if (k.rows, k.cols) != (3, 3) {
+        return Err(err("camera_matrix", format!("is {}x{}, expected 3x3", k.rows, k.cols)));
     }
-    let d = matrix_node(text, "distortion_coefficients").map_err(|m| err("distortion_coefficients", m))?;
-    let n = d.2.len();
-    if !(n == 4 || n == 5 || n == 8 || n == 12 || n == 14) {
-        return Err(err(
-            "distortion_coefficients",
-            format!("has {n} values, expected 4, 5, 8, 12 or 14"),
-        ));
-    }
-    if d.2.iter().skip(5).any(|v| *v != 0.0) {
-        return Err(err(
-            "distortion_coefficients",
-            "rational/thin-prism terms (beyond k3) are not supported".into(),
-        ));
-    }
-    let mut dist = [0.0; 5];
-    for (i, v) in d.2.iter().take(5).enumerate() {
-        dist[i] = *v;
-    }
-    let km = Matrix3::from_row_slice(&k.2);
-    let model_check = CameraModel {
-        width: 1,
-        height: 1,
-        fx: km[(0, 0)],
-        fy: km[(1, 1)],
-        cx: km[(0, 2)],
-        cy: km[(1, 2)],
-        distortion: dist,
+    let distortion = match get("distortion_coefficients") {
+        None => Vec::new(),
+        Some(d) if d.rows == 1 || d.cols == 1 => d.data.clone(),
+        Some(d) => {
+            return Err(err(
+                "distortion_coefficients",
+                format!("is {}x{}, expected a row or a column", d.rows, d.cols),
+            ))
+        }
     };
-    model_check
-        .validate("camera")
-        .map_err(|e| err("camera_matrix", e.to_string()))?;
     let scalar = |key: &str| -> Result<Option<u32>, CameraError> {
         match scalar_value(text, key) {
             None => Ok(None),
@@ -270,10 +269,64 @@ pub fn parse_opencv_yaml(text: &str, path: &Path) -> Result<OpencvCamera, Camera
         (Some(w), Some(h)) if w > 0 && h > 0 => Some((w, h)),
         _ => None,
     };
+    Ok(CameraFile {
+        camera_matrix: Matrix3::from_row_slice(&k.data),
+        distortion,
+        image_size,
+    })
+}
+
+/// Reads `camera_matrix` and `distortion_coefficients` and, if present,
+/// `image_width`/`image_height` from an OpenCV FileStorage YAML file (or ROS camera_info YAML),
+/// for the calibration's five-coefficient model.
+pub fn read_opencv_yaml(path: &Path) -> Result<OpencvCamera, CameraError> {
+    let text = std::fs::read_to_string(path).map_err(|e| CameraError::io(path, e))?;
+    parse_opencv_yaml(&text, path)
+}
+
+/// [`read_opencv_yaml`] on text; `path` names the source in errors. Needs 4, 5, 8, 12 or 14
+/// distortion coefficients, all zero beyond k3 (no distortion entry means none).
+pub fn parse_opencv_yaml(text: &str, path: &Path) -> Result<OpencvCamera, CameraError> {
+    let err = |field: &str, message: String| CameraError::Parse {
+        path: path.to_path_buf(),
+        field: field.into(),
+        message,
+    };
+    let file = parse_camera_yaml(text, path)?;
+    let n = file.distortion.len();
+    if !(n == 0 || n == 4 || n == 5 || n == 8 || n == 12 || n == 14) {
+        return Err(err(
+            "distortion_coefficients",
+            format!("has {n} values, expected 4, 5, 8, 12 or 14"),
+        ));
+    }
+    if file.distortion.iter().skip(5).any(|v| *v != 0.0) {
+        return Err(err(
+            "distortion_coefficients",
+            "rational/thin-prism terms (beyond k3) are not supported".into(),
+        ));
+    }
+    let mut dist = [0.0; 5];
+    for (i, v) in file.distortion.iter().take(5).enumerate() {
+        dist[i] = *v;
+    }
+    let km = file.camera_matrix;
+    let model_check = CameraModel {
+        width: 1,
+        height: 1,
+        fx: km[(0, 0)],
+        fy: km[(1, 1)],
+        cx: km[(0, 2)],
+        cy: km[(1, 2)],
+        distortion: dist,
+    };
+    model_check
+        .validate("camera")
+        .map_err(|e| err("camera_matrix", e.to_string()))?;
     Ok(OpencvCamera {
         camera_matrix: km,
         distortion: dist,
-        image_size,
+        image_size: file.image_size,
     })
 }
 
@@ -285,59 +338,103 @@ fn scalar_value<'a>(text: &'a str, key: &str) -> Option<&'a str> {
     })
 }
 
-/// Parses a top-level `key: !!opencv-matrix` node into (rows, cols, data).
-fn matrix_node(text: &str, key: &str) -> Result<(usize, usize, Vec<f64>), String> {
-    let start = text
-        .lines()
-        .scan(0usize, |off, l| {
-            let here = *off;
-            *off += l.len() + 1;
-            Some((here, l))
-        })
-        .find(|(_, l)| {
-            l.strip_prefix(key)
-                .and_then(|r| r.trim_start().strip_prefix(':'))
-                .is_some()
-        })
-        .map(|(o, _)| o)
-        .ok_or_else(|| "missing".to_string())?;
-    let body = &text[start..];
-    let header = body.lines().next().unwrap_or("");
-    if !header.contains("!!opencv-matrix") {
-        return Err("not an !!opencv-matrix node".into());
-    }
-    // The node ends at the next top-level key.
-    let mut node = String::new();
-    for (i, l) in body.lines().enumerate() {
-        if i > 0 && !l.is_empty() && !l.starts_with(char::is_whitespace) {
-            break;
-        }
-        node.push_str(l);
-        node.push('\n');
-    }
-    let field = |name: &str| -> Result<usize, String> {
-        let pos = node.find(&format!("{name}:")).ok_or_else(|| format!("no {name}"))?;
-        let rest = &node[pos + name.len() + 1..];
-        let val: String = rest.trim_start().chars().take_while(|c| c.is_ascii_digit()).collect();
-        val.parse().map_err(|_| format!("{name} is not an integer"))
+/// A matrix node of a camera file.
+struct MatrixNode {
+    name: String,
+    /// Written as `!!opencv-matrix` (FileStorage) rather than as a plain mapping (ROS).
+    tagged: bool,
+    rows: usize,
+    cols: usize,
+    data: Vec<f64>,
+}
+
+/// Every top-level `name: !!opencv-matrix` node (with `rows`, `cols`, `data`, and `dt`, which
+/// is ignored) and every untagged top-level mapping with `rows`, `cols` and `data` (ROS
+/// camera_info YAML). A `data` list may run over several lines.
+fn parse_matrices(text: &str, path: &Path) -> Result<Vec<MatrixNode>, CameraError> {
+    let bad = |field: &str, message: String| CameraError::Parse {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        message,
     };
-    let rows = field("rows")?;
-    let cols = field("cols")?;
-    let dpos = node.find("data:").ok_or("no data")?;
-    let open = node[dpos..].find('[').ok_or("data is not a [list]")? + dpos;
-    let close = node[open..].find(']').ok_or("data list is not closed")? + open;
-    let data: Result<Vec<f64>, String> = node[open + 1..close]
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<f64>().map_err(|_| format!("{s:?} is not a number")))
-        .collect();
-    let data = data?;
-    if data.len() != rows * cols {
-        return Err(format!("has {} values, rows x cols = {}", data.len(), rows * cols));
+    let indented = |l: &str| l.starts_with(' ') || l.starts_with('\t');
+    let mut out = Vec::new();
+    let lines: Vec<&str> = text.lines().collect();
+    let mut i = 0;
+    while i < lines.len() {
+        let line = lines[i];
+        i += 1;
+        let trimmed = line.trim();
+        if trimmed.is_empty() || trimmed.starts_with('%') || trimmed.starts_with('#') || trimmed == "---" {
+            continue;
+        }
+        let Some((key, rest)) = trimmed.split_once(':') else {
+            continue;
+        };
+        let tagged = rest.trim() == "!!opencv-matrix";
+        if indented(line) || !(tagged || rest.trim().is_empty()) {
+            continue;
+        }
+        let name = key.trim().to_string();
+        let (mut rows, mut cols, mut data): (Option<usize>, Option<usize>, Option<Vec<f64>>) = (None, None, None);
+        while i < lines.len() && (indented(lines[i]) || lines[i].trim().is_empty()) {
+            let l = lines[i].trim();
+            i += 1;
+            let Some((k, v)) = l.split_once(':') else { continue };
+            let v = v.trim();
+            let count = |what: &str| -> Result<usize, CameraError> {
+                v.parse()
+                    .map_err(|_| bad(&format!("{name}.{what}"), format!("{v:?} is not a count")))
+            };
+            match k.trim() {
+                "rows" => rows = Some(count("rows")?),
+                "cols" => cols = Some(count("cols")?),
+                "data" => {
+                    let field = format!("{name}.data");
+                    let mut s = v.to_string();
+                    while !s.contains(']') && i < lines.len() && indented(lines[i]) {
+                        s.push(' ');
+                        s.push_str(lines[i].trim());
+                        i += 1;
+                    }
+                    let inner = s
+                        .trim()
+                        .strip_prefix('[')
+                        .ok_or_else(|| bad(&field, "is not a [list]".into()))?;
+                    let (inner, _) = inner
+                        .split_once(']')
+                        .ok_or_else(|| bad(&field, "list is not closed".into()))?;
+                    let vals: Vec<f64> = inner
+                        .split(',')
+                        .map(str::trim)
+                        .filter(|t| !t.is_empty())
+                        .map(|t| t.parse::<f64>().ok().filter(|x| x.is_finite()))
+                        .collect::<Option<_>>()
+                        .ok_or_else(|| bad(&field, format!("[{inner}] is not a list of finite numbers")))?;
+                    data = Some(vals);
+                }
+                _ => {}
+            }
+        }
+        if !tagged && (rows.is_none() || cols.is_none() || data.is_none()) {
+            continue;
+        }
+        let rows = rows.ok_or_else(|| bad(&format!("{name}.rows"), "missing".into()))?;
+        let cols = cols.ok_or_else(|| bad(&format!("{name}.cols"), "missing".into()))?;
+        let data = data.ok_or_else(|| bad(&format!("{name}.data"), "missing".into()))?;
+        if data.len() != rows * cols {
+            return Err(bad(
+                &format!("{name}.data"),
+                format!("{} values for {rows}x{cols}", data.len()),
+            ));
+        }
+        out.push(MatrixNode {
+            name,
+            tagged,
+            rows,
+            cols,
+            data,
+        });
     }
-    if data.iter().any(|v| !v.is_finite()) {
-        return Err("values must be finite".into());
-    }
-    Ok((rows, cols, data))
+    Ok(out)
 }

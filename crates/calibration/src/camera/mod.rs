@@ -41,7 +41,7 @@ pub mod zhang;
 
 pub use chessboard::{find_chessboard, load_gray, refine_corners, BoardSize, ChessboardOptions};
 pub use error::CameraError;
-pub use io::{read_opencv_yaml, OpencvCamera};
+pub use io::{parse_camera_yaml, read_camera_yaml, read_opencv_yaml, CameraFile, OpencvCamera};
 pub use model::CameraModel;
 pub use rectify::{rectify_pair, rectify_points, Rectification, RectifyOptions, RemapTable, Roi, StereoRectification};
 pub use stereo::{
