@@ -374,6 +374,18 @@ fn files_round_trip_and_bad_files_are_rejected() {
     broken.save_json(&bad).unwrap();
     let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
     assert!(e.contains("rotation"), "{e}");
+    // The unit's name, when given, travels with the file; an empty one is refused.
+    assert_eq!(back.unit, None);
+    assert_eq!(cal.length_unit(), "unit of the board square (square = 1)");
+    let mut named = cal.clone();
+    named.unit = Some("mm".into());
+    named.save_json(&bad).unwrap();
+    let back = StereoCalibration::load_json(&bad).unwrap();
+    assert_eq!((back.unit.as_deref(), back.length_unit().as_str()), (Some("mm"), "mm"));
+    named.unit = Some(" ".into());
+    named.save_json(&bad).unwrap();
+    let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
+    assert!(e.contains("unit"), "{e}");
     let mut broken = cal.clone();
     broken.left.fx = -1.0;
     broken.save_json(&bad).unwrap();

@@ -26,6 +26,10 @@ pub enum StereoCommand {
         /// Square side, in the unit the baseline should come out in.
         #[arg(long)]
         square: f64,
+        /// Name of the unit of --square (e.g. mm, m), recorded in the calibration so that
+        /// point clouds can say what their coordinates are in.
+        #[arg(long)]
+        unit: Option<String>,
         #[arg(long)]
         out: PathBuf,
         /// Also write ROS camera_info YAML for left and right into this folder.
@@ -48,10 +52,20 @@ pub enum StereoCommand {
     },
     /// Rectify, match and triangulate a raw pair into a coloured PLY point cloud.
     ///
-    /// Points are in the left rectified camera frame C, in the calibration's length unit.
+    /// Points are in the left rectified camera frame C, in the calibration's length unit (its
+    /// --unit, or that of its --square when it has none) times --scale; the PLY header names
+    /// the unit.
     Cloud {
         #[arg(long)]
         calib: PathBuf,
+        /// Multiply the coordinates by this factor (e.g. 0.001 for a calibration in mm and a
+        /// cloud in metres); needs --unit.
+        #[arg(long, default_value_t = 1.0)]
+        scale: f64,
+        /// Name of the unit the scaled coordinates are in (e.g. m); with --scale 1 it overrides
+        /// the calibration's unit name.
+        #[arg(long)]
+        unit: Option<String>,
         #[arg(long)]
         left: PathBuf,
         #[arg(long)]
@@ -105,12 +119,16 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             right,
             board,
             square,
+            unit,
             out,
             camera_info,
             json,
         } => {
             if !(square.is_finite() && square > 0.0) {
                 bail!("--square: {square} must be a positive number");
+            }
+            if let Some(u) = &unit {
+                check_unit(u)?;
             }
             let board = BoardSize::parse(&board).with_context(|| format!("--board '{board}'"))?;
             let (lefts, rights) = (glob(&left, "--left")?, glob(&right, "--right")?);
@@ -128,6 +146,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 square,
                 &StereoOptions::default(),
             )?;
+            let calib = StereoCalibration { unit, ..calib };
             calib.save_json(&out)?;
             if let Some(dir) = camera_info {
                 calib.write_camera_info(&dir)?;
@@ -154,13 +173,26 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
         }
         StereoCommand::Cloud {
             calib,
+            scale,
+            unit,
             left,
             right,
             num_disp,
             min_disp,
             out,
         } => {
+            if !(scale.is_finite() && scale > 0.0) {
+                bail!("--scale: {scale} must be a positive number");
+            }
+            if let Some(u) = &unit {
+                check_unit(u)?;
+            }
             let calib = StereoCalibration::load_json(&calib)?;
+            let length_unit = match unit {
+                Some(u) => u,
+                None if scale == 1.0 => calib.length_unit(),
+                None => bail!("--scale {scale} needs --unit to name the unit the scaled points are in"),
+            };
             let rect = Rectification::new(&calib)?;
             let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
             let (gl, gr) = (to_gray(&l)?, to_gray(&r)?);
@@ -170,12 +202,20 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 ..SgmParams::default()
             };
             let disparity = SgmMatcher::new(params)?.compute(&gl, &gr)?;
-            let camera = rectified_camera(&rect)?;
+            let mut camera = rectified_camera(&rect)?;
+            // Points scale with the baseline.
+            camera.baseline_m *= scale;
             let points = stereo::reconstruct(&disparity, &camera)?;
             let colours = stereo::RgbImage::new(l.width() as usize, l.height() as usize, l.into_raw())?;
-            stereo::write_ply(&out, &points, Some(&colours), stereo::PlyFormat::BinaryLittleEndian)?;
+            stereo::write_ply(
+                &out,
+                &points,
+                Some(&colours),
+                stereo::PlyFormat::BinaryLittleEndian,
+                &length_unit,
+            )?;
             eprintln!(
-                "{:.1}% of pixels triangulated; point cloud written to {}",
+                "{:.1}% of pixels triangulated; point cloud ({length_unit}) written to {}",
                 100.0 * disparity.density(),
                 out.display()
             );
@@ -279,6 +319,14 @@ fn read_rgb(path: &Path) -> Result<image::RgbImage> {
     Ok(image::open(path)
         .with_context(|| format!("cannot read image {}", path.display()))?
         .to_rgb8())
+}
+
+/// A unit name must be one non-empty line (it goes into file headers).
+fn check_unit(unit: &str) -> Result<()> {
+    if unit.trim().is_empty() || unit.contains(['\n', '\r']) {
+        bail!("--unit: {unit:?} must be a non-empty single line");
+    }
+    Ok(())
 }
 
 /// The stereo crate's BT.601 luma, the same conversion everywhere SGM is fed.

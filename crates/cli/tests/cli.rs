@@ -618,7 +618,80 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
         ply.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(std::fs::read(&ply).unwrap().starts_with(b"ply\n"));
+    let header = |path: &std::path::Path| -> String {
+        let bytes = std::fs::read(path).unwrap();
+        let end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap();
+        String::from_utf8(bytes[..end].to_vec()).unwrap()
+    };
+    // Mean depth over the cloud (binary: x y z float, r g b uchar per vertex).
+    let mean_z = |path: &std::path::Path| -> f64 {
+        let bytes = std::fs::read(path).unwrap();
+        let pos = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+        let zs: Vec<f64> = bytes[pos..]
+            .chunks_exact(15)
+            .map(|v| f32::from_le_bytes(v[8..12].try_into().unwrap()) as f64)
+            .collect();
+        zs.iter().sum::<f64>() / zs.len() as f64
+    };
+    // Calibrated with --square 1 and no --unit: the header says what the unit is, not metres.
+    let h = header(&ply);
+    assert!(h.starts_with("ply\n"));
+    assert!(
+        h.contains("comment frame C (left rectified camera), unit: unit of the board square (square = 1)\n"),
+        "{h}"
+    );
+    assert!(!h.contains("metre"), "{h}");
+    let z_squares = mean_z(&ply);
+    // A calibration that names its unit (squares of 30 mm), and a cloud scaled to metres.
+    let calib_mm = dir.join("calib_mm.json");
+    let o = dissect(&[
+        "stereo",
+        "calibrate",
+        "--left",
+        &left,
+        "--right",
+        &right,
+        "--board",
+        "9x6",
+        "--square",
+        "30",
+        "--unit",
+        "mm",
+        "--out",
+        calib_mm.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cloud = |extra: &[&str], out: &std::path::Path| {
+        let mut args = vec![
+            "stereo",
+            "cloud",
+            "--calib",
+            calib_mm.to_str().unwrap(),
+            "--left",
+            l.to_str().unwrap(),
+            "--right",
+            r.to_str().unwrap(),
+            "--num-disp",
+            "64",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        dissect(&args)
+    };
+    let (ply_mm, ply_m) = (dir.join("cloud_mm.ply"), dir.join("cloud_m.ply"));
+    let o = cloud(&[], &ply_mm);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(header(&ply_mm).contains("unit: mm\n"), "{}", header(&ply_mm));
+    let o = cloud(&["--scale", "0.001", "--unit", "m"], &ply_m);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(header(&ply_m).contains("unit: m\n"), "{}", header(&ply_m));
+    let (z_mm, z_m) = (mean_z(&ply_mm), mean_z(&ply_m));
+    assert!((z_mm / z_squares / 30.0 - 1.0).abs() < 0.01, "{z_mm} mm vs {z_squares} squares");
+    assert!((z_m * 1000.0 / z_mm - 1.0).abs() < 1e-5, "{z_m} m vs {z_mm} mm");
+    // Scaling without naming the result is refused.
+    let o = cloud(&["--scale", "0.001"], &ply_m);
+    assert!(!o.status.success() && stderr(&o).contains("--unit"), "{}", stderr(&o));
     // Unequal globs and a bad board are refused by name.
     let o = dissect(&[
         "stereo",

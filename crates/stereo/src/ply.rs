@@ -1,4 +1,5 @@
-//! PLY point cloud export (frame C, metres), written to a temp file then renamed.
+//! PLY point cloud export (frame C, in the unit of the reconstruction's baseline, which the
+//! header names), written to a temp file then renamed.
 
 use crate::error::{Result, StereoError};
 use crate::image::RgbImage;
@@ -17,13 +18,23 @@ pub enum PlyFormat {
 }
 
 /// Writes the known points of `points`, coloured from `colours` (the left image) if given.
+/// `length_unit` names the unit of the coordinates (that of the baseline the points were
+/// triangulated with, e.g. `"m"`, `"mm"`, or `"board squares"`); the header records it as
+/// `comment frame C (left rectified camera), unit: <length_unit>`. It must be one line.
 pub fn write_ply(
     path: impl AsRef<Path>,
     points: &PointImage,
     colours: Option<&RgbImage>,
     format: PlyFormat,
+    length_unit: &str,
 ) -> Result<()> {
     let path = path.as_ref();
+    if length_unit.trim().is_empty() || length_unit.contains(['\n', '\r']) {
+        return Err(crate::error::invalid(
+            "length_unit",
+            format!("{length_unit:?} must be a non-empty single line"),
+        ));
+    }
     if let Some(c) = colours {
         if c.size() != (points.width(), points.height()) {
             return Err(StereoError::SizeMismatch {
@@ -44,7 +55,7 @@ pub fn write_ply(
         PlyFormat::BinaryLittleEndian => "format binary_little_endian 1.0\n",
         PlyFormat::Ascii => "format ascii 1.0\n",
     });
-    header.push_str("comment frame C (left rectified camera), metres\n");
+    let _ = writeln!(header, "comment frame C (left rectified camera), unit: {}", length_unit.trim());
     let _ = writeln!(header, "element vertex {}", known.len());
     header.push_str("property float x\nproperty float y\nproperty float z\n");
     if colours.is_some() {

@@ -12,7 +12,8 @@ pub struct RectifiedStereo {
     pub fy_px: f64,
     pub cx_px: f64,
     pub cy_px: f64,
-    /// Distance between the two optical centres, metres.
+    /// Distance between the two optical centres, metres by convention; points come out in
+    /// whatever length unit it is given in.
     pub baseline_m: f64,
     /// `cx_right - cx_left` in pixels (Middlebury `doffs`), added to the disparity before
     /// triangulating; 0 when both views share the principal point.

@@ -112,13 +112,14 @@ fn ply_binary_and_ascii_hold_the_known_points() {
     let colours = RgbImage::new(7, 5, (0..7 * 5 * 3).map(|i| i as u8).collect()).unwrap();
 
     let bin = dir.join("c.ply");
-    write_ply(&bin, &pts, Some(&colours), PlyFormat::BinaryLittleEndian).unwrap();
+    write_ply(&bin, &pts, Some(&colours), PlyFormat::BinaryLittleEndian, "m").unwrap();
     let bytes = std::fs::read(&bin).unwrap();
     let end = b"end_header\n";
     let pos = bytes.windows(end.len()).position(|w| w == end).unwrap() + end.len();
     let header = std::str::from_utf8(&bytes[..pos]).unwrap();
     assert!(header.contains(&format!("element vertex {known}\n")));
     assert!(header.contains("format binary_little_endian 1.0"));
+    assert!(header.contains("comment frame C (left rectified camera), unit: m\n"), "{header}");
     assert_eq!(bytes.len() - pos, known * 15);
     // First vertex equals the first known point.
     let first = pts.points().iter().flatten().next().unwrap();
@@ -126,17 +127,25 @@ fn ply_binary_and_ascii_hold_the_known_points() {
     assert_eq!(x, first[0]);
 
     let ascii = dir.join("c_ascii.ply");
-    write_ply(&ascii, &pts, None, PlyFormat::Ascii).unwrap();
+    write_ply(&ascii, &pts, None, PlyFormat::Ascii, "board squares").unwrap();
     let text = std::fs::read_to_string(&ascii).unwrap();
+    assert!(text.contains("unit: board squares\n"), "{text}");
     let body: Vec<&str> = text.split("end_header\n").nth(1).unwrap().lines().collect();
     assert_eq!(body.len(), known);
     assert_eq!(body[0].split(' ').count(), 3);
 
     let wrong = RgbImage::new(6, 5, vec![0; 6 * 5 * 3]).unwrap();
     assert!(matches!(
-        write_ply(dir.join("x.ply"), &pts, Some(&wrong), PlyFormat::Ascii),
+        write_ply(dir.join("x.ply"), &pts, Some(&wrong), PlyFormat::Ascii, "m"),
         Err(StereoError::SizeMismatch { .. })
     ));
+    // The unit goes into the header: one non-empty line.
+    for unit in ["", "m\nend_header"] {
+        assert!(matches!(
+            write_ply(dir.join("x.ply"), &pts, None, PlyFormat::Ascii, unit),
+            Err(StereoError::InvalidParameter { name: "length_unit", .. })
+        ));
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

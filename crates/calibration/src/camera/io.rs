@@ -90,6 +90,11 @@ impl StereoCalibration {
                 format!("{} is not a positive length", c.square),
             ));
         }
+        if let Some(u) = &c.unit {
+            if u.trim().is_empty() || u.contains(['\n', '\r']) {
+                return Err(parse("calibration.unit", format!("{u:?} is not a unit name")));
+            }
+        }
         c.left
             .validate("left")
             .map_err(|e| parse("calibration.left", e.to_string()))?;

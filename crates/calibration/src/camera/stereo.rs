@@ -33,7 +33,13 @@ pub struct StereoOptions {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StereoCalibration {
     pub board: BoardSize,
+    /// Side of a board square, in the calibration's length unit.
     pub square: f64,
+    /// Name of that length unit (`"mm"`, `"m"`, ...) when the user gave one; `None` means
+    /// "the unit `square` was given in", unnamed. T, the baseline, Q and everything
+    /// triangulated with them are in this unit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unit: Option<String>,
     pub left: CameraModel,
     pub right: CameraModel,
     /// OpenCV's R, row-major: `p_right = R p_left + T`.
@@ -75,6 +81,15 @@ impl StereoCalibration {
     /// Distance between the optical centres, in square units.
     pub fn baseline(&self) -> f64 {
         self.t().norm()
+    }
+
+    /// The length unit of T, the baseline and triangulated points, in words: the unit's name
+    /// if the calibration has one, else `"unit of the board square (square = S)"`.
+    pub fn length_unit(&self) -> String {
+        match &self.unit {
+            Some(u) => u.clone(),
+            None => format!("unit of the board square (square = {})", self.square),
+        }
     }
 
     /// The figures the CLI prints (`--json`).
@@ -308,6 +323,7 @@ pub fn calibrate_stereo_points(
         return Ok(StereoCalibration {
             board,
             square,
+            unit: None,
             left: cl.camera.clone(),
             right: cr.camera.clone(),
             rotation: mat_rows(&g_rl.rotation),
