@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
-//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--num-disp N] [--min-disp N] [--uniq N] [--lr N|none] [--speckle N] [--no-median]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--num-disp N] [--min-disp N] [--uniq N] [--lr N|none] [--speckle N] [--speckle-range PX] [--no-median]
 //!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill | --fill-too] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
@@ -75,6 +75,7 @@ fn parse() -> Result<Args, String> {
                 a.params.lr_max_diff_px = if v == "none" { None } else { Some(num(v)? as u32) };
             }
             "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
+            "--speckle-range" => a.params.speckle_range_px = num(val()?)? as f32,
             "--no-median" => a.params.median = false,
             "--prefilter" => a.params.prefilter = Some(BilateralParams::default()),
             "--bilateral" => {
@@ -175,6 +176,20 @@ fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
             100.0 * acc.bad_fraction,
             100.0 * acc.density,
             100.0 * acc.bad_fraction_of_filled
+        );
+        // Where the misses are: pixels the right view cannot see (occluded, from the ground
+        // truth) versus the rest.
+        let occluded = stereo::occlusion_mask(&gt);
+        let visible: Vec<bool> = occluded.iter().map(|o| !o).collect();
+        let nonocc = stereo::evaluate_where(&disp, &gt, &visible, 2.0)?;
+        let occ = stereo::evaluate_where(&disp, &gt, &occluded, 2.0)?;
+        println!(
+            "  occluded {:.2}% of gt pixels ({:.1}% of them invalid); non-occluded: bad2 {:.2}% at density {:.2}% ({:.2}% bad among filled)",
+            100.0 * occ.gt_pixels as f64 / acc.gt_pixels as f64,
+            100.0 * (1.0 - occ.density),
+            100.0 * nonocc.bad_fraction,
+            100.0 * nonocc.density,
+            100.0 * nonocc.bad_fraction_of_filled
         );
         if let Some(cpu) = cpu_ms {
             println!("  cpu ms per frame (all threads): {cpu:.1}");

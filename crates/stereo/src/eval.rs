@@ -71,3 +71,73 @@ pub fn load_middlebury_gt(path: impl AsRef<Path>, width: usize, height: usize) -
     }
     Disparity::new(width, height, data)
 }
+
+/// Pixels of the left view that the right view cannot see, from the left ground truth: pixel
+/// `x` of a row (disparity `d`) is occluded when some known pixel further right, `x2 > x` with
+/// disparity `d2`, lands on or left of it in the right view (`x2 - d2 <= x - d`: the two
+/// meet or swap order, so a nearer surface hides it; a surface merely squeezed, as a slanted
+/// one whose disparity grows by half a pixel per pixel, stays visible), or when it falls outside the right image (`x - d < -0.5`, the
+/// band along the left border). Pixels without ground truth are never occluded here.
+pub fn occlusion_mask(gt: &Disparity) -> Vec<bool> {
+    let (w, h) = gt.size();
+    let mut mask = vec![false; w * h];
+    for (row, out) in gt.data().chunks_exact(w.max(1)).zip(mask.chunks_exact_mut(w.max(1))).take(h) {
+        let mut leftmost = f32::INFINITY;
+        for x in (0..w).rev() {
+            let d = row[x];
+            if !d.is_finite() {
+                continue;
+            }
+            let xr = x as f32 - d;
+            out[x] = leftmost <= xr || xr < -0.5;
+            leftmost = leftmost.min(xr);
+        }
+    }
+    mask
+}
+
+/// [`evaluate`] restricted to the pixels where `include` is true (e.g. the non-occluded ones,
+/// `!occlusion_mask(gt)`, Middlebury's "nonocc" figure).
+pub fn evaluate_where(disp: &Disparity, gt: &Disparity, include: &[bool], threshold_px: f32) -> Result<Accuracy> {
+    if include.len() != gt.data().len() {
+        return Err(StereoError::SizeMismatch {
+            left: gt.size(),
+            right: (include.len(), 1),
+        });
+    }
+    let masked: Vec<f32> = gt
+        .data()
+        .iter()
+        .zip(include)
+        .map(|(&g, &keep)| if keep { g } else { f32::INFINITY })
+        .collect();
+    let (w, h) = gt.size();
+    evaluate(disp, &Disparity::new(w, h, masked)?, threshold_px)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_near_strip_hides_the_background_to_its_left() {
+        // Background at disparity 2, a near strip (disparity 6) at x = 10..14: in the right view
+        // the strip moves 4 px further left than the background and covers x = 6..10; pixels
+        // 0 and 1 fall outside the right image.
+        let w = 20;
+        let row: Vec<f32> = (0..w).map(|x| if (10..14).contains(&x) { 6.0 } else { 2.0 }).collect();
+        let gt = Disparity::new(w, 1, row).unwrap();
+        let occ: Vec<usize> = occlusion_mask(&gt)
+            .iter()
+            .enumerate()
+            .filter(|(_, o)| **o)
+            .map(|(x, _)| x)
+            .collect();
+        assert_eq!(occ, vec![0, 1, 6, 7, 8, 9]);
+        let all = vec![true; w];
+        let acc = evaluate_where(&gt, &gt, &all, 1.0).unwrap();
+        assert_eq!((acc.gt_pixels, acc.bad_fraction), (20, 0.0));
+        let nonocc: Vec<bool> = occlusion_mask(&gt).iter().map(|o| !o).collect();
+        assert_eq!(evaluate_where(&gt, &gt, &nonocc, 1.0).unwrap().gt_pixels, 14);
+    }
+}

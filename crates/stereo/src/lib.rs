@@ -58,7 +58,13 @@
 //! on the same pair at 640x480. Most of our invalid pixels have no true match at all: at
 //! 640x480 the 8-path default leaves 16.0 % of ground-truth pixels invalid, and 11.3 points of
 //! those are pixels the right camera cannot see (4.5 % fall outside its view, the rest are
-//! occluded), hence the effect of `fill_invalid`. Run
+//! occluded), hence the effect of `fill_invalid`. At half size the same split
+//! ([`occlusion_mask`], [`evaluate_where`]): 14.1 % of ground-truth pixels are unobservable and
+//! the default leaves 87.6 % of them invalid, while the visible ones score 4.9 % missing-or-bad
+//! (95.9 % dense, 0.8 % bad among filled). So the 15 % target is out of reach for any setting
+//! that leaves unobservable pixels invalid: loosening every check reaches 15.6 % at three times
+//! the error among matched pixels. The default stays conservative (invalid = no evidence, as
+//! the 3D window sampling wants) and `fill_invalid` is the setting that meets the target. Run
 //! `bench/compare_sgm.sh` for speed and accuracy next to OpenCV on the same machine.
 //!
 //! Prefilter: the seed paper smooths both views with a bilateral filter before SGM. On Aloe
@@ -85,7 +91,7 @@ mod simd;
 pub use bilateral::{bilateral_filter, BilateralParams};
 pub use disparity::Disparity;
 pub use error::{Result, StereoError};
-pub use eval::{evaluate, load_middlebury_gt, Accuracy};
+pub use eval::{evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy};
 pub use image::{load_gray, load_gray_pair, load_rgb, save_gray_png, save_rgb_png, GrayImage, RgbImage};
 pub use pfm::{read_pfm, write_pfm};
 pub use ply::{write_ply, PlyFormat};

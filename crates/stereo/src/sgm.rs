@@ -75,7 +75,11 @@ pub struct SgmParams {
     pub speckle_range_px: f32,
     /// Fill invalid pixels along each row with the smaller (farther) of the nearest valid
     /// disparities on either side: occlusions take the background's depth. Off by default
-    /// because downstream 3D sampling prefers "unknown" over "guessed".
+    /// because downstream 3D sampling prefers "unknown" over "guessed". Measured on Aloe (half
+    /// size, 128 disparities): 17.1 % missing-or-bad off, 4.45 % on. Off cannot reach the 15 %
+    /// target: 14.1 % of the ground-truth pixels are not visible in the right view
+    /// ([`crate::occlusion_mask`]) and the default rightly leaves 87.6 % of them invalid; see
+    /// `tests/aloe.rs`.
     pub fill_invalid: bool,
     /// Bilateral prefilter applied to both views before the census transform.
     pub prefilter: Option<BilateralParams>,

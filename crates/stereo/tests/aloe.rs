@@ -2,9 +2,26 @@
 //!
 //! Figure of merit: of all pixels with ground truth, the share missing or off by more than
 //! 2 px. OpenCV StereoSGBM scores 32.6 % on this pair (640x480); the brief's target is 15 %.
+//!
+//! Why the default (invalid marking on, no fill) scores 17.1 % and no conservative setting can
+//! score 15 %: 14.1 % of the ground-truth pixels are not visible in the right view at all
+//! (occluded by a nearer leaf, or left of the right image's border; [`stereo::occlusion_mask`]).
+//! A matcher that marks what it cannot observe as invalid counts every one of them as
+//! "missing", so it needs the remaining 85.9 % almost perfect (under 1 % missing or bad) to
+//! reach 15 %. The default leaves 87.6 % of the unobservable pixels invalid and gets the visible
+//! ones 95.9 % dense with 0.8 % bad among those matched (4.9 % missing or bad). Loosening every
+//! check (uniqueness 0, left-right 4 px, no speckle filter; P2 200, scale 16) reaches only 15.6 %, by
+//! giving 31 % of the unobservable pixels (mostly wrong) values and tripling the error among
+//! matched pixels (4.6 %); the reference SGM's 15.0 % at 98.6 % density likewise guesses in
+//! occlusions. Filling invalid pixels with the background disparity (`fill_invalid`, CLI
+//! `--fill`) is the configuration that meets the target: 4.45 %, 100 % dense.
+//! `cargo run --release -p dissect-stereo --example sgm_compare -- --size half --only 8 [flags]`
+//! prints these splits for any setting.
 
 use std::path::PathBuf;
-use stereo::{evaluate, load_gray, load_middlebury_gt, Accuracy, GrayImage, PathMode, SgmParams};
+use stereo::{
+    evaluate, evaluate_where, load_gray, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams,
+};
 
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -53,11 +70,31 @@ fn eight_paths_with_fill_beats_target() {
 
 #[test]
 fn eight_paths_without_fill_marks_unreliable_pixels_invalid() {
-    // Measured 17.1 % missing-or-bad at 84.1 % density; 1.4 % bad among filled pixels.
-    let acc = run(SgmParams::default());
-    assert!(acc.bad_fraction <= 0.18, "{acc:?}");
-    assert!(acc.density >= 0.83, "{acc:?}");
-    assert!(acc.bad_fraction_of_filled <= 0.02, "{acc:?}");
+    // The default. Measured 17.10 % missing-or-bad at 84.1 % density; 1.43 % bad among
+    // filled pixels. Of the 14.1 % of ground-truth pixels the right view cannot see, 87.6 %
+    // are left invalid; the visible ones score 4.88 % missing-or-bad at 95.9 % density
+    // (0.79 % bad among filled).
+    let (l, r, gt) = half_size_pair();
+    let disp = stereo::compute_disparity(&l, &r, &SgmParams::default()).expect("sgm");
+    let acc = evaluate(&disp, &gt, 2.0).unwrap();
+    let hidden = occlusion_mask(&gt);
+    let visible: Vec<bool> = hidden.iter().map(|h| !h).collect();
+    let occ = evaluate_where(&disp, &gt, &hidden, 2.0).unwrap();
+    let vis = evaluate_where(&disp, &gt, &visible, 2.0).unwrap();
+    let hidden_share = occ.gt_pixels as f64 / acc.gt_pixels as f64;
+    eprintln!("default -> {acc:?}\n  unobservable {hidden_share:.4}: {occ:?}\n  visible: {vis:?}");
+    assert!(acc.bad_fraction <= 0.1725, "measured 17.10 %: {acc:?}");
+    assert!(acc.density >= 0.835, "{acc:?}");
+    assert!(acc.bad_fraction_of_filled <= 0.016, "{acc:?}");
+    // The floor any conservative matcher faces: these pixels have no match to find, so
+    // marking them all invalid alone costs 14.1 % of the 15 % allowed.
+    assert!((0.135..0.145).contains(&hidden_share), "{hidden_share}");
+    // Invalid marking means something: most unobservable pixels are invalid, most visible
+    // ones are matched, and matched ones are right.
+    assert!(occ.density <= 0.135, "{occ:?}");
+    assert!(vis.bad_fraction <= 0.052, "{vis:?}");
+    assert!(vis.density >= 0.955, "{vis:?}");
+    assert!(vis.bad_fraction_of_filled <= 0.01, "{vis:?}");
 }
 
 #[test]
