@@ -110,6 +110,140 @@ fn calibration_maths_reproduce_opencv_on_its_corners() {
     assert!((cal.rectification.focal_px() - 538.805).abs() < 0.01);
 }
 
+/// Our corners of every view, in our row-major order (right views as found, not yet aligned
+/// with the left ones).
+fn our_corners() -> &'static (Corners, Corners) {
+    static C: OnceLock<(Corners, Corners)> = OnceLock::new();
+    C.get_or_init(|| {
+        let (lp, rp) = pair_paths();
+        let opts = ChessboardOptions::default();
+        let find = |p: &PathBuf| find_chessboard(&load_gray(p).unwrap(), board(), &opts, "view").unwrap();
+        (lp.iter().map(find).collect(), rp.iter().map(find).collect())
+    })
+}
+
+/// `cv`'s corners put in the order of `ours` (each of ours takes the nearest of OpenCV's).
+fn in_our_order(cv: &Corners, ours: &Corners) -> Corners {
+    cv.iter()
+        .zip(ours)
+        .map(|(c, o)| {
+            o.iter()
+                .map(|p| *c.iter().min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm())).unwrap())
+                .collect()
+        })
+        .collect()
+}
+
+/// Per-corner reprojection residuals (px) of a set of views under its own calibration.
+fn own_fit_residuals(views: &Corners) -> Vec<Vec<f64>> {
+    let object = board().object_points(1.0);
+    let options = calibration::camera::CalibrationOptions {
+        outlier_median_factor: None,
+        ..Default::default()
+    };
+    let cal = calibration::camera::calibrate_camera(&object, views, 640, 480, &options).unwrap();
+    views
+        .iter()
+        .zip(&cal.poses)
+        .map(|(v, g)| {
+            v.iter()
+                .zip(&object)
+                .map(|(p, x)| (cal.camera.project(&(g.rotation * x + g.translation)).unwrap() - p).norm())
+                .collect()
+        })
+        .collect()
+}
+
+/// Why our baseline is 0.5 % below OpenCV's 3.345 squares: OpenCV's figure rests on 26 of its
+/// 1404 corners, all on the board's outermost columns, that sit 1-6 px from where the image
+/// puts them. The evidence, each measured here (`examples/corner_study.rs` prints more):
+/// - the two corner sets agree to 0.05-0.27 px (mean per view) everywhere else;
+/// - under its own calibration each of those OpenCV corners misses its reprojection by
+///   0.3-4.8 px, where ours at the same corners miss by at most 0.45 px;
+/// - our refinement started at OpenCV's position returns to our corner (< 0.01 px) for most of
+///   them: OpenCV's positions are not where the gradient-orthogonality criterion (the one
+///   `cornerSubPix` also solves) is met;
+/// - OpenCV's corners with just those 26 replaced by ours give our baseline (3.328), not 3.345.
+///   Our baseline does not depend on how we refine: half windows 3 to 7, or no refinement at
+///   all (calib-targets' own corners), all give 3.3277-3.3287.
+///
+/// So the 0.3 % target against 3.345 cannot be met honestly; what is met is agreement with
+/// OpenCV's maths on OpenCV's corners (`calibration_maths_reproduce_opencv_on_its_corners`) and,
+/// here, agreement within 0.3 % with OpenCV's corners once their misplaced ones are corrected.
+#[test]
+fn opencv_baseline_rests_on_its_misplaced_edge_corners() {
+    let (ol, or) = our_corners();
+    let (cl, cr) = opencv_corners();
+    let (cl, cr) = (in_our_order(&cl, ol), in_our_order(&cr, or));
+    let mut disputed = Vec::new(); // (side, view, corner)
+    for (side, c, o) in [(0, &cl, ol), (1, &cr, or)] {
+        for v in 0..13 {
+            let d: Vec<f64> = c[v].iter().zip(&o[v]).map(|(a, b)| (a - b).norm()).collect();
+            let mean = d.iter().sum::<f64>() / 54.0;
+            assert!(mean < 0.6, "side {side} view {v}: mean {mean}");
+            disputed.extend(d.iter().enumerate().filter(|(_, x)| **x > 1.0).map(|(k, _)| (side, v, k)));
+        }
+    }
+    eprintln!("{} corners more than 1 px apart: {disputed:?}", disputed.len());
+    assert!((20..=32).contains(&disputed.len()), "{}", disputed.len());
+    assert!(disputed.iter().all(|(_, _, k)| k % 9 == 0 || k % 9 == 8), "outermost columns only");
+
+    let res = [
+        (own_fit_residuals(&cl), own_fit_residuals(ol)),
+        (own_fit_residuals(&cr), own_fit_residuals(or)),
+    ];
+    let (mut cv_sum, mut our_sum, mut our_max) = (0.0, 0.0, 0f64);
+    for &(side, v, k) in &disputed {
+        cv_sum += res[side].0[v][k];
+        our_sum += res[side].1[v][k];
+        our_max = our_max.max(res[side].1[v][k]);
+    }
+    let n = disputed.len() as f64;
+    eprintln!(
+        "their own-fit residuals there: OpenCV's mean {:.2} px, ours mean {:.2} px (max {our_max:.2})",
+        cv_sum / n,
+        our_sum / n
+    );
+    assert!(cv_sum > 5.0 * our_sum, "{cv_sum} vs {our_sum}");
+    assert!(our_max < 0.5, "{our_max}");
+
+    let (lp, rp) = pair_paths();
+    let mut home = 0;
+    for &(side, v, k) in &disputed {
+        let (img, start, ours) = match side {
+            0 => (load_gray(&lp[v]).unwrap(), cl[v][k], ol[v][k]),
+            _ => (load_gray(&rp[v]).unwrap(), cr[v][k], or[v][k]),
+        };
+        let mut q = [start];
+        calibration::camera::refine_corners(&img, &mut q, 5, 40, 0.001);
+        if (q[0] - ours).norm() < 0.01 {
+            home += 1;
+        }
+    }
+    eprintln!("{home} of {} return to our corner from OpenCV's", disputed.len());
+    assert!(home * 4 >= disputed.len() * 3, "{home}");
+
+    let fixed = |c: &Corners, o: &Corners, side: usize| -> Corners {
+        let mut c = c.clone();
+        for &(s, v, k) in &disputed {
+            if s == side {
+                c[v][k] = o[v][k];
+            }
+        }
+        c
+    };
+    let mut options = StereoOptions::default();
+    options.calibration.outlier_median_factor = None;
+    let corrected = calibrate_stereo_points(board(), 1.0, &fixed(&cl, ol, 0), &fixed(&cr, or, 1), 640, 480, &options)
+        .unwrap()
+        .baseline();
+    let ours = calibration().baseline();
+    eprintln!("baseline: OpenCV 3.345, OpenCV with those corners corrected {corrected:.4}, ours {ours:.4}");
+    assert!(!within(corrected, OPENCV_BASELINE, 0.003), "{corrected}");
+    assert!(within(ours, corrected, 0.003), "{ours} vs {corrected}");
+    assert!(within(ours, corrected, 0.001), "measured 3.3281 vs 3.3283: {ours} vs {corrected}");
+}
+
 #[test]
 fn end_to_end_figures_on_the_real_set() {
     let cal = calibration();
@@ -124,8 +258,10 @@ fn end_to_end_figures_on_the_real_set() {
     assert!(cal.rms_right_px <= OPENCV_RMS_RIGHT * 1.02, "{}", cal.rms_right_px);
     assert!(cal.rms_stereo_px <= OPENCV_RMS_STEREO * 1.02, "{}", cal.rms_stereo_px);
     assert!(cal.rms_stereo_px < 0.3, "{}", cal.rms_stereo_px);
-    // The baseline differs from OpenCV's by about 0.5%, the effect of those corners.
+    // The baseline is 0.5 % below OpenCV's 3.345, the effect of OpenCV's misplaced edge
+    // corners (see `opencv_baseline_rests_on_its_misplaced_edge_corners`); measured 3.3281.
     assert!(within(cal.baseline(), OPENCV_BASELINE, 0.01), "{}", cal.baseline());
+    assert!((cal.baseline() - 3.3281).abs() < 0.002, "{}", cal.baseline());
     assert!(cal.t().x < 0.0, "right camera sits to the right of the left one");
     assert!(
         cal.per_pair_rms_px.iter().all(|e| *e < 0.5),

@@ -12,11 +12,22 @@
 //! stereo set: fed OpenCV's own corners, [`calibrate_stereo_points`] reproduces OpenCV's
 //! figures (RMS 0.408 / 0.458 / 0.447 px, baseline 3.3449 squares) to 1e-5; the rectifying
 //! rotations agree to 1e-15, the rectified principal point to 0.1 px (OpenCV undistorts the
-//! image corners approximately there) and the remap tables exactly for the same R and P. Our
-//! corners are more precise than OpenCV's (`cornerSubPix` pulls some corners next to the
-//! board's edge off by 1-6 px), so end to end the RMS errors are about half of OpenCV's
-//! (0.194 / 0.204 / 0.214 px) and the baseline 3.328 squares (0.5% below OpenCV's; 3.341
-//! with OpenCV's worst pair dropped).
+//! image corners approximately there) and the remap tables exactly for the same R and P.
+//!
+//! End to end (our corners) the figures differ from OpenCV's, and the difference is OpenCV's
+//! corners, not ours: RMS 0.194 / 0.204 / 0.214 px, about half of OpenCV's 0.408 / 0.458 /
+//! 0.447 (the "within 2 %" target is met from below: a better fit, not a different one), and
+//! baseline 3.3281 squares, 0.5 % below OpenCV's 3.345. The two corner sets agree to a few
+//! hundredths of a pixel except at 26 of 1404 corners, all on the board's outermost columns,
+//! where OpenCV's sit 1-6 px away; under OpenCV's own calibration those corners miss their
+//! reprojection by 2.2 px on average (ours there: 0.22 px, at most 0.44), our refinement
+//! started at OpenCV's position returns to our corner for 22 of them, and OpenCV's corners with
+//! just those 26 replaced by ours calibrate to a baseline of 3.3283, ours within 0.01 %. Our
+//! baseline is the same whatever the refinement window (half 3-7 px) and even without
+//! refinement (calib-targets' corners): 3.3277-3.3287. OpenCV's 3.345 thus rests on its
+//! misplaced corners; the 0.3 % target against it is not met, by choice of the more accurate
+//! corners. `tests/camera_stereo.rs` (`opencv_baseline_rests_on_its_misplaced_edge_corners`)
+//! checks each of these facts, and `examples/corner_study.rs` prints them in full.
 //!
 //! ```
 //! use calibration::camera::CameraModel;
