@@ -229,6 +229,32 @@ pub fn rectified_dy(name: &str, l: &Corners, r: &Corners) {
     let rect = &cal.rectification;
     if name == "ours" {
         println!("stereo per-pair rms px: {:.3?}", cal.per_pair_rms_px);
+        // Each pair's own relative pose (from the two single-camera board poses) against the
+        // common R, T: a pair whose board moved between the two exposures stands out.
+        let obj = b.object_points(1.0);
+        let o = CalibrationOptions {
+            outlier_median_factor: None,
+            ..CalibrationOptions::default()
+        };
+        let right_aligned: Corners = (0..l.len())
+            .map(|v| {
+                let dy = |a: &[Vector2<f64>], b: &[Vector2<f64>]| a.iter().zip(b).map(|(p, q)| (p.y - q.y).abs()).sum::<f64>();
+                let rev: Vec<_> = r[v].iter().rev().copied().collect();
+                if dy(&l[v], &rev) < dy(&l[v], &r[v]) { rev } else { r[v].clone() }
+            })
+            .collect();
+        let cl = calibrate_camera(&obj, l, 640, 480, &o).unwrap();
+        let cr = calibrate_camera(&obj, &right_aligned, 640, 480, &o).unwrap();
+        let g = cal.g_rl();
+        for v in 0..l.len() {
+            let gv = cr.poses[v].compose(&cl.poses[v].inverse());
+            let angle = geometry::so3_log(&(g.rotation.transpose() * gv.rotation)).norm().to_degrees();
+            println!(
+                "  pair {:02}: own relative pose vs common: rotation {angle:.3} deg, translation {:.4} squares",
+                IDS[v],
+                (gv.translation - g.translation).norm()
+            );
+        }
     }
     let mut all = Vec::new();
     for v in 0..l.len() {
@@ -257,11 +283,12 @@ pub fn rectified_dy(name: &str, l: &Corners, r: &Corners) {
     all.sort_by(|a, b| b.0.total_cmp(&a.0));
     let worst: Vec<String> = all
         .iter()
-        .take(6)
+        .take_while(|x| x.0 > 0.5)
+        .take(12)
         .map(|(d, id, k)| format!("{id:02}#{k}(r{} c{}) {d:.2}", k / 9, k % 9))
         .collect();
     println!(
-        "{name:<44} rectified |dy| rms {rms:.3} px, {:.1}% < 0.5 px, worst {}",
+        "{name:<44} rectified |dy| rms {rms:.3} px, {:.1}% < 0.5 px, above 0.5 px: {}",
         100.0 * below,
         worst.join(", ")
     );

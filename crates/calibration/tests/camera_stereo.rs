@@ -342,11 +342,20 @@ fn rectification_makes_epipolar_lines_horizontal() {
         all_dy.iter().sum::<f64>() / n as f64,
         below * 100.0
     );
-    // The corners themselves are noisy (0.2 px RMS in each image), so single corners can
-    // reach 0.6-0.7 px; the epipolar geometry is judged by the bulk and the mean.
-    assert!(rms < 0.25, "{rms}");
-    assert!(below > 0.98, "{below}");
-    assert!(worst < 1.0, "{worst}");
+    // Measured: rms 0.172 px, 98.9 % of the 702 matched corners below 0.5 px, worst 0.685 px
+    // (pair 08, corner 53). The corners themselves are noisy (0.19-0.20 px RMS reprojection
+    // error in each image), and the rms vertical disparity is what that noise alone gives; the
+    // 0.5 px bound is about 3 sigma of it, so single corners can exceed it. The 8 corners above
+    // 0.5 px sit in pairs 03, 05, 08 and 12, four of the five pairs fitting the common R, T
+    // worst (pair 08: stereo RMS 0.297 px; all others 0.19-0.22 px), while every pair's mean is
+    // within 0.13 px of zero. Neither refinement nor rectification removes them
+    // (`examples/corner_study.rs`): 9x9 to 15x15 refinement windows leave the worst at
+    // 0.68-0.79 px (15x15: rms 0.154 px, 99.6 % below 0.5 px, but 17x17 already pulls edge
+    // corners of pair 02 off by up to 3.8 px, so 11x11 stays), and the rectification is exact
+    // for the calibrated R, T. So the epipolar geometry is judged by the bulk and the means.
+    assert!(rms < 0.19, "{rms}");
+    assert!(below >= 0.985, "{below}");
+    assert!(worst < 0.75, "{worst}");
 }
 
 #[test]
