@@ -59,7 +59,11 @@ fn reorder(cv: &Corners, ours: &Corners) -> Corners {
         .zip(ours)
         .map(|(c, o)| {
             o.iter()
-                .map(|p| *c.iter().min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm())).unwrap())
+                .map(|p| {
+                    *c.iter()
+                        .min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm()))
+                        .unwrap()
+                })
                 .collect()
         })
         .collect()
@@ -123,16 +127,32 @@ fn main() {
                 .iter()
                 .enumerate()
                 .filter(|(_, x)| **x > 0.5)
-                .map(|(k, x)| format!("#{k}(r{} c{}) {x:.2}: res cv {:.2} ours {:.2}", k / 9, k % 9, rc[v][k], ro[v][k]))
+                .map(|(k, x)| {
+                    format!(
+                        "#{k}(r{} c{}) {x:.2}: res cv {:.2} ours {:.2}",
+                        k / 9,
+                        k % 9,
+                        rc[v][k],
+                        ro[v][k]
+                    )
+                })
                 .collect();
             println!("{side}{id:02}: mean {mean:.3} max {max:.3}  {}", far.join("; "));
         }
     }
     let all = |r: &[Vec<f64>]| {
         let f: Vec<f64> = r.iter().flatten().copied().collect();
-        ((f.iter().map(|x| x * x).sum::<f64>() / f.len() as f64).sqrt(), f.iter().copied().fold(0.0, f64::max))
+        (
+            (f.iter().map(|x| x * x).sum::<f64>() / f.len() as f64).sqrt(),
+            f.iter().copied().fold(0.0, f64::max),
+        )
     };
-    for (n, r) in [("opencv left", &rcl), ("opencv right", &rcr), ("ours left", &rol), ("ours right", &ror)] {
+    for (n, r) in [
+        ("opencv left", &rcl),
+        ("opencv right", &rcr),
+        ("ours left", &rol),
+        ("ours right", &ror),
+    ] {
         let (rms, max) = all(r);
         println!("{n:<13} own-fit residual rms {rms:.4} max {max:.3}");
     }
@@ -168,7 +188,12 @@ fn main() {
     let hybrid = |c: &Corners, o: &Corners, tol: f64| -> Corners {
         c.iter()
             .zip(o)
-            .map(|(cv, ov)| cv.iter().zip(ov).map(|(a, b)| if (a - b).norm() > tol { *b } else { *a }).collect())
+            .map(|(cv, ov)| {
+                cv.iter()
+                    .zip(ov)
+                    .map(|(a, b)| if (a - b).norm() > tol { *b } else { *a })
+                    .collect()
+            })
             .collect()
     };
     for tol in [2.0, 1.0, 0.5, 0.3] {
@@ -182,11 +207,16 @@ fn main() {
     summary("ours left, opencv right", &ol, &cr, false);
     summary("opencv left, ours right", &cl, &or, false);
     // Leave one pair out.
-    let mut bl = Vec::new();
-    for k in 0..13 {
-        let drop = |c: &Corners| -> Corners { c.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, v)| v.clone()).collect() };
-        bl.push(summary(&format!("ours without pair {:02}", IDS[k]), &drop(&ol), &drop(&or), false));
-        summary(&format!("opencv without pair {:02}", IDS[k]), &drop(&cl), &drop(&cr), false);
+    for (k, id) in IDS.iter().enumerate() {
+        let drop = |c: &Corners| -> Corners {
+            c.iter()
+                .enumerate()
+                .filter(|(i, _)| *i != k)
+                .map(|(_, v)| v.clone())
+                .collect()
+        };
+        summary(&format!("ours without pair {id:02}"), &drop(&ol), &drop(&or), false);
+        summary(&format!("opencv without pair {id:02}"), &drop(&cl), &drop(&cr), false);
     }
     for half in [3, 4, 5, 6, 7] {
         let (l, r) = ours(&ChessboardOptions {
@@ -238,20 +268,27 @@ pub fn rectified_dy(name: &str, l: &Corners, r: &Corners) {
         };
         let right_aligned: Corners = (0..l.len())
             .map(|v| {
-                let dy = |a: &[Vector2<f64>], b: &[Vector2<f64>]| a.iter().zip(b).map(|(p, q)| (p.y - q.y).abs()).sum::<f64>();
+                let dy = |a: &[Vector2<f64>], b: &[Vector2<f64>]| {
+                    a.iter().zip(b).map(|(p, q)| (p.y - q.y).abs()).sum::<f64>()
+                };
                 let rev: Vec<_> = r[v].iter().rev().copied().collect();
-                if dy(&l[v], &rev) < dy(&l[v], &r[v]) { rev } else { r[v].clone() }
+                if dy(&l[v], &rev) < dy(&l[v], &r[v]) {
+                    rev
+                } else {
+                    r[v].clone()
+                }
             })
             .collect();
         let cl = calibrate_camera(&obj, l, 640, 480, &o).unwrap();
         let cr = calibrate_camera(&obj, &right_aligned, 640, 480, &o).unwrap();
         let g = cal.g_rl();
-        for v in 0..l.len() {
+        for (v, id) in IDS.iter().enumerate().take(l.len()) {
             let gv = cr.poses[v].compose(&cl.poses[v].inverse());
-            let angle = geometry::so3_log(&(g.rotation.transpose() * gv.rotation)).norm().to_degrees();
+            let angle = geometry::so3_log(&(g.rotation.transpose() * gv.rotation))
+                .norm()
+                .to_degrees();
             println!(
-                "  pair {:02}: own relative pose vs common: rotation {angle:.3} deg, translation {:.4} squares",
-                IDS[v],
+                "  pair {id:02}: own relative pose vs common: rotation {angle:.3} deg, translation {:.4} squares",
                 (gv.translation - g.translation).norm()
             );
         }
@@ -274,7 +311,10 @@ pub fn rectified_dy(name: &str, l: &Corners, r: &Corners) {
             let mean = d.iter().sum::<f64>() / d.len() as f64;
             let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
             let (lo, hi) = d.iter().fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(*x), b.max(*x)));
-            println!("  pair {:02}: dy mean {mean:+.3} sd {sd:.3} range {lo:+.2}..{hi:+.2}", IDS[v]);
+            println!(
+                "  pair {:02}: dy mean {mean:+.3} sd {sd:.3} range {lo:+.2}..{hi:+.2}",
+                IDS[v]
+            );
         }
     }
     let n = all.len() as f64;

@@ -119,7 +119,10 @@ fn one_reader_serves_the_calibration_and_the_marker_camera() {
     let model = parse_opencv_yaml(TUTORIAL, p).unwrap();
     let marker = MarkerCamera::from_opencv_yaml(TUTORIAL, "tutorial_camera_params.yml").unwrap();
     assert_eq!(model.camera_matrix, file.camera_matrix);
-    assert_eq!((marker.fx, marker.cy), (file.camera_matrix[(0, 0)], file.camera_matrix[(1, 2)]));
+    assert_eq!(
+        (marker.fx, marker.cy),
+        (file.camera_matrix[(0, 0)], file.camera_matrix[(1, 2)])
+    );
     assert_eq!(marker.distortion[..5], model.distortion);
     // Our own ROS camera_info output reads back through the same reader, size included.
     let mut cam = CameraModel::pinhole(640, 480, 500.0, 501.0, 320.0, 240.0);
@@ -135,7 +138,12 @@ fn one_reader_serves_the_calibration_and_the_marker_camera() {
     let rational = TUTORIAL
         .replace("rows: 5", "rows: 8")
         .replace("0.00336531, 0 ]", "0.00336531, 0, 0.01, 0, 0 ]");
-    assert_eq!(MarkerCamera::from_opencv_yaml(&rational, "r.yml").unwrap().distortion[5], 0.01);
-    let e = parse_opencv_yaml(&rational, Path::new("r.yml")).unwrap_err().to_string();
+    assert_eq!(
+        MarkerCamera::from_opencv_yaml(&rational, "r.yml").unwrap().distortion[5],
+        0.01
+    );
+    let e = parse_opencv_yaml(&rational, Path::new("r.yml"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("beyond k3"), "{e}");
 }

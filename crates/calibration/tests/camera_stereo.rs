@@ -128,7 +128,11 @@ fn in_our_order(cv: &Corners, ours: &Corners) -> Corners {
         .zip(ours)
         .map(|(c, o)| {
             o.iter()
-                .map(|p| *c.iter().min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm())).unwrap())
+                .map(|p| {
+                    *c.iter()
+                        .min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm()))
+                        .unwrap()
+                })
                 .collect()
         })
         .collect()
@@ -181,12 +185,20 @@ fn opencv_baseline_rests_on_its_misplaced_edge_corners() {
             let d: Vec<f64> = c[v].iter().zip(&o[v]).map(|(a, b)| (a - b).norm()).collect();
             let mean = d.iter().sum::<f64>() / 54.0;
             assert!(mean < 0.6, "side {side} view {v}: mean {mean}");
-            disputed.extend(d.iter().enumerate().filter(|(_, x)| **x > 1.0).map(|(k, _)| (side, v, k)));
+            disputed.extend(
+                d.iter()
+                    .enumerate()
+                    .filter(|(_, x)| **x > 1.0)
+                    .map(|(k, _)| (side, v, k)),
+            );
         }
     }
     eprintln!("{} corners more than 1 px apart: {disputed:?}", disputed.len());
     assert!((20..=32).contains(&disputed.len()), "{}", disputed.len());
-    assert!(disputed.iter().all(|(_, _, k)| k % 9 == 0 || k % 9 == 8), "outermost columns only");
+    assert!(
+        disputed.iter().all(|(_, _, k)| k % 9 == 0 || k % 9 == 8),
+        "outermost columns only"
+    );
 
     let res = [
         (own_fit_residuals(&cl), own_fit_residuals(ol)),
@@ -241,7 +253,10 @@ fn opencv_baseline_rests_on_its_misplaced_edge_corners() {
     eprintln!("baseline: OpenCV 3.345, OpenCV with those corners corrected {corrected:.4}, ours {ours:.4}");
     assert!(!within(corrected, OPENCV_BASELINE, 0.003), "{corrected}");
     assert!(within(ours, corrected, 0.003), "{ours} vs {corrected}");
-    assert!(within(ours, corrected, 0.001), "measured 3.3281 vs 3.3283: {ours} vs {corrected}");
+    assert!(
+        within(ours, corrected, 0.001),
+        "measured 3.3281 vs 3.3283: {ours} vs {corrected}"
+    );
 }
 
 #[test]

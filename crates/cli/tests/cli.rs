@@ -687,7 +687,10 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(header(&ply_m).contains("unit: m\n"), "{}", header(&ply_m));
     let (z_mm, z_m) = (mean_z(&ply_mm), mean_z(&ply_m));
-    assert!((z_mm / z_squares / 30.0 - 1.0).abs() < 0.01, "{z_mm} mm vs {z_squares} squares");
+    assert!(
+        (z_mm / z_squares / 30.0 - 1.0).abs() < 0.01,
+        "{z_mm} mm vs {z_squares} squares"
+    );
     assert!((z_m * 1000.0 / z_mm - 1.0).abs() < 1e-5, "{z_m} m vs {z_mm} mm");
     // Scaling without naming the result is refused.
     let o = cloud(&["--scale", "0.001"], &ply_m);

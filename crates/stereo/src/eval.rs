@@ -81,7 +81,12 @@ pub fn load_middlebury_gt(path: impl AsRef<Path>, width: usize, height: usize) -
 pub fn occlusion_mask(gt: &Disparity) -> Vec<bool> {
     let (w, h) = gt.size();
     let mut mask = vec![false; w * h];
-    for (row, out) in gt.data().chunks_exact(w.max(1)).zip(mask.chunks_exact_mut(w.max(1))).take(h) {
+    for (row, out) in gt
+        .data()
+        .chunks_exact(w.max(1))
+        .zip(mask.chunks_exact_mut(w.max(1)))
+        .take(h)
+    {
         let mut leftmost = f32::INFINITY;
         for x in (0..w).rev() {
             let d = row[x];

@@ -55,7 +55,11 @@ pub fn write_ply(
         PlyFormat::BinaryLittleEndian => "format binary_little_endian 1.0\n",
         PlyFormat::Ascii => "format ascii 1.0\n",
     });
-    let _ = writeln!(header, "comment frame C (left rectified camera), unit: {}", length_unit.trim());
+    let _ = writeln!(
+        header,
+        "comment frame C (left rectified camera), unit: {}",
+        length_unit.trim()
+    );
     let _ = writeln!(header, "element vertex {}", known.len());
     header.push_str("property float x\nproperty float y\nproperty float z\n");
     if colours.is_some() {

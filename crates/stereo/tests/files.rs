@@ -119,7 +119,10 @@ fn ply_binary_and_ascii_hold_the_known_points() {
     let header = std::str::from_utf8(&bytes[..pos]).unwrap();
     assert!(header.contains(&format!("element vertex {known}\n")));
     assert!(header.contains("format binary_little_endian 1.0"));
-    assert!(header.contains("comment frame C (left rectified camera), unit: m\n"), "{header}");
+    assert!(
+        header.contains("comment frame C (left rectified camera), unit: m\n"),
+        "{header}"
+    );
     assert_eq!(bytes.len() - pos, known * 15);
     // First vertex equals the first known point.
     let first = pts.points().iter().flatten().next().unwrap();
@@ -143,7 +146,10 @@ fn ply_binary_and_ascii_hold_the_known_points() {
     for unit in ["", "m\nend_header"] {
         assert!(matches!(
             write_ply(dir.join("x.ply"), &pts, None, PlyFormat::Ascii, unit),
-            Err(StereoError::InvalidParameter { name: "length_unit", .. })
+            Err(StereoError::InvalidParameter {
+                name: "length_unit",
+                ..
+            })
         ));
     }
     std::fs::remove_dir_all(&dir).unwrap();
