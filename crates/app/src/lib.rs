@@ -17,3 +17,4 @@ pub mod progress;
 pub mod sim_dataset;
 pub mod sim_render;
 pub mod stereo_demo;
+pub mod vision;

@@ -121,6 +121,25 @@ pub fn world_options(req: &DatasetRequest, k: usize) -> WorldOptions {
     options
 }
 
+/// The keypoints of one instrument with the forceps' jaw tips named by side: their two jaws
+/// look alike, so `TipLeft` is the jaw tip on the left when looking along the shaft towards the
+/// tip (from `Edge` to `TipCenter`) in this image, which is what an image can tell. The hook's
+/// tips (its tip and its bend) keep their physical names.
+fn named_by_side(instrument: &str, uv: &[[f64; 2]], visible: &[bool]) -> (Vec<[f64; 2]>, Vec<bool>) {
+    let (mut uv, mut visible) = (uv.to_vec(), visible.to_vec());
+    if matches!(instrument, "LND" | "FBF") && uv.len() == 5 {
+        let (c, e) = (uv[2], uv[3]);
+        let d = [c[0] - e[0], c[1] - e[1]];
+        // Negative on the left of d in image coordinates (v down).
+        let side = |p: [f64; 2]| d[0] * (p[1] - c[1]) - d[1] * (p[0] - c[0]);
+        if side(uv[0]) > side(uv[1]) {
+            uv.swap(0, 1);
+            visible.swap(0, 1);
+        }
+    }
+    (uv, visible)
+}
+
 /// COCO annotations of one frame.
 pub fn annotate(
     frame: &Frame,
@@ -159,10 +178,10 @@ pub fn annotate(
                     .iter()
                     .find(|k| k.instance_id == id)
                     .context("an instrument label without keypoints")?;
-                let kps = set
-                    .uv
+                let (uv, visible) = named_by_side(set.instrument, &set.uv, &set.visible);
+                let kps = uv
                     .iter()
-                    .zip(&set.visible)
+                    .zip(&visible)
                     .map(|(uv, visible)| {
                         let inside = uv[0] >= 0.0 && uv[1] >= 0.0 && uv[0] < width as f64 && uv[1] < height as f64;
                         match (inside, visible) {

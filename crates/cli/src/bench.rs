@@ -32,6 +32,19 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 20)]
         frames: usize,
     },
+    /// Perception model: milliseconds per frame for each stage (prepare, network, decode) on
+    /// freshly rendered frames of both scenes.
+    Vision {
+        /// Model file; the built-in default model when left out.
+        #[arg(long)]
+        model: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 512)]
+        height: usize,
+        #[arg(long, default_value_t = 20)]
+        frames: usize,
+    },
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -80,6 +93,12 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             Ok(())
         }
         BenchCommand::Render { width, height, frames } => bench_render(width, height, frames),
+        BenchCommand::Vision {
+            model,
+            width,
+            height,
+            frames,
+        } => bench_vision(model.as_deref(), width, height, frames),
         BenchCommand::Calib { repeats } => {
             for arm in [ArmKind::Psm, ArmKind::Ecm] {
                 let data = simulate_sweeps(&SweepSettings::new(arm, 1));
@@ -141,5 +160,52 @@ pub fn bench_render(width: usize, height: usize, frames: usize) -> Result<()> {
         );
     }
     println!("world setup (scene, tissue map, arms): {:.0} ms", setup_s * 1e3);
+    Ok(())
+}
+
+/// Median milliseconds per stage of the perception model over `frames` rendered frames.
+pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize, frames: usize) -> Result<()> {
+    let predictor = app::vision::load_predictor(model)?;
+    let request = app::sim_dataset::DatasetRequest {
+        scenes: app::sim_dataset::SceneChoice::Both,
+        count: frames.max(1),
+        seed: 424_242,
+        width,
+        height,
+    };
+    let images: Vec<Vec<u8>> = (0..request.count)
+        .map(|k| -> Result<Vec<u8>> {
+            let mut world = sim::world::SimWorld::new(&app::sim_dataset::world_options(&request, k))?;
+            Ok(world.camera.render_with(false).left_rect.data)
+        })
+        .collect::<Result<_>>()?;
+    fn view(width: usize, height: usize, rgb: &[u8]) -> perception::Result<perception::model::RgbView<'_>> {
+        perception::model::RgbView::new(width, height, rgb)
+    }
+    std::hint::black_box(predictor.predict(view(width, height, &images[0])?)); // warm-up
+    let (mut prepare, mut network, mut decode, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for rgb in &images {
+        let start = Instant::now();
+        let p = predictor.predict(view(width, height, rgb)?);
+        total.push(start.elapsed().as_secs_f64() * 1e3);
+        prepare.push(p.times.prepare_ms);
+        network.push(p.times.network_ms);
+        decode.push(p.times.decode_ms);
+    }
+    for v in [&mut prepare, &mut network, &mut decode, &mut total] {
+        v.sort_by(f64::total_cmp);
+    }
+    println!(
+        "vision {width}x{height} (input {}x{}): median {:.1} ms per frame (p90 {:.1}): prepare {:.1}, network {:.1}, decode {:.1} ms; {} frames, {} threads",
+        predictor.config.input_size[0],
+        predictor.config.input_size[1],
+        percentile(&total, 0.5),
+        percentile(&total, 0.9),
+        percentile(&prepare, 0.5),
+        percentile(&network, 0.5),
+        percentile(&decode, 0.5),
+        total.len(),
+        rayon_threads()
+    );
     Ok(())
 }

@@ -1,10 +1,11 @@
-//! `dissect vision eval`.
+//! `dissect vision eval | train | predict`.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
 use perception::coco::{evaluate_summary, read_detections, CocoDataset, EvalParams, IouType};
+use perception::model::train::TrainOptions;
 
 use crate::parse;
 
@@ -27,6 +28,58 @@ pub enum VisionCommand {
         #[arg(long)]
         kpt_sigmas: Option<String>,
         /// Print {"stats":[...],"per_category":{"name":ap,...}}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Train the tissue-and-instrument model from scratch on a COCO dataset (e.g. one written
+    /// by `dissect sim dataset`); keeps the epoch with the best validation AP.
+    Train {
+        /// Dataset folder: annotations.json and the images (in DIR/images or DIR).
+        #[arg(long)]
+        data: PathBuf,
+        /// Model file to write (safetensors); its resumable state goes to MODEL.train/.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = TrainOptions::default().epochs)]
+        epochs: usize,
+        #[arg(long, default_value_t = TrainOptions::default().seed)]
+        seed: u64,
+        /// Validation dataset; without it a tenth of --data is held out.
+        #[arg(long)]
+        val: Option<PathBuf>,
+        #[arg(long, default_value_t = TrainOptions::default().batch_size)]
+        batch: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = TrainOptions::default().learning_rate)]
+        lr: f64,
+        /// Network width: channels of the four encoder levels, c1,c2,c3,c4.
+        #[arg(long)]
+        channels: Option<String>,
+        /// Continue an interrupted run from MODEL.train/ (same options).
+        #[arg(long)]
+        resume: bool,
+        /// Print the epoch reports as JSON at the end.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Predict tissues and instruments on images; writes COCO results (RLE masks, boxes,
+    /// keypoints, scores).
+    Predict {
+        /// Model file; the built-in default model when left out.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Images: a path or a pattern with * and ? in the file name.
+        #[arg(long)]
+        images: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Write NAME_overlay.png per image into this folder.
+        #[arg(long)]
+        overlays: Option<PathBuf>,
+        /// Ground truth whose image ids (matched by file name) and category ids to use.
+        #[arg(long)]
+        gt: Option<PathBuf>,
+        /// Print {"images":..,"detections":..,"mean_times":{..}}.
         #[arg(long)]
         json: bool,
     },
@@ -67,6 +120,87 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                 println!("{}", serde_json::to_string(&out)?);
             } else {
                 print!("{summary}");
+            }
+            Ok(())
+        }
+        VisionCommand::Train {
+            data,
+            out,
+            epochs,
+            seed,
+            val,
+            batch,
+            lr,
+            channels,
+            resume,
+            json,
+        } => {
+            let mut options = TrainOptions {
+                epochs,
+                seed,
+                batch_size: batch,
+                learning_rate: lr,
+                ..TrainOptions::default()
+            };
+            if !(lr.is_finite() && lr > 0.0) {
+                anyhow::bail!("--lr: {lr} must be a positive number");
+            }
+            if epochs == 0 || batch == 0 {
+                anyhow::bail!("--epochs and --batch must be positive (got {epochs} and {batch})");
+            }
+            if let Some(text) = channels {
+                let c = parse::numbers(&text, "--channels")?;
+                if c.len() != 4 || c.iter().any(|&v| v < 1.0 || v > 512.0 || v.fract() != 0.0) {
+                    anyhow::bail!("--channels: '{text}' must be four whole numbers in 1..=512");
+                }
+                options.net.channels = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
+            }
+            let reports = app::vision::run_training(&app::vision::TrainRequest {
+                data,
+                val,
+                out: out.clone(),
+                options,
+                resume,
+            })?;
+            let best = reports.iter().filter(|r| r.kept).last();
+            if json {
+                println!("{}", serde_json::to_string(&reports)?);
+            } else if let Some(b) = best {
+                println!(
+                    "best epoch {}: validation AP segm {:.3}, bbox {:.3}, keypoints {:.3}; model written to {}",
+                    b.epoch,
+                    b.validation.segm_ap,
+                    b.validation.bbox_ap,
+                    b.validation.keypoints_ap,
+                    out.display()
+                );
+            }
+            Ok(())
+        }
+        VisionCommand::Predict {
+            model,
+            images,
+            out,
+            overlays,
+            gt,
+            json,
+        } => {
+            let files = parse::glob(&images, "--images")?;
+            let predictor = app::vision::load_predictor(model.as_deref())?;
+            let summary = app::vision::run_prediction(&predictor, &files, &out, overlays.as_deref(), gt.as_deref())?;
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "{} images, {} detections written to {} ({:.1} ms per image: prepare {:.1}, network {:.1}, decode {:.1})",
+                    summary.images,
+                    summary.detections,
+                    out.display(),
+                    summary.mean_times.prepare_ms + summary.mean_times.network_ms + summary.mean_times.decode_ms,
+                    summary.mean_times.prepare_ms,
+                    summary.mean_times.network_ms,
+                    summary.mean_times.decode_ms
+                );
             }
             Ok(())
         }

@@ -34,6 +34,15 @@ pub enum PerceptionError {
     /// Evaluation parameters or inputs that cannot be evaluated together.
     #[error("COCO evaluation: {0}")]
     Evaluation(String),
+    /// An image that cannot be used (wrong size, undecodable), named in the message.
+    #[error("{0}")]
+    Image(String),
+    /// A model file that cannot be read or does not match the network it should fill.
+    #[error("model {path}: {problem}")]
+    Model { path: PathBuf, problem: String },
+    /// Training options or data that cannot train a model.
+    #[error("training: {0}")]
+    Training(String),
 }
 
 /// Shorthand used across the crate.

@@ -47,5 +47,6 @@
 
 pub mod coco;
 mod error;
+pub mod model;
 
 pub use error::{PerceptionError, Result};

@@ -14,7 +14,7 @@
 
 pub mod dataset;
 pub mod eval;
-mod json;
+pub(crate) mod json;
 pub mod polygon;
 pub mod results;
 pub mod rle;

@@ -1,0 +1,135 @@
+//! The perception model end to end on simulator data: a short training run measurably improves
+//! AP on a tiny dataset, and the shipped default model meets an accuracy floor on freshly
+//! rendered images (seeds never used for training).
+
+use std::path::PathBuf;
+
+use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
+use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
+use perception::model::sample::load_dataset;
+use perception::model::train::{seeded_net, train, validate, TrainOptions, ValidationSet};
+use perception::model::NetConfig;
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dissect-vision-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn a_short_training_run_improves_ap_on_a_tiny_dataset() {
+    let dir = temp("train");
+    let request = |count, seed| DatasetRequest {
+        scenes: SceneChoice::Both,
+        count,
+        seed,
+        width: 320,
+        height: 256,
+    };
+    write_dataset(&dir.join("train"), &request(24, 11)).unwrap();
+    write_dataset(&dir.join("val"), &request(6, 12)).unwrap();
+    let net = NetConfig {
+        channels: [8, 16, 16, 24],
+        input_size: [160, 128],
+    };
+    let options = TrainOptions {
+        epochs: 4,
+        batch_size: 4,
+        learning_rate: 5e-3,
+        warmup_steps: 4,
+        seed: 5,
+        net: net.clone(),
+        ..TrainOptions::default()
+    };
+    let (_, train_set) = load_dataset(&dir.join("train"), net.input_size).unwrap();
+    let (val_gt, val_set) = load_dataset(&dir.join("val"), net.input_size).unwrap();
+    let set = ValidationSet {
+        gt: &val_gt,
+        samples: &val_set,
+    };
+    let device = perception::model::default_device();
+    let before = validate(&seeded_net(&net, options.seed, &device), &net, &set).unwrap();
+    let out = dir.join("model.safetensors");
+    let reports = train(&train_set, &set, &options, &out, false, &mut |_| {}).unwrap();
+    let after = reports.iter().map(|r| r.validation.score).fold(f64::NEG_INFINITY, f64::max);
+    eprintln!("validation score before {:.3}, per epoch {:?}", before.score, reports.iter().map(|r| r.validation.score).collect::<Vec<_>>());
+    assert!(after > before.score + 0.1, "AP score {:.3} -> {after:.3}", before.score);
+    assert!(out.exists(), "the best epoch was written");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn training_is_deterministic_and_resumes_where_it_stopped() {
+    let dir = temp("resume");
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count: 6,
+        seed: 21,
+        width: 160,
+        height: 128,
+    };
+    write_dataset(&dir.join("data"), &request).unwrap();
+    let net = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [80, 64],
+    };
+    let options = |epochs| TrainOptions {
+        epochs,
+        batch_size: 3,
+        seed: 9,
+        net: net.clone(),
+        ..TrainOptions::default()
+    };
+    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    let set = ValidationSet {
+        gt: &gt,
+        samples: &samples,
+    };
+    let straight = dir.join("straight.safetensors");
+    let a = train(&samples, &set, &options(3), &straight, false, &mut |_| {}).unwrap();
+    let again = dir.join("again.safetensors");
+    let b = train(&samples, &set, &options(3), &again, false, &mut |_| {}).unwrap();
+    let losses = |r: &[perception::model::train::EpochReport]| r.iter().map(|e| (e.class_loss, e.heat_loss)).collect::<Vec<_>>();
+    assert_eq!(losses(&a), losses(&b), "same seed, same run");
+    // Stop after 2 epochs, resume to 3: the same as 3 in one go.
+    let resumed = dir.join("resumed.safetensors");
+    let first_part = TrainOptions {
+        stop_after: Some(2),
+        ..options(3)
+    };
+    train(&samples, &set, &first_part, &resumed, false, &mut |_| {}).unwrap();
+    let c = train(&samples, &set, &options(3), &resumed, true, &mut |_| {}).unwrap();
+    assert_eq!(c.len(), 3);
+    assert_eq!(losses(&a), losses(&c), "resumed run continues exactly");
+    // Resuming with other options is refused, naming the state file.
+    let other = TrainOptions { seed: 10, ..options(3) };
+    let e = train(&samples, &set, &other, &resumed, true, &mut |_| {}).unwrap_err().to_string();
+    assert!(e.contains("state.json") && e.contains("seed 9"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_shipped_model_meets_its_floor_on_fresh_images() {
+    let dir = temp("shipped");
+    // Seeds far from the ones the shipped model was trained and validated on.
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count: 8,
+        seed: 777_001,
+        width: 640,
+        height: 512,
+    };
+    write_dataset(&dir, &request).unwrap();
+    let predictor = app::vision::load_predictor(None).unwrap();
+    let images: Vec<PathBuf> = (0..request.count).map(|k| dir.join(format!("images/{k:06}.png"))).collect();
+    let out = dir.join("dt.json");
+    app::vision::run_prediction(&predictor, &images, &out, None, Some(&dir.join("annotations.json"))).unwrap();
+    let gt = CocoDataset::read(dir.join("annotations.json")).unwrap();
+    let dt = perception::coco::read_detections(&out, &gt).unwrap();
+    let ap = |t| evaluate_summary(&gt, &dt, &EvalParams::new(t)).unwrap().stats[0].value;
+    let (segm, bbox, kps) = (ap(IouType::Segm), ap(IouType::Bbox), ap(IouType::Keypoints));
+    eprintln!("shipped model on 8 fresh images: segm {segm:.3} bbox {bbox:.3} keypoints {kps:.3}");
+    assert!(segm >= 0.7 && bbox >= 0.7 && kps >= 0.6, "segm {segm:.3} bbox {bbox:.3} keypoints {kps:.3}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,511 @@
+//! Inference: a rectified left image in, scored tissue masks and instruments with keypoints
+//! out, as the planning stage and COCO evaluation need them.
+//!
+//! Decoding, after the network:
+//! - classes: the class logits are bilinearly upsampled to full resolution and the largest
+//!   taken (where the four surrounding cells agree that is exact without interpolating, since a
+//!   convex mix of vectors sharing their largest entry keeps it);
+//! - tissues: one instance per tissue class with enough pixels, scored by its mean probability;
+//! - instruments: connected groups of instrument cells, classed by their summed probabilities,
+//!   boxed at full resolution; each keypoint is the highest heatmap cell near the group,
+//!   refined to a fraction of a cell by a parabola through the log-heat of its neighbours (exact
+//!   for the Gaussian the network was trained to draw).
+
+use std::time::Instant;
+
+use burn::prelude::*;
+
+use super::net::{Net, NetConfig};
+use super::{is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
+use crate::coco::{Detection, Keypoint, Rle, Segmentation};
+use crate::Result;
+
+/// Decoding thresholds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InferOptions {
+    /// Smallest tissue instance kept, full-resolution pixels.
+    pub min_tissue_area: usize,
+    /// Smallest instrument instance kept, full-resolution pixels.
+    pub min_instrument_area: usize,
+    /// How far beyond an instrument's cells its keypoints are looked for, in output cells.
+    pub keypoint_margin_cells: usize,
+}
+
+impl Default for InferOptions {
+    fn default() -> Self {
+        Self {
+            min_tissue_area: 400,
+            min_instrument_area: 200,
+            keypoint_margin_cells: 12,
+        }
+    }
+}
+
+/// One tissue instance; its mask is `TissueMasks::classes == class`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TissueInstance {
+    pub class: usize,
+    pub name: &'static str,
+    pub score: f64,
+    pub area: usize,
+    /// `[x, y, w, h]`, COCO convention.
+    pub bbox: [f64; 4],
+}
+
+/// Per-pixel classes at full resolution and the tissue instances among them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TissueMasks {
+    pub width: usize,
+    pub height: usize,
+    /// Class per pixel, row after row (indices into [`CLASS_NAMES`]).
+    pub classes: Vec<u8>,
+    pub tissues: Vec<TissueInstance>,
+}
+
+impl TissueMasks {
+    /// The mask of one class, row after row.
+    pub fn mask(&self, class: usize) -> Vec<bool> {
+        self.classes.iter().map(|&c| c as usize == class).collect()
+    }
+}
+
+/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct InstrumentKeypoints {
+    pub class: usize,
+    pub name: &'static str,
+    pub score: f64,
+    pub area: usize,
+    pub bbox: [f64; 4],
+    /// Its pixels, row after row.
+    pub mask: Vec<bool>,
+    pub keypoints: [Keypoint; KEYPOINT_COUNT],
+}
+
+/// Milliseconds spent per stage of one prediction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StageTimes {
+    pub prepare_ms: f64,
+    pub network_ms: f64,
+    pub decode_ms: f64,
+}
+
+/// Everything the model says about one image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prediction {
+    pub masks: TissueMasks,
+    pub instruments: Vec<InstrumentKeypoints>,
+    pub times: StageTimes,
+}
+
+/// A loaded model, ready to predict.
+#[derive(Debug)]
+pub struct Predictor {
+    pub(crate) net: Net,
+    fast: super::fast::FastNet,
+    pub config: NetConfig,
+    pub options: InferOptions,
+    device: Device,
+}
+
+impl Predictor {
+    /// Wraps a network (switched to inference mode).
+    pub fn new(net: &Net, config: NetConfig, device: &Device) -> Self {
+        let net = net.valid();
+        Self {
+            fast: super::fast::FastNet::new(&net),
+            net,
+            config,
+            options: InferOptions::default(),
+            device: device.clone(),
+        }
+    }
+
+    /// The network's raw output for one image: `CLASS_COUNT + KEYPOINT_COUNT` planes of
+    /// `output_size` cells.
+    pub fn raw_output(&self, image: RgbView<'_>) -> (Vec<f32>, StageTimes) {
+        let start = Instant::now();
+        let small = if [image.width, image.height] == self.config.input_size {
+            image.data.to_vec()
+        } else {
+            resize_rgb(image, self.config.input_size)
+        };
+        let resized = start.elapsed().as_secs_f64() * 1e3;
+        let (raw, mut times) = self.raw_output_of_input(&small);
+        times.prepare_ms += resized;
+        (raw, times)
+    }
+
+    /// The raw output for an RGB image already at the network's input size.
+    pub fn raw_output_of_input(&self, rgb: &[u8]) -> (Vec<f32>, StageTimes) {
+        let start = Instant::now();
+        let [w, h] = self.config.input_size;
+        let input = input_planes(rgb, w * h);
+        let prepared = Instant::now();
+        let values = self.fast.forward(&input, w, h);
+        let done = Instant::now();
+        let times = StageTimes {
+            prepare_ms: (prepared - start).as_secs_f64() * 1e3,
+            network_ms: (done - prepared).as_secs_f64() * 1e3,
+            decode_ms: 0.0,
+        };
+        (values, times)
+    }
+
+    /// The same output computed by burn (the training framework); slower, kept to check that
+    /// the folded fast path computes the network that was trained.
+    pub fn raw_output_with_burn(&self, rgb: &[u8]) -> Vec<f32> {
+        let [w, h] = self.config.input_size;
+        let input = input_planes(rgb, w * h);
+        let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, h, w]), &self.device);
+        self.net
+            .forward(tensor)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("the network outputs f32")
+    }
+
+    /// Predicts tissues and instruments for one rectified left image.
+    pub fn predict(&self, image: RgbView<'_>) -> Prediction {
+        let (raw, mut times) = self.raw_output(image);
+        let start = Instant::now();
+        let [ow, oh] = self.config.output_size();
+        let (masks, instruments) = decode(&raw, ow, oh, image.width, image.height, &self.options);
+        times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
+        Prediction {
+            masks,
+            instruments,
+            times,
+        }
+    }
+}
+
+/// Normalised channel planes of an RGB image of `pixels` pixels.
+fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {
+    let mut input = vec![0f32; 3 * pixels];
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            input[c * pixels + i] = (px[c] as f32 / 255.0 - INPUT_MEAN) * INPUT_SCALE;
+        }
+    }
+    input
+}
+
+/// Decodes the network output (`ow x oh` cells) for an image of `width x height`.
+pub fn decode(
+    raw: &[f32],
+    ow: usize,
+    oh: usize,
+    width: usize,
+    height: usize,
+    options: &InferOptions,
+) -> (TissueMasks, Vec<InstrumentKeypoints>) {
+    let cells = ow * oh;
+    let logits = |c: usize, i: usize| raw[c * cells + i];
+    // Softmax probabilities and the best class per cell.
+    let mut probs = vec![0f32; CLASS_COUNT * cells];
+    let mut best = vec![0u8; cells];
+    for i in 0..cells {
+        let max = (0..CLASS_COUNT).map(|c| logits(c, i)).fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for c in 0..CLASS_COUNT {
+            let e = (logits(c, i) - max).exp();
+            probs[c * cells + i] = e;
+            sum += e;
+        }
+        let arg = (0..CLASS_COUNT).find(|&c| logits(c, i) == max).unwrap_or(0);
+        for c in 0..CLASS_COUNT {
+            probs[c * cells + i] /= sum;
+        }
+        best[i] = arg as u8;
+    }
+
+    let classes = upsample_classes(raw, &best, ow, oh, width, height);
+    let (sx, sy) = (width as f64 / ow as f64, height as f64 / oh as f64);
+
+    // Tissues.
+    let mut tissues = Vec::new();
+    for class in 1..FIRST_INSTRUMENT_CLASS {
+        let (area, bbox) = area_and_box(&classes, width, |c| c as usize == class);
+        if area < options.min_tissue_area {
+            continue;
+        }
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for i in 0..cells {
+            if best[i] as usize == class {
+                sum += probs[class * cells + i] as f64;
+                n += 1;
+            }
+        }
+        let score = if n > 0 { sum / n as f64 } else { 0.0 };
+        tissues.push(TissueInstance {
+            class,
+            name: CLASS_NAMES[class],
+            score,
+            area,
+            bbox,
+        });
+    }
+
+    // Instruments: connected groups of instrument cells (8-connected), then their pixels.
+    let groups = label_groups(&best, ow, oh, |c| is_instrument(c as usize));
+    let group_count = groups.iter().copied().max().unwrap_or(0) as usize;
+    let mut instruments = Vec::new();
+    let mut pixel_group = vec![0u32; width * height];
+    for v in 0..height {
+        let j = (((v as f64 + 0.5) / sy) as usize).min(oh - 1);
+        for u in 0..width {
+            if !is_instrument(classes[v * width + u] as usize) {
+                continue;
+            }
+            let i = (((u as f64 + 0.5) / sx) as usize).min(ow - 1);
+            // The pixel's own cell, else a neighbouring instrument cell.
+            let mut g = groups[j * ow + i];
+            if g == 0 {
+                'search: for dj in -1i64..=1 {
+                    for di in -1i64..=1 {
+                        let (ii, jj) = (i as i64 + di, j as i64 + dj);
+                        if ii >= 0 && jj >= 0 && (ii as usize) < ow && (jj as usize) < oh {
+                            let n = groups[jj as usize * ow + ii as usize];
+                            if n != 0 {
+                                g = n;
+                                break 'search;
+                            }
+                        }
+                    }
+                }
+            }
+            pixel_group[v * width + u] = g;
+        }
+    }
+    for g in 1..=group_count as u32 {
+        let (area, bbox) = area_and_box(&pixel_group, width, |p| p == g);
+        if area < options.min_instrument_area {
+            continue;
+        }
+        // Class by summed probability over the group's cells.
+        let mut sums = [0f64; CLASS_COUNT];
+        let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
+        let mut n = 0usize;
+        for j in 0..oh {
+            for i in 0..ow {
+                if groups[j * ow + i] == g {
+                    for (c, s) in sums.iter_mut().enumerate().skip(FIRST_INSTRUMENT_CLASS) {
+                        *s += probs[c * cells + j * ow + i] as f64;
+                    }
+                    n += 1;
+                    (i0, i1, j0, j1) = (i0.min(i), i1.max(i), j0.min(j), j1.max(j));
+                }
+            }
+        }
+        let class = (FIRST_INSTRUMENT_CLASS..CLASS_COUNT)
+            .max_by(|&a, &b| sums[a].total_cmp(&sums[b]))
+            .expect("instrument classes");
+        let score = sums[class] / n.max(1) as f64;
+        let m = options.keypoint_margin_cells;
+        let window = [i0.saturating_sub(m), (i1 + m).min(ow - 1), j0.saturating_sub(m), (j1 + m).min(oh - 1)];
+        let keypoints = std::array::from_fn(|k| {
+            let plane = &raw[(CLASS_COUNT + k) * cells..(CLASS_COUNT + k + 1) * cells];
+            let (cx, cy, logit) = peak(plane, ow, oh, window);
+            Keypoint {
+                x: (cx + 0.5) * sx,
+                y: (cy + 0.5) * sy,
+                v: 1.0 / (1.0 + (-logit as f64).exp()),
+            }
+        });
+        instruments.push(InstrumentKeypoints {
+            class,
+            name: CLASS_NAMES[class],
+            score,
+            area,
+            bbox,
+            mask: pixel_group.iter().map(|&p| p == g).collect(),
+            keypoints,
+        });
+    }
+    (
+        TissueMasks {
+            width,
+            height,
+            classes,
+            tissues,
+        },
+        instruments,
+    )
+}
+
+/// Full-resolution classes from bilinearly interpolated logits.
+fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize, height: usize) -> Vec<u8> {
+    use rayon::prelude::*;
+    let cells = ow * oh;
+    let (sx, sy) = (ow as f32 / width as f32, oh as f32 / height as f32);
+    let mut out = vec![0u8; width * height];
+    out.par_chunks_mut(width).enumerate().for_each(|(v, row)| {
+        let cy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (oh - 1) as f32);
+        let j0 = (cy.floor() as usize).min(oh - 1);
+        let j1 = (j0 + 1).min(oh - 1);
+        let fy = cy - j0 as f32;
+        for (u, out) in row.iter_mut().enumerate() {
+            let cx = ((u as f32 + 0.5) * sx - 0.5).clamp(0.0, (ow - 1) as f32);
+            let i0 = (cx.floor() as usize).min(ow - 1);
+            let i1 = (i0 + 1).min(ow - 1);
+            let fx = cx - i0 as f32;
+            let corners = [j0 * ow + i0, j0 * ow + i1, j1 * ow + i0, j1 * ow + i1];
+            let c0 = best[corners[0]];
+            if corners.iter().all(|&k| best[k] == c0) {
+                *out = c0;
+                continue;
+            }
+            let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+            let mut arg = 0u8;
+            let mut max = f32::NEG_INFINITY;
+            for c in 0..CLASS_COUNT {
+                let z: f32 = corners.iter().zip(&weights).map(|(&k, w)| w * raw[c * cells + k]).sum();
+                if z > max {
+                    max = z;
+                    arg = c as u8;
+                }
+            }
+            *out = arg;
+        }
+    });
+    out
+}
+
+/// Area and COCO box `[x, y, w, h]` of the pixels where `keep` holds.
+fn area_and_box<T: Copy>(values: &[T], width: usize, keep: impl Fn(T) -> bool) -> (usize, [f64; 4]) {
+    let (mut x0, mut y0, mut x1, mut y1, mut n) = (usize::MAX, usize::MAX, 0, 0, 0);
+    for (k, &p) in values.iter().enumerate() {
+        if keep(p) {
+            let (x, y) = (k % width, k / width);
+            (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return (0, [0.0; 4]);
+    }
+    (n, [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
+}
+
+/// 8-connected groups of the cells where `keep` holds, numbered from 1 in scan order.
+fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> Vec<u32> {
+    let mut labels = vec![0u32; w * h];
+    let mut next = 0u32;
+    let mut stack = Vec::new();
+    for start in 0..w * h {
+        if labels[start] != 0 || !keep(cells[start]) {
+            continue;
+        }
+        next += 1;
+        labels[start] = next;
+        stack.push(start);
+        while let Some(k) = stack.pop() {
+            let (x, y) = ((k % w) as i64, (k / w) as i64);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let n = ny as usize * w + nx as usize;
+                    if labels[n] == 0 && keep(cells[n]) {
+                        labels[n] = next;
+                        stack.push(n);
+                    }
+                }
+            }
+        }
+    }
+    labels
+}
+
+/// The highest cell of a heatmap plane inside `[i0, i1, j0, j1]`, refined by a parabola
+/// through the log-sigmoid of its neighbours; returns `(x, y, logit)` in cells.
+fn peak(plane: &[f32], ow: usize, oh: usize, [i0, i1, j0, j1]: [usize; 4]) -> (f64, f64, f32) {
+    let (mut bi, mut bj, mut bz) = (i0, j0, f32::NEG_INFINITY);
+    for j in j0..=j1 {
+        for i in i0..=i1 {
+            let z = plane[j * ow + i];
+            if z > bz {
+                (bi, bj, bz) = (i, j, z);
+            }
+        }
+    }
+    let log_heat = |i: usize, j: usize| -> f64 {
+        let z = plane[j * ow + i] as f64;
+        // log(sigmoid(z)) = -softplus(-z), written to stay finite for any z.
+        -((-z).max(0.0) + (-z.abs()).exp().ln_1p())
+    };
+    let refine = |lm: f64, l0: f64, lp: f64| {
+        let denom = lm - 2.0 * l0 + lp;
+        if denom < -1e-9 {
+            (0.5 * (lm - lp) / denom).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    };
+    let dx = if bi > 0 && bi + 1 < ow {
+        refine(log_heat(bi - 1, bj), log_heat(bi, bj), log_heat(bi + 1, bj))
+    } else {
+        0.0
+    };
+    let dy = if bj > 0 && bj + 1 < oh {
+        refine(log_heat(bi, bj - 1), log_heat(bi, bj), log_heat(bi, bj + 1))
+    } else {
+        0.0
+    };
+    (bi as f64 + dx, bj as f64 + dy, bz)
+}
+
+/// The prediction as COCO detections of image `image_id`; `category_id` maps a class name to
+/// the ground truth's category id (classes it does not know are left out).
+pub fn to_detections(
+    prediction: &Prediction,
+    image_id: i64,
+    category_id: impl Fn(&str) -> Option<i64>,
+) -> Result<Vec<Detection>> {
+    let (w, h) = (prediction.masks.width, prediction.masks.height);
+    let column_major = |row_major: &dyn Fn(usize) -> bool| -> Vec<bool> {
+        let mut mask = vec![false; w * h];
+        for u in 0..w {
+            for v in 0..h {
+                mask[u * h + v] = row_major(v * w + u);
+            }
+        }
+        mask
+    };
+    let mut out = Vec::new();
+    for t in &prediction.masks.tissues {
+        let Some(id) = category_id(t.name) else { continue };
+        let classes = &prediction.masks.classes;
+        let mask = column_major(&|k| classes[k] as usize == t.class);
+        out.push(Detection {
+            image_id,
+            category_id: id,
+            score: t.score,
+            bbox: Some(t.bbox),
+            segmentation: Some(Segmentation::Rle {
+                rle: Rle::from_mask(h as u32, w as u32, &mask)?,
+                compressed: true,
+            }),
+            keypoints: None,
+        });
+    }
+    for inst in &prediction.instruments {
+        let Some(id) = category_id(inst.name) else { continue };
+        let mask = column_major(&|k| inst.mask[k]);
+        out.push(Detection {
+            image_id,
+            category_id: id,
+            score: inst.score,
+            bbox: Some(inst.bbox),
+            segmentation: Some(Segmentation::Rle {
+                rle: Rle::from_mask(h as u32, w as u32, &mask)?,
+                compressed: true,
+            }),
+            keypoints: Some(inst.keypoints.to_vec()),
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,134 @@
+//! The tissue-and-instrument model: one small fully convolutional network ([`net::Net`]) that
+//! gives, for a rectified left image, per-pixel classes (the four tissues, the three
+//! instruments, nothing) and one heatmap per instrument keypoint; [`infer`] turns its output
+//! into scored COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits
+//! it to a COCO dataset from scratch; [`weights`] stores it as safetensors.
+//!
+//! Backend: burn's pure-Rust `flex` CPU backend. Measured here on the real model (2 cores,
+//! 320x256 input): see the crate docs for the figures behind that choice. GPU backends are
+//! behind the crate's `cuda` / `wgpu` features.
+
+pub mod augment;
+pub mod fast;
+pub mod infer;
+pub mod net;
+pub mod sample;
+pub mod train;
+pub mod weights;
+
+pub use infer::{InstrumentKeypoints, Prediction, Predictor, TissueMasks};
+pub use net::{Net, NetConfig};
+
+/// Per-pixel classes in the network's output order; index 0 is "no tissue, no instrument",
+/// the others are COCO category names of the project's datasets.
+pub const CLASS_NAMES: [&str; 8] = [
+    "none",
+    "chicken_meat",
+    "chicken_skin",
+    "pig_liver",
+    "pig_gallbladder",
+    "LND",
+    "FBF",
+    "PCH",
+];
+/// Number of per-pixel classes.
+pub const CLASS_COUNT: usize = CLASS_NAMES.len();
+/// The first instrument class; classes `1..FIRST_INSTRUMENT_CLASS` are tissues.
+pub const FIRST_INSTRUMENT_CLASS: usize = 5;
+/// Instrument keypoints in dataset order (the seed paper's names).
+pub const KEYPOINT_NAMES: [&str; 5] = ["TipLeft", "TipRight", "TipCenter", "Edge", "Head"];
+/// Number of keypoints per instrument.
+pub const KEYPOINT_COUNT: usize = KEYPOINT_NAMES.len();
+
+/// Whether class `c` is an instrument.
+pub fn is_instrument(class: usize) -> bool {
+    (FIRST_INSTRUMENT_CLASS..CLASS_COUNT).contains(&class)
+}
+
+/// Whether an instrument's `TipLeft`/`TipRight` are named by their side in the image: the
+/// forceps' (LND, FBF) two jaws look alike, so datasets name the jaw tip on the left when
+/// looking along the shaft towards the tip `TipLeft` (what an image can tell); a mirrored image
+/// swaps them. The hook's are different points (tip and bend) and keep their names.
+pub fn jaws_are_named_by_side(class: usize) -> bool {
+    matches!(CLASS_NAMES.get(class), Some(&"LND") | Some(&"FBF"))
+}
+
+/// The class index of a COCO category name, if the model knows it.
+pub fn class_of(name: &str) -> Option<usize> {
+    CLASS_NAMES.iter().skip(1).position(|&n| n == name).map(|i| i + 1)
+}
+
+/// The burn device the model runs on by default: the flex CPU backend.
+pub fn default_device() -> burn::prelude::Device {
+    burn::prelude::Device::flex()
+}
+
+/// A borrowed RGB image: `height * width * 3` bytes, row after row.
+#[derive(Clone, Copy, Debug)]
+pub struct RgbView<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub data: &'a [u8],
+}
+
+impl<'a> RgbView<'a> {
+    /// Checks the length.
+    pub fn new(width: usize, height: usize, data: &'a [u8]) -> crate::Result<Self> {
+        if width == 0 || height == 0 || data.len() != width * height * 3 {
+            return Err(crate::PerceptionError::Image(format!(
+                "an RGB image of {width}x{height} needs {} bytes, got {}",
+                width * height * 3,
+                data.len()
+            )));
+        }
+        Ok(Self { width, height, data })
+    }
+}
+
+/// Mean and spread the network's input is normalised with (per channel, on 0..1 values).
+pub(crate) const INPUT_MEAN: f32 = 0.45;
+pub(crate) const INPUT_SCALE: f32 = 1.0 / 0.25;
+
+/// Area-averaging resize of an RGB image to `[w, h]` (exact 2x2 means for the usual
+/// halving, a box filter over the covered source pixels otherwise). Used identically in
+/// training and inference so both see the same blur.
+pub fn resize_rgb(image: RgbView<'_>, size: [usize; 2]) -> Vec<u8> {
+    let [w, h] = size;
+    let (sx, sy) = (image.width as f64 / w as f64, image.height as f64 / h as f64);
+    let mut out = vec![0u8; w * h * 3];
+    for y in 0..h {
+        let y0 = (y as f64 * sy).floor() as usize;
+        let y1 = (((y + 1) as f64 * sy).ceil() as usize).clamp(y0 + 1, image.height);
+        for x in 0..w {
+            let x0 = (x as f64 * sx).floor() as usize;
+            let x1 = (((x + 1) as f64 * sx).ceil() as usize).clamp(x0 + 1, image.width);
+            let mut sum = [0u32; 3];
+            for v in y0..y1 {
+                let row = &image.data[(v * image.width + x0) * 3..(v * image.width + x1) * 3];
+                for px in row.chunks_exact(3) {
+                    sum[0] += px[0] as u32;
+                    sum[1] += px[1] as u32;
+                    sum[2] += px[2] as u32;
+                }
+            }
+            let n = ((y1 - y0) * (x1 - x0)) as u32;
+            for c in 0..3 {
+                out[(y * w + x) * 3 + c] = ((sum[c] + n / 2) / n) as u8;
+            }
+        }
+    }
+    out
+}
+
+/// The default model, built into the binary (trained on simulator data of both scenes; the
+/// command that reproduces it is in the crate docs).
+pub const SHIPPED_MODEL: &[u8] = include_bytes!("../../models/default.safetensors");
+
+/// Loads the built-in default model.
+pub fn shipped_model(device: &burn::prelude::Device) -> crate::Result<(Net, weights::ModelInfo)> {
+    weights::from_bytes(
+        std::path::Path::new("<built-in model>"),
+        SHIPPED_MODEL.to_vec(),
+        device,
+    )
+}

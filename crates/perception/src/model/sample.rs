@@ -1,0 +1,144 @@
+//! Training samples read from a COCO dataset: each image at the network's input size, its
+//! per-pixel classes at full resolution (so that targets stay sharp after augmentation) and
+//! its instruments' keypoints.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use super::{class_of, is_instrument, resize_rgb, RgbView, KEYPOINT_COUNT};
+use crate::coco::{polygon, CocoDataset, Keypoint, Segmentation};
+use crate::{PerceptionError, Result};
+
+/// One annotated image, ready for augmentation.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    pub image_id: i64,
+    /// Full-resolution size `[width, height]`.
+    pub full_size: [usize; 2],
+    /// RGB at the network's input size, row after row.
+    pub rgb: Vec<u8>,
+    /// Class per full-resolution pixel, row after row (0 = none).
+    pub classes: Vec<u8>,
+    /// Each instrument's class and keypoints in full-resolution pixels (COCO visibility in `v`).
+    pub instruments: Vec<(usize, [Keypoint; KEYPOINT_COUNT])>,
+}
+
+/// Reads an image file as RGB (any format the `image` crate was built with).
+pub fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
+    let img = image::open(path)
+        .map_err(|e| PerceptionError::Image(format!("{}: cannot decode: {e}", path.display())))?
+        .to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    Ok((w, h, img.into_raw()))
+}
+
+/// The dataset's images folder: `DIR/images` when it exists (what `dissect sim dataset`
+/// writes), `DIR` otherwise.
+pub fn images_dir(dataset_dir: &Path) -> PathBuf {
+    let images = dataset_dir.join("images");
+    if images.is_dir() {
+        images
+    } else {
+        dataset_dir.to_path_buf()
+    }
+}
+
+/// Reads `DIR/annotations.json` and every image it lists, in parallel, in file order.
+pub fn load_dataset(dataset_dir: &Path, input_size: [usize; 2]) -> Result<(CocoDataset, Vec<Sample>)> {
+    let annotations = dataset_dir.join("annotations.json");
+    let gt = CocoDataset::read(&annotations)?;
+    let samples = samples_of(&gt, &images_dir(dataset_dir), input_size)?;
+    Ok((gt, samples))
+}
+
+/// Builds the samples of a dataset whose image files lie in `images_dir`.
+pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -> Result<Vec<Sample>> {
+    let mut class_by_category = std::collections::HashMap::new();
+    for c in &gt.categories {
+        let class = class_of(&c.name).ok_or_else(|| PerceptionError::InvalidField {
+            item: format!("category {}", c.id),
+            field: "name".into(),
+            problem: format!("\"{}\" is not a class the model knows ({:?})", c.name, &super::CLASS_NAMES[1..]),
+        })?;
+        class_by_category.insert(c.id, class);
+    }
+    gt.images
+        .par_iter()
+        .map(|image| {
+            let name = image.file_name.as_deref().ok_or_else(|| PerceptionError::InvalidField {
+                item: format!("image {}", image.id),
+                field: "file_name".into(),
+                problem: "missing: training needs the image file".into(),
+            })?;
+            let path = images_dir.join(name);
+            let (w, h, rgb) = read_rgb(&path)?;
+            if (w, h) != (image.width as usize, image.height as usize) {
+                return Err(PerceptionError::Image(format!(
+                    "{}: is {w}x{h} but image {} in annotations.json says {}x{}",
+                    path.display(),
+                    image.id,
+                    image.width,
+                    image.height
+                )));
+            }
+            let mut classes = vec![0u8; w * h];
+            let mut instruments = Vec::new();
+            let mut anns: Vec<_> = gt.annotations.iter().filter(|a| a.image_id == image.id && !a.iscrowd).collect();
+            // Tissues first, instruments painted over them.
+            anns.sort_by_key(|a| is_instrument(class_by_category[&a.category_id]));
+            for a in anns {
+                let class = class_by_category[&a.category_id];
+                let rle = match &a.segmentation {
+                    Some(Segmentation::Rle { rle, .. }) => rle.clone(),
+                    Some(Segmentation::Polygons(p)) => polygon::polygons_to_rle(p, h as u32, w as u32)?,
+                    None => {
+                        return Err(PerceptionError::InvalidField {
+                            item: format!("annotation {}", a.id),
+                            field: "segmentation".into(),
+                            problem: "missing: training needs masks".into(),
+                        })
+                    }
+                };
+                if (rle.height as usize, rle.width as usize) != (h, w) {
+                    return Err(PerceptionError::InvalidField {
+                        item: format!("annotation {}", a.id),
+                        field: "segmentation".into(),
+                        problem: format!("mask is {}x{}, image is {w}x{h}", rle.width, rle.height),
+                    });
+                }
+                // COCO masks are column-major.
+                let mask = rle.to_mask();
+                for u in 0..w {
+                    for v in 0..h {
+                        if mask[u * h + v] {
+                            classes[v * w + u] = class as u8;
+                        }
+                    }
+                }
+                if is_instrument(class) {
+                    let kps = a.keypoints.as_ref().ok_or_else(|| PerceptionError::InvalidField {
+                        item: format!("annotation {}", a.id),
+                        field: "keypoints".into(),
+                        problem: "missing for an instrument".into(),
+                    })?;
+                    let kps: [Keypoint; KEYPOINT_COUNT] =
+                        kps.as_slice().try_into().map_err(|_| PerceptionError::InvalidField {
+                            item: format!("annotation {}", a.id),
+                            field: "keypoints".into(),
+                            problem: format!("expected {KEYPOINT_COUNT} keypoints, got {}", kps.len()),
+                        })?;
+                    instruments.push((class, kps));
+                }
+            }
+            let view = RgbView::new(w, h, &rgb)?;
+            Ok(Sample {
+                image_id: image.id,
+                full_size: [w, h],
+                rgb: resize_rgb(view, input_size),
+                classes,
+                instruments,
+            })
+        })
+        .collect()
+}

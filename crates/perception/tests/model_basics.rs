@@ -1,0 +1,134 @@
+//! The model's parts that need no training: decoding a known network output, model files,
+//! and the errors a bad dataset or model gets.
+
+use perception::model::infer::{decode, InferOptions};
+use perception::model::train::seeded_net;
+use perception::model::{weights, NetConfig, Predictor, RgbView, CLASS_COUNT, KEYPOINT_COUNT};
+use perception::PerceptionError;
+
+/// A network output of `ow x oh` cells: liver left, gallbladder right, a PCH band across the
+/// middle, and Gaussian heat peaks at known sub-cell positions.
+fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
+    let cells = ow * oh;
+    let mut raw = vec![-5.0f32; (CLASS_COUNT + KEYPOINT_COUNT) * cells];
+    for j in 0..oh {
+        for i in 0..ow {
+            let class = if (oh / 2 - 4..oh / 2 + 4).contains(&j) && i < ow * 3 / 4 {
+                7
+            } else if i < ow / 2 {
+                3
+            } else {
+                4
+            };
+            raw[class * cells + j * ow + i] = 5.0;
+        }
+    }
+    for (k, &(cx, cy)) in peaks.iter().enumerate() {
+        for j in 0..oh {
+            for i in 0..ow {
+                let d2 = (i as f64 - cx).powi(2) + (j as f64 - cy).powi(2);
+                // A Gaussian in probability: logit = ln(p / (1 - p)).
+                let p = (0.9 * (-d2 / 2.0).exp()).max(1e-6);
+                raw[(CLASS_COUNT + k) * cells + j * ow + i] = (p / (1.0 - p)).ln() as f32;
+            }
+        }
+    }
+    raw
+}
+
+#[test]
+fn decoding_finds_tissues_the_instrument_and_sub_cell_keypoints() {
+    let (ow, oh) = (160, 128);
+    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
+    let raw = synthetic_output(ow, oh, &peaks);
+    let (masks, instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
+    let names: Vec<_> = masks.tissues.iter().map(|t| t.name).collect();
+    assert_eq!(names, ["pig_liver", "pig_gallbladder"]);
+    assert!(masks.tissues.iter().all(|t| t.score > 0.99));
+    assert_eq!(instruments.len(), 1);
+    let pch = &instruments[0];
+    assert_eq!(pch.name, "PCH");
+    // The band covers cells 60..68 (rows) and 0..120 (columns): pixels 240..272 and 0..480,
+    // give or take the half cell the bilinear boundary moves.
+    let [x, y, w, h] = pch.bbox;
+    assert_eq!(x, 0.0);
+    assert!((y - 240.0).abs() <= 2.0 && (h - 32.0).abs() <= 4.0, "{:?}", pch.bbox);
+    assert!((w - 480.0).abs() <= 2.0, "{:?}", pch.bbox);
+    for (kp, &(cx, cy)) in pch.keypoints.iter().zip(&peaks) {
+        // Cell c covers pixels [4c, 4c + 4): its centre is 4c + 2.
+        let (ex, ey) = (4.0 * cx + 2.0, 4.0 * cy + 2.0);
+        assert!((kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05, "{kp:?} vs ({ex}, {ey})");
+        // The confidence is the peak cell's heat: 0.9 exp(-d^2 / 2) at most half a cell away.
+        assert!(kp.v > 0.9 * (-0.25f64).exp() - 1e-6 && kp.v <= 0.9 + 1e-6, "confidence {}", kp.v);
+    }
+}
+
+#[test]
+fn model_files_round_trip_and_bad_ones_are_named() {
+    let device = perception::model::default_device();
+    let config = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [64, 48],
+    };
+    let net = seeded_net(&config, 3, &device);
+    let info = weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}));
+    let dir = std::env::temp_dir().join(format!("dissect-model-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.safetensors");
+    weights::save(&path, &net, &info).unwrap();
+    let (loaded, loaded_info) = weights::load(&path, &device).unwrap();
+    assert_eq!(loaded_info, info);
+    let image: Vec<u8> = (0..128 * 96 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let view = RgbView::new(128, 96, &image).unwrap();
+    let a = Predictor::new(&net, config.clone(), &device).raw_output(view).0;
+    let b = Predictor::new(&loaded, config.clone(), &device).raw_output(view).0;
+    assert_eq!(a, b, "loaded weights give the same output");
+
+    // Truncated, not a model, wrong shape.
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(dir.join("short.safetensors"), &bytes[..5]).unwrap();
+    let e = weights::load(&dir.join("short.safetensors"), &device).unwrap_err();
+    assert!(matches!(e, PerceptionError::Model { .. }) && e.to_string().contains("short.safetensors"), "{e}");
+    std::fs::write(dir.join("plain.safetensors"), b"\x02\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
+    let e = weights::load(&dir.join("plain.safetensors"), &device).unwrap_err();
+    assert!(e.to_string().contains("not a dissect model"), "{e}");
+    let other = NetConfig {
+        channels: [4, 8, 8, 16],
+        ..config.clone()
+    };
+    let mut lying = weights::to_bytes(&net, &weights::ModelInfo::new(other, serde_json::Value::Null)).unwrap();
+    // Same tensors, metadata claiming another shape.
+    std::fs::write(dir.join("lying.safetensors"), &lying).unwrap();
+    let e = weights::load(&dir.join("lying.safetensors"), &device).unwrap_err();
+    assert!(e.to_string().contains("lying.safetensors"), "{e}");
+    lying.truncate(lying.len() - 10);
+    std::fs::write(dir.join("cut.safetensors"), &lying).unwrap();
+    assert!(weights::load(&dir.join("cut.safetensors"), &device).is_err());
+    let missing = weights::load(&dir.join("missing.safetensors"), &device).unwrap_err();
+    assert!(missing.to_string().contains("missing.safetensors"), "{missing}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_images_are_rejected() {
+    let e = RgbView::new(10, 10, &[0u8; 299]).unwrap_err();
+    assert!(e.to_string().contains("10x10") && e.to_string().contains("299"), "{e}");
+}
+
+#[test]
+fn the_fast_path_computes_what_burn_computes() {
+    let device = perception::model::default_device();
+    let config = NetConfig {
+        channels: [12, 24, 40, 64],
+        input_size: [96, 64],
+    };
+    let net = seeded_net(&config, 4, &device);
+    let predictor = Predictor::new(&net, config.clone(), &device);
+    let rgb: Vec<u8> = (0..96 * 64 * 3).map(|i| ((i * 37) % 253) as u8).collect();
+    let fast = predictor.raw_output_of_input(&rgb).0;
+    let slow = predictor.raw_output_with_burn(&rgb);
+    assert_eq!(fast.len(), slow.len());
+    let scale = slow.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = fast.iter().zip(&slow).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(worst <= 1e-4 * scale.max(1.0), "worst difference {worst} (output scale {scale})");
+}
