@@ -145,11 +145,71 @@ impl View {
     }
 }
 
-/// The tissue mesh uses every `MESH_STRIDE`-th map point; the map's own resolution carries
-/// the texture, normals and the boundary.
+/// The tissue mesh uses every `MESH_STRIDE`-th map point at its finest; the map's own
+/// resolution carries the texture, normals and the boundary.
 const MESH_STRIDE: usize = 2;
-/// Mesh cells per culling block (each way).
+/// Finest mesh cells per block (each way): the unit of culling and of mesh coarsening.
 const BLOCK: usize = 8;
+/// A block is meshed with cells of 2, 4 or 8 finest cells where the flat triangles so made
+/// stay within this height of every map point (20 um: well under 0.1 px at the working
+/// distance); elsewhere (the ridge, the step at the boundary, strong curvature) it keeps
+/// the finest cells. Most of the tissue is smooth, so most triangles go.
+const MESH_TOLERANCE_M: f32 = 2e-5;
+/// How far (pixels) outside a triangle a pixel centre may be and still be drawn by it.
+const EDGE_SLACK_PX: f32 = 1e-3;
+
+/// Mesh vertices along a map side of `n` points.
+fn mesh_points(n: usize) -> usize {
+    (n - 1).div_ceil(MESH_STRIDE) + 1
+}
+
+/// The cell size (in finest mesh cells: 1, 2, 4 or 8) of each block of a height map, row-major
+/// over blocks: the largest whose triangulation (each cell split along the diagonal from its
+/// (0, 0) to its (1, 1) corner, as the rasteriser does) is within `MESH_TOLERANCE_M` of all
+/// map points of the block. Blocks cut by the map's edge keep the finest cells.
+pub(crate) fn mesh_block_cells(nx: usize, ny: usize, height: &[f32]) -> Vec<u8> {
+    let (mnx, mny) = (mesh_points(nx), mesh_points(ny));
+    let (nbx, nby) = ((mnx - 1).div_ceil(BLOCK), (mny - 1).div_ceil(BLOCK));
+    let span = BLOCK * MESH_STRIDE; // map cells per block side
+    let h = |i: usize, j: usize| height[j * nx + i];
+    let fits = |i0: usize, j0: usize, cells: usize| -> bool {
+        let c = cells * MESH_STRIDE; // map cells per mesh cell
+        for cj in (j0..j0 + span).step_by(c) {
+            for ci in (i0..i0 + span).step_by(c) {
+                let (a, b, cc, d) = (h(ci, cj), h(ci + c, cj), h(ci, cj + c), h(ci + c, cj + c));
+                for j in cj..=cj + c {
+                    for i in ci..=ci + c {
+                        let (s, t) = ((i - ci) as f32 / c as f32, (j - cj) as f32 / c as f32);
+                        let flat = if s >= t {
+                            a + s * (b - a) + t * (d - b)
+                        } else {
+                            a + s * (d - cc) + t * (cc - a)
+                        };
+                        if (flat - h(i, j)).abs() > MESH_TOLERANCE_M {
+                            return false;
+                        }
+                    }
+                }
+            }
+        }
+        true
+    };
+    (0..nby)
+        .into_par_iter()
+        .flat_map_iter(|bj| {
+            (0..nbx).map(move |bi| {
+                let (i0, j0) = (bi * span, bj * span);
+                if i0 + span > nx - 1 || j0 + span > ny - 1 {
+                    return 1;
+                }
+                [BLOCK, BLOCK / 2, BLOCK / 4]
+                    .into_iter()
+                    .find(|&c| fits(i0, j0, c))
+                    .unwrap_or(1) as u8
+            })
+        })
+        .collect()
+}
 
 #[inline]
 fn floor_i32(x: f32) -> i32 {
@@ -167,18 +227,57 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
     let r = g_vw.rotation.cast::<f32>();
     let t = g_vw.translation.cast::<f32>();
     // Mesh vertex (mi, mj) is map point (mi * stride, mj * stride), clamped to the map.
-    let (mnx, mny) = (
-        (map.nx - 1).div_ceil(MESH_STRIDE) + 1,
-        (map.ny - 1).div_ceil(MESH_STRIDE) + 1,
-    );
+    let (mnx, mny) = (mesh_points(map.nx), mesh_points(map.ny));
+    let nbx = (mnx - 1).div_ceil(BLOCK);
     let map_ij = |mi: usize, mj: usize| ((mi * MESH_STRIDE).min(map.nx - 1), (mj * MESH_STRIDE).min(map.ny - 1));
+    let map_height = |mi: usize, mj: usize| {
+        let (i, j) = map_ij(mi, mj);
+        map.height[j * map.nx + i]
+    };
+    let cells_of = |bi: usize, bj: usize| map.mesh_cells[bj * nbx + bi] as usize;
+    // A vertex on a block edge shared with a coarser block sits on that block's straight edge
+    // (its height interpolated between the coarse vertices), so that the finer block's
+    // triangles meet the coarser one's without cracks.
+    let vertex_height = |mi: usize, mj: usize| -> f32 {
+        let (on_i, on_j) = (mi % BLOCK == 0, mj % BLOCK == 0);
+        let (along, fixed_i) = match (on_i, on_j) {
+            (true, false) => (mj, true),
+            (false, true) => (mi, false),
+            _ => return map_height(mi, mj), // inside a block, or a block corner
+        };
+        let (bi, bj) = (mi / BLOCK, mj / BLOCK);
+        // The blocks on either side of the edge (those that exist).
+        let sides = if fixed_i {
+            [(bi.wrapping_sub(1), bj), (bi, bj)]
+        } else {
+            [(bi, bj.wrapping_sub(1)), (bi, bj)]
+        };
+        let nby = map.mesh_cells.len() / nbx;
+        let c = sides
+            .iter()
+            .filter(|&&(i, j)| i < nbx && j < nby)
+            .map(|&(i, j)| cells_of(i, j))
+            .max()
+            .unwrap_or(1);
+        let r = along % c;
+        if r == 0 {
+            return map_height(mi, mj);
+        }
+        let a = along - r;
+        let (ha, hb) = if fixed_i {
+            (map_height(mi, a), map_height(mi, a + c))
+        } else {
+            (map_height(a, mj), map_height(a + c, mj))
+        };
+        ha + (hb - ha) * (r as f32 / c as f32)
+    };
     // (u, v, 1/z, i, j); 1/z <= 0 marks a vertex behind the camera.
     let project = |mi: usize, mj: usize| -> [f32; 5] {
         let (i, j) = map_ij(mi, mj);
         let p = nalgebra::Vector3::new(
             (map.x0 + i as f64 * map.step_m) as f32,
             (map.y0 + j as f64 * map.step_m) as f32,
-            map.height[j * map.nx + i],
+            vertex_height(mi, mj),
         );
         let q = r * p + t;
         if q.z <= 1e-3 {
@@ -207,37 +306,35 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
         }
         // Everything interpolated is an affine function of the pixel position: barycentric
         // weights w0, w1, the inverse depth and the depth-weighted map coordinates. Evaluate
-        // each as `A x + B y + C` and step it along the row by adding A.
+        // each as `A dx + B dy + C` about vertex c (about the image origin, the constant
+        // terms cancel to a few 1e-5 and neighbouring triangles left pixels between them
+        // unfilled) and step it along the row by adding A.
         let inv_area = 1.0 / area;
-        let (a0, b0, c0) = (
-            (b[1] - c[1]) * inv_area,
-            (c[0] - b[0]) * inv_area,
-            (b[0] * c[1] - b[1] * c[0]) * inv_area,
-        );
-        let (a1, b1, c1) = (
-            (c[1] - a[1]) * inv_area,
-            (a[0] - c[0]) * inv_area,
-            (c[0] * a[1] - c[1] * a[0]) * inv_area,
-        );
+        let (a0, b0) = ((b[1] - c[1]) * inv_area, (c[0] - b[0]) * inv_area);
+        let (a1, b1) = ((c[1] - a[1]) * inv_area, (a[0] - c[0]) * inv_area);
         // f = w0 fa + w1 fb + (1 - w0 - w1) fc
         let plane = |fa: f32, fb: f32, fc: f32| {
             let (da, db) = (fa - fc, fb - fc);
-            (a0 * da + a1 * db, b0 * da + b1 * db, c0 * da + c1 * db + fc)
+            (a0 * da + a1 * db, b0 * da + b1 * db, fc)
         };
         let iz_plane = plane(a[2], b[2], c[2]);
         let u_plane = plane(a[2] * a[3], b[2] * b[3], c[2] * c[3]);
         let v_plane = plane(a[2] * a[4], b[2] * b[4], c[2] * c[4]);
-        const EPS: f32 = -1e-6;
+        // A pixel is inside when within `EDGE_SLACK_PX` of each edge (|A| + |B| bounds the
+        // weight's gradient), so that edges shared by two triangles, and the straight edges
+        // where finer blocks meet coarser ones, leave no pixel out to rounding.
+        let slack = |a: f32, b: f32| -EDGE_SLACK_PX * (a.abs() + b.abs());
+        let (t0, t1, t2) = (slack(a0, b0), slack(a1, b1), slack(a0 + a1, b0 + b1));
         for y in y0..=y1 {
-            let (px, py) = (x0 as f32, y as f32);
-            let mut w0 = a0 * px + b0 * py + c0;
-            let mut w1 = a1 * px + b1 * py + c1;
-            let mut iz = iz_plane.0 * px + iz_plane.1 * py + iz_plane.2;
-            let mut un = u_plane.0 * px + u_plane.1 * py + u_plane.2;
-            let mut vn = v_plane.0 * px + v_plane.1 * py + v_plane.2;
+            let (dx, dy) = (x0 as f32 - c[0], y as f32 - c[1]);
+            let mut w0 = a0 * dx + b0 * dy;
+            let mut w1 = a1 * dx + b1 * dy;
+            let mut iz = iz_plane.0 * dx + iz_plane.1 * dy + iz_plane.2;
+            let mut un = u_plane.0 * dx + u_plane.1 * dy + u_plane.2;
+            let mut vn = v_plane.0 * dx + v_plane.1 * dy + v_plane.2;
             let row = &mut buffer[(y * w) as usize..((y + 1) * w) as usize];
             for slot in &mut row[x0 as usize..=x1 as usize] {
-                if w0 >= EPS && w1 >= EPS && 1.0 - w0 - w1 >= EPS {
+                if w0 >= t0 && w1 >= t1 && 1.0 - w0 - w1 >= t2 {
                     let z = 1.0 / iz;
                     if z < slot.z {
                         *slot = Sample {
@@ -278,15 +375,18 @@ fn rasterise_tissue(scene: &Scene, g_vw: &Pose, view: &mut View) {
                     continue;
                 }
             }
-            let stride = i1 - i0 + 1;
+            // Full blocks may use coarser cells (then i1 - i0 = j1 - j0 = BLOCK, a multiple).
+            let c = cells_of(bi, bj);
+            let (ni, nj) = ((i1 - i0) / c, (j1 - j0) / c);
+            let stride = ni + 1;
             local.clear();
-            for mj in j0..=j1 {
-                for mi in i0..=i1 {
-                    local.push(project(mi, mj));
+            for lj in 0..=nj {
+                for li in 0..=ni {
+                    local.push(project(i0 + li * c, j0 + lj * c));
                 }
             }
-            for lj in 0..j1 - j0 {
-                for li in 0..i1 - i0 {
+            for lj in 0..nj {
+                for li in 0..ni {
                     let a = lj * stride + li;
                     let (b, c, d) = (a + 1, a + stride, a + stride + 1);
                     triangle(local[a], local[b], local[d]);
@@ -356,38 +456,25 @@ fn raycast_instruments(instruments: &[Instrument], g_vw: &Pose, view: &mut View)
     }
 }
 
-/// Tissue attributes at a pixel: albedo, world normal, signed distance to the boundary and
-/// wetness.
-struct TissueSample {
-    albedo: [f32; 3],
-    normal_w: [f32; 3],
-    signed_distance: f32,
-    wetness: f32,
-}
-
-/// Bilinear fetch of tissue attributes at fractional map coordinates.
-fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> TissueSample {
-    let i0 = (fi.floor().max(0.0) as usize).min(map.nx - 2);
-    let j0 = (fj.floor().max(0.0) as usize).min(map.ny - 2);
-    let (ti, tj) = ((fi - i0 as f32).clamp(0.0, 1.0), (fj - j0 as f32).clamp(0.0, 1.0));
+/// Bilinear fetch of tissue attributes at fractional map coordinates: albedo (0..3), world
+/// normal (3..6), signed distance to the boundary (6) and wetness (7), as
+/// `SurfacePoint::to_array`: all eight interpolated in one loop.
+#[inline]
+fn fetch_tissue(map: &crate::scene::TissueMap, fi: f32, fj: f32) -> [f32; 8] {
+    // Truncation is floor once clamped to >= 0 (and `floor` is a libm call on baseline x86-64);
+    // via i32, as conversions to 64 bits take several instructions there.
+    let i0 = (fi.max(0.0) as i32 as usize).min(map.nx - 2);
+    let j0 = (fj.max(0.0) as i32 as usize).min(map.ny - 2);
+    let (ti, tj) = (
+        (fi - i0 as i32 as f32).clamp(0.0, 1.0),
+        (fj - j0 as i32 as f32).clamp(0.0, 1.0),
+    );
     let k = j0 * map.nx + i0;
-    let ks = [k, k + 1, k + map.nx, k + map.nx + 1];
+    // One bounds check for the four corners.
+    let quad = &map.surface[k..k + map.nx + 2];
+    let [a, b, c, d] = [quad[0], quad[1], quad[map.nx], quad[map.nx + 1]].map(|p| p.to_array());
     let ws = [(1.0 - ti) * (1.0 - tj), ti * (1.0 - tj), (1.0 - ti) * tj, ti * tj];
-    let mut t = TissueSample {
-        albedo: [0.0; 3],
-        normal_w: [0.0; 3],
-        signed_distance: 0.0,
-        wetness: 0.0,
-    };
-    for (k, w) in ks.iter().zip(ws) {
-        for c in 0..3 {
-            t.albedo[c] += w * map.surface[*k].albedo[c];
-            t.normal_w[c] += w * map.surface[*k].normal[c];
-        }
-        t.signed_distance += w * map.surface[*k].signed_distance;
-        t.wetness += w * map.surface[*k].wetness;
-    }
-    t
+    std::array::from_fn(|n| ws[0] * a[n] + ws[1] * b[n] + ws[2] * c[n] + ws[3] * d[n])
 }
 
 /// Shades a view into linear-light RGB (f32) and resolves its instance labels; the light sits
@@ -414,6 +501,18 @@ fn shade(
     let spot_table: Vec<f32> = (0..=SPOT_STEPS)
         .map(|i| (-2.0 * (i as f32 / SPOT_STEPS as f32) / falloff2).exp())
         .collect();
+    // Specular lobes nh^shininess = (nh^2)^(shininess / 2), tabulated over nh^2 in
+    // [SPEC_MIN_NH2, 1] per class and interpolated linearly (error < 1e-4 of the peak for the
+    // exponents used): no square root, logarithm or exponential per pixel.
+    let spec_tables: Vec<Vec<f32>> = specular
+        .iter()
+        .map(|&(_, shininess)| {
+            (0..=SPEC_STEPS)
+                .map(|i| (SPEC_MIN_NH2 + (1.0 - SPEC_MIN_NH2) * i as f32 / SPEC_STEPS as f32).powf(0.5 * shininess))
+                .collect()
+        })
+        .collect();
+    let spec_scale = SPEC_STEPS as f32 / (1.0 - SPEC_MIN_NH2);
     let wd2 = options.working_distance_m * options.working_distance_m;
     let (inv_fx, inv_fy) = (1.0 / view.fx, 1.0 / view.fy);
     let mut rgb_out = vec![[0.0f32; 3]; view.buffer.len()];
@@ -425,16 +524,17 @@ fn shade(
         .for_each(|(y, (rgb_row, label_row))| {
             let (x0, x1) = needed[y];
             let row = &view.buffer[y * view.width..(y + 1) * view.width];
-            for (x, s) in row.iter().enumerate().take(x1).skip(x0) {
+            for x in x0..x1 {
+                let s = &row[x];
                 if s.material == NOTHING {
                     continue;
                 }
                 let (albedo, nn, class, wet) = if s.material == TISSUE {
                     let t = fetch_tissue(&scene.map, s.attr[0], s.attr[1]);
-                    let n = r_vw * nalgebra::Vector3::new(t.normal_w[0], t.normal_w[1], t.normal_w[2]);
-                    let raised = t.signed_distance > 0.0;
+                    let n = r_vw * nalgebra::Vector3::new(t[3], t[4], t[5]);
+                    let raised = t[6] > 0.0;
                     label_row[x] = if raised { RAISED_TISSUE_ID } else { BACKGROUND_TISSUE_ID };
-                    (t.albedo, [n.x, n.y, n.z], usize::from(raised), t.wetness)
+                    ([t[0], t[1], t[2]], [n.x, n.y, n.z], usize::from(raised), t[7])
                 } else {
                     label_row[x] = s.label;
                     let albedo = if s.material == SHAFT {
@@ -460,18 +560,20 @@ fn shade(
                     n = [-n[0], -n[1], -n[2]];
                 }
                 let diffuse = (n[0] * l[0] + n[1] * l[1] + n[2] * l[2]).max(0.0);
-                let spot = spot_table[((1.0 + l[2]).clamp(0.0, 1.0) * SPOT_STEPS as f32) as usize];
+                let spot = spot_table[((1.0 + l[2]).clamp(0.0, 1.0) * SPOT_STEPS as f32) as i32 as usize];
                 let irradiance = options.exposure * spot * (wd2 / dist2).min(4.0);
                 let inv_v = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().recip();
                 let hv = [l[0] - p[0] * inv_v, l[1] - p[1] * inv_v, l[2] - p[2] * inv_v];
                 let n_hv = n[0] * hv[0] + n[1] * hv[1] + n[2] * hv[2];
                 let hv2 = hv[0] * hv[0] + hv[1] * hv[1] + hv[2] * hv[2];
-                let (ks, shininess) = specular[class];
                 // nh^shininess is negligible below nh = 0.8 for the exponents used (>= 30); the
                 // test needs no square root.
-                let spec = if n_hv > 0.0 && n_hv * n_hv > 0.64 * hv2 {
-                    let nh = n_hv / hv2.sqrt();
-                    wet * ks * (shininess * nh.ln()).exp() * irradiance
+                let spec = if n_hv > 0.0 && n_hv * n_hv > SPEC_MIN_NH2 * hv2 {
+                    let x = ((n_hv * n_hv / hv2 - SPEC_MIN_NH2) * spec_scale).min(SPEC_STEPS as f32);
+                    let i = (x as i32 as usize).min(SPEC_STEPS - 1);
+                    let table = &spec_tables[class];
+                    let lobe = table[i] + (table[i + 1] - table[i]) * (x - i as f32);
+                    wet * specular[class].0 * lobe * irradiance
                 } else {
                     0.0
                 };
@@ -485,6 +587,9 @@ fn shade(
 
 const GAMMA_STEPS: usize = 4096;
 const SPOT_STEPS: usize = 1024;
+const SPEC_STEPS: usize = 1024;
+/// Below nh = 0.8 the specular lobe is negligible (0.8^30 < 1e-3).
+const SPEC_MIN_NH2: f32 = 0.64;
 
 /// Display gamma 1/2.2 sampled on `GAMMA_STEPS` levels of linear light, in grey levels.
 fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
@@ -492,22 +597,57 @@ fn gamma_table() -> &'static [f32; GAMMA_STEPS + 1] {
     TABLE.get_or_init(|| std::array::from_fn(|i| (i as f32 / GAMMA_STEPS as f32).powf(1.0 / 2.2) * 255.0))
 }
 
-/// Linear light to 8-bit with a display gamma, plus sensor noise.
-/// `pixels` values of `linear(i)` (linear light of output pixel `i`), straight to 8 bits.
-fn to_u8(pixels: usize, linear: impl Fn(usize) -> [f32; 3] + Sync, noise_levels: f32, seed: u64) -> Vec<u8> {
+/// Where an output image's linear light comes from: the shaded (margin-extended) buffer of a
+/// view, `wm` x `hm` pixels with the output at offset `margin`.
+#[derive(Clone, Copy)]
+struct Shaded<'a> {
+    lin: &'a [[f32; 3]],
+    wm: usize,
+    hm: usize,
+    margin: usize,
+}
+
+enum Source<'a> {
+    /// The rectified view: the buffer's central crop.
+    Crop(Shaded<'a>),
+    /// A raw view: each pixel resampled at its rectified coordinates (`RawMaps`).
+    Resample(Shaded<'a>, &'a [(f32, f32)]),
+}
+
+/// Linear light to 8-bit with a display gamma, plus sensor noise, a row at a time (the noise
+/// is seeded per row, so it is the same on any number of threads).
+fn to_u8(width: usize, height: usize, source: Source, noise_levels: f32, seed: u64) -> Vec<u8> {
     let gamma = gamma_table();
-    let mut out = vec![0u8; pixels * 3];
-    out.par_chunks_mut(3 * 1024).enumerate().for_each(|(chunk, dst)| {
-        let mut noise = NoiseStream::new(seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9));
-        for (k, px) in dst.chunks_mut(3).enumerate() {
-            let rgb = linear(chunk * 1024 + k);
-            for c in 0..3 {
-                // `as` saturates: negative light indexes 0; over-exposure is capped at the end.
-                let g = gamma[((rgb[c] * GAMMA_STEPS as f32) as usize).min(GAMMA_STEPS)];
-                px[c] = (g + noise.gaussian() * noise_levels + 0.5) as u8; // `as` saturates to 0..=255
+    let mut out = vec![0u8; width * height * 3];
+    out.par_chunks_mut(3 * width)
+        .enumerate()
+        .for_each_init(Vec::new, |scratch, (y, dst)| {
+            let src: &[[f32; 3]] = match source {
+                Source::Crop(b) => {
+                    let start = (y + b.margin) * b.wm + b.margin;
+                    &b.lin[start..start + width]
+                }
+                Source::Resample(b, map) => {
+                    let m = b.margin as f32;
+                    scratch.clear();
+                    scratch.extend(
+                        map[y * width..(y + 1) * width]
+                            .iter()
+                            .map(|&(u, v)| bilinear(b.lin, b.wm, b.hm, u + m, v + m)),
+                    );
+                    scratch
+                }
+            };
+            let mut noise = NoiseStream::new(seed ^ (y as u64).wrapping_mul(0x9E37_79B9));
+            for (px, rgb) in dst.chunks_exact_mut(3).zip(src) {
+                for c in 0..3 {
+                    // Clamped first, so the conversions need no range fix-ups (NaN goes to 0).
+                    let i = (rgb[c] * GAMMA_STEPS as f32).clamp(0.0, GAMMA_STEPS as f32) as i32 as usize;
+                    let g = gamma[i.min(GAMMA_STEPS)] + noise.gaussian() * noise_levels + 0.5;
+                    px[c] = g.clamp(0.0, 255.0) as u8;
+                }
             }
-        }
-    });
+        });
     out
 }
 
@@ -529,11 +669,52 @@ fn bilinear(img: &[[f32; 3]], width: usize, height: usize, u: f32, v: f32) -> [f
     out
 }
 
+/// Per row of a margin-extended view, the columns `(from, to)` that any output samples: the
+/// central `w` x `h` crop, plus (with `map`, rectified coordinates of each raw pixel) the
+/// bilinear footprints of the raw view. The rest of the margin is never looked at, so it is
+/// not shaded.
+fn needed_columns(map: Option<&[(f32, f32)]>, w: usize, h: usize, margin: usize) -> ColumnRanges {
+    let (wm, hm) = (w + 2 * margin, h + 2 * margin);
+    let mut rows: Vec<(usize, usize)> = (0..hm)
+        .map(|y| {
+            if y >= margin && y < margin + h {
+                (margin, margin + w)
+            } else {
+                (wm, 0)
+            }
+        })
+        .collect();
+    if let Some(map) = map {
+        for &(u, v) in map {
+            let (u, v) = (u + margin as f32, v + margin as f32);
+            if u < 0.0 || v < 0.0 || u > (wm - 1) as f32 || v > (hm - 1) as f32 {
+                continue;
+            }
+            let (x, y) = (u as usize, v as usize);
+            for yy in y..(y + 2).min(hm) {
+                let r = &mut rows[yy];
+                *r = (r.0.min(x), r.1.max((x + 2).min(wm)));
+            }
+        }
+    }
+    rows.into_iter()
+        .map(|(a, b)| if a < b { (a, b) } else { (0, 0) })
+        .collect()
+}
+
+/// Per row, a range of columns `(from, to)`.
+type ColumnRanges = Vec<(usize, usize)>;
+/// The left and right views' `needed_columns` for one margin.
+type NeededColumns = (usize, ColumnRanges, ColumnRanges);
+
 /// Precomputed raw-to-rectified sampling maps of a rig (they depend on the rig only).
 #[derive(Clone, Debug)]
 pub struct RawMaps {
     pub left: Vec<(f32, f32)>,
     pub right: Vec<(f32, f32)>,
+    /// `needed_columns` of both maps, kept for the margin they were first asked for (a pass
+    /// over every raw pixel, the same every frame).
+    needed: std::sync::OnceLock<NeededColumns>,
 }
 
 impl RawMaps {
@@ -541,6 +722,25 @@ impl RawMaps {
         Self {
             left: rig.raw_to_rectified_map(&rig.left),
             right: rig.raw_to_rectified_map(&rig.right),
+            needed: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// `needed_columns` of the left and right maps for a `w` x `h` output with `margin`.
+    fn needed_columns(&self, w: usize, h: usize, margin: usize) -> (ColumnRanges, ColumnRanges) {
+        let compute = || {
+            let (left, right) = rayon::join(
+                || needed_columns(Some(&self.left), w, h, margin),
+                || needed_columns(Some(&self.right), w, h, margin),
+            );
+            (margin, left, right)
+        };
+        match self.needed.get_or_init(compute) {
+            (m, left, right) if *m == margin && left.len() == h + 2 * margin => (left.clone(), right.clone()),
+            _ => {
+                let (_, left, right) = compute();
+                (left, right)
+            }
         }
     }
 }
@@ -576,41 +776,18 @@ pub fn render(
     let g_cw = g_wc.inverse();
     let g_rw = rig.g_c_right().inverse() * g_cw;
     // Columns each output row needs: the central crop, plus what the raw views resample.
-    let needed = |map: Option<&[(f32, f32)]>| -> Vec<(usize, usize)> {
-        let mut rows: Vec<(usize, usize)> = (0..hm)
-            .map(|y| {
-                if y >= margin && y < margin + h {
-                    (margin, margin + w)
-                } else {
-                    (wm, 0)
-                }
-            })
-            .collect();
-        if let Some(map) = map {
-            for &(u, v) in map {
-                let (u, v) = (u + margin as f32, v + margin as f32);
-                if u < 0.0 || v < 0.0 || u > (wm - 1) as f32 || v > (hm - 1) as f32 {
-                    continue;
-                }
-                let (x, y) = (u as usize, v as usize);
-                for yy in y..(y + 2).min(hm) {
-                    let r = &mut rows[yy];
-                    *r = (r.0.min(x), r.1.max((x + 2).min(wm)));
-                }
-            }
+    let (needed_left, needed_right) = match maps {
+        Some(m) => m.needed_columns(w, h, margin),
+        None => {
+            let crop = needed_columns(None, w, h, 0);
+            (crop.clone(), crop)
         }
-        rows.into_iter()
-            .map(|(a, b)| if a < b { (a, b) } else { (0, 0) })
-            .collect()
     };
-    let (needed_left, needed_right) = (
-        needed(maps.map(|m| m.left.as_slice())),
-        needed(maps.map(|m| m.right.as_slice())),
-    );
     let b = rig.baseline_m as f32;
-    let (mut left, mut right) = (new_view(), new_view());
+    // Each view's buffer is made (and filled) on the thread that renders it.
     let (left_lin, right_lin) = rayon::join(
         || {
+            let mut left = new_view();
             rasterise_tissue(scene, &g_cw, &mut left);
             raycast_instruments(instruments, &g_cw, &mut left);
             let lin = shade(
@@ -624,6 +801,7 @@ pub fn render(
             (left, lin)
         },
         || {
+            let mut right = new_view();
             rasterise_tissue(scene, &g_rw, &mut right);
             raycast_instruments(instruments, &g_rw, &mut right);
             let lin = shade(
@@ -646,13 +824,13 @@ pub fn render(
         data,
     };
     let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
-    let (n, noise) = (w * h, options.noise_levels);
-    let crop_index = |i: usize| (i / w + margin) * wm + margin + i % w;
-    let resample = |lin: &[[f32; 3]], (u, v): (f32, f32)| bilinear(lin, wm, hm, u + margin as f32, v + margin as f32);
-    let left_rect = image(to_u8(n, |i| left_lin[crop_index(i)], noise, s ^ 1));
-    let right_rect = image(to_u8(n, |i| right_lin[crop_index(i)], noise, s ^ 2));
-    let left_raw = maps.map(|m| image(to_u8(n, |i| resample(&left_lin, m.left[i]), noise, s ^ 3)));
-    let right_raw = maps.map(|m| image(to_u8(n, |i| resample(&right_lin, m.right[i]), noise, s ^ 4)));
+    let noise = options.noise_levels;
+    let shaded = |lin| Shaded { lin, wm, hm, margin };
+    let (left_shaded, right_shaded) = (shaded(&left_lin), shaded(&right_lin));
+    let left_rect = image(to_u8(w, h, Source::Crop(left_shaded), noise, s ^ 1));
+    let right_rect = image(to_u8(w, h, Source::Crop(right_shaded), noise, s ^ 2));
+    let left_raw = maps.map(|m| image(to_u8(w, h, Source::Resample(left_shaded, &m.left), noise, s ^ 3)));
+    let right_raw = maps.map(|m| image(to_u8(w, h, Source::Resample(right_shaded, &m.right), noise, s ^ 4)));
 
     // Ground truth in the left rectified view.
     let fxb = (k.fx * rig.baseline_m) as f32;

@@ -159,10 +159,14 @@ pub struct TissueMap {
     pub height: Vec<f32>,
     /// Everything shading reads, together in one cache line per point.
     pub surface: Vec<SurfacePoint>,
+    /// The rasteriser's mesh cell size per block of the map, derived from `height` (see
+    /// `render::mesh_block_cells`); recompute it when changing `height`.
+    pub mesh_cells: Vec<u8>,
 }
 
-/// What a tissue map point looks like.
+/// What a tissue map point looks like (`repr(C)`: eight packed `f32`s in `to_array` order).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C)]
 pub struct SurfacePoint {
     pub albedo: [f32; 3],
     /// Unit normal in the tissue (world) frame.
@@ -171,6 +175,15 @@ pub struct SurfacePoint {
     pub signed_distance: f32,
     /// How wet (specular) the surface is, 0 (dry, charred) to about 1.5 (a film of fluid).
     pub wetness: f32,
+}
+
+impl SurfacePoint {
+    /// Albedo, normal, signed distance and wetness in one array, for interpolating all at once.
+    #[inline]
+    pub fn to_array(&self) -> [f32; 8] {
+        let ([r, g, b], [x, y, z]) = (self.albedo, self.normal);
+        [r, g, b, x, y, z, self.signed_distance, self.wetness]
+    }
 }
 
 impl TissueMap {
@@ -431,7 +444,9 @@ fn sample_map(shape: &Shape, materials: &[Material; 2], options: &SceneOptions, 
         ny,
         height: geometry.iter().map(|g| g.0 as f32).collect(),
         surface: vec![SurfacePoint::default(); nx * ny],
+        mesh_cells: Vec::new(),
     };
+    map.mesh_cells = crate::render::mesh_block_cells(nx, ny, &map.height);
     let z = |i: usize, j: usize| geometry[j * nx + i].0;
     map.surface.par_chunks_mut(nx).enumerate().for_each(|(j, points)| {
         let (ja, jb) = (j.saturating_sub(1), (j + 1).min(ny - 1));
