@@ -83,41 +83,25 @@ impl Capsule {
 
     /// Ray parameter of the first hit of the ray `t * dir` from the origin, if any.
     pub fn intersect(&self, dir: &Vector3<f64>) -> Option<f64> {
-        // Closest approach between the ray and the segment, then solve on the cylinder or caps.
+        self.rays_from_origin().intersect(dir)
+    }
+
+    /// The ray-independent terms of `intersect`, for casting many rays from the origin.
+    pub fn rays_from_origin(&self) -> CapsuleRays {
         let ba = self.b - self.a;
         let oa = -self.a;
         let baba = ba.dot(&ba);
-        let bard = ba.dot(dir);
         let baoa = ba.dot(&oa);
-        let rdoa = dir.dot(&oa);
         let oaoa = oa.dot(&oa);
-        let dd = dir.dot(dir);
-        let a = baba * dd - bard * bard;
-        let b = baba * rdoa - baoa * bard;
-        let c = baba * oaoa - baoa * baoa - self.radius_m * self.radius_m * baba;
-        let h = b * b - a * c;
-        if h >= 0.0 && a > 1e-30 {
-            let t = (-b - h.sqrt()) / a;
-            let y = baoa + t * bard;
-            if y > 0.0 && y < baba && t > 0.0 {
-                return Some(t);
-            }
+        let r2 = self.radius_m * self.radius_m;
+        CapsuleRays {
+            ba,
+            oa,
+            baba,
+            baoa,
+            c: baba * oaoa - baoa * baoa - r2 * baba,
+            caps: [self.a, self.b].map(|centre| (-centre, centre.dot(&centre) - r2)),
         }
-        // Caps: spheres at a and b.
-        let mut best: Option<f64> = None;
-        for centre in [self.a, self.b] {
-            let oc = -centre;
-            let bq = oc.dot(dir);
-            let cq = oc.dot(&oc) - self.radius_m * self.radius_m;
-            let hq = bq * bq - dd * cq;
-            if hq >= 0.0 {
-                let t = (-bq - hq.sqrt()) / dd;
-                if t > 0.0 && best.is_none_or(|b| t < b) {
-                    best = Some(t);
-                }
-            }
-        }
-        best
     }
 
     /// True when `p` lies inside the capsule (or on its surface).
@@ -132,6 +116,57 @@ impl Capsule {
         let ba = self.b - self.a;
         let t = ((p - self.a).dot(&ba) / ba.norm_squared()).clamp(0.0, 1.0);
         (p - (self.a + ba * t)).normalize()
+    }
+}
+
+/// A capsule prepared for ray casts from the origin (`Capsule::rays_from_origin`).
+#[derive(Clone, Copy, Debug)]
+pub struct CapsuleRays {
+    ba: Vector3<f64>,
+    oa: Vector3<f64>,
+    baba: f64,
+    baoa: f64,
+    /// The constant term of the cylinder's quadratic.
+    c: f64,
+    /// Per end cap (sphere): minus its centre, and |centre|^2 - r^2.
+    caps: [(Vector3<f64>, f64); 2],
+}
+
+impl CapsuleRays {
+    /// Ray parameter of the first hit of the ray `t * dir` from the origin, if any.
+    pub fn intersect(&self, dir: &Vector3<f64>) -> Option<f64> {
+        // Closest approach between the ray and the segment, then solve on the cylinder or caps.
+        let (baba, baoa) = (self.baba, self.baoa);
+        let bard = self.ba.dot(dir);
+        let rdoa = dir.dot(&self.oa);
+        let dd = dir.dot(dir);
+        let a = baba * dd - bard * bard;
+        let b = baba * rdoa - baoa * bard;
+        let h = b * b - self.c * a;
+        if a > 1e-30 {
+            if h < 0.0 {
+                // The ray misses the infinite cylinder, so it misses the caps inside it too.
+                return None;
+            }
+            let t = (-b - h.sqrt()) / a;
+            let y = baoa + t * bard;
+            if y > 0.0 && y < baba && t > 0.0 {
+                return Some(t);
+            }
+        }
+        // Caps: spheres at a and b.
+        let mut best: Option<f64> = None;
+        for (oc, cq) in &self.caps {
+            let bq = oc.dot(dir);
+            let hq = bq * bq - dd * cq;
+            if hq >= 0.0 {
+                let t = (-bq - hq.sqrt()) / dd;
+                if t > 0.0 && best.is_none_or(|b| t < b) {
+                    best = Some(t);
+                }
+            }
+        }
+        best
     }
 }
 

@@ -430,6 +430,8 @@ fn raycast_instruments(instruments: &[Instrument], g_vw: &Pose, view: &mut View)
             if x0 > x1 || y0 > y1 {
                 continue;
             }
+            // The capsule's ray-independent terms, once for all its pixels.
+            let rays = cap.rays_from_origin();
             let material = match part.material {
                 PartMaterial::Shaft => SHAFT,
                 PartMaterial::Metal => METAL,
@@ -437,7 +439,7 @@ fn raycast_instruments(instruments: &[Instrument], g_vw: &Pose, view: &mut View)
             for y in y0..=y1 {
                 for x in x0..=x1 {
                     let dir = view.ray(x as f32, y as f32);
-                    if let Some(t) = cap.intersect(&dir) {
+                    if let Some(t) = rays.intersect(&dir) {
                         let z = t as f32; // dir.z = 1, so t is the depth
                         let slot = &mut view.buffer[y * view.width + x];
                         if z < slot.z {
