@@ -654,12 +654,14 @@ fn to_u8(width: usize, height: usize, source: Source, noise_levels: f32, seed: u
 }
 
 fn bilinear(img: &[[f32; 3]], width: usize, height: usize, u: f32, v: f32) -> [f32; 3] {
-    if !(u >= 0.0 && v >= 0.0 && u <= (width - 1) as f32 && v <= (height - 1) as f32) {
+    // Conversions go through i32: baseline x86-64 converts 64-bit integers in several steps.
+    if !(u >= 0.0 && v >= 0.0 && u <= (width - 1) as i32 as f32 && v <= (height - 1) as i32 as f32) {
         return [0.0; 3];
     }
-    let (x0, y0) = (u as usize, v as usize); // non-negative: truncation is floor
-    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (x0, y0) = (u as i32, v as i32); // non-negative: truncation is floor
     let (fx, fy) = (u - x0 as f32, v - y0 as f32);
+    let (x0, y0) = (x0 as usize, y0 as usize);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
     let p = |x: usize, y: usize| img[y * width + x];
     let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
     let mut out = [0.0; 3];
