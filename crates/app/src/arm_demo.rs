@@ -71,7 +71,7 @@ impl DemoReport {
     /// The report as Markdown, laid out like the seed paper's calibration table.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# dissect run: calibration and reconstruction on the simulator\n\nSeed {}, marker noise {} mm / {} deg per frame, 10 frames averaged.\n\n",
+            "# dissect run: calibration, reconstruction and perception on the simulator\n\nSeed {}, marker noise {} mm / {} deg per frame, 10 frames averaged.\n\n",
             self.seed, self.noise_mm, self.noise_deg
         );
         for arm in &self.arms {
@@ -114,6 +114,26 @@ impl DemoReport {
                 r.boundary_points,
                 r.boundary_error_mean_mm,
                 r.boundary_error_max_mm
+            );
+        }
+        s += "\n## Tissues and instrument keypoints (shipped model, rectified left view)\n\n";
+        s += "| scene | predict (ms) | tissue IoU | instrument (true / found) | keypoint errors TipLeft, TipRight, TipCenter, Edge, Head (px) |\n|---|---|---|---|---|\n";
+        for r in &self.stereo {
+            let p = &r.perception;
+            let iou: Vec<String> = p.tissue_iou.iter().map(|(n, v)| format!("{n} {v:.3}")).collect();
+            let kps: Vec<String> = p
+                .keypoint_error_px
+                .iter()
+                .map(|e| e.map_or("hidden".to_string(), |e| format!("{e:.1}")))
+                .collect();
+            s += &format!(
+                "| {} | {:.1} | {} | {} / {} | {} |\n",
+                r.scene,
+                p.predict_ms,
+                iou.join(", "),
+                p.instrument.as_deref().unwrap_or("none"),
+                p.predicted_instrument.as_deref().unwrap_or("none"),
+                if kps.is_empty() { "-".to_string() } else { kps.join(", ") }
             );
         }
         s

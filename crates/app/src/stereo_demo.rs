@@ -1,6 +1,7 @@
-//! The stereo part of the main job: render the simulated endoscope, match the rectified pair
-//! with SGM, reconstruct 3D points, sample them at the true tissue boundary with the paper's
-//! 10x10 window, and measure everything against the simulator's ground truth.
+//! The stereo and perception part of the main job: render the simulated endoscope, match the
+//! rectified pair with SGM, reconstruct 3D points, sample them at the true tissue boundary with
+//! the paper's 10x10 window, segment the tissues and find the instrument's keypoints with the
+//! shipped model, and measure everything against the simulator's ground truth.
 
 use std::path::Path;
 use std::time::Instant;
@@ -31,6 +32,74 @@ pub struct StereoReport {
     pub boundary_points: usize,
     pub boundary_error_mean_mm: f64,
     pub boundary_error_max_mm: f64,
+    pub perception: PerceptionReport,
+}
+
+/// What the shipped model achieved on the frame's rectified left view.
+#[derive(Clone, Debug, Serialize)]
+pub struct PerceptionReport {
+    /// Milliseconds for the whole prediction (resize, network, decoding).
+    pub predict_ms: f64,
+    /// Intersection over union of each tissue's predicted and true masks.
+    pub tissue_iou: Vec<(String, f64)>,
+    /// The instrument in view, the class the model gave it (if found) and the pixel errors of
+    /// its visible keypoints (paper's order; `None` where the keypoint is not visible).
+    pub instrument: Option<String>,
+    pub predicted_instrument: Option<String>,
+    pub keypoint_error_px: Vec<Option<f64>>,
+}
+
+/// Runs the shipped model on a rendered frame and scores it against the frame's truth.
+pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(PerceptionReport, Vec<u8>)> {
+    let predictor = crate::vision::load_predictor(None)?;
+    let (w, h) = (frame.left_rect.width, frame.left_rect.height);
+    let start = Instant::now();
+    let prediction = predictor.predict(perception::model::RgbView::new(w, h, &frame.left_rect.data)?);
+    let predict_ms = start.elapsed().as_secs_f64() * 1e3;
+    let [background, raised] = kind.categories();
+    let mut tissue_iou = Vec::new();
+    for (id, name) in [
+        (sim::render::BACKGROUND_TISSUE_ID, background),
+        (sim::render::RAISED_TISSUE_ID, raised),
+    ] {
+        let class = perception::model::class_of(name).expect("a tissue the model knows");
+        let (mut both, mut either) = (0usize, 0usize);
+        for (&truth, &predicted) in frame.labels.iter().zip(&prediction.masks.classes) {
+            let (t, p) = (truth == id, predicted as usize == class);
+            both += (t && p) as usize;
+            either += (t || p) as usize;
+        }
+        tissue_iou.push((name.to_string(), both as f64 / either.max(1) as f64));
+    }
+    let truth = frame.keypoints.first();
+    let found = truth.and_then(|t| {
+        prediction
+            .instruments
+            .iter()
+            .max_by(|a, b| a.score.total_cmp(&b.score))
+            .map(|p| (t, p))
+    });
+    let keypoint_error_px = match found {
+        Some((t, p)) => t
+            .uv
+            .iter()
+            .zip(&t.visible)
+            .zip(&p.keypoints)
+            .map(|((uv, &visible), kp)| visible.then(|| ((kp.x - uv[0]).powi(2) + (kp.y - uv[1]).powi(2)).sqrt()))
+            .collect(),
+        None => Vec::new(),
+    };
+    let overlay = crate::vision::draw_overlay(&frame.left_rect.data, &prediction);
+    Ok((
+        PerceptionReport {
+            predict_ms,
+            tissue_iou,
+            instrument: truth.map(|t| t.instrument.to_string()),
+            predicted_instrument: found.map(|(_, p)| p.name.to_string()),
+            keypoint_error_px,
+        },
+        overlay,
+    ))
 }
 
 /// Disparity accuracy against ground truth (+inf = unknown in both).
@@ -150,6 +219,8 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
         h,
         &frame.disparity_px,
     )?;
+    let (perception, overlay) = perceive(&frame, kind)?;
+    write_rgb_png(&out.join(format!("{}_perception.png", kind.name())), w, h, &overlay)?;
     let n = errors.len().max(1) as f64;
     Ok(StereoReport {
         scene: kind.name().into(),
@@ -163,5 +234,6 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
         boundary_points: errors.len(),
         boundary_error_mean_mm: errors.iter().sum::<f64>() / n,
         boundary_error_max_mm: errors.iter().cloned().fold(0.0, f64::max),
+        perception,
     })
 }

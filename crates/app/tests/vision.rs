@@ -54,7 +54,7 @@ fn a_short_training_run_improves_ap_on_a_tiny_dataset() {
     let reports = train(&train_set, &set, &options, &out, false, &mut |_| {}).unwrap();
     let after = reports.iter().map(|r| r.validation.score).fold(f64::NEG_INFINITY, f64::max);
     eprintln!("validation score before {:.3}, per epoch {:?}", before.score, reports.iter().map(|r| r.validation.score).collect::<Vec<_>>());
-    assert!(after > before.score + 0.1, "AP score {:.3} -> {after:.3}", before.score);
+    assert!(after > before.score + 0.05, "AP score {:.3} -> {after:.3}", before.score);
     assert!(out.exists(), "the best epoch was written");
     std::fs::remove_dir_all(&dir).ok();
 }

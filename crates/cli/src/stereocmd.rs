@@ -131,7 +131,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 check_unit(u)?;
             }
             let board = BoardSize::parse(&board).with_context(|| format!("--board '{board}'"))?;
-            let (lefts, rights) = (glob(&left, "--left")?, glob(&right, "--right")?);
+            let (lefts, rights) = (crate::parse::glob(&left, "--left")?, crate::parse::glob(&right, "--right")?);
             if lefts.len() != rights.len() {
                 bail!(
                     "--left matches {} files but --right matches {}: they are paired in order",
@@ -278,42 +278,6 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
     }
 }
 
-/// Files matching `pattern` (`*` and `?` in the file name only), sorted by name.
-fn glob(pattern: &str, what: &str) -> Result<Vec<PathBuf>> {
-    let path = Path::new(pattern);
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .with_context(|| format!("{what}: '{pattern}' has no file name part"))?
-        .to_string_lossy()
-        .into_owned();
-    let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .with_context(|| format!("{what}: cannot list {}", dir.display()))?
-        .filter_map(|e| e.ok())
-        .filter(|e| wildcard_match(name.as_bytes(), e.file_name().to_string_lossy().as_bytes()))
-        .map(|e| e.path())
-        .collect();
-    out.sort();
-    if out.is_empty() {
-        bail!("{what}: no file matches '{pattern}'");
-    }
-    Ok(out)
-}
-
-fn wildcard_match(pattern: &[u8], name: &[u8]) -> bool {
-    match (pattern.first(), name.first()) {
-        (None, None) => true,
-        (Some(b'*'), _) => {
-            wildcard_match(&pattern[1..], name) || (!name.is_empty() && wildcard_match(pattern, &name[1..]))
-        }
-        (Some(b'?'), Some(_)) => wildcard_match(&pattern[1..], &name[1..]),
-        (Some(p), Some(n)) if p == n => wildcard_match(&pattern[1..], &name[1..]),
-        _ => false,
-    }
-}
 
 fn read_rgb(path: &Path) -> Result<image::RgbImage> {
     Ok(image::open(path)

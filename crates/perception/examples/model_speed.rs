@@ -11,7 +11,7 @@ use perception::model::{default_device, NetConfig, Predictor, RgbView, CLASS_COU
 
 fn main() {
     let mut config = NetConfig::default();
-    if let Some(arg) = std::env::args().nth(1) {
+    if let Some(arg) = std::env::args().nth(1).filter(|a| !a.starts_with("--")) {
         let c: Vec<usize> = arg.split(',').map(|v| v.parse().expect("channels")).collect();
         config.channels = [c[0], c[1], c[2], c[3]];
     }
@@ -37,6 +37,9 @@ fn main() {
         s.prepare_ms, s.network_ms, s.decode_ms
     );
 
+    if std::env::args().any(|a| a == "--inference-only") {
+        return;
+    }
     let adevice = device.autodiff();
     let mut net = seeded_net(&config, 1, &adevice);
     let mut optimizer = AdamConfig::new().init();

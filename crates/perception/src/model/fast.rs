@@ -45,6 +45,11 @@ impl Map {
     }
 }
 
+/// Columns per register tile.
+const TX: usize = 8;
+/// Output channels per register tile.
+const TC: usize = 4;
+
 /// A convolution with its batch norm folded in.
 #[derive(Clone, Debug)]
 struct Conv {
@@ -57,6 +62,8 @@ struct Conv {
     /// `[cout][cin][k][k]`.
     weight: Vec<f32>,
     bias: Vec<f32>,
+    /// `weight` regrouped for the kernel (see `blocked_weights`).
+    blocked: Vec<f32>,
 }
 
 fn values(t: Tensor<1>) -> Vec<f32> {
@@ -94,7 +101,9 @@ impl Conv {
             relu: true,
             weight: w,
             bias,
+            blocked: Vec::new(),
         }
+        .with_blocked_weights()
     }
 
     fn pointwise(conv: &burn::nn::conv::Conv2d) -> Self {
@@ -108,11 +117,36 @@ impl Conv {
             relu: false,
             weight: values4(conv.weight.val()),
             bias,
+            blocked: Vec::new(),
         }
+        .with_blocked_weights()
+    }
+
+    fn with_blocked_weights(mut self) -> Self {
+        self.blocked = self.blocked_weights();
+        self
+    }
+
+    /// Weights regrouped for the kernel: `[cout / TC][cin][k][k][TC]`, output channels padded
+    /// with zeros to a multiple of `TC`.
+    fn blocked_weights(&self) -> Vec<f32> {
+        let blocks = self.cout.div_ceil(TC);
+        let kk = self.k * self.k;
+        let mut out = vec![0f32; blocks * self.cin * kk * TC];
+        for co in 0..self.cout {
+            let (b, j) = (co / TC, co % TC);
+            for ci in 0..self.cin {
+                for q in 0..kk {
+                    out[((b * self.cin + ci) * kk + q) * TC + j] = self.weight[(co * self.cin + ci) * kk + q];
+                }
+            }
+        }
+        out
     }
 
     /// Applies the convolution (3x3 with padding 1, or 1x1) to `input`.
     fn apply(&self, input: &Map) -> Map {
+        let blocked = &self.blocked;
         debug_assert_eq!(input.c, self.cin);
         let (h, w) = (input.h / self.stride, input.w / self.stride);
         let mut out = Map::zeros(self.cout, h, w);
@@ -120,63 +154,156 @@ impl Conv {
         out.data[row_len..(h + 1) * row_len]
             .par_chunks_mut(row_len)
             .enumerate()
-            .for_each(|(y, rows)| dispatch(|| self.output_row(input, y, w, rows)));
+            .for_each(|(y, rows)| {
+                #[cfg(target_arch = "x86_64")]
+                if w >= TX && avx2_available() {
+                    // SAFETY: AVX2 and FMA were detected; the kernel's reads stay inside the
+                    // padded rows (see `output_row_avx2`).
+                    unsafe {
+                        match (self.k, self.stride) {
+                            (3, 1) => self.output_row_avx2::<3, 1>(input, blocked, y, w, rows),
+                            (3, _) => self.output_row_avx2::<3, 2>(input, blocked, y, w, rows),
+                            _ => self.output_row_avx2::<1, 1>(input, blocked, y, w, rows),
+                        }
+                    }
+                    return;
+                }
+                match (self.k, self.stride) {
+                    (3, 1) => self.output_row::<3, 1>(input, blocked, y, w, rows),
+                    (3, _) => self.output_row::<3, 2>(input, blocked, y, w, rows),
+                    _ => self.output_row::<1, 1>(input, blocked, y, w, rows),
+                }
+            });
         out
     }
 
-    /// Output row `y` of every output channel into `rows` (`cout` padded rows).
+    /// Output row `y` of every output channel into `rows` (`cout` padded rows), portable
+    /// version (any width, any CPU): tiles of
+    /// `TX` columns by `TC` channels accumulated in registers. The last tile of a row is moved
+    /// back to end at the row's end (recomputing a few columns) so every tile is full.
     #[inline(always)]
-    fn output_row(&self, input: &Map, y: usize, w: usize, rows: &mut [f32]) {
-        const TX: usize = 8;
-        const TC: usize = 4;
-        let (k, s) = (self.k, self.stride);
-        let per_out = self.cin * k * k;
-        // Input padded-row index of kernel row ky: 3x3 uses y*s + ky (border offset included),
-        // 1x1 reads the interior row y + 1.
-        let in_row = |ky: usize| if k == 3 { y * s + ky } else { y + 1 };
-        let in_col = |x: usize, kx: usize| if k == 3 { x * s + kx } else { x + 1 };
-        let mut co = 0;
-        while co < self.cout {
-            let nc = TC.min(self.cout - co);
+    fn output_row<const K: usize, const S: usize>(&self, input: &Map, blocked: &[f32], y: usize, w: usize, rows: &mut [f32]) {
+        let cin = self.cin;
+        let per_block = cin * K * K * TC;
+        // Padded input row of kernel row ky (3x3: y S + ky; 1x1: the interior row y + 1).
+        let first_row = if K == 3 { y * S } else { y + 1 };
+        let col_offset = if K == 3 { 0 } else { 1 };
+        for b in 0..self.cout.div_ceil(TC) {
+            let wb = &blocked[b * per_block..(b + 1) * per_block];
+            let mut bias = [0f32; TC];
+            for (j, v) in bias.iter_mut().enumerate() {
+                *v = self.bias.get(b * TC + j).copied().unwrap_or(0.0);
+            }
             let mut x0 = 0;
             while x0 < w {
-                let nx = TX.min(w - x0);
+                let xs = if w >= TX { x0.min(w - TX) } else { 0 };
+                let nx = TX.min(w);
                 let mut acc = [[0f32; TX]; TC];
-                for (j, a) in acc.iter_mut().enumerate().take(nc) {
-                    *a = [self.bias[co + j]; TX];
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = [bias[j]; TX];
                 }
-                for ci in 0..self.cin {
-                    for ky in 0..k {
-                        let row = input.row(in_row(ky), ci);
-                        for kx in 0..k {
+                for ci in 0..cin {
+                    for ky in 0..K {
+                        let row = input.row(first_row + ky, ci);
+                        for kx in 0..K {
                             let mut v = [0f32; TX];
-                            if nx == TX && s == 1 {
-                                let start = in_col(x0, kx);
+                            if S == 1 && nx == TX {
+                                let start = xs + kx + col_offset;
                                 v.copy_from_slice(&row[start..start + TX]);
                             } else {
                                 for (t, vt) in v.iter_mut().enumerate().take(nx) {
-                                    *vt = row[in_col(x0 + t, kx)];
+                                    *vt = row[(xs + t) * S + kx + col_offset];
                                 }
                             }
-                            let widx = ci * k * k + ky * k + kx;
-                            for (j, a) in acc.iter_mut().enumerate().take(nc) {
-                                let wv = self.weight[(co + j) * per_out + widx];
+                            let wv: &[f32; TC] = wb[((ci * K + ky) * K + kx) * TC..][..TC].try_into().expect("TC weights");
+                            for j in 0..TC {
                                 for t in 0..TX {
-                                    a[t] += wv * v[t];
+                                    acc[j][t] += wv[j] * v[t];
                                 }
                             }
                         }
                     }
                 }
-                for (j, a) in acc.iter().enumerate().take(nc) {
-                    let out = &mut rows[(co + j) * (w + 2) + 1 + x0..][..nx];
+                for (j, a) in acc.iter().enumerate() {
+                    let co = b * TC + j;
+                    if co >= self.cout {
+                        break;
+                    }
+                    let out = &mut rows[co * (w + 2) + 1 + xs..][..nx];
                     for (o, &v) in out.iter_mut().zip(a.iter()) {
                         *o = if self.relu { v.max(0.0) } else { v };
                     }
                 }
                 x0 += TX;
             }
-            co += TC;
+        }
+    }
+
+    /// [`Conv::output_row`] with AVX2 + FMA: one `__m256` of eight columns per output
+    /// channel of the tile, weights broadcast, stride-2 columns gathered.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA, and `w >= TX`. Reads: stride 1 reads
+    /// `row[xs + kx + off .. + TX]` with `xs <= w - TX`, `kx + off <= 2`, inside the `w + 2`
+    /// padded row; stride 2 reads up to `row[2 (w - 1) + 2] = row[2 w]`, inside the `2 w + 2`
+    /// padded input row.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn output_row_avx2<const K: usize, const S: usize>(
+        &self,
+        input: &Map,
+        blocked: &[f32],
+        y: usize,
+        w: usize,
+        rows: &mut [f32],
+    ) {
+        use std::arch::x86_64::*;
+        let cin = self.cin;
+        let per_block = cin * K * K * TC;
+        let first_row = if K == 3 { y * S } else { y + 1 };
+        let col_offset = if K == 3 { 0 } else { 1 };
+        let gather_index = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
+        let zero = _mm256_setzero_ps();
+        for b in 0..self.cout.div_ceil(TC) {
+            let wb = &blocked[b * per_block..(b + 1) * per_block];
+            let bias = |j: usize| self.bias.get(b * TC + j).copied().unwrap_or(0.0);
+            let mut x0 = 0;
+            while x0 < w {
+                let xs = x0.min(w - TX);
+                let mut acc = [
+                    _mm256_set1_ps(bias(0)),
+                    _mm256_set1_ps(bias(1)),
+                    _mm256_set1_ps(bias(2)),
+                    _mm256_set1_ps(bias(3)),
+                ];
+                for ci in 0..cin {
+                    for ky in 0..K {
+                        let row = input.row(first_row + ky, ci);
+                        let base = row.as_ptr();
+                        for kx in 0..K {
+                            let v = if S == 1 {
+                                _mm256_loadu_ps(base.add(xs + kx + col_offset))
+                            } else {
+                                _mm256_i32gather_ps::<4>(base.add(xs * S + kx + col_offset), gather_index)
+                            };
+                            let wv = wb.as_ptr().add(((ci * K + ky) * K + kx) * TC);
+                            for (j, a) in acc.iter_mut().enumerate() {
+                                *a = _mm256_fmadd_ps(_mm256_set1_ps(*wv.add(j)), v, *a);
+                            }
+                        }
+                    }
+                }
+                for (j, a) in acc.iter().enumerate() {
+                    let co = b * TC + j;
+                    if co >= self.cout {
+                        break;
+                    }
+                    let v = if self.relu { _mm256_max_ps(*a, zero) } else { *a };
+                    let out = &mut rows[co * (w + 2) + 1 + xs..][..TX];
+                    _mm256_storeu_ps(out.as_mut_ptr(), v);
+                }
+                x0 += TX;
+            }
         }
     }
 }
@@ -200,21 +327,10 @@ fn upsample_add(low: &Map, skip: &Map) -> Map {
     out
 }
 
-/// Runs `f` compiled for AVX2 + FMA where the CPU has them (same source, wider vectors).
-#[inline(always)]
-fn dispatch<R>(f: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the features `with_avx2` is compiled for were detected just above.
-            return unsafe { with_avx2(f) };
-        }
-    }
-    f()
+/// Whether the CPU has what the vector kernel is compiled for.
+#[cfg(target_arch = "x86_64")]
+fn avx2_available() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// The network as plain folded convolutions.

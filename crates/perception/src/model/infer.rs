@@ -223,10 +223,11 @@ pub fn decode(
     let classes = upsample_classes(raw, &best, ow, oh, width, height);
     let (sx, sy) = (width as f64 / ow as f64, height as f64 / oh as f64);
 
-    // Tissues.
+    // Tissues: area and box of every class in one pass.
+    let class_boxes = class_areas_and_boxes(&classes, width);
     let mut tissues = Vec::new();
     for class in 1..FIRST_INSTRUMENT_CLASS {
-        let (area, bbox) = area_and_box(&classes, width, |c| c as usize == class);
+        let (area, bbox) = class_boxes[class];
         if area < options.min_tissue_area {
             continue;
         }
@@ -370,6 +371,30 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
         }
     });
     out
+}
+
+/// Area and COCO box of every class of a class image, in one pass.
+fn class_areas_and_boxes(classes: &[u8], width: usize) -> [(usize, [f64; 4]); CLASS_COUNT] {
+    let mut n = [0usize; CLASS_COUNT];
+    let mut lo = [[usize::MAX; 2]; CLASS_COUNT];
+    let mut hi = [[0usize; 2]; CLASS_COUNT];
+    for (y, row) in classes.chunks_exact(width).enumerate() {
+        for (x, &c) in row.iter().enumerate() {
+            let c = c as usize;
+            n[c] += 1;
+            lo[c] = [lo[c][0].min(x), lo[c][1].min(y)];
+            hi[c] = [hi[c][0].max(x), hi[c][1].max(y)];
+        }
+    }
+    std::array::from_fn(|c| {
+        if n[c] == 0 {
+            (0, [0.0; 4])
+        } else {
+            let [x0, y0] = lo[c];
+            let [x1, y1] = hi[c];
+            (n[c], [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
+        }
+    })
 }
 
 /// Area and COCO box `[x, y, w, h]` of the pixels where `keep` holds.

@@ -2,11 +2,37 @@
 //! gives, for a rectified left image, per-pixel classes (the four tissues, the three
 //! instruments, nothing) and one heatmap per instrument keypoint; [`infer`] turns its output
 //! into scored COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits
-//! it to a COCO dataset from scratch; [`weights`] stores it as safetensors.
+//! it to a COCO dataset from scratch; [`weights`] stores it as safetensors; [`fast`] runs it.
 //!
-//! Backend: burn's pure-Rust `flex` CPU backend. Measured here on the real model (2 cores,
-//! 320x256 input): see the crate docs for the figures behind that choice. GPU backends are
-//! behind the crate's `cuda` / `wgpu` features.
+//! # Backend
+//! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
+//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models). Measured
+//! here on this network (2 cores, while another job shared them): one training step of 8
+//! images at 320x256 takes about 1 s, and burn's forward pass of one image 35-100 ms, too slow
+//! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
+//! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
+//! output (test `the_fast_path_computes_what_burn_computes`). Figures: `cargo run --release -p
+//! dissect-perception --example model_speed` and `dissect bench vision`.
+//!
+//! # The shipped model
+//! [`SHIPPED_MODEL`] (`models/default.safetensors`, under 1 MB) was made with these commands
+//! (the simulator and training are deterministic, so they reproduce it on the same machine
+//! type):
+//!
+//! ```text
+//! dissect sim dataset --scene both --count 800 --seed 1000 --out train
+//! dissect sim dataset --scene both --count 100 --seed 2000 --out val
+//! dissect vision train --data train --val val --out default.safetensors --epochs 12 --seed 1
+//! ```
+//!
+//! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
+//! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
+//! eval`) are given in the README's results table.
+//!
+//! # Conventions
+//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]); keypoint
+//! confidences are the heatmap's peak probability; instance scores are mean class
+//! probabilities.
 
 pub mod augment;
 pub mod fast;
@@ -121,7 +147,7 @@ pub fn resize_rgb(image: RgbView<'_>, size: [usize; 2]) -> Vec<u8> {
 }
 
 /// The default model, built into the binary (trained on simulator data of both scenes; the
-/// command that reproduces it is in the crate docs).
+/// commands that reproduce it are in this module's docs).
 pub const SHIPPED_MODEL: &[u8] = include_bytes!("../../models/default.safetensors");
 
 /// Loads the built-in default model.

@@ -31,7 +31,7 @@ use super::infer::{decode, to_detections, InferOptions};
 use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
-use super::{CLASS_COUNT, CLASS_NAMES, KEYPOINT_COUNT};
+use super::{CLASS_COUNT, KEYPOINT_COUNT};
 use crate::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use crate::{PerceptionError, Result};
 
@@ -51,6 +51,9 @@ pub struct TrainOptions {
     /// Extra weight of heatmap cells by their target (`1 + w t`): keypoints are a few cells
     /// among thousands.
     pub heat_positive_weight: f64,
+    /// Weight of instrument cells in the class loss (tissue and empty cells weigh 1):
+    /// instruments cover a few percent of an image.
+    pub instrument_weight: f64,
     #[serde(skip, default = "AugmentOptions::training")]
     pub augment: AugmentOptions,
     /// Stop (resumably) after this many epochs of the schedule, e.g. to split a long run.
@@ -67,8 +70,9 @@ impl Default for TrainOptions {
             warmup_steps: 40,
             seed: 1,
             net: NetConfig::default(),
-            heat_weight: 1.0,
-            heat_positive_weight: 40.0,
+            heat_weight: 2.0,
+            heat_positive_weight: 300.0,
+            instrument_weight: 3.0,
             augment: AugmentOptions::training(),
             stop_after: None,
         }
@@ -197,9 +201,10 @@ pub fn train(
             || state.options.epochs != options.epochs
         {
             return Err(PerceptionError::Training(format!(
-                "{}: was made with other options (seed {}, batch {}, learning rate {}, net {:?}); resume with the same ones",
+                "{}: was made with other options (seed {}, epochs {}, batch {}, learning rate {}, net {:?}); resume with the same ones",
                 state_path.display(),
                 state.options.seed,
+                state.options.epochs,
                 state.options.batch_size,
                 state.options.learning_rate,
                 state.options.net
@@ -252,12 +257,14 @@ pub fn train(
                 .collect();
             let b = examples.len();
             let mut input = Vec::with_capacity(b * 3 * w * h);
+            // One-hot targets scaled by the class weight.
             let mut onehot = vec![0f32; b * CLASS_COUNT * ow * oh];
             let mut heat = Vec::with_capacity(b * KEYPOINT_COUNT * ow * oh);
             for (n, ex) in examples.iter().enumerate() {
                 input.extend_from_slice(&ex.input);
                 for (i, &c) in ex.classes.iter().enumerate() {
-                    onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = 1.0;
+                    let weight = if super::is_instrument(c as usize) { options.instrument_weight } else { 1.0 };
+                    onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = weight as f32;
                 }
                 heat.extend_from_slice(&ex.heat);
             }
@@ -394,7 +401,6 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
         Some(k) => (s + b + k) / 3.0,
         None => (s + b) / 2.0,
     };
-    let _ = CLASS_NAMES;
     Ok(Validation {
         segm_ap: s,
         bbox_ap: b,
