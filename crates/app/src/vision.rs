@@ -82,11 +82,10 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
         }
         TrainEvent::Epoch(r) => {
             eprintln!(
-                "epoch {:>3}: loss {:.4} (classes {:.4}, keypoints {:.4}), validation AP segm {:.3} bbox {:.3} keypoints {:.3}, {:.0} s{}",
+                "epoch {:>3}: class loss {:.4}, keypoint offset error {:.2} cells, validation AP segm {:.3} bbox {:.3} keypoints {:.3}, {:.0} s{}",
                 r.epoch,
-                r.class_loss + r.heat_loss,
                 r.class_loss,
-                r.heat_loss,
+                r.keypoint_loss * perception::model::OFFSET_UNIT_CELLS as f64,
                 r.validation.segm_ap,
                 r.validation.bbox_ap,
                 r.validation.keypoints_ap,

@@ -90,7 +90,7 @@ fn training_is_deterministic_and_resumes_where_it_stopped() {
     let a = train(&samples, &set, &options(3), &straight, false, &mut |_| {}).unwrap();
     let again = dir.join("again.safetensors");
     let b = train(&samples, &set, &options(3), &again, false, &mut |_| {}).unwrap();
-    let losses = |r: &[perception::model::train::EpochReport]| r.iter().map(|e| (e.class_loss, e.heat_loss)).collect::<Vec<_>>();
+    let losses = |r: &[perception::model::train::EpochReport]| r.iter().map(|e| (e.class_loss, e.keypoint_loss)).collect::<Vec<_>>();
     assert_eq!(losses(&a), losses(&b), "same seed, same run");
     // Stop after 2 epochs, resume to 3: the same as 3 in one go.
     let resumed = dir.join("resumed.safetensors");

@@ -3,17 +3,20 @@
 
 use perception::model::infer::{decode, InferOptions};
 use perception::model::train::seeded_net;
-use perception::model::{weights, NetConfig, Predictor, RgbView, CLASS_COUNT, KEYPOINT_COUNT};
+use perception::model::{
+    weights, NetConfig, Predictor, RgbView, NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+};
 use perception::PerceptionError;
 
 /// A network output of `ow x oh` cells: liver left, gallbladder right, a PCH band across the
-/// middle, and Gaussian heat peaks at known sub-cell positions.
+/// middle, and around known sub-cell keypoint positions cells that are "near" and point at them.
 fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
     let cells = ow * oh;
-    let mut raw = vec![-5.0f32; (CLASS_COUNT + KEYPOINT_COUNT) * cells];
+    let mut raw = vec![-5.0f32; OUTPUT_CHANNELS * cells];
     for j in 0..oh {
         for i in 0..ow {
-            let class = if (oh / 2 - 4..oh / 2 + 4).contains(&j) && i < ow * 3 / 4 {
+            let band = (oh / 2 - 4..oh / 2 + 4).contains(&j) && i < ow * 3 / 4;
+            let class = if band {
                 7
             } else if i < ow / 2 {
                 3
@@ -21,15 +24,11 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
                 4
             };
             raw[class * cells + j * ow + i] = 5.0;
-        }
-    }
-    for (k, &(cx, cy)) in peaks.iter().enumerate() {
-        for j in 0..oh {
-            for i in 0..ow {
-                let d2 = (i as f64 - cx).powi(2) + (j as f64 - cy).powi(2);
-                // A Gaussian in probability: logit = ln(p / (1 - p)).
-                let p = (0.9 * (-d2 / 2.0).exp()).max(1e-6);
-                raw[(CLASS_COUNT + k) * cells + j * ow + i] = (p / (1.0 - p)).ln() as f32;
+            for (k, &(cx, cy)) in peaks.iter().enumerate() {
+                let near = (cx - i as f64).hypot(cy - j as f64) <= 6.0;
+                raw[(NEAR_PLANE + k) * cells + j * ow + i] = if near { 3.0 } else { -3.0 };
+                raw[(OFFSET_PLANE + 2 * k) * cells + j * ow + i] = ((cx - i as f64) as f32) / OFFSET_UNIT_CELLS;
+                raw[(OFFSET_PLANE + 2 * k + 1) * cells + j * ow + i] = ((cy - j as f64) as f32) / OFFSET_UNIT_CELLS;
             }
         }
     }
@@ -37,7 +36,7 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
 }
 
 #[test]
-fn decoding_finds_tissues_the_instrument_and_sub_cell_keypoints() {
+fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
     let (ow, oh) = (160, 128);
     let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
     let raw = synthetic_output(ow, oh, &peaks);
@@ -58,8 +57,9 @@ fn decoding_finds_tissues_the_instrument_and_sub_cell_keypoints() {
         // Cell c covers pixels [4c, 4c + 4): its centre is 4c + 2.
         let (ex, ey) = (4.0 * cx + 2.0, 4.0 * cy + 2.0);
         assert!((kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05, "{kp:?} vs ({ex}, {ey})");
-        // The confidence is the peak cell's heat: 0.9 exp(-d^2 / 2) at most half a cell away.
-        assert!(kp.v > 0.9 * (-0.25f64).exp() - 1e-6 && kp.v <= 0.9 + 1e-6, "confidence {}", kp.v);
+        // Every vote agrees; confidence = the near cells' probability, sigmoid(3).
+        let p = 1.0 / (1.0 + (-3.0f64).exp());
+        assert!((kp.v - p).abs() < 1e-6, "confidence {}", kp.v);
     }
 }
 

@@ -12,7 +12,7 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::sample::Sample;
-use super::{NetConfig, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
+use super::{NetConfig, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT, NEAR_RADIUS_CELLS, OFFSET_UNIT_CELLS};
 
 /// How strongly to augment. `none()` gives the plain resized sample (validation, tests).
 #[derive(Clone, Debug, PartialEq)]
@@ -84,12 +84,15 @@ pub struct Example {
     pub input: Vec<f32>,
     /// Class per output cell (`h x w`).
     pub classes: Vec<u8>,
-    /// `KEYPOINT_COUNT x h x w` heatmap targets in 0..1.
-    pub heat: Vec<f32>,
+    /// `KEYPOINT_COUNT x h x w`: 1 where a labelled keypoint is within
+    /// [`NEAR_RADIUS_CELLS`] of the cell.
+    pub near: Vec<f32>,
+    /// `2 KEYPOINT_COUNT x h x w` offset targets (`dx`, `dy` planes per keypoint, in
+    /// [`OFFSET_UNIT_CELLS`]) from each near cell to the nearest such keypoint.
+    pub offsets: Vec<f32>,
+    /// Same layout: 1 where an offset target exists.
+    pub offset_mask: Vec<f32>,
 }
-
-/// Heatmap Gaussian spread, in output cells.
-pub const HEAT_SIGMA_CELLS: f64 = 1.0;
 
 fn range(rng: &mut impl Rng, (lo, hi): (f64, f64)) -> f64 {
     if hi > lo { rng.random_range(lo..hi) } else { lo }
@@ -200,7 +203,7 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
         }
     }
 
-    // Classes at each output cell's centre, read from the full-resolution map.
+    // Classes at each output cell's centre, read at full resolution.
     let (to_full_x, to_full_y) = (fw as f64 / wf, fh as f64 / hf);
     let mut classes = vec![0u8; ow * oh];
     for j in 0..oh {
@@ -208,14 +211,19 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
             let q = t.inverse([2.0 * i as f64 + 1.0, 2.0 * j as f64 + 1.0]);
             let (u, v) = ((q[0] * to_full_x).floor(), (q[1] * to_full_y).floor());
             if u >= 0.0 && v >= 0.0 && (u as usize) < fw && (v as usize) < fh {
-                classes[j * ow + i] = sample.classes[v as usize * fw + u as usize];
+                let k = v as usize * fw + u as usize;
+                classes[j * ow + i] = sample.classes[k];
             }
         }
     }
 
-    // Keypoint heatmaps: a Gaussian at each labelled keypoint still inside the view.
-    let mut heat = vec![0f32; KEYPOINT_COUNT * ow * oh];
-    let radius = (3.0 * HEAT_SIGMA_CELLS).ceil() as i64;
+    // Keypoints in output cells; the cells near each get its offset.
+    let cells = ow * oh;
+    let mut near = vec![0f32; KEYPOINT_COUNT * cells];
+    let mut offsets = vec![0f32; 2 * KEYPOINT_COUNT * cells];
+    let mut offset_mask = vec![0f32; 2 * KEYPOINT_COUNT * cells];
+    let mut closest = vec![f64::INFINITY; KEYPOINT_COUNT * cells];
+    let r = NEAR_RADIUS_CELLS;
     for (class, kps) in &sample.instruments {
         let mut kps = *kps;
         if mirror && super::jaws_are_named_by_side(*class) {
@@ -226,22 +234,37 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
                 continue;
             }
             let p = t.forward([kp.x / to_full_x, kp.y / to_full_y]);
-            if p[0] < 0.0 || p[1] < 0.0 || p[0] >= wf || p[1] >= hf {
+            let (x, y) = (p[0] / 2.0 - 0.5, p[1] / 2.0 - 0.5);
+            let (i0, i1) = (((x - r).ceil().max(0.0)) as usize, ((x + r).floor().min(ow as f64 - 1.0)).max(-1.0));
+            let (j0, j1) = (((y - r).ceil().max(0.0)) as usize, ((y + r).floor().min(oh as f64 - 1.0)).max(-1.0));
+            if i1 < 0.0 || j1 < 0.0 {
                 continue;
             }
-            let (cx, cy) = (p[0] / 2.0 - 0.5, p[1] / 2.0 - 0.5);
-            let (ci, cj) = (cx.round() as i64, cy.round() as i64);
-            for j in (cj - radius).max(0)..=(cj + radius).min(oh as i64 - 1) {
-                for i in (ci - radius).max(0)..=(ci + radius).min(ow as i64 - 1) {
-                    let d2 = (i as f64 - cx).powi(2) + (j as f64 - cy).powi(2);
-                    let g = (-d2 / (2.0 * HEAT_SIGMA_CELLS * HEAT_SIGMA_CELLS)).exp() as f32;
-                    let cell = &mut heat[k * ow * oh + j as usize * ow + i as usize];
-                    *cell = cell.max(g);
+            for j in j0..=j1 as usize {
+                for i in i0..=i1 as usize {
+                    let (ox, oy) = (x - i as f64, y - j as f64);
+                    let d2 = ox * ox + oy * oy;
+                    let cell = j * ow + i;
+                    if d2 > r * r || d2 >= closest[k * cells + cell] {
+                        continue;
+                    }
+                    closest[k * cells + cell] = d2;
+                    near[k * cells + cell] = 1.0;
+                    offsets[2 * k * cells + cell] = ox as f32 / OFFSET_UNIT_CELLS;
+                    offsets[(2 * k + 1) * cells + cell] = oy as f32 / OFFSET_UNIT_CELLS;
+                    offset_mask[2 * k * cells + cell] = 1.0;
+                    offset_mask[(2 * k + 1) * cells + cell] = 1.0;
                 }
             }
         }
     }
-    Example { input, classes, heat }
+    Example {
+        input,
+        classes,
+        near,
+        offsets,
+        offset_mask,
+    }
 }
 
 /// RGB (0..1) at continuous pixel position `(x, y)` (pixel centres at integers), black outside.
@@ -323,11 +346,18 @@ mod tests {
         // Output cell (i, j) covers full-resolution pixels [4i, 4i+4).
         assert_eq!(ex.classes[(250 / 4) * ow + 200 / 4], 7);
         assert_eq!(ex.classes[(100 / 4) * ow + 200 / 4], 1);
-        // The Edge heatmap peaks at the cell holding (300, 250): cell 300/4 - 0.5 = 74.5.
-        let plane = &ex.heat[3 * ow * oh..4 * ow * oh];
-        let best = (0..ow * oh).max_by(|&a, &b| plane[a].total_cmp(&plane[b])).unwrap();
-        assert_eq!(best / ow, 62);
-        assert!((74..=75).contains(&(best % ow)));
+        // Cells near Edge (300, 250), cell (74.5, 62.0), point at it.
+        let cells = ow * oh;
+        let (i, j) = (70, 55);
+        let cell = j * ow + i;
+        assert_eq!(ex.offset_mask[6 * cells + cell], 1.0);
+        let x = i as f32 + ex.offsets[6 * cells + cell] * OFFSET_UNIT_CELLS;
+        let y = j as f32 + ex.offsets[7 * cells + cell] * OFFSET_UNIT_CELLS;
+        assert!((x - 74.5).abs() < 1e-4 && (y - 62.0).abs() < 1e-4, "({x}, {y})");
+        assert_eq!(ex.near[3 * cells + cell], 1.0);
+        // Cells far from it carry no offsets.
+        assert_eq!(ex.offset_mask[6 * cells + 10 * ow + 10], 0.0);
+        assert_eq!(ex.near[3 * cells + 10 * ow + 10], 0.0);
         // Input equals the normalised sample.
         let expect = ((sample().rgb[0] as f32 / 255.0) - INPUT_MEAN) * INPUT_SCALE;
         assert!((ex.input[0] - expect).abs() < 1e-5);
@@ -340,14 +370,16 @@ mod tests {
         let a = augment(&sample(), &config, &options, &mut ChaCha8Rng::seed_from_u64(7));
         let b = augment(&sample(), &config, &options, &mut ChaCha8Rng::seed_from_u64(7));
         assert_eq!(a.input, b.input);
-        assert_eq!(a.heat, b.heat);
+        assert_eq!(a.offsets, b.offsets);
         let mirror = AugmentOptions { flip: 1.0, ..AugmentOptions::none() };
         let m = augment(&sample(), &config, &mirror, &mut ChaCha8Rng::seed_from_u64(1));
         let [ow, oh] = config.output_size();
-        let plane = &m.heat[3 * ow * oh..4 * ow * oh];
-        let best = (0..ow * oh).max_by(|&a, &b| plane[a].total_cmp(&plane[b])).unwrap();
         // x = 300 mirrors to 340: cell 84.5.
-        assert!((84..=85).contains(&(best % ow)));
+        let cells = ow * oh;
+        let cell = 55 * ow + 90;
+        assert_eq!(m.offset_mask[6 * cells + cell], 1.0);
+        let x = 90.0 + m.offsets[6 * cells + cell] * OFFSET_UNIT_CELLS;
+        assert!((x - 84.5).abs() < 1e-4, "{x}");
     }
 
     #[test]

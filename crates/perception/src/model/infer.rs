@@ -7,16 +7,20 @@
 //!   convex mix of vectors sharing their largest entry keeps it);
 //! - tissues: one instance per tissue class with enough pixels, scored by its mean probability;
 //! - instruments: connected groups of instrument cells, classed by their summed probabilities,
-//!   boxed at full resolution; each keypoint is the highest heatmap cell near the group,
-//!   refined to a fraction of a cell by a parabola through the log-heat of its neighbours (exact
-//!   for the Gaussian the network was trained to draw).
+//!   boxed at full resolution; around a group, every cell the network calls near a keypoint
+//!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
+//!   close to their median (short offsets count more: they are the precise ones). Hidden
+//!   keypoints (a hook tip under tissue) get votes from the tissue cells around them.
 
 use std::time::Instant;
 
 use burn::prelude::*;
 
 use super::net::{Net, NetConfig};
-use super::{is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
+use super::{
+    is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
+    KEYPOINT_COUNT, NEAR_PLANE, NEAR_RADIUS_CELLS, OFFSET_PLANE, OFFSET_UNIT_CELLS,
+};
 use crate::coco::{Detection, Keypoint, Rle, Segmentation};
 use crate::Result;
 
@@ -27,8 +31,8 @@ pub struct InferOptions {
     pub min_tissue_area: usize,
     /// Smallest instrument instance kept, full-resolution pixels.
     pub min_instrument_area: usize,
-    /// How far beyond an instrument's cells its keypoints are looked for, in output cells.
-    pub keypoint_margin_cells: usize,
+    /// Votes within this many output cells of their median are averaged into a keypoint.
+    pub vote_radius_cells: f64,
 }
 
 impl Default for InferOptions {
@@ -36,7 +40,7 @@ impl Default for InferOptions {
         Self {
             min_tissue_area: 400,
             min_instrument_area: 200,
-            keypoint_margin_cells: 12,
+            vote_radius_cells: 2.0,
         }
     }
 }
@@ -69,7 +73,8 @@ impl TissueMasks {
     }
 }
 
-/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1).
+/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the mean
+/// nearness probability of the votes that agree on the keypoint).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentKeypoints {
     pub class: usize,
@@ -285,33 +290,44 @@ pub fn decode(
             continue;
         }
         // Class by summed probability over the group's cells.
+        let members: Vec<usize> = (0..cells).filter(|&c| groups[c] == g).collect();
         let mut sums = [0f64; CLASS_COUNT];
-        let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
-        let mut n = 0usize;
-        for j in 0..oh {
-            for i in 0..ow {
-                if groups[j * ow + i] == g {
-                    for (c, s) in sums.iter_mut().enumerate().skip(FIRST_INSTRUMENT_CLASS) {
-                        *s += probs[c * cells + j * ow + i] as f64;
-                    }
-                    n += 1;
-                    (i0, i1, j0, j1) = (i0.min(i), i1.max(i), j0.min(j), j1.max(j));
-                }
+        for &c in &members {
+            for (k, s) in sums.iter_mut().enumerate().skip(FIRST_INSTRUMENT_CLASS) {
+                *s += probs[k * cells + c] as f64;
             }
         }
         let class = (FIRST_INSTRUMENT_CLASS..CLASS_COUNT)
             .max_by(|&a, &b| sums[a].total_cmp(&sums[b]))
             .expect("instrument classes");
-        let score = sums[class] / n.max(1) as f64;
-        let m = options.keypoint_margin_cells;
-        let window = [i0.saturating_sub(m), (i1 + m).min(ow - 1), j0.saturating_sub(m), (j1 + m).min(oh - 1)];
+        let score = sums[class] / members.len().max(1) as f64;
+        // Votes come from the group's surroundings (keypoints may lie outside its cells).
+        let margin = NEAR_RADIUS_CELLS.ceil() as usize + 2;
+        let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
+        for &c in &members {
+            let (i, j) = (c % ow, c / ow);
+            (i0, i1, j0, j1) = (i0.min(i), i1.max(i), j0.min(j), j1.max(j));
+        }
+        let window = [
+            i0.saturating_sub(margin),
+            (i1 + margin).min(ow - 1),
+            j0.saturating_sub(margin),
+            (j1 + margin).min(oh - 1),
+        ];
         let keypoints = std::array::from_fn(|k| {
-            let plane = &raw[(CLASS_COUNT + k) * cells..(CLASS_COUNT + k + 1) * cells];
-            let (cx, cy, logit) = peak(plane, ow, oh, window);
+            let plane = |p: usize| &raw[p * cells..(p + 1) * cells];
+            let (cx, cy, confidence) = vote(
+                plane(NEAR_PLANE + k),
+                plane(OFFSET_PLANE + 2 * k),
+                plane(OFFSET_PLANE + 2 * k + 1),
+                ow,
+                window,
+                options.vote_radius_cells,
+            );
             Keypoint {
                 x: (cx + 0.5) * sx,
                 y: (cy + 0.5) * sy,
-                v: 1.0 / (1.0 + (-logit as f64).exp()),
+                v: confidence,
             }
         });
         instruments.push(InstrumentKeypoints {
@@ -445,42 +461,56 @@ fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> 
     labels
 }
 
-/// The highest cell of a heatmap plane inside `[i0, i1, j0, j1]`, refined by a parabola
-/// through the log-sigmoid of its neighbours; returns `(x, y, logit)` in cells.
-fn peak(plane: &[f32], ow: usize, oh: usize, [i0, i1, j0, j1]: [usize; 4]) -> (f64, f64, f32) {
-    let (mut bi, mut bj, mut bz) = (i0, j0, f32::NEG_INFINITY);
+/// One keypoint from the cells of `[i0, i1, j0, j1]` whose nearness logit is positive (or
+/// the most confident cell, if none is): `(x, y)` in cells and the mean nearness
+/// probability of the votes within `radius` cells of it.
+fn vote(near: &[f32], dx: &[f32], dy: &[f32], ow: usize, [i0, i1, j0, j1]: [usize; 4], radius: f64) -> (f64, f64, f64) {
+    let unit = OFFSET_UNIT_CELLS as f64;
+    let sigmoid = |z: f32| 1.0 / (1.0 + (-(z as f64)).exp());
+    let mut votes: Vec<[f64; 4]> = Vec::new();
+    let mut best = (f32::NEG_INFINITY, 0usize);
     for j in j0..=j1 {
         for i in i0..=i1 {
-            let z = plane[j * ow + i];
-            if z > bz {
-                (bi, bj, bz) = (i, j, z);
+            let c = j * ow + i;
+            if near[c] > best.0 {
+                best = (near[c], c);
+            }
+            if near[c] > 0.0 {
+                votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
             }
         }
     }
-    let log_heat = |i: usize, j: usize| -> f64 {
-        let z = plane[j * ow + i] as f64;
-        // log(sigmoid(z)) = -softplus(-z), written to stay finite for any z.
-        -((-z).max(0.0) + (-z.abs()).exp().ln_1p())
+    if votes.is_empty() {
+        let c = best.1;
+        votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
+    }
+    let median = |axis: usize| {
+        let mut v: Vec<f64> = votes.iter().map(|p| p[axis]).collect();
+        let mid = v.len() / 2;
+        *v.select_nth_unstable_by(mid, f64::total_cmp).1
     };
-    let refine = |lm: f64, l0: f64, lp: f64| {
-        let denom = lm - 2.0 * l0 + lp;
-        if denom < -1e-9 {
-            (0.5 * (lm - lp) / denom).clamp(-0.5, 0.5)
-        } else {
-            0.0
+    let (mx, my) = (median(0), median(1));
+    let (mut sx, mut sy, mut sw, mut sp, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for p in &votes {
+        if (p[0] - mx).powi(2) + (p[1] - my).powi(2) <= radius * radius {
+            sx += p[0] * p[2];
+            sy += p[1] * p[2];
+            sw += p[2];
+            sp += p[3];
+            n += 1;
         }
-    };
-    let dx = if bi > 0 && bi + 1 < ow {
-        refine(log_heat(bi - 1, bj), log_heat(bi, bj), log_heat(bi + 1, bj))
-    } else {
-        0.0
-    };
-    let dy = if bj > 0 && bj + 1 < oh {
-        refine(log_heat(bi, bj - 1), log_heat(bi, bj), log_heat(bi, bj + 1))
-    } else {
-        0.0
-    };
-    (bi as f64 + dx, bj as f64 + dy, bz)
+    }
+    if sw == 0.0 {
+        return (mx, my, 0.0);
+    }
+    (sx / sw, sy / sw, sp / n as f64)
+}
+
+/// A vote of cell `c` with offset `(ox, oy)` cells and nearness probability `p`:
+/// `[x, y, weight, p]`; short offsets weigh more.
+fn cast(c: usize, ow: usize, ox: f64, oy: f64, p: f64) -> [f64; 4] {
+    let (i, j) = ((c % ow) as f64, (c / ow) as f64);
+    [i + ox, j + oy, p / (1.0 + (ox * ox + oy * oy).sqrt() / 4.0), p]
 }
 
 /// The prediction as COCO detections of image `image_id`; `category_id` maps a class name to

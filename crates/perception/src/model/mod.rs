@@ -1,6 +1,7 @@
 //! The tissue-and-instrument model: one small fully convolutional network ([`net::Net`]) that
 //! gives, for a rectified left image, per-pixel classes (the four tissues, the three
-//! instruments, nothing) and one heatmap per instrument keypoint; [`infer`] turns its output
+//! instruments, nothing) and, for each instrument keypoint, whether it is near each pixel and
+//! the pixel's offset to it; [`infer`] turns its output
 //! into scored COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits
 //! it to a COCO dataset from scratch; [`weights`] stores it as safetensors; [`fast`] runs it.
 //!
@@ -31,7 +32,7 @@
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]); keypoint
-//! confidences are the heatmap's peak probability; instance scores are mean class
+//! confidences are the share of votes that agree; instance scores are mean class
 //! probabilities.
 
 pub mod augment;
@@ -65,6 +66,18 @@ pub const FIRST_INSTRUMENT_CLASS: usize = 5;
 pub const KEYPOINT_NAMES: [&str; 5] = ["TipLeft", "TipRight", "TipCenter", "Edge", "Head"];
 /// Number of keypoints per instrument.
 pub const KEYPOINT_COUNT: usize = KEYPOINT_NAMES.len();
+/// Network output planes: class logits; per keypoint a "near" logit (is the keypoint within
+/// [`NEAR_RADIUS_CELLS`] of this cell?); per keypoint the `(dx, dy)` offset from the cell to
+/// the keypoint, in units of [`OFFSET_UNIT_CELLS`] output cells.
+pub const OUTPUT_CHANNELS: usize = CLASS_COUNT + 3 * KEYPOINT_COUNT;
+/// The first "near" plane.
+pub const NEAR_PLANE: usize = CLASS_COUNT;
+/// The first offset plane (`dx` of keypoint `k` is `OFFSET_PLANE + 2k`, `dy` the next).
+pub const OFFSET_PLANE: usize = CLASS_COUNT + KEYPOINT_COUNT;
+/// Cells this close to a keypoint (in output cells) are "near" it and learn its offset.
+pub const NEAR_RADIUS_CELLS: f64 = 12.0;
+/// Offsets are predicted in units of this many output cells (keeps them near 1).
+pub const OFFSET_UNIT_CELLS: f32 = 16.0;
 
 /// Whether class `c` is an instrument.
 pub fn is_instrument(class: usize) -> bool {

@@ -1,6 +1,6 @@
 //! The network: a small encoder-decoder (a U-Net with added rather than concatenated skips)
 //! with one output map at 1/2 of its input resolution: per-pixel class logits for the tissues
-//! and instruments, and one heatmap per instrument keypoint.
+//! and instruments, and per pixel and keypoint a nearness logit and an offset to the keypoint.
 //!
 //! Why this shape: the tissues need context (a gallbladder is told from liver by colour over a
 //! large area and by the raised ridge), so the encoder goes down to 1/16 of the input; masks and
@@ -16,7 +16,7 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use serde::{Deserialize, Serialize};
 
-use super::{CLASS_COUNT, KEYPOINT_COUNT};
+use super::OUTPUT_CHANNELS;
 
 /// The network's shape, stored next to its weights.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -30,7 +30,7 @@ pub struct NetConfig {
 impl Default for NetConfig {
     fn default() -> Self {
         Self {
-            channels: [12, 24, 40, 64],
+            channels: [16, 24, 40, 64],
             input_size: [320, 256],
         }
     }
@@ -132,12 +132,12 @@ impl Net {
             up2: ConvBnRelu::new(c2, c2, 1, device),
             project2: pointwise(c2, c1, device),
             up1: ConvBnRelu::new(c1, c1, 1, device),
-            head: pointwise(c1, CLASS_COUNT + KEYPOINT_COUNT, device),
+            head: pointwise(c1, OUTPUT_CHANNELS, device),
         }
     }
 
-    /// `[batch, 3, H, W]` normalised images to `[batch, CLASS_COUNT + KEYPOINT_COUNT, H/2, W/2]`:
-    /// class logits first, then keypoint heatmap logits.
+    /// `[batch, 3, H, W]` normalised images to `[batch, OUTPUT_CHANNELS, H/2, W/2]`: class
+    /// logits first, then the keypoint nearness logits, then the keypoint offsets.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
         let f1 = self.level1.forward(self.down1.forward(images));
         let f2 = self.level2.forward(self.down2.forward(f1.clone()));

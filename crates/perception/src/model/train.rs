@@ -1,5 +1,8 @@
-//! Training from scratch: Adam with a short warm-up and a cosine decay, cross-entropy on the
-//! per-cell classes plus a weighted binary cross-entropy on the keypoint heatmaps, fresh
+//! Training from scratch: Adam with a short warm-up and a cosine decay, class-weighted
+//! cross-entropy on the per-cell classes plus the mean absolute error of the keypoint offsets
+//! predicted near each keypoint, plus a weighted binary cross-entropy on which cells are near
+//! it (hundreds of cells learn each keypoint, not a few peak cells as with heatmaps, which
+//! did not learn within this training budget), fresh
 //! augmentation of every sample in every epoch, COCO validation after each epoch (segm, bbox
 //! and keypoint AP with this crate's evaluator) and the best epoch kept.
 //!
@@ -31,7 +34,7 @@ use super::infer::{decode, to_detections, InferOptions};
 use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
-use super::{CLASS_COUNT, KEYPOINT_COUNT};
+use super::{CLASS_COUNT, KEYPOINT_COUNT, NEAR_PLANE, OFFSET_PLANE};
 use crate::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use crate::{PerceptionError, Result};
 
@@ -46,11 +49,11 @@ pub struct TrainOptions {
     pub warmup_steps: usize,
     pub seed: u64,
     pub net: NetConfig,
-    /// Weight of the heatmap loss against the class loss.
-    pub heat_weight: f64,
-    /// Extra weight of heatmap cells by their target (`1 + w t`): keypoints are a few cells
-    /// among thousands.
-    pub heat_positive_weight: f64,
+    /// Weight of the keypoint-nearness loss (weighted binary cross-entropy) against the class
+    /// loss.
+    pub near_weight: f64,
+    /// Weight of the keypoint-offset loss (mean absolute error in offset units).
+    pub keypoint_weight: f64,
     /// Weight of instrument cells in the class loss (tissue and empty cells weigh 1):
     /// instruments cover a few percent of an image.
     pub instrument_weight: f64,
@@ -70,8 +73,8 @@ impl Default for TrainOptions {
             warmup_steps: 40,
             seed: 1,
             net: NetConfig::default(),
-            heat_weight: 2.0,
-            heat_positive_weight: 300.0,
+            near_weight: 1.0,
+            keypoint_weight: 5.0,
             instrument_weight: 3.0,
             augment: AugmentOptions::training(),
             stop_after: None,
@@ -96,7 +99,8 @@ pub struct Validation {
 pub struct EpochReport {
     pub epoch: usize,
     pub class_loss: f64,
-    pub heat_loss: f64,
+    /// Mean absolute keypoint-offset error, in offset units of 32 output cells.
+    pub keypoint_loss: f64,
     pub seconds: f64,
     pub validation: Validation,
     /// Whether this epoch became the kept model.
@@ -246,7 +250,7 @@ pub fn train(
         let started = Instant::now();
         let mut order: Vec<usize> = (0..train.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(options.seed, epoch as u64, 0)));
-        let (mut class_sum, mut heat_sum) = (0.0, 0.0);
+        let (mut class_sum, mut keypoint_sum) = (0.0, 0.0);
         for (step, batch) in order.chunks(options.batch_size).enumerate() {
             let examples: Vec<_> = batch
                 .par_iter()
@@ -259,47 +263,62 @@ pub fn train(
             let mut input = Vec::with_capacity(b * 3 * w * h);
             // One-hot targets scaled by the class weight.
             let mut onehot = vec![0f32; b * CLASS_COUNT * ow * oh];
-            let mut heat = Vec::with_capacity(b * KEYPOINT_COUNT * ow * oh);
+            let mut near = Vec::with_capacity(b * KEYPOINT_COUNT * ow * oh);
+            let mut offsets = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
+            let mut offset_mask = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
             for (n, ex) in examples.iter().enumerate() {
                 input.extend_from_slice(&ex.input);
                 for (i, &c) in ex.classes.iter().enumerate() {
                     let weight = if super::is_instrument(c as usize) { options.instrument_weight } else { 1.0 };
                     onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = weight as f32;
                 }
-                heat.extend_from_slice(&ex.heat);
+                near.extend_from_slice(&ex.near);
+                offsets.extend_from_slice(&ex.offsets);
+                offset_mask.extend_from_slice(&ex.offset_mask);
             }
             let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, h, w]), &device);
             let onehot = Tensor::<4>::from_data(TensorData::new(onehot, [b, CLASS_COUNT, oh, ow]), &device);
-            let target = Tensor::<4>::from_data(TensorData::new(heat, [b, KEYPOINT_COUNT, oh, ow]), &device);
+            let shape = [b, 2 * KEYPOINT_COUNT, oh, ow];
+            let offsets = Tensor::<4>::from_data(TensorData::new(offsets, shape), &device);
+            let offset_mask = Tensor::<4>::from_data(TensorData::new(offset_mask, shape), &device);
+
+            let near = Tensor::<4>::from_data(TensorData::new(near, [b, KEYPOINT_COUNT, oh, ow]), &device);
 
             let out = net.forward(x);
             let class_logits = out.clone().narrow(1, 0, CLASS_COUNT);
-            let heat_logits = out.narrow(1, CLASS_COUNT, KEYPOINT_COUNT);
+            let near_logits = out.clone().narrow(1, NEAR_PLANE, KEYPOINT_COUNT);
+            let predicted = out.narrow(1, OFFSET_PLANE, 2 * KEYPOINT_COUNT);
             let class_loss = (log_softmax(class_logits, 1) * onehot).sum_dim(1).mean().neg();
-            let bce = (target.clone() * log_sigmoid(heat_logits.clone())
-                + (target.clone().neg() + 1.0) * log_sigmoid(heat_logits.neg()))
+            // Nearness: binary cross-entropy, near cells (a few percent) weighted up.
+            let bce = (near.clone() * log_sigmoid(near_logits.clone())
+                + (near.clone().neg() + 1.0) * log_sigmoid(near_logits.neg()))
             .neg();
-            let weight = target * options.heat_positive_weight + 1.0;
-            let heat_loss = (bce * weight.clone()).sum() / weight.sum();
-            let loss = class_loss.clone() + heat_loss.clone() * options.heat_weight;
+            let weight = near * 4.0 + 1.0;
+            let near_loss = (bce * weight.clone()).sum() / weight.sum();
+            // Mean absolute offset error over the cells that have a target.
+            let labelled = offset_mask.clone().sum().clamp_min(1.0);
+            let keypoint_loss = ((predicted - offsets).abs() * offset_mask).sum() / labelled;
+            let loss = class_loss.clone()
+                + near_loss * options.near_weight
+                + keypoint_loss.clone() * options.keypoint_weight;
 
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             let lr = learning_rate(options, epoch * steps_per_epoch + step, total_steps);
             net = optimizer.step(lr, net, grads);
-            let (c, hl) = (
+            let (c, k) = (
                 class_loss.into_scalar::<f32>() as f64,
-                heat_loss.into_scalar::<f32>() as f64,
+                keypoint_loss.into_scalar::<f32>() as f64,
             );
             class_sum += c;
-            heat_sum += hl;
-            on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + hl * options.heat_weight));
+            keypoint_sum += k;
+            on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k * options.keypoint_weight));
         }
         let validation = validate(&net.valid(), &options.net, validation)?;
         let kept = validation.score > state.best_score;
         let report = EpochReport {
             epoch: epoch + 1,
             class_loss: class_sum / steps_per_epoch as f64,
-            heat_loss: heat_sum / steps_per_epoch as f64,
+            keypoint_loss: keypoint_sum / steps_per_epoch as f64,
             seconds: started.elapsed().as_secs_f64(),
             validation,
             kept,
