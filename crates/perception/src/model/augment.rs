@@ -49,7 +49,7 @@ impl AugmentOptions {
             rotation_deg: 25.0,
             shift: 0.12,
             flip: 0.5,
-            hue_deg: 20.0,
+            hue_deg: 8.0,
             brightness: (0.6, 1.3),
             channel_gain: 0.15,
             saturation: (0.6, 1.4),

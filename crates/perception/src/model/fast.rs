@@ -337,6 +337,7 @@ fn avx2_available() -> bool {
 #[derive(Clone, Debug)]
 pub struct FastNet {
     encoder: [Conv; 8],
+    context: Conv,
     project4: Conv,
     up3: Conv,
     project3: Conv,
@@ -361,6 +362,7 @@ impl FastNet {
                 Conv::folded(&n.down4, 2),
                 Conv::folded(&n.level4, 1),
             ],
+            context: Conv::pointwise(&n.context),
             project4: Conv::pointwise(&n.project4),
             up3: Conv::folded(&n.up3, 1),
             project3: Conv::pointwise(&n.project3),
@@ -369,6 +371,34 @@ impl FastNet {
             up1: Conv::folded(&n.up1, 1),
             head: Conv::pointwise(&n.head),
         }
+    }
+
+    /// `f4 + relu(W mean(f4) + b)`, the context vector added at every position.
+    fn add_context(&self, mut f4: Map) -> Map {
+        let n = (f4.h * f4.w) as f64;
+        let means: Vec<f32> = (0..f4.c)
+            .map(|c| {
+                let sum: f64 = (0..f4.h).map(|y| f4.row(y + 1, c)[1..f4.w + 1].iter().map(|&v| v as f64).sum::<f64>()).sum();
+                (sum / n) as f32
+            })
+            .collect();
+        let ctx = &self.context;
+        let vector: Vec<f32> = (0..ctx.cout)
+            .map(|co| {
+                let z = ctx.bias[co] + (0..ctx.cin).map(|ci| ctx.weight[co * ctx.cin + ci] * means[ci]).sum::<f32>();
+                z.max(0.0)
+            })
+            .collect();
+        let (c, w) = (f4.c, f4.w);
+        for y in 0..f4.h {
+            for (ch, v) in vector.iter().enumerate() {
+                let start = ((y + 1) * c + ch) * (w + 2) + 1;
+                for x in &mut f4.data[start..start + w] {
+                    *x += v;
+                }
+            }
+        }
+        f4
     }
 
     /// `3 x h x w` normalised input planes to the output planes (`channels x h/2 x w/2`).
@@ -384,7 +414,7 @@ impl FastNet {
         let f1 = e[1].apply(&e[0].apply(&x));
         let f2 = e[3].apply(&e[2].apply(&f1));
         let f3 = e[5].apply(&e[4].apply(&f2));
-        let f4 = e[7].apply(&e[6].apply(&f3));
+        let f4 = self.add_context(e[7].apply(&e[6].apply(&f3)));
         let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
         let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
         let u1 = self.up1.apply(&upsample_add(&self.project2.apply(&u2), &f1));

@@ -6,7 +6,8 @@
 //! large area and by the raised ridge), so the encoder goes down to 1/16 of the input; masks and
 //! keypoints need position, so skips bring back the fine levels. Additive skips keep the decoder
 //! convolutions narrow, which is what makes the whole network run at camera rate on two CPU
-//! cores. Everything is 3x3 convolution + batch norm + ReLU, which every burn backend runs well.
+//! cores. Everything is 3x3 convolution + batch norm + ReLU, which every burn backend runs well,
+//! plus one image-wide context vector added to the deepest level.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -104,6 +105,7 @@ pub struct Net {
     pub(crate) level3: ConvBnRelu,
     pub(crate) down4: ConvBnRelu,
     pub(crate) level4: ConvBnRelu,
+    pub(crate) context: Conv2d,
     pub(crate) project4: Conv2d,
     pub(crate) up3: ConvBnRelu,
     pub(crate) project3: Conv2d,
@@ -126,6 +128,7 @@ impl Net {
             level3: ConvBnRelu::new(c3, c3, 1, device),
             down4: ConvBnRelu::new(c3, c4, 2, device),
             level4: ConvBnRelu::new(c4, c4, 1, device),
+            context: pointwise(c4, c4, device),
             project4: pointwise(c4, c3, device),
             up3: ConvBnRelu::new(c3, c3, 1, device),
             project3: pointwise(c3, c2, device),
@@ -143,6 +146,11 @@ impl Net {
         let f2 = self.level2.forward(self.down2.forward(f1.clone()));
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
         let f4 = self.level4.forward(self.down4.forward(f3.clone()));
+        // Scene context: the image's mean deepest features, projected and added everywhere
+        // (a white gallbladder and chicken skin look alike; the tissue next to them does not).
+        let dims = f4.dims();
+        let context = relu(self.context.forward(f4.clone().mean_dim(2).mean_dim(3)));
+        let f4 = f4 + context.expand(dims);
         let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
         let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
         let u1 = self.up1.forward(upsample2(self.project2.forward(u2)) + f1);
