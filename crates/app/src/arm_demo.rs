@@ -133,7 +133,11 @@ impl DemoReport {
                 iou.join(", "),
                 p.instrument.as_deref().unwrap_or("none"),
                 p.predicted_instrument.as_deref().unwrap_or("none"),
-                if kps.is_empty() { "-".to_string() } else { kps.join(", ") }
+                if kps.is_empty() {
+                    "-".to_string()
+                } else {
+                    kps.join(", ")
+                }
             );
         }
         s

@@ -80,13 +80,13 @@ pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(Percepti
             .map(|p| (t, p))
     });
     let keypoint_error_px = match found {
-        Some((t, p)) => t
-            .uv
-            .iter()
-            .zip(&t.visible)
-            .zip(&p.keypoints)
-            .map(|((uv, &visible), kp)| visible.then(|| ((kp.x - uv[0]).powi(2) + (kp.y - uv[1]).powi(2)).sqrt()))
-            .collect(),
+        Some((t, p)) => {
+            t.uv.iter()
+                .zip(&t.visible)
+                .zip(&p.keypoints)
+                .map(|((uv, &visible), kp)| visible.then(|| ((kp.x - uv[0]).powi(2) + (kp.y - uv[1]).powi(2)).sqrt()))
+                .collect()
+        }
         None => Vec::new(),
     };
     let overlay = crate::vision::draw_overlay(&frame.left_rect.data, &prediction);

@@ -36,7 +36,11 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
         Some(dir) => load_dataset(dir, size).with_context(|| format!("--val {}", dir.display()))?,
         None => {
             if samples.len() < 2 {
-                bail!("--data {}: {} image(s); give at least 2 or a --val dataset", req.data.display(), samples.len());
+                bail!(
+                    "--data {}: {} image(s); give at least 2 or a --val dataset",
+                    req.data.display(),
+                    samples.len()
+                );
             }
             let mut order: Vec<usize> = (0..samples.len()).collect();
             order.shuffle(&mut ChaCha8Rng::seed_from_u64(req.options.seed));
@@ -74,7 +78,10 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
     let mut on_event = |event: TrainEvent<'_>| match event {
         TrainEvent::Step(epoch, _, steps, _) => {
             if bar.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                bar = Some((epoch, Progress::new(format!("epoch {epoch}/{}", req.options.epochs), steps)));
+                bar = Some((
+                    epoch,
+                    Progress::new(format!("epoch {epoch}/{}", req.options.epochs), steps),
+                ));
             }
             if let Some((_, p)) = &bar {
                 p.tick();
@@ -149,7 +156,10 @@ pub fn run_prediction(
     let mut reference = reference;
     for (k, path) in images.iter().enumerate() {
         let (w, h, rgb) = read_rgb(path)?;
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let image_id = match &gt {
             Some(gt) => gt
                 .images
@@ -176,7 +186,10 @@ pub fn run_prediction(
             categories.iter().find(|c| c.name == n).map(|c| c.id)
         })?);
         if let Some(dir) = overlays {
-            let stem = Path::new(&name).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or(name);
+            let stem = Path::new(&name)
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or(name);
             let overlay = draw_overlay(&rgb, &prediction);
             write_rgb_png(&dir.join(format!("{stem}_overlay.png")), w, h, &overlay)?;
         }

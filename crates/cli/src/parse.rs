@@ -117,3 +117,17 @@ fn wildcard_match(pattern: &[u8], name: &[u8]) -> bool {
         _ => false,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::wildcard_match;
+
+    #[test]
+    fn wildcards() {
+        assert!(wildcard_match(b"left*.jpg", b"left01.jpg"));
+        assert!(wildcard_match(b"left??.jpg", b"left01.jpg"));
+        assert!(!wildcard_match(b"left*.jpg", b"right01.jpg"));
+        assert!(!wildcard_match(b"left?.jpg", b"left01.jpg"));
+        assert!(wildcard_match(b"*", b"anything"));
+    }
+}

@@ -131,7 +131,10 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 check_unit(u)?;
             }
             let board = BoardSize::parse(&board).with_context(|| format!("--board '{board}'"))?;
-            let (lefts, rights) = (crate::parse::glob(&left, "--left")?, crate::parse::glob(&right, "--right")?);
+            let (lefts, rights) = (
+                crate::parse::glob(&left, "--left")?,
+                crate::parse::glob(&right, "--right")?,
+            );
             if lefts.len() != rights.len() {
                 bail!(
                     "--left matches {} files but --right matches {}: they are paired in order",
@@ -278,7 +281,6 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
     }
 }
 
-
 fn read_rgb(path: &Path) -> Result<image::RgbImage> {
     Ok(image::open(path)
         .with_context(|| format!("cannot read image {}", path.display()))?
@@ -314,18 +316,4 @@ fn rectified_camera(rect: &Rectification) -> Result<RectifiedStereo> {
         baseline_m: (-p2[0][3] / fx).abs(),
         doffs_px: p2[0][2] - p1[0][2],
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::wildcard_match;
-
-    #[test]
-    fn wildcards() {
-        assert!(wildcard_match(b"left*.jpg", b"left01.jpg"));
-        assert!(wildcard_match(b"left??.jpg", b"left01.jpg"));
-        assert!(!wildcard_match(b"left*.jpg", b"right01.jpg"));
-        assert!(!wildcard_match(b"left?.jpg", b"left01.jpg"));
-        assert!(wildcard_match(b"*", b"anything"));
-    }
 }

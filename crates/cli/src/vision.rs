@@ -150,7 +150,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
             }
             if let Some(text) = channels {
                 let c = parse::numbers(&text, "--channels")?;
-                if c.len() != 4 || c.iter().any(|&v| v < 1.0 || v > 512.0 || v.fract() != 0.0) {
+                if c.len() != 4 || c.iter().any(|&v| !(1.0..=512.0).contains(&v) || v.fract() != 0.0) {
                     anyhow::bail!("--channels: '{text}' must be four whole numbers in 1..=512");
                 }
                 options.net.channels = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
@@ -162,7 +162,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                 options,
                 resume,
             })?;
-            let best = reports.iter().filter(|r| r.kept).last();
+            let best = reports.iter().rfind(|r| r.kept);
             if json {
                 println!("{}", serde_json::to_string(&reports)?);
             } else if let Some(b) = best {

@@ -738,20 +738,44 @@ fn vision_train_then_predict_through_files() {
     let dir = scratch("vision");
     let data = dir.join("data");
     let o = dissect(&[
-        "sim", "dataset", "--scene", "both", "--count", "4", "--seed", "5", "--out", data.to_str().unwrap(),
+        "sim",
+        "dataset",
+        "--scene",
+        "both",
+        "--count",
+        "4",
+        "--seed",
+        "5",
+        "--out",
+        data.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let model = dir.join("model.safetensors");
     let train = |extra: &[&str]| {
         let mut args = vec![
-            "vision", "train", "--data", data.to_str().unwrap(), "--out", model.to_str().unwrap(), "--epochs", "2",
-            "--batch", "2", "--channels", "4,8,8,8", "--json",
+            "vision",
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+            "--epochs",
+            "2",
+            "--batch",
+            "2",
+            "--channels",
+            "4,8,8,8",
+            "--json",
         ];
         args.extend_from_slice(extra);
         dissect(&args)
     };
     let o = train(&["--resume"]);
-    assert!(!o.status.success() && stderr(&o).contains("state.json"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("state.json"),
+        "{}",
+        stderr(&o)
+    );
     let o = train(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let reports: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
@@ -764,25 +788,74 @@ fn vision_train_then_predict_through_files() {
     let images = format!("{}/images/0000*.png", data.display());
     let gt = data.join("annotations.json");
     let o = dissect(&[
-        "vision", "predict", "--model", model.to_str().unwrap(), "--images", &images, "--out", dt.to_str().unwrap(),
-        "--gt", gt.to_str().unwrap(), "--overlays", overlays.to_str().unwrap(), "--json",
+        "vision",
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--images",
+        &images,
+        "--out",
+        dt.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--overlays",
+        overlays.to_str().unwrap(),
+        "--json",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let summary: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(summary["images"], 4);
     assert!(overlays.join("000003_overlay.png").exists());
     // The results are a valid COCO result file for that ground truth.
-    let o = dissect(&["vision", "eval", "--gt", gt.to_str().unwrap(), "--dt", dt.to_str().unwrap(), "--iou-type", "segm", "--json"]);
+    let o = dissect(&[
+        "vision",
+        "eval",
+        "--gt",
+        gt.to_str().unwrap(),
+        "--dt",
+        dt.to_str().unwrap(),
+        "--iou-type",
+        "segm",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
 
     // Bad inputs are named and fail.
-    let o = dissect(&["vision", "predict", "--model", gt.to_str().unwrap(), "--images", &images, "--out", dt.to_str().unwrap()]);
-    assert!(!o.status.success() && stderr(&o).contains("annotations.json"), "{}", stderr(&o));
-    let o = dissect(&["vision", "train", "--data", dir.join("nothing").to_str().unwrap(), "--out", model.to_str().unwrap()]);
-    assert!(!o.status.success() && stderr(&o).contains("annotations.json"), "{}", stderr(&o));
+    let o = dissect(&[
+        "vision",
+        "predict",
+        "--model",
+        gt.to_str().unwrap(),
+        "--images",
+        &images,
+        "--out",
+        dt.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("annotations.json"),
+        "{}",
+        stderr(&o)
+    );
+    let o = dissect(&[
+        "vision",
+        "train",
+        "--data",
+        dir.join("nothing").to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("annotations.json"),
+        "{}",
+        stderr(&o)
+    );
     let o = train(&["--lr", "0"]);
     assert!(!o.status.success() && stderr(&o).contains("--lr"), "{}", stderr(&o));
     let o = train(&["--channels", "4,8"]);
-    assert!(!o.status.success() && stderr(&o).contains("--channels"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("--channels"),
+        "{}",
+        stderr(&o)
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

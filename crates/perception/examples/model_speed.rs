@@ -17,7 +17,12 @@ fn main() {
     }
     let device = default_device();
     let net = seeded_net(&config, 1, &device);
-    println!("channels {:?}, input {:?}, {} parameters", config.channels, config.input_size, net.num_params());
+    println!(
+        "channels {:?}, input {:?}, {} parameters",
+        config.channels,
+        config.input_size,
+        net.num_params()
+    );
     let predictor = Predictor::new(&net, config.clone(), &device);
     let image: Vec<u8> = (0..640 * 512 * 3).map(|i| (i * 31 % 251) as u8).collect();
     let view = RgbView::new(640, 512, &image).unwrap();
@@ -52,6 +57,9 @@ fn main() {
         let loss = out.narrow(1, 0, CLASS_COUNT).powi_scalar(2).mean();
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = optimizer.step(1e-3, net, grads);
-        println!("training step {step} (batch {batch}): {:.0} ms", start.elapsed().as_secs_f64() * 1e3);
+        println!(
+            "training step {step} (batch {batch}): {:.0} ms",
+            start.elapsed().as_secs_f64() * 1e3
+        );
     }
 }

@@ -56,7 +56,10 @@ fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
     for (kp, &(cx, cy)) in pch.keypoints.iter().zip(&peaks) {
         // Cell c covers pixels [4c, 4c + 4): its centre is 4c + 2.
         let (ex, ey) = (4.0 * cx + 2.0, 4.0 * cy + 2.0);
-        assert!((kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05, "{kp:?} vs ({ex}, {ey})");
+        assert!(
+            (kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05,
+            "{kp:?} vs ({ex}, {ey})"
+        );
         // Every vote agrees; confidence = the near cells' probability, sigmoid(3).
         let p = 1.0 / (1.0 + (-3.0f64).exp());
         assert!((kp.v - p).abs() < 1e-6, "confidence {}", kp.v);
@@ -88,7 +91,10 @@ fn model_files_round_trip_and_bad_ones_are_named() {
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(dir.join("short.safetensors"), &bytes[..5]).unwrap();
     let e = weights::load(&dir.join("short.safetensors"), &device).unwrap_err();
-    assert!(matches!(e, PerceptionError::Model { .. }) && e.to_string().contains("short.safetensors"), "{e}");
+    assert!(
+        matches!(e, PerceptionError::Model { .. }) && e.to_string().contains("short.safetensors"),
+        "{e}"
+    );
     std::fs::write(dir.join("plain.safetensors"), b"\x02\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
     let e = weights::load(&dir.join("plain.safetensors"), &device).unwrap_err();
     assert!(e.to_string().contains("not a dissect model"), "{e}");
@@ -130,5 +136,8 @@ fn the_fast_path_computes_what_burn_computes() {
     assert_eq!(fast.len(), slow.len());
     let scale = slow.iter().fold(0f32, |m, v| m.max(v.abs()));
     let worst = fast.iter().zip(&slow).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    assert!(worst <= 1e-4 * scale.max(1.0), "worst difference {worst} (output scale {scale})");
+    assert!(
+        worst <= 1e-4 * scale.max(1.0),
+        "worst difference {worst} (output scale {scale})"
+    );
 }

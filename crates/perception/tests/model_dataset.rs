@@ -59,12 +59,22 @@ fn malformed_datasets_are_named() {
     assert!(e.contains("image 1") && e.contains("file_name"), "{e}");
     std::fs::remove_dir_all(dir).ok();
     // Size disagreeing with the file.
-    let dir = dataset("size", liver, CATEGORIES, r#"[{"id": 1, "width": 60, "height": 48, "file_name": "a.png"}]"#);
+    let dir = dataset(
+        "size",
+        liver,
+        CATEGORIES,
+        r#"[{"id": 1, "width": 60, "height": 48, "file_name": "a.png"}]"#,
+    );
     let e = load_dataset(&dir, [32, 16]).unwrap_err().to_string();
     assert!(e.contains("a.png") && e.contains("64x48") && e.contains("60x48"), "{e}");
     std::fs::remove_dir_all(dir).ok();
     // A missing image file.
-    let dir = dataset("gone", liver, CATEGORIES, r#"[{"id": 1, "width": 64, "height": 48, "file_name": "b.png"}]"#);
+    let dir = dataset(
+        "gone",
+        liver,
+        CATEGORIES,
+        r#"[{"id": 1, "width": 64, "height": 48, "file_name": "b.png"}]"#,
+    );
     let e = load_dataset(&dir, [32, 16]).unwrap_err().to_string();
     assert!(e.contains("b.png"), "{e}");
     std::fs::remove_dir_all(dir).ok();
@@ -76,6 +86,8 @@ fn malformed_datasets_are_named() {
     assert!(e.contains("annotation 5") && e.contains("keypoints"), "{e}");
     std::fs::remove_dir_all(dir).ok();
     // No annotations.json at all.
-    let e = load_dataset(Path::new("/nonexistent/dissect"), [32, 16]).unwrap_err().to_string();
+    let e = load_dataset(Path::new("/nonexistent/dissect"), [32, 16])
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("annotations.json"), "{e}");
 }

@@ -95,11 +95,19 @@ pub struct Example {
 }
 
 fn range(rng: &mut impl Rng, (lo, hi): (f64, f64)) -> f64 {
-    if hi > lo { rng.random_range(lo..hi) } else { lo }
+    if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    }
 }
 
 fn sym(rng: &mut impl Rng, half: f64) -> f64 {
-    if half > 0.0 { rng.random_range(-half..half) } else { 0.0 }
+    if half > 0.0 {
+        rng.random_range(-half..half)
+    } else {
+        0.0
+    }
 }
 
 /// A similarity transform with an optional mirror, from sample input pixels to augmented
@@ -235,8 +243,14 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
             }
             let p = t.forward([kp.x / to_full_x, kp.y / to_full_y]);
             let (x, y) = (p[0] / 2.0 - 0.5, p[1] / 2.0 - 0.5);
-            let (i0, i1) = (((x - r).ceil().max(0.0)) as usize, ((x + r).floor().min(ow as f64 - 1.0)).max(-1.0));
-            let (j0, j1) = (((y - r).ceil().max(0.0)) as usize, ((y + r).floor().min(oh as f64 - 1.0)).max(-1.0));
+            let (i0, i1) = (
+                ((x - r).ceil().max(0.0)) as usize,
+                ((x + r).floor().min(ow as f64 - 1.0)).max(-1.0),
+            );
+            let (j0, j1) = (
+                ((y - r).ceil().max(0.0)) as usize,
+                ((y + r).floor().min(oh as f64 - 1.0)).max(-1.0),
+            );
             if i1 < 0.0 || j1 < 0.0 {
                 continue;
             }
@@ -334,14 +348,28 @@ mod tests {
             full_size: [640, 512],
             rgb: (0..w * h * 3).map(|i| (i % 251) as u8).collect(),
             classes,
-            instruments: vec![(7, [kp(400.0, 250.0), kp(390.0, 250.0), kp(380.0, 250.0), kp(300.0, 250.0), kp(200.0, 250.0)])],
+            instruments: vec![(
+                7,
+                [
+                    kp(400.0, 250.0),
+                    kp(390.0, 250.0),
+                    kp(380.0, 250.0),
+                    kp(300.0, 250.0),
+                    kp(200.0, 250.0),
+                ],
+            )],
         }
     }
 
     #[test]
     fn without_augmentation_targets_follow_the_sample() {
         let config = NetConfig::default();
-        let ex = augment(&sample(), &config, &AugmentOptions::none(), &mut ChaCha8Rng::seed_from_u64(1));
+        let ex = augment(
+            &sample(),
+            &config,
+            &AugmentOptions::none(),
+            &mut ChaCha8Rng::seed_from_u64(1),
+        );
         let [ow, oh] = config.output_size();
         // Output cell (i, j) covers full-resolution pixels [4i, 4i+4).
         assert_eq!(ex.classes[(250 / 4) * ow + 200 / 4], 7);
@@ -371,7 +399,10 @@ mod tests {
         let b = augment(&sample(), &config, &options, &mut ChaCha8Rng::seed_from_u64(7));
         assert_eq!(a.input, b.input);
         assert_eq!(a.offsets, b.offsets);
-        let mirror = AugmentOptions { flip: 1.0, ..AugmentOptions::none() };
+        let mirror = AugmentOptions {
+            flip: 1.0,
+            ..AugmentOptions::none()
+        };
         let m = augment(&sample(), &config, &mirror, &mut ChaCha8Rng::seed_from_u64(1));
         let [ow, oh] = config.output_size();
         // x = 300 mirrors to 340: cell 84.5.

@@ -4,13 +4,13 @@
 //! output channels at a time in registers, image rows spread over threads.
 //!
 //! Why: burn's general-purpose CPU path (im2col + GEMM, batch norm and ReLU as separate passes)
-//! spent about three times longer on this small network than the 30 ms a camera frame allows
-//! on two cores; this path gives the same numbers (to float rounding: a test holds it to 1e-4 of
+//! took 35-105 ms per frame for this small network on two cores shared with a training job,
+//! against the 30 ms a camera frame allows; this path gives the same numbers (to float rounding: a test holds it to 1e-4 of
 //! burn's output) in a fraction of the time. Training stays on burn (autodiff, optimisers, GPU
 //! backends); this is only the forward pass.
 //!
-//! Feature maps are stored row-interleaved with a zero border: `data[((y + 1) c_n + c) (w + 2)
-//! + x + 1]` for channel `c` of `c_n` at `(x, y)`, so one output row of every channel is
+//! Feature maps are stored row-interleaved with a zero border: channel `c` of `c_n` at `(x, y)`
+//! is `data[((y + 1) * c_n + c) * (w + 2) + (x + 1)]`, so one output row of every channel is
 //! contiguous (a unit of work for one thread) and 3x3 reads need no bounds checks.
 
 use burn::prelude::*;
@@ -108,7 +108,11 @@ impl Conv {
 
     fn pointwise(conv: &burn::nn::conv::Conv2d) -> Self {
         let [cout, cin, _, _] = conv.weight.val().dims();
-        let bias = conv.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; cout]);
+        let bias = conv
+            .bias
+            .as_ref()
+            .map(|b| values(b.val()))
+            .unwrap_or_else(|| vec![0.0; cout]);
         Self {
             cin,
             cout,
@@ -182,7 +186,14 @@ impl Conv {
     /// `TX` columns by `TC` channels accumulated in registers. The last tile of a row is moved
     /// back to end at the row's end (recomputing a few columns) so every tile is full.
     #[inline(always)]
-    fn output_row<const K: usize, const S: usize>(&self, input: &Map, blocked: &[f32], y: usize, w: usize, rows: &mut [f32]) {
+    fn output_row<const K: usize, const S: usize>(
+        &self,
+        input: &Map,
+        blocked: &[f32],
+        y: usize,
+        w: usize,
+        rows: &mut [f32],
+    ) {
         let cin = self.cin;
         let per_block = cin * K * K * TC;
         // Padded input row of kernel row ky (3x3: y S + ky; 1x1: the interior row y + 1).
@@ -215,7 +226,9 @@ impl Conv {
                                     *vt = row[(xs + t) * S + kx + col_offset];
                                 }
                             }
-                            let wv: &[f32; TC] = wb[((ci * K + ky) * K + kx) * TC..][..TC].try_into().expect("TC weights");
+                            let wv: &[f32; TC] = wb[((ci * K + ky) * K + kx) * TC..][..TC]
+                                .try_into()
+                                .expect("TC weights");
                             for j in 0..TC {
                                 for t in 0..TX {
                                     acc[j][t] += wv[j] * v[t];
@@ -378,14 +391,19 @@ impl FastNet {
         let n = (f4.h * f4.w) as f64;
         let means: Vec<f32> = (0..f4.c)
             .map(|c| {
-                let sum: f64 = (0..f4.h).map(|y| f4.row(y + 1, c)[1..f4.w + 1].iter().map(|&v| v as f64).sum::<f64>()).sum();
+                let sum: f64 = (0..f4.h)
+                    .map(|y| f4.row(y + 1, c)[1..f4.w + 1].iter().map(|&v| v as f64).sum::<f64>())
+                    .sum();
                 (sum / n) as f32
             })
             .collect();
         let ctx = &self.context;
         let vector: Vec<f32> = (0..ctx.cout)
             .map(|co| {
-                let z = ctx.bias[co] + (0..ctx.cin).map(|ci| ctx.weight[co * ctx.cin + ci] * means[ci]).sum::<f32>();
+                let z = ctx.bias[co]
+                    + (0..ctx.cin)
+                        .map(|ci| ctx.weight[co * ctx.cin + ci] * means[ci])
+                        .sum::<f32>();
                 z.max(0.0)
             })
             .collect();

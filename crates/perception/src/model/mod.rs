@@ -165,9 +165,5 @@ pub const SHIPPED_MODEL: &[u8] = include_bytes!("../../models/default.safetensor
 
 /// Loads the built-in default model.
 pub fn shipped_model(device: &burn::prelude::Device) -> crate::Result<(Net, weights::ModelInfo)> {
-    weights::from_bytes(
-        std::path::Path::new("<built-in model>"),
-        SHIPPED_MODEL.to_vec(),
-        device,
-    )
+    weights::from_bytes(std::path::Path::new("<built-in model>"), SHIPPED_MODEL.to_vec(), device)
 }

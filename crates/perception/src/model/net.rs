@@ -50,7 +50,10 @@ impl NetConfig {
         }
         let [w, h] = self.input_size;
         if w == 0 || h == 0 || w % 16 != 0 || h % 16 != 0 || w > 4096 || h > 4096 {
-            return Err(format!("input_size {:?}: both must be positive multiples of 16, at most 4096", self.input_size));
+            return Err(format!(
+                "input_size {:?}: both must be positive multiples of 16, at most 4096",
+                self.input_size
+            ));
         }
         Ok(())
     }

@@ -59,18 +59,25 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
         let class = class_of(&c.name).ok_or_else(|| PerceptionError::InvalidField {
             item: format!("category {}", c.id),
             field: "name".into(),
-            problem: format!("\"{}\" is not a class the model knows ({:?})", c.name, &super::CLASS_NAMES[1..]),
+            problem: format!(
+                "\"{}\" is not a class the model knows ({:?})",
+                c.name,
+                &super::CLASS_NAMES[1..]
+            ),
         })?;
         class_by_category.insert(c.id, class);
     }
     gt.images
         .par_iter()
         .map(|image| {
-            let name = image.file_name.as_deref().ok_or_else(|| PerceptionError::InvalidField {
-                item: format!("image {}", image.id),
-                field: "file_name".into(),
-                problem: "missing: training needs the image file".into(),
-            })?;
+            let name = image
+                .file_name
+                .as_deref()
+                .ok_or_else(|| PerceptionError::InvalidField {
+                    item: format!("image {}", image.id),
+                    field: "file_name".into(),
+                    problem: "missing: training needs the image file".into(),
+                })?;
             let path = images_dir.join(name);
             let (w, h, rgb) = read_rgb(&path)?;
             if (w, h) != (image.width as usize, image.height as usize) {
@@ -84,7 +91,11 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
             }
             let mut classes = vec![0u8; w * h];
             let mut instruments = Vec::new();
-            let mut anns: Vec<_> = gt.annotations.iter().filter(|a| a.image_id == image.id && !a.iscrowd).collect();
+            let mut anns: Vec<_> = gt
+                .annotations
+                .iter()
+                .filter(|a| a.image_id == image.id && !a.iscrowd)
+                .collect();
             // Tissues first, instruments painted over them.
             anns.sort_by_key(|a| is_instrument(class_by_category[&a.category_id]));
             for a in anns {

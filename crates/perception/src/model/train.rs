@@ -269,7 +269,11 @@ pub fn train(
             for (n, ex) in examples.iter().enumerate() {
                 input.extend_from_slice(&ex.input);
                 for (i, &c) in ex.classes.iter().enumerate() {
-                    let weight = if super::is_instrument(c as usize) { options.instrument_weight } else { 1.0 };
+                    let weight = if super::is_instrument(c as usize) {
+                        options.instrument_weight
+                    } else {
+                        1.0
+                    };
                     onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = weight as f32;
                 }
                 near.extend_from_slice(&ex.near);
@@ -298,9 +302,8 @@ pub fn train(
             // Mean absolute offset error over the cells that have a target.
             let labelled = offset_mask.clone().sum().clamp_min(1.0);
             let keypoint_loss = ((predicted - offsets).abs() * offset_mask).sum() / labelled;
-            let loss = class_loss.clone()
-                + near_loss * options.near_weight
-                + keypoint_loss.clone() * options.keypoint_weight;
+            let loss =
+                class_loss.clone() + near_loss * options.near_weight + keypoint_loss.clone() * options.keypoint_weight;
 
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             let lr = learning_rate(options, epoch * steps_per_epoch + step, total_steps);
@@ -311,7 +314,12 @@ pub fn train(
             );
             class_sum += c;
             keypoint_sum += k;
-            on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k * options.keypoint_weight));
+            on_event(TrainEvent::Step(
+                epoch + 1,
+                step + 1,
+                steps_per_epoch,
+                c + k * options.keypoint_weight,
+            ));
         }
         let validation = validate(&net.valid(), &options.net, validation)?;
         let kept = validation.score > state.best_score;
@@ -397,11 +405,16 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
         };
         detections.extend(to_detections(&prediction, sample.image_id, category_id)?);
     }
-    let ap = |iou: IouType| -> Result<crate::coco::Summary> { evaluate_summary(set.gt, &detections, &EvalParams::new(iou)) };
+    let ap =
+        |iou: IouType| -> Result<crate::coco::Summary> { evaluate_summary(set.gt, &detections, &EvalParams::new(iou)) };
     let segm = ap(IouType::Segm)?;
     let bbox = ap(IouType::Bbox)?;
     let has_keypoints = set.gt.annotations.iter().any(|a| a.labelled_keypoints() > 0);
-    let keypoints = if has_keypoints { Some(ap(IouType::Keypoints)?) } else { None };
+    let keypoints = if has_keypoints {
+        Some(ap(IouType::Keypoints)?)
+    } else {
+        None
+    };
     let mut per_category = Vec::new();
     for c in &segm.per_category {
         if super::class_of(&c.name).is_some_and(|k| !super::is_instrument(k)) {

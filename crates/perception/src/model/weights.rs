@@ -80,8 +80,8 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
         .and_then(|m| m.get(METADATA_KEY))
         .and_then(|v| v.as_str())
         .ok_or_else(|| model_error(path, format!("no \"{METADATA_KEY}\" metadata: not a dissect model")))?;
-    let info: ModelInfo = serde_json::from_str(text)
-        .map_err(|e| model_error(path, format!("metadata \"{METADATA_KEY}\": {e}")))?;
+    let info: ModelInfo =
+        serde_json::from_str(text).map_err(|e| model_error(path, format!("metadata \"{METADATA_KEY}\": {e}")))?;
     info.net
         .check()
         .map_err(|e| model_error(path, format!("metadata \"{METADATA_KEY}\": net: {e}")))?;
@@ -94,7 +94,10 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
     if info.keypoints != KEYPOINT_NAMES.iter().map(|s| s.to_string()).collect::<Vec<_>>() {
         return Err(model_error(
             path,
-            format!("keypoints {:?} differ from this build's {:?}", info.keypoints, KEYPOINT_NAMES),
+            format!(
+                "keypoints {:?} differ from this build's {:?}",
+                info.keypoints, KEYPOINT_NAMES
+            ),
         ));
     }
     Ok(info)
