@@ -16,9 +16,10 @@
 //! dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
-//! [`SHIPPED_MODEL`] (`models/default.safetensors`, under 1 MB) was made with these commands
-//! (the simulator and training are deterministic, so they reproduce it on the same machine
-//! type):
+//! [`SHIPPED_MODEL`] (`models/default.safetensors`, 511 KB) was made with these commands, in
+//! 24 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is seeded, and
+//! reproduces the model up to the last-bit rounding differences of burn's multi-threaded sums,
+//! which grow a little over a run):
 //!
 //! ```text
 //! dissect sim dataset --scene both --count 800 --seed 1000 --out train

@@ -8,8 +8,10 @@
 //!
 //! Determinism: the weights are initialised from the seed, each epoch's order and each
 //! sample's augmentation come from generators seeded by `(seed, epoch, index)`, and batches are
-//! assembled in a fixed order, so a seed reproduces a run; because nothing depends on what ran
-//! before an epoch except the saved state, a resumed run continues exactly where it stopped.
+//! assembled in a fixed order, so a seed reproduces a run, and because nothing depends on what
+//! ran before an epoch except the saved state, a resumed run continues where it stopped. The one
+//! exception: burn's multi-threaded sums may round differently in the last bits from run to
+//! run, so two runs agree to about 1e-3 relative in their losses, not bit for bit.
 //!
 //! Files: the best model at `OUT` (safetensors, see [`super::weights`]); the resumable state in
 //! `OUT.train/` (`last.bpk`: the newest weights with their parameter ids, `optimizer.bpk`:
