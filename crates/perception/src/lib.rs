@@ -6,16 +6,17 @@
 //! ([`coco::evaluate`]) that reproduces pycocotools' `COCOeval` numbers, as the seed paper's
 //! per-category AP table reports them.
 //!
-//! The model in one paragraph: one small encoder-decoder network ([`model::Net`], 12-64
-//! channels, 0.12 M parameters, 320x256 input) outputs per-pixel class logits (nothing, four
-//! tissues, three instruments) and five keypoint heatmaps at a quarter of the image's
-//! resolution; decoding ([`model::infer`]) upsamples the classes bilinearly, makes one instance
-//! per tissue and one per connected instrument region, and finds each keypoint as the
-//! sub-cell peak of its heatmap near the instrument. It is trained from scratch with burn
+//! The model in one paragraph: one small encoder-decoder network ([`model::Net`], 16-64
+//! channels, 0.13 M parameters, 320x256 input) outputs per-pixel class logits (nothing, four
+//! tissues, three instruments) and, per instrument keypoint, a nearness logit and an offset, at
+//! a quarter of the image's resolution; decoding ([`model::infer`]) upsamples the classes
+//! bilinearly, makes one instance per tissue and one per connected instrument region, and finds
+//! each keypoint from the votes of the cells near it. It is trained from scratch with burn
 //! ([`model::train`]); inference runs on plain folded convolutions ([`model::fast`]) that give
 //! burn's numbers to 1e-4. A default model trained on simulator data of both scenes is built
-//! into the crate ([`model::shipped_model`]); see [`model`] for how it was made and how it
-//! scores.
+//! into the crate ([`model::shipped_model`]); see [`model`] for how it was made and the README
+//! for how it scores (tissue masks meet their target; instrument classes and keypoints do not
+//! yet).
 //!
 //! Conventions: pixel coordinates as COCO (x right, y down, pixel `(0, 0)` covers
 //! `[0, 1) x [0, 1)`, boxes `[x, y, w, h]`); masks column-major as pycocotools; one error type,
