@@ -58,6 +58,9 @@ pub enum VisionCommand {
         /// Continue an interrupted run from MODEL.train/ (same options).
         #[arg(long)]
         resume: bool,
+        /// Start from this model's weights (fine-tuning) instead of a seeded initialisation.
+        #[arg(long)]
+        init: Option<PathBuf>,
         /// Print the epoch reports as JSON at the end.
         #[arg(long)]
         json: bool,
@@ -133,9 +136,11 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
             lr,
             channels,
             resume,
+            init,
             json,
         } => {
             let mut options = TrainOptions {
+                init,
                 epochs,
                 seed,
                 batch_size: batch,

@@ -783,6 +783,35 @@ fn vision_train_then_predict_through_files() {
     assert!(reports[0]["validation"]["segm_ap"].is_number());
     assert!(model.exists() && dir.join("model.safetensors.train/state.json").exists());
 
+    // Fine-tuning from the model; a model of another shape is refused, naming the file.
+    let tuned = dir.join("tuned.safetensors");
+    let tune = |channels: &str| {
+        dissect(&[
+            "vision",
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            tuned.to_str().unwrap(),
+            "--epochs",
+            "1",
+            "--batch",
+            "2",
+            "--channels",
+            channels,
+            "--init",
+            model.to_str().unwrap(),
+        ])
+    };
+    let o = tune("4,8,8,8");
+    assert!(o.status.success() && tuned.exists(), "{}", stderr(&o));
+    let o = tune("4,8,8,16");
+    assert!(
+        !o.status.success() && stderr(&o).contains("model.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+
     let dt = dir.join("dt.json");
     let overlays = dir.join("overlays");
     let images = format!("{}/images/0000*.png", data.display());

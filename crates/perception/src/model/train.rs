@@ -64,6 +64,10 @@ pub struct TrainOptions {
     /// Stop (resumably) after this many epochs of the schedule, e.g. to split a long run.
     #[serde(skip)]
     pub stop_after: Option<usize>,
+    /// Start from this model file's weights instead of a seeded initialisation (fine-tuning;
+    /// the optimiser and schedule start afresh).
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 impl Default for TrainOptions {
@@ -80,6 +84,7 @@ impl Default for TrainOptions {
             instrument_weight: 3.0,
             augment: AugmentOptions::training(),
             stop_after: None,
+            init: None,
         }
     }
 }
@@ -233,7 +238,21 @@ pub fn train(
             })?;
         (net, optimizer, state)
     } else {
-        let net = seeded_net(&options.net, options.seed, &device);
+        let net = match &options.init {
+            Some(path) => {
+                let (net, info) = weights::load(path, &device)?;
+                if info.net != options.net {
+                    return Err(PerceptionError::Training(format!(
+                        "{}: a network of {:?}, but training asks for {:?}",
+                        path.display(),
+                        info.net,
+                        options.net
+                    )));
+                }
+                net
+            }
+            None => seeded_net(&options.net, options.seed, &device),
+        };
         let state = State {
             options: options.clone(),
             epochs_done: 0,
@@ -344,6 +363,7 @@ pub fn train(
                     "batch_size": options.batch_size,
                     "learning_rate": options.learning_rate,
                     "training_images": train.len(),
+                    "init": options.init.as_ref().map(|p| p.display().to_string()),
                     "validation": report.validation,
                 }),
             );
