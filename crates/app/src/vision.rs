@@ -45,15 +45,11 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
             let mut order: Vec<usize> = (0..samples.len()).collect();
             order.shuffle(&mut ChaCha8Rng::seed_from_u64(req.options.seed));
             let held: std::collections::HashSet<usize> = order[..(samples.len() / 10).max(1)].iter().copied().collect();
-            let mut kept = Vec::new();
-            let mut val = Vec::new();
-            for (k, s) in samples.into_iter().enumerate() {
-                if held.contains(&k) {
-                    val.push(s);
-                } else {
-                    kept.push(s);
-                }
-            }
+            let (val, kept): (Vec<_>, Vec<_>) = samples.into_iter().enumerate().partition(|(k, _)| held.contains(k));
+            let (val, kept): (Vec<_>, Vec<_>) = (
+                val.into_iter().map(|p| p.1).collect(),
+                kept.into_iter().map(|p| p.1).collect(),
+            );
             samples = kept;
             let ids: std::collections::HashSet<i64> = val.iter().map(|s| s.image_id).collect();
             let mut val_gt = gt.clone();
@@ -132,13 +128,11 @@ pub fn run_prediction(
     overlays: Option<&Path>,
     gt: Option<&Path>,
 ) -> Result<PredictSummary> {
-    let gt = match gt {
-        Some(path) => Some(CocoDataset::read(path)?),
-        None => None,
-    };
-    // Without ground truth: image ids in file order from 1, the project's category ids.
-    let reference = match &gt {
-        Some(gt) => gt.clone(),
+    // With ground truth: its image and category ids. Without: image ids in file order from 1
+    // and the project's category table.
+    let matched = gt.is_some();
+    let mut reference = match gt {
+        Some(path) => CocoDataset::read(path)?,
         None => CocoDataset {
             info: None,
             licenses: None,
@@ -153,29 +147,28 @@ pub fn run_prediction(
     let progress = Progress::new("predicting", images.len());
     let mut detections: Vec<Detection> = Vec::new();
     let mut totals = StageTimes::default();
-    let mut reference = reference;
     for (k, path) in images.iter().enumerate() {
         let (w, h, rgb) = read_rgb(path)?;
         let name = path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let image_id = match &gt {
-            Some(gt) => gt
+        let image_id = if matched {
+            reference
                 .images
                 .iter()
                 .find(|i| i.file_name.as_deref() == Some(name.as_str()))
                 .map(|i| i.id)
-                .with_context(|| format!("{}: no image named \"{name}\" in --gt", path.display()))?,
-            None => {
-                reference.images.push(perception::coco::Image {
-                    id: k as i64 + 1,
-                    width: w as u32,
-                    height: h as u32,
-                    file_name: Some(name.clone()),
-                });
-                k as i64 + 1
-            }
+                .with_context(|| format!("{}: no image named \"{name}\" in --gt", path.display()))?
+        } else {
+            let id = k as i64 + 1;
+            reference.images.push(perception::coco::Image {
+                id,
+                width: w as u32,
+                height: h as u32,
+                file_name: Some(name.clone()),
+            });
+            id
         };
         let prediction = predictor.predict(RgbView::new(w, h, &rgb)?);
         totals.prepare_ms += prediction.times.prepare_ms;

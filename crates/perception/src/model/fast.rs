@@ -150,7 +150,6 @@ impl Conv {
 
     /// Applies the convolution (3x3 with padding 1, or 1x1) to `input`.
     fn apply(&self, input: &Map) -> Map {
-        let blocked = &self.blocked;
         debug_assert_eq!(input.c, self.cin);
         let (h, w) = (input.h / self.stride, input.w / self.stride);
         let mut out = Map::zeros(self.cout, h, w);
@@ -165,17 +164,17 @@ impl Conv {
                     // padded rows (see `output_row_avx2`).
                     unsafe {
                         match (self.k, self.stride) {
-                            (3, 1) => self.output_row_avx2::<3, 1>(input, blocked, y, w, rows),
-                            (3, _) => self.output_row_avx2::<3, 2>(input, blocked, y, w, rows),
-                            _ => self.output_row_avx2::<1, 1>(input, blocked, y, w, rows),
+                            (3, 1) => self.output_row_avx2::<3, 1>(input, y, w, rows),
+                            (3, _) => self.output_row_avx2::<3, 2>(input, y, w, rows),
+                            _ => self.output_row_avx2::<1, 1>(input, y, w, rows),
                         }
                     }
                     return;
                 }
                 match (self.k, self.stride) {
-                    (3, 1) => self.output_row::<3, 1>(input, blocked, y, w, rows),
-                    (3, _) => self.output_row::<3, 2>(input, blocked, y, w, rows),
-                    _ => self.output_row::<1, 1>(input, blocked, y, w, rows),
+                    (3, 1) => self.output_row::<3, 1>(input, y, w, rows),
+                    (3, _) => self.output_row::<3, 2>(input, y, w, rows),
+                    _ => self.output_row::<1, 1>(input, y, w, rows),
                 }
             });
         out
@@ -186,21 +185,11 @@ impl Conv {
     /// `TX` columns by `TC` channels accumulated in registers. The last tile of a row is moved
     /// back to end at the row's end (recomputing a few columns) so every tile is full.
     #[inline(always)]
-    fn output_row<const K: usize, const S: usize>(
-        &self,
-        input: &Map,
-        blocked: &[f32],
-        y: usize,
-        w: usize,
-        rows: &mut [f32],
-    ) {
+    fn output_row<const K: usize, const S: usize>(&self, input: &Map, y: usize, w: usize, rows: &mut [f32]) {
         let cin = self.cin;
-        let per_block = cin * K * K * TC;
-        // Padded input row of kernel row ky (3x3: y S + ky; 1x1: the interior row y + 1).
-        let first_row = if K == 3 { y * S } else { y + 1 };
-        let col_offset = if K == 3 { 0 } else { 1 };
+        let (per_block, first_row, col_offset) = taps::<K, S>(cin, y);
         for b in 0..self.cout.div_ceil(TC) {
-            let wb = &blocked[b * per_block..(b + 1) * per_block];
+            let wb = &self.blocked[b * per_block..(b + 1) * per_block];
             let mut bias = [0f32; TC];
             for (j, v) in bias.iter_mut().enumerate() {
                 *v = self.bias.get(b * TC + j).copied().unwrap_or(0.0);
@@ -265,20 +254,17 @@ impl Conv {
     unsafe fn output_row_avx2<const K: usize, const S: usize>(
         &self,
         input: &Map,
-        blocked: &[f32],
         y: usize,
         w: usize,
         rows: &mut [f32],
     ) {
         use std::arch::x86_64::*;
         let cin = self.cin;
-        let per_block = cin * K * K * TC;
-        let first_row = if K == 3 { y * S } else { y + 1 };
-        let col_offset = if K == 3 { 0 } else { 1 };
+        let (per_block, first_row, col_offset) = taps::<K, S>(cin, y);
         let gather_index = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
         let zero = _mm256_setzero_ps();
         for b in 0..self.cout.div_ceil(TC) {
-            let wb = &blocked[b * per_block..(b + 1) * per_block];
+            let wb = &self.blocked[b * per_block..(b + 1) * per_block];
             let bias = |j: usize| self.bias.get(b * TC + j).copied().unwrap_or(0.0);
             let mut x0 = 0;
             while x0 < w {
@@ -318,6 +304,18 @@ impl Conv {
                 x0 += TX;
             }
         }
+    }
+}
+
+/// For output row `y` of a `K`x`K`, stride-`S` convolution over `cin` channels: the length of
+/// one weight block, the padded input row of kernel row 0 (3x3: `y S`; 1x1: the interior row
+/// `y + 1`) and the column offset of kernel column 0 (3x3: 0; 1x1: the border, 1).
+#[inline(always)]
+fn taps<const K: usize, const S: usize>(cin: usize, y: usize) -> (usize, usize, usize) {
+    if K == 3 {
+        (cin * K * K * TC, y * S, 0)
+    } else {
+        (cin * K * K * TC, y + 1, 1)
     }
 }
 

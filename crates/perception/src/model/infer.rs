@@ -130,11 +130,7 @@ impl Predictor {
     /// `output_size` cells.
     pub fn raw_output(&self, image: RgbView<'_>) -> (Vec<f32>, StageTimes) {
         let start = Instant::now();
-        let small = if [image.width, image.height] == self.config.input_size {
-            image.data.to_vec()
-        } else {
-            resize_rgb(image, self.config.input_size)
-        };
+        let small = resize_rgb(image, self.config.input_size);
         let resized = start.elapsed().as_secs_f64() * 1e3;
         let (raw, mut times) = self.raw_output_of_input(&small);
         times.prepare_ms += resized;
@@ -172,10 +168,21 @@ impl Predictor {
 
     /// Predicts tissues and instruments for one rectified left image.
     pub fn predict(&self, image: RgbView<'_>) -> Prediction {
-        let (raw, mut times) = self.raw_output(image);
+        let start = Instant::now();
+        let small = resize_rgb(image, self.config.input_size);
+        let resized = start.elapsed().as_secs_f64() * 1e3;
+        let mut prediction = self.predict_input(&small, image.width, image.height);
+        prediction.times.prepare_ms += resized;
+        prediction
+    }
+
+    /// [`Predictor::predict`] for an RGB image already resized to the network's input size;
+    /// masks and keypoints come out at the original `width x height`.
+    pub fn predict_input(&self, rgb: &[u8], width: usize, height: usize) -> Prediction {
+        let (raw, mut times) = self.raw_output_of_input(rgb);
         let start = Instant::now();
         let [ow, oh] = self.config.output_size();
-        let (masks, instruments) = decode(&raw, ow, oh, image.width, image.height, &self.options);
+        let (masks, instruments) = decode(&raw, ow, oh, width, height, &self.options);
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
         Prediction {
             masks,

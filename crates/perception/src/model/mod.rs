@@ -133,6 +133,9 @@ pub(crate) const INPUT_SCALE: f32 = 1.0 / 0.25;
 /// halving, a box filter over the covered source pixels otherwise). Used identically in
 /// training and inference so both see the same blur.
 pub fn resize_rgb(image: RgbView<'_>, size: [usize; 2]) -> Vec<u8> {
+    if [image.width, image.height] == size {
+        return image.data.to_vec();
+    }
     let [w, h] = size;
     let (sx, sy) = (image.width as f64 / w as f64, image.height as f64 / h as f64);
     let mut out = vec![0u8; w * h * 3];

@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::augment::{augment, AugmentOptions};
-use super::infer::{decode, to_detections, InferOptions};
+use super::infer::to_detections;
 use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
@@ -342,7 +342,7 @@ pub fn train(
                 c + k * options.keypoint_weight,
             ));
         }
-        let validation = validate(&net.valid(), &options.net, validation)?;
+        let validation = validate(&net, &options.net, validation)?;
         let kept = validation.score > state.best_score;
         let report = EpochReport {
             epoch: epoch + 1,
@@ -415,16 +415,8 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
     let predictor = super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device);
     let category_id = |name: &str| set.gt.categories.iter().find(|c| c.name == name).map(|c| c.id);
     let mut detections = Vec::new();
-    let options = InferOptions::default();
-    let [ow, oh] = config.output_size();
     for sample in set.samples {
-        let (raw, _) = predictor.raw_output_of_input(&sample.rgb);
-        let (masks, instruments) = decode(&raw, ow, oh, sample.full_size[0], sample.full_size[1], &options);
-        let prediction = super::Prediction {
-            masks,
-            instruments,
-            times: Default::default(),
-        };
+        let prediction = predictor.predict_input(&sample.rgb, sample.full_size[0], sample.full_size[1]);
         detections.extend(to_detections(&prediction, sample.image_id, category_id)?);
     }
     let ap =
