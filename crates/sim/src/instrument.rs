@@ -170,6 +170,32 @@ impl CapsuleRays {
     }
 }
 
+/// One jaw from the clevis `root` to its tip `end` (`across`: unit vector across the jaw).
+/// The needle driver's jaws are short and stout; the fenestrated forceps' are slender and
+/// open in the middle (two rails joined at the tip), as the real instruments are, so that a
+/// camera can tell them apart.
+fn jaw(kind: InstrumentKind, root: Vector3<f64>, end: Vector3<f64>, across: Vector3<f64>) -> Vec<Capsule> {
+    let metal = |a, b, radius_m| Capsule {
+        a,
+        b,
+        radius_m,
+        material: PartMaterial::Metal,
+    };
+    if kind != InstrumentKind::Fbf {
+        return vec![metal(root, end, 0.0015)];
+    }
+    let along = (end - root).normalize();
+    let start = root + along * 0.0015;
+    let (rail, half_gap) = (0.00045, 0.0009);
+    vec![
+        metal(root, start, 0.0009),
+        metal(start + across * half_gap, end + across * half_gap, rail),
+        metal(start - across * half_gap, end - across * half_gap, rail),
+        metal(end + across * half_gap, end - across * half_gap, rail),
+        metal(start + across * half_gap, start - across * half_gap, rail),
+    ]
+}
+
 /// An instrument in the world: its parts and keypoints.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Instrument {
@@ -228,13 +254,10 @@ impl Instrument {
                 let half = 0.5 * jaw_rad.max(0.0);
                 let jaw1 = local(0.0, length * half.sin(), length * half.cos());
                 let jaw2 = local(0.0, -length * half.sin(), length * half.cos());
+                // The jaws open in the tip frame's y-z plane; x runs across them.
+                let across = local(1.0, 0.0, 0.0) - g_wt.translation;
                 for end in [jaw1, jaw2] {
-                    parts.push(Capsule {
-                        a: g_wt.translation,
-                        b: end,
-                        radius_m: 0.0012,
-                        material: PartMaterial::Metal,
-                    });
+                    parts.extend(jaw(kind, g_wt.translation, end, across));
                 }
                 (jaw1, jaw2)
             }
