@@ -7,7 +7,9 @@ use anyhow::{bail, Context, Result};
 use perception::coco::{write_detections, CocoDataset, Detection};
 use perception::model::infer::{to_detections, StageTimes};
 use perception::model::sample::{load_dataset, read_rgb};
-use perception::model::train::{train, EpochReport, TrainEvent, TrainOptions, ValidationSet};
+use perception::model::train::{
+    train, train_instruments, EpochReport, InstrumentTrainOptions, TrainEvent, TrainOptions, ValidationSet,
+};
 use perception::model::{weights, Prediction, Predictor, RgbView, CLASS_NAMES};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -23,12 +25,26 @@ pub struct TrainRequest {
     /// held out for validation and not trained on.
     pub val: Option<PathBuf>,
     pub out: PathBuf,
+    /// The whole-image network's training; with `epochs == 0` it is taken as it is from
+    /// `options.init` (which must then be given), e.g. to add the instrument stage to a model.
     pub options: TrainOptions,
+    /// The instrument stage's training, after the whole-image network's (`None`: no stage).
+    pub instruments: Option<InstrumentTrainOptions>,
     pub resume: bool,
 }
 
+/// The per-epoch reports of both stages.
+#[derive(Debug, serde::Serialize)]
+pub struct TrainReports {
+    pub whole_image: Vec<EpochReport>,
+    pub instruments: Vec<EpochReport>,
+}
+
 /// Trains and writes the best model; returns the per-epoch reports.
-pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
+pub fn run_training(req: &TrainRequest) -> Result<TrainReports> {
+    if req.options.epochs == 0 && req.options.init.is_none() {
+        bail!("--epochs 0 keeps the whole-image network of --init MODEL, but no --init was given");
+    }
     let size = req.options.net.input_size;
     eprintln!("loading {}", req.data.display());
     let (gt, mut samples) = load_dataset(&req.data, size).with_context(|| format!("--data {}", req.data.display()))?;
@@ -70,14 +86,43 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
         gt: &val_gt,
         samples: &val_samples,
     };
+    let mut whole_image = Vec::new();
+    let base = if req.options.epochs > 0 {
+        let epochs = req.options.epochs;
+        let mut on_event = progress(
+            "epoch",
+            epochs,
+            "keypoint offset error",
+            perception::model::OFFSET_UNIT_CELLS as f64,
+        );
+        whole_image = train(&samples, &set, &req.options, &req.out, req.resume, &mut on_event)?;
+        req.out.clone()
+    } else {
+        req.options.init.clone().expect("checked above")
+    };
+    let mut instruments = Vec::new();
+    if let Some(options) = &req.instruments {
+        eprintln!(
+            "instrument stage: {} epochs, {} crops per step, seed {}",
+            options.epochs, options.batch_size, options.seed
+        );
+        let mut on_event = progress("instruments epoch", options.epochs, "keypoint error", 1.0);
+        instruments = train_instruments(&samples, &set, &base, options, &req.out, req.resume, &mut on_event)?;
+    }
+    Ok(TrainReports {
+        whole_image,
+        instruments,
+    })
+}
+
+/// A training progress printer: a bar per epoch and a line per validated epoch (`what` names
+/// the keypoint loss, reported times `unit` cells).
+fn progress<'a>(label: &'a str, epochs: usize, what: &'a str, unit: f64) -> impl FnMut(TrainEvent<'_>) + 'a {
     let mut bar: Option<(usize, Progress)> = None;
-    let mut on_event = |event: TrainEvent<'_>| match event {
+    move |event: TrainEvent<'_>| match event {
         TrainEvent::Step(epoch, _, steps, _) => {
             if bar.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                bar = Some((
-                    epoch,
-                    Progress::new(format!("epoch {epoch}/{}", req.options.epochs), steps),
-                ));
+                bar = Some((epoch, Progress::new(format!("{label} {epoch}/{epochs}"), steps)));
             }
             if let Some((_, p)) = &bar {
                 p.tick();
@@ -85,20 +130,19 @@ pub fn run_training(req: &TrainRequest) -> Result<Vec<EpochReport>> {
         }
         TrainEvent::Epoch(r) => {
             eprintln!(
-                "epoch {:>3}: class loss {:.4}, keypoint offset error {:.2} cells, validation AP segm {:.3} bbox {:.3} keypoints {:.3}, {:.0} s{}",
+                "{label} {:>3}: class loss {:.4}, {what} {:.2} cells, validation AP segm {:.3} bbox {:.3} keypoints {:.3}, keypoint error {:.1}% of size, {:.0} s{}",
                 r.epoch,
                 r.class_loss,
-                r.keypoint_loss * perception::model::OFFSET_UNIT_CELLS as f64,
+                r.keypoint_loss * unit,
                 r.validation.segm_ap,
                 r.validation.bbox_ap,
                 r.validation.keypoints_ap,
+                r.validation.keypoint_error * 100.0,
                 r.seconds,
                 if r.kept { "  (best so far: kept)" } else { "" }
             );
         }
-    };
-    let reports = train(&samples, &set, &req.options, &req.out, req.resume, &mut on_event)?;
-    Ok(reports)
+    }
 }
 
 /// Where a model comes from: a file, or the one built into the binary.
@@ -174,6 +218,7 @@ pub fn run_prediction(
         totals.prepare_ms += prediction.times.prepare_ms;
         totals.network_ms += prediction.times.network_ms;
         totals.decode_ms += prediction.times.decode_ms;
+        totals.instruments_ms += prediction.times.instruments_ms;
         let categories = &reference.categories;
         detections.extend(to_detections(&prediction, image_id, |n| {
             categories.iter().find(|c| c.name == n).map(|c| c.id)
@@ -197,6 +242,7 @@ pub fn run_prediction(
             prepare_ms: totals.prepare_ms / n,
             network_ms: totals.network_ms / n,
             decode_ms: totals.decode_ms / n,
+            instruments_ms: totals.instruments_ms / n,
         },
     })
 }

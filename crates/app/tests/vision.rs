@@ -6,9 +6,12 @@ use std::path::PathBuf;
 
 use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
 use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
+use perception::model::instruments::{CropAugment, InstrumentConfig};
 use perception::model::sample::load_dataset;
-use perception::model::train::{seeded_net, train, validate, TrainOptions, ValidationSet};
-use perception::model::NetConfig;
+use perception::model::train::{
+    seeded_net, train, train_instruments, validate, InstrumentTrainOptions, TrainOptions, ValidationSet,
+};
+use perception::model::{weights, NetConfig};
 
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dissect-vision-{name}-{}", std::process::id()));
@@ -34,7 +37,7 @@ fn a_short_training_run_improves_ap_on_a_tiny_dataset() {
         input_size: [160, 128],
     };
     let options = TrainOptions {
-        epochs: 8,
+        epochs: 12,
         batch_size: 4,
         learning_rate: 5e-3,
         warmup_steps: 4,
@@ -145,6 +148,91 @@ fn training_is_deterministic_and_resumes_where_it_stopped() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("state.json") && e.contains("seed 9"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
+    let dir = temp("stage");
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count: 16,
+        seed: 31,
+        width: 320,
+        height: 256,
+    };
+    write_dataset(&dir.join("data"), &request).unwrap();
+    let net = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [80, 64],
+    };
+    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    assert!(
+        samples.iter().map(|s| s.instruments.len()).sum::<usize>() >= 8,
+        "instruments drawn"
+    );
+    let set = ValidationSet {
+        gt: &gt,
+        samples: &samples,
+    };
+    // The stage goes on top of a whole-image network (untrained here: the stage learns from
+    // the ground-truth crops; validation runs the whole model).
+    let base = dir.join("base.safetensors");
+    let device = perception::model::default_device();
+    weights::save(
+        &base,
+        &seeded_net(&net, 1, &device),
+        &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
+    )
+    .unwrap();
+    let options = |epochs| InstrumentTrainOptions {
+        epochs,
+        batch_size: 6,
+        learning_rate: 1e-2,
+        warmup_steps: 3,
+        seed: 4,
+        net: InstrumentConfig {
+            channels: [8, 8, 16, 16],
+            crop_size: 48,
+        },
+        augment: CropAugment::none(),
+        stop_after: None,
+    };
+    let out = dir.join("staged.safetensors");
+    let a = train_instruments(&samples, &set, &base, &options(40), &out, false, &mut |_| {}).unwrap();
+    let first = &a[0];
+    let last = a.last().unwrap();
+    eprintln!(
+        "class loss {:.3} -> {:.3}, keypoint error {:.2} -> {:.2} cells",
+        first.class_loss, last.class_loss, first.keypoint_loss, last.keypoint_loss
+    );
+    assert!(last.keypoint_loss < 0.8 * first.keypoint_loss, "keypoints learned");
+    assert!(last.class_loss < 0.8 * first.class_loss, "classes learned");
+    let (_, info) = weights::load(&out, &device).unwrap();
+    assert_eq!(info.instruments, Some(options(40).net));
+    assert_eq!(info.net, net, "the whole-image network is the base's");
+    // Stopped after 15 of 40 epochs and resumed: the same run (up to burn's rounding).
+    let resumed = dir.join("resumed.safetensors");
+    let part = InstrumentTrainOptions {
+        stop_after: Some(15),
+        ..options(40)
+    };
+    train_instruments(&samples, &set, &base, &part, &resumed, false, &mut |_| {}).unwrap();
+    let b = train_instruments(&samples, &set, &base, &options(40), &resumed, true, &mut |_| {}).unwrap();
+    assert_eq!(b.len(), 40);
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x.keypoint_loss - y.keypoint_loss).abs() <= 1e-3 * x.keypoint_loss.max(1e-3),
+            "epoch {}: {} vs {}",
+            x.epoch,
+            x.keypoint_loss,
+            y.keypoint_loss
+        );
+    }
+    let e = train_instruments(&samples, &set, &base, &options(41), &resumed, true, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("instruments_state.json"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

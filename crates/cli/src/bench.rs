@@ -183,7 +183,8 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
         perception::model::RgbView::new(width, height, rgb)
     }
     std::hint::black_box(predictor.predict(view(width, height, &images[0])?)); // warm-up
-    let (mut prepare, mut network, mut decode, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut prepare, mut network, mut decode, mut instruments, mut total) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rgb in &images {
         let start = Instant::now();
         let p = predictor.predict(view(width, height, rgb)?);
@@ -191,12 +192,13 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
         prepare.push(p.times.prepare_ms);
         network.push(p.times.network_ms);
         decode.push(p.times.decode_ms);
+        instruments.push(p.times.instruments_ms);
     }
-    for v in [&mut prepare, &mut network, &mut decode, &mut total] {
+    for v in [&mut prepare, &mut network, &mut decode, &mut instruments, &mut total] {
         v.sort_by(f64::total_cmp);
     }
     println!(
-        "vision {width}x{height} (input {}x{}): median {:.1} ms per frame (p90 {:.1}): prepare {:.1}, network {:.1}, decode {:.1} ms; {} frames, {} threads",
+        "vision {width}x{height} (input {}x{}): median {:.1} ms per frame (p90 {:.1}): prepare {:.1}, network {:.1}, decode {:.1}, instruments {:.1} ms; {} frames, {} threads",
         predictor.config.input_size[0],
         predictor.config.input_size[1],
         percentile(&total, 0.5),
@@ -204,6 +206,7 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
         percentile(&prepare, 0.5),
         percentile(&network, 0.5),
         percentile(&decode, 0.5),
+        percentile(&instruments, 0.5),
         total.len(),
         rayon_threads()
     );

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Subcommand;
 use perception::coco::{evaluate_summary, read_detections, CocoDataset, EvalParams, IouType};
-use perception::model::train::TrainOptions;
+use perception::model::train::{InstrumentTrainOptions, TrainOptions};
 
 use crate::parse;
 
@@ -40,8 +40,14 @@ pub enum VisionCommand {
         /// Model file to write (safetensors); its resumable state goes to MODEL.train/.
         #[arg(long)]
         out: PathBuf,
+        /// Epochs of the whole-image network; 0 keeps the one of --init MODEL (to add or
+        /// retrain the instrument stage only).
         #[arg(long, default_value_t = TrainOptions::default().epochs)]
         epochs: usize,
+        /// Epochs of the instrument stage (class and keypoints from crops), trained after the
+        /// whole-image network; 0 leaves the model without one.
+        #[arg(long, default_value_t = InstrumentTrainOptions::default().epochs)]
+        instrument_epochs: usize,
         #[arg(long, default_value_t = TrainOptions::default().seed)]
         seed: u64,
         /// Validation dataset; without it a tenth of --data is held out.
@@ -130,6 +136,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
             data,
             out,
             epochs,
+            instrument_epochs,
             seed,
             val,
             batch,
@@ -150,8 +157,11 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
             if !(lr.is_finite() && lr > 0.0) {
                 anyhow::bail!("--lr: {lr} must be a positive number");
             }
-            if epochs == 0 || batch == 0 {
-                anyhow::bail!("--epochs and --batch must be positive (got {epochs} and {batch})");
+            if batch == 0 {
+                anyhow::bail!("--batch must be positive");
+            }
+            if epochs == 0 && instrument_epochs == 0 {
+                anyhow::bail!("--epochs and --instrument-epochs are both 0: nothing to train");
             }
             if let Some(text) = channels {
                 let c = parse::numbers(&text, "--channels")?;
@@ -165,9 +175,19 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                 val,
                 out: out.clone(),
                 options,
+                instruments: (instrument_epochs > 0).then(|| InstrumentTrainOptions {
+                    epochs: instrument_epochs,
+                    seed,
+                    ..InstrumentTrainOptions::default()
+                }),
                 resume,
             })?;
-            let best = reports.iter().rfind(|r| r.kept);
+            let last_stage = if reports.instruments.is_empty() {
+                &reports.whole_image
+            } else {
+                &reports.instruments
+            };
+            let best = last_stage.iter().rfind(|r| r.kept);
             if json {
                 println!("{}", serde_json::to_string(&reports)?);
             } else if let Some(b) = best {
@@ -197,14 +217,18 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
                 println!(
-                    "{} images, {} detections written to {} ({:.1} ms per image: prepare {:.1}, network {:.1}, decode {:.1})",
+                    "{} images, {} detections written to {} ({:.1} ms per image: prepare {:.1}, network {:.1}, decode {:.1}, instruments {:.1})",
                     summary.images,
                     summary.detections,
                     out.display(),
-                    summary.mean_times.prepare_ms + summary.mean_times.network_ms + summary.mean_times.decode_ms,
+                    summary.mean_times.prepare_ms
+                        + summary.mean_times.network_ms
+                        + summary.mean_times.decode_ms
+                        + summary.mean_times.instruments_ms,
                     summary.mean_times.prepare_ms,
                     summary.mean_times.network_ms,
-                    summary.mean_times.decode_ms
+                    summary.mean_times.decode_ms,
+                    summary.mean_times.instruments_ms
                 );
             }
             Ok(())

@@ -765,6 +765,8 @@ fn vision_train_then_predict_through_files() {
             "2",
             "--channels",
             "4,8,8,8",
+            "--instrument-epochs",
+            "2",
             "--json",
         ];
         args.extend_from_slice(extra);
@@ -779,9 +781,24 @@ fn vision_train_then_predict_through_files() {
     let o = train(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let reports: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert_eq!(reports.as_array().unwrap().len(), 2);
-    assert!(reports[0]["validation"]["segm_ap"].is_number());
+    assert_eq!(reports["whole_image"].as_array().unwrap().len(), 2);
+    assert_eq!(reports["instruments"].as_array().unwrap().len(), 2);
+    assert!(reports["whole_image"][0]["validation"]["segm_ap"].is_number());
+    assert!(reports["instruments"][1]["validation"]["keypoints_ap"].is_number());
     assert!(model.exists() && dir.join("model.safetensors.train/state.json").exists());
+    assert!(dir.join("model.safetensors.train/instruments_state.json").exists());
+    let bytes = std::fs::read(&model).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    assert!(
+        header.get("instruments.keypoints.weight").is_some(),
+        "the stage's tensors are in the file"
+    );
+    // Resuming a finished run trains nothing more and says the same.
+    let o = train(&["--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let again: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(again["instruments"].as_array().unwrap().len(), 2);
 
     // Fine-tuning from the model; a model of another shape is refused, naming the file.
     let tuned = dir.join("tuned.safetensors");
@@ -795,6 +812,8 @@ fn vision_train_then_predict_through_files() {
             tuned.to_str().unwrap(),
             "--epochs",
             "1",
+            "--instrument-epochs",
+            "0",
             "--batch",
             "2",
             "--channels",

@@ -2,6 +2,7 @@
 //! and the errors a bad dataset or model gets.
 
 use perception::model::infer::{decode, InferOptions};
+use perception::model::instruments::{read_instruments, InstrumentConfig, InstrumentNet};
 use perception::model::train::seeded_net;
 use perception::model::{
     weights, NetConfig, Predictor, RgbView, NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
@@ -67,6 +68,28 @@ fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
 }
 
 #[test]
+fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
+    let (ow, oh) = (160, 128);
+    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
+    let mut raw = synthetic_output(ow, oh, &peaks);
+    let cells = ow * oh;
+    // Three hesitant liver cells deep in the gallbladder (right half), gallbladder second.
+    for (i, j) in [(150, 10), (151, 10), (150, 11)] {
+        raw[3 * cells + j * ow + i] = 6.0;
+        raw[4 * cells + j * ow + i] = 5.5;
+    }
+    let (masks, _) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
+    let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
+    // The liver is the left half: 320 pixels wide, not stretched to column 600.
+    assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
+    assert_eq!(
+        masks.classes[42 * 640 + 602],
+        4,
+        "the stray cells went to the gallbladder"
+    );
+}
+
+#[test]
 fn model_files_round_trip_and_bad_ones_are_named() {
     let device = perception::model::default_device();
     let config = NetConfig {
@@ -112,6 +135,77 @@ fn model_files_round_trip_and_bad_ones_are_named() {
     assert!(weights::load(&dir.join("cut.safetensors"), &device).is_err());
     let missing = weights::load(&dir.join("missing.safetensors"), &device).unwrap_err();
     assert!(missing.to_string().contains("missing.safetensors"), "{missing}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
+    let device = perception::model::default_device();
+    let config = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [64, 48],
+    };
+    let stage_config = InstrumentConfig {
+        channels: [4, 8, 8, 8],
+        crop_size: 32,
+    };
+    device.seed(9);
+    let stage = InstrumentNet::new(&stage_config, &device);
+    let net = seeded_net(&config, 3, &device).with_instruments(Some(stage));
+    let dir = std::env::temp_dir().join(format!("dissect-stage-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.safetensors");
+    // The metadata records the stage whatever the caller's info says.
+    weights::save(
+        &path,
+        &net,
+        &weights::ModelInfo::new(config.clone(), serde_json::Value::Null),
+    )
+    .unwrap();
+    let (loaded, info) = weights::load(&path, &device).unwrap();
+    assert_eq!(info.instruments, Some(stage_config.clone()));
+    let image: Vec<u8> = (0..200 * 150 * 3).map(|i| (i * 13 % 251) as u8).collect();
+    let view = RgbView::new(200, 150, &image).unwrap();
+    let boxes = [[20.0, 30.0, 80.0, 40.0], [150.0, 100.0, 60.0, 60.0]];
+    let a = read_instruments(net.instruments().unwrap(), view, &boxes, &device);
+    let b = read_instruments(loaded.instruments().unwrap(), view, &boxes, &device);
+    assert_eq!(a, b, "loaded weights read the same");
+    assert_eq!(a.len(), 2);
+    for r in &a {
+        assert!(perception::model::is_instrument(r.class));
+        assert!(r.probability > 0.0 && r.probability <= 1.0);
+        assert!(r
+            .keypoints
+            .iter()
+            .all(|k| k.x.is_finite() && k.y.is_finite() && (0.0..=1.0).contains(&k.v)));
+    }
+    // A model without a stage says so; one whose metadata claims a stage it lacks is refused.
+    let plain = seeded_net(&config, 3, &device);
+    weights::save(
+        &path,
+        &plain,
+        &weights::ModelInfo::new(config.clone(), serde_json::Value::Null),
+    )
+    .unwrap();
+    let (_, info) = weights::load(&path, &device).unwrap();
+    assert_eq!(info.instruments, None);
+    let bytes = std::fs::read(&path).unwrap();
+    let text = String::from_utf8_lossy(&bytes);
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = text[8..8 + n].replace(
+        r#"\"training\":null"#,
+        r#"\"instruments\":{\"channels\":[4,8,8,8],\"crop_size\":32},\"training\":null"#,
+    );
+    assert_ne!(header, text[8..8 + n], "metadata edited");
+    let mut edited = (header.len() as u64).to_le_bytes().to_vec();
+    edited.extend_from_slice(header.as_bytes());
+    edited.extend_from_slice(&bytes[8 + n..]);
+    std::fs::write(dir.join("claims.safetensors"), &edited).unwrap();
+    let e = weights::load(&dir.join("claims.safetensors"), &device).unwrap_err();
+    assert!(
+        e.to_string().contains("claims.safetensors") && e.to_string().contains("missing"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

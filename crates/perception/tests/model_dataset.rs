@@ -39,8 +39,14 @@ fn a_good_dataset_gives_classes_and_keypoints() {
     assert_eq!(s.classes[15 * 64 + 15], 7, "the instrument is painted over the tissue");
     assert_eq!(s.classes[40 * 64 + 50], 3);
     assert_eq!(s.instruments.len(), 1);
-    assert_eq!(s.instruments[0].0, 7);
-    assert_eq!(s.instruments[0].1[2].v, 1.0);
+    assert_eq!(s.instruments[0].class, 7);
+    assert_eq!(s.instruments[0].bbox, [10.0, 10.0, 20.0, 10.0]);
+    assert_eq!(s.instruments[0].keypoints[2].v, 1.0);
+    assert_eq!(
+        s.full_rgb.len(),
+        64 * 48 * 3,
+        "full resolution kept for the instrument stage"
+    );
     std::fs::remove_dir_all(dir).ok();
 }
 

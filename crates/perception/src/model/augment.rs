@@ -232,9 +232,9 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
     let mut offset_mask = vec![0f32; 2 * KEYPOINT_COUNT * cells];
     let mut closest = vec![f64::INFINITY; KEYPOINT_COUNT * cells];
     let r = NEAR_RADIUS_CELLS;
-    for (class, kps) in &sample.instruments {
-        let mut kps = *kps;
-        if mirror && super::jaws_are_named_by_side(*class) {
+    for truth in &sample.instruments {
+        let mut kps = truth.keypoints;
+        if mirror && super::jaws_are_named_by_side(truth.class) {
             kps.swap(0, 1);
         }
         for (k, kp) in kps.iter().enumerate() {
@@ -282,7 +282,7 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
 }
 
 /// RGB (0..1) at continuous pixel position `(x, y)` (pixel centres at integers), black outside.
-fn bilinear_rgb(rgb: &[u8], w: usize, h: usize, x: f64, y: f64) -> [f64; 3] {
+pub(super) fn bilinear_rgb(rgb: &[u8], w: usize, h: usize, x: f64, y: f64) -> [f64; 3] {
     let (x0, y0) = (x.floor(), y.floor());
     let (fx, fy) = (x - x0, y - y0);
     let mut out = [0.0; 3];
@@ -301,12 +301,12 @@ fn bilinear_rgb(rgb: &[u8], w: usize, h: usize, x: f64, y: f64) -> [f64; 3] {
     out
 }
 
-fn mul3(m: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
+pub(super) fn mul3(m: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
 }
 
 /// Gains, then saturation (mix with grey), then a hue rotation about the grey axis.
-fn colour_matrix(gains: [f64; 3], saturation: f64, hue: f64) -> [[f64; 3]; 3] {
+pub(super) fn colour_matrix(gains: [f64; 3], saturation: f64, hue: f64) -> [[f64; 3]; 3] {
     let third = 1.0 / 3.0;
     let sat: [[f64; 3]; 3] =
         std::array::from_fn(|r| std::array::from_fn(|c| saturation * f64::from(r == c) + (1.0 - saturation) * third));
@@ -330,6 +330,7 @@ fn colour_matrix(gains: [f64; 3], saturation: f64, hue: f64) -> [[f64; 3]; 3] {
 mod tests {
     use super::*;
     use crate::coco::Keypoint;
+    use crate::model::sample::InstrumentTruth;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -347,17 +348,19 @@ mod tests {
             image_id: 1,
             full_size: [640, 512],
             rgb: (0..w * h * 3).map(|i| (i % 251) as u8).collect(),
+            full_rgb: (0..640 * 512 * 3).map(|i| (i % 253) as u8).collect(),
             classes,
-            instruments: vec![(
-                7,
-                [
+            instruments: vec![InstrumentTruth {
+                class: 7,
+                bbox: [100.0, 200.0, 300.0, 100.0],
+                keypoints: [
                     kp(400.0, 250.0),
                     kp(390.0, 250.0),
                     kp(380.0, 250.0),
                     kp(300.0, 250.0),
                     kp(200.0, 250.0),
                 ],
-            )],
+            }],
         }
     }
 

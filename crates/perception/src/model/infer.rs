@@ -16,6 +16,7 @@ use std::time::Instant;
 
 use burn::prelude::*;
 
+use super::instruments::read_instruments;
 use super::net::{Net, NetConfig};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
@@ -80,6 +81,8 @@ pub struct InstrumentKeypoints {
     pub class: usize,
     pub name: &'static str,
     pub score: f64,
+    /// The mean probability of its cells being any instrument.
+    pub instrument_probability: f64,
     pub area: usize,
     pub bbox: [f64; 4],
     /// Its pixels, row after row.
@@ -93,6 +96,8 @@ pub struct StageTimes {
     pub prepare_ms: f64,
     pub network_ms: f64,
     pub decode_ms: f64,
+    /// The instrument stage (crops, network, keypoints), when the model has one.
+    pub instruments_ms: f64,
 }
 
 /// Everything the model says about one image.
@@ -148,7 +153,7 @@ impl Predictor {
         let times = StageTimes {
             prepare_ms: (prepared - start).as_secs_f64() * 1e3,
             network_ms: (done - prepared).as_secs_f64() * 1e3,
-            decode_ms: 0.0,
+            ..StageTimes::default()
         };
         (values, times)
     }
@@ -171,19 +176,32 @@ impl Predictor {
         let start = Instant::now();
         let small = resize_rgb(image, self.config.input_size);
         let resized = start.elapsed().as_secs_f64() * 1e3;
-        let mut prediction = self.predict_input(&small, image.width, image.height);
+        let mut prediction = self.predict_input(&small, image);
         prediction.times.prepare_ms += resized;
         prediction
     }
 
-    /// [`Predictor::predict`] for an RGB image already resized to the network's input size;
-    /// masks and keypoints come out at the original `width x height`.
-    pub fn predict_input(&self, rgb: &[u8], width: usize, height: usize) -> Prediction {
-        let (raw, mut times) = self.raw_output_of_input(rgb);
+    /// [`Predictor::predict`] for an image already resized to the network's input size
+    /// (`small`) and the image itself (masks and keypoints come out at its size; the
+    /// instrument stage crops from it).
+    pub fn predict_input(&self, small: &[u8], image: RgbView<'_>) -> Prediction {
+        let (raw, mut times) = self.raw_output_of_input(small);
         let start = Instant::now();
         let [ow, oh] = self.config.output_size();
-        let (masks, instruments) = decode(&raw, ow, oh, width, height, &self.options);
+        let (masks, mut instruments) = decode(&raw, ow, oh, image.width, image.height, &self.options);
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
+        if let Some(stage) = &self.net.instruments {
+            let start = Instant::now();
+            let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
+            let readings = read_instruments(stage, image, &boxes, &self.device);
+            for (inst, reading) in instruments.iter_mut().zip(readings) {
+                inst.class = reading.class;
+                inst.name = CLASS_NAMES[reading.class];
+                inst.score = inst.instrument_probability * reading.probability;
+                inst.keypoints = reading.keypoints;
+            }
+            times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
+        }
         Prediction {
             masks,
             instruments,
@@ -232,6 +250,13 @@ pub fn decode(
         best[i] = arg as u8;
     }
 
+    drop_stray_tissue(
+        raw,
+        &mut best,
+        ow,
+        oh,
+        options.min_tissue_area as f64 * (ow * oh) as f64 / (width * height) as f64,
+    );
     let classes = upsample_classes(raw, &best, ow, oh, width, height);
     let (sx, sy) = (width as f64 / ow as f64, height as f64 / oh as f64);
 
@@ -308,6 +333,7 @@ pub fn decode(
             .max_by(|&a, &b| sums[a].total_cmp(&sums[b]))
             .expect("instrument classes");
         let score = sums[class] / members.len().max(1) as f64;
+        let instrument_probability = sums.iter().sum::<f64>() / members.len().max(1) as f64;
         // Votes come from the group's surroundings (keypoints may lie outside its cells).
         let margin = NEAR_RADIUS_CELLS.ceil() as usize + 2;
         let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
@@ -341,6 +367,7 @@ pub fn decode(
             class,
             name: CLASS_NAMES[class],
             score,
+            instrument_probability,
             area,
             bbox,
             mask: pixel_group.iter().map(|&p| p == g).collect(),
@@ -356,6 +383,39 @@ pub fn decode(
         },
         instruments,
     )
+}
+
+/// Removes stray tissue: per tissue class, the connected groups of its cells smaller than
+/// `min_cells` or than a twentieth of its largest group take their second most likely class.
+/// Why: a few hesitant cells far from a tissue would stretch its box over the whole image
+/// (the box AP of chicken skin was 0.66 at a segmentation AP of 0.93 for that reason).
+fn drop_stray_tissue(raw: &[f32], best: &mut [u8], ow: usize, oh: usize, min_cells: f64) {
+    let cells = ow * oh;
+    for class in 1..FIRST_INSTRUMENT_CLASS as u8 {
+        let groups = label_groups(best, ow, oh, |c| c == class);
+        let count = groups.iter().copied().max().unwrap_or(0) as usize;
+        if count == 0 {
+            continue;
+        }
+        let mut sizes = vec![0usize; count + 1];
+        for &g in &groups {
+            sizes[g as usize] += 1;
+        }
+        let largest = sizes[1..].iter().copied().max().unwrap_or(0) as f64;
+        let keep: Vec<bool> = sizes
+            .iter()
+            .map(|&n| n as f64 >= min_cells && n as f64 >= largest / 20.0)
+            .collect();
+        for i in 0..cells {
+            let g = groups[i] as usize;
+            if g != 0 && !keep[g] {
+                best[i] = (0..CLASS_COUNT)
+                    .filter(|&c| c != class as usize)
+                    .max_by(|&a, &b| raw[a * cells + i].total_cmp(&raw[b * cells + i]))
+                    .expect("other classes") as u8;
+            }
+        }
+    }
 }
 
 /// Full-resolution classes from bilinearly interpolated logits.
@@ -381,13 +441,23 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
                 continue;
             }
             let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-            let mut arg = 0u8;
+            // The interpolated argmax among the classes the four cells hold (a class dropped
+            // from these cells as a stray does not come back between them).
+            let mut arg = c0;
             let mut max = f32::NEG_INFINITY;
-            for c in 0..CLASS_COUNT {
-                let z: f32 = corners.iter().zip(&weights).map(|(&k, w)| w * raw[c * cells + k]).sum();
+            for (n, &k) in corners.iter().enumerate() {
+                let c = best[k];
+                if corners[..n].iter().any(|&e| best[e] == c) {
+                    continue;
+                }
+                let z: f32 = corners
+                    .iter()
+                    .zip(&weights)
+                    .map(|(&k, w)| w * raw[c as usize * cells + k])
+                    .sum();
                 if z > max {
                     max = z;
-                    arg = c as u8;
+                    arg = c;
                 }
             }
             *out = arg;

@@ -1,9 +1,12 @@
-//! The tissue-and-instrument model: one small fully convolutional network ([`net::Net`]) that
-//! gives, for a rectified left image, per-pixel classes (the four tissues, the three
-//! instruments, nothing) and, for each instrument keypoint, whether it is near each pixel and
-//! the pixel's offset to it; [`infer`] turns its output
-//! into scored COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits
-//! it to a COCO dataset from scratch; [`weights`] stores it as safetensors; [`fast`] runs it.
+//! The tissue-and-instrument model, two networks in one file: a small fully convolutional
+//! whole-image network ([`net::Net`]) that gives, for a rectified left image, per-pixel classes
+//! (the four tissues, the three instruments, nothing) and, for each instrument keypoint,
+//! whether it is near each pixel and the pixel's offset to it; and an instrument stage
+//! ([`instruments::InstrumentNet`]) that reads each instrument's class and five keypoints from
+//! crops of the full-resolution image (when the model has one, its readings replace the first
+//! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
+//! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits both to a
+//! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs the first.
 //!
 //! # Backend
 //! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
@@ -12,8 +15,10 @@
 //! images at 320x256 takes about 1 s, and burn's forward pass of one image 35-100 ms, too slow
 //! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
 //! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
-//! output (test `the_fast_path_computes_what_burn_computes`). Figures: `cargo run --release -p
-//! dissect-perception --example model_speed` and `dissect bench vision`.
+//! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs on
+//! burn's forward pass (two batches of 96x96 crops per frame, about 10 ms for one or two
+//! instruments); one training step of 24 crops takes about 0.25 s. Figures: `cargo run
+//! --release -p dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 511 KB) was made with these commands, in
@@ -32,13 +37,16 @@
 //! eval`) are given in the README's results table.
 //!
 //! # Conventions
-//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]); keypoint
-//! confidences are the share of votes that agree; instance scores are mean class
-//! probabilities.
+//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint
+//! confidences are the spatial probability within a cell of the keypoint (instrument stage) or
+//! the share of votes that agree (whole-image network alone); tissue scores are mean class
+//! probabilities, instrument scores the probability of being an instrument times that of the
+//! class.
 
 pub mod augment;
 pub mod fast;
 pub mod infer;
+pub mod instruments;
 pub mod net;
 pub mod sample;
 pub mod train;

@@ -17,6 +17,7 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use serde::{Deserialize, Serialize};
 
+use super::instruments::InstrumentNet;
 use super::OUTPUT_CHANNELS;
 
 /// The network's shape, stored next to its weights.
@@ -67,7 +68,7 @@ pub struct ConvBnRelu {
 }
 
 impl ConvBnRelu {
-    fn new(channels_in: usize, channels_out: usize, stride: usize, device: &Device) -> Self {
+    pub(crate) fn new(channels_in: usize, channels_out: usize, stride: usize, device: &Device) -> Self {
         Self {
             conv: Conv2dConfig::new([channels_in, channels_out], [3, 3])
                 .with_stride([stride, stride])
@@ -78,18 +79,18 @@ impl ConvBnRelu {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         relu(self.norm.forward(self.conv.forward(x)))
     }
 }
 
 /// 1x1 convolution (channel projection).
-fn pointwise(channels_in: usize, channels_out: usize, device: &Device) -> Conv2d {
+pub(crate) fn pointwise(channels_in: usize, channels_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([channels_in, channels_out], [1, 1]).init(device)
 }
 
 /// Nearest-neighbour upsampling by two.
-fn upsample2(x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn upsample2(x: Tensor<4>) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
     interpolate(
         x,
@@ -116,6 +117,8 @@ pub struct Net {
     pub(crate) project2: Conv2d,
     pub(crate) up1: ConvBnRelu,
     pub(crate) head: Conv2d,
+    /// The second stage, when the model has one (see [`super::instruments`]).
+    pub(crate) instruments: Option<InstrumentNet>,
 }
 
 impl Net {
@@ -139,7 +142,19 @@ impl Net {
             project2: pointwise(c2, c1, device),
             up1: ConvBnRelu::new(c1, c1, 1, device),
             head: pointwise(c1, OUTPUT_CHANNELS, device),
+            instruments: None,
         }
+    }
+
+    /// The network with `stage` as its instrument stage (or without one).
+    pub fn with_instruments(mut self, stage: Option<InstrumentNet>) -> Self {
+        self.instruments = stage;
+        self
+    }
+
+    /// Its instrument stage, if it has one.
+    pub fn instruments(&self) -> Option<&InstrumentNet> {
+        self.instruments.as_ref()
     }
 
     /// `[batch, 3, H, W]` normalised images to `[batch, OUTPUT_CHANNELS, H/2, W/2]`: class

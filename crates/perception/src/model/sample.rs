@@ -18,10 +18,23 @@ pub struct Sample {
     pub full_size: [usize; 2],
     /// RGB at the network's input size, row after row.
     pub rgb: Vec<u8>,
+    /// RGB at full resolution (the instrument stage crops from it).
+    pub full_rgb: Vec<u8>,
     /// Class per full-resolution pixel, row after row (0 = none).
     pub classes: Vec<u8>,
-    /// Each instrument's class and keypoints in full-resolution pixels (COCO visibility in `v`).
-    pub instruments: Vec<(usize, [Keypoint; KEYPOINT_COUNT])>,
+    /// The instruments in the image.
+    pub instruments: Vec<InstrumentTruth>,
+}
+
+/// One annotated instrument.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InstrumentTruth {
+    /// Class index into [`super::CLASS_NAMES`].
+    pub class: usize,
+    /// COCO box `[x, y, w, h]` of its visible pixels.
+    pub bbox: [f64; 4],
+    /// Keypoints in full-resolution pixels (COCO visibility in `v`).
+    pub keypoints: [Keypoint; KEYPOINT_COUNT],
 }
 
 /// Reads an image file as RGB (any format the `image` crate was built with).
@@ -139,7 +152,19 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
                             field: "keypoints".into(),
                             problem: format!("expected {KEYPOINT_COUNT} keypoints, got {}", kps.len()),
                         })?;
-                    instruments.push((class, kps));
+                    let bbox = match a.bbox {
+                        Some(b) => b,
+                        None => mask_box(&mask, w, h).ok_or_else(|| PerceptionError::InvalidField {
+                            item: format!("annotation {}", a.id),
+                            field: "segmentation".into(),
+                            problem: "an instrument with an empty mask".into(),
+                        })?,
+                    };
+                    instruments.push(InstrumentTruth {
+                        class,
+                        bbox,
+                        keypoints: kps,
+                    });
                 }
             }
             let view = RgbView::new(w, h, &rgb)?;
@@ -147,9 +172,23 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
                 image_id: image.id,
                 full_size: [w, h],
                 rgb: resize_rgb(view, input_size),
+                full_rgb: rgb,
                 classes,
                 instruments,
             })
         })
         .collect()
+}
+
+/// The COCO box of a column-major mask, if it has pixels.
+fn mask_box(mask: &[bool], w: usize, h: usize) -> Option<[f64; 4]> {
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for u in 0..w {
+        for v in 0..h {
+            if mask[u * h + v] {
+                (x0, y0, x1, y1) = (x0.min(u), y0.min(v), x1.max(u), y1.max(v));
+            }
+        }
+    }
+    (x0 != usize::MAX).then(|| [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
 }

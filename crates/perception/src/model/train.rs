@@ -33,6 +33,7 @@ use serde::{Deserialize, Serialize};
 
 use super::augment::{augment, AugmentOptions};
 use super::infer::to_detections;
+use super::instruments::{crop_example, CropAugment, InstrumentConfig, InstrumentNet, CELL_PX, INSTRUMENT_CLASSES};
 use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
@@ -97,6 +98,12 @@ pub struct Validation {
     pub keypoints_ap: f64,
     /// Per category: segmentation AP for tissues, keypoint AP for instruments.
     pub per_category: Vec<(String, f64)>,
+    /// Median distance of the labelled keypoints from the detection's, over the square root of
+    /// the instrument's area, for every instrument matched by a detection (of any instrument
+    /// class, box IoU >= 0.5); 1 where none is matched. Keypoint AP is 0 until keypoints are
+    /// within a few percent of that size, so this is what tells two early models apart.
+    #[serde(default)]
+    pub keypoint_error: f64,
     /// What "best" means: the mean of the three APs.
     pub score: f64,
 }
@@ -122,10 +129,11 @@ pub enum TrainEvent<'a> {
     Epoch(&'a EpochReport),
 }
 
-/// The resumable state next to the model.
+/// The resumable state next to the model (of the whole-image network, or of the instrument
+/// stage with its own options).
 #[derive(Clone, Debug, Serialize, Deserialize)]
-struct State {
-    options: TrainOptions,
+struct State<O> {
+    options: O,
     epochs_done: usize,
     best_score: f64,
     history: Vec<EpochReport>,
@@ -162,12 +170,12 @@ fn mix(seed: u64, a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn learning_rate(options: &TrainOptions, step: usize, total: usize) -> f64 {
-    let peak = options.learning_rate;
-    if step < options.warmup_steps {
-        return peak * (step + 1) as f64 / options.warmup_steps as f64;
+/// Linear warm-up to `peak` over `warmup` steps, then a cosine decay to 3% of it.
+fn learning_rate(peak: f64, warmup: usize, step: usize, total: usize) -> f64 {
+    if step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
     }
-    let t = (step - options.warmup_steps) as f64 / (total.saturating_sub(options.warmup_steps)).max(1) as f64;
+    let t = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
     let floor = 0.03 * peak;
     floor + 0.5 * (peak - floor) * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
 }
@@ -197,14 +205,7 @@ pub fn train(
     let dir = state_dir(out);
     let state_path = dir.join("state.json");
     let (mut net, mut optimizer, mut state) = if resume {
-        let text = std::fs::read_to_string(&state_path).map_err(|source| PerceptionError::Io {
-            path: state_path.clone(),
-            source,
-        })?;
-        let state: State = serde_json::from_str(&text).map_err(|e| PerceptionError::Json {
-            origin: state_path.display().to_string(),
-            source: e,
-        })?;
+        let state: State<TrainOptions> = read_state(&dir, &MAIN_FILES)?;
         if state.options.seed != options.seed
             || state.options.net != options.net
             || state.options.batch_size != options.batch_size
@@ -222,20 +223,7 @@ pub fn train(
             )));
         }
         let mut net = Net::new(&options.net, &device);
-        let last = dir.join("last.bpk");
-        net.load_from(&mut BurnpackStore::from_file(&last))
-            .map_err(|e| PerceptionError::Model {
-                path: last.clone(),
-                problem: e.to_string(),
-            })?;
-        let optim_path = dir.join("optimizer.bpk");
-        let optimizer = AdamConfig::new()
-            .init()
-            .load(&optim_path)
-            .map_err(|e| PerceptionError::Model {
-                path: optim_path.clone(),
-                problem: e.to_string(),
-            })?;
+        let optimizer = load_weights(&dir, &MAIN_FILES, &mut net)?;
         (net, optimizer, state)
     } else {
         let net = match &options.init {
@@ -327,7 +315,12 @@ pub fn train(
                 class_loss.clone() + near_loss * options.near_weight + keypoint_loss.clone() * options.keypoint_weight;
 
             let grads = GradientsParams::from_grads(loss.backward(), &net);
-            let lr = learning_rate(options, epoch * steps_per_epoch + step, total_steps);
+            let lr = learning_rate(
+                options.learning_rate,
+                options.warmup_steps,
+                epoch * steps_per_epoch + step,
+                total_steps,
+            );
             net = optimizer.step(lr, net, grads);
             let (c, k) = (
                 class_loss.into_scalar::<f32>() as f64,
@@ -371,7 +364,7 @@ pub fn train(
         }
         state.epochs_done = epoch + 1;
         state.history.push(report.clone());
-        save_state(&dir, &net, &optimizer, &state)?;
+        save_state(&dir, MAIN_FILES, &net, &optimizer, &state)?;
         on_event(TrainEvent::Epoch(&report));
     }
     Ok(state.history)
@@ -384,29 +377,308 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> PerceptionError + '_ 
     }
 }
 
+/// File names of one resumable training: weights, optimiser, state.
+struct StateFiles {
+    weights: &'static str,
+    optimizer: &'static str,
+    state: &'static str,
+}
+
+const MAIN_FILES: StateFiles = StateFiles {
+    weights: "last.bpk",
+    optimizer: "optimizer.bpk",
+    state: "state.json",
+};
+
+const INSTRUMENT_FILES: StateFiles = StateFiles {
+    weights: "instruments_last.bpk",
+    optimizer: "instruments_optimizer.bpk",
+    state: "instruments_state.json",
+};
+
 /// Writes the resumable state; each file goes to a temporary name first, the state JSON last,
 /// so a crash leaves the previous epoch's state usable.
-fn save_state(dir: &Path, net: &Net, optimizer: &burn::optim::ModuleOptimizer, state: &State) -> Result<()> {
+fn save_state<M: ModuleSnapshot, O: Serialize>(
+    dir: &Path,
+    files: StateFiles,
+    net: &M,
+    optimizer: &burn::optim::ModuleOptimizer,
+    state: &State<O>,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_error(dir))?;
-    let model_tmp = dir.join("last.bpk.tmp");
+    let model_tmp = dir.join(format!("{}.tmp", files.weights));
     let _ = std::fs::remove_file(&model_tmp);
     net.save_into(&mut BurnpackStore::from_file(&model_tmp).overwrite(true))
         .map_err(|e| PerceptionError::Model {
             path: model_tmp.clone(),
             problem: e.to_string(),
         })?;
-    let optim_tmp = dir.join("optimizer.bpk.tmp");
+    let optim_tmp = dir.join(format!("{}.tmp", files.optimizer));
     let _ = std::fs::remove_file(&optim_tmp);
     optimizer.save(&optim_tmp).map_err(|e| PerceptionError::Model {
         path: optim_tmp.clone(),
         problem: e.to_string(),
     })?;
-    let model = dir.join("last.bpk");
-    let optim = dir.join("optimizer.bpk");
+    let model = dir.join(files.weights);
+    let optim = dir.join(files.optimizer);
     std::fs::rename(&model_tmp, &model).map_err(io_error(&model))?;
     std::fs::rename(&optim_tmp, &optim).map_err(io_error(&optim))?;
     let json = serde_json::to_vec_pretty(state).expect("state serialises");
-    crate::coco::json::write_atomically(&dir.join("state.json"), &json)
+    crate::coco::json::write_atomically(&dir.join(files.state), &json)
+}
+
+/// Reads a resumable state's JSON.
+fn read_state<O: serde::de::DeserializeOwned>(dir: &Path, files: &StateFiles) -> Result<State<O>> {
+    let state_path = dir.join(files.state);
+    let text = std::fs::read_to_string(&state_path).map_err(io_error(&state_path))?;
+    serde_json::from_str(&text).map_err(|e| PerceptionError::Json {
+        origin: state_path.display().to_string(),
+        source: e,
+    })
+}
+
+/// Reads a resumable state's weights into `net` and returns its optimiser.
+fn load_weights<M: ModuleSnapshot>(
+    dir: &Path,
+    files: &StateFiles,
+    net: &mut M,
+) -> Result<burn::optim::ModuleOptimizer> {
+    let last = dir.join(files.weights);
+    net.load_from(&mut BurnpackStore::from_file(&last))
+        .map_err(|e| PerceptionError::Model {
+            path: last.clone(),
+            problem: e.to_string(),
+        })?;
+    let optim_path = dir.join(files.optimizer);
+    AdamConfig::new()
+        .init()
+        .load(&optim_path)
+        .map_err(|e| PerceptionError::Model {
+            path: optim_path.clone(),
+            problem: e.to_string(),
+        })
+}
+
+/// How to train the instrument stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InstrumentTrainOptions {
+    pub epochs: usize,
+    /// Crops per step.
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub warmup_steps: usize,
+    pub seed: u64,
+    pub net: InstrumentConfig,
+    #[serde(skip, default = "CropAugment::training")]
+    pub augment: CropAugment,
+    /// Stop (resumably) after this many epochs of the schedule.
+    #[serde(skip)]
+    pub stop_after: Option<usize>,
+}
+
+impl Default for InstrumentTrainOptions {
+    fn default() -> Self {
+        Self {
+            epochs: 60,
+            batch_size: 24,
+            learning_rate: 5e-3,
+            warmup_steps: 30,
+            seed: 1,
+            net: InstrumentConfig::default(),
+            augment: CropAugment::training(),
+            stop_after: None,
+        }
+    }
+}
+
+/// Trains the instrument stage on the instrument crops of `train` and adds it to the model
+/// in `base` (whose whole-image network finds the instruments at validation), writing the
+/// best epoch's model to `out` (which may be `base`). The loss: cross-entropy of the class
+/// plus the mean distance, in keypoint-map cells, of each labelled keypoint inside the crop
+/// from its soft-argmax position. Resumable (`OUT.train/instruments_*`) and seeded like
+/// [`train`], with the same caveat about burn's multi-threaded rounding.
+pub fn train_instruments(
+    train: &[Sample],
+    validation: &ValidationSet<'_>,
+    base: &Path,
+    options: &InstrumentTrainOptions,
+    out: &Path,
+    resume: bool,
+    on_event: &mut dyn FnMut(TrainEvent<'_>),
+) -> Result<Vec<EpochReport>> {
+    // Slivers at the image edge (a few pixels of shaft) carry no class or keypoint to learn;
+    // inference drops them too (`InferOptions::min_instrument_area`).
+    let min_area = super::infer::InferOptions::default().min_instrument_area as f64;
+    let pairs: Vec<(usize, usize)> = train
+        .iter()
+        .enumerate()
+        .flat_map(|(s, sample)| {
+            (0..sample.instruments.len())
+                .filter(move |&i| {
+                    let b = sample.instruments[i].bbox;
+                    b[2] * b[3] >= min_area
+                })
+                .map(move |i| (s, i))
+        })
+        .collect();
+    if pairs.is_empty() {
+        return Err(PerceptionError::Training(
+            "no instruments in the training images".into(),
+        ));
+    }
+    if options.batch_size == 0 || options.epochs == 0 {
+        return Err(PerceptionError::Training(format!(
+            "instrument epochs {} and batch size {} must both be positive",
+            options.epochs, options.batch_size
+        )));
+    }
+    options.net.check().map_err(PerceptionError::Training)?;
+    let plain = super::default_device();
+    let (mut whole, base_info) = weights::load(base, &plain)?;
+    let device = plain.clone().autodiff();
+    let dir = state_dir(out);
+    let (mut net, mut optimizer, mut state) = if resume {
+        let state: State<InstrumentTrainOptions> = read_state(&dir, &INSTRUMENT_FILES)?;
+        // What the state file records (augmentation and stopping point are not part of it).
+        let recorded = |o: &InstrumentTrainOptions| {
+            (
+                o.epochs,
+                o.batch_size,
+                o.learning_rate,
+                o.warmup_steps,
+                o.seed,
+                o.net.clone(),
+            )
+        };
+        if recorded(&state.options) != recorded(options) {
+            return Err(PerceptionError::Training(format!(
+                "{}: was made with other options ({:?}); resume with the same ones",
+                dir.join(INSTRUMENT_FILES.state).display(),
+                state.options
+            )));
+        }
+        let mut net = InstrumentNet::new(&options.net, &device);
+        let optimizer = load_weights(&dir, &INSTRUMENT_FILES, &mut net)?;
+        (net, optimizer, state)
+    } else {
+        let net = {
+            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(options.seed);
+            InstrumentNet::new(&options.net, &device)
+        };
+        let state = State {
+            options: options.clone(),
+            epochs_done: 0,
+            best_score: f64::NEG_INFINITY,
+            history: Vec::new(),
+        };
+        (net, AdamConfig::new().init(), state)
+    };
+
+    let size = options.net.crop_size;
+    let steps_per_epoch = pairs.len().div_ceil(options.batch_size);
+    let total_steps = steps_per_epoch * options.epochs;
+    let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
+    // A stream of its own, apart from the whole-image network's.
+    let seed = options.seed ^ 0x1257_0000_0000_0001;
+    for epoch in state.epochs_done..last_epoch {
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, 0)));
+        let (mut class_sum, mut keypoint_sum) = (0.0, 0.0);
+        for (step, batch) in order.chunks(options.batch_size).enumerate() {
+            let examples: Vec<_> = batch
+                .par_iter()
+                .map(|&k| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64 + 1, k as u64 + 1));
+                    let (s, i) = pairs[k];
+                    crop_example(&train[s], i, &options.net, &options.augment, &mut rng)
+                })
+                .collect();
+            let b = examples.len();
+            let mut input = Vec::with_capacity(b * 3 * size * size);
+            let mut targets = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
+            let mut mask = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
+            let mut onehot = vec![0f32; b * INSTRUMENT_CLASSES];
+            let cells = options.net.map_size().pow(2);
+            let mut maps = Vec::with_capacity(b * KEYPOINT_COUNT * cells);
+            for (n, ex) in examples.iter().enumerate() {
+                input.extend_from_slice(&ex.input);
+                maps.extend_from_slice(&ex.maps);
+                for k in 0..KEYPOINT_COUNT {
+                    targets.extend_from_slice(&ex.targets[k]);
+                    mask.extend_from_slice(&[ex.mask[k]; 2]);
+                }
+                onehot[n * INSTRUMENT_CLASSES + ex.class] = 1.0;
+            }
+            let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, size, size]), &device);
+            let targets = Tensor::<3>::from_data(TensorData::new(targets, [b, KEYPOINT_COUNT, 2]), &device);
+            let mask = Tensor::<3>::from_data(TensorData::new(mask, [b, KEYPOINT_COUNT, 2]), &device);
+            let onehot = Tensor::<2>::from_data(TensorData::new(onehot, [b, INSTRUMENT_CLASSES]), &device);
+            let maps = Tensor::<3>::from_data(TensorData::new(maps, [b, KEYPOINT_COUNT, cells]), &device);
+            let output = net.forward(x);
+            let class_loss = (log_softmax(output.class_logits, 1) * onehot).sum_dim(1).mean().neg();
+            let labelled = mask.clone().sum().clamp_min(1.0);
+            // Where each keypoint is: cross-entropy of its spatial softmax against the target
+            // distribution (strong gradients from the first step, as Mask R-CNN's keypoint
+            // head), plus the soft-argmax's distance, which asks for sub-cell precision.
+            let map_loss = (output.log_probabilities * maps).sum().neg() / labelled.clone() * 2.0;
+            let keypoint_loss = ((output.positions - targets).abs() * mask).sum() / labelled * (2.0 / CELL_PX as f64);
+            let loss = class_loss.clone() + map_loss + keypoint_loss.clone() * 0.5;
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            let lr = learning_rate(
+                options.learning_rate,
+                options.warmup_steps,
+                epoch * steps_per_epoch + step,
+                total_steps,
+            );
+            net = optimizer.step(lr, net, grads);
+            let (c, k) = (
+                class_loss.into_scalar::<f32>() as f64,
+                keypoint_loss.into_scalar::<f32>() as f64,
+            );
+            class_sum += c;
+            keypoint_sum += k;
+            on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k));
+        }
+        whole.instruments = Some(net.valid().to_device(&plain));
+        let validation = validate(&whole, &base_info.net, validation)?;
+        // The stage is kept by its keypoints' median error (what it is for; its APs stay near
+        // zero long after the keypoints have moved from a box's width off to a tenth of it).
+        let kept = -validation.keypoint_error > state.best_score;
+        let report = EpochReport {
+            epoch: epoch + 1,
+            class_loss: class_sum / steps_per_epoch as f64,
+            keypoint_loss: keypoint_sum / steps_per_epoch as f64,
+            seconds: started.elapsed().as_secs_f64(),
+            validation,
+            kept,
+        };
+        if kept {
+            state.best_score = -report.validation.keypoint_error;
+            let info = ModelInfo::new(
+                base_info.net.clone(),
+                serde_json::json!({
+                    "whole_image": base_info.training,
+                    "instruments": {
+                        "seed": options.seed,
+                        "epoch": epoch + 1,
+                        "epochs": options.epochs,
+                        "batch_size": options.batch_size,
+                        "learning_rate": options.learning_rate,
+                        "training_crops": pairs.len(),
+                        "validation": report.validation,
+                    },
+                }),
+            );
+            weights::save(out, &whole, &info)?;
+        }
+        state.epochs_done = epoch + 1;
+        state.history.push(report.clone());
+        save_state(&dir, INSTRUMENT_FILES, &net, &optimizer, &state)?;
+        on_event(TrainEvent::Epoch(&report));
+    }
+    Ok(state.history)
 }
 
 /// Predicts every validation image and scores the predictions with COCO AP.
@@ -416,7 +688,8 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
     let category_id = |name: &str| set.gt.categories.iter().find(|c| c.name == name).map(|c| c.id);
     let mut detections = Vec::new();
     for sample in set.samples {
-        let prediction = predictor.predict_input(&sample.rgb, sample.full_size[0], sample.full_size[1]);
+        let image = super::RgbView::new(sample.full_size[0], sample.full_size[1], &sample.full_rgb)?;
+        let prediction = predictor.predict_input(&sample.rgb, image);
         detections.extend(to_detections(&prediction, sample.image_id, category_id)?);
     }
     let ap =
@@ -440,6 +713,7 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
             per_category.push((format!("{} keypoints", c.name), c.ap));
         }
     }
+    let keypoint_error = relative_keypoint_error(set.gt, &detections);
     let clean = |v: f64| v.max(0.0);
     let (s, b) = (clean(segm.stats[0].value), clean(bbox.stats[0].value));
     let k = keypoints.as_ref().map(|k| clean(k.stats[0].value));
@@ -452,6 +726,45 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
         bbox_ap: b,
         keypoints_ap: k.unwrap_or(-1.0),
         per_category,
+        keypoint_error,
         score,
     })
+}
+
+/// See [`Validation::keypoint_error`].
+fn relative_keypoint_error(gt: &CocoDataset, detections: &[crate::coco::Detection]) -> f64 {
+    let iou = |a: &[f64; 4], b: &[f64; 4]| {
+        let ix = ((a[0] + a[2]).min(b[0] + b[2]) - a[0].max(b[0])).max(0.0);
+        let iy = ((a[1] + a[3]).min(b[1] + b[3]) - a[1].max(b[1])).max(0.0);
+        let inter = ix * iy;
+        inter / (a[2] * a[3] + b[2] * b[3] - inter).max(1e-9)
+    };
+    let mut errors = Vec::new();
+    for a in gt
+        .annotations
+        .iter()
+        .filter(|a| a.labelled_keypoints() > 0 && !a.iscrowd)
+    {
+        let (Some(truth), Some(bbox)) = (&a.keypoints, &a.bbox) else {
+            continue;
+        };
+        let matched = detections
+            .iter()
+            .filter(|d| d.image_id == a.image_id && d.keypoints.is_some())
+            .filter_map(|d| d.bbox.map(|b| (iou(&b, bbox), d)))
+            .filter(|(o, _)| *o >= 0.5)
+            .max_by(|x, y| x.0.total_cmp(&y.0));
+        let scale = a.area.max(1.0).sqrt();
+        for (k, t) in truth.iter().enumerate().filter(|(_, t)| t.v > 0.0) {
+            errors.push(match matched.and_then(|(_, d)| d.keypoints.as_ref()?.get(k).copied()) {
+                Some(p) => ((p.x - t.x).hypot(p.y - t.y) / scale).min(1.0),
+                None => 1.0,
+            });
+        }
+    }
+    if errors.is_empty() {
+        return 1.0;
+    }
+    let mid = errors.len() / 2;
+    *errors.select_nth_unstable_by(mid, f64::total_cmp).1
 }

@@ -10,6 +10,7 @@ use burn::prelude::*;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use serde::{Deserialize, Serialize};
 
+use super::instruments::{InstrumentConfig, InstrumentNet};
 use super::net::{Net, NetConfig};
 use super::{CLASS_NAMES, KEYPOINT_NAMES};
 use crate::{PerceptionError, Result};
@@ -23,6 +24,9 @@ pub struct ModelInfo {
     pub net: NetConfig,
     pub classes: Vec<String>,
     pub keypoints: Vec<String>,
+    /// The instrument stage's shape, when the model has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruments: Option<InstrumentConfig>,
     /// Free-form training provenance (command, seed, epochs, validation AP).
     #[serde(default)]
     pub training: serde_json::Value,
@@ -35,6 +39,7 @@ impl ModelInfo {
             net,
             classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
             keypoints: KEYPOINT_NAMES.iter().map(|s| s.to_string()).collect(),
+            instruments: None,
             training,
         }
     }
@@ -49,7 +54,11 @@ fn model_error(path: &Path, problem: impl Into<String>) -> PerceptionError {
 
 /// The model file's bytes.
 pub fn to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
-    let json = serde_json::to_string(info).expect("model info serialises");
+    let info = ModelInfo {
+        instruments: net.instruments.as_ref().map(InstrumentNet::config),
+        ..info.clone()
+    };
+    let json = serde_json::to_string(&info).expect("model info serialises");
     let mut store = SafetensorsStore::from_bytes(None).metadata(METADATA_KEY, json);
     net.save_into(&mut store)
         .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))?;
@@ -85,6 +94,11 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
     info.net
         .check()
         .map_err(|e| model_error(path, format!("metadata \"{METADATA_KEY}\": net: {e}")))?;
+    if let Some(stage) = &info.instruments {
+        stage
+            .check()
+            .map_err(|e| model_error(path, format!("metadata \"{METADATA_KEY}\": instruments: {e}")))?;
+    }
     if info.classes != CLASS_NAMES.iter().map(|s| s.to_string()).collect::<Vec<_>>() {
         return Err(model_error(
             path,
@@ -107,6 +121,7 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
 pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
     let info = read_info(path, &bytes)?;
     let mut net = Net::new(&info.net, device);
+    net.instruments = info.instruments.as_ref().map(|c| InstrumentNet::new(c, device));
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);
     let applied = net
         .load_from(&mut store)

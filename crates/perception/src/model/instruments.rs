@@ -1,0 +1,712 @@
+//! The instrument stage: a second, small network that looks at each instrument the first one
+//! found, in square crops of the full-resolution image, and gives its class and its five
+//! keypoints.
+//!
+//! Why a second stage: in the whole-image network an instrument is a few hundred cells among
+//! twenty thousand at a quarter of the camera's resolution, and its keypoint heads learned
+//! next to nothing within a CPU training budget (keypoint AP 0, keypoints a box's width off,
+//! every instrument called PCH). A crop normalises position and scale, so every training
+//! example is about one instrument's shape at the size the keypoints need (Mask R-CNN's
+//! keypoint head works on box crops for the same reason).
+//!
+//! Two looks: the first crop is a square of [`CROP_MARGIN`] times the box's longer side
+//! around its centre (so the tips of a hook hidden under tissue just beyond the visible mask
+//! are still inside it); the box of an instrument holds its whole visible shaft, so the second
+//! crop is taken around the keypoints the first look found ([`SPAN_MARGIN`] times their span),
+//! where the end effector fills the crop. Training draws both kinds of crop, shifted, scaled,
+//! turned and mirrored.
+//!
+//! Keypoints: each has a map of cell logits at a quarter of the crop, trained on the
+//! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
+//! R-CNN's keypoint head; strong gradients from the first step) plus the distance of its
+//! soft-argmax (expected position) from the keypoint, which asks for sub-cell precision; a
+//! keypoint is read as the probability-weighted mean of the cells near the map's peak. The
+//! class is read from per-cell class logits under the tips' and wrist's maps.
+
+use burn::nn::conv::Conv2d;
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use super::augment::{bilinear_rgb, colour_matrix, mul3};
+use super::net::{pointwise, upsample2, ConvBnRelu};
+use super::sample::Sample;
+use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
+use crate::coco::Keypoint;
+
+/// Number of instrument classes (LND, FBF, PCH: classes `FIRST_INSTRUMENT_CLASS..`).
+pub const INSTRUMENT_CLASSES: usize = CLASS_COUNT - FIRST_INSTRUMENT_CLASS;
+/// The crop side over the box's longer side.
+pub const CROP_MARGIN: f64 = 1.3;
+/// The second look's crop side over the longer side of the keypoints' span.
+pub const SPAN_MARGIN: f64 = 1.6;
+/// The second look's smallest crop side, image pixels.
+pub const MIN_SPAN_SIDE: f64 = 48.0;
+/// Crop pixels per keypoint-map cell.
+pub const CELL_PX: usize = 4;
+
+/// The instrument network's shape, stored in the model file's metadata.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InstrumentConfig {
+    /// Channels of the four levels (1/2 .. 1/16 of the crop).
+    pub channels: [usize; 4],
+    /// Crop side in pixels (a multiple of 16).
+    pub crop_size: usize,
+}
+
+impl Default for InstrumentConfig {
+    fn default() -> Self {
+        Self {
+            channels: [16, 32, 48, 64],
+            crop_size: 96,
+        }
+    }
+}
+
+impl InstrumentConfig {
+    /// Side of the keypoint maps, in cells.
+    pub fn map_size(&self) -> usize {
+        self.crop_size / CELL_PX
+    }
+
+    /// Checks what a configuration read from a file must satisfy.
+    pub fn check(&self) -> Result<(), String> {
+        if self.channels.iter().any(|&c| c == 0 || c > 512) {
+            return Err(format!("channels {:?}: each must be in 1..=512", self.channels));
+        }
+        if self.crop_size == 0 || self.crop_size % 16 != 0 || self.crop_size > 1024 {
+            return Err(format!(
+                "crop_size {}: must be a positive multiple of 16, at most 1024",
+                self.crop_size
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The instrument network: an encoder to 1/16 of the crop, a decoder back to 1/4 (the
+/// keypoint maps) and per-cell class logits, read where the keypoint maps put the end effector.
+#[derive(Module, Debug)]
+pub struct InstrumentNet {
+    pub(crate) down1: ConvBnRelu,
+    pub(crate) level1: ConvBnRelu,
+    pub(crate) down2: ConvBnRelu,
+    pub(crate) level2: ConvBnRelu,
+    pub(crate) down3: ConvBnRelu,
+    pub(crate) level3: ConvBnRelu,
+    pub(crate) down4: ConvBnRelu,
+    pub(crate) level4: ConvBnRelu,
+    pub(crate) project4: Conv2d,
+    pub(crate) up3: ConvBnRelu,
+    pub(crate) project3: Conv2d,
+    pub(crate) up2: ConvBnRelu,
+    pub(crate) keypoints: Conv2d,
+    pub(crate) class: Conv2d,
+    /// Crop side in pixels (a constant of the module, not a parameter).
+    pub(crate) crop_size: usize,
+}
+
+/// What the network says about a batch of crops.
+pub struct InstrumentOutput {
+    /// `[batch, KEYPOINT_COUNT, 2]`: expected keypoint positions in crop pixels.
+    pub positions: Tensor<3>,
+    /// `[batch, KEYPOINT_COUNT, cells]`: the logarithm of each keypoint's spatial
+    /// probabilities (a softmax over its map's cells, row after row).
+    pub log_probabilities: Tensor<3>,
+    /// `[batch, INSTRUMENT_CLASSES]`.
+    pub class_logits: Tensor<2>,
+}
+
+impl InstrumentNet {
+    /// A freshly initialised network (weights from the device's seeded generator).
+    pub fn new(config: &InstrumentConfig, device: &Device) -> Self {
+        let [c1, c2, c3, c4] = config.channels;
+        Self {
+            down1: ConvBnRelu::new(3, c1, 2, device),
+            level1: ConvBnRelu::new(c1, c1, 1, device),
+            down2: ConvBnRelu::new(c1, c2, 2, device),
+            level2: ConvBnRelu::new(c2, c2, 1, device),
+            down3: ConvBnRelu::new(c2, c3, 2, device),
+            level3: ConvBnRelu::new(c3, c3, 1, device),
+            down4: ConvBnRelu::new(c3, c4, 2, device),
+            level4: ConvBnRelu::new(c4, c4, 1, device),
+            project4: pointwise(c4, c3, device),
+            up3: ConvBnRelu::new(c3, c3, 1, device),
+            project3: pointwise(c3, c2, device),
+            up2: ConvBnRelu::new(c2, c2, 1, device),
+            keypoints: pointwise(c2, KEYPOINT_COUNT, device),
+            class: pointwise(c2, INSTRUMENT_CLASSES, device),
+            crop_size: config.crop_size,
+        }
+    }
+
+    /// Its shape.
+    pub fn config(&self) -> InstrumentConfig {
+        let out = |c: &ConvBnRelu| c.conv.weight.val().dims()[0];
+        InstrumentConfig {
+            channels: [out(&self.down1), out(&self.down2), out(&self.down3), out(&self.down4)],
+            crop_size: self.crop_size,
+        }
+    }
+
+    /// `[batch, 3, S, S]` normalised crops to keypoint positions and class logits.
+    pub fn forward(&self, crops: Tensor<4>) -> InstrumentOutput {
+        let f1 = self.level1.forward(self.down1.forward(crops));
+        let f2 = self.level2.forward(self.down2.forward(f1));
+        let f3 = self.level3.forward(self.down3.forward(f2.clone()));
+        let f4 = self.level4.forward(self.down4.forward(f3.clone()));
+        let [b, _, _, _] = f4.dims();
+        let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
+        let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
+        let maps = self.keypoints.forward(u2.clone());
+        let [_, k, h, w] = maps.dims();
+        let log_probabilities = log_softmax(maps.reshape([b, k, h * w]), 2);
+        let probabilities = log_probabilities.clone().exp();
+        // The class is read where the end effector is: per-cell class logits averaged under
+        // the tips' and the wrist's spatial probabilities (what tells a hook from forceps is a
+        // few cells there; an average over the crop drowns them, and the shaft, most of any
+        // crop, looks the same on every instrument). The weights are held constant so that the
+        // class loss does not move the keypoints.
+        let end_effector = probabilities.clone().narrow(1, 0, 3).mean_dim(1).detach();
+        let class_map = self.class.forward(u2).reshape([b, INSTRUMENT_CLASSES, h * w]);
+        let class_logits = (class_map * end_effector.expand([b, INSTRUMENT_CLASSES, h * w]))
+            .sum_dim(2)
+            .reshape([b, INSTRUMENT_CLASSES]);
+        let device = probabilities.device();
+        let grid = |along_x: bool| {
+            let values: Vec<f32> = (0..h * w)
+                .map(|c| {
+                    let cell = if along_x { c % w } else { c / w };
+                    ((cell * CELL_PX) as f32) + CELL_PX as f32 / 2.0
+                })
+                .collect();
+            Tensor::<3>::from_data(TensorData::new(values, [1, 1, h * w]), &device).expand([b, k, h * w])
+        };
+        let x = (probabilities.clone() * grid(true)).sum_dim(2);
+        let y = (probabilities * grid(false)).sum_dim(2);
+        InstrumentOutput {
+            positions: Tensor::cat(vec![x, y], 2),
+            log_probabilities,
+            class_logits,
+        }
+    }
+}
+
+/// A square crop of an image, possibly turned: crop coordinates `p` are at image coordinates
+/// `origin + R(angle) p scale` (crop pixel `(a, b)` covering `[a, a + 1) x [b, b + 1)`, image
+/// pixel `k` covering `[k, k + 1)`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Crop {
+    pub origin: [f64; 2],
+    /// Image pixels per crop pixel.
+    pub scale: f64,
+    /// Turn of the crop's axes in the image, radians (0 at inference; training varies it).
+    pub angle: f64,
+}
+
+impl Crop {
+    /// The crop around a COCO box `[x, y, w, h]` for crops of `size` pixels.
+    pub fn around(bbox: [f64; 4], size: usize) -> Self {
+        let side = (bbox[2].max(bbox[3]) * CROP_MARGIN).max(16.0);
+        Self::centred([bbox[0] + bbox[2] / 2.0, bbox[1] + bbox[3] / 2.0], side, 0.0, size)
+    }
+
+    /// The crop around the span of keypoints (the second look, where the end effector fills
+    /// the crop); `None` with fewer than two of them labelled.
+    pub fn around_keypoints(keypoints: &[Keypoint], size: usize) -> Option<Self> {
+        let labelled: Vec<&Keypoint> = keypoints.iter().filter(|k| k.v > 0.0).collect();
+        if labelled.len() < 2 {
+            return None;
+        }
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for k in labelled {
+            (x0, y0, x1, y1) = (x0.min(k.x), y0.min(k.y), x1.max(k.x), y1.max(k.y));
+        }
+        let side = ((x1 - x0).max(y1 - y0) * SPAN_MARGIN).max(MIN_SPAN_SIDE);
+        Some(Self::centred([(x0 + x1) / 2.0, (y0 + y1) / 2.0], side, 0.0, size))
+    }
+
+    /// The crop of `side` image pixels centred at `centre`, its axes turned by `angle`.
+    pub fn centred(centre: [f64; 2], side: f64, angle: f64, size: usize) -> Self {
+        let scale = side / size as f64;
+        let half = size as f64 / 2.0;
+        let (c, s) = (angle.cos(), angle.sin());
+        Self {
+            origin: [
+                centre[0] - (c * half - s * half) * scale,
+                centre[1] - (s * half + c * half) * scale,
+            ],
+            scale,
+            angle,
+        }
+    }
+
+    /// Image coordinates of crop coordinates.
+    pub fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
+        let (c, s) = (self.angle.cos(), self.angle.sin());
+        [
+            self.origin[0] + (c * p[0] - s * p[1]) * self.scale,
+            self.origin[1] + (s * p[0] + c * p[1]) * self.scale,
+        ]
+    }
+
+    /// Crop coordinates of image coordinates.
+    pub fn to_crop(&self, q: [f64; 2]) -> [f64; 2] {
+        let (c, s) = (self.angle.cos(), self.angle.sin());
+        let (dx, dy) = (
+            (q[0] - self.origin[0]) / self.scale,
+            (q[1] - self.origin[1]) / self.scale,
+        );
+        [c * dx + s * dy, -s * dx + c * dy]
+    }
+
+    /// The crop's RGB values (0..1, black outside the image), `size x size`, row after row,
+    /// each crop pixel the mean of up to 4x4 bilinear samples (no aliasing when shrinking).
+    pub fn sample(&self, image: RgbView<'_>, size: usize, mirror: bool) -> Vec<[f64; 3]> {
+        let taps = (self.scale.ceil() as usize).clamp(1, 4);
+        let mut out = vec![[0.0; 3]; size * size];
+        for b in 0..size {
+            for a in 0..size {
+                let column = if mirror { size - 1 - a } else { a };
+                let mut sum = [0.0; 3];
+                for tb in 0..taps {
+                    for ta in 0..taps {
+                        let p = [
+                            column as f64 + (ta as f64 + 0.5) / taps as f64,
+                            b as f64 + (tb as f64 + 0.5) / taps as f64,
+                        ];
+                        let q = self.to_image(p);
+                        let rgb = bilinear_rgb(image.data, image.width, image.height, q[0] - 0.5, q[1] - 0.5);
+                        for c in 0..3 {
+                            sum[c] += rgb[c];
+                        }
+                    }
+                }
+                let n = (taps * taps) as f64;
+                out[b * size + a] = [sum[0] / n, sum[1] / n, sum[2] / n];
+            }
+        }
+        out
+    }
+}
+
+/// Channel planes of crop values, normalised as the network's input.
+pub(crate) fn crop_planes(rgb: &[[f64; 3]], out: &mut Vec<f32>) {
+    for c in 0..3 {
+        out.extend(rgb.iter().map(|px| (px[c] as f32 - INPUT_MEAN) * INPUT_SCALE));
+    }
+}
+
+/// How training crops are varied: where a box from the first stage may fall, and how the
+/// instrument may look.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CropAugment {
+    /// Standard deviation of the crop centre's shift, as a fraction of the crop side.
+    pub shift: f64,
+    /// Standard deviation of the log of the crop side's scale.
+    pub log_scale: f64,
+    /// Largest turn of the crop, degrees (uniform in +-).
+    pub rotation_deg: f64,
+    /// Probability of a mirrored crop.
+    pub flip: f64,
+    /// Brightness range and per-channel gain spread.
+    pub brightness: (f64, f64),
+    pub channel_gain: f64,
+    /// Largest sensor-noise standard deviation (0..1 scale).
+    pub noise: f64,
+}
+
+impl CropAugment {
+    /// What training uses.
+    pub fn training() -> Self {
+        Self {
+            shift: 0.06,
+            log_scale: 0.12,
+            rotation_deg: 45.0,
+            flip: 0.5,
+            brightness: (0.6, 1.3),
+            channel_gain: 0.1,
+            noise: 0.03,
+        }
+    }
+
+    /// The crop exactly as inference takes it.
+    pub fn none() -> Self {
+        Self {
+            shift: 0.0,
+            log_scale: 0.0,
+            rotation_deg: 0.0,
+            flip: 0.0,
+            brightness: (1.0, 1.0),
+            channel_gain: 0.0,
+            noise: 0.0,
+        }
+    }
+}
+
+/// One training crop: input planes, keypoint targets in crop pixels with a mask of those that
+/// count (labelled and inside the crop), and the instrument class (0-based among instruments).
+pub struct CropExample {
+    pub input: Vec<f32>,
+    /// `[KEYPOINT_COUNT][cells]`: where each keypoint is, as a distribution over the map's
+    /// cells (a normalised Gaussian of one cell around it; zeros when it does not count).
+    pub maps: Vec<f32>,
+    pub targets: [[f32; 2]; KEYPOINT_COUNT],
+    pub mask: [f32; KEYPOINT_COUNT],
+    pub class: usize,
+}
+
+/// The training crop of instrument `index` of `sample`.
+pub fn crop_example(
+    sample: &Sample,
+    index: usize,
+    config: &InstrumentConfig,
+    options: &CropAugment,
+    rng: &mut impl Rng,
+) -> CropExample {
+    let size = config.crop_size;
+    let truth = &sample.instruments[index];
+    // Half the crops as the first look takes them (around the box), half as the second
+    // (around the keypoints).
+    let span = Crop::around_keypoints(&truth.keypoints, size).filter(|_| rng.random::<f64>() < 0.5);
+    let base = span.unwrap_or_else(|| Crop::around(truth.bbox, size));
+    let side = base.scale * size as f64;
+    let base_centre = base.to_image([size as f64 / 2.0; 2]);
+    let gauss = |rng: &mut dyn rand::RngCore, s: f64| {
+        if s > 0.0 {
+            Normal::new(0.0, s).expect("finite").sample(rng)
+        } else {
+            0.0
+        }
+    };
+    let centre = [
+        base_centre[0] + gauss(rng, options.shift) * side,
+        base_centre[1] + gauss(rng, options.shift) * side,
+    ];
+    let angle = if options.rotation_deg > 0.0 {
+        rng.random_range(-options.rotation_deg..options.rotation_deg)
+            .to_radians()
+    } else {
+        0.0
+    };
+    let crop = Crop::centred(centre, side * gauss(rng, options.log_scale).exp(), angle, size);
+    let mirror = rng.random::<f64>() < options.flip;
+    let view = RgbView {
+        width: sample.full_size[0],
+        height: sample.full_size[1],
+        data: &sample.full_rgb,
+    };
+    let mut rgb = crop.sample(view, size, mirror);
+    let (lo, hi) = options.brightness;
+    let brightness = if hi > lo { rng.random_range(lo..hi) } else { lo };
+    let gains: [f64; 3] = std::array::from_fn(|_| {
+        let g = options.channel_gain;
+        brightness * (1.0 + if g > 0.0 { rng.random_range(-g..g) } else { 0.0 })
+    });
+    let colour = colour_matrix(gains, 1.0, 0.0);
+    let noise = rng.random::<f64>() * options.noise;
+    for px in &mut rgb {
+        let v = mul3(&colour, *px);
+        *px = std::array::from_fn(|c| (v[c] + gauss(rng, noise)).clamp(0.0, 1.0));
+    }
+    let mut input = Vec::with_capacity(3 * size * size);
+    crop_planes(&rgb, &mut input);
+
+    let mut keypoints = truth.keypoints;
+    if mirror && super::jaws_are_named_by_side(truth.class) {
+        keypoints.swap(0, 1);
+    }
+    let mut targets = [[0f32; 2]; KEYPOINT_COUNT];
+    let mut mask = [0f32; KEYPOINT_COUNT];
+    for (k, kp) in keypoints.iter().enumerate() {
+        let mut p = crop.to_crop([kp.x, kp.y]);
+        if mirror {
+            p[0] = size as f64 - p[0];
+        }
+        let inside = (0.0..size as f64).contains(&p[0]) && (0.0..size as f64).contains(&p[1]);
+        if kp.v > 0.0 && inside {
+            targets[k] = [p[0] as f32, p[1] as f32];
+            mask[k] = 1.0;
+        }
+    }
+    let m = config.map_size();
+    let mut maps = vec![0f32; KEYPOINT_COUNT * m * m];
+    for k in 0..KEYPOINT_COUNT {
+        if mask[k] == 0.0 {
+            continue;
+        }
+        let (ci, cj) = (
+            targets[k][0] as f64 / CELL_PX as f64 - 0.5,
+            targets[k][1] as f64 / CELL_PX as f64 - 0.5,
+        );
+        let map = &mut maps[k * m * m..(k + 1) * m * m];
+        let mut sum = 0.0;
+        for (c, v) in map.iter_mut().enumerate() {
+            let d2 = ((c % m) as f64 - ci).powi(2) + ((c / m) as f64 - cj).powi(2);
+            let g = if d2 < 16.0 { (-d2 / 2.0).exp() } else { 0.0 };
+            *v = g as f32;
+            sum += g;
+        }
+        for v in map.iter_mut() {
+            *v /= sum as f32;
+        }
+    }
+    CropExample {
+        input,
+        maps,
+        targets,
+        mask,
+        class: truth.class - FIRST_INSTRUMENT_CLASS,
+    }
+}
+
+/// Class and keypoints of one instrument, from the instrument network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InstrumentReading {
+    /// Class index into [`super::CLASS_NAMES`].
+    pub class: usize,
+    /// Softmax probability of that class.
+    pub probability: f64,
+    /// Image coordinates; `v` is the keypoint's spatial probability within one cell of it.
+    pub keypoints: [Keypoint; KEYPOINT_COUNT],
+}
+
+/// Reads every instrument of `boxes` in `image` in two looks: a crop around its box, then a
+/// crop around the keypoints the first look found (where the end effector, small in a box
+/// that holds a whole shaft, fills the crop); the second look's class and keypoints are kept.
+pub fn read_instruments(
+    net: &InstrumentNet,
+    image: RgbView<'_>,
+    boxes: &[[f64; 4]],
+    device: &Device,
+) -> Vec<InstrumentReading> {
+    let size = net.crop_size;
+    let first: Vec<Crop> = boxes.iter().map(|&b| Crop::around(b, size)).collect();
+    let coarse = look(net, image, &first, device);
+    let second: Vec<Crop> = coarse
+        .iter()
+        .zip(&first)
+        .map(|(r, &crop)| Crop::around_keypoints(&r.keypoints, size).unwrap_or(crop))
+        .collect();
+    look(net, image, &second, device)
+}
+
+/// Runs the instrument network on `crops` of `image` (one batch).
+fn look(net: &InstrumentNet, image: RgbView<'_>, crops: &[Crop], device: &Device) -> Vec<InstrumentReading> {
+    if crops.is_empty() {
+        return Vec::new();
+    }
+    let size = net.crop_size;
+    let n = crops.len();
+    let mut input = Vec::with_capacity(n * 3 * size * size);
+    for crop in crops {
+        crop_planes(&crop.sample(image, size, false), &mut input);
+    }
+    let x = Tensor::<4>::from_data(TensorData::new(input, [n, 3, size, size]), device);
+    let out = net.forward(x);
+    let probabilities = out
+        .log_probabilities
+        .exp()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    let logits = out
+        .class_logits
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    let m = size / CELL_PX;
+    let cells = m * m;
+    (0..n)
+        .map(|i| {
+            let z = &logits[i * INSTRUMENT_CLASSES..(i + 1) * INSTRUMENT_CLASSES];
+            let max = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f64> = z.iter().map(|&v| ((v - max) as f64).exp()).collect();
+            let sum: f64 = e.iter().sum();
+            let best = (0..INSTRUMENT_CLASSES)
+                .max_by(|&a, &b| e[a].total_cmp(&e[b]))
+                .expect("classes");
+            let keypoints = std::array::from_fn(|k| {
+                let map = &probabilities[(i * KEYPOINT_COUNT + k) * cells..][..cells];
+                let (p, mass) = local_peak(map, m);
+                let q = crops[i].to_image(p);
+                Keypoint {
+                    x: q[0],
+                    y: q[1],
+                    v: mass.clamp(0.0, 1.0),
+                }
+            });
+            InstrumentReading {
+                class: FIRST_INSTRUMENT_CLASS + best,
+                probability: e[best] / sum,
+                keypoints,
+            }
+        })
+        .collect()
+}
+
+/// The keypoint of one spatial distribution (`m x m` cells): the probability-weighted mean
+/// of the cells within two of its most probable cell (a soft-argmax that a second, weaker mode
+/// elsewhere cannot pull away), in crop pixels, and the probability mass it rests on.
+fn local_peak(map: &[f32], m: usize) -> ([f64; 2], f64) {
+    let best = (0..map.len()).max_by(|&a, &b| map[a].total_cmp(&map[b])).unwrap_or(0);
+    let (bi, bj) = ((best % m) as i64, (best / m) as i64);
+    let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
+    for j in (bj - 2).max(0)..=(bj + 2).min(m as i64 - 1) {
+        for i in (bi - 2).max(0)..=(bi + 2).min(m as i64 - 1) {
+            let p = map[j as usize * m + i as usize] as f64;
+            sx += p * i as f64;
+            sy += p * j as f64;
+            sw += p;
+        }
+    }
+    let (ci, cj) = if sw > 0.0 {
+        (sx / sw, sy / sw)
+    } else {
+        (bi as f64, bj as f64)
+    };
+    let cell = CELL_PX as f64;
+    ([(ci + 0.5) * cell, (cj + 0.5) * cell], sw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn crop_coordinates_round_trip_and_cover_the_box_with_a_margin() {
+        let crop = Crop::around([100.0, 50.0, 200.0, 100.0], 96);
+        assert!((crop.scale - 200.0 * CROP_MARGIN / 96.0).abs() < 1e-12);
+        let centre = crop.to_image([48.0, 48.0]);
+        assert!((centre[0] - 200.0).abs() < 1e-9 && (centre[1] - 100.0).abs() < 1e-9);
+        let p = [123.4, 77.7];
+        let back = crop.to_image(crop.to_crop(p));
+        assert!((back[0] - p[0]).abs() < 1e-9 && (back[1] - p[1]).abs() < 1e-9);
+        let corner = crop.to_crop([100.0, 50.0]);
+        assert!(corner[0] > 0.0 && corner[1] > 0.0);
+        // Turned a quarter: the crop's x axis runs down the image, about the same centre.
+        let turned = Crop::centred([200.0, 100.0], 96.0, std::f64::consts::FRAC_PI_2, 96);
+        let c = turned.to_image([48.0, 48.0]);
+        assert!((c[0] - 200.0).abs() < 1e-9 && (c[1] - 100.0).abs() < 1e-9);
+        let right = turned.to_image([58.0, 48.0]);
+        assert!((right[0] - 200.0).abs() < 1e-9 && (right[1] - 110.0).abs() < 1e-9);
+        let back = turned.to_crop(turned.to_image(p));
+        assert!((back[0] - p[0]).abs() < 1e-9 && (back[1] - p[1]).abs() < 1e-9);
+    }
+
+    fn sample_with_a_hook() -> Sample {
+        let kp = |x, y, v| Keypoint { x, y, v };
+        Sample {
+            image_id: 1,
+            full_size: [640, 512],
+            rgb: vec![0; 320 * 256 * 3],
+            full_rgb: (0..640 * 512 * 3).map(|i| (i % 241) as u8).collect(),
+            classes: vec![0; 640 * 512],
+            instruments: vec![super::super::sample::InstrumentTruth {
+                class: 7,
+                bbox: [200.0, 100.0, 120.0, 80.0],
+                keypoints: [
+                    kp(210.0, 110.0, 2.0),
+                    kp(215.0, 112.0, 1.0),
+                    kp(230.0, 120.0, 2.0),
+                    kp(0.0, 0.0, 0.0),
+                    kp(600.0, 500.0, 2.0), // far outside the crop
+                ],
+            }],
+        }
+    }
+
+    #[test]
+    fn a_training_crop_has_its_keypoints_where_the_crop_puts_them() {
+        let config = InstrumentConfig::default();
+        let sample = sample_with_a_hook();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // Unvaried crops (as inference takes them) are box crops or span crops.
+        let (mut boxes, mut spans) = (0, 0);
+        for _ in 0..20 {
+            let ex = crop_example(&sample, 0, &config, &CropAugment::none(), &mut rng);
+            assert_eq!(ex.class, 2, "PCH is the third instrument class");
+            let kps = &sample.instruments[0].keypoints;
+            let box_crop = Crop::around(sample.instruments[0].bbox, 96);
+            let crop = if (ex.targets[0][0] as f64 - box_crop.to_crop([210.0, 110.0])[0]).abs() < 1e-3 {
+                boxes += 1;
+                // Unlabelled keypoints and those outside the crop do not count.
+                assert_eq!(ex.mask, [1.0, 1.0, 1.0, 0.0, 0.0]);
+                box_crop
+            } else {
+                spans += 1;
+                // The span holds every labelled keypoint.
+                assert_eq!(ex.mask, [1.0, 1.0, 1.0, 0.0, 1.0]);
+                Crop::around_keypoints(kps, 96).unwrap()
+            };
+            let m = config.map_size();
+            for (k, kp) in kps.iter().enumerate().take(3) {
+                let p = crop.to_crop([kp.x, kp.y]);
+                assert!((ex.targets[k][0] as f64 - p[0]).abs() < 1e-3 && (ex.targets[k][1] as f64 - p[1]).abs() < 1e-3);
+                // The target distribution sums to one and peaks at the keypoint's cell.
+                let map = &ex.maps[k * m * m..(k + 1) * m * m];
+                assert!((map.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+                let (peak, _) = local_peak(map, m);
+                assert!(
+                    (peak[0] - p[0]).abs() < 1.0 && (peak[1] - p[1]).abs() < 1.0,
+                    "{peak:?} vs {p:?}"
+                );
+            }
+            assert!(ex.maps[3 * m * m..4 * m * m].iter().all(|&v| v == 0.0));
+        }
+        assert!(
+            boxes > 0 && spans > 0,
+            "both looks are trained ({boxes} box, {spans} span crops)"
+        );
+    }
+
+    #[test]
+    fn the_local_peak_is_the_mean_near_the_mode_not_of_the_whole_map() {
+        let m = 8;
+        let mut map = vec![0f32; m * m];
+        map[2 * m + 2] = 0.3;
+        map[2 * m + 3] = 0.3;
+        map[7 * m + 7] = 0.2; // a weaker mode far away
+        map[m + 2] = 0.2;
+        let (p, mass) = local_peak(&map, m);
+        let cell = CELL_PX as f64;
+        assert!((p[0] - (2.0 + 0.3 / 0.8 + 0.5) * cell).abs() < 1e-6, "{p:?}");
+        assert!((p[1] - (2.0 - 0.2 / 0.8 + 0.5) * cell).abs() < 1e-6, "{p:?}");
+        assert!((mass - 0.8).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_crop_samples_the_image_where_it_says() {
+        // A 40x30 image, white in one pixel block; a crop of scale 1 reads it back in place.
+        let (w, h) = (40, 30);
+        let mut data = vec![0u8; w * h * 3];
+        for y in 10..14 {
+            for x in 20..24 {
+                data[(y * w + x) * 3..][..3].copy_from_slice(&[255, 255, 255]);
+            }
+        }
+        let image = RgbView::new(w, h, &data).unwrap();
+        let crop = Crop {
+            origin: [16.0, 8.0],
+            scale: 1.0,
+            angle: 0.0,
+        };
+        let rgb = crop.sample(image, 16, false);
+        assert!((rgb[3 * 16 + 5][0] - 1.0).abs() < 1e-9); // image (21, 11)
+        assert_eq!(rgb[0][0], 0.0);
+        let mirrored = crop.sample(image, 16, true);
+        assert_eq!(mirrored[3 * 16 + 10], rgb[3 * 16 + 5]);
+        // Outside the image is black.
+        let outside = Crop {
+            origin: [-100.0, -100.0],
+            scale: 1.0,
+            angle: 0.0,
+        };
+        assert!(outside.sample(image, 16, false).iter().all(|p| *p == [0.0; 3]));
+    }
+}
