@@ -9,7 +9,8 @@ use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use perception::model::instruments::{CropAugment, InstrumentConfig};
 use perception::model::sample::load_dataset;
 use perception::model::train::{
-    seeded_net, train, train_instruments, validate, InstrumentTrainOptions, TrainOptions, ValidationSet,
+    relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, TrainOptions,
+    ValidationSet,
 };
 use perception::model::{weights, NetConfig};
 
@@ -275,5 +276,13 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
         assert!(*ap >= 0.8, "{name}: segm AP {ap:.3}");
     }
     assert!(bbox.stats[0].value >= 0.4, "box AP {:.3}", bbox.stats[0].value);
+    // The instrument stage: keypoints within a fraction of the instrument's size (median 10%
+    // on the validation set; the whole-image network's votes alone were 56-66% off).
+    let keypoint_error = relative_keypoint_error(&gt, &dt);
+    eprintln!(
+        "median keypoint error {:.1}% of the instrument's size",
+        keypoint_error * 100.0
+    );
+    assert!(keypoint_error < 0.3, "median keypoint error {keypoint_error:.3}");
     std::fs::remove_dir_all(&dir).ok();
 }

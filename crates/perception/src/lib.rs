@@ -10,13 +10,15 @@
 //! channels, 0.13 M parameters, 320x256 input) outputs per-pixel class logits (nothing, four
 //! tissues, three instruments) and, per instrument keypoint, a nearness logit and an offset, at
 //! a quarter of the image's resolution; decoding ([`model::infer`]) upsamples the classes
-//! bilinearly, makes one instance per tissue and one per connected instrument region, and finds
-//! each keypoint from the votes of the cells near it. It is trained from scratch with burn
-//! ([`model::train`]); inference runs on plain folded convolutions ([`model::fast`]) that give
-//! burn's numbers to 1e-4. A default model trained on simulator data of both scenes is built
-//! into the crate ([`model::shipped_model`]); see [`model`] for how it was made and the README
-//! for how it scores (tissue masks meet their target; instrument classes and keypoints do not
-//! yet).
+//! bilinearly, drops stray tissue fragments, makes one instance per tissue and one per
+//! connected instrument region. A second network, the instrument stage
+//! ([`model::instruments`], 0.15 M parameters), then reads each instrument's class and five
+//! keypoints from crops of the full-resolution image (without it, keypoints come from the
+//! first network's votes). Both are trained from scratch with burn ([`model::train`]); the
+//! first runs on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4.
+//! A default model trained on simulator data of both scenes is built into the crate
+//! ([`model::shipped_model`]); see [`model`] for how it was made and the README for how it
+//! scores (tissue masks meet their target; instrument classes and keypoints do not yet).
 //!
 //! Conventions: pixel coordinates as COCO (x right, y down, pixel `(0, 0)` covers
 //! `[0, 1) x [0, 1)`, boxes `[x, y, w, h]`); masks column-major as pycocotools; one error type,

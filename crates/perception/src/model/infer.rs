@@ -5,12 +5,17 @@
 //! - classes: the class logits are bilinearly upsampled to full resolution and the largest
 //!   taken (where the four surrounding cells agree that is exact without interpolating, since a
 //!   convex mix of vectors sharing their largest entry keeps it);
-//! - tissues: one instance per tissue class with enough pixels, scored by its mean probability;
+//! - tissues: groups of cells much smaller than their tissue's largest group (or than the
+//!   smallest instance) take their second class, then one instance per tissue class with
+//!   enough pixels, scored by its mean probability;
 //! - instruments: connected groups of instrument cells, classed by their summed probabilities,
 //!   boxed at full resolution; around a group, every cell the network calls near a keypoint
 //!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
 //!   close to their median (short offsets count more: they are the precise ones). Hidden
-//!   keypoints (a hook tip under tissue) get votes from the tissue cells around them.
+//!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
+//! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
+//!   class, score and keypoints by what the stage reads from crops of the image
+//!   ([`super::instruments::read_instruments`]).
 
 use std::time::Instant;
 
@@ -74,8 +79,9 @@ impl TissueMasks {
     }
 }
 
-/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the mean
-/// nearness probability of the votes that agree on the keypoint).
+/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the
+/// instrument stage's spatial probability around the keypoint, or without a stage the mean
+/// nearness probability of the votes that agree on it).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentKeypoints {
     pub class: usize,

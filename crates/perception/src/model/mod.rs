@@ -21,20 +21,23 @@
 //! --release -p dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
-//! [`SHIPPED_MODEL`] (`models/default.safetensors`, 511 KB) was made with these commands, in
-//! 24 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is seeded, and
-//! reproduces the model up to the last-bit rounding differences of burn's multi-threaded sums,
-//! which grow a little over a run):
+//! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
+//! commands, in 24 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is
+//! seeded, and reproduces the model up to the last-bit rounding differences of burn's
+//! multi-threaded sums, which grow a little over a run):
 //!
 //! ```text
 //! dissect sim dataset --scene both --count 800 --seed 1000 --out train
 //! dissect sim dataset --scene both --count 100 --seed 2000 --out val
-//! dissect vision train --data train --val val --out default.safetensors --epochs 12 --seed 1
+//! dissect vision train --data train --val val --out default.safetensors --epochs 12 --instrument-epochs 60 --seed 1
 //! ```
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
-//! eval`) are given in the README's results table.
+//! eval`) are given in the README's results table: the tissues meet their targets; the
+//! instrument stage brought the keypoints from a box's width off to a few percent of the
+//! instrument's size (hidden tips: a fifth), short of what keypoint AP at OKS sigma 0.025
+//! asks, and it still calls most forceps PCH.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint

@@ -731,8 +731,9 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
     })
 }
 
-/// See [`Validation::keypoint_error`].
-fn relative_keypoint_error(gt: &CocoDataset, detections: &[crate::coco::Detection]) -> f64 {
+/// The median keypoint error of `detections` against `gt`, over each instrument's size (see
+/// [`Validation::keypoint_error`]).
+pub fn relative_keypoint_error(gt: &CocoDataset, detections: &[crate::coco::Detection]) -> f64 {
     let iou = |a: &[f64; 4], b: &[f64; 4]| {
         let ix = ((a[0] + a[2]).min(b[0] + b[2]) - a[0].max(b[0])).max(0.0);
         let iy = ((a[1] + a[3]).min(b[1] + b[3]) - a[1].max(b[1])).max(0.0);
