@@ -270,19 +270,19 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
         segm.stats[0].value, bbox.stats[0].value
     );
     // A CI-sized floor under what the model scores on 200 fresh images (tissue segm AP
-    // 0.94-1.00): every tissue present is segmented.
+    // 0.95-1.00): every tissue present is segmented.
     assert_eq!(tissue_ap.len(), 4, "both scenes drawn");
     for (name, ap) in &tissue_ap {
         assert!(*ap >= 0.8, "{name}: segm AP {ap:.3}");
     }
     assert!(bbox.stats[0].value >= 0.4, "box AP {:.3}", bbox.stats[0].value);
-    // The instrument stage: keypoints within a fraction of the instrument's size (median 10%
-    // on the validation set; the whole-image network's votes alone were 56-66% off).
+    // The instrument stage: keypoints within a fraction of the instrument's size (median 7%
+    // on the validation set, 8% here; the whole-image network's votes alone were 56-75% off).
     let keypoint_error = relative_keypoint_error(&gt, &dt);
     eprintln!(
         "median keypoint error {:.1}% of the instrument's size",
         keypoint_error * 100.0
     );
-    assert!(keypoint_error < 0.3, "median keypoint error {keypoint_error:.3}");
+    assert!(keypoint_error < 0.2, "median keypoint error {keypoint_error:.3}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -905,5 +905,26 @@ fn vision_train_then_predict_through_files() {
         "{}",
         stderr(&o)
     );
+    // Nothing to train, or a whole-image network to keep without a model to keep it from.
+    let bare = |extra: &[&str]| {
+        let mut args = vec![
+            "vision",
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        dissect(&args)
+    };
+    let o = bare(&["--epochs", "0", "--instrument-epochs", "0"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("nothing to train"),
+        "{}",
+        stderr(&o)
+    );
+    let o = bare(&["--epochs", "0"]);
+    assert!(!o.status.success() && stderr(&o).contains("--init"), "{}", stderr(&o));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -11,8 +11,12 @@ use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::instrument::{Instrument, InstrumentKind};
+use crate::instrument::{Instrument, InstrumentKind, PartMaterial};
 use crate::scene::Scene;
+
+/// How far above the tissue a randomly placed end effector is at least (it may touch, not
+/// go in).
+const END_EFFECTOR_CLEARANCE_M: f64 = 0.0005;
 
 /// The left rectified camera in the ECM's tip frame E.
 pub fn g_ec(baseline_m: f64) -> Pose {
@@ -158,7 +162,22 @@ impl Setup {
             let spin = so3_exp(&(shaft_w * rng.random_range(-3.1..3.1)));
             let r_wb = spin * rotation_between(&shaft_b, &shaft_w);
             let tip_b = model.clone().with_tip_offset(Pose::identity()).fk(&q).translation;
-            let g_wb = Pose::new(r_wb, target - r_wb * tip_b);
+            let mut g_wb = Pose::new(r_wb, target - r_wb * tip_b);
+            // The wrist is aimed a few millimetres above the tissue, but jaws or a hook
+            // pointing down from there would go into it, which no real instrument does (and
+            // no image can show): lift the arm until the end effector clears the surface.
+            if let Some(instrument) = Instrument::from_arm(kind, &model, &q, &g_wb, jaw) {
+                let clearance = instrument
+                    .parts
+                    .iter()
+                    .filter(|part| part.material == PartMaterial::Metal)
+                    .flat_map(|part| [(part.a, part.radius_m), (part.b, part.radius_m)])
+                    .map(|(p, r)| p.z - r - scene.shape.height(p.x, p.y))
+                    .fold(f64::INFINITY, f64::min);
+                if clearance < END_EFFECTOR_CLEARANCE_M {
+                    g_wb.translation.z += END_EFFECTOR_CLEARANCE_M - clearance;
+                }
+            }
             (
                 kind,
                 PlacedArm {

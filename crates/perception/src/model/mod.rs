@@ -16,13 +16,13 @@
 //! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
 //! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
 //! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs on
-//! burn's forward pass (two batches of 96x96 crops per frame, about 10 ms for one or two
+//! burn's forward pass (two batches of 96x96 crops per frame, about 11 ms for one or two
 //! instruments); one training step of 24 crops takes about 0.25 s. Figures: `cargo run
 //! --release -p dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
-//! commands, in 24 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is
+//! commands, in 22 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is
 //! seeded, and reproduces the model up to the last-bit rounding differences of burn's
 //! multi-threaded sums, which grow a little over a run):
 //!
@@ -35,9 +35,9 @@
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; the
-//! instrument stage brought the keypoints from a box's width off to a few percent of the
-//! instrument's size (hidden tips: a fifth), short of what keypoint AP at OKS sigma 0.025
-//! asks, and it still calls most forceps PCH.
+//! instrument stage brought the keypoints from a box's width off to 3-13% of the instrument's
+//! size, short of the 1-3% that keypoint AP at OKS sigma 0.025 asks, and it still calls many
+//! forceps PCH.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint
