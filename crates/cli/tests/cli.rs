@@ -751,7 +751,8 @@ fn vision_train_then_predict_through_files() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let model = dir.join("model.safetensors");
-    let train = |extra: &[&str]| {
+    // `vision train` on the dataset, writing `model`, with `extra` arguments.
+    let bare = |extra: &[&str]| {
         let mut args = vec![
             "vision",
             "train",
@@ -759,6 +760,12 @@ fn vision_train_then_predict_through_files() {
             data.to_str().unwrap(),
             "--out",
             model.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        dissect(&args)
+    };
+    let train = |extra: &[&str]| {
+        let mut args = vec![
             "--epochs",
             "2",
             "--batch",
@@ -770,7 +777,7 @@ fn vision_train_then_predict_through_files() {
             "--json",
         ];
         args.extend_from_slice(extra);
-        dissect(&args)
+        bare(&args)
     };
     let o = train(&["--resume"]);
     assert!(
@@ -906,18 +913,6 @@ fn vision_train_then_predict_through_files() {
         stderr(&o)
     );
     // Nothing to train, or a whole-image network to keep without a model to keep it from.
-    let bare = |extra: &[&str]| {
-        let mut args = vec![
-            "vision",
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            model.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        dissect(&args)
-    };
     let o = bare(&["--epochs", "0", "--instrument-epochs", "0"]);
     assert!(
         !o.status.success() && stderr(&o).contains("nothing to train"),
