@@ -221,10 +221,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                     summary.images,
                     summary.detections,
                     out.display(),
-                    summary.mean_times.prepare_ms
-                        + summary.mean_times.network_ms
-                        + summary.mean_times.decode_ms
-                        + summary.mean_times.instruments_ms,
+                    summary.mean_times.total_ms(),
                     summary.mean_times.prepare_ms,
                     summary.mean_times.network_ms,
                     summary.mean_times.decode_ms,

@@ -48,6 +48,15 @@ fn a_good_dataset_gives_classes_and_keypoints() {
         "full resolution kept for the instrument stage"
     );
     std::fs::remove_dir_all(dir).ok();
+
+    // Without a box the instrument's box comes from its mask.
+    let unboxed = r#"[{"id": 2, "image_id": 1, "category_id": 7, "area": 200,
+                       "segmentation": [[12,11,30,11,30,20,12,20]],
+                       "keypoints": [12,12,2, 14,12,2, 20,15,1, 25,15,2, 0,0,0], "num_keypoints": 4}]"#;
+    let dir = dataset("unboxed", unboxed, CATEGORIES, IMAGES);
+    let (_, samples) = load_dataset(&dir, [32, 16]).unwrap();
+    assert_eq!(samples[0].instruments[0].bbox, [12.0, 11.0, 18.0, 9.0]);
+    std::fs::remove_dir_all(dir).ok();
 }
 
 #[test]

@@ -106,6 +106,13 @@ pub struct StageTimes {
     pub instruments_ms: f64,
 }
 
+impl StageTimes {
+    /// All stages together.
+    pub fn total_ms(&self) -> f64 {
+        self.prepare_ms + self.network_ms + self.decode_ms + self.instruments_ms
+    }
+}
+
 /// Everything the model says about one image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Prediction {
@@ -194,9 +201,11 @@ impl Predictor {
         let (raw, mut times) = self.raw_output_of_input(small);
         let start = Instant::now();
         let [ow, oh] = self.config.output_size();
-        let (masks, mut instruments) = decode(&raw, ow, oh, image.width, image.height, &self.options);
+        let stage = self.net.instruments.as_ref();
+        let (masks, mut instruments) =
+            decode_with(&raw, ow, oh, image.width, image.height, &self.options, stage.is_none());
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        if let Some(stage) = &self.net.instruments {
+        if let Some(stage) = stage {
             let start = Instant::now();
             let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
             let readings = read_instruments(stage, image, &boxes, &self.device);
@@ -235,6 +244,20 @@ pub fn decode(
     width: usize,
     height: usize,
     options: &InferOptions,
+) -> (TissueMasks, Vec<InstrumentKeypoints>) {
+    decode_with(raw, ow, oh, width, height, options, true)
+}
+
+/// [`decode`]; without `votes` the instruments' keypoints are left at zero (an instrument
+/// stage reads them instead, so counting the votes would be work thrown away).
+fn decode_with(
+    raw: &[f32],
+    ow: usize,
+    oh: usize,
+    width: usize,
+    height: usize,
+    options: &InferOptions,
+    votes: bool,
 ) -> (TissueMasks, Vec<InstrumentKeypoints>) {
     let cells = ow * oh;
     let logits = |c: usize, i: usize| raw[c * cells + i];
@@ -354,6 +377,9 @@ pub fn decode(
             (j1 + margin).min(oh - 1),
         ];
         let keypoints = std::array::from_fn(|k| {
+            if !votes {
+                return Keypoint { x: 0.0, y: 0.0, v: 0.0 };
+            }
             let plane = |p: usize| &raw[p * cells..(p + 1) * cells];
             let (cx, cy, confidence) = vote(
                 plane(NEAR_PLANE + k),

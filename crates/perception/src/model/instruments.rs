@@ -245,7 +245,12 @@ impl Crop {
 
     /// Image coordinates of crop coordinates.
     pub fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
-        let (c, s) = (self.angle.cos(), self.angle.sin());
+        self.to_image_turned(self.angle.sin_cos(), p)
+    }
+
+    /// [`Crop::to_image`] with the turn's `(sin, cos)` given (computed once per crop, not per
+    /// sample, where many points are mapped).
+    fn to_image_turned(self, (s, c): (f64, f64), p: [f64; 2]) -> [f64; 2] {
         [
             self.origin[0] + (c * p[0] - s * p[1]) * self.scale,
             self.origin[1] + (s * p[0] + c * p[1]) * self.scale,
@@ -266,6 +271,7 @@ impl Crop {
     /// each crop pixel the mean of up to 4x4 bilinear samples (no aliasing when shrinking).
     pub fn sample(&self, image: RgbView<'_>, size: usize, mirror: bool) -> Vec<[f64; 3]> {
         let taps = (self.scale.ceil() as usize).clamp(1, 4);
+        let turn = self.angle.sin_cos();
         let mut out = vec![[0.0; 3]; size * size];
         for b in 0..size {
             for a in 0..size {
@@ -277,7 +283,7 @@ impl Crop {
                             column as f64 + (ta as f64 + 0.5) / taps as f64,
                             b as f64 + (tb as f64 + 0.5) / taps as f64,
                         ];
-                        let q = self.to_image(p);
+                        let q = self.to_image_turned(turn, p);
                         let rgb = bilinear_rgb(image.data, image.width, image.height, q[0] - 0.5, q[1] - 0.5);
                         for c in 0..3 {
                             sum[c] += rgb[c];
@@ -393,12 +399,7 @@ pub fn crop_example(
     };
     let crop = Crop::centred(centre, side * gauss(rng, options.log_scale).exp(), angle, size);
     let mirror = rng.random::<f64>() < options.flip;
-    let view = RgbView {
-        width: sample.full_size[0],
-        height: sample.full_size[1],
-        data: &sample.full_rgb,
-    };
-    let mut rgb = crop.sample(view, size, mirror);
+    let mut rgb = crop.sample(sample.image(), size, mirror);
     let (lo, hi) = options.brightness;
     let brightness = if hi > lo { rng.random_range(lo..hi) } else { lo };
     let gains: [f64; 3] = std::array::from_fn(|_| {
@@ -663,6 +664,51 @@ mod tests {
             boxes > 0 && spans > 0,
             "both looks are trained ({boxes} box, {spans} span crops)"
         );
+    }
+
+    #[test]
+    fn a_mirrored_crop_mirrors_the_keypoints_and_swaps_the_forceps_jaw_tips() {
+        let config = InstrumentConfig::default();
+        let mut sample = sample_with_a_hook();
+        let mirrored = CropAugment {
+            flip: 1.0,
+            ..CropAugment::none()
+        };
+        for (class, swapped) in [(7, false), (5, true)] {
+            sample.instruments[0].class = class;
+            let kps = sample.instruments[0].keypoints;
+            let box_crop = Crop::around(sample.instruments[0].bbox, 96);
+            let span_crop = Crop::around_keypoints(&kps, 96).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            for _ in 0..10 {
+                let ex = crop_example(&sample, 0, &config, &mirrored, &mut rng);
+                // Where keypoint `k` of the image lands in a mirrored crop.
+                let at = |crop: &Crop, k: usize| {
+                    let p = crop.to_crop([kps[k].x, kps[k].y]);
+                    [96.0 - p[0], p[1]]
+                };
+                let crop = [box_crop, span_crop]
+                    .into_iter()
+                    .find(|c| (ex.targets[2][0] as f64 - at(c, 2)[0]).abs() < 1e-3)
+                    .expect("a box or a span crop");
+                let (left, right) = if swapped { (1, 0) } else { (0, 1) };
+                for (target, k) in [(0, left), (1, right), (2, 2)] {
+                    let p = at(&crop, k);
+                    assert!(
+                        (ex.targets[target][0] as f64 - p[0]).abs() < 1e-3
+                            && (ex.targets[target][1] as f64 - p[1]).abs() < 1e-3,
+                        "class {class}, target {target}: {:?} vs {p:?}",
+                        ex.targets[target]
+                    );
+                }
+                // The image is mirrored too: crop pixel (a, b) shows what (95 - a, b) shows
+                // unmirrored.
+                let plain = crop.sample(sample.image(), 96, false);
+                let mut planes = Vec::new();
+                crop_planes(&plain, &mut planes);
+                assert_eq!(ex.input[10 * 96 + 3], planes[10 * 96 + 92]);
+            }
+        }
     }
 
     #[test]

@@ -26,6 +26,17 @@ pub struct Sample {
     pub instruments: Vec<InstrumentTruth>,
 }
 
+impl Sample {
+    /// The full-resolution image.
+    pub fn image(&self) -> RgbView<'_> {
+        RgbView {
+            width: self.full_size[0],
+            height: self.full_size[1],
+            data: &self.full_rgb,
+        }
+    }
+}
+
 /// One annotated instrument.
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentTruth {
@@ -154,11 +165,14 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
                         })?;
                     let bbox = match a.bbox {
                         Some(b) => b,
-                        None => mask_box(&mask, w, h).ok_or_else(|| PerceptionError::InvalidField {
-                            item: format!("annotation {}", a.id),
-                            field: "segmentation".into(),
-                            problem: "an instrument with an empty mask".into(),
-                        })?,
+                        None if rle.area() > 0 => rle.bbox(),
+                        None => {
+                            return Err(PerceptionError::InvalidField {
+                                item: format!("annotation {}", a.id),
+                                field: "segmentation".into(),
+                                problem: "an instrument with an empty mask".into(),
+                            })
+                        }
                     };
                     instruments.push(InstrumentTruth {
                         class,
@@ -178,17 +192,4 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
             })
         })
         .collect()
-}
-
-/// The COCO box of a column-major mask, if it has pixels.
-fn mask_box(mask: &[bool], w: usize, h: usize) -> Option<[f64; 4]> {
-    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
-    for u in 0..w {
-        for v in 0..h {
-            if mask[u * h + v] {
-                (x0, y0, x1, y1) = (x0.min(u), y0.min(v), x1.max(u), y1.max(v));
-            }
-        }
-    }
-    (x0 != usize::MAX).then(|| [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
 }

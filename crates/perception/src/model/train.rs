@@ -38,6 +38,7 @@ use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
 use super::{CLASS_COUNT, KEYPOINT_COUNT, NEAR_PLANE, OFFSET_PLANE};
+use crate::coco::rle::bbox_iou;
 use crate::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use crate::{PerceptionError, Result};
 
@@ -113,7 +114,9 @@ pub struct Validation {
 pub struct EpochReport {
     pub epoch: usize,
     pub class_loss: f64,
-    /// Mean absolute keypoint-offset error, in offset units of 32 output cells.
+    /// The keypoint loss: for the whole-image network the mean absolute offset error in offset
+    /// units ([`super::OFFSET_UNIT_CELLS`] output cells), for the instrument stage the mean
+    /// `|dx| + |dy|` of the soft-argmax positions in keypoint-map cells.
     pub keypoint_loss: f64,
     pub seconds: f64,
     pub validation: Validation,
@@ -493,10 +496,12 @@ impl Default for InstrumentTrainOptions {
 
 /// Trains the instrument stage on the instrument crops of `train` and adds it to the model
 /// in `base` (whose whole-image network finds the instruments at validation), writing the
-/// best epoch's model to `out` (which may be `base`). The loss: cross-entropy of the class
-/// plus the mean distance, in keypoint-map cells, of each labelled keypoint inside the crop
-/// from its soft-argmax position. Resumable (`OUT.train/instruments_*`) and seeded like
-/// [`train`], with the same caveat about burn's multi-threaded rounding.
+/// epoch with the lowest median keypoint error to `out` (which may be `base`). The loss:
+/// cross-entropy of the class, cross-entropy of each labelled keypoint's spatial softmax
+/// against its target map, and half the `|dx| + |dy|` distance, in keypoint-map cells, of its
+/// soft-argmax position from it (keypoints count where labelled and inside the crop).
+/// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], with the same caveat about
+/// burn's multi-threaded rounding.
 pub fn train_instruments(
     train: &[Sample],
     validation: &ValidationSet<'_>,
@@ -576,6 +581,7 @@ pub fn train_instruments(
     };
 
     let size = options.net.crop_size;
+    let cells = options.net.map_size().pow(2);
     let steps_per_epoch = pairs.len().div_ceil(options.batch_size);
     let total_steps = steps_per_epoch * options.epochs;
     let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
@@ -600,7 +606,6 @@ pub fn train_instruments(
             let mut targets = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
             let mut mask = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
             let mut onehot = vec![0f32; b * INSTRUMENT_CLASSES];
-            let cells = options.net.map_size().pow(2);
             let mut maps = Vec::with_capacity(b * KEYPOINT_COUNT * cells);
             for (n, ex) in examples.iter().enumerate() {
                 input.extend_from_slice(&ex.input);
@@ -688,8 +693,7 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
     let category_id = |name: &str| set.gt.categories.iter().find(|c| c.name == name).map(|c| c.id);
     let mut detections = Vec::new();
     for sample in set.samples {
-        let image = super::RgbView::new(sample.full_size[0], sample.full_size[1], &sample.full_rgb)?;
-        let prediction = predictor.predict_input(&sample.rgb, image);
+        let prediction = predictor.predict_input(&sample.rgb, sample.image());
         detections.extend(to_detections(&prediction, sample.image_id, category_id)?);
     }
     let ap =
@@ -734,12 +738,6 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
 /// The median keypoint error of `detections` against `gt`, over each instrument's size (see
 /// [`Validation::keypoint_error`]).
 pub fn relative_keypoint_error(gt: &CocoDataset, detections: &[crate::coco::Detection]) -> f64 {
-    let iou = |a: &[f64; 4], b: &[f64; 4]| {
-        let ix = ((a[0] + a[2]).min(b[0] + b[2]) - a[0].max(b[0])).max(0.0);
-        let iy = ((a[1] + a[3]).min(b[1] + b[3]) - a[1].max(b[1])).max(0.0);
-        let inter = ix * iy;
-        inter / (a[2] * a[3] + b[2] * b[3] - inter).max(1e-9)
-    };
     let mut errors = Vec::new();
     for a in gt
         .annotations
@@ -752,7 +750,7 @@ pub fn relative_keypoint_error(gt: &CocoDataset, detections: &[crate::coco::Dete
         let matched = detections
             .iter()
             .filter(|d| d.image_id == a.image_id && d.keypoints.is_some())
-            .filter_map(|d| d.bbox.map(|b| (iou(&b, bbox), d)))
+            .filter_map(|d| d.bbox.map(|b| (bbox_iou(&b, bbox, false), d)))
             .filter(|(o, _)| *o >= 0.5)
             .max_by(|x, y| x.0.total_cmp(&y.0));
         let scale = a.area.max(1.0).sqrt();
