@@ -156,7 +156,7 @@ pub fn state_dir(out: &Path) -> PathBuf {
 }
 
 /// Burn seeds one global generator; this keeps seeding and initialisation together.
-static INIT: Mutex<()> = Mutex::new(());
+pub(crate) static INIT: Mutex<()> = Mutex::new(());
 
 /// A network initialised from `seed`.
 pub fn seeded_net(config: &NetConfig, seed: u64, device: &Device) -> Net {
@@ -225,7 +225,10 @@ pub fn train(
                 state.options.net
             )));
         }
-        let mut net = Net::new(&options.net, &device);
+        let mut net = {
+            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+            Net::new(&options.net, &device)
+        };
         let optimizer = load_weights(&dir, &MAIN_FILES, &mut net)?;
         (net, optimizer, state)
     } else {
@@ -562,7 +565,10 @@ pub fn train_instruments(
                 state.options
             )));
         }
-        let mut net = InstrumentNet::new(&options.net, &device);
+        let mut net = {
+            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+            InstrumentNet::new(&options.net, &device)
+        };
         let optimizer = load_weights(&dir, &INSTRUMENT_FILES, &mut net)?;
         (net, optimizer, state)
     } else {

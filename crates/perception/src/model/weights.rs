@@ -120,8 +120,14 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
 /// Builds a network from a model file's bytes; every tensor must be present and of its shape.
 pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
     let info = read_info(path, &bytes)?;
-    let mut net = Net::new(&info.net, device);
-    net.instruments = info.instruments.as_ref().map(|c| InstrumentNet::new(c, device));
+    // Building a network draws from burn's one global generator: under the lock, so that a
+    // model loaded in one thread does not shift a seeded initialisation in another.
+    let mut net = {
+        let _guard = super::train::INIT.lock().unwrap_or_else(|e| e.into_inner());
+        let mut net = Net::new(&info.net, device);
+        net.instruments = info.instruments.as_ref().map(|c| InstrumentNet::new(c, device));
+        net
+    };
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);
     let applied = net
         .load_from(&mut store)
