@@ -4,11 +4,17 @@
 //! Keypoints (paper's names): for the permanent cautery hook (PCH) `TipLeft` is the hook tip
 //! (its working point) and `TipRight` the hook start (the bend); for the forceps (LND, FBF)
 //! they are the two jaw tips. `TipCenter` is the centre screw on the wrist-yaw axis, `Edge` the
-//! end of the shaft (wrist-pitch axis) and `Head` a point on the shaft 10 mm behind its end.
+//! end of the shaft (wrist-pitch axis) and `Head` a point on the shaft 10 mm behind its end,
+//! marked by a metal collar (the paper's "top screw").
 
 use geometry::{Pose, Vector3};
 use kinematics::PoeModel;
 use serde::Serialize;
+
+/// Radius of the collar at `Head` (the shaft's is 4.2 mm).
+pub const HEAD_COLLAR_RADIUS_M: f64 = 0.0045;
+/// Half the length of the collar's axis segment.
+pub const HEAD_COLLAR_HALF_LENGTH_M: f64 = 0.0006;
 
 /// Keypoint names in dataset order.
 pub const KEYPOINT_NAMES: [&str; 5] = ["TipLeft", "TipRight", "TipCenter", "Edge", "Head"];
@@ -264,6 +270,16 @@ impl Instrument {
         };
         let axis = (shaft_end_w - shaft_back_w).normalize();
         let head = shaft_end_w - axis * 0.010;
+        // A metal collar around the shaft at `Head` stands for the paper's "top screw", seen
+        // from every roll angle: a point on a plain shaft could not be placed in an image to
+        // better than a fifth of the instrument's size. Just wider than the shaft, it shows as
+        // a bright band about 4 mm long centred on `Head`.
+        parts.push(Capsule {
+            a: head - axis * HEAD_COLLAR_HALF_LENGTH_M,
+            b: head + axis * HEAD_COLLAR_HALF_LENGTH_M,
+            radius_m: HEAD_COLLAR_RADIUS_M,
+            material: PartMaterial::Metal,
+        });
         Instrument {
             kind,
             parts,
