@@ -191,6 +191,7 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         batch_size: 6,
         learning_rate: 1e-2,
         warmup_steps: 3,
+        class_weight: InstrumentTrainOptions::default().class_weight,
         seed: 4,
         net: InstrumentConfig {
             channels: [8, 8, 16, 16],

@@ -1,11 +1,13 @@
 //! Times the default network on this machine: inference of one 640x512 frame (prepare,
-//! network, decode) and one training step, with an untrained network (speed does not depend on
+//! network, decode), the instrument stage's parts and one training step, with an untrained network (speed does not depend on
 //! the weights). `cargo run --release -p dissect-perception --example model_speed [-- C1,C2,C3,C4]`
 
 use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
+use perception::model::fast::FastInstrumentNet;
+use perception::model::instruments::{Crop, InstrumentConfig, InstrumentNet};
 use perception::model::train::seeded_net;
 use perception::model::{default_device, NetConfig, Predictor, RgbView, CLASS_COUNT};
 
@@ -41,6 +43,35 @@ fn main() {
         "inference 640x512: median {t:.1} ms (prepare {:.1}, network {:.1}, decode {:.1})",
         s.prepare_ms, s.network_ms, s.decode_ms
     );
+
+    // The instrument stage's parts, per look: sampling a crop (more taps per crop pixel the
+    // more the crop shrinks) and the network on it.
+    let stage = InstrumentNet::new(&InstrumentConfig::default(), &device);
+    let fast = FastInstrumentNet::new(&stage);
+    let size = fast.crop_size();
+    let median = |f: &mut dyn FnMut()| {
+        let mut times: Vec<f64> = (0..12)
+            .map(|_| {
+                let start = Instant::now();
+                f();
+                start.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        times[6]
+    };
+    for side in [48.0, 192.0, 384.0] {
+        let crop = Crop::centred([320.0, 256.0], side, 0.0, size);
+        let ms = median(&mut || {
+            std::hint::black_box(crop.sample(view, size, false));
+        });
+        println!("instrument stage: sampling a {size}x{size} crop of a {side} px square: {ms:.2} ms");
+    }
+    let input = vec![0.1f32; 3 * size * size];
+    let ms = median(&mut || {
+        std::hint::black_box(fast.forward(&input));
+    });
+    println!("instrument stage: network on one crop: {ms:.2} ms");
 
     if std::env::args().any(|a| a == "--inference-only") {
         return;

@@ -15,7 +15,7 @@
 //! ([`model::instruments`], 0.15 M parameters), then reads each instrument's class and five
 //! keypoints from crops of the full-resolution image (without it, keypoints come from the
 //! first network's votes). Both are trained from scratch with burn ([`model::train`]); the
-//! first runs on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4.
+//! both run on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4.
 //! A default model trained on simulator data of both scenes is built into the crate
 //! ([`model::shipped_model`]); see [`model`] for how it was made and the README for how it
 //! scores (tissue masks meet their target; instrument classes and keypoints do not yet).

@@ -1,11 +1,18 @@
 //! The model's parts that need no training: decoding a known network output, model files,
 //! and the errors a bad dataset or model gets.
 
-use perception::model::infer::{decode, InferOptions};
-use perception::model::instruments::{read_instruments, InstrumentConfig, InstrumentNet};
+use burn::prelude::*;
+use perception::coco::Keypoint;
+use perception::model::fast::FastInstrumentNet;
+use perception::model::infer::StageTimes;
+use perception::model::infer::{
+    decode, join_shaft_fragments, to_detections, InferOptions, ALTERNATIVE_CLASS_PROBABILITY,
+};
+use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
 use perception::model::{
-    weights, NetConfig, Predictor, RgbView, NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+    weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, NEAR_PLANE, OFFSET_PLANE,
+    OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
 
@@ -167,8 +174,8 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     let image: Vec<u8> = (0..200 * 150 * 3).map(|i| (i * 13 % 251) as u8).collect();
     let view = RgbView::new(200, 150, &image).unwrap();
     let boxes = [[20.0, 30.0, 80.0, 40.0], [150.0, 100.0, 60.0, 60.0]];
-    let a = read_instruments(net.instruments().unwrap(), view, &boxes, &device);
-    let b = read_instruments(loaded.instruments().unwrap(), view, &boxes, &device);
+    let a = read_instruments(&FastInstrumentNet::new(net.instruments().unwrap()), view, &boxes);
+    let b = read_instruments(&FastInstrumentNet::new(loaded.instruments().unwrap()), view, &boxes);
     assert_eq!(a, b, "loaded weights read the same");
     assert_eq!(a.len(), 2);
     for r in &a {
@@ -234,4 +241,122 @@ fn the_fast_path_computes_what_burn_computes() {
         worst <= 1e-4 * scale.max(1.0),
         "worst difference {worst} (output scale {scale})"
     );
+}
+
+#[test]
+fn the_instrument_stage_fast_path_computes_what_burn_computes() {
+    // The shipped stage: trained batch-norm statistics, so the folding is exercised.
+    let device = perception::model::default_device();
+    let (net, _) = perception::model::shipped_model(&device).unwrap();
+    let stage = net.instruments().expect("the shipped model has a stage");
+    let size = stage.config().crop_size;
+    let input: Vec<f32> = (0..3 * size * size)
+        .map(|i| ((i * 37 % 253) as f32 / 126.0) - 1.0)
+        .collect();
+    let fast = FastInstrumentNet::new(stage);
+    let cells = (size / CELL_PX).pow(2);
+    let (probabilities, logits) = read_maps(&fast.forward(&input), cells);
+    let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, size, size]), &device);
+    let slow = stage.forward(tensor);
+    let slow_p: Vec<f32> = slow.log_probabilities.exp().into_data().try_to_vec().unwrap();
+    let slow_logits: Vec<f32> = slow.class_logits.into_data().try_to_vec().unwrap();
+    let fast_p: Vec<f32> = probabilities.concat();
+    assert_eq!(fast_p.len(), slow_p.len());
+    let worst = fast_p.iter().zip(&slow_p).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(worst <= 1e-5, "spatial probabilities differ by {worst}");
+    for (a, b) in logits.iter().zip(&slow_logits) {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+            "class logits {logits:?} vs {slow_logits:?}"
+        );
+    }
+}
+
+#[test]
+fn an_instrument_of_doubtful_class_is_listed_under_each_class_it_may_be() {
+    let (ow, oh) = (160, 128);
+    let raw = synthetic_output(ow, oh, &[(100.0, 64.0); 5]);
+    let (masks, mut instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
+    let pch = &mut instruments[0];
+    // LND, FBF, PCH: the PCH most probable, the LND possible, the FBF below the floor.
+    pch.class_probabilities = [0.3, ALTERNATIVE_CLASS_PROBABILITY / 2.0, 0.65];
+    pch.presence = 0.8;
+    pch.score = 0.8 * 0.65;
+    let prediction = Prediction {
+        masks,
+        instruments,
+        times: StageTimes::default(),
+    };
+    let ids = |name: &str| {
+        ["pig_liver", "pig_gallbladder", "LND", "FBF", "PCH"]
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| i as i64 + 1)
+    };
+    let detections = to_detections(&prediction, 7, ids).unwrap();
+    let instruments: Vec<(i64, f64)> = detections
+        .iter()
+        .filter(|d| d.keypoints.is_some())
+        .map(|d| (d.category_id, d.score))
+        .collect();
+    assert_eq!(instruments.len(), 2, "{instruments:?}");
+    assert_eq!(instruments[0].0, 5, "its own class first");
+    assert!((instruments[0].1 - 0.52).abs() < 1e-12);
+    assert_eq!(instruments[1].0, 3, "then the LND it may be");
+    assert!((instruments[1].1 - 0.24).abs() < 1e-12);
+    let boxes: Vec<_> = detections
+        .iter()
+        .filter(|d| d.keypoints.is_some())
+        .map(|d| d.bbox)
+        .collect();
+    assert_eq!(boxes[0], boxes[1], "the same instrument");
+}
+
+/// An instrument whose mask is the box `[x, y, w, h]` of a 400x300 image, with `Edge` and `Head`
+/// where given (the rest of its keypoints at `Edge`).
+fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -> InstrumentKeypoints {
+    let (width, height) = (400, 300);
+    let mut mask = vec![false; width * height];
+    for v in bbox[1]..bbox[1] + bbox[3] {
+        for u in bbox[0]..bbox[0] + bbox[2] {
+            mask[v * width + u] = true;
+        }
+    }
+    let at = |p: [f64; 2]| Keypoint {
+        x: p[0],
+        y: p[1],
+        v: 0.9,
+    };
+    InstrumentKeypoints {
+        class: 7,
+        name: "PCH",
+        score: presence,
+        instrument_probability: 0.9,
+        class_probabilities: [0.0, 0.0, 1.0],
+        presence,
+        area: bbox[2] * bbox[3],
+        bbox: bbox.map(|v| v as f64),
+        mask,
+        keypoints: [at(edge), at(edge), at(edge), at(edge), at(head)],
+    }
+}
+
+#[test]
+fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
+    // A shaft running right from its wrist at x = 100, cut in two; a piece further along it
+    // (and a little off: the axis is known to a few degrees); an instrument beside it; one in
+    // front of the wrist.
+    let main = instrument([90, 90, 60, 20], [100.0, 100.0], [130.0, 100.0], 0.8);
+    let piece = instrument([250, 95, 60, 20], [260.0, 105.0], [280.0, 105.0], 0.3);
+    let beside = instrument([250, 200, 60, 20], [260.0, 210.0], [290.0, 210.0], 0.5);
+    let in_front = instrument([20, 90, 30, 20], [30.0, 100.0], [45.0, 100.0], 0.4);
+    let out = join_shaft_fragments(vec![piece, beside.clone(), main, in_front.clone()], 400);
+    assert_eq!(out.len(), 3, "{:?}", out.iter().map(|i| i.bbox).collect::<Vec<_>>());
+    let joined = &out[0];
+    assert_eq!(joined.bbox, [90.0, 90.0, 220.0, 25.0], "the union of the two boxes");
+    assert_eq!(joined.area, 60 * 20 * 2);
+    assert_eq!(joined.mask.iter().filter(|&&m| m).count(), 60 * 20 * 2);
+    assert_eq!(joined.keypoints[4].x, 130.0, "the surer piece's reading kept");
+    assert_eq!(out[1].bbox, beside.bbox);
+    assert_eq!(out[2].bbox, in_front.bbox);
 }

@@ -16,6 +16,7 @@
 use burn::prelude::*;
 use rayon::prelude::*;
 
+use super::instruments::InstrumentNet;
 use super::net::{ConvBnRelu, Net};
 
 /// A feature map with a one-pixel zero border (see the module docs for the layout).
@@ -35,6 +36,43 @@ impl Map {
             w,
             data: vec![0.0; (h + 2) * c * (w + 2)],
         }
+    }
+
+    /// A map of `c` planes of `h x w` values, plane after plane.
+    fn from_planes(planes: &[f32], c: usize, h: usize, w: usize) -> Self {
+        let mut x = Self::zeros(c, h, w);
+        for ch in 0..c {
+            for y in 0..h {
+                let start = ((y + 1) * c + ch) * (w + 2) + 1;
+                x.data[start..start + w].copy_from_slice(&planes[(ch * h + y) * w..][..w]);
+            }
+        }
+        x
+    }
+
+    /// Its values as planes (the inverse of [`Map::from_planes`]).
+    fn planes(&self) -> Vec<f32> {
+        let (h, w) = (self.h, self.w);
+        let mut out = vec![0f32; self.c * h * w];
+        for c in 0..self.c {
+            for y in 0..h {
+                out[(c * h + y) * w..][..w].copy_from_slice(&self.row(y + 1, c)[1..w + 1]);
+            }
+        }
+        out
+    }
+
+    /// The mean of each channel over the map.
+    fn channel_means(&self) -> Vec<f32> {
+        let n = (self.h * self.w) as f64;
+        (0..self.c)
+            .map(|c| {
+                let sum: f64 = (0..self.h)
+                    .map(|y| self.row(y + 1, c)[1..self.w + 1].iter().map(|&v| v as f64).sum::<f64>())
+                    .sum();
+                (sum / n) as f32
+            })
+            .collect()
     }
 
     /// The padded row `py` (0 = top border) of channel `c`.
@@ -338,6 +376,11 @@ fn upsample_add(low: &Map, skip: &Map) -> Map {
     out
 }
 
+/// An encoder of four levels, each a stride-2 convolution then a stride-1 one, folded.
+fn folded_encoder(blocks: [&ConvBnRelu; 8]) -> [Conv; 8] {
+    std::array::from_fn(|i| Conv::folded(blocks[i], if i % 2 == 0 { 2 } else { 1 }))
+}
+
 /// Whether the CPU has what the vector kernel is compiled for.
 #[cfg(target_arch = "x86_64")]
 fn avx2_available() -> bool {
@@ -363,16 +406,9 @@ impl FastNet {
     pub fn new(net: &Net) -> Self {
         let n = net;
         Self {
-            encoder: [
-                Conv::folded(&n.down1, 2),
-                Conv::folded(&n.level1, 1),
-                Conv::folded(&n.down2, 2),
-                Conv::folded(&n.level2, 1),
-                Conv::folded(&n.down3, 2),
-                Conv::folded(&n.level3, 1),
-                Conv::folded(&n.down4, 2),
-                Conv::folded(&n.level4, 1),
-            ],
+            encoder: folded_encoder([
+                &n.down1, &n.level1, &n.down2, &n.level2, &n.down3, &n.level3, &n.down4, &n.level4,
+            ]),
             context: Conv::pointwise(&n.context),
             project4: Conv::pointwise(&n.project4),
             up3: Conv::folded(&n.up3, 1),
@@ -386,15 +422,7 @@ impl FastNet {
 
     /// `f4 + relu(W mean(f4) + b)`, the context vector added at every position.
     fn add_context(&self, mut f4: Map) -> Map {
-        let n = (f4.h * f4.w) as f64;
-        let means: Vec<f32> = (0..f4.c)
-            .map(|c| {
-                let sum: f64 = (0..f4.h)
-                    .map(|y| f4.row(y + 1, c)[1..f4.w + 1].iter().map(|&v| v as f64).sum::<f64>())
-                    .sum();
-                (sum / n) as f32
-            })
-            .collect();
+        let means = f4.channel_means();
         let ctx = &self.context;
         let vector: Vec<f32> = (0..ctx.cout)
             .map(|co| {
@@ -419,13 +447,7 @@ impl FastNet {
 
     /// `3 x h x w` normalised input planes to the output planes (`channels x h/2 x w/2`).
     pub fn forward(&self, input: &[f32], w: usize, h: usize) -> Vec<f32> {
-        let mut x = Map::zeros(3, h, w);
-        for c in 0..3 {
-            for y in 0..h {
-                let start = ((y + 1) * 3 + c) * (w + 2) + 1;
-                x.data[start..start + w].copy_from_slice(&input[(c * h + y) * w..(c * h + y + 1) * w]);
-            }
-        }
+        let x = Map::from_planes(input, 3, h, w);
         let e = &self.encoder;
         let f1 = e[1].apply(&e[0].apply(&x));
         let f2 = e[3].apply(&e[2].apply(&f1));
@@ -434,14 +456,81 @@ impl FastNet {
         let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
         let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
         let u1 = self.up1.apply(&upsample_add(&self.project2.apply(&u2), &f1));
-        let out = self.head.apply(&u1);
-        let (oh, ow) = (out.h, out.w);
-        let mut planes = vec![0f32; out.c * oh * ow];
-        for c in 0..out.c {
-            for y in 0..oh {
-                planes[(c * oh + y) * ow..(c * oh + y + 1) * ow].copy_from_slice(&out.row(y + 1, c)[1..ow + 1]);
-            }
+        self.head.apply(&u1).planes()
+    }
+}
+
+/// The instrument stage ([`InstrumentNet`]) as plain folded convolutions, for one crop at a
+/// time: burn's forward pass took about 5 ms per look at 96x96 (most of it per-operation
+/// overhead on such small tensors), this one 1.8 ms (2 cores).
+#[derive(Clone, Debug)]
+pub struct FastInstrumentNet {
+    encoder: [Conv; 8],
+    project4: Conv,
+    up3: Conv,
+    project3: Conv,
+    up2: Conv,
+    keypoints: Conv,
+    class: Conv,
+    class_global: Conv,
+    crop_size: usize,
+}
+
+/// What [`FastInstrumentNet::forward`] gives for one crop: maps at a quarter of its side and
+/// crop-wide class logits.
+pub struct InstrumentMaps {
+    /// `KEYPOINT_COUNT` planes of keypoint logits.
+    pub keypoints: Vec<f32>,
+    /// `INSTRUMENT_CLASSES` planes of per-cell class logits.
+    pub class: Vec<f32>,
+    /// `INSTRUMENT_CLASSES` crop-wide class logits (from the deepest features' mean).
+    pub class_global: Vec<f32>,
+}
+
+impl FastInstrumentNet {
+    /// Folds a trained instrument stage (its running batch-norm statistics).
+    pub fn new(net: &InstrumentNet) -> Self {
+        let n = net;
+        Self {
+            encoder: folded_encoder([
+                &n.down1, &n.level1, &n.down2, &n.level2, &n.down3, &n.level3, &n.down4, &n.level4,
+            ]),
+            project4: Conv::pointwise(&n.project4),
+            up3: Conv::folded(&n.up3, 1),
+            project3: Conv::pointwise(&n.project3),
+            up2: Conv::folded(&n.up2, 1),
+            keypoints: Conv::pointwise(&n.keypoints),
+            class: Conv::pointwise(&n.class),
+            class_global: Conv::pointwise(&n.class_global),
+            crop_size: n.crop_size,
         }
-        planes
+    }
+
+    /// Crop side in pixels.
+    pub fn crop_size(&self) -> usize {
+        self.crop_size
+    }
+
+    /// `3 x S x S` normalised crop planes to its keypoint and class maps.
+    pub fn forward(&self, input: &[f32]) -> InstrumentMaps {
+        let s = self.crop_size;
+        let e = &self.encoder;
+        let x = Map::from_planes(input, 3, s, s);
+        let f1 = e[1].apply(&e[0].apply(&x));
+        let f2 = e[3].apply(&e[2].apply(&f1));
+        let f3 = e[5].apply(&e[4].apply(&f2));
+        let f4 = e[7].apply(&e[6].apply(&f3));
+        let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
+        let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
+        let means = f4.channel_means();
+        let g = &self.class_global;
+        let class_global = (0..g.cout)
+            .map(|co| g.bias[co] + (0..g.cin).map(|ci| g.weight[co * g.cin + ci] * means[ci]).sum::<f32>())
+            .collect();
+        InstrumentMaps {
+            keypoints: self.keypoints.apply(&u2).planes(),
+            class: self.class.apply(&u2).planes(),
+            class_global,
+        }
     }
 }

@@ -9,19 +9,22 @@
 //! example is about one instrument's shape at the size the keypoints need (Mask R-CNN's
 //! keypoint head works on box crops for the same reason).
 //!
-//! Two looks: the first crop is a square of [`CROP_MARGIN`] times the box's longer side
+//! Three looks: the first crop is a square of [`CROP_MARGIN`] times the box's longer side
 //! around its centre (so the tips of a hook hidden under tissue just beyond the visible mask
 //! are still inside it); the box of an instrument holds its whole visible shaft, so the second
 //! crop is taken around the keypoints the first look found ([`SPAN_MARGIN`] times their span),
-//! where the end effector fills the crop. Training draws both kinds of crop, shifted, scaled,
-//! turned and mirrored.
+//! where the end effector fills the crop; the third around the tips and wrist the second found
+//! ([`TIP_MARGIN`] times their span), where a jaw or a hook is a dozen cells long rather than
+//! four, to place the tips. Training draws all three kinds of crop, shifted, scaled, turned and
+//! mirrored.
 //!
 //! Keypoints: each has a map of cell logits at a quarter of the crop, trained on the
 //! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
 //! R-CNN's keypoint head; strong gradients from the first step) plus the distance of its
 //! soft-argmax (expected position) from the keypoint, which asks for sub-cell precision; a
 //! keypoint is read as the probability-weighted mean of the cells near the map's peak. The
-//! class is read from per-cell class logits under the tips' and wrist's maps.
+//! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
+//! logits from the deepest features.
 
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
@@ -31,6 +34,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use super::augment::{bilinear_rgb, colour_matrix, mul3};
+use super::fast::{FastInstrumentNet, InstrumentMaps};
 use super::net::{pointwise, upsample2, ConvBnRelu};
 use super::sample::Sample;
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
@@ -44,6 +48,12 @@ pub const CROP_MARGIN: f64 = 1.3;
 pub const SPAN_MARGIN: f64 = 1.6;
 /// The second look's smallest crop side, image pixels.
 pub const MIN_SPAN_SIDE: f64 = 48.0;
+/// The keypoints the third look places: `TipLeft`, `TipRight`, `TipCenter` (the end effector).
+pub const TIP_KEYPOINTS: usize = 3;
+/// The third look's crop side over the longer side of the tips' span.
+pub const TIP_MARGIN: f64 = 1.6;
+/// The third look's smallest crop side, image pixels.
+pub const MIN_TIP_SIDE: f64 = 32.0;
 /// Crop pixels per keypoint-map cell.
 pub const CELL_PX: usize = 4;
 
@@ -104,6 +114,9 @@ pub struct InstrumentNet {
     pub(crate) up2: ConvBnRelu,
     pub(crate) keypoints: Conv2d,
     pub(crate) class: Conv2d,
+    /// Class logits from the mean of the deepest features over the crop, added to those read
+    /// at the end effector (a direct path for the class into the shared layers).
+    pub(crate) class_global: Conv2d,
     /// Crop side in pixels (a constant of the module, not a parameter).
     pub(crate) crop_size: usize,
 }
@@ -138,6 +151,7 @@ impl InstrumentNet {
             up2: ConvBnRelu::new(c2, c2, 1, device),
             keypoints: pointwise(c2, KEYPOINT_COUNT, device),
             class: pointwise(c2, INSTRUMENT_CLASSES, device),
+            class_global: pointwise(c4, INSTRUMENT_CLASSES, device),
             crop_size: config.crop_size,
         }
     }
@@ -158,6 +172,10 @@ impl InstrumentNet {
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
         let f4 = self.level4.forward(self.down4.forward(f3.clone()));
         let [b, _, _, _] = f4.dims();
+        let global = self
+            .class_global
+            .forward(f4.clone().mean_dim(3).mean_dim(2))
+            .reshape([b, INSTRUMENT_CLASSES]);
         let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
         let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
         let maps = self.keypoints.forward(u2.clone());
@@ -166,14 +184,18 @@ impl InstrumentNet {
         let probabilities = log_probabilities.clone().exp();
         // The class is read where the end effector is: per-cell class logits averaged under
         // the tips' and the wrist's spatial probabilities (what tells a hook from forceps is a
-        // few cells there; an average over the crop drowns them, and the shaft, most of any
-        // crop, looks the same on every instrument). The weights are held constant so that the
-        // class loss does not move the keypoints.
-        let end_effector = probabilities.clone().narrow(1, 0, 3).mean_dim(1).detach();
+        // few cells there, and the shaft, most of any crop, looks the same on every
+        // instrument). The weights are held constant so that the class loss does not move the
+        // keypoints. Crop-wide logits from the deepest features' mean are added: a direct path
+        // by which the class trains the shared layers from the first step (with it, the tips'
+        // crops and `class_weight` 3, the class loss fell to 0.68 in 40 epochs of 1,600 images,
+        // against 0.80 in 60 of 800 without them).
+        let end_effector = probabilities.clone().narrow(1, 0, TIP_KEYPOINTS).mean_dim(1).detach();
         let class_map = self.class.forward(u2).reshape([b, INSTRUMENT_CLASSES, h * w]);
         let class_logits = (class_map * end_effector.expand([b, INSTRUMENT_CLASSES, h * w]))
             .sum_dim(2)
-            .reshape([b, INSTRUMENT_CLASSES]);
+            .reshape([b, INSTRUMENT_CLASSES])
+            + global;
         let device = probabilities.device();
         let grid = |along_x: bool| {
             let values: Vec<f32> = (0..h * w)
@@ -216,6 +238,19 @@ impl Crop {
     /// The crop around the span of keypoints (the second look, where the end effector fills
     /// the crop); `None` with fewer than two of them labelled.
     pub fn around_keypoints(keypoints: &[Keypoint], size: usize) -> Option<Self> {
+        Self::around_span(keypoints, SPAN_MARGIN, MIN_SPAN_SIDE, size)
+    }
+
+    /// The crop around the tips and the wrist (keypoints `TipLeft`, `TipRight`, `TipCenter`:
+    /// the third look, at two to three times the second's resolution, where the tips are
+    /// placed); `None` with fewer than two of them labelled.
+    pub fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], size: usize) -> Option<Self> {
+        Self::around_span(&keypoints[..TIP_KEYPOINTS], TIP_MARGIN, MIN_TIP_SIDE, size)
+    }
+
+    /// A square of `margin` times the longer side of the labelled points' span (at least
+    /// `min_side`) around its centre.
+    fn around_span(keypoints: &[Keypoint], margin: f64, min_side: f64, size: usize) -> Option<Self> {
         let labelled: Vec<&Keypoint> = keypoints.iter().filter(|k| k.v > 0.0).collect();
         if labelled.len() < 2 {
             return None;
@@ -224,7 +259,7 @@ impl Crop {
         for k in labelled {
             (x0, y0, x1, y1) = (x0.min(k.x), y0.min(k.y), x1.max(k.x), y1.max(k.y));
         }
-        let side = ((x1 - x0).max(y1 - y0) * SPAN_MARGIN).max(MIN_SPAN_SIDE);
+        let side = ((x1 - x0).max(y1 - y0) * margin).max(min_side);
         Some(Self::centred([(x0 + x1) / 2.0, (y0 + y1) / 2.0], side, 0.0, size))
     }
 
@@ -268,9 +303,11 @@ impl Crop {
     }
 
     /// The crop's RGB values (0..1, black outside the image), `size x size`, row after row,
-    /// each crop pixel the mean of up to 4x4 bilinear samples (no aliasing when shrinking).
+    /// each crop pixel the mean of 2x2 bilinear samples when the crop shrinks the image (each
+    /// sample covers 2x2 pixels, so up to 4x4 pixels are averaged with little aliasing; 4x4
+    /// samples took 5 ms for a crop of a large instrument's box, a sixth of the frame budget).
     pub fn sample(&self, image: RgbView<'_>, size: usize, mirror: bool) -> Vec<[f64; 3]> {
-        let taps = (self.scale.ceil() as usize).clamp(1, 4);
+        let taps = if self.scale > 1.0 { 2 } else { 1 };
         let turn = self.angle.sin_cos();
         let mut out = vec![[0.0; 3]; size * size];
         for b in 0..size {
@@ -374,10 +411,12 @@ pub fn crop_example(
 ) -> CropExample {
     let size = config.crop_size;
     let truth = &sample.instruments[index];
-    // Half the crops as the first look takes them (around the box), half as the second
-    // (around the keypoints).
-    let span = Crop::around_keypoints(&truth.keypoints, size).filter(|_| rng.random::<f64>() < 0.5);
-    let base = span.unwrap_or_else(|| Crop::around(truth.bbox, size));
+    // A third of the crops as each look takes them: around the box, around the keypoints,
+    // around the tips (where a look has too few labelled keypoints, the one before it).
+    let look: f64 = rng.random();
+    let tips = Crop::around_tips(&truth.keypoints, size).filter(|_| look < 1.0 / 3.0);
+    let span = Crop::around_keypoints(&truth.keypoints, size).filter(|_| look < 2.0 / 3.0);
+    let base = tips.or(span).unwrap_or_else(|| Crop::around(truth.bbox, size));
     let side = base.scale * size as f64;
     let base_centre = base.to_image([size as f64 / 2.0; 2]);
     let gauss = |rng: &mut dyn rand::RngCore, s: f64| {
@@ -468,86 +507,105 @@ pub fn crop_example(
 pub struct InstrumentReading {
     /// Class index into [`super::CLASS_NAMES`].
     pub class: usize,
-    /// Softmax probability of that class.
+    /// Probability of that class.
     pub probability: f64,
+    /// Probability of each instrument class (LND, FBF, PCH).
+    pub probabilities: [f64; INSTRUMENT_CLASSES],
     /// Image coordinates; `v` is the keypoint's spatial probability within one cell of it.
     pub keypoints: [Keypoint; KEYPOINT_COUNT],
 }
 
-/// Reads every instrument of `boxes` in `image` in two looks: a crop around its box, then a
-/// crop around the keypoints the first look found (where the end effector, small in a box
-/// that holds a whole shaft, fills the crop); the second look's class and keypoints are kept.
-pub fn read_instruments(
-    net: &InstrumentNet,
-    image: RgbView<'_>,
-    boxes: &[[f64; 4]],
-    device: &Device,
-) -> Vec<InstrumentReading> {
-    let size = net.crop_size;
-    let first: Vec<Crop> = boxes.iter().map(|&b| Crop::around(b, size)).collect();
-    let coarse = look(net, image, &first, device);
-    let second: Vec<Crop> = coarse
+/// Reads every instrument of `boxes` in `image` in three looks: a crop around its box, a crop
+/// around the keypoints the first look found (where the end effector, small in a box that
+/// holds a whole shaft, fills the crop), and a crop around the tips and wrist the second look
+/// found. The tips and the wrist come from the third look, `Edge` and `Head` from the second;
+/// the class probabilities are the mean of the last two looks' (the second sees the wrist and
+/// shaft end, the third the jaws or hook in detail).
+pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f64; 4]]) -> Vec<InstrumentReading> {
+    let size = net.crop_size();
+    boxes
         .iter()
-        .zip(&first)
-        .map(|(r, &crop)| Crop::around_keypoints(&r.keypoints, size).unwrap_or(crop))
-        .collect();
-    look(net, image, &second, device)
-}
-
-/// Runs the instrument network on `crops` of `image` (one batch).
-fn look(net: &InstrumentNet, image: RgbView<'_>, crops: &[Crop], device: &Device) -> Vec<InstrumentReading> {
-    if crops.is_empty() {
-        return Vec::new();
-    }
-    let size = net.crop_size;
-    let n = crops.len();
-    let mut input = Vec::with_capacity(n * 3 * size * size);
-    for crop in crops {
-        crop_planes(&crop.sample(image, size, false), &mut input);
-    }
-    let x = Tensor::<4>::from_data(TensorData::new(input, [n, 3, size, size]), device);
-    let out = net.forward(x);
-    let probabilities = out
-        .log_probabilities
-        .exp()
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .expect("f32");
-    let logits = out
-        .class_logits
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .expect("f32");
-    let m = size / CELL_PX;
-    let cells = m * m;
-    (0..n)
-        .map(|i| {
-            let z = &logits[i * INSTRUMENT_CLASSES..(i + 1) * INSTRUMENT_CLASSES];
-            let max = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let e: Vec<f64> = z.iter().map(|&v| ((v - max) as f64).exp()).collect();
-            let sum: f64 = e.iter().sum();
+        .map(|&bbox| {
+            let first = Crop::around(bbox, size);
+            let coarse = look(net, image, first);
+            let second = Crop::around_keypoints(&coarse.keypoints, size).unwrap_or(first);
+            let span = look(net, image, second);
+            let third = Crop::around_tips(&span.keypoints, size).unwrap_or(second);
+            let tips = look(net, image, third);
+            let probabilities: [f64; INSTRUMENT_CLASSES] =
+                std::array::from_fn(|c| 0.5 * (span.probabilities[c] + tips.probabilities[c]));
             let best = (0..INSTRUMENT_CLASSES)
-                .max_by(|&a, &b| e[a].total_cmp(&e[b]))
+                .max_by(|&a, &b| probabilities[a].total_cmp(&probabilities[b]))
                 .expect("classes");
-            let keypoints = std::array::from_fn(|k| {
-                let map = &probabilities[(i * KEYPOINT_COUNT + k) * cells..][..cells];
-                let (p, mass) = local_peak(map, m);
-                let q = crops[i].to_image(p);
-                Keypoint {
-                    x: q[0],
-                    y: q[1],
-                    v: mass.clamp(0.0, 1.0),
-                }
-            });
             InstrumentReading {
                 class: FIRST_INSTRUMENT_CLASS + best,
-                probability: e[best] / sum,
-                keypoints,
+                probability: probabilities[best],
+                probabilities,
+                keypoints: std::array::from_fn(|k| {
+                    if k < TIP_KEYPOINTS {
+                        tips.keypoints[k]
+                    } else {
+                        span.keypoints[k]
+                    }
+                }),
             }
         })
         .collect()
+}
+
+/// What one look at one crop says.
+struct Look {
+    probabilities: [f64; INSTRUMENT_CLASSES],
+    keypoints: [Keypoint; KEYPOINT_COUNT],
+}
+
+/// Runs the instrument network on one crop of `image`: the spatial softmax of each keypoint's
+/// map, read at its peak, and the class (see [`read_maps`]).
+fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop) -> Look {
+    let size = net.crop_size();
+    let mut input = Vec::with_capacity(3 * size * size);
+    crop_planes(&crop.sample(image, size, false), &mut input);
+    let m = size / CELL_PX;
+    let (probabilities, logits) = read_maps(&net.forward(&input), m * m);
+    let class = softmax(&logits);
+    Look {
+        probabilities: std::array::from_fn(|c| class[c] as f64),
+        keypoints: std::array::from_fn(|k| {
+            let (p, mass) = local_peak(&probabilities[k], m);
+            let q = crop.to_image(p);
+            Keypoint {
+                x: q[0],
+                y: q[1],
+                v: mass.clamp(0.0, 1.0),
+            }
+        }),
+    }
+}
+
+/// Each keypoint's spatial probabilities (a softmax over its map's `cells`) and the class
+/// logits: the per-cell class logits averaged under the tips' and wrist's probabilities, plus
+/// the crop-wide ones (what [`InstrumentNet::forward`] computes, here from
+/// [`FastInstrumentNet::forward`]'s maps).
+pub fn read_maps(maps: &InstrumentMaps, cells: usize) -> (Vec<Vec<f32>>, Vec<f32>) {
+    let probabilities: Vec<Vec<f32>> = maps.keypoints.chunks(cells).map(softmax).collect();
+    let end_effector: Vec<f32> = (0..cells)
+        .map(|c| probabilities[..TIP_KEYPOINTS].iter().map(|p| p[c]).sum::<f32>() / TIP_KEYPOINTS as f32)
+        .collect();
+    let logits = maps
+        .class
+        .chunks(cells)
+        .zip(&maps.class_global)
+        .map(|(plane, global)| global + plane.iter().zip(&end_effector).map(|(z, w)| z * w).sum::<f32>())
+        .collect();
+    (probabilities, logits)
+}
+
+/// The softmax of `logits`.
+fn softmax(logits: &[f32]) -> Vec<f32> {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = logits.iter().map(|&z| (z - max).exp()).collect();
+    let sum: f32 = e.iter().sum();
+    e.into_iter().map(|v| v / sum).collect()
 }
 
 /// The keypoint of one spatial distribution (`m x m` cells): the probability-weighted mean
@@ -627,24 +685,30 @@ mod tests {
         let config = InstrumentConfig::default();
         let sample = sample_with_a_hook();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        // Unvaried crops (as inference takes them) are box crops or span crops.
-        let (mut boxes, mut spans) = (0, 0);
-        for _ in 0..20 {
+        // Unvaried crops (as inference takes them) are box, span or tips crops.
+        let kps = &sample.instruments[0].keypoints;
+        let looks = [
+            Crop::around(sample.instruments[0].bbox, 96),
+            Crop::around_keypoints(kps, 96).unwrap(),
+            Crop::around_tips(kps, 96).unwrap(),
+        ];
+        // Unlabelled keypoints and those outside the crop do not count: the box crop lacks the
+        // far Head, the span holds every labelled keypoint, the tips' crop only the tips.
+        let masks = [
+            [1.0, 1.0, 1.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0, 0.0, 1.0],
+            [1.0, 1.0, 1.0, 0.0, 0.0],
+        ];
+        let mut seen = [0; 3];
+        for _ in 0..30 {
             let ex = crop_example(&sample, 0, &config, &CropAugment::none(), &mut rng);
             assert_eq!(ex.class, 2, "PCH is the third instrument class");
-            let kps = &sample.instruments[0].keypoints;
-            let box_crop = Crop::around(sample.instruments[0].bbox, 96);
-            let crop = if (ex.targets[0][0] as f64 - box_crop.to_crop([210.0, 110.0])[0]).abs() < 1e-3 {
-                boxes += 1;
-                // Unlabelled keypoints and those outside the crop do not count.
-                assert_eq!(ex.mask, [1.0, 1.0, 1.0, 0.0, 0.0]);
-                box_crop
-            } else {
-                spans += 1;
-                // The span holds every labelled keypoint.
-                assert_eq!(ex.mask, [1.0, 1.0, 1.0, 0.0, 1.0]);
-                Crop::around_keypoints(kps, 96).unwrap()
-            };
+            let look = (0..3)
+                .find(|&l| (ex.targets[2][0] as f64 - looks[l].to_crop([230.0, 120.0])[0]).abs() < 1e-3)
+                .expect("a box, span or tips crop");
+            seen[look] += 1;
+            assert_eq!(ex.mask, masks[look], "look {look}");
+            let crop = looks[look];
             let m = config.map_size();
             for (k, kp) in kps.iter().enumerate().take(3) {
                 let p = crop.to_crop([kp.x, kp.y]);
@@ -661,9 +725,11 @@ mod tests {
             assert!(ex.maps[3 * m * m..4 * m * m].iter().all(|&v| v == 0.0));
         }
         assert!(
-            boxes > 0 && spans > 0,
-            "both looks are trained ({boxes} box, {spans} span crops)"
+            seen.iter().all(|&n| n > 0),
+            "all three looks are trained ({seen:?} box, span, tips crops)"
         );
+        // The tips' crop is the finest: the tips span 20 px, the keypoints 390.
+        assert!(looks[2].scale < looks[0].scale && looks[2].scale < looks[1].scale);
     }
 
     #[test]
@@ -679,6 +745,7 @@ mod tests {
             let kps = sample.instruments[0].keypoints;
             let box_crop = Crop::around(sample.instruments[0].bbox, 96);
             let span_crop = Crop::around_keypoints(&kps, 96).unwrap();
+            let tips_crop = Crop::around_tips(&kps, 96).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
             for _ in 0..10 {
                 let ex = crop_example(&sample, 0, &config, &mirrored, &mut rng);
@@ -687,10 +754,10 @@ mod tests {
                     let p = crop.to_crop([kps[k].x, kps[k].y]);
                     [96.0 - p[0], p[1]]
                 };
-                let crop = [box_crop, span_crop]
+                let crop = [box_crop, span_crop, tips_crop]
                     .into_iter()
                     .find(|c| (ex.targets[2][0] as f64 - at(c, 2)[0]).abs() < 1e-3)
-                    .expect("a box or a span crop");
+                    .expect("a box, span or tips crop");
                 let (left, right) = if swapped { (1, 0) } else { (0, 1) };
                 for (target, k) in [(0, left), (1, right), (2, 2)] {
                     let p = at(&crop, k);

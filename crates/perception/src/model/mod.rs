@@ -6,7 +6,7 @@
 //! crops of the full-resolution image (when the model has one, its readings replace the first
 //! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
 //! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits both to a
-//! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs the first.
+//! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
 //!
 //! # Backend
 //! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
@@ -15,29 +15,31 @@
 //! images at 320x256 takes about 1 s, and burn's forward pass of one image 35-100 ms, too slow
 //! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
 //! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
-//! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs on
-//! burn's forward pass (two batches of 96x96 crops per frame, about 11 ms for one or two
-//! instruments); one training step of 24 crops takes about 0.25 s. Figures: `cargo run
+//! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs the
+//! same way ([`fast::FastInstrumentNet`]; burn's forward pass took about 5 ms per 96x96 crop,
+//! mostly per-operation overhead, the folded one 1.8 ms, and sampling a crop 0.3-1.3 ms); the
+//! three looks at one instrument take about 8 ms in all. One training step of 24 crops takes about 0.25 s. Figures: `cargo run
 //! --release -p dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
-//! commands, in 22 minutes on 2 cores (the datasets are byte-for-byte reproducible; training is
+//! commands, in 30 minutes on 2 cores (29 min 58 s: 6 epochs of the whole-image network, 19
+//! minutes, then 40 of the instrument stage; the datasets are byte-for-byte reproducible; training is
 //! seeded, and reproduces the model up to the last-bit rounding differences of burn's
 //! multi-threaded sums, which grow a little over a run):
 //!
 //! ```text
-//! dissect sim dataset --scene both --count 800 --seed 1000 --out train
+//! dissect sim dataset --scene both --count 1600 --seed 1000 --out train
 //! dissect sim dataset --scene both --count 100 --seed 2000 --out val
-//! dissect vision train --data train --val val --out default.safetensors --epochs 12 --instrument-epochs 60 --seed 1
+//! dissect vision train --data train --val val --out default.safetensors --epochs 6 --instrument-epochs 40 --seed 1
 //! ```
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; the
-//! instrument stage brought the keypoints from a box's width off to 3-13% of the instrument's
-//! size, short of the 1-3% that keypoint AP at OKS sigma 0.025 asks, and it still calls many
-//! forceps PCH.
+//! instrument stage places the tips, wrist, shaft end and collar 3.5-4.7% of the instrument's
+//! size off (median; the second jaw tip 8.8%), short of the 1-3% that keypoint AP at OKS sigma
+//! 0.025 asks, and still takes half the LND for a PCH.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint

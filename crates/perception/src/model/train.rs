@@ -465,6 +465,10 @@ fn load_weights<M: ModuleSnapshot>(
         })
 }
 
+fn unit_weight() -> f64 {
+    1.0
+}
+
 /// How to train the instrument stage.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct InstrumentTrainOptions {
@@ -473,6 +477,12 @@ pub struct InstrumentTrainOptions {
     pub batch_size: usize,
     pub learning_rate: f64,
     pub warmup_steps: usize,
+    /// Weight of the class's cross-entropy against the keypoints' losses. Above 1 because
+    /// the class needs features the keypoints do not (a jaw from a hook), while the keypoint
+    /// losses, several times larger, would otherwise shape the shared layers alone (at weight
+    /// 1 the class loss was still 0.8, from 1.0 for the class prior, after 60 epochs).
+    #[serde(default = "unit_weight")]
+    pub class_weight: f64,
     pub seed: u64,
     pub net: InstrumentConfig,
     #[serde(skip, default = "CropAugment::training")]
@@ -489,6 +499,7 @@ impl Default for InstrumentTrainOptions {
             batch_size: 24,
             learning_rate: 5e-3,
             warmup_steps: 30,
+            class_weight: 3.0,
             seed: 1,
             net: InstrumentConfig::default(),
             augment: CropAugment::training(),
@@ -500,7 +511,7 @@ impl Default for InstrumentTrainOptions {
 /// Trains the instrument stage on the instrument crops of `train` and adds it to the model
 /// in `base` (whose whole-image network finds the instruments at validation), writing the
 /// epoch with the lowest median keypoint error to `out` (which may be `base`). The loss:
-/// cross-entropy of the class, cross-entropy of each labelled keypoint's spatial softmax
+/// cross-entropy of the class (times `class_weight`), cross-entropy of each labelled keypoint's spatial softmax
 /// against its target map, and half the `|dx| + |dy|` distance, in keypoint-map cells, of its
 /// soft-argmax position from it (keypoints count where labelled and inside the crop).
 /// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], with the same caveat about
@@ -554,6 +565,7 @@ pub fn train_instruments(
                 o.batch_size,
                 o.learning_rate,
                 o.warmup_steps,
+                o.class_weight,
                 o.seed,
                 o.net.clone(),
             )
@@ -635,7 +647,7 @@ pub fn train_instruments(
             // head), plus the soft-argmax's distance, which asks for sub-cell precision.
             let map_loss = (output.log_probabilities * maps).sum().neg() / labelled.clone() * 2.0;
             let keypoint_loss = ((output.positions - targets).abs() * mask).sum() / labelled * (2.0 / CELL_PX as f64);
-            let loss = class_loss.clone() + map_loss + keypoint_loss.clone() * 0.5;
+            let loss = class_loss.clone() * options.class_weight + map_loss + keypoint_loss.clone() * 0.5;
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             let lr = learning_rate(
                 options.learning_rate,
