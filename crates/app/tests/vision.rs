@@ -208,7 +208,14 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         "class loss {:.3} -> {:.3}, keypoint error {:.2} -> {:.2} cells",
         first.class_loss, last.class_loss, first.keypoint_loss, last.keypoint_loss
     );
-    assert!(last.keypoint_loss < 0.8 * first.keypoint_loss, "keypoints learned");
+    // An epoch here is a few steps, so one epoch's loss is noisy (+-0.4 cells): the last ten
+    // are averaged.
+    let late = a[a.len() - 10..].iter().map(|r| r.keypoint_loss).sum::<f64>() / 10.0;
+    assert!(
+        late < 0.8 * first.keypoint_loss,
+        "keypoints learned: {late} late, {} first",
+        first.keypoint_loss
+    );
     assert!(last.class_loss < 0.8 * first.class_loss, "classes learned");
     let (_, info) = weights::load(&out, &device).unwrap();
     assert_eq!(info.instruments, Some(options(40).net));

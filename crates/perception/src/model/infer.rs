@@ -99,8 +99,8 @@ pub struct InstrumentKeypoints {
     /// How sure the model is that this is an instrument at all (`score` is this times the
     /// class's probability): `instrument_probability`, times, with an instrument stage, the
     /// mean confidence of its keypoints (a stray group of cells in which the stage finds no
-    /// tips or wrist is rarely an instrument: on the test set that mean was 0.70 on true
-    /// instruments and 0.21 on the others, a median each).
+    /// tips or wrist is rarely an instrument: on the test set that mean was 0.73 on true
+    /// instruments and 0.23 on the others, a median each).
     pub presence: f64,
     pub area: usize,
     pub bbox: [f64; 4],

@@ -31,6 +31,7 @@ use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::augment::{bilinear_rgb, colour_matrix, mul3};
@@ -523,8 +524,10 @@ pub struct InstrumentReading {
 /// shaft end, the third the jaws or hook in detail).
 pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f64; 4]]) -> Vec<InstrumentReading> {
     let size = net.crop_size();
+    // Instruments are read in parallel (each look's layers are parallel too, but a 96x96 crop
+    // has too few rows to keep two cores busy).
     boxes
-        .iter()
+        .par_iter()
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
             let coarse = look(net, image, first);

@@ -23,23 +23,23 @@
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
-//! commands, in 30 minutes on 2 cores (29 min 58 s: 6 epochs of the whole-image network, 19
-//! minutes, then 40 of the instrument stage; the datasets are byte-for-byte reproducible; training is
+//! commands, in 21 minutes on 2 cores (4 epochs of the whole-image network, 10 minutes, then 50
+//! of the instrument stage, 11; the datasets are byte-for-byte reproducible; training is
 //! seeded, and reproduces the model up to the last-bit rounding differences of burn's
 //! multi-threaded sums, which grow a little over a run):
 //!
 //! ```text
 //! dissect sim dataset --scene both --count 1600 --seed 1000 --out train
 //! dissect sim dataset --scene both --count 100 --seed 2000 --out val
-//! dissect vision train --data train --val val --out default.safetensors --epochs 6 --instrument-epochs 40 --seed 1
+//! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 50 --seed 1
 //! ```
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; the
-//! instrument stage places the tips, wrist, shaft end and collar 3.5-4.7% of the instrument's
-//! size off (median; the second jaw tip 8.8%), short of the 1-3% that keypoint AP at OKS sigma
-//! 0.025 asks, and still takes half the LND for a PCH.
+//! instrument stage places the tips, wrist, shaft end and collar 3.0-3.9% of the instrument's
+//! size off (median; the second jaw tip or the hook's bend 6.1%), short of the 1-3% that
+//! keypoint AP at OKS sigma 0.025 asks, and still takes a third of the LND for a PCH.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint

@@ -511,9 +511,10 @@ impl Default for InstrumentTrainOptions {
 /// Trains the instrument stage on the instrument crops of `train` and adds it to the model
 /// in `base` (whose whole-image network finds the instruments at validation), writing the
 /// epoch with the lowest median keypoint error to `out` (which may be `base`). The loss:
-/// cross-entropy of the class (times `class_weight`), cross-entropy of each labelled keypoint's spatial softmax
-/// against its target map, and half the `|dx| + |dy|` distance, in keypoint-map cells, of its
-/// soft-argmax position from it (keypoints count where labelled and inside the crop).
+/// cross-entropy of the class (times `class_weight`), cross-entropy of each labelled
+/// keypoint's spatial softmax against its target map, and half the `|dx| + |dy|` distance, in
+/// keypoint-map cells, of its soft-argmax position from it (keypoints count where labelled and
+/// inside the crop).
 /// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], with the same caveat about
 /// burn's multi-threaded rounding.
 pub fn train_instruments(
