@@ -254,12 +254,21 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
     const EDGE: usize = 3;
     const HEAD: usize = 4;
     instruments.sort_by(|a, b| b.presence.total_cmp(&a.presence));
+    if instruments.len() < 2 {
+        return instruments;
+    }
+    // The mask's centre, from the rows and columns of its box only (not the whole image).
     let centre = |inst: &InstrumentKeypoints| {
+        let [x, y, w, h] = inst.bbox;
+        let (u0, v0) = (x.max(0.0) as usize, y.max(0.0) as usize);
+        let (u1, v1) = (((x + w).ceil() as usize).min(width), (y + h).ceil() as usize);
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
-        for (k, _) in inst.mask.iter().enumerate().filter(|(_, &m)| m) {
-            sx += (k % width) as f64 + 0.5;
-            sy += (k / width) as f64 + 0.5;
-            n += 1.0;
+        for (v, row) in inst.mask.chunks(width).enumerate().take(v1).skip(v0) {
+            for (u, _) in row[u0.min(u1)..u1].iter().enumerate().filter(|(_, &m)| m) {
+                sx += (u0 + u) as f64 + 0.5;
+                sy += v as f64 + 0.5;
+                n += 1.0;
+            }
         }
         (n > 0.0).then(|| [sx / n, sy / n])
     };
