@@ -6,7 +6,7 @@ use perception::coco::Keypoint;
 use perception::model::fast::FastInstrumentNet;
 use perception::model::infer::StageTimes;
 use perception::model::infer::{
-    decode, join_shaft_fragments, to_detections, InferOptions, ALTERNATIVE_CLASS_PROBABILITY,
+    box_holding_tips, decode, join_shaft_fragments, to_detections, InferOptions, ALTERNATIVE_CLASS_PROBABILITY,
 };
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
@@ -359,4 +359,30 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
     assert_eq!(joined.keypoints[4].x, 130.0, "the surer piece's reading kept");
     assert_eq!(out[1].bbox, beside.bbox);
     assert_eq!(out[2].bbox, in_front.bbox);
+}
+
+#[test]
+fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
+    let kp = |x: f64, y: f64, v: f64| Keypoint { x, y, v };
+    let keypoints = [
+        kp(40.3, 52.0, 0.9),  // TipLeft beyond the left and the bottom: widens both
+        kp(400.0, 5.0, 0.2),  // TipRight unsure: ignored
+        kp(639.6, 20.0, 0.8), // TipCenter in the last column: the box reaches the image's edge
+        kp(0.0, 0.0, 1.0),    // Edge and Head never widen the box
+        kp(700.0, 600.0, 1.0),
+    ];
+    let widened = box_holding_tips([50.0, 10.0, 100.0, 40.0], &keypoints, 640, 512);
+    assert_eq!(widened, [40.0, 10.0, 600.0, 43.0]);
+    // Tips inside the box leave it as it was.
+    let inside = [
+        kp(60.0, 20.0, 1.0),
+        kp(70.0, 30.0, 1.0),
+        kp(80.0, 40.0, 1.0),
+        kp(0.0, 0.0, 0.0),
+        kp(0.0, 0.0, 0.0),
+    ];
+    assert_eq!(
+        box_holding_tips([50.0, 10.0, 100.0, 40.0], &inside, 640, 512),
+        [50.0, 10.0, 100.0, 40.0]
+    );
 }

@@ -23,23 +23,27 @@
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
-//! commands, in 21 minutes on 2 cores (4 epochs of the whole-image network, 10 minutes, then 50
-//! of the instrument stage, 11; the datasets are byte-for-byte reproducible; training is
+//! commands, in 29 minutes on 2 cores (4 epochs of the whole-image network, 9.5 minutes, then 80
+//! of the instrument stage, 19; the datasets are byte-for-byte reproducible; training is
 //! seeded, and reproduces the model up to the last-bit rounding differences of burn's
 //! multi-threaded sums, which grow a little over a run):
 //!
 //! ```text
 //! dissect sim dataset --scene both --count 1600 --seed 1000 --out train
 //! dissect sim dataset --scene both --count 100 --seed 2000 --out val
-//! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 50 --seed 1
+//! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 80 --seed 1
 //! ```
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; the
-//! instrument stage places the tips, wrist, shaft end and collar 3.0-3.9% of the instrument's
-//! size off (median; the second jaw tip or the hook's bend 6.1%), short of the 1-3% that
-//! keypoint AP at OKS sigma 0.025 asks, and still takes a third of the LND for a PCH.
+//! instrument stage places the wrist, collar, shaft end and first tip 2.4-3.9% of the
+//! instrument's size off (median; the second jaw tip or the hook's bend 4.7%), short of the
+//! 1-3% that keypoint AP at OKS sigma 0.025 asks, and still takes a third of the LND for a
+//! PCH. The stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint
+//! AP from 0.16 to 0.24, and both improved to the end of the schedule: the training budget
+//! (30 minutes) is what holds the stage back here (the 50-epoch stage did as well on its 1,600
+//! training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76 on both).
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint
