@@ -164,6 +164,20 @@ impl Conv {
         .with_blocked_weights()
     }
 
+    /// A pointwise convolution applied to one vector of `cin` values (`W v + b`, no ReLU): the
+    /// convolutions that read a map's channel means.
+    fn apply_vector(&self, v: &[f32]) -> Vec<f32> {
+        debug_assert_eq!(self.k, 1);
+        (0..self.cout)
+            .map(|co| {
+                self.bias[co]
+                    + (0..self.cin)
+                        .map(|ci| self.weight[co * self.cin + ci] * v[ci])
+                        .sum::<f32>()
+            })
+            .collect()
+    }
+
     fn with_blocked_weights(mut self) -> Self {
         self.blocked = self.blocked_weights();
         self
@@ -422,16 +436,11 @@ impl FastNet {
 
     /// `f4 + relu(W mean(f4) + b)`, the context vector added at every position.
     fn add_context(&self, mut f4: Map) -> Map {
-        let means = f4.channel_means();
-        let ctx = &self.context;
-        let vector: Vec<f32> = (0..ctx.cout)
-            .map(|co| {
-                let z = ctx.bias[co]
-                    + (0..ctx.cin)
-                        .map(|ci| ctx.weight[co * ctx.cin + ci] * means[ci])
-                        .sum::<f32>();
-                z.max(0.0)
-            })
+        let vector: Vec<f32> = self
+            .context
+            .apply_vector(&f4.channel_means())
+            .into_iter()
+            .map(|z| z.max(0.0))
             .collect();
         let (c, w) = (f4.c, f4.w);
         for y in 0..f4.h {
@@ -522,11 +531,7 @@ impl FastInstrumentNet {
         let f4 = e[7].apply(&e[6].apply(&f3));
         let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
         let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
-        let means = f4.channel_means();
-        let g = &self.class_global;
-        let class_global = (0..g.cout)
-            .map(|co| g.bias[co] + (0..g.cin).map(|ci| g.weight[co * g.cin + ci] * means[ci]).sum::<f32>())
-            .collect();
+        let class_global = self.class_global.apply_vector(&f4.channel_means());
         InstrumentMaps {
             keypoints: self.keypoints.apply(&u2).planes(),
             class: self.class.apply(&u2).planes(),
