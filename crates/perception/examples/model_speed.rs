@@ -1,6 +1,7 @@
 //! Times the default network on this machine: inference of one 640x512 frame (prepare,
-//! network, decode), the instrument stage's parts and one training step, with an untrained network (speed does not depend on
-//! the weights). `cargo run --release -p dissect-perception --example model_speed [-- C1,C2,C3,C4]`
+//! network, decode), the instrument stage's parts and one training step, with an untrained
+//! network (speed does not depend on the weights).
+//! `cargo run --release -p dissect-perception --example model_speed [-- C1,C2,C3,C4]`
 
 use std::time::Instant;
 
