@@ -13,6 +13,9 @@
 //!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
 //!   close to their median (short offsets count more: they are the precise ones). Hidden
 //!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
+//! - each instrument's mask is sharpened at full resolution: its pixels that have the colour
+//!   of the surroundings just outside it go ([`super::sharpen`]; the first network's masks are
+//!   blobs 10-15 px wider than a thin instrument), and its box is the sharpened mask's;
 //! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
 //!   class, score and keypoints by what the stage reads from crops of the image
 //!   ([`super::instruments::read_instruments`]), scores it by how sure the stage is of its
@@ -27,6 +30,7 @@ use burn::prelude::*;
 
 use super::instruments::{read_instruments, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
 use super::net::{Net, NetConfig};
+use super::sharpen::{sharpen_instrument_masks, SharpenOptions};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
     KEYPOINT_COUNT, NEAR_PLANE, NEAR_RADIUS_CELLS, OFFSET_PLANE, OFFSET_UNIT_CELLS,
@@ -43,6 +47,9 @@ pub struct InferOptions {
     pub min_instrument_area: usize,
     /// Votes within this many output cells of their median are averaged into a keypoint.
     pub vote_radius_cells: f64,
+    /// How instrument masks are sharpened at full resolution (`None`: the first network's
+    /// masks as they are).
+    pub sharpen: Option<SharpenOptions>,
 }
 
 impl Default for InferOptions {
@@ -51,6 +58,7 @@ impl Default for InferOptions {
             min_tissue_area: 400,
             min_instrument_area: 200,
             vote_radius_cells: 2.0,
+            sharpen: Some(SharpenOptions::default()),
         }
     }
 }
@@ -220,10 +228,23 @@ impl Predictor {
         let (masks, mut instruments) =
             decode_with(&raw, ow, oh, image.width, image.height, &self.options, stage.is_none());
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        if let Some(stage) = stage {
+        // The stage reads each instrument in crops around the first network's boxes (what it
+        // was validated on: given the sharpened boxes, its keypoint AP fell from 0.24 to 0.22
+        // on the test set); the sharpened boxes are what the detections report.
+        let readings = stage.map(|stage| {
             let start = Instant::now();
             let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
             let readings = read_instruments(stage, image, &boxes);
+            times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
+            readings
+        });
+        let start = Instant::now();
+        if let Some(sharpen) = &self.options.sharpen {
+            sharpen_instrument_masks(image, &mut instruments, sharpen);
+        }
+        times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
+        if let Some(readings) = readings {
+            let start = Instant::now();
             for (inst, reading) in instruments.iter_mut().zip(readings) {
                 inst.class = reading.class;
                 inst.name = CLASS_NAMES[reading.class];
@@ -235,7 +256,7 @@ impl Predictor {
                 inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width, image.height);
             }
             instruments = join_shaft_fragments(instruments, image.width);
-            times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
+            times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
         }
         Prediction {
             masks,

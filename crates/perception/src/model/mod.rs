@@ -5,7 +5,8 @@
 //! ([`instruments::InstrumentNet`]) that reads each instrument's class and five keypoints from
 //! crops of the full-resolution image (when the model has one, its readings replace the first
 //! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
-//! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]); [`train`] fits both to a
+//! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]), with the instruments'
+//! masks sharpened at full resolution by [`sharpen`]; [`train`] fits both to a
 //! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
 //!
 //! # Backend
@@ -58,6 +59,7 @@ pub mod infer;
 pub mod instruments;
 pub mod net;
 pub mod sample;
+pub mod sharpen;
 pub mod train;
 pub mod weights;
 
