@@ -122,6 +122,7 @@ pub struct InstrumentKeypoints {
 pub struct StageTimes {
     pub prepare_ms: f64,
     pub network_ms: f64,
+    /// Decoding the network's output, with the sharpening of the instrument masks.
     pub decode_ms: f64,
     /// The instrument stage (crops, network, keypoints), when the model has one.
     pub instruments_ms: f64,
@@ -696,7 +697,7 @@ fn area_and_box<T: Copy>(values: &[T], width: usize, keep: impl Fn(T) -> bool) -
 }
 
 /// 8-connected groups of the cells where `keep` holds, numbered from 1 in scan order.
-fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> Vec<u32> {
+pub(crate) fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> Vec<u32> {
     let mut labels = vec![0u32; w * h];
     let mut next = 0u32;
     let mut stack = Vec::new();

@@ -3,9 +3,9 @@
 //! Why: the whole-image network sees the image at half resolution and answers at a quarter,
 //! and its instrument cells weigh three times a tissue cell in training, so its instrument
 //! mask is a blob 10-15 px wider than a thin instrument: it holds the background seen between
-//! a fenestrated jaw's bars and the tissue along a hook's wire. Those pixels put the box sides
-//! away from the image edge a median 4 px out, and a tenth of them 18 px or more (200 test
-//! images), which is most of what the instruments' box AP loses at IoU 0.75-0.95.
+//! a fenestrated jaw's bars and the tissue along a hook's wire. On the 200 test images the box
+//! sides away from the image edge were a median 4 px off, and a tenth of them 18 px or more
+//! too far out: only half the instruments had a box of IoU 0.9 with the truth.
 //!
 //! How: a pixel of the blob whose colour is that of the surroundings just outside the blob
 //! (the mean colour of a ring of pixels 3-10 px outside it, taken in a window around the
@@ -14,10 +14,18 @@
 //! differ from the local surroundings by a median of 9 (RGB, 0-255) and the instrument's own
 //! by 101 (a tenth under 30). Where the rule would take most of a blob away it is in doubt,
 //! and the blob stays as it was.
+//!
+//! Measured on those 200 images: box sides more than 10 px off 24% -> 13%, boxes of IoU >= 0.9
+//! 50% -> 68%, box AP 0.78 -> 0.83 (LND 0.45 -> 0.60, FBF 0.59 -> 0.72, PCH 0.63 -> 0.71),
+//! instrument segm AP 0.30-0.41 -> 0.53-0.70; it adds 1-2 ms to a frame's decoding. The
+//! thresholds were chosen on the 100 validation images (box AP 0.80 -> 0.84; within 0.004 of
+//! that for colour distances 15-30, and for a ring of 2-8 px with a 31 px window or one of
+//! 4-14 px with 61 px; a 21 px window lost 0.005). Tried and not kept: growing the sharpened
+//! mask back by a pixel, and a second, smaller window.
 
 use rayon::prelude::*;
 
-use super::infer::InstrumentKeypoints;
+use super::infer::{label_groups, InstrumentKeypoints};
 use super::RgbView;
 
 /// How instrument masks are sharpened.
@@ -258,32 +266,13 @@ fn chamfer_distance(inside: &[bool], w: usize, h: usize, cap: u16) -> Vec<u16> {
 /// `mask` without its 8-connected pieces smaller than `min_piece_px` or than
 /// `min_piece_share` of the largest.
 fn without_specks(mask: &[bool], w: usize, h: usize, options: &SharpenOptions) -> Vec<bool> {
-    let mut label = vec![0u32; w * h];
-    let mut sizes = vec![0usize];
-    let mut stack = Vec::new();
-    for start in 0..w * h {
-        if !mask[start] || label[start] != 0 {
-            continue;
-        }
-        let id = sizes.len() as u32;
-        let mut size = 0;
-        label[start] = id;
-        stack.push((start % w, start / w));
-        while let Some((u, v)) = stack.pop() {
-            size += 1;
-            for nv in v.saturating_sub(1)..(v + 2).min(h) {
-                for nu in u.saturating_sub(1)..(u + 2).min(w) {
-                    let n = nv * w + nu;
-                    if mask[n] && label[n] == 0 {
-                        label[n] = id;
-                        stack.push((nu, nv));
-                    }
-                }
-            }
-        }
-        sizes.push(size);
+    let cells: Vec<u8> = mask.iter().map(|&m| m as u8).collect();
+    let label = label_groups(&cells, w, h, |c| c == 1);
+    let mut sizes = vec![0usize; label.iter().copied().max().unwrap_or(0) as usize + 1];
+    for &l in &label {
+        sizes[l as usize] += 1;
     }
-    let largest = sizes.iter().copied().max().unwrap_or(0) as f64;
+    let largest = sizes[1..].iter().copied().max().unwrap_or(0) as f64;
     let floor = (largest * options.min_piece_share).max(options.min_piece_px as f64);
     label
         .iter()

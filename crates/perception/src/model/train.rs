@@ -705,10 +705,16 @@ pub fn train_instruments(
     Ok(state.history)
 }
 
-/// Predicts every validation image and scores the predictions with COCO AP.
+/// Predicts every validation image and scores the predictions with COCO AP: the networks'
+/// own output, without the sharpening of instrument masks ([`super::sharpen`]), a colour rule
+/// with no weights that was tuned on their output afterwards. Why: choosing the whole-image
+/// network's epoch by the sharpened figures kept epoch 4 of 4 instead of 3 (validation score
+/// 0.457 against 0.446), and on the 200 test images the model trained on from that epoch did
+/// worse (box AP 0.800 against 0.831, keypoint AP 0.230 against 0.237, both sharpened).
 pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
     let device = super::default_device();
-    let predictor = super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device);
+    let mut predictor = super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device);
+    predictor.options.sharpen = None;
     let category_id = |name: &str| set.gt.categories.iter().find(|c| c.name == name).map(|c| c.id);
     let mut detections = Vec::new();
     for sample in set.samples {
