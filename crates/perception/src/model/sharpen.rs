@@ -34,8 +34,8 @@ pub struct SharpenOptions {
     /// A blob pixel this close to the local surroundings' mean colour (Euclidean, RGB 0-255)
     /// is surroundings.
     pub colour_distance: f64,
-    /// The ring of surroundings: pixels farther than `ring.0` and at most `ring.1` px from the
-    /// blob (the first pixels next to it are skipped: the instrument's blurred rim).
+    /// The ring of surroundings: pixels farther than `ring_px.0` and at most `ring_px.1` px
+    /// from the blob (the first pixels next to it are skipped: the instrument's blurred rim).
     pub ring_px: (f64, f64),
     /// Side of the square window, in pixels (odd), over which the ring's colour is averaged.
     pub window_px: usize,
@@ -78,7 +78,7 @@ pub fn sharpen_instrument_masks(image: RgbView<'_>, instruments: &mut [Instrumen
     }
 }
 
-/// A window of the image: columns `u0..u1`, rows `v0..v1`.
+/// A window of the image: columns `u0..u0 + w`, rows `v0..v0 + h`.
 #[derive(Clone, Copy, Debug)]
 struct Window {
     u0: usize,
@@ -216,8 +216,9 @@ fn sharpen_one(
 }
 
 /// Distance of every pixel from the nearest pixel of `inside` (0 inside), in fifths of a
-/// pixel, by the two-pass chamfer transform with steps 5 and 7 (within 2% of five times the
-/// Euclidean distance along the axes and diagonals, 8% between), capped at `cap`.
+/// pixel, by the two-pass chamfer transform with steps 5 and 7 (five times the Euclidean
+/// distance along the axes, within 1% of it along the diagonals, up to 8% more between),
+/// capped at `cap`.
 fn chamfer_distance(inside: &[bool], w: usize, h: usize, cap: u16) -> Vec<u16> {
     const STRAIGHT: u16 = 5;
     const DIAGONAL: u16 = 7;
