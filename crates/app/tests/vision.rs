@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
+use perception::coco::rle::bbox_iou;
 use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use perception::model::instruments::{CropAugment, InstrumentConfig};
 use perception::model::sample::load_dataset;
@@ -292,5 +293,63 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
         keypoint_error * 100.0
     );
     assert!(keypoint_error < 0.2, "median keypoint error {keypoint_error:.3}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
+    let dir = temp("sharpen");
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count: 8,
+        seed: 778_001,
+        width: 640,
+        height: 512,
+    };
+    write_dataset(&dir, &request).unwrap();
+    let sharp = app::vision::load_predictor(None).unwrap();
+    assert!(sharp.options.sharpen.is_some(), "on by default");
+    let mut blunt = app::vision::load_predictor(None).unwrap();
+    blunt.options.sharpen = None;
+    let (_, samples) = load_dataset(&dir, sharp.config.input_size).unwrap();
+    // Box IoU of each true instrument with the best predicted box, with and without sharpening.
+    let (mut iou_sharp, mut iou_blunt, mut removed, mut matched) = (0.0, 0.0, 0usize, 0usize);
+    for sample in &samples {
+        let a = sharp.predict_input(&sample.rgb, sample.image());
+        let b = blunt.predict_input(&sample.rgb, sample.image());
+        assert_eq!(a.instruments.len(), b.instruments.len());
+        // The same instruments in the same order (sharpening comes before the shaft pieces are
+        // joined and reorders nothing): each sharpened mask lies within its blob.
+        for (x, y) in a.instruments.iter().zip(&b.instruments) {
+            assert!(
+                x.mask.iter().zip(&y.mask).all(|(&s, &u)| !s || u),
+                "a sharpened mask grew"
+            );
+            removed += y.area - x.area;
+        }
+        let best = |p: &perception::model::Prediction, truth: &[f64; 4]| {
+            p.instruments
+                .iter()
+                .map(|i| bbox_iou(&i.bbox, truth, false))
+                .fold(0.0, f64::max)
+        };
+        for truth in &sample.instruments {
+            let (s, u) = (best(&a, &truth.bbox), best(&b, &truth.bbox));
+            if u >= 0.5 {
+                iou_sharp += s;
+                iou_blunt += u;
+                matched += 1;
+            }
+        }
+    }
+    let n = matched.max(1) as f64;
+    eprintln!(
+        "{matched} instruments: mean box IoU {:.3} sharpened, {:.3} not; {removed} px removed",
+        iou_sharp / n,
+        iou_blunt / n
+    );
+    assert!(matched >= 4, "{matched} instruments found");
+    assert!(removed > 0, "sharpening removed nothing");
+    assert!(iou_sharp > iou_blunt, "{iou_sharp:.3} vs {iou_blunt:.3}");
     std::fs::remove_dir_all(&dir).ok();
 }
