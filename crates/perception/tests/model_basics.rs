@@ -155,6 +155,7 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     let stage_config = InstrumentConfig {
         channels: [4, 8, 8, 8],
         crop_size: 32,
+        upright_looks: true,
     };
     device.seed(9);
     let stage = InstrumentNet::new(&stage_config, &device);

@@ -483,6 +483,7 @@ pub struct FastInstrumentNet {
     class: Conv,
     class_global: Conv,
     crop_size: usize,
+    upright_looks: bool,
 }
 
 /// What [`FastInstrumentNet::forward`] gives for one crop: maps at a quarter of its side and
@@ -512,12 +513,19 @@ impl FastInstrumentNet {
             class: Conv::pointwise(&n.class),
             class_global: Conv::pointwise(&n.class_global),
             crop_size: n.crop_size,
+            upright_looks: n.upright_looks,
         }
     }
 
     /// Crop side in pixels.
     pub fn crop_size(&self) -> usize {
         self.crop_size
+    }
+
+    /// Whether its second and third looks are turned upright
+    /// ([`super::instruments::InstrumentConfig::upright_looks`]).
+    pub fn upright_looks(&self) -> bool {
+        self.upright_looks
     }
 
     /// `3 x S x S` normalised crop planes to its keypoint and class maps.

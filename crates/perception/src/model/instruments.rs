@@ -18,6 +18,14 @@
 //! four, to place the tips. Training draws all three kinds of crop, shifted, scaled, turned and
 //! mirrored.
 //!
+//! Upright looks: the second and third crops are turned so that the wrist (from `Edge` to
+//! `TipCenter`, as the look before placed them) points up ([`shaft_turn`]). Datasets name the
+//! forceps' look-alike jaw tips by their side of that direction, so in an upright crop
+//! `TipLeft` is simply the tip on the left; in unturned crops the stage had to work the sides
+//! out from a wrist at any angle, and on forceps it mostly put both tips on the same jaw (the
+//! two placed a median 3 px apart where the true tips were 13-20 px). Training turns these
+//! crops upright about the true wrist, give or take [`CropAugment::upright_turn_deg`].
+//!
 //! Keypoints: each has a map of cell logits at a quarter of the crop, trained on the
 //! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
 //! R-CNN's keypoint head; strong gradients from the first step) plus the distance of its
@@ -65,6 +73,11 @@ pub struct InstrumentConfig {
     pub channels: [usize; 4],
     /// Crop side in pixels (a multiple of 16).
     pub crop_size: usize,
+    /// Whether the second and third looks are turned upright ([`shaft_turn`]); model files
+    /// written before there was a choice lack the field and read as `false`, the unturned
+    /// crops they were trained on.
+    #[serde(default)]
+    pub upright_looks: bool,
 }
 
 impl Default for InstrumentConfig {
@@ -72,6 +85,7 @@ impl Default for InstrumentConfig {
         Self {
             channels: [16, 32, 48, 64],
             crop_size: 96,
+            upright_looks: true,
         }
     }
 }
@@ -120,6 +134,8 @@ pub struct InstrumentNet {
     pub(crate) class_global: Conv2d,
     /// Crop side in pixels (a constant of the module, not a parameter).
     pub(crate) crop_size: usize,
+    /// [`InstrumentConfig::upright_looks`] (a constant of the module).
+    pub(crate) upright_looks: bool,
 }
 
 /// What the network says about a batch of crops.
@@ -154,6 +170,7 @@ impl InstrumentNet {
             class: pointwise(c2, INSTRUMENT_CLASSES, device),
             class_global: pointwise(c4, INSTRUMENT_CLASSES, device),
             crop_size: config.crop_size,
+            upright_looks: config.upright_looks,
         }
     }
 
@@ -163,6 +180,7 @@ impl InstrumentNet {
         InstrumentConfig {
             channels: [out(&self.down1), out(&self.down2), out(&self.down3), out(&self.down4)],
             crop_size: self.crop_size,
+            upright_looks: self.upright_looks,
         }
     }
 
@@ -225,7 +243,8 @@ pub struct Crop {
     pub origin: [f64; 2],
     /// Image pixels per crop pixel.
     pub scale: f64,
-    /// Turn of the crop's axes in the image, radians (0 at inference; training varies it).
+    /// Turn of the crop's axes in the image, radians: 0 for the first look, the wrist's
+    /// direction for upright looks ([`shaft_turn`]); training varies it.
     pub angle: f64,
 }
 
@@ -237,31 +256,35 @@ impl Crop {
     }
 
     /// The crop around the span of keypoints (the second look, where the end effector fills
-    /// the crop); `None` with fewer than two of them labelled.
-    pub fn around_keypoints(keypoints: &[Keypoint], size: usize) -> Option<Self> {
-        Self::around_span(keypoints, SPAN_MARGIN, MIN_SPAN_SIDE, size)
+    /// the crop), its axes turned by `angle`; `None` with fewer than two of them labelled.
+    pub fn around_keypoints(keypoints: &[Keypoint], angle: f64, size: usize) -> Option<Self> {
+        Self::around_span(keypoints, SPAN_MARGIN, MIN_SPAN_SIDE, angle, size)
     }
 
     /// The crop around the tips and the wrist (keypoints `TipLeft`, `TipRight`, `TipCenter`:
     /// the third look, at two to three times the second's resolution, where the tips are
-    /// placed); `None` with fewer than two of them labelled.
-    pub fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], size: usize) -> Option<Self> {
-        Self::around_span(&keypoints[..TIP_KEYPOINTS], TIP_MARGIN, MIN_TIP_SIDE, size)
+    /// placed), its axes turned by `angle`; `None` with fewer than two of them labelled.
+    pub fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], angle: f64, size: usize) -> Option<Self> {
+        Self::around_span(&keypoints[..TIP_KEYPOINTS], TIP_MARGIN, MIN_TIP_SIDE, angle, size)
     }
 
-    /// A square of `margin` times the longer side of the labelled points' span (at least
-    /// `min_side`) around its centre.
-    fn around_span(keypoints: &[Keypoint], margin: f64, min_side: f64, size: usize) -> Option<Self> {
+    /// A square of `margin` times the longer side of the labelled points' span along the
+    /// turned axes (at least `min_side`) around its centre.
+    fn around_span(keypoints: &[Keypoint], margin: f64, min_side: f64, angle: f64, size: usize) -> Option<Self> {
         let labelled: Vec<&Keypoint> = keypoints.iter().filter(|k| k.v > 0.0).collect();
         if labelled.len() < 2 {
             return None;
         }
-        let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+        let (s, c) = angle.sin_cos();
+        let (mut a0, mut b0, mut a1, mut b1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
         for k in labelled {
-            (x0, y0, x1, y1) = (x0.min(k.x), y0.min(k.y), x1.max(k.x), y1.max(k.y));
+            // Coordinates along the crop's turned x and y axes.
+            let (a, b) = (c * k.x + s * k.y, -s * k.x + c * k.y);
+            (a0, b0, a1, b1) = (a0.min(a), b0.min(b), a1.max(a), b1.max(b));
         }
-        let side = ((x1 - x0).max(y1 - y0) * margin).max(min_side);
-        Some(Self::centred([(x0 + x1) / 2.0, (y0 + y1) / 2.0], side, 0.0, size))
+        let side = ((a1 - a0).max(b1 - b0) * margin).max(min_side);
+        let (a, b) = ((a0 + a1) / 2.0, (b0 + b1) / 2.0);
+        Some(Self::centred([c * a - s * b, s * a + c * b], side, angle, size))
     }
 
     /// The crop of `side` image pixels centred at `centre`, its axes turned by `angle`.
@@ -336,6 +359,25 @@ impl Crop {
     }
 }
 
+/// Shortest wrist link, image pixels, whose direction [`shaft_turn`] trusts.
+pub const MIN_WRIST_PX: f64 = 2.0;
+
+/// The turn of an upright crop: the one that makes the wrist's direction (from `Edge` to
+/// `TipCenter`, the direction by which datasets name the forceps' jaw tips by side) point up
+/// in the crop, so the jaw tip on the crop's left is `TipLeft` and a look need not work out
+/// the sides from a shaft at any angle; from `Head` to `TipCenter` where `Edge` is missing or
+/// too close to `TipCenter`. `None` where neither is labelled and long enough.
+pub fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
+    let centre = &keypoints[2];
+    if centre.v <= 0.0 {
+        return None;
+    }
+    [&keypoints[3], &keypoints[4]].into_iter().find_map(|back| {
+        let d = [centre.x - back.x, centre.y - back.y];
+        (back.v > 0.0 && d[0].hypot(d[1]) >= MIN_WRIST_PX).then(|| d[0].atan2(-d[1]))
+    })
+}
+
 /// Channel planes of crop values, normalised as the network's input.
 pub(crate) fn crop_planes(rgb: &[[f64; 3]], out: &mut Vec<f32>) {
     for c in 0..3 {
@@ -351,8 +393,13 @@ pub struct CropAugment {
     pub shift: f64,
     /// Standard deviation of the log of the crop side's scale.
     pub log_scale: f64,
-    /// Largest turn of the crop, degrees (uniform in +-).
+    /// Largest turn of a crop around the box, or of any crop where looks are not upright,
+    /// degrees (uniform in +-).
     pub rotation_deg: f64,
+    /// Standard deviation of an upright crop's turn about the wrist's true direction, degrees
+    /// (the error of the direction the look before gives: after the second look a median
+    /// 2 degrees, a tenth more than 14, on the test images).
+    pub upright_turn_deg: f64,
     /// Probability of a mirrored crop.
     pub flip: f64,
     /// Brightness range and per-channel gain spread.
@@ -369,6 +416,7 @@ impl CropAugment {
             shift: 0.06,
             log_scale: 0.12,
             rotation_deg: 45.0,
+            upright_turn_deg: 12.0,
             flip: 0.5,
             brightness: (0.6, 1.3),
             channel_gain: 0.1,
@@ -382,6 +430,7 @@ impl CropAugment {
             shift: 0.0,
             log_scale: 0.0,
             rotation_deg: 0.0,
+            upright_turn_deg: 0.0,
             flip: 0.0,
             brightness: (1.0, 1.0),
             channel_gain: 0.0,
@@ -414,12 +463,6 @@ pub fn crop_example(
     let truth = &sample.instruments[index];
     // A third of the crops as each look takes them: around the box, around the keypoints,
     // around the tips (where a look has too few labelled keypoints, the one before it).
-    let look: f64 = rng.random();
-    let tips = Crop::around_tips(&truth.keypoints, size).filter(|_| look < 1.0 / 3.0);
-    let span = Crop::around_keypoints(&truth.keypoints, size).filter(|_| look < 2.0 / 3.0);
-    let base = tips.or(span).unwrap_or_else(|| Crop::around(truth.bbox, size));
-    let side = base.scale * size as f64;
-    let base_centre = base.to_image([size as f64 / 2.0; 2]);
     let gauss = |rng: &mut dyn rand::RngCore, s: f64| {
         if s > 0.0 {
             Normal::new(0.0, s).expect("finite").sample(rng)
@@ -427,16 +470,33 @@ pub fn crop_example(
             0.0
         }
     };
-    let centre = [
-        base_centre[0] + gauss(rng, options.shift) * side,
-        base_centre[1] + gauss(rng, options.shift) * side,
-    ];
-    let angle = if options.rotation_deg > 0.0 {
+    let look: f64 = rng.random();
+    let free_turn = if options.rotation_deg > 0.0 {
         rng.random_range(-options.rotation_deg..options.rotation_deg)
             .to_radians()
     } else {
         0.0
     };
+    // The second and third looks' crops, upright about the true wrist direction give or take
+    // the error of the look before (turned freely where there is no such direction).
+    let upright = config
+        .upright_looks
+        .then(|| shaft_turn(&truth.keypoints))
+        .flatten()
+        .map(|turn| turn + gauss(rng, options.upright_turn_deg.to_radians()));
+    let later_turn = upright.unwrap_or(free_turn);
+    let tips = Crop::around_tips(&truth.keypoints, later_turn, size).filter(|_| look < 1.0 / 3.0);
+    let span = Crop::around_keypoints(&truth.keypoints, later_turn, size).filter(|_| look < 2.0 / 3.0);
+    let (base, angle) = match tips.or(span) {
+        Some(crop) => (crop, later_turn),
+        None => (Crop::around(truth.bbox, size), free_turn),
+    };
+    let side = base.scale * size as f64;
+    let base_centre = base.to_image([size as f64 / 2.0; 2]);
+    let centre = [
+        base_centre[0] + gauss(rng, options.shift) * side,
+        base_centre[1] + gauss(rng, options.shift) * side,
+    ];
     let crop = Crop::centred(centre, side * gauss(rng, options.log_scale).exp(), angle, size);
     let mirror = rng.random::<f64>() < options.flip;
     let mut rgb = crop.sample(sample.image(), size, mirror);
@@ -531,12 +591,25 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
             let coarse = look(net, image, first);
-            let second = Crop::around_keypoints(&coarse.keypoints, size).unwrap_or(first);
+            let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| {
+                if net.upright_looks() {
+                    shaft_turn(keypoints).unwrap_or(0.0)
+                } else {
+                    0.0
+                }
+            };
+            let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
             let span = look(net, image, second);
-            let third = Crop::around_tips(&span.keypoints, size).unwrap_or(second);
+            let third = Crop::around_tips(&span.keypoints, turn(&span.keypoints), size).unwrap_or(second);
             let tips = look(net, image, third);
-            let probabilities: [f64; INSTRUMENT_CLASSES] =
-                std::array::from_fn(|c| 0.5 * (span.probabilities[c] + tips.probabilities[c]));
+            let w: Vec<f64> = std::env::var("EXP_W")
+                .ok()
+                .map(|v| v.split(',').map(|x| x.parse().unwrap()).collect())
+                .unwrap_or(vec![0.0, 1.0, 1.0]);
+            let probabilities: [f64; INSTRUMENT_CLASSES] = std::array::from_fn(|c| {
+                (w[0] * coarse.probabilities[c] + w[1] * span.probabilities[c] + w[2] * tips.probabilities[c])
+                    / (w[0] + w[1] + w[2])
+            });
             let best = (0..INSTRUMENT_CLASSES)
                 .max_by(|&a, &b| probabilities[a].total_cmp(&probabilities[b]))
                 .expect("classes");
@@ -688,12 +761,14 @@ mod tests {
         let config = InstrumentConfig::default();
         let sample = sample_with_a_hook();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        // Unvaried crops (as inference takes them) are box, span or tips crops.
+        // Unvaried crops (as inference takes them) are box, span or tips crops, the last two
+        // upright (`Edge` is not labelled, so by the direction from `Head` to `TipCenter`).
         let kps = &sample.instruments[0].keypoints;
+        let turn = shaft_turn(kps).expect("Head and TipCenter are labelled");
         let looks = [
             Crop::around(sample.instruments[0].bbox, 96),
-            Crop::around_keypoints(kps, 96).unwrap(),
-            Crop::around_tips(kps, 96).unwrap(),
+            Crop::around_keypoints(kps, turn, 96).unwrap(),
+            Crop::around_tips(kps, turn, 96).unwrap(),
         ];
         // Unlabelled keypoints and those outside the crop do not count: the box crop lacks the
         // far Head, the span holds every labelled keypoint, the tips' crop only the tips.
@@ -747,8 +822,9 @@ mod tests {
             sample.instruments[0].class = class;
             let kps = sample.instruments[0].keypoints;
             let box_crop = Crop::around(sample.instruments[0].bbox, 96);
-            let span_crop = Crop::around_keypoints(&kps, 96).unwrap();
-            let tips_crop = Crop::around_tips(&kps, 96).unwrap();
+            let turn = shaft_turn(&kps).unwrap();
+            let span_crop = Crop::around_keypoints(&kps, turn, 96).unwrap();
+            let tips_crop = Crop::around_tips(&kps, turn, 96).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
             for _ in 0..10 {
                 let ex = crop_example(&sample, 0, &config, &mirrored, &mut rng);
@@ -779,6 +855,102 @@ mod tests {
                 assert_eq!(ex.input[10 * 96 + 3], planes[10 * 96 + 92]);
             }
         }
+    }
+
+    /// Forceps keypoints: jaw tips, wrist, shaft end and collar.
+    fn forceps(tips: [[f64; 2]; 2], centre: [f64; 2], edge: [f64; 2], head: [f64; 2]) -> [Keypoint; KEYPOINT_COUNT] {
+        let kp = |p: [f64; 2]| Keypoint {
+            x: p[0],
+            y: p[1],
+            v: 2.0,
+        };
+        [kp(tips[0]), kp(tips[1]), kp(centre), kp(edge), kp(head)]
+    }
+
+    #[test]
+    fn an_upright_crop_points_the_wrist_up_and_puts_the_left_jaw_tip_on_its_left() {
+        // The wrist runs from Edge (100, 100) to TipCenter (130, 60): up and to the right. Of
+        // the jaw tips, the one to the left of that direction (by the dataset's rule: negative
+        // cross product in image coordinates, v down) is (125, 40), the other (150, 55).
+        let (left, right) = ([125.0, 40.0], [150.0, 55.0]);
+        let kps = forceps([left, right], [130.0, 60.0], [100.0, 100.0], [80.0, 140.0]);
+        let d = [30.0, -40.0];
+        let side = |p: [f64; 2]| d[0] * (p[1] - 60.0) - d[1] * (p[0] - 130.0);
+        assert!(side(left) < side(right));
+        let turn = shaft_turn(&kps).expect("Edge and TipCenter are labelled");
+        for crop in [
+            Crop::around_keypoints(&kps, turn, 96).unwrap(),
+            Crop::around_tips(&kps, turn, 96).unwrap(),
+        ] {
+            let (c, e) = (crop.to_crop([130.0, 60.0]), crop.to_crop([100.0, 100.0]));
+            let up = [(c[0] - e[0]) * crop.scale, (c[1] - e[1]) * crop.scale];
+            assert!(up[0].abs() < 1e-9 && (up[1] + 50.0).abs() < 1e-9, "{up:?}");
+            assert!(crop.to_crop(left)[0] < crop.to_crop(right)[0]);
+            // Every labelled point the crop is about lies inside it.
+            for p in [left, right, [130.0, 60.0]] {
+                let q = crop.to_crop(p);
+                assert!(
+                    (0.0..96.0).contains(&q[0]) && (0.0..96.0).contains(&q[1]),
+                    "{p:?} -> {q:?}"
+                );
+            }
+        }
+        // Without Edge, the direction from Head; without TipCenter, none.
+        let mut no_edge = kps;
+        no_edge[3].v = 0.0;
+        let from_head = shaft_turn(&no_edge).unwrap();
+        assert!((from_head - (50.0f64).atan2(80.0)).abs() < 1e-12, "{from_head}");
+        let mut no_centre = kps;
+        no_centre[2].v = 0.0;
+        assert_eq!(shaft_turn(&no_centre), None);
+        // A wrist shorter than MIN_WRIST_PX falls back to Head too.
+        let mut short = kps;
+        short[3] = Keypoint {
+            x: 130.5,
+            y: 60.5,
+            v: 2.0,
+        };
+        assert_eq!(shaft_turn(&short), Some(from_head));
+    }
+
+    #[test]
+    fn a_turned_span_crop_is_the_square_of_the_span_along_its_axes() {
+        // Points on a line at 45 degrees: unturned their span is 100 x 100 px, turned by 45
+        // degrees 141 x 0.
+        let kp = |x: f64, y: f64| Keypoint { x, y, v: 2.0 };
+        let kps = [
+            kp(100.0, 100.0),
+            kp(200.0, 200.0),
+            kp(150.0, 150.0),
+            kp(0.0, 0.0),
+            kp(0.0, 0.0),
+        ];
+        let (mut none, mut few) = (kps, kps);
+        none[3].v = 0.0;
+        none[4].v = 0.0;
+        few.iter_mut().skip(1).for_each(|k| k.v = 0.0);
+        let flat = Crop::around_keypoints(&none, 0.0, 96).unwrap();
+        let turned = Crop::around_keypoints(&none, std::f64::consts::FRAC_PI_4, 96).unwrap();
+        assert!((flat.scale * 96.0 - 100.0 * SPAN_MARGIN).abs() < 1e-9);
+        assert!((turned.scale * 96.0 - 200f64.sqrt() * 10.0 * SPAN_MARGIN).abs() < 1e-9);
+        for crop in [flat, turned] {
+            let centre = crop.to_image([48.0, 48.0]);
+            assert!(
+                (centre[0] - 150.0).abs() < 1e-9 && (centre[1] - 150.0).abs() < 1e-9,
+                "{centre:?}"
+            );
+        }
+        assert_eq!(Crop::around_keypoints(&few, 0.3, 96), None);
+    }
+
+    #[test]
+    fn model_files_from_before_upright_looks_read_as_unturned() {
+        let old: InstrumentConfig = serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96}"#).unwrap();
+        assert!(!old.upright_looks);
+        assert!(InstrumentConfig::default().upright_looks);
+        let net = InstrumentNet::new(&old, &Device::flex());
+        assert_eq!(net.config(), old);
+        assert!(!FastInstrumentNet::new(&net).upright_looks());
     }
 
     #[test]
