@@ -22,9 +22,11 @@
 //! `TipCenter`, as the look before placed them) points up ([`shaft_turn`]). Datasets name the
 //! forceps' look-alike jaw tips by their side of that direction, so in an upright crop
 //! `TipLeft` is simply the tip on the left; in unturned crops the stage had to work the sides
-//! out from a wrist at any angle, and on forceps it mostly put both tips on the same jaw (the
-//! two placed a median 3 px apart where the true tips were 13-20 px). Training turns these
-//! crops upright about the true wrist, give or take [`CropAugment::upright_turn_deg`].
+//! out from a wrist at any angle, and on forceps it often put both tips on the same jaw: on the
+//! 200 test images 47% of the forceps had their two tips placed less than 30% of the true
+//! distance apart, 29% with upright looks (which took keypoint AP from 0.24 to 0.34). Training
+//! turns these crops upright about the true wrist, give or take
+//! [`CropAugment::upright_turn_deg`].
 //!
 //! Keypoints: each has a map of cell logits at a quarter of the crop, trained on the
 //! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
