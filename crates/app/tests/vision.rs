@@ -245,20 +245,29 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-#[test]
-fn the_shipped_model_meets_its_floor_on_fresh_images() {
-    let dir = temp("shipped");
-    // Seeds far from the ones the shipped model was trained and validated on.
+/// Frames the shipped model meets in the tests below.
+const FRESH_FRAMES: usize = 8;
+
+/// A dataset of [`FRESH_FRAMES`] camera-sized frames of both scenes, from `seed` (far from the
+/// seeds the shipped model was trained and validated on), in a fresh `temp(name)` folder.
+fn fresh_frames(name: &str, seed: u64) -> PathBuf {
+    let dir = temp(name);
     let request = DatasetRequest {
         scenes: SceneChoice::Both,
-        count: 8,
-        seed: 777_001,
+        count: FRESH_FRAMES,
+        seed,
         width: 640,
         height: 512,
     };
     write_dataset(&dir, &request).unwrap();
+    dir
+}
+
+#[test]
+fn the_shipped_model_meets_its_floor_on_fresh_images() {
+    let dir = fresh_frames("shipped", 777_001);
     let predictor = app::vision::load_predictor(None).unwrap();
-    let images: Vec<PathBuf> = (0..request.count)
+    let images: Vec<PathBuf> = (0..FRESH_FRAMES)
         .map(|k| dir.join(format!("images/{k:06}.png")))
         .collect();
     let out = dir.join("dt.json");
@@ -278,14 +287,14 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
         segm.stats[0].value, bbox.stats[0].value
     );
     // A CI-sized floor under what the model scores on 200 fresh images (tissue segm AP
-    // 0.95-1.00): every tissue present is segmented.
+    // 0.93-1.00; 0.88-1.00 on these 8): every tissue present is segmented.
     assert_eq!(tissue_ap.len(), 4, "both scenes drawn");
     for (name, ap) in &tissue_ap {
         assert!(*ap >= 0.8, "{name}: segm AP {ap:.3}");
     }
     assert!(bbox.stats[0].value >= 0.4, "box AP {:.3}", bbox.stats[0].value);
-    // The instrument stage: keypoints within a fraction of the instrument's size (median 7%
-    // on the validation set, 8% here; the whole-image network's votes alone were 56-75% off).
+    // The instrument stage: keypoints within a fraction of the instrument's size (median 2.8%
+    // on the validation set, 3.7% here; the whole-image network's votes alone were 56-75% off).
     let keypoint_error = relative_keypoint_error(&gt, &dt);
     eprintln!(
         "median keypoint error {:.1}% of the instrument's size",
@@ -297,15 +306,7 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
 
 #[test]
 fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
-    let dir = temp("sharpen");
-    let request = DatasetRequest {
-        scenes: SceneChoice::Both,
-        count: 8,
-        seed: 778_001,
-        width: 640,
-        height: 512,
-    };
-    write_dataset(&dir, &request).unwrap();
+    let dir = fresh_frames("sharpen", 778_001);
     let sharp = app::vision::load_predictor(None).unwrap();
     assert!(sharp.options.sharpen.is_some(), "on by default");
     let mut blunt = app::vision::load_predictor(None).unwrap();

@@ -230,8 +230,9 @@ impl Predictor {
             decode_with(&raw, ow, oh, image.width, image.height, &self.options, stage.is_none());
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
         // The stage reads each instrument in crops around the first network's boxes (what it
-        // was validated on: given the sharpened boxes, its keypoint AP fell from 0.24 to 0.22
-        // on the test set); the sharpened boxes are what the detections report.
+        // was validated on: given the sharpened boxes, the stage before upright looks fell from
+        // keypoint AP 0.24 to 0.22 on the test set); the sharpened boxes are what the
+        // detections report.
         let readings = stage.map(|stage| {
             let start = Instant::now();
             let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();

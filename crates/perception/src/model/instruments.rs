@@ -400,7 +400,7 @@ pub struct CropAugment {
     pub rotation_deg: f64,
     /// Standard deviation of an upright crop's turn about the wrist's true direction, degrees
     /// (the error of the direction the look before gives: after the second look a median
-    /// 2 degrees, a tenth more than 14, on the test images).
+    /// 2.3 degrees, a tenth more than 13.6, on the test images).
     pub upright_turn_deg: f64,
     /// Probability of a mirrored crop.
     pub flip: f64,
