@@ -2,7 +2,7 @@
 //! AP on a tiny dataset, and the shipped default model meets an accuracy floor on freshly
 //! rendered images (seeds never used for training).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
 use perception::coco::rle::bbox_iou;
@@ -97,28 +97,28 @@ fn training_is_deterministic_and_resumes_where_it_stopped() {
         gt: &gt,
         samples: &samples,
     };
+    // Two runs at once, in two threads of this process: burn draws the initial weights from one
+    // global generator, and each run must take its own draws whatever the other does meanwhile.
     let straight = dir.join("straight.safetensors");
-    let a = train(&samples, &set, &options(3), &straight, false, &mut |_| {}).unwrap();
     let again = dir.join("again.safetensors");
-    let b = train(&samples, &set, &options(3), &again, false, &mut |_| {}).unwrap();
+    let (a, b) = std::thread::scope(|s| {
+        let other = s.spawn(|| train(&samples, &set, &options(3), &again, false, &mut |_| {}).unwrap());
+        let a = train(&samples, &set, &options(3), &straight, false, &mut |_| {}).unwrap();
+        (a, other.join().unwrap())
+    });
     let losses = |r: &[perception::model::train::EpochReport]| {
         r.iter().map(|e| (e.class_loss, e.keypoint_loss)).collect::<Vec<_>>()
     };
-    // burn's multi-threaded sums may round differently from run to run in the last bits, so
-    // (more so when other work shares the cores), and the differences grow a little with each
-    // step: "the same" is within 1e-3 relative (a different seed or a lost epoch is far outside).
-    let same = |x: &[(f64, f64)], y: &[(f64, f64)]| {
-        x.len() == y.len()
-            && x.iter().zip(y).all(|(p, q)| {
-                (p.0 - q.0).abs() <= 1e-3 * p.0.abs().max(1e-3) && (p.1 - q.1).abs() <= 1e-3 * p.1.abs().max(1e-3)
-            })
-    };
+    // "The same" is bit for bit: the losses and the model file's bytes.
+    let same = |x: &[(f64, f64)], y: &[(f64, f64)]| x == y;
+    let bytes = |p: &Path| std::fs::read(p).unwrap();
     assert!(
         same(&losses(&a), &losses(&b)),
         "same seed, same run: {:?} vs {:?}",
         losses(&a),
         losses(&b)
     );
+    assert!(bytes(&straight) == bytes(&again), "same seed, same model file");
     // Stop after 2 epochs, resume to 3: the same as 3 in one go.
     let resumed = dir.join("resumed.safetensors");
     let first_part = TrainOptions {
@@ -133,6 +133,10 @@ fn training_is_deterministic_and_resumes_where_it_stopped() {
         "resumed run continues: {:?} vs {:?}",
         losses(&a),
         losses(&c)
+    );
+    assert!(
+        bytes(&straight) == bytes(&resumed),
+        "a resumed run writes the same model file"
     );
     let other_seed = train(
         &samples,
@@ -203,7 +207,17 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         stop_after: None,
     };
     let out = dir.join("staged.safetensors");
-    let a = train_instruments(&samples, &set, &base, &options(40), &out, false, &mut |_| {}).unwrap();
+    // The first 15 epochs of the same run, at the same time in another thread (each must take
+    // its own draws of the initial weights), stopped there to be resumed below.
+    let resumed = dir.join("resumed.safetensors");
+    let part = InstrumentTrainOptions {
+        stop_after: Some(15),
+        ..options(40)
+    };
+    let a = std::thread::scope(|s| {
+        s.spawn(|| train_instruments(&samples, &set, &base, &part, &resumed, false, &mut |_| {}).unwrap());
+        train_instruments(&samples, &set, &base, &options(40), &out, false, &mut |_| {}).unwrap()
+    });
     let first = &a[0];
     let last = a.last().unwrap();
     eprintln!(
@@ -220,24 +234,22 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let (_, info) = weights::load(&out, &device).unwrap();
     assert_eq!(info.instruments, Some(options(40).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
-    // Stopped after 15 of 40 epochs and resumed: the same run (up to burn's rounding).
-    let resumed = dir.join("resumed.safetensors");
-    let part = InstrumentTrainOptions {
-        stop_after: Some(15),
-        ..options(40)
-    };
-    train_instruments(&samples, &set, &base, &part, &resumed, false, &mut |_| {}).unwrap();
+    // Stopped after 15 of 40 epochs and resumed: the same run, bit for bit.
     let b = train_instruments(&samples, &set, &base, &options(40), &resumed, true, &mut |_| {}).unwrap();
     assert_eq!(b.len(), 40);
     for (x, y) in a.iter().zip(&b) {
         assert!(
-            (x.keypoint_loss - y.keypoint_loss).abs() <= 1e-3 * x.keypoint_loss.max(1e-3),
-            "epoch {}: {} vs {}",
+            (x.class_loss, x.keypoint_loss) == (y.class_loss, y.keypoint_loss),
+            "epoch {}: {:?} vs {:?}",
             x.epoch,
-            x.keypoint_loss,
-            y.keypoint_loss
+            (x.class_loss, x.keypoint_loss),
+            (y.class_loss, y.keypoint_loss)
         );
     }
+    assert!(
+        std::fs::read(&out).unwrap() == std::fs::read(&resumed).unwrap(),
+        "a resumed run writes the same model file"
+    );
     let e = train_instruments(&samples, &set, &base, &options(41), &resumed, true, &mut |_| {})
         .unwrap_err()
         .to_string();

@@ -146,6 +146,44 @@ fn model_files_round_trip_and_bad_ones_are_named() {
 }
 
 #[test]
+fn a_model_is_written_as_the_same_bytes_every_time() {
+    let device = perception::model::default_device();
+    let config = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [64, 48],
+    };
+    let net = seeded_net(&config, 3, &device);
+    let info = weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}));
+    // burn's writer keeps the metadata (format, producer, version, dissect_model) in a hash map
+    // whose order differs between maps; eight writes would almost surely show two orders.
+    let first = weights::to_bytes(&net, &info).unwrap();
+    for _ in 0..7 {
+        assert!(
+            weights::to_bytes(&net, &info).unwrap() == first,
+            "same network, same bytes"
+        );
+    }
+    let n = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+    assert_eq!(n % 8, 0, "header padded to 8 bytes");
+    let header = std::str::from_utf8(&first[8..8 + n]).unwrap();
+    let at = |key: &str| header.find(&format!("\"{key}\"")).unwrap();
+    assert!(
+        at("dissect_model") < at("format") && at("format") < at("producer") && at("producer") < at("version"),
+        "metadata keys in sorted order: {header}"
+    );
+    // And it still reads as the same network.
+    let path = std::env::temp_dir().join(format!("dissect-bytes-test-{}.safetensors", std::process::id()));
+    std::fs::write(&path, &first).unwrap();
+    let (loaded, loaded_info) = weights::load(&path, &device).unwrap();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(loaded_info, info);
+    assert!(
+        weights::to_bytes(&loaded, &info).unwrap() == first,
+        "a loaded model writes the bytes it was read from"
+    );
+}
+
+#[test]
 fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     let device = perception::model::default_device();
     let config = NetConfig {

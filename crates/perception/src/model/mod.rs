@@ -24,9 +24,8 @@
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
-//! commands (the datasets are byte-for-byte reproducible; training is seeded, and reproduces a
-//! model up to the last-bit rounding differences of burn's multi-threaded sums, which grow a
-//! little over a run):
+//! commands (the datasets are byte-for-byte reproducible, and so is training on one machine:
+//! see [`train`]'s "Determinism"):
 //!
 //! ```text
 //! dissect sim dataset --scene both --count 1600 --seed 1000 --out train
@@ -35,15 +34,29 @@
 //! dissect vision train --data train --val val --out upright.safetensors --init default.safetensors --epochs 0 --instrument-epochs 80 --seed 1
 //! ```
 //!
-//! The third command made the whole-image network (4 epochs, 9.5 minutes on 2 cores; epoch 3
-//! kept) and an instrument stage with unturned looks (80 epochs, 19 minutes); the fourth trains
-//! the stage with upright looks afresh on that network (80 epochs, 26 minutes on a slower day),
-//! and `upright.safetensors` is what ships.
-//! The third command alone now makes both at once, but the rounding drift let it keep epoch 4
-//! on a run on 2026-12-17 (42 minutes on that slower machine, sharing it with builds), and that
-//! model scored lower on the validation images (box AP 0.78 against 0.80, keypoint AP 0.31
-//! against 0.33) and the test images (0.82 and 0.31 against 0.84 and 0.34), so the model from
-//! the two steps is the one shipped.
+//! The third command made the whole-image network (4 epochs, 9.5 minutes on 2 cores, on
+//! 2026-12-15; epoch 3 kept) and an instrument stage with unturned looks; the fourth trains the
+//! stage with upright looks afresh on that network (80 epochs, 26 minutes on 2026-12-17), and
+//! `upright.safetensors` is what ships.
+//!
+//! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
+//! - The instrument stage. It learns from ground-truth crops, not from the whole-image
+//!   network, so its weights do not depend on which network it is added to (only the epoch
+//!   kept does, through validation). The third command alone, run that day, made a stage equal
+//!   to the shipped one tensor for tensor, and kept the same epoch (78). So the fourth command
+//!   with `--init crates/perception/models/default.safetensors` remakes the shipped stage.
+//! - Whole-image training, run to run: two runs of the third command hours apart, with builds
+//!   sharing the cores, gave the same losses and the same weights.
+//!
+//! What does not: that machine's whole-image network. With the same code, data and command as
+//! on 2026-12-15, every one of its tensors differs from the shipped one at epoch 3, and its own
+//! validation kept epoch 4. The likely cause is the instruction set: burn picks its SIMD
+//! kernels at run time (its SIMD library has AVX-512 ones), and this project's stereo
+//! benchmarks of that period ran on a machine with AVX-512. Its networks, with the shipped stage added, score
+//! lower (`dissect vision predict`, then `eval`): on the validation images box AP 0.82 and
+//! keypoint AP 0.31 (epoch 3) and 0.84 and 0.31 (epoch 4), against 0.84 and 0.33 for the shipped
+//! model; on the test images (epoch 4) 0.82 and 0.31 against 0.84 and 0.34. So the shipped
+//! network stays.
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision

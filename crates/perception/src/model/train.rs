@@ -8,10 +8,16 @@
 //!
 //! Determinism: the weights are initialised from the seed, each epoch's order and each
 //! sample's augmentation come from generators seeded by `(seed, epoch, index)`, and batches are
-//! assembled in a fixed order, so a seed reproduces a run, and because nothing depends on what
-//! ran before an epoch except the saved state, a resumed run continues where it stopped. The one
-//! exception: burn's multi-threaded sums may round differently in the last bits from run to
-//! run, so two runs agree to about 1e-3 relative in their losses, not bit for bit.
+//! assembled in a fixed order, so a seed reproduces a run bit for bit (losses, weights and the
+//! model file's bytes), and because nothing depends on what ran before an epoch except the
+//! saved state, a resumed run continues exactly where it stopped. Measured: two runs of the
+//! shipped model's command (4 epochs on 1,600 images), hours apart and sharing the cores with
+//! builds, gave the same losses and weights to the last bit; the tests hold tiny runs and
+//! resumed runs to byte-equal files. The same build on another CPU may round differently (burn
+//! picks its SIMD kernels by instruction set at run time), and burn sums a tensor of 4M or more
+//! elements in parallel chunks, whose order could vary: at the default batch of 8 no tensor
+//! these losses sum is that large (the largest, the offset error's, has 1.6M elements; from a
+//! batch of 21 it would be).
 //!
 //! Files: the best model at `OUT` (safetensors, see [`super::weights`]); the resumable state in
 //! `OUT.train/` (`last.bpk`: the newest weights with their parameter ids, `optimizer.bpk`:
@@ -162,7 +168,25 @@ pub(crate) static INIT: Mutex<()> = Mutex::new(());
 pub fn seeded_net(config: &NetConfig, seed: u64, device: &Device) -> Net {
     let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
-    Net::new(config, device)
+    initialised_now(Net::new(config, device))
+}
+
+/// The module with every parameter drawn now. Why: burn initialises a parameter lazily, on its
+/// first use, from the one global generator; a network built under [`INIT`] but first used
+/// outside it took whatever that generator held by then, so two trainings in one process (the
+/// tests run side by side) interleaved their draws and the same seed gave other weights.
+/// (The whole-image network's parameters are visited in the order its forward pass first uses
+/// them, so this draws the weights that lazy initialisation drew; the instrument stage's are
+/// not, and [`train_instruments`] instead keeps the lock until its first training step.)
+fn initialised_now<M: Module>(module: M) -> M {
+    struct Draw;
+    impl burn::module::ModuleVisitor for Draw {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let _ = param.base();
+        }
+    }
+    module.visit(&mut Draw);
+    module
 }
 
 fn mix(seed: u64, a: u64, b: u64) -> u64 {
@@ -515,8 +539,7 @@ impl Default for InstrumentTrainOptions {
 /// keypoint's spatial softmax against its target map, and half the `|dx| + |dy|` distance, in
 /// keypoint-map cells, of its soft-argmax position from it (keypoints count where labelled and
 /// inside the crop).
-/// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], with the same caveat about
-/// burn's multi-threaded rounding.
+/// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], and as reproducible.
 pub fn train_instruments(
     train: &[Sample],
     validation: &ValidationSet<'_>,
@@ -557,6 +580,7 @@ pub fn train_instruments(
     let (mut whole, base_info) = weights::load(base, &plain)?;
     let device = plain.clone().autodiff();
     let dir = state_dir(out);
+    let mut first_step_lock = None;
     let (mut net, mut optimizer, mut state) = if resume {
         let state: State<InstrumentTrainOptions> = read_state(&dir, &INSTRUMENT_FILES)?;
         // What the state file records (augmentation and stopping point are not part of it).
@@ -585,11 +609,12 @@ pub fn train_instruments(
         let optimizer = load_weights(&dir, &INSTRUMENT_FILES, &mut net)?;
         (net, optimizer, state)
     } else {
-        let net = {
-            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-            device.seed(options.seed);
-            InstrumentNet::new(&options.net, &device)
-        };
+        // Seeded; burn draws the weights at the first training step below (in the order its
+        // forward pass uses them), under the lock until that step is done.
+        let guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(options.seed);
+        let net = InstrumentNet::new(&options.net, &device);
+        first_step_lock = Some(guard);
         let state = State {
             options: options.clone(),
             epochs_done: 0,
@@ -657,6 +682,7 @@ pub fn train_instruments(
                 total_steps,
             );
             net = optimizer.step(lr, net, grads);
+            drop(first_step_lock.take());
             let (c, k) = (
                 class_loss.into_scalar::<f32>() as f64,
                 keypoint_loss.into_scalar::<f32>() as f64,

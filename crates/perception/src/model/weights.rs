@@ -62,9 +62,39 @@ pub fn to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
     let mut store = SafetensorsStore::from_bytes(None).metadata(METADATA_KEY, json);
     net.save_into(&mut store)
         .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))?;
-    store
+    let bytes = store
         .get_bytes()
-        .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))
+        .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))?;
+    Ok(canonical_header(bytes))
+}
+
+/// The same safetensors file with its JSON header's keys in sorted order. Why: the writer keeps
+/// the `__metadata__` entries in a hash map, whose order changes from run to run, and a seeded
+/// training run should write the same bytes each time (so that `cmp` or a checksum, not only a
+/// tensor-by-tensor comparison, shows a model reproduced). Tensor offsets are relative to the
+/// end of the header, so only the header and its length change; it is padded with spaces to a
+/// multiple of 8 bytes, as the format allows and burn's writer does.
+fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("the writer's length prefix")) as usize;
+    let header: std::collections::BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("the writer's header is a JSON object");
+    let sorted: std::collections::BTreeMap<String, serde_json::Value> = header
+        .into_iter()
+        .map(|(key, value)| match value {
+            serde_json::Value::Object(map) => {
+                let entries: std::collections::BTreeMap<String, serde_json::Value> = map.into_iter().collect();
+                (key, serde_json::to_value(entries).expect("a map of JSON values"))
+            }
+            other => (key, other),
+        })
+        .collect();
+    let mut text = serde_json::to_vec(&sorted).expect("JSON values serialise");
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }
 
 /// Writes the model atomically (temporary file, then rename).
