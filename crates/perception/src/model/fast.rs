@@ -1,7 +1,12 @@
 //! Inference without a tensor framework: the trained [`Net`] with each batch norm folded into
 //! its convolution (`w' = w g / sqrt(v + e)`, `b' = b - m g / sqrt(v + e)`), ReLU applied as
-//! results are stored, and the 3x3 convolutions computed directly, eight columns by four
-//! output channels at a time in registers, image rows spread over threads.
+//! results are stored, and the 3x3 convolutions computed directly, sixteen columns by four
+//! output channels at a time in AVX2 registers (four columns in SSE ones for rows narrower
+//! than eight), image rows spread over threads. The sixteen-column tiles and stride-2 loads
+//! without a gather took `dissect bench vision` from 33.5-35.3 ms to 27.6-31.5 ms median
+//! (network 10.9-12.3 to 7.8-9.2 ms, instrument stage 12.6-14.0 to 8.8-11.1 ms, with the SSE
+//! rows; three alternating runs each on 2026-12-17, a day `dissect bench render` took 38 ms),
+//! with the same detections to the byte on the validation images.
 //!
 //! Why: burn's general-purpose CPU path (im2col + GEMM, batch norm and ReLU as separate passes)
 //! took 35-105 ms per frame for this small network on two cores shared with a training job,
@@ -87,6 +92,9 @@ impl Map {
 const TX: usize = 8;
 /// Output channels per register tile.
 const TC: usize = 4;
+/// Columns per SSE register tile (rows narrower than `TX`).
+#[cfg(target_arch = "x86_64")]
+const SSE_TX: usize = 4;
 
 /// A convolution with its batch norm folded in.
 #[derive(Clone, Debug)]
@@ -223,6 +231,19 @@ impl Conv {
                     }
                     return;
                 }
+                #[cfg(target_arch = "x86_64")]
+                if w >= SSE_TX {
+                    // SAFETY: SSE is part of x86-64; the kernel's reads stay inside the padded
+                    // rows (see `output_row_sse`).
+                    unsafe {
+                        match (self.k, self.stride) {
+                            (3, 1) => self.output_row_sse::<3, 1>(input, y, w, rows),
+                            (3, _) => self.output_row_sse::<3, 2>(input, y, w, rows),
+                            _ => self.output_row_sse::<1, 1>(input, y, w, rows),
+                        }
+                    }
+                    return;
+                }
                 match (self.k, self.stride) {
                     (3, 1) => self.output_row::<3, 1>(input, y, w, rows),
                     (3, _) => self.output_row::<3, 2>(input, y, w, rows),
@@ -293,14 +314,18 @@ impl Conv {
         }
     }
 
-    /// [`Conv::output_row`] with AVX2 + FMA: one `__m256` of eight columns per output
-    /// channel of the tile, weights broadcast, stride-2 columns gathered.
+    /// [`Conv::output_row`] with AVX2 + FMA: tiles of `TC` channels by two `__m256` of eight
+    /// columns (eight accumulators: each input vector loaded serves four channels, each
+    /// broadcast weight two vectors, so the FMA units rather than the loads set the pace), one
+    /// vector at the row's end. Stride-2 columns are two loads deinterleaved (a gather is many
+    /// times slower on AMD's cores). Each output sums its terms in the portable version's order
+    /// (input channel, kernel row, kernel column), with fused multiply-adds.
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA, and `w >= TX`. Reads: stride 1 reads
     /// `row[xs + kx + off .. + TX]` with `xs <= w - TX`, `kx + off <= 2`, inside the `w + 2`
-    /// padded row; stride 2 reads up to `row[2 (w - 1) + 2] = row[2 w]`, inside the `2 w + 2`
-    /// padded input row.
+    /// padded row; stride 2 reads `row[2 xs + kx .. + 2 TX]`, up to `row[2 (w - TX) + 2 + 15]
+    /// = row[2 w + 1]`, inside the `2 w + 2` padded input row.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn output_row_avx2<const K: usize, const S: usize>(
@@ -310,50 +335,141 @@ impl Conv {
         w: usize,
         rows: &mut [f32],
     ) {
-        use std::arch::x86_64::*;
-        let cin = self.cin;
-        let (per_block, first_row, col_offset) = taps::<K, S>(cin, y);
-        let gather_index = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
-        let zero = _mm256_setzero_ps();
+        let (per_block, first_row, col_offset) = taps::<K, S>(self.cin, y);
         for b in 0..self.cout.div_ceil(TC) {
             let wb = &self.blocked[b * per_block..(b + 1) * per_block];
-            let bias = |j: usize| self.bias.get(b * TC + j).copied().unwrap_or(0.0);
             let mut x0 = 0;
             while x0 < w {
-                let xs = x0.min(w - TX);
-                let mut acc = [
-                    _mm256_set1_ps(bias(0)),
-                    _mm256_set1_ps(bias(1)),
-                    _mm256_set1_ps(bias(2)),
-                    _mm256_set1_ps(bias(3)),
-                ];
-                for ci in 0..cin {
+                if x0 + 2 * TX <= w {
+                    self.tile_avx2::<K, S, 2>(input, wb, b, (first_row, col_offset), x0, w, rows);
+                    x0 += 2 * TX;
+                } else {
+                    self.tile_avx2::<K, S, 1>(input, wb, b, (first_row, col_offset), x0.min(w - TX), w, rows);
+                    x0 += TX;
+                }
+            }
+        }
+    }
+
+    /// [`Conv::output_row`] with SSE for rows of `SSE_TX` columns or more (on this CPU, those
+    /// narrower than `TX`, or every row without AVX2; the instrument stage's last level has 6
+    /// columns, and in a profile of `dissect vision predict` the scalar code took 8% of the
+    /// time on that level, this under 1%): tiles of
+    /// four columns by `TC` channels, the last moved back to end at the row's end, with the
+    /// portable version's separate multiply and add in its order, so the same bits.
+    ///
+    /// # Safety
+    /// `w >= SSE_TX`. Reads: stride 1 reads `row[xs + kx + off .. + 4]` with `xs <= w - 4`,
+    /// inside the `w + 2` padded row; stride 2 reads `row[2 xs + kx .. + 8]`, up to
+    /// `row[2 (w - 4) + 2 + 7] = row[2 w + 1]`, inside the `2 w + 2` padded input row.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn output_row_sse<const K: usize, const S: usize>(&self, input: &Map, y: usize, w: usize, rows: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let (per_block, first_row, col_offset) = taps::<K, S>(self.cin, y);
+        let zero = _mm_setzero_ps();
+        for b in 0..self.cout.div_ceil(TC) {
+            let wb = &self.blocked[b * per_block..(b + 1) * per_block];
+            let mut x0 = 0;
+            while x0 < w {
+                let xs = x0.min(w - SSE_TX);
+                let mut acc = [zero; TC];
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = _mm_set1_ps(self.bias.get(b * TC + j).copied().unwrap_or(0.0));
+                }
+                for ci in 0..self.cin {
                     for ky in 0..K {
-                        let row = input.row(first_row + ky, ci);
-                        let base = row.as_ptr();
+                        let base = input.row(first_row + ky, ci).as_ptr();
                         for kx in 0..K {
                             let v = if S == 1 {
-                                _mm256_loadu_ps(base.add(xs + kx + col_offset))
+                                _mm_loadu_ps(base.add(xs + kx + col_offset))
                             } else {
-                                _mm256_i32gather_ps::<4>(base.add(xs * S + kx + col_offset), gather_index)
+                                // Columns 0, 2, 4, 6 of two vectors.
+                                let at = base.add(xs * S + kx + col_offset);
+                                _mm_shuffle_ps::<0b10_00_10_00>(_mm_loadu_ps(at), _mm_loadu_ps(at.add(SSE_TX)))
                             };
                             let wv = wb.as_ptr().add(((ci * K + ky) * K + kx) * TC);
                             for (j, a) in acc.iter_mut().enumerate() {
-                                *a = _mm256_fmadd_ps(_mm256_set1_ps(*wv.add(j)), v, *a);
+                                *a = _mm_add_ps(*a, _mm_mul_ps(_mm_set1_ps(*wv.add(j)), v));
                             }
                         }
                     }
                 }
-                for (j, a) in acc.iter().enumerate() {
+                for (j, &sum) in acc.iter().enumerate() {
                     let co = b * TC + j;
                     if co >= self.cout {
                         break;
                     }
-                    let v = if self.relu { _mm256_max_ps(*a, zero) } else { *a };
-                    let out = &mut rows[co * (w + 2) + 1 + xs..][..TX];
-                    _mm256_storeu_ps(out.as_mut_ptr(), v);
+                    let v = if self.relu { _mm_max_ps(sum, zero) } else { sum };
+                    _mm_storeu_ps(rows[co * (w + 2) + 1 + xs..][..SSE_TX].as_mut_ptr(), v);
                 }
-                x0 += TX;
+                x0 += SSE_TX;
+            }
+        }
+    }
+
+    /// One tile of [`Conv::output_row_avx2`]: channels `b TC ..`, columns `xs .. xs + NV TX`.
+    ///
+    /// # Safety
+    /// As [`Conv::output_row_avx2`], with `xs + NV TX <= w`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_avx2<const K: usize, const S: usize, const NV: usize>(
+        &self,
+        input: &Map,
+        wb: &[f32],
+        b: usize,
+        (first_row, col_offset): (usize, usize),
+        xs: usize,
+        w: usize,
+        rows: &mut [f32],
+    ) {
+        use std::arch::x86_64::*;
+        let zero = _mm256_setzero_ps();
+        let mut acc = [[zero; TC]; NV];
+        for j in 0..TC {
+            let bias = _mm256_set1_ps(self.bias.get(b * TC + j).copied().unwrap_or(0.0));
+            for a in acc.iter_mut() {
+                a[j] = bias;
+            }
+        }
+        for ci in 0..self.cin {
+            for ky in 0..K {
+                let base = input.row(first_row + ky, ci).as_ptr();
+                for kx in 0..K {
+                    let mut v = [zero; NV];
+                    for (n, vn) in v.iter_mut().enumerate() {
+                        let x = xs + n * TX;
+                        *vn = if S == 1 {
+                            _mm256_loadu_ps(base.add(x + kx + col_offset))
+                        } else {
+                            // Columns 0, 2, .., 14 of two vectors: [0 2 8 10 | 4 6 12 14]
+                            // within lanes, then the middle pairs swapped.
+                            let at = base.add(x * S + kx + col_offset);
+                            let even =
+                                _mm256_shuffle_ps::<0b10_00_10_00>(_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(TX)));
+                            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(even)))
+                        };
+                    }
+                    let wv = wb.as_ptr().add(((ci * K + ky) * K + kx) * TC);
+                    for j in 0..TC {
+                        let weight = _mm256_set1_ps(*wv.add(j));
+                        for (a, &vn) in acc.iter_mut().zip(&v) {
+                            a[j] = _mm256_fmadd_ps(weight, vn, a[j]);
+                        }
+                    }
+                }
+            }
+        }
+        for (n, a) in acc.iter().enumerate() {
+            for (j, &sum) in a.iter().enumerate() {
+                let co = b * TC + j;
+                if co >= self.cout {
+                    break;
+                }
+                let v = if self.relu { _mm256_max_ps(sum, zero) } else { sum };
+                let out = &mut rows[co * (w + 2) + 1 + xs + n * TX..][..TX];
+                _mm256_storeu_ps(out.as_mut_ptr(), v);
             }
         }
     }
@@ -544,6 +660,113 @@ impl FastInstrumentNet {
             keypoints: self.keypoints.apply(&u2).planes(),
             class: self.class.apply(&u2).planes(),
             class_global,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A convolution with weights and biases drawn from a fixed sequence in [-1, 1).
+    fn conv(cin: usize, cout: usize, k: usize, stride: usize, relu: bool, draw: &mut impl FnMut() -> f32) -> Conv {
+        Conv {
+            cin,
+            cout,
+            k,
+            stride,
+            relu,
+            weight: (0..cout * cin * k * k).map(|_| draw()).collect(),
+            bias: (0..cout).map(|_| draw()).collect(),
+            blocked: Vec::new(),
+        }
+        .with_blocked_weights()
+    }
+
+    /// Every output row of `c` on `input` by one of the row kernels.
+    fn rows_by(c: &Conv, input: &Map, kernel: impl Fn(&Conv, &Map, usize, usize, &mut [f32])) -> Vec<f32> {
+        let (h, w) = (input.h / c.stride, input.w / c.stride);
+        let mut out = Map::zeros(c.cout, h, w);
+        let row_len = c.cout * (w + 2);
+        for (y, rows) in out.data[row_len..(h + 1) * row_len].chunks_mut(row_len).enumerate() {
+            kernel(c, input, y, w, rows);
+        }
+        out.data
+    }
+
+    #[test]
+    fn the_vector_kernels_compute_what_the_portable_one_computes() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut draw = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        };
+        // Widths around the tile sizes (4, 8, 16), both strides, 3x3 and 1x1, channel counts
+        // that leave a partial block of output channels.
+        for &(w_out, h_out) in &[
+            (4, 3),
+            (6, 5),
+            (7, 2),
+            (8, 4),
+            (12, 3),
+            (16, 2),
+            (20, 3),
+            (33, 2),
+            (40, 4),
+        ] {
+            for &(k, stride) in &[(3, 1), (3, 2), (1, 1)] {
+                let (cin, cout) = (3, 6);
+                let c = conv(cin, cout, k, stride, k == 3, &mut draw);
+                let (w_in, h_in) = (w_out * stride, h_out * stride);
+                let planes: Vec<f32> = (0..cin * w_in * h_in).map(|_| draw()).collect();
+                let input = Map::from_planes(&planes, cin, h_in, w_in);
+                let portable = rows_by(&c, &input, |c, m, y, w, r| match (k, stride) {
+                    (3, 1) => c.output_row::<3, 1>(m, y, w, r),
+                    (3, _) => c.output_row::<3, 2>(m, y, w, r),
+                    _ => c.output_row::<1, 1>(m, y, w, r),
+                });
+                let case = format!("{w_out}x{h_out}, {k}x{k} stride {stride}");
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if w_out >= SSE_TX {
+                        // SAFETY: SSE is part of x86-64, and w >= SSE_TX.
+                        let sse = rows_by(&c, &input, |c, m, y, w, r| unsafe {
+                            match (k, stride) {
+                                (3, 1) => c.output_row_sse::<3, 1>(m, y, w, r),
+                                (3, _) => c.output_row_sse::<3, 2>(m, y, w, r),
+                                _ => c.output_row_sse::<1, 1>(m, y, w, r),
+                            }
+                        });
+                        assert!(sse == portable, "SSE, the same bits: {case}");
+                    }
+                    if w_out >= TX && avx2_available() {
+                        // SAFETY: AVX2 and FMA were detected, and w >= TX.
+                        let avx2 = rows_by(&c, &input, |c, m, y, w, r| unsafe {
+                            match (k, stride) {
+                                (3, 1) => c.output_row_avx2::<3, 1>(m, y, w, r),
+                                (3, _) => c.output_row_avx2::<3, 2>(m, y, w, r),
+                                _ => c.output_row_avx2::<1, 1>(m, y, w, r),
+                            }
+                        });
+                        // Fused multiply-adds round once per term instead of twice.
+                        for (i, (a, p)) in avx2.iter().zip(&portable).enumerate() {
+                            assert!(
+                                (a - p).abs() <= 1e-5 * (1.0 + p.abs()),
+                                "AVX2 at {i}: {a} vs {p}: {case}"
+                            );
+                        }
+                        // Every output written: the border stays zero, the interior is not.
+                        assert_eq!(
+                            avx2.iter().filter(|v| **v != 0.0).count(),
+                            portable.iter().filter(|v| **v != 0.0).count(),
+                            "{case}"
+                        );
+                    }
+                }
+                assert!(portable.iter().any(|v| *v != 0.0), "{case}");
+            }
         }
     }
 }
