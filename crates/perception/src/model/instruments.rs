@@ -604,14 +604,10 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
             let span = look(net, image, second);
             let third = Crop::around_tips(&span.keypoints, turn(&span.keypoints), size).unwrap_or(second);
             let tips = look(net, image, third);
-            let w: Vec<f64> = std::env::var("EXP_W")
-                .ok()
-                .map(|v| v.split(',').map(|x| x.parse().unwrap()).collect())
-                .unwrap_or(vec![0.0, 1.0, 1.0]);
-            let probabilities: [f64; INSTRUMENT_CLASSES] = std::array::from_fn(|c| {
-                (w[0] * coarse.probabilities[c] + w[1] * span.probabilities[c] + w[2] * tips.probabilities[c])
-                    / (w[0] + w[1] + w[2])
-            });
+            // The class: the last two looks' average (adding the first look's lowered box AP
+            // on the validation images, 0.845 to 0.842).
+            let probabilities: [f64; INSTRUMENT_CLASSES] =
+                std::array::from_fn(|c| 0.5 * (span.probabilities[c] + tips.probabilities[c]));
             let best = (0..INSTRUMENT_CLASSES)
                 .max_by(|&a, &b| probabilities[a].total_cmp(&probabilities[b]))
                 .expect("classes");
