@@ -336,8 +336,10 @@ impl Crop {
         let taps = if self.scale > 1.0 { 2 } else { 1 };
         let turn = self.angle.sin_cos();
         let mut out = vec![[0.0; 3]; size * size];
-        for b in 0..size {
-            for a in 0..size {
+        // Rows in parallel: at inference a frame often holds one instrument, and its looks
+        // would otherwise sample on one core.
+        out.par_chunks_mut(size).enumerate().for_each(|(b, row)| {
+            for (a, pixel) in row.iter_mut().enumerate() {
                 let column = if mirror { size - 1 - a } else { a };
                 let mut sum = [0.0; 3];
                 for tb in 0..taps {
@@ -354,9 +356,9 @@ impl Crop {
                     }
                 }
                 let n = (taps * taps) as f64;
-                out[b * size + a] = [sum[0] / n, sum[1] / n, sum[2] / n];
+                *pixel = [sum[0] / n, sum[1] / n, sum[2] / n];
             }
-        }
+        });
         out
     }
 }
