@@ -18,9 +18,11 @@
 //! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
 //! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs the
 //! same way ([`fast::FastInstrumentNet`]; burn's forward pass took about 5 ms per 96x96 crop,
-//! mostly per-operation overhead, the folded one 1.8 ms, and sampling a crop 0.3-1.3 ms); the
-//! three looks at one instrument take about 8 ms in all. One training step of 24 crops takes about 0.25 s. Figures: `cargo run
-//! --release -p dissect-perception --example model_speed` and `dissect bench vision`.
+//! mostly per-operation overhead, the folded one 0.9 ms, and sampling a crop 0.2-0.9 ms, on
+//! 2026-12-17 after the kernel work described in [`fast`]; before it 1.8 and 0.3-1.3 ms); the
+//! stage takes 7.6-8.5 ms per frame in all (three looks at each instrument found). One
+//! training step of 24 crops takes about 0.25 s. Figures: `cargo run --release -p
+//! dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
