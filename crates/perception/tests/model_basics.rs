@@ -96,14 +96,20 @@ fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
     );
 }
 
-#[test]
-fn model_files_round_trip_and_bad_ones_are_named() {
+/// A tiny seeded network, its shape and device, for the model-file tests.
+fn tiny_net() -> (Device, NetConfig, perception::model::Net) {
     let device = perception::model::default_device();
     let config = NetConfig {
         channels: [4, 8, 8, 8],
         input_size: [64, 48],
     };
     let net = seeded_net(&config, 3, &device);
+    (device, config, net)
+}
+
+#[test]
+fn model_files_round_trip_and_bad_ones_are_named() {
+    let (device, config, net) = tiny_net();
     let info = weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}));
     let dir = std::env::temp_dir().join(format!("dissect-model-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -147,12 +153,7 @@ fn model_files_round_trip_and_bad_ones_are_named() {
 
 #[test]
 fn a_model_is_written_as_the_same_bytes_every_time() {
-    let device = perception::model::default_device();
-    let config = NetConfig {
-        channels: [4, 8, 8, 8],
-        input_size: [64, 48],
-    };
-    let net = seeded_net(&config, 3, &device);
+    let (device, config, net) = tiny_net();
     let info = weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}));
     // burn's writer keeps the metadata (format, producer, version, dissect_model) in a hash map
     // whose order differs between maps; eight writes would almost surely show two orders.
