@@ -42,13 +42,20 @@
 //! `upright.safetensors` is what ships.
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
-//! - The instrument stage. It learns from ground-truth crops, not from the whole-image
-//!   network, so its weights do not depend on which network it is added to (only the epoch
-//!   kept does, through validation). The third command alone, run that day, made a stage equal
-//!   to the shipped one tensor for tensor, and kept the same epoch (78). So the fourth command
-//!   with `--init crates/perception/models/default.safetensors` remakes the shipped stage.
-//! - Whole-image training, run to run: two runs of the third command hours apart, with builds
-//!   sharing the cores, gave the same losses and the same weights.
+//! - The instrument stage, with the code that trained it (commit 329177e). It learns from
+//!   ground-truth crops, not from the whole-image network, so its weights do not depend on
+//!   which network it is added to (only the epoch kept does, through validation). The third
+//!   command alone, run with that code that day, made a stage equal to the shipped one tensor
+//!   for tensor, and kept the same epoch (78); so with that code the fourth command with
+//!   `--init crates/perception/models/default.safetensors` remakes the shipped stage. Since
+//!   then this crate reads JSON floats exactly (serde_json's `float_roundtrip`, as Python reads
+//!   them), and with it the same command's stage losses differ from epoch 5 on, in the ninth
+//!   digit (likely a dataset coordinate the old parser read one unit in the last place off):
+//!   it made a stage that kept epoch 79 and scores the same within noise (with the shipped
+//!   whole-image network, validation box AP 0.84 and keypoint AP 0.32, against 0.84 and 0.33).
+//! - Whole-image training, run to run: three runs of the third command hours apart (one with
+//!   builds sharing the cores, one with the exact float reading) gave the same losses and the
+//!   same weights.
 //!
 //! What does not: that machine's whole-image network. With the same code, data and command as
 //! on 2026-12-15, every one of its tensors differs from the shipped one at epoch 3, and its own
