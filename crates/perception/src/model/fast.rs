@@ -214,43 +214,46 @@ impl Conv {
         let (h, w) = (input.h / self.stride, input.w / self.stride);
         let mut out = Map::zeros(self.cout, h, w);
         let row_len = self.cout * (w + 2);
+        let kernel = RowKernel::for_width(w);
         out.data[row_len..(h + 1) * row_len]
             .par_chunks_mut(row_len)
             .enumerate()
-            .for_each(|(y, rows)| {
-                #[cfg(target_arch = "x86_64")]
-                if w >= TX && avx2_available() {
-                    // SAFETY: AVX2 and FMA were detected; the kernel's reads stay inside the
-                    // padded rows (see `output_row_avx2`).
-                    unsafe {
-                        match (self.k, self.stride) {
-                            (3, 1) => self.output_row_avx2::<3, 1>(input, y, w, rows),
-                            (3, _) => self.output_row_avx2::<3, 2>(input, y, w, rows),
-                            _ => self.output_row_avx2::<1, 1>(input, y, w, rows),
-                        }
-                    }
-                    return;
-                }
-                #[cfg(target_arch = "x86_64")]
-                if w >= SSE_TX {
-                    // SAFETY: SSE is part of x86-64; the kernel's reads stay inside the padded
-                    // rows (see `output_row_sse`).
-                    unsafe {
-                        match (self.k, self.stride) {
-                            (3, 1) => self.output_row_sse::<3, 1>(input, y, w, rows),
-                            (3, _) => self.output_row_sse::<3, 2>(input, y, w, rows),
-                            _ => self.output_row_sse::<1, 1>(input, y, w, rows),
-                        }
-                    }
-                    return;
-                }
-                match (self.k, self.stride) {
-                    (3, 1) => self.output_row::<3, 1>(input, y, w, rows),
-                    (3, _) => self.output_row::<3, 2>(input, y, w, rows),
-                    _ => self.output_row::<1, 1>(input, y, w, rows),
-                }
+            .for_each(|(y, rows)| match (self.k, self.stride) {
+                (3, 1) => self.output_row_by::<3, 1>(kernel, input, y, w, rows),
+                (3, _) => self.output_row_by::<3, 2>(kernel, input, y, w, rows),
+                _ => self.output_row_by::<1, 1>(kernel, input, y, w, rows),
             });
         out
+    }
+
+    /// Output row `y` by `kernel`, which must suit the row (as [`RowKernel::for_width`] picks;
+    /// checked, since the vector kernels read by pointer).
+    #[inline(always)]
+    fn output_row_by<const K: usize, const S: usize>(
+        &self,
+        kernel: RowKernel,
+        input: &Map,
+        y: usize,
+        w: usize,
+        rows: &mut [f32],
+    ) {
+        match kernel {
+            #[cfg(target_arch = "x86_64")]
+            RowKernel::Avx2 => {
+                assert!(w >= TX && avx2_available(), "the AVX2 kernel on a row of {w}");
+                // SAFETY: AVX2 and FMA are there and w >= TX; the kernel's reads stay inside
+                // the padded rows (see `output_row_avx2`).
+                unsafe { self.output_row_avx2::<K, S>(input, y, w, rows) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            RowKernel::Sse => {
+                assert!(w >= SSE_TX, "the SSE kernel on a row of {w}");
+                // SAFETY: SSE is part of x86-64 and w >= SSE_TX; the kernel's reads stay inside
+                // the padded rows (see `output_row_sse`).
+                unsafe { self.output_row_sse::<K, S>(input, y, w, rows) }
+            }
+            RowKernel::Portable => self.output_row::<K, S>(input, y, w, rows),
+        }
     }
 
     /// Output row `y` of every output channel into `rows` (`cout` padded rows), portable
@@ -511,6 +514,36 @@ fn folded_encoder(blocks: [&ConvBnRelu; 8]) -> [Conv; 8] {
     std::array::from_fn(|i| Conv::folded(blocks[i], if i % 2 == 0 { 2 } else { 1 }))
 }
 
+/// Which kernel computes a row of output.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum RowKernel {
+    /// Any width, any CPU.
+    Portable,
+    /// Rows of `SSE_TX` columns or more.
+    #[cfg(target_arch = "x86_64")]
+    Sse,
+    /// Rows of `TX` columns or more, on a CPU with AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl RowKernel {
+    /// The fastest kernel for rows of `w` columns on this CPU.
+    fn for_width(w: usize) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if w >= TX && avx2_available() {
+                return Self::Avx2;
+            }
+            if w >= SSE_TX {
+                return Self::Sse;
+            }
+        }
+        let _ = w;
+        Self::Portable
+    }
+}
+
 /// Whether the CPU has what the vector kernel is compiled for.
 #[cfg(target_arch = "x86_64")]
 fn avx2_available() -> bool {
@@ -722,34 +755,22 @@ mod tests {
                 let (w_in, h_in) = (w_out * stride, h_out * stride);
                 let planes: Vec<f32> = (0..cin * w_in * h_in).map(|_| draw()).collect();
                 let input = Map::from_planes(&planes, cin, h_in, w_in);
-                let portable = rows_by(&c, &input, |c, m, y, w, r| match (k, stride) {
-                    (3, 1) => c.output_row::<3, 1>(m, y, w, r),
-                    (3, _) => c.output_row::<3, 2>(m, y, w, r),
-                    _ => c.output_row::<1, 1>(m, y, w, r),
-                });
+                let by = |kernel: RowKernel| {
+                    rows_by(&c, &input, |c, m, y, w, r| match (k, stride) {
+                        (3, 1) => c.output_row_by::<3, 1>(kernel, m, y, w, r),
+                        (3, _) => c.output_row_by::<3, 2>(kernel, m, y, w, r),
+                        _ => c.output_row_by::<1, 1>(kernel, m, y, w, r),
+                    })
+                };
+                let portable = by(RowKernel::Portable);
                 let case = format!("{w_out}x{h_out}, {k}x{k} stride {stride}");
                 #[cfg(target_arch = "x86_64")]
                 {
                     if w_out >= SSE_TX {
-                        // SAFETY: SSE is part of x86-64, and w >= SSE_TX.
-                        let sse = rows_by(&c, &input, |c, m, y, w, r| unsafe {
-                            match (k, stride) {
-                                (3, 1) => c.output_row_sse::<3, 1>(m, y, w, r),
-                                (3, _) => c.output_row_sse::<3, 2>(m, y, w, r),
-                                _ => c.output_row_sse::<1, 1>(m, y, w, r),
-                            }
-                        });
-                        assert!(sse == portable, "SSE, the same bits: {case}");
+                        assert!(by(RowKernel::Sse) == portable, "SSE, the same bits: {case}");
                     }
                     if w_out >= TX && avx2_available() {
-                        // SAFETY: AVX2 and FMA were detected, and w >= TX.
-                        let avx2 = rows_by(&c, &input, |c, m, y, w, r| unsafe {
-                            match (k, stride) {
-                                (3, 1) => c.output_row_avx2::<3, 1>(m, y, w, r),
-                                (3, _) => c.output_row_avx2::<3, 2>(m, y, w, r),
-                                _ => c.output_row_avx2::<1, 1>(m, y, w, r),
-                            }
-                        });
+                        let avx2 = by(RowKernel::Avx2);
                         // Fused multiply-adds round once per term instead of twice.
                         for (i, (a, p)) in avx2.iter().zip(&portable).enumerate() {
                             assert!(
@@ -766,6 +787,15 @@ mod tests {
                     }
                 }
                 assert!(portable.iter().any(|v| *v != 0.0), "{case}");
+            }
+        }
+        // What `Conv::apply` picks: scalar code only for rows too narrow for SSE.
+        assert_eq!(RowKernel::for_width(3), RowKernel::Portable);
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert_eq!(RowKernel::for_width(6), RowKernel::Sse);
+            if avx2_available() {
+                assert_eq!(RowKernel::for_width(8), RowKernel::Avx2);
             }
         }
     }
