@@ -96,6 +96,31 @@ fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
     );
 }
 
+#[test]
+fn a_stray_dropped_into_a_class_already_checked_is_dropped_again() {
+    let (ow, oh) = (160, 128);
+    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
+    let mut raw = synthetic_output(ow, oh, &peaks);
+    let cells = ow * oh;
+    // Nine hesitant gallbladder cells inside the PCH band (cut off from the gallbladder above
+    // it), liver second: checked after the liver, they would become a liver stray at column
+    // 100, far right of the liver (the left half), and stretch its box.
+    for j in 62..65 {
+        for i in 100..103 {
+            raw[4 * cells + j * ow + i] = 6.0;
+            raw[3 * cells + j * ow + i] = 5.8;
+        }
+    }
+    let (masks, _) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
+    let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
+    assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
+    assert_eq!(
+        masks.classes[(63 * 4 + 2) * 640 + 101 * 4 + 2],
+        7,
+        "the cells went to the PCH band"
+    );
+}
+
 /// A tiny seeded network, its shape and device, for the model-file tests.
 fn tiny_net() -> (Device, NetConfig, perception::model::Net) {
     let device = perception::model::default_device();

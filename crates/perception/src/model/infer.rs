@@ -577,33 +577,48 @@ fn decode_with(
 }
 
 /// Removes stray tissue: per tissue class, the connected groups of its cells smaller than
-/// `min_cells` or than a twentieth of its largest group take their second most likely class.
+/// `min_cells` or than a twentieth of its largest group take their next most likely class.
 /// Why: a few hesitant cells far from a tissue would stretch its box over the whole image
 /// (the box AP of chicken skin was 0.66 at a segmentation AP of 0.93 for that reason).
+/// A cell keeps the classes it was dropped from excluded, and the passes repeat until no group
+/// is dropped: a stray liver group whose next class is chicken skin becomes skin after skin's
+/// own pass, and would otherwise stay a stray of skin (measured: such groups at the image's
+/// edge stretched four skin boxes of the 200 test images from about half the image to all of
+/// it).
 fn drop_stray_tissue(raw: &[f32], best: &mut [u8], ow: usize, oh: usize, min_cells: f64) {
     let cells = ow * oh;
-    for class in 1..FIRST_INSTRUMENT_CLASS as u8 {
-        let groups = label_groups(best, ow, oh, |c| c == class);
-        let count = groups.iter().copied().max().unwrap_or(0) as usize;
-        if count == 0 {
-            continue;
-        }
-        let mut sizes = vec![0usize; count + 1];
-        for &g in &groups {
-            sizes[g as usize] += 1;
-        }
-        let largest = sizes[1..].iter().copied().max().unwrap_or(0) as f64;
-        let keep: Vec<bool> = sizes
-            .iter()
-            .map(|&n| n as f64 >= min_cells && n as f64 >= largest / 20.0)
-            .collect();
-        for i in 0..cells {
-            let g = groups[i] as usize;
-            if g != 0 && !keep[g] {
+    let mut excluded = vec![0u16; cells];
+    const _: () = assert!(CLASS_COUNT <= 16, "the exclusion set is a u16");
+    let mut changed = true;
+    while changed {
+        changed = false;
+        for class in 1..FIRST_INSTRUMENT_CLASS as u8 {
+            let groups = label_groups(best, ow, oh, |c| c == class);
+            let count = groups.iter().copied().max().unwrap_or(0) as usize;
+            if count == 0 {
+                continue;
+            }
+            let mut sizes = vec![0usize; count + 1];
+            for &g in &groups {
+                sizes[g as usize] += 1;
+            }
+            let largest = sizes[1..].iter().copied().max().unwrap_or(0) as f64;
+            let keep: Vec<bool> = sizes
+                .iter()
+                .map(|&n| n as f64 >= min_cells && n as f64 >= largest / 20.0)
+                .collect();
+            for i in 0..cells {
+                let g = groups[i] as usize;
+                if g == 0 || keep[g] {
+                    continue;
+                }
+                excluded[i] |= 1 << class;
+                // Every tissue excluded leaves "none" and the instruments, so one remains.
                 best[i] = (0..CLASS_COUNT)
-                    .filter(|&c| c != class as usize)
+                    .filter(|&c| excluded[i] & (1 << c) == 0)
                     .max_by(|&a, &b| raw[a * cells + i].total_cmp(&raw[b * cells + i]))
-                    .expect("other classes") as u8;
+                    .expect("none and the instruments are never excluded") as u8;
+                changed = true;
             }
         }
     }
