@@ -7,26 +7,35 @@
 //! sides away from the image edge were a median 4 px off, and a tenth of them 18 px or more
 //! too far out: only half the instruments had a box of IoU 0.9 with the truth.
 //!
-//! How: a pixel of the blob whose colour is that of the surroundings just outside the blob
-//! (the mean colour of a ring of pixels 3-10 px outside it, taken in a window around the
-//! pixel, so that it follows the tissue's local colour) is surroundings; what is left of the
-//! blob is its instrument, less specks. On the simulator's images the pixels the network added
-//! differ from the local surroundings by a median of 9 (RGB, 0-255) and the instrument's own
-//! by 101 (a tenth under 30). Where the rule would take most of a blob away it is in doubt,
-//! and the blob stays as it was.
+//! How: a pixel of the blob whose colour is that of the surroundings just outside the blob is
+//! surroundings; what is left of the blob is its instrument, less specks. The surroundings'
+//! colour is the mean colour of a ring of pixels 3-10 px outside the blob, taken in a window
+//! around the pixel so that it follows the tissue's local colour; and, since a window that
+//! straddles two tissues has a mean that is neither, also the mean of each tissue's (and the
+//! background's) part of that ring, by the first network's class map: a pixel close to any of
+//! these means is surroundings. On the simulator's images the pixels the network added differ
+//! from the local surroundings by a median of 9 (RGB, 0-255) and the instrument's own by 101 (a
+//! tenth under 30). Where the rule would take most of a blob away it is in doubt, and the blob
+//! stays as it was.
 //!
-//! Measured on those 200 images: box sides more than 10 px off 24% -> 13%, boxes of IoU >= 0.9
-//! 50% -> 68%, box AP 0.78 -> 0.83 (LND 0.45 -> 0.60, FBF 0.59 -> 0.72, PCH 0.63 -> 0.71),
-//! instrument segm AP 0.30-0.41 -> 0.53-0.70; it adds 1-2 ms to a frame's decoding. The
-//! thresholds were chosen on the 100 validation images (box AP 0.80 -> 0.84; within 0.004 of
-//! that for colour distances 15-30, and for a ring of 2-8 px with a 31 px window or one of
-//! 4-14 px with 61 px; a 21 px window lost 0.005). Tried and not kept: growing the sharpened
-//! mask back by a pixel, and a second, smaller window.
+//! Measured on those 200 images, with the ring's mean alone: box sides more than 10 px off
+//! 24% -> 13%, boxes of IoU >= 0.9 50% -> 68%, box AP 0.78 -> 0.83 (LND 0.45 -> 0.60, FBF
+//! 0.59 -> 0.72, PCH 0.63 -> 0.71), instrument segm AP 0.30-0.41 -> 0.53-0.70; it adds 1-2 ms
+//! to a frame's decoding. The thresholds were chosen on the 100 validation images (box AP
+//! 0.80 -> 0.84; within 0.004 of that for colour distances 15-30, and for a ring of 2-8 px
+//! with a 31 px window or one of 4-14 px with 61 px; a 21 px window lost 0.005). The
+//! per-class means (2026-12-18) took box AP on the validation images from 0.848 to 0.866 (LND
+//! 0.69 -> 0.78, FBF 0.67 -> 0.70, PCH 0.68 -> 0.69; a distance of 25 gave 0.867, 15 and 30
+//! 0.861 and 0.864), and on the test images from 0.852 to 0.859. Per-class means alone, without
+//! the ring's, gave 0.863 on the validation images; leaving the background out of them 0.858
+//! (it lost an LND beside the black image corner). Tried and not kept: growing the sharpened
+//! mask back by a pixel; a second, smaller window; a distance that grows with the ring's colour
+//! spread (1.5-2.5 standard deviations: 0.859-0.864).
 
 use rayon::prelude::*;
 
 use super::infer::{label_groups, InstrumentKeypoints};
-use super::RgbView;
+use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS};
 
 /// How instrument masks are sharpened.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,11 +73,18 @@ impl Default for SharpenOptions {
 }
 
 /// Sharpens the mask of every instrument and recomputes its area and box (each instrument's
-/// ring leaves out the pixels of the others).
-pub fn sharpen_instrument_masks(image: RgbView<'_>, instruments: &mut [InstrumentKeypoints], options: &SharpenOptions) {
+/// ring leaves out the pixels of the others). `classes` is the first network's class per
+/// pixel ([`super::TissueMasks::classes`]), row after row like the image.
+pub fn sharpen_instrument_masks(
+    image: RgbView<'_>,
+    classes: &[u8],
+    instruments: &mut [InstrumentKeypoints],
+    options: &SharpenOptions,
+) {
+    assert_eq!(classes.len(), image.width * image.height, "one class per pixel");
     let sharpened: Vec<Option<Sharpened>> = (0..instruments.len())
         .into_par_iter()
-        .map(|i| sharpen_one(image, instruments, i, options))
+        .map(|i| sharpen_one(image, classes, instruments, i, options))
         .collect();
     for (inst, sharp) in instruments.iter_mut().zip(sharpened) {
         let Some(sharp) = sharp else { continue };
@@ -97,6 +113,7 @@ struct Sharpened {
 /// The sharpened mask of instrument `index`, `None` where it stays as it is.
 fn sharpen_one(
     image: RgbView<'_>,
+    classes: &[u8],
     instruments: &[InstrumentKeypoints],
     index: usize,
     options: &SharpenOptions,
@@ -150,27 +167,60 @@ fn sharpen_one(
         .map(|((u, v), &d)| d > near && d <= far && !others(u, v))
         .collect();
 
-    // Integral images of the ring's colour sums and count: any window's mean in four reads.
-    let stride = win.w + 1;
-    let mut integral = vec![[0u32; 4]; stride * (win.h + 1)];
-    for v in 0..win.h {
-        let mut row = [0u32; 4];
-        for u in 0..win.w {
-            if ring[v * win.w + u] {
-                let p = at(u, v) * 3;
-                for (sum, &value) in row.iter_mut().zip(&image.data[p..p + 3]) {
-                    *sum += value as u32;
-                }
-                row[3] += 1;
+    // Two kinds of surroundings colour, each a mean over the ring's pixels in a window around
+    // the pixel: of all of them (slot 0), and of those of each class the first network gave
+    // them (a tissue, or none; slots from 1). A window that straddles two tissues has a mean
+    // colour that is neither, and the tissue left in the blob there would not pass for
+    // surroundings by the first alone.
+    let mut slot_of = [usize::MAX; CLASS_COUNT];
+    let mut slots = 1;
+    let ring_slot: Vec<usize> = pixels()
+        .zip(&ring)
+        .map(|((u, v), &r)| {
+            if !r {
+                return usize::MAX;
             }
-            let above = integral[v * stride + u + 1];
-            integral[(v + 1) * stride + u + 1] = std::array::from_fn(|c| above[c] + row[c]);
+            let c = classes[at(u, v)] as usize;
+            if c >= FIRST_INSTRUMENT_CLASS {
+                return 0;
+            }
+            if slot_of[c] == usize::MAX {
+                slot_of[c] = slots;
+                slots += 1;
+            }
+            slot_of[c]
+        })
+        .collect();
+    // Integral images of each slot's colour sums and count: any window's mean in four reads.
+    let stride = win.w + 1;
+    let plane = stride * (win.h + 1);
+    let mut integral = vec![[0u32; 4]; slots * plane];
+    let mut rows = vec![[0u32; 4]; slots];
+    for v in 0..win.h {
+        rows.fill([0; 4]);
+        for u in 0..win.w {
+            let slot = ring_slot[v * win.w + u];
+            if slot != usize::MAX {
+                let p = at(u, v) * 3;
+                for s in std::iter::once(0).chain((slot != 0).then_some(slot)) {
+                    let row = &mut rows[s];
+                    for (sum, &value) in row.iter_mut().zip(&image.data[p..p + 3]) {
+                        *sum += value as u32;
+                    }
+                    row[3] += 1;
+                }
+            }
+            for (slot, row) in rows.iter().enumerate() {
+                let at_slot = slot * plane;
+                let above = integral[at_slot + v * stride + u + 1];
+                integral[at_slot + (v + 1) * stride + u + 1] = std::array::from_fn(|c| above[c] + row[c]);
+            }
         }
     }
-    let box_sum = |u: usize, v: usize| {
+    let box_sum = |slot: usize, u: usize, v: usize| {
         let (a0, b0) = (u.saturating_sub(half), v.saturating_sub(half));
         let (a1, b1) = ((u + half + 1).min(win.w), (v + half + 1).min(win.h));
-        let corner = |a: usize, b: usize| integral[b * stride + a];
+        let corner = |a: usize, b: usize| integral[slot * plane + b * stride + a];
         let (p, q, r, s) = (corner(a1, b1), corner(a0, b1), corner(a1, b0), corner(a0, b0));
         std::array::from_fn::<u32, 4, _>(|c| p[c] + s[c] - q[c] - r[c])
     };
@@ -181,15 +231,17 @@ fn sharpen_one(
             if !inside {
                 return false;
             }
-            let sum = box_sum(u, v);
-            if sum[3] < options.min_ring_pixels {
-                return true;
-            }
             let p = at(u, v) * 3;
-            let d2: f64 = (0..3)
-                .map(|c| (image.data[p + c] as f64 - sum[c] as f64 / sum[3] as f64).powi(2))
-                .sum();
-            d2 >= limit
+            // Surroundings: the colour of the ring around it, or of one class's part of it.
+            !(0..slots).any(|slot| {
+                let sum = box_sum(slot, u, v);
+                sum[3] >= options.min_ring_pixels && {
+                    let d2: f64 = (0..3)
+                        .map(|c| (image.data[p + c] as f64 - sum[c] as f64 / sum[3] as f64).powi(2))
+                        .sum();
+                    d2 < limit
+                }
+            })
         })
         .collect();
     let kept = without_specks(&kept, win.w, win.h, options);
@@ -307,6 +359,11 @@ mod tests {
         data
     }
 
+    /// The first network's class map of a scene of one tissue (pig liver).
+    fn liver_everywhere() -> Vec<u8> {
+        vec![3; W * H]
+    }
+
     fn instrument(mask: Vec<bool>) -> InstrumentKeypoints {
         let (mut x0, mut y0, mut x1, mut y1, mut n) = (W, H, 0, 0, 0);
         for (k, _) in mask.iter().enumerate().filter(|(_, &m)| m) {
@@ -352,7 +409,7 @@ mod tests {
         let image = RgbView::new(W, H, &data).unwrap();
         // The first network's blob: the bar and 12 px of tissue around it on every side.
         let mut instruments = vec![instrument(rectangle(48, 82, 8, 112))];
-        sharpen_instrument_masks(image, &mut instruments, &SharpenOptions::default());
+        sharpen_instrument_masks(image, &liver_everywhere(), &mut instruments, &SharpenOptions::default());
         assert_eq!(instruments[0].bbox, [60.0, 20.0, 10.0, 80.0]);
         assert_eq!(instruments[0].area, 800);
         assert_mask(&instruments[0], &rectangle(60, 70, 20, 100));
@@ -370,12 +427,36 @@ mod tests {
         }
         let image = RgbView::new(W, H, &data).unwrap();
         let mut instruments = vec![instrument(rectangle(52, 78, 12, 108))];
-        sharpen_instrument_masks(image, &mut instruments, &SharpenOptions::default());
+        sharpen_instrument_masks(image, &liver_everywhere(), &mut instruments, &SharpenOptions::default());
         let window = rectangle(63, 67, 40, 80);
         let bar = rectangle(60, 70, 20, 100);
         let expected: Vec<bool> = bar.iter().zip(&window).map(|(&b, &w)| b && !w).collect();
         assert_mask(&instruments[0], &expected);
         assert_eq!(instruments[0].bbox, [60.0, 20.0, 10.0, 80.0]);
+    }
+
+    #[test]
+    fn a_blob_across_two_tissues_shrinks_to_the_instrument_on_their_border() {
+        // Red liver left of column 65, pale skin right of it, the grey bar on the border: the
+        // ring's mean colour, half red and half pale, is neither tissue's, and only each
+        // class's own mean tells the tissue left in the blob for surroundings.
+        let mut data = tissue_with_a_bar();
+        let mut classes = liver_everywhere();
+        for v in 0..H {
+            for u in 65..W {
+                classes[v * W + u] = 2;
+                let bar = (60..70).contains(&u) && (20..100).contains(&v);
+                if !bar {
+                    let texture = ((u * 7 + v * 13) % 9) as u8;
+                    data[(v * W + u) * 3..][..3].copy_from_slice(&[225 + texture, 205 + texture, 180]);
+                }
+            }
+        }
+        let image = RgbView::new(W, H, &data).unwrap();
+        let mut instruments = vec![instrument(rectangle(48, 82, 8, 112))];
+        sharpen_instrument_masks(image, &classes, &mut instruments, &SharpenOptions::default());
+        assert_eq!(instruments[0].bbox, [60.0, 20.0, 10.0, 80.0]);
+        assert_mask(&instruments[0], &rectangle(60, 70, 20, 100));
     }
 
     #[test]
@@ -385,7 +466,7 @@ mod tests {
         let image = RgbView::new(W, H, &data).unwrap();
         let blob = instrument(rectangle(40, 80, 30, 70));
         let mut instruments = vec![blob.clone()];
-        sharpen_instrument_masks(image, &mut instruments, &SharpenOptions::default());
+        sharpen_instrument_masks(image, &liver_everywhere(), &mut instruments, &SharpenOptions::default());
         assert_eq!(instruments[0], blob);
     }
 
@@ -406,7 +487,7 @@ mod tests {
             instrument(rectangle(50, 72, 10, 110)),
             instrument(rectangle(78, 100, 10, 110)),
         ];
-        sharpen_instrument_masks(image, &mut instruments, &SharpenOptions::default());
+        sharpen_instrument_masks(image, &liver_everywhere(), &mut instruments, &SharpenOptions::default());
         assert_mask(&instruments[0], &rectangle(60, 70, 20, 100));
         assert_mask(&instruments[1], &rectangle(80, 90, 20, 100));
     }
