@@ -255,13 +255,9 @@ impl Predictor {
                 let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
                 inst.presence = inst.instrument_probability * confidence;
                 inst.score = inst.presence * reading.probability;
-                if std::env::var("EXPB").as_deref() != Ok("nowiden") {
-                    inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width, image.height);
-                }
+                inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width, image.height);
             }
-            if std::env::var("EXPJ").as_deref() != Ok("nojoin") {
-                instruments = join_shaft_fragments(instruments, image.width);
-            }
+            instruments = join_shaft_fragments(instruments, image.width);
             times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
         }
         Prediction {
