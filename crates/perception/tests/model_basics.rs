@@ -427,6 +427,51 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
 }
 
 #[test]
+fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
+    // A shaft running right from its wrist at x = 100, whose reading places the tips at
+    // x = 70, in front of the wrist: the jaws, cut off by glare, are a piece of their own
+    // there, surer of itself than the shaft. A piece at tips placed with too little confidence,
+    // and an instrument elsewhere, stay apart.
+    let with_tips = |mut inst: InstrumentKeypoints, at: [f64; 2], v: f64| {
+        for k in &mut inst.keypoints[..3] {
+            *k = Keypoint { x: at[0], y: at[1], v };
+        }
+        inst
+    };
+    let shaft = with_tips(
+        instrument([100, 90, 60, 20], [100.0, 100.0], [130.0, 100.0], 0.4),
+        [70.0, 100.0],
+        0.2,
+    );
+    let jaws = instrument([60, 92, 25, 16], [80.0, 100.0], [80.0, 80.0], 0.6);
+    let unsure = with_tips(
+        instrument([200, 200, 60, 20], [200.0, 210.0], [230.0, 210.0], 0.5),
+        [180.0, 210.0],
+        0.05,
+    );
+    let beside_it = instrument([170, 202, 15, 16], [175.0, 210.0], [176.0, 210.0], 0.3);
+    let elsewhere = instrument([300, 20, 40, 20], [300.0, 30.0], [330.0, 30.0], 0.7);
+    let out = join_shaft_fragments(
+        vec![beside_it.clone(), shaft, elsewhere.clone(), jaws, unsure.clone()],
+        400,
+    );
+    let boxes: Vec<_> = out.iter().map(|i| i.bbox).collect();
+    assert_eq!(out.len(), 4, "{boxes:?}");
+    let joined = out
+        .iter()
+        .find(|i| i.bbox == [60.0, 90.0, 100.0, 20.0])
+        .expect("shaft and jaws joined");
+    assert_eq!(joined.area, 60 * 20 + 25 * 16);
+    assert_eq!(
+        joined.keypoints[4].x, 130.0,
+        "the shaft's reading kept: its tips found the jaws"
+    );
+    for alone in [&elsewhere, &unsure, &beside_it] {
+        assert!(boxes.contains(&alone.bbox), "{:?} stays apart: {boxes:?}", alone.bbox);
+    }
+}
+
+#[test]
 fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
     let kp = |x: f64, y: f64, v: f64| Keypoint { x, y, v };
     let keypoints = [

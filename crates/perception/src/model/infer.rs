@@ -20,7 +20,7 @@
 //!   class, score and keypoints by what the stage reads from crops of the image
 //!   ([`super::instruments::read_instruments`]), scores it by how sure the stage is of its
 //!   keypoints too ([`InstrumentKeypoints::presence`]), and joins the pieces the first network
-//!   cut one shaft into ([`join_shaft_fragments`]);
+//!   cut one instrument into ([`join_shaft_fragments`]);
 //! - COCO results ([`to_detections`]) list an instrument under its class and under any other
 //!   class it has a fair chance of being ([`ALTERNATIVE_CLASS_PROBABILITY`]), scored lower.
 
@@ -306,6 +306,11 @@ pub fn box_holding_tips(
 /// small a box): the instrument the stage is surest of keeps its reading, and every other
 /// one whose centre lies on its shaft's axis (the line from `Edge` through `Head`, within the
 /// shaft's width, behind the wrist) becomes part of its mask and box. Then the next surest.
+/// After that, a piece whose box holds a tip another instrument's reading placed (with
+/// confidence at least [`JOIN_TIP_CONFIDENCE`]) joins that instrument: its jaws or hook, cut
+/// off in front of the wrist, where the shaft's axis does not reach. On the validation images
+/// this took box AP from 0.866 to 0.869 (at a confidence of 0.3 or more it changed nothing
+/// there), on the test images from 0.859 to 0.863 (PCH 0.72 -> 0.74).
 pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: usize) -> Vec<InstrumentKeypoints> {
     const EDGE: usize = 3;
     const HEAD: usize = 4;
@@ -356,10 +361,36 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             }
         }
     }
-    for b in (0..instruments.len()).rev() {
-        let Some(a) = joined_into[b] else { continue };
-        let piece = instruments.remove(b);
-        let whole = &mut instruments[a];
+    // Tips: a piece that holds the tips another instrument's reading placed is that
+    // instrument's jaws or hook, cut off at the wrist by a white or glaring part that the first
+    // network took for tissue (in front of the wrist, where the shaft's axis does not reach).
+    for a in 0..instruments.len() {
+        if joined_into[a].is_some() {
+            continue;
+        }
+        let tips = &instruments[a].keypoints[..TIP_KEYPOINTS];
+        for b in 0..instruments.len() {
+            // A piece with pieces of its own stays whole (no chains).
+            if b == a || joined_into[b].is_some() || joined_into.contains(&Some(b)) {
+                continue;
+            }
+            let [x, y, w, h] = instruments[b].bbox;
+            let holds = |k: &&Keypoint| {
+                k.v >= JOIN_TIP_CONFIDENCE
+                    && (x - JOIN_TIP_MARGIN_PX..=x + w + JOIN_TIP_MARGIN_PX).contains(&k.x)
+                    && (y - JOIN_TIP_MARGIN_PX..=y + h + JOIN_TIP_MARGIN_PX).contains(&k.y)
+            };
+            if tips.iter().any(|k| holds(&k)) {
+                joined_into[b] = Some(a);
+            }
+        }
+    }
+    let targets = joined_into.clone();
+    let mut slots: Vec<Option<InstrumentKeypoints>> = instruments.into_iter().map(Some).collect();
+    for (b, a) in targets.into_iter().enumerate() {
+        let Some(a) = a else { continue };
+        let piece = slots[b].take().expect("a piece is joined once");
+        let whole = slots[a].as_mut().expect("a piece's whole is never joined itself");
         let total = (whole.area + piece.area).max(1) as f64;
         let probability = (whole.instrument_probability * whole.area as f64
             + piece.instrument_probability * piece.area as f64)
@@ -377,8 +408,14 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             *m |= p;
         }
     }
-    instruments
+    slots.into_iter().flatten().collect()
 }
+
+/// Least confidence at which a tip placed in another instrument's box joins that piece to the
+/// instrument ([`join_shaft_fragments`]).
+pub const JOIN_TIP_CONFIDENCE: f64 = 0.1;
+/// How far outside a piece's box a tip may lie and still count as held by it.
+pub const JOIN_TIP_MARGIN_PX: f64 = 3.0;
 
 /// Normalised channel planes of an RGB image of `pixels` pixels.
 fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {
