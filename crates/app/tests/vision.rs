@@ -10,8 +10,8 @@ use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use perception::model::instruments::{CropAugment, InstrumentConfig};
 use perception::model::sample::load_dataset;
 use perception::model::train::{
-    relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, TrainOptions,
-    ValidationSet,
+    relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, StageValidation,
+    TrainOptions, ValidationSet,
 };
 use perception::model::{weights, NetConfig};
 
@@ -231,13 +231,18 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let (early, late) = (mean(&a[..5]), mean(&a[a.len() - 10..]));
     assert!(late < 0.9 * early, "keypoints learned: {late} late, {early} early");
     assert!(last.class_loss < 0.8 * first.class_loss, "classes learned");
-    let (_, info) = weights::load(&out, &device).unwrap();
+    let (staged, info) = weights::load(&out, &device).unwrap();
     assert_eq!(info.instruments, Some(options(40).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
+    // Training validates from the whole-image network's looks taken once: the kept epoch's
+    // figures are those of validating the written model afresh.
+    let kept = a.iter().rev().find(|r| r.kept).expect("an epoch kept");
+    assert_eq!(kept.validation, validate(&staged, &net, &set).unwrap());
     // Stopped after 15 of 40 epochs and resumed: the same run, bit for bit.
     let b = train_instruments(&samples, &set, &base, &options(40), &resumed, true, &mut |_| {}).unwrap();
     assert_eq!(b.len(), 40);
     for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.validation, y.validation, "epoch {}", x.epoch);
         assert!(
             (x.class_loss, x.keypoint_loss) == (y.class_loss, y.keypoint_loss),
             "epoch {}: {:?} vs {:?}",
@@ -259,6 +264,33 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
 
 /// Frames the shipped model meets in the tests below.
 const FRESH_FRAMES: usize = 8;
+
+#[test]
+fn validating_the_stage_from_first_looks_gives_the_figures_of_validating_afresh() {
+    let dir = fresh_frames("stage-validation", 777_003);
+    let device = perception::model::default_device();
+    let (whole, info) = perception::model::shipped_model(&device).unwrap();
+    let (gt, samples) = load_dataset(&dir, info.net.input_size).unwrap();
+    let set = ValidationSet {
+        gt: &gt,
+        samples: &samples,
+    };
+    let shipped = whole.instruments().cloned().expect("the shipped model has a stage");
+    let untrained = perception::model::instruments::InstrumentNet::new(&InstrumentConfig::default(), &device);
+    let mut from_first_looks = StageValidation::default();
+    let mut figures = Vec::new();
+    for stage in [&shipped, &untrained, &shipped] {
+        let whole = whole.clone().with_instruments(Some(stage.clone()));
+        let cached = from_first_looks.validate(&whole, &info.net, &set).unwrap();
+        assert_eq!(cached, validate(&whole, &info.net, &set).unwrap());
+        figures.push(cached);
+    }
+    assert_ne!(
+        figures[0].keypoint_error, figures[1].keypoint_error,
+        "each stage's own readings"
+    );
+    assert_eq!(figures[0], figures[2]);
+}
 
 /// A dataset of [`FRESH_FRAMES`] camera-sized frames of both scenes, from `seed` (far from the
 /// seeds the shipped model was trained and validated on), in a fresh `temp(name)` folder.

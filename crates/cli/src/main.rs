@@ -102,7 +102,28 @@ fn command_tree(cmd: &clap::Command, prefix: &str, out: &mut String) {
     }
 }
 
+/// Keeps freed memory in the process for reuse. glibc's malloc by default returns a freed
+/// block above 128 KB at the top of its heap to the system at once, and serves large blocks
+/// with fresh pages, which the kernel zeroes on first touch: training allocates and frees
+/// tensors of megabytes at every step, and with the default settings page faults and zeroing
+/// held the instrument stage's training at 5.4 steps per second against 5.8 (and to 4.1 once
+/// its validation kept 100 MB of first looks, see `perception::model::train`). Freed memory
+/// then stays with the process until it exits.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets malloc's tuning parameters; it is called first thing in
+    // main, before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     let mut tree = String::from("All commands:\n");
     command_tree(&Cli::command(), "dissect", &mut tree);
     let matches = Cli::command().after_help(tree).get_matches();

@@ -143,6 +143,14 @@ pub struct Prediction {
     pub times: StageTimes,
 }
 
+/// The whole-image network's decoded look at one image ([`Predictor::first_look`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FirstLook {
+    pub masks: TissueMasks,
+    pub instruments: Vec<InstrumentKeypoints>,
+    pub times: StageTimes,
+}
+
 /// A loaded model, ready to predict.
 #[derive(Debug)]
 pub struct Predictor {
@@ -222,13 +230,50 @@ impl Predictor {
     /// (`small`) and the image itself (masks and keypoints come out at its size; the
     /// instrument stage crops from it).
     pub fn predict_input(&self, small: &[u8], image: RgbView<'_>) -> Prediction {
+        self.finish(image, self.first_look(small, image))
+    }
+
+    /// The whole-image network's look at an image (`small`, at the network's input size, and
+    /// the image itself): its output decoded into tissues and instruments, before the
+    /// instrument stage reads the instruments. It does not depend on the stage's weights, only
+    /// on whether there is a stage (without one the instruments' keypoints come from the
+    /// network's votes), so training the stage validates from looks taken once.
+    pub fn first_look(&self, small: &[u8], image: RgbView<'_>) -> FirstLook {
         let (raw, mut times) = self.raw_output_of_input(small);
         let start = Instant::now();
         let [ow, oh] = self.config.output_size();
-        let stage = self.fast_instruments.as_ref();
-        let (masks, mut instruments) =
-            decode_with(&raw, ow, oh, image.width, image.height, &self.options, stage.is_none());
+        let (masks, instruments) = decode_with(
+            &raw,
+            ow,
+            oh,
+            image.width,
+            image.height,
+            &self.options,
+            self.fast_instruments.is_none(),
+        );
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
+        FirstLook {
+            masks,
+            instruments,
+            times,
+        }
+    }
+
+    /// Replaces the instrument stage (the whole-image network stays as it is).
+    pub fn set_instrument_stage(&mut self, stage: &super::instruments::InstrumentNet) {
+        self.fast_instruments = Some(super::fast::FastInstrumentNet::new(stage));
+        self.net.instruments = Some(stage.clone());
+    }
+
+    /// The prediction from a [`Predictor::first_look`] at `image`: the instrument stage's
+    /// readings, the masks' sharpening and the joining of pieces.
+    pub fn finish(&self, image: RgbView<'_>, first: FirstLook) -> Prediction {
+        let FirstLook {
+            masks,
+            mut instruments,
+            mut times,
+        } = first;
+        let stage = self.fast_instruments.as_ref();
         // The stage reads each instrument in crops around the first network's boxes (what it
         // was validated on: given the sharpened boxes, the stage before upright looks fell from
         // keypoint AP 0.24 to 0.22 on the test set); the sharpened boxes are what the

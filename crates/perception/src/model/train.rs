@@ -631,6 +631,7 @@ pub fn train_instruments(
     let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
     // A stream of its own, apart from the whole-image network's.
     let seed = options.seed ^ 0x1257_0000_0000_0001;
+    let mut stage_validation = StageValidation::default();
     for epoch in state.epochs_done..last_epoch {
         let started = Instant::now();
         let mut order: Vec<usize> = (0..pairs.len()).collect();
@@ -692,7 +693,7 @@ pub fn train_instruments(
             on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k));
         }
         whole.instruments = Some(net.valid().to_device(&plain));
-        let validation = validate(&whole, &base_info.net, validation)?;
+        let validation = stage_validation.validate(&whole, &base_info.net, validation)?;
         // The stage is kept by its keypoints' median error (what it is for; its APs stay near
         // zero long after the keypoints have moved from a box's width off to a tenth of it).
         let kept = -validation.keypoint_error > state.best_score;
@@ -738,13 +739,65 @@ pub fn train_instruments(
 /// 0.457 against 0.446), and on the 200 test images the model trained on from that epoch did
 /// worse (box AP 0.800 against 0.831, keypoint AP 0.230 against 0.237, both sharpened).
 pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
+    let predictor = validation_predictor(net, config);
+    score_predictions(
+        set,
+        set.samples.iter().map(|s| predictor.predict_input(&s.rgb, s.image())),
+    )
+}
+
+/// The predictor validation runs: the model's own output, unsharpened (see [`validate`]).
+fn validation_predictor(net: &Net, config: &NetConfig) -> super::Predictor {
     let device = super::default_device();
     let mut predictor = super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device);
     predictor.options.sharpen = None;
+    predictor
+}
+
+/// [`validate`] for the instrument stage as it trains: the whole-image network does not change
+/// meanwhile, so its look at each validation image is taken at the first validation and kept
+/// (about two thirds of a validation's time; the figures are the same to the bit).
+#[derive(Default)]
+pub struct StageValidation {
+    predictor: Option<super::Predictor>,
+    first_looks: Vec<super::infer::FirstLook>,
+}
+
+impl StageValidation {
+    /// Validates `whole`, whose instrument stage is the one to validate (its whole-image
+    /// network, `config` and `set` must be the same at every call).
+    pub fn validate(&mut self, whole: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
+        let stage = whole.instruments.as_ref().expect("a stage to validate");
+        if let Some(predictor) = &mut self.predictor {
+            predictor.set_instrument_stage(stage);
+        } else {
+            let predictor = validation_predictor(whole, config);
+            self.first_looks = set
+                .samples
+                .iter()
+                .map(|s| predictor.first_look(&s.rgb, s.image()))
+                .collect();
+            self.predictor = Some(predictor);
+        }
+        let predictor = self.predictor.as_ref().expect("set above");
+        score_predictions(
+            set,
+            set.samples
+                .iter()
+                .zip(&self.first_looks)
+                .map(|(s, look)| predictor.finish(s.image(), look.clone())),
+        )
+    }
+}
+
+/// COCO AP and the keypoint error of one prediction per validation image, in the set's order.
+fn score_predictions(
+    set: &ValidationSet<'_>,
+    predictions: impl Iterator<Item = super::Prediction>,
+) -> Result<Validation> {
     let category_id = |name: &str| set.gt.categories.iter().find(|c| c.name == name).map(|c| c.id);
     let mut detections = Vec::new();
-    for sample in set.samples {
-        let prediction = predictor.predict_input(&sample.rgb, sample.image());
+    for (sample, prediction) in set.samples.iter().zip(predictions) {
         detections.extend(to_detections(&prediction, sample.image_id, category_id)?);
     }
     let ap =
