@@ -430,8 +430,9 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
 fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
     // A shaft running right from its wrist at x = 100, whose reading places the tips at
     // x = 70, in front of the wrist: the jaws, cut off by glare, are a piece of their own
-    // there, surer of itself than the shaft. A piece at tips placed with too little confidence,
-    // and an instrument elsewhere, stay apart.
+    // there, read with more confidence than the shaft (so the joined instrument keeps their
+    // reading). A piece at tips placed with too little confidence, and an instrument
+    // elsewhere, stay apart.
     let with_tips = |mut inst: InstrumentKeypoints, at: [f64; 2], v: f64| {
         for k in &mut inst.keypoints[..3] {
             *k = Keypoint { x: at[0], y: at[1], v };
@@ -463,9 +464,11 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
         .expect("shaft and jaws joined");
     assert_eq!(joined.area, 60 * 20 + 25 * 16);
     assert_eq!(
-        joined.keypoints[4].x, 130.0,
-        "the shaft's reading kept: its tips found the jaws"
+        (joined.keypoints[4].x, joined.keypoints[4].y),
+        (80.0, 80.0),
+        "the surer reading kept: the jaws'"
     );
+    assert_eq!(joined.presence, 0.6);
     for alone in [&elsewhere, &unsure, &beside_it] {
         assert!(boxes.contains(&alone.bbox), "{:?} stays apart: {boxes:?}", alone.bbox);
     }

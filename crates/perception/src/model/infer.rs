@@ -353,9 +353,11 @@ pub fn box_holding_tips(
 /// shaft's width, behind the wrist) becomes part of its mask and box. Then the next surest.
 /// After that, a piece whose box holds a tip another instrument's reading placed (with
 /// confidence at least [`JOIN_TIP_CONFIDENCE`]) joins that instrument: its jaws or hook, cut
-/// off in front of the wrist, where the shaft's axis does not reach. On the validation images
-/// this took box AP from 0.866 to 0.869 (at a confidence of 0.3 or more it changed nothing
-/// there), on the test images from 0.859 to 0.863 (PCH 0.72 -> 0.74).
+/// off in front of the wrist, where the shaft's axis does not reach; the two keep the surer
+/// reading. On the validation images this took box AP from 0.866 to 0.873 and keypoint AP
+/// from 0.327 to 0.323 (at a confidence of 0.3 or more it changed nothing there; keeping the
+/// tips' owner's reading instead gave 0.869 and 0.328), on the test images box AP from 0.859
+/// to 0.863 (PCH 0.72 -> 0.74) and keypoint AP from 0.340 to 0.339.
 pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: usize) -> Vec<InstrumentKeypoints> {
     const EDGE: usize = 3;
     const HEAD: usize = 4;
@@ -406,6 +408,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             }
         }
     }
+    let mut reading_of: Vec<usize> = (0..instruments.len()).collect();
     // Tips: a piece that holds the tips another instrument's reading placed is that
     // instrument's jaws or hook, cut off at the wrist by a white or glaring part that the first
     // network took for tissue (in front of the wrist, where the shaft's axis does not reach).
@@ -427,6 +430,9 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             };
             if tips.iter().any(|k| holds(&k)) {
                 joined_into[b] = Some(a);
+                // The joined instrument keeps the surer reading (they are in order of
+                // presence): a hook cut off at its wrist is often read better alone.
+                reading_of[a] = reading_of[a].min(b);
             }
         }
     }
@@ -436,6 +442,16 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         let Some(a) = a else { continue };
         let piece = slots[b].take().expect("a piece is joined once");
         let whole = slots[a].as_mut().expect("a piece's whole is never joined itself");
+        if reading_of[a] == b {
+            // Its presence and score, as if its instrument probability were the whole's.
+            let rescale = whole.instrument_probability / piece.instrument_probability.max(f64::MIN_POSITIVE);
+            whole.class = piece.class;
+            whole.name = piece.name;
+            whole.class_probabilities = piece.class_probabilities;
+            whole.keypoints = piece.keypoints;
+            whole.presence = piece.presence * rescale;
+            whole.score = piece.score * rescale;
+        }
         let total = (whole.area + piece.area).max(1) as f64;
         let probability = (whole.instrument_probability * whole.area as f64
             + piece.instrument_probability * piece.area as f64)
