@@ -11,7 +11,7 @@ use perception::model::infer::{
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
 use perception::model::{
-    weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, NEAR_PLANE, OFFSET_PLANE,
+    weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, TissueMasks, NEAR_PLANE, OFFSET_PLANE,
     OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
@@ -74,21 +74,35 @@ fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
     }
 }
 
-#[test]
-fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
+/// The synthetic scene decoded with hesitant cells `(i, j)`: the logits of classes `first.0`
+/// and `second.0` set to `first.1` and `second.1` there (the scene's own class has 5).
+fn decode_with_hesitant_cells(
+    cells: impl IntoIterator<Item = (usize, usize)>,
+    first: (usize, f32),
+    second: (usize, f32),
+) -> TissueMasks {
     let (ow, oh) = (160, 128);
     let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
     let mut raw = synthetic_output(ow, oh, &peaks);
-    let cells = ow * oh;
-    // Three hesitant liver cells deep in the gallbladder (right half), gallbladder second.
-    for (i, j) in [(150, 10), (151, 10), (150, 11)] {
-        raw[3 * cells + j * ow + i] = 6.0;
-        raw[4 * cells + j * ow + i] = 5.5;
+    let plane = ow * oh;
+    for (i, j) in cells {
+        raw[first.0 * plane + j * ow + i] = first.1;
+        raw[second.0 * plane + j * ow + i] = second.1;
     }
-    let (masks, _) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
+    decode(&raw, ow, oh, 640, 512, &InferOptions::default()).0
+}
+
+/// The liver is the scene's left half: 320 pixels wide, not stretched by strays further right.
+fn assert_the_liver_is_the_left_half(masks: &TissueMasks) {
     let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
-    // The liver is the left half: 320 pixels wide, not stretched to column 600.
     assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
+}
+
+#[test]
+fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
+    // Three hesitant liver cells deep in the gallbladder (right half), gallbladder second.
+    let masks = decode_with_hesitant_cells([(150, 10), (151, 10), (150, 11)], (3, 6.0), (4, 5.5));
+    assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
         masks.classes[42 * 640 + 602],
         4,
@@ -98,22 +112,12 @@ fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
 
 #[test]
 fn a_stray_dropped_into_a_class_already_checked_is_dropped_again() {
-    let (ow, oh) = (160, 128);
-    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
-    let mut raw = synthetic_output(ow, oh, &peaks);
-    let cells = ow * oh;
     // Nine hesitant gallbladder cells inside the PCH band (cut off from the gallbladder above
     // it), liver second: checked after the liver, they would become a liver stray at column
-    // 100, far right of the liver (the left half), and stretch its box.
-    for j in 62..65 {
-        for i in 100..103 {
-            raw[4 * cells + j * ow + i] = 6.0;
-            raw[3 * cells + j * ow + i] = 5.8;
-        }
-    }
-    let (masks, _) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
-    let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
-    assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
+    // 100, far right of the liver, and stretch its box.
+    let block = (62..65).flat_map(|j| (100..103).map(move |i| (i, j)));
+    let masks = decode_with_hesitant_cells(block, (4, 6.0), (3, 5.8));
+    assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
         masks.classes[(63 * 4 + 2) * 640 + 101 * 4 + 2],
         7,
