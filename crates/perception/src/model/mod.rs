@@ -21,7 +21,8 @@
 //! mostly per-operation overhead, the folded one 0.9 ms, and sampling a crop 0.2-0.9 ms, on
 //! 2026-12-17 after the kernel work described in [`fast`]; before it 1.8 and 0.3-1.3 ms); the
 //! stage takes 7.6-8.5 ms per frame in all (three looks at each instrument found). One
-//! training step of 24 crops takes about 0.25 s. Figures: `cargo run --release -p
+//! training step of 24 crops takes about 0.25 s (0.17 s on 2026-12-18, with the `dissect`
+//! binary keeping freed memory: see its `keep_freed_memory`). Figures: `cargo run --release -p
 //! dissect-perception --example model_speed` and `dissect bench vision`.
 //!
 //! # The shipped model
@@ -56,6 +57,10 @@
 //! - Whole-image training, run to run: three runs of the third command hours apart (one with
 //!   builds sharing the cores, one with the exact float reading) gave the same losses and the
 //!   same weights.
+//! - The third command, rerun on 2026-12-18 with that day's code (new decoding rules in
+//!   [`infer`] and [`sharpen`], which validation runs, and the faster validation of the stage),
+//!   kept the same epochs (4 and 79) and made the same tensors as the run of 2026-12-17, in
+//!   25 min 55 s (whole-image network 9.9 min, stage 16.0).
 //!
 //! What does not: that machine's whole-image network. With the same code, data and command as
 //! on 2026-12-15, every one of its tensors differs from the shipped one at epoch 3, and its own

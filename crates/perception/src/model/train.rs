@@ -17,7 +17,9 @@
 //! picks its SIMD kernels by instruction set at run time), and burn sums a tensor of 4M or more
 //! elements in parallel chunks, whose order could vary: at the default batch of 8 no tensor
 //! these losses sum is that large (the largest, the offset error's, has 1.6M elements; from a
-//! batch of 21 it would be).
+//! batch of 21 it would be). Validation runs the inference decoding ([`super::infer`]), so a
+//! change of its rules can change which epoch a run keeps (never the weights of an epoch);
+//! the rules of 2026-12-18 kept the same epochs for the shipped model's command.
 //!
 //! Files: the best model at `OUT` (safetensors, see [`super::weights`]); the resumable state in
 //! `OUT.train/` (`last.bpk`: the newest weights with their parameter ids, `optimizer.bpk`:
