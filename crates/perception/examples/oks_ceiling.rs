@@ -17,12 +17,23 @@ use rand_distr::{Distribution, Normal};
 const NOISE_PX: [f64; 7] = [0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    const USAGE: &str = "usage: oks_ceiling GT.json [--sigma S] [--seed N]";
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1));
-    let path = args
-        .first()
-        .filter(|a| !a.starts_with("--"))
-        .ok_or("usage: oks_ceiling GT.json [--sigma S] [--seed N]")?;
+    let path = args.first().filter(|a| !a.starts_with("--")).ok_or(USAGE)?;
+    // Flags in pairs after the path; one it does not know (a typo such as `--sigmas`) is an
+    // error, not silently the default.
+    let mut flags = std::collections::HashMap::new();
+    for pair in args[1..].chunks(2) {
+        match pair {
+            [flag, value] if flag == "--sigma" || flag == "--seed" => {
+                flags.insert(flag.as_str(), value.as_str());
+            }
+            [flag, _] => return Err(format!("unknown flag {flag:?}; {USAGE}").into()),
+            [flag] => return Err(format!("{flag:?} needs a value; {USAGE}").into()),
+            _ => unreachable!("chunks of two"),
+        }
+    }
+    let value = |flag: &str| flags.get(flag).copied();
     let sigma: f64 = match value("--sigma") {
         Some(s) => s.parse().map_err(|_| format!("--sigma: {s:?} is not a number"))?,
         None => perception::coco::DEFAULT_KEYPOINT_SIGMA,
