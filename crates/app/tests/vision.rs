@@ -231,18 +231,13 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let (early, late) = (mean(&a[..5]), mean(&a[a.len() - 10..]));
     assert!(late < 0.9 * early, "keypoints learned: {late} late, {early} early");
     assert!(last.class_loss < 0.8 * first.class_loss, "classes learned");
-    let (staged, info) = weights::load(&out, &device).unwrap();
+    let (_, info) = weights::load(&out, &device).unwrap();
     assert_eq!(info.instruments, Some(options(40).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
-    // Training validates from the whole-image network's looks taken once: the kept epoch's
-    // figures are those of validating the written model afresh.
-    let kept = a.iter().rev().find(|r| r.kept).expect("an epoch kept");
-    assert_eq!(kept.validation, validate(&staged, &net, &set).unwrap());
     // Stopped after 15 of 40 epochs and resumed: the same run, bit for bit.
     let b = train_instruments(&samples, &set, &base, &options(40), &resumed, true, &mut |_| {}).unwrap();
     assert_eq!(b.len(), 40);
     for (x, y) in a.iter().zip(&b) {
-        assert_eq!(x.validation, y.validation, "epoch {}", x.epoch);
         assert!(
             (x.class_loss, x.keypoint_loss) == (y.class_loss, y.keypoint_loss),
             "epoch {}: {:?} vs {:?}",

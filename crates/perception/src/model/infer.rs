@@ -14,7 +14,8 @@
 //!   close to their median (short offsets count more: they are the precise ones). Hidden
 //!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
 //! - each instrument's mask is sharpened at full resolution: its pixels that have the colour
-//!   of the surroundings just outside it go ([`super::sharpen`]; the first network's masks are
+//!   of the surroundings just outside it, or of one tissue's part of them, go
+//!   ([`super::sharpen`]; the first network's masks are
 //!   blobs 10-15 px wider than a thin instrument), and its box is the sharpened mask's;
 //! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
 //!   class, score and keypoints by what the stage reads from crops of the image
