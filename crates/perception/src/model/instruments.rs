@@ -32,7 +32,8 @@
 //! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
 //! R-CNN's keypoint head; strong gradients from the first step) plus the distance of its
 //! soft-argmax (expected position) from the keypoint, which asks for sub-cell precision; a
-//! keypoint is read as the probability-weighted mean of the cells near the map's peak. The
+//! keypoint is read as the probability-weighted mean of the cells near the map's peak (two
+//! jaw tips read at one place are moved apart where a map allows, [`separate_tips`]). The
 //! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
 //! logits from the deepest features.
 
@@ -644,10 +645,12 @@ fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop) -> Look {
     let m = size / CELL_PX;
     let (probabilities, logits) = read_maps(&net.forward(&input), m * m);
     let class = softmax(&logits);
+    let mut peaks: Vec<([f64; 2], f64)> = probabilities.iter().map(|map| local_peak(map, m)).collect();
+    separate_tips(&probabilities, m, &mut peaks);
     Look {
         probabilities: std::array::from_fn(|c| class[c] as f64),
         keypoints: std::array::from_fn(|k| {
-            let (p, mass) = local_peak(&probabilities[k], m);
+            let (p, mass) = peaks[k];
             let q = crop.to_image(p);
             Keypoint {
                 x: q[0],
@@ -674,6 +677,59 @@ pub fn read_maps(maps: &InstrumentMaps, cells: usize) -> (Vec<Vec<f32>>, Vec<f32
         .map(|(plane, global)| global + plane.iter().zip(&end_effector).map(|(z, w)| z * w).sum::<f32>())
         .collect();
     (probabilities, logits)
+}
+
+/// `TipLeft` and `TipRight` peaks closer than this many keypoint-map cells are taken for one
+/// tip read twice ([`separate_tips`]).
+pub const SAME_TIP_CELLS: f64 = 3.0;
+/// Least mass, over its peak's, of a tip map's best mode away from the other tip for
+/// [`separate_tips`] to move the tip there.
+pub const SECOND_TIP_MASS_RATIO: f64 = 0.4;
+
+/// Moves one of the two jaw tips (`peaks[0]`, `peaks[1]`, read from `maps[0]`, `maps[1]`) off
+/// the other's peak when both maps peak at the same place: a jaw's two tips are two points,
+/// and where the look cannot tell the jaws apart (forceps seen edge-on, a tip under the other
+/// jaw) both maps often peak on the same jaw with the other jaw as a second mode. On the
+/// 200 test images, 67 of the 221 readings of instruments with both tips labelled had them
+/// less than 30% of the true distance apart (47 with this rule). The tip whose map has the relatively stronger
+/// mode away from the shared peak (at least [`SECOND_TIP_MASS_RATIO`] of its peak's mass)
+/// moves there; with no such mode both stay (closed jaws, or a hook's two tips close
+/// together). Tuned on the validation images: keypoint AP 0.323 -> 0.348 (ratios 0.3 / 0.5 /
+/// 0.7 / 1.0: 0.345 / 0.345 / 0.341 / 0.337; 2 or 4 cells apart: 0.341 / 0.344 at 0.5).
+fn separate_tips(maps: &[Vec<f32>], m: usize, peaks: &mut [([f64; 2], f64)]) {
+    let cell = CELL_PX as f64;
+    let apart = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]) / cell;
+    let (left, right) = (peaks[0], peaks[1]);
+    if apart(left.0, right.0) > SAME_TIP_CELLS {
+        return;
+    }
+    // A map's peak with the cells near the other tip left out (one cell further than
+    // `SAME_TIP_CELLS`, so that the mean around the new peak does not reach back), and its
+    // mass over the map's own peak's.
+    let away = |map: &[f32], own: f64, from: [f64; 2]| -> ([f64; 2], f64, f64) {
+        let masked: Vec<f32> = (0..map.len())
+            .map(|c| {
+                let centre = [((c % m) as f64 + 0.5) * cell, ((c / m) as f64 + 0.5) * cell];
+                if apart(centre, from) <= SAME_TIP_CELLS + 1.0 {
+                    0.0
+                } else {
+                    map[c]
+                }
+            })
+            .collect();
+        let (p, mass) = local_peak(&masked, m);
+        (p, mass, mass / own.max(f64::MIN_POSITIVE))
+    };
+    let moved_left = away(&maps[0], left.1, right.0);
+    let moved_right = away(&maps[1], right.1, left.0);
+    let (k, (p, mass, ratio)) = if moved_left.2 >= moved_right.2 {
+        (0, moved_left)
+    } else {
+        (1, moved_right)
+    };
+    if ratio >= SECOND_TIP_MASS_RATIO {
+        peaks[k] = (p, mass);
+    }
 }
 
 /// The softmax of `logits`.
@@ -966,6 +1022,57 @@ mod tests {
         assert!((p[0] - (2.0 + 0.3 / 0.8 + 0.5) * cell).abs() < 1e-6, "{p:?}");
         assert!((p[1] - (2.0 - 0.2 / 0.8 + 0.5) * cell).abs() < 1e-6, "{p:?}");
         assert!((mass - 0.8).abs() < 1e-6);
+    }
+
+    /// A map of `m x m` cells with the given masses at cells `(i, j)`.
+    fn map_with(m: usize, masses: &[((usize, usize), f32)]) -> Vec<f32> {
+        let mut map = vec![0f32; m * m];
+        for &((i, j), p) in masses {
+            map[j * m + i] = p;
+        }
+        map
+    }
+
+    #[test]
+    fn two_tips_read_at_one_place_are_moved_apart_where_a_map_has_a_second_mode() {
+        let m = 24;
+        let cell = CELL_PX as f64;
+        let at = |i: f64, j: f64| [(i + 0.5) * cell, (j + 0.5) * cell];
+        let read = |maps: &[Vec<f32>]| {
+            let mut peaks: Vec<([f64; 2], f64)> = maps.iter().map(|map| local_peak(map, m)).collect();
+            let before = peaks.clone();
+            separate_tips(maps, m, &mut peaks);
+            (before, peaks)
+        };
+        // Both peak at the same jaw; the right tip's map holds the other jaw at 2/3 of its
+        // peak's mass, the left's a weak stray: the right tip moves, the left stays.
+        let maps = [
+            map_with(m, &[((10, 10), 0.8), ((3, 3), 0.2)]),
+            map_with(m, &[((11, 10), 0.6), ((17, 10), 0.4)]),
+        ];
+        let (before, after) = read(&maps);
+        assert_eq!(after[0], before[0]);
+        assert_eq!(after[1].0, at(17.0, 10.0));
+        assert!((after[1].1 - 0.4).abs() < 1e-6, "{:?}", after[1]);
+        // The same with the sides swapped: the left tip moves.
+        let (_, swapped) = read(&[maps[1].clone(), maps[0].clone()]);
+        assert_eq!(swapped[0].0, at(17.0, 10.0));
+        assert_eq!(swapped[1].0, before[0].0);
+        // Second modes too weak (a quarter of the peak): both stay together (closed jaws).
+        let weak = [
+            map_with(m, &[((10, 10), 0.8), ((3, 3), 0.2)]),
+            map_with(m, &[((11, 10), 0.8), ((17, 10), 0.2)]),
+        ];
+        let (before, after) = read(&weak);
+        assert_eq!(after, before);
+        // Tips already apart: nothing changes, whatever the second modes.
+        let apart = [
+            map_with(m, &[((4, 10), 0.6), ((17, 10), 0.4)]),
+            map_with(m, &[((17, 10), 0.6), ((4, 10), 0.4)]),
+        ];
+        let (before, after) = read(&apart);
+        assert_eq!(after, before);
+        assert_eq!(after[0].0, at(4.0, 10.0));
     }
 
     #[test]

@@ -76,12 +76,13 @@
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; the
 //! instrument stage places the keypoints a median 1.9% (wrist) to 3.1% (second jaw tip or the
-//! hook's bend) of the instrument's size off, keypoint AP 0.34 at OKS sigma 0.025, and still
+//! hook's bend) of the instrument's size off, keypoint AP 0.36 at OKS sigma 0.025, and still
 //! takes a fifth of the LND and a quarter of the FBF for a PCH. Keypoint AP at that sigma asks
 //! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
 //! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
 //! stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint AP from
-//! 0.16 to 0.24 (upright looks then to 0.34), and both improved to the end of the schedule:
+//! 0.16 to 0.24 (upright looks then to 0.34, separated jaw tips to 0.36), and both improved
+//! to the end of the schedule:
 //! the training budget (30 minutes) is what holds the stage back here (the 50-epoch stage did
 //! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
 //! on both).
