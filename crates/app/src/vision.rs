@@ -130,10 +130,11 @@ fn progress<'a>(label: &'a str, epochs: usize, what: &'a str, unit: f64) -> impl
         }
         TrainEvent::Epoch(r) => {
             eprintln!(
-                "{label} {:>3}: class loss {:.4}, {what} {:.2} cells, validation AP segm {:.3} bbox {:.3} keypoints {:.3}, keypoint error {:.1}% of size, {:.0} s{}",
+                "{label} {:>3}: class loss {:.4}, {what} {:.2} cells{}, validation AP segm {:.3} bbox {:.3} keypoints {:.3}, keypoint error {:.1}% of size, {:.0} s{}",
                 r.epoch,
                 r.class_loss,
                 r.keypoint_loss * unit,
+                r.mask_loss.map(|m| format!(", mask loss {m:.4}")).unwrap_or_default(),
                 r.validation.segm_ap,
                 r.validation.bbox_ap,
                 r.validation.keypoints_ap,

@@ -197,11 +197,13 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         learning_rate: 1e-2,
         warmup_steps: 3,
         class_weight: InstrumentTrainOptions::default().class_weight,
+        mask_weight: 1.0,
         seed: 4,
         net: InstrumentConfig {
             channels: [8, 8, 16, 16],
             crop_size: 48,
             upright_looks: true,
+            mask_head: true,
         },
         augment: CropAugment::none(),
         stop_after: None,
@@ -231,6 +233,11 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let (early, late) = (mean(&a[..5]), mean(&a[a.len() - 10..]));
     assert!(late < 0.9 * early, "keypoints learned: {late} late, {early} early");
     assert!(last.class_loss < 0.8 * first.class_loss, "classes learned");
+    let mask_loss = |r: &[perception::model::train::EpochReport]| {
+        r.iter().map(|r| r.mask_loss.expect("a mask loss")).sum::<f64>() / r.len() as f64
+    };
+    let (early, late) = (mask_loss(&a[..5]), mask_loss(&a[a.len() - 10..]));
+    assert!(late < 0.7 * early, "masks learned: {late} late, {early} early");
     let (_, info) = weights::load(&out, &device).unwrap();
     assert_eq!(info.instruments, Some(options(40).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
@@ -239,11 +246,11 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     assert_eq!(b.len(), 40);
     for (x, y) in a.iter().zip(&b) {
         assert!(
-            (x.class_loss, x.keypoint_loss) == (y.class_loss, y.keypoint_loss),
+            (x.class_loss, x.keypoint_loss, x.mask_loss) == (y.class_loss, y.keypoint_loss, y.mask_loss),
             "epoch {}: {:?} vs {:?}",
             x.epoch,
-            (x.class_loss, x.keypoint_loss),
-            (y.class_loss, y.keypoint_loss)
+            (x.class_loss, x.keypoint_loss, x.mask_loss),
+            (y.class_loss, y.keypoint_loss, y.mask_loss)
         );
     }
     assert!(
@@ -343,16 +350,79 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Adds, for each true instrument that one of `reference`'s boxes finds (IoU at least 0.5),
+/// the best box IoU of `candidate`'s and of `reference`'s to `sums`, and counts it.
+fn add_best_box_ious(
+    candidate: &perception::model::Prediction,
+    reference: &perception::model::Prediction,
+    truths: &[perception::model::sample::InstrumentTruth],
+    sums: &mut (f64, f64, usize),
+) {
+    let best = |p: &perception::model::Prediction, truth: &[f64; 4]| {
+        p.instruments
+            .iter()
+            .map(|i| bbox_iou(&i.bbox, truth, false))
+            .fold(0.0, f64::max)
+    };
+    for truth in truths {
+        let (c, r) = (best(candidate, &truth.bbox), best(reference, &truth.bbox));
+        if r >= 0.5 {
+            sums.0 += c;
+            sums.1 += r;
+            sums.2 += 1;
+        }
+    }
+}
+
+#[test]
+fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
+    let dir = fresh_frames("stage-masks", 779_001);
+    let staged = app::vision::load_predictor(None).unwrap();
+    assert!(staged.options.stage_masks, "on by default");
+    let stage = staged.instrument_stage().expect("a stage");
+    assert!(stage.config().mask_head, "the shipped stage has a mask head");
+    let mut sharpened = app::vision::load_predictor(None).unwrap();
+    sharpened.options.stage_masks = false;
+    let (_, samples) = load_dataset(&dir, staged.config.input_size).unwrap();
+    // Each true instrument's best box IoU either way, where the sharpened one finds it.
+    let mut ious = (0.0, 0.0, 0usize);
+    for sample in &samples {
+        let a = staged.predict_input(&sample.rgb, sample.image());
+        let b = sharpened.predict_input(&sample.rgb, sample.image());
+        for inst in &a.instruments {
+            assert_eq!(
+                inst.area,
+                inst.mask.iter().filter(|&&m| m).count(),
+                "area is the mask's"
+            );
+        }
+        add_best_box_ious(&a, &b, &sample.instruments, &mut ious);
+    }
+    let (iou_staged, iou_sharpened, matched) = ious;
+    let n = matched.max(1) as f64;
+    eprintln!(
+        "{matched} instruments: mean box IoU {:.3} from the stage's masks, {:.3} sharpened",
+        iou_staged / n,
+        iou_sharpened / n
+    );
+    assert!(matched >= 4, "{matched} instruments found");
+    assert!(iou_staged > iou_sharpened, "{iou_staged:.3} vs {iou_sharpened:.3}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
     let dir = fresh_frames("sharpen", 778_001);
-    let sharp = app::vision::load_predictor(None).unwrap();
+    // Sharpening alone: the stage's mask head, which replaces sharpened masks, left out.
+    let mut sharp = app::vision::load_predictor(None).unwrap();
     assert!(sharp.options.sharpen.is_some(), "on by default");
+    sharp.options.stage_masks = false;
     let mut blunt = app::vision::load_predictor(None).unwrap();
     blunt.options.sharpen = None;
+    blunt.options.stage_masks = false;
     let (_, samples) = load_dataset(&dir, sharp.config.input_size).unwrap();
     // Box IoU of each true instrument with the best predicted box, with and without sharpening.
-    let (mut iou_sharp, mut iou_blunt, mut removed, mut matched) = (0.0, 0.0, 0usize, 0usize);
+    let (mut ious, mut removed) = ((0.0, 0.0, 0usize), 0usize);
     for sample in &samples {
         let a = sharp.predict_input(&sample.rgb, sample.image());
         let b = blunt.predict_input(&sample.rgb, sample.image());
@@ -366,21 +436,9 @@ fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
             );
             removed += y.area - x.area;
         }
-        let best = |p: &perception::model::Prediction, truth: &[f64; 4]| {
-            p.instruments
-                .iter()
-                .map(|i| bbox_iou(&i.bbox, truth, false))
-                .fold(0.0, f64::max)
-        };
-        for truth in &sample.instruments {
-            let (s, u) = (best(&a, &truth.bbox), best(&b, &truth.bbox));
-            if u >= 0.5 {
-                iou_sharp += s;
-                iou_blunt += u;
-                matched += 1;
-            }
-        }
+        add_best_box_ious(&a, &b, &sample.instruments, &mut ious);
     }
+    let (iou_sharp, iou_blunt, matched) = ious;
     let n = matched.max(1) as f64;
     eprintln!(
         "{matched} instruments: mean box IoU {:.3} sharpened, {:.3} not; {removed} px removed",

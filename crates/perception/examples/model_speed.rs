@@ -70,7 +70,7 @@ fn main() {
     }
     let input = vec![0.1f32; 3 * size * size];
     let ms = median(&mut || {
-        std::hint::black_box(fast.forward(&input));
+        std::hint::black_box(fast.forward(&input, false));
     });
     println!("instrument stage: network on one crop: {ms:.2} ms");
 

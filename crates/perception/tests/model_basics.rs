@@ -224,6 +224,7 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
         channels: [4, 8, 8, 8],
         crop_size: 32,
         upright_looks: true,
+        mask_head: true,
     };
     device.seed(9);
     let stage = InstrumentNet::new(&stage_config, &device);
@@ -250,6 +251,11 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     for r in &a {
         assert!(perception::model::is_instrument(r.class));
         assert!(r.probability > 0.0 && r.probability <= 1.0);
+        let mask = r.mask.as_ref().expect("the mask head's logits");
+        assert_eq!(
+            mask.logits.len(),
+            (32 / perception::model::instruments::MASK_CELL_PX).pow(2)
+        );
         assert!(r
             .keypoints
             .iter()
@@ -324,9 +330,23 @@ fn the_instrument_stage_fast_path_computes_what_burn_computes() {
         .collect();
     let fast = FastInstrumentNet::new(stage);
     let cells = (size / CELL_PX).pow(2);
-    let (probabilities, logits) = read_maps(&fast.forward(&input), cells);
+    let maps = fast.forward(&input, true);
+    let (probabilities, logits) = read_maps(&maps, cells);
     let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, size, size]), &device);
     let slow = stage.forward(tensor);
+    match (maps.mask, slow.mask_logits) {
+        (Some(fast_mask), Some(slow_mask)) => {
+            let slow_mask: Vec<f32> = slow_mask.into_data().try_to_vec().unwrap();
+            assert_eq!(fast_mask.len(), slow_mask.len());
+            let worst = fast_mask
+                .iter()
+                .zip(&slow_mask)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(worst <= 1e-4, "mask logits differ by {worst}");
+        }
+        (None, None) => {}
+        (a, b) => panic!("mask head in one path only: {} vs {}", a.is_some(), b.is_some()),
+    }
     let slow_p: Vec<f32> = slow.log_probabilities.exp().into_data().try_to_vec().unwrap();
     let slow_logits: Vec<f32> = slow.class_logits.into_data().try_to_vec().unwrap();
     let fast_p: Vec<f32> = probabilities.concat();
@@ -428,6 +448,19 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
     assert_eq!(joined.keypoints[4].x, 130.0, "the surer piece's reading kept");
     assert_eq!(out[1].bbox, beside.bbox);
     assert_eq!(out[2].bbox, in_front.bbox);
+}
+
+#[test]
+fn joined_pieces_that_overlap_count_their_shared_pixels_once() {
+    // The stage's masks of two pieces of one shaft often overlap (each crop sees the shaft).
+    let main = instrument([90, 90, 60, 20], [100.0, 100.0], [130.0, 100.0], 0.8);
+    let piece = instrument([130, 92, 60, 20], [140.0, 102.0], [170.0, 102.0], 0.3);
+    let out = join_shaft_fragments(vec![piece, main], 400);
+    assert_eq!(out.len(), 1);
+    let shared = 20 * 18;
+    assert_eq!(out[0].area, 2 * 60 * 20 - shared);
+    assert_eq!(out[0].area, out[0].mask.iter().filter(|&&m| m).count());
+    assert_eq!(out[0].bbox, [90.0, 90.0, 100.0, 22.0]);
 }
 
 #[test]

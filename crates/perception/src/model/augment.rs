@@ -330,7 +330,7 @@ pub(super) fn colour_matrix(gains: [f64; 3], saturation: f64, hue: f64) -> [[f64
 mod tests {
     use super::*;
     use crate::coco::Keypoint;
-    use crate::model::sample::InstrumentTruth;
+    use crate::model::sample::{InstanceMask, InstrumentTruth};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -360,6 +360,7 @@ mod tests {
                     kp(300.0, 250.0),
                     kp(200.0, 250.0),
                 ],
+                mask: InstanceMask::from_fn(640, 512, |x, y| (100..400).contains(&x) && (200..300).contains(&y)),
             }],
         }
     }

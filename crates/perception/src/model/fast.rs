@@ -631,6 +631,8 @@ pub struct FastInstrumentNet {
     keypoints: Conv,
     class: Conv,
     class_global: Conv,
+    /// The mask head's `project2`, `up1` and `logits`.
+    mask: Option<[Conv; 3]>,
     crop_size: usize,
     upright_looks: bool,
 }
@@ -644,6 +646,8 @@ pub struct InstrumentMaps {
     pub class: Vec<f32>,
     /// `INSTRUMENT_CLASSES` crop-wide class logits (from the deepest features' mean).
     pub class_global: Vec<f32>,
+    /// The mask logits at half the crop's side, when asked for and the stage has a mask head.
+    pub mask: Option<Vec<f32>>,
 }
 
 impl FastInstrumentNet {
@@ -661,6 +665,13 @@ impl FastInstrumentNet {
             keypoints: Conv::pointwise(&n.keypoints),
             class: Conv::pointwise(&n.class),
             class_global: Conv::pointwise(&n.class_global),
+            mask: n.mask.as_ref().map(|head| {
+                [
+                    Conv::pointwise(&head.project2),
+                    Conv::folded(&head.up1, 1),
+                    Conv::pointwise(&head.logits),
+                ]
+            }),
             crop_size: n.crop_size,
             upright_looks: n.upright_looks,
         }
@@ -677,8 +688,14 @@ impl FastInstrumentNet {
         self.upright_looks
     }
 
-    /// `3 x S x S` normalised crop planes to its keypoint and class maps.
-    pub fn forward(&self, input: &[f32]) -> InstrumentMaps {
+    /// Whether it has a mask head.
+    pub fn has_mask_head(&self) -> bool {
+        self.mask.is_some()
+    }
+
+    /// `3 x S x S` normalised crop planes to its keypoint and class maps, and its mask's
+    /// logits when `with_mask` and it has a mask head.
+    pub fn forward(&self, input: &[f32], with_mask: bool) -> InstrumentMaps {
         let s = self.crop_size;
         let e = &self.encoder;
         let x = Map::from_planes(input, 3, s, s);
@@ -689,10 +706,15 @@ impl FastInstrumentNet {
         let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
         let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
         let class_global = self.class_global.apply_vector(&f4.channel_means());
+        let mask = self.mask.as_ref().filter(|_| with_mask).map(|[project2, up1, logits]| {
+            let u1 = up1.apply(&upsample_add(&project2.apply(&u2), &f1));
+            logits.apply(&u1).planes()
+        });
         InstrumentMaps {
             keypoints: self.keypoints.apply(&u2).planes(),
             class: self.class.apply(&u2).planes(),
             class_global,
+            mask,
         }
     }
 }

@@ -19,7 +19,9 @@
 //!   blobs 10-15 px wider than a thin instrument), and its box is the sharpened mask's;
 //! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
 //!   class, score and keypoints by what the stage reads from crops of the image
-//!   ([`super::instruments::read_instruments`]), scores it by how sure the stage is of its
+//!   ([`super::instruments::read_instruments`]), with a mask head takes the instrument's mask
+//!   and box from the stage's first look (sharpening only those it gives no pixels), scores
+//!   it by how sure the stage is of its
 //!   keypoints too ([`InstrumentKeypoints::presence`]), and joins the pieces the first network
 //!   cut one instrument into ([`join_shaft_fragments`]);
 //! - COCO results ([`to_detections`]) list an instrument under its class and under any other
@@ -28,10 +30,11 @@
 use std::time::Instant;
 
 use burn::prelude::*;
+use rayon::prelude::*;
 
-use super::instruments::{read_instruments, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
+use super::instruments::{read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
 use super::net::{Net, NetConfig};
-use super::sharpen::{sharpen_instrument_masks, SharpenOptions};
+use super::sharpen::{sharpen_instrument_masks_where, SharpenOptions};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
     KEYPOINT_COUNT, NEAR_PLANE, NEAR_RADIUS_CELLS, OFFSET_PLANE, OFFSET_UNIT_CELLS,
@@ -51,6 +54,9 @@ pub struct InferOptions {
     /// How instrument masks are sharpened at full resolution (`None`: the first network's
     /// masks as they are).
     pub sharpen: Option<SharpenOptions>,
+    /// Whether an instrument stage with a mask head gives the instruments' masks and boxes
+    /// (else they are the first network's, sharpened).
+    pub stage_masks: bool,
 }
 
 impl Default for InferOptions {
@@ -60,6 +66,7 @@ impl Default for InferOptions {
             min_instrument_area: 200,
             vote_radius_cells: 2.0,
             sharpen: Some(SharpenOptions::default()),
+            stage_masks: true,
         }
     }
 }
@@ -260,6 +267,11 @@ impl Predictor {
         }
     }
 
+    /// The instrument stage, if the model has one.
+    pub fn instrument_stage(&self) -> Option<&super::instruments::InstrumentNet> {
+        self.net.instruments()
+    }
+
     /// Replaces the instrument stage (the whole-image network stays as it is).
     pub fn set_instrument_stage(&mut self, stage: &super::instruments::InstrumentNet) {
         self.fast_instruments = Some(super::fast::FastInstrumentNet::new(stage));
@@ -286,14 +298,29 @@ impl Predictor {
             times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
             readings
         });
+        // With a mask head, an instrument is the pixels the stage gives it; the others (and
+        // any to which it gives none) are sharpened.
         let start = Instant::now();
+        let mut stage_pixels: Vec<Option<InstrumentPixels>> = match &readings {
+            Some(readings) if self.options.stage_masks => readings
+                .par_iter()
+                .map(|r| r.mask.as_ref().and_then(|m| m.pixels(image.width, image.height)))
+                .collect(),
+            _ => Vec::new(),
+        };
         if let Some(sharpen) = &self.options.sharpen {
-            sharpen_instrument_masks(image, &masks.classes, &mut instruments, sharpen);
+            let wanted = |i: usize| stage_pixels.get(i).is_none_or(Option::is_none);
+            sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);
         }
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
         if let Some(readings) = readings {
             let start = Instant::now();
-            for (inst, reading) in instruments.iter_mut().zip(readings) {
+            for ((inst, reading), pixels) in instruments.iter_mut().zip(readings).zip(stage_pixels.iter_mut()) {
+                if let Some(pixels) = pixels.take() {
+                    inst.mask = pixels.mask;
+                    inst.area = pixels.area;
+                    inst.bbox = pixels.bbox;
+                }
                 inst.class = reading.class;
                 inst.name = CLASS_NAMES[reading.class];
                 inst.class_probabilities = reading.probabilities;
@@ -461,12 +488,13 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         whole.instrument_probability = probability;
         whole.presence *= scale;
         whole.score *= scale;
-        whole.area += piece.area;
         let [x0, y0, w0, h0] = whole.bbox;
         let [x1, y1, w1, h1] = piece.bbox;
         let (left, top) = (x0.min(x1), y0.min(y1));
         whole.bbox = [left, top, (x0 + w0).max(x1 + w1) - left, (y0 + h0).max(y1 + h1) - top];
-        for (m, p) in whole.mask.iter_mut().zip(&piece.mask) {
+        // The stage's masks of two pieces of one instrument overlap: count each pixel once.
+        for (m, &p) in whole.mask.iter_mut().zip(&piece.mask) {
+            whole.area += usize::from(p && !*m);
             *m |= p;
         }
     }

@@ -1,6 +1,6 @@
 //! The instrument stage: a second, small network that looks at each instrument the first one
-//! found, in square crops of the full-resolution image, and gives its class and its five
-//! keypoints.
+//! found, in square crops of the full-resolution image, and gives its class, its five
+//! keypoints and (with a mask head) its pixels.
 //!
 //! Why a second stage: in the whole-image network an instrument is a few hundred cells among
 //! twenty thousand at a quarter of the camera's resolution, and its keypoint heads learned
@@ -36,6 +36,16 @@
 //! jaw tips read at one place are moved apart where a map allows, [`separate_tips`]). The
 //! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
 //! logits from the deepest features.
+//!
+//! Mask (with [`InstrumentConfig::mask_head`]): one more decoder level, at half the crop,
+//! gives per cell the logit of its being the instrument's ([`MASK_CELL_PX`] crop pixels a
+//! cell), trained on the binary cross-entropy against the share of the cell's pixels that are
+//! the instrument's. Only the first look's crop (around the box) is masked, at inference and
+//! in training, where the mask head runs on the crops of that kind alone. Inference takes the
+//! pixels of positive logit, bilinear between cell centres ([`CropMask::pixels`]), for the
+//! instrument's mask and box: the whole-image network's blob is at a quarter of the camera's
+//! resolution, and sharpening it by colour left tissue in and could not add the parts of a
+//! shaft the blob missed.
 
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
@@ -48,7 +58,7 @@ use serde::{Deserialize, Serialize};
 use super::augment::{bilinear_rgb, colour_matrix, mul3};
 use super::fast::{FastInstrumentNet, InstrumentMaps};
 use super::net::{pointwise, upsample2, ConvBnRelu};
-use super::sample::Sample;
+use super::sample::{InstanceMask, Sample};
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
 use crate::coco::Keypoint;
 
@@ -68,6 +78,8 @@ pub const TIP_MARGIN: f64 = 1.6;
 pub const MIN_TIP_SIDE: f64 = 32.0;
 /// Crop pixels per keypoint-map cell.
 pub const CELL_PX: usize = 4;
+/// Crop pixels per mask cell.
+pub const MASK_CELL_PX: usize = 2;
 
 /// The instrument network's shape, stored in the model file's metadata.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -81,6 +93,11 @@ pub struct InstrumentConfig {
     /// crops they were trained on.
     #[serde(default)]
     pub upright_looks: bool,
+    /// Whether it has a mask head: the instrument's pixels in the first look's crop, at half
+    /// its resolution ([`InstrumentOutput::mask_logits`]); model files written before it
+    /// lack the field and read as `false`.
+    #[serde(default)]
+    pub mask_head: bool,
 }
 
 impl Default for InstrumentConfig {
@@ -89,6 +106,7 @@ impl Default for InstrumentConfig {
             channels: [16, 32, 48, 64],
             crop_size: 96,
             upright_looks: true,
+            mask_head: true,
         }
     }
 }
@@ -97,6 +115,11 @@ impl InstrumentConfig {
     /// Side of the keypoint maps, in cells.
     pub fn map_size(&self) -> usize {
         self.crop_size / CELL_PX
+    }
+
+    /// Side of the mask, in cells ([`MASK_CELL_PX`] crop pixels each).
+    pub fn mask_size(&self) -> usize {
+        self.crop_size / MASK_CELL_PX
     }
 
     /// Checks what a configuration read from a file must satisfy.
@@ -135,10 +158,20 @@ pub struct InstrumentNet {
     /// Class logits from the mean of the deepest features over the crop, added to those read
     /// at the end effector (a direct path for the class into the shared layers).
     pub(crate) class_global: Conv2d,
+    /// The mask head (with [`InstrumentConfig::mask_head`]): a decoder level at half the crop.
+    pub(crate) mask: Option<MaskHead>,
     /// Crop side in pixels (a constant of the module, not a parameter).
     pub(crate) crop_size: usize,
     /// [`InstrumentConfig::upright_looks`] (a constant of the module).
     pub(crate) upright_looks: bool,
+}
+
+/// The decoder's last level, at half the crop's resolution, and the mask logits read from it.
+#[derive(Module, Debug)]
+pub struct MaskHead {
+    pub(crate) project2: Conv2d,
+    pub(crate) up1: ConvBnRelu,
+    pub(crate) logits: Conv2d,
 }
 
 /// What the network says about a batch of crops.
@@ -150,6 +183,9 @@ pub struct InstrumentOutput {
     pub log_probabilities: Tensor<3>,
     /// `[batch, INSTRUMENT_CLASSES]`.
     pub class_logits: Tensor<2>,
+    /// `[masked crops, cells]` with a mask head: the logit of each mask cell (row after row)
+    /// being the instrument's.
+    pub mask_logits: Option<Tensor<2>>,
 }
 
 impl InstrumentNet {
@@ -172,6 +208,11 @@ impl InstrumentNet {
             keypoints: pointwise(c2, KEYPOINT_COUNT, device),
             class: pointwise(c2, INSTRUMENT_CLASSES, device),
             class_global: pointwise(c4, INSTRUMENT_CLASSES, device),
+            mask: config.mask_head.then(|| MaskHead {
+                project2: pointwise(c2, c1, device),
+                up1: ConvBnRelu::new(c1, c1, 1, device),
+                logits: pointwise(c1, 1, device),
+            }),
             crop_size: config.crop_size,
             upright_looks: config.upright_looks,
         }
@@ -184,13 +225,23 @@ impl InstrumentNet {
             channels: [out(&self.down1), out(&self.down2), out(&self.down3), out(&self.down4)],
             crop_size: self.crop_size,
             upright_looks: self.upright_looks,
+            mask_head: self.mask.is_some(),
         }
     }
 
-    /// `[batch, 3, S, S]` normalised crops to keypoint positions and class logits.
+    /// `[batch, 3, S, S]` normalised crops to keypoint positions, class logits and, with a
+    /// mask head, every crop's mask logits.
     pub fn forward(&self, crops: Tensor<4>) -> InstrumentOutput {
+        let b = crops.dims()[0];
+        self.forward_masking(crops, b)
+    }
+
+    /// [`Self::forward`] with the mask logits of only the first `masked` crops (training puts
+    /// those of the first look's kind first, the only ones inference masks, and saves the rest
+    /// of the mask head's cost: a quarter of a step's time with all 24 crops masked).
+    pub fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
         let f1 = self.level1.forward(self.down1.forward(crops));
-        let f2 = self.level2.forward(self.down2.forward(f1));
+        let f2 = self.level2.forward(self.down2.forward(f1.clone()));
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
         let f4 = self.level4.forward(self.down4.forward(f3.clone()));
         let [b, _, _, _] = f4.dims();
@@ -200,6 +251,18 @@ impl InstrumentNet {
             .reshape([b, INSTRUMENT_CLASSES]);
         let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
         let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
+        let mask_logits = self.mask.as_ref().filter(|_| masked > 0).map(|head| {
+            let n = masked.min(b);
+            // A slice of the batch (`select` of the same rows cost as much as all of them).
+            let (u2, f1) = if n == b {
+                (u2.clone(), f1)
+            } else {
+                (u2.clone().narrow(0, 0, n), f1.narrow(0, 0, n))
+            };
+            let u1 = head.up1.forward(upsample2(head.project2.forward(u2)) + f1);
+            let [_, _, mh, mw] = u1.dims();
+            head.logits.forward(u1).reshape([n, mh * mw])
+        });
         let maps = self.keypoints.forward(u2.clone());
         let [_, k, h, w] = maps.dims();
         let log_probabilities = log_softmax(maps.reshape([b, k, h * w]), 2);
@@ -234,6 +297,7 @@ impl InstrumentNet {
             positions: Tensor::cat(vec![x, y], 2),
             log_probabilities,
             class_logits,
+            mask_logits,
         }
     }
 }
@@ -454,6 +518,9 @@ pub struct CropExample {
     pub targets: [[f32; 2]; KEYPOINT_COUNT],
     pub mask: [f32; KEYPOINT_COUNT],
     pub class: usize,
+    /// With a mask head and a crop of the first look's kind (around the box), the share of
+    /// each mask cell's pixels that are the instrument's (row after row); empty otherwise.
+    pub mask_target: Vec<f32>,
 }
 
 /// The training crop of instrument `index` of `sample`.
@@ -492,9 +559,9 @@ pub fn crop_example(
     let later_turn = upright.unwrap_or(free_turn);
     let tips = Crop::around_tips(&truth.keypoints, later_turn, size).filter(|_| look < 1.0 / 3.0);
     let span = Crop::around_keypoints(&truth.keypoints, later_turn, size).filter(|_| look < 2.0 / 3.0);
-    let (base, angle) = match tips.or(span) {
-        Some(crop) => (crop, later_turn),
-        None => (Crop::around(truth.bbox, size), free_turn),
+    let (base, angle, around_box) = match tips.or(span) {
+        Some(crop) => (crop, later_turn, false),
+        None => (Crop::around(truth.bbox, size), free_turn, true),
     };
     let side = base.scale * size as f64;
     let base_centre = base.to_image([size as f64 / 2.0; 2]);
@@ -559,13 +626,41 @@ pub fn crop_example(
             *v /= sum as f32;
         }
     }
+    let mask_target = if config.mask_head && around_box {
+        mask_target(&truth.mask, &crop, size, mirror)
+    } else {
+        Vec::new()
+    };
     CropExample {
         input,
         maps,
         targets,
         mask,
         class: truth.class - FIRST_INSTRUMENT_CLASS,
+        mask_target,
     }
+}
+
+/// The share of each mask cell's crop pixels whose centres fall in `instance` (a crop of
+/// `size` pixels, `mirror`ed as [`Crop::sample`] mirrors it).
+fn mask_target(instance: &InstanceMask, crop: &Crop, size: usize, mirror: bool) -> Vec<f32> {
+    let cells = size / MASK_CELL_PX;
+    let mut out = vec![0f32; cells * cells];
+    let share = 1.0 / (MASK_CELL_PX * MASK_CELL_PX) as f32;
+    for (c, v) in out.iter_mut().enumerate() {
+        let (i, j) = (c % cells, c / cells);
+        for b in j * MASK_CELL_PX..(j + 1) * MASK_CELL_PX {
+            for a in i * MASK_CELL_PX..(i + 1) * MASK_CELL_PX {
+                // Mirrored, crop pixel `a` shows what pixel `size - 1 - a` shows unmirrored.
+                let x = if mirror { size - 1 - a } else { a } as f64 + 0.5;
+                let q = crop.to_image([x, b as f64 + 0.5]);
+                if instance.contains(q[0], q[1]) {
+                    *v += share;
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Class and keypoints of one instrument, from the instrument network.
@@ -579,6 +674,99 @@ pub struct InstrumentReading {
     pub probabilities: [f64; INSTRUMENT_CLASSES],
     /// Image coordinates; `v` is the keypoint's spatial probability within one cell of it.
     pub keypoints: [Keypoint; KEYPOINT_COUNT],
+    /// The instrument's pixels in the first look's crop, with a mask head.
+    pub mask: Option<CropMask>,
+}
+
+/// A mask head's logits over one crop.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CropMask {
+    pub crop: Crop,
+    /// Cells along a side ([`MASK_CELL_PX`] crop pixels each).
+    pub cells: usize,
+    /// Row after row.
+    pub logits: Vec<f32>,
+}
+
+/// An instrument's pixels in an image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InstrumentPixels {
+    /// Row after row.
+    pub mask: Vec<bool>,
+    pub area: usize,
+    /// COCO box `[x, y, w, h]`.
+    pub bbox: [f64; 4],
+}
+
+impl CropMask {
+    /// The pixels of a `width x height` image inside the crop whose logit (at the pixel's
+    /// centre) is positive; `None` when there are none.
+    pub fn pixels(&self, width: usize, height: usize) -> Option<InstrumentPixels> {
+        // The crop's footprint: the box of its four corners.
+        let side = (self.cells * MASK_CELL_PX) as f64;
+        let corners = [[0.0, 0.0], [side, 0.0], [0.0, side], [side, side]].map(|p| self.crop.to_image(p));
+        let span = |axis: usize, limit: usize| {
+            let lo = corners.iter().map(|c| c[axis]).fold(f64::INFINITY, f64::min);
+            let hi = corners.iter().map(|c| c[axis]).fold(f64::NEG_INFINITY, f64::max);
+            let clamp = |v: f64| (v.max(0.0) as usize).min(limit);
+            (clamp(lo.floor()), clamp(hi.ceil()))
+        };
+        let ((u0, u1), (v0, v1)) = (span(0, width), span(1, height));
+        let mut mask = vec![false; width * height];
+        let (mut x0, mut y0, mut x1, mut y1, mut area) = (usize::MAX, usize::MAX, 0, 0, 0);
+        // Crop coordinates are affine in image coordinates: steps along a row and a column.
+        let origin = self.crop.to_crop([u0 as f64 + 0.5, v0 as f64 + 0.5]);
+        let along_u = self.crop.to_crop([u0 as f64 + 1.5, v0 as f64 + 0.5]);
+        let along_v = self.crop.to_crop([u0 as f64 + 0.5, v0 as f64 + 1.5]);
+        let du = [along_u[0] - origin[0], along_u[1] - origin[1]];
+        let dv = [along_v[0] - origin[0], along_v[1] - origin[1]];
+        for v in v0..v1 {
+            let (a, b) = ((v - v0) as f64 * dv[0], (v - v0) as f64 * dv[1]);
+            for u in u0..u1 {
+                let k = (u - u0) as f64;
+                let p = [origin[0] + a + k * du[0], origin[1] + b + k * du[1]];
+                if self.logit_at_crop(p).is_some_and(|z| z > 0.0) {
+                    mask[v * width + u] = true;
+                    (x0, y0, x1, y1) = (x0.min(u), y0.min(v), x1.max(u + 1), y1.max(v + 1));
+                    area += 1;
+                }
+            }
+        }
+        (area > 0).then(|| InstrumentPixels {
+            mask,
+            area,
+            bbox: [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64],
+        })
+    }
+
+    /// The logit at image point `q`, bilinear between cell centres (`None` outside the crop).
+    pub fn logit_at(&self, q: [f64; 2]) -> Option<f64> {
+        self.logit_at_crop(self.crop.to_crop(q))
+    }
+
+    /// The logit at crop point `p`.
+    fn logit_at_crop(&self, p: [f64; 2]) -> Option<f64> {
+        let n = self.cells;
+        let side = (n * MASK_CELL_PX) as f64;
+        if !(0.0..side).contains(&p[0]) || !(0.0..side).contains(&p[1]) {
+            return None;
+        }
+        let cell = MASK_CELL_PX as f64;
+        let (x, y) = (
+            (p[0] / cell - 0.5).clamp(0.0, (n - 1) as f64),
+            (p[1] / cell - 0.5).clamp(0.0, (n - 1) as f64),
+        );
+        let (i, j) = (
+            (x as usize).min(n.saturating_sub(2)),
+            (y as usize).min(n.saturating_sub(2)),
+        );
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let at = |i: usize, j: usize| self.logits[j * n + i] as f64;
+        Some(
+            (1.0 - fy) * ((1.0 - fx) * at(i, j) + fx * at(i + 1, j))
+                + fy * ((1.0 - fx) * at(i, j + 1) + fx * at(i + 1, j + 1)),
+        )
+    }
 }
 
 /// Reads every instrument of `boxes` in `image` in three looks: a crop around its box, a crop
@@ -595,7 +783,7 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
         .par_iter()
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
-            let coarse = look(net, image, first);
+            let coarse = look(net, image, first, true);
             let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| {
                 if net.upright_looks() {
                     shaft_turn(keypoints).unwrap_or(0.0)
@@ -604,9 +792,9 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
                 }
             };
             let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
-            let span = look(net, image, second);
+            let span = look(net, image, second, false);
             let third = Crop::around_tips(&span.keypoints, turn(&span.keypoints), size).unwrap_or(second);
-            let tips = look(net, image, third);
+            let tips = look(net, image, third, false);
             // The class: the last two looks' average (adding the first look's lowered box AP
             // on the validation images, 0.845 to 0.842).
             let probabilities: [f64; INSTRUMENT_CLASSES] =
@@ -615,6 +803,7 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
                 .max_by(|&a, &b| probabilities[a].total_cmp(&probabilities[b]))
                 .expect("classes");
             InstrumentReading {
+                mask: coarse.mask,
                 class: FIRST_INSTRUMENT_CLASS + best,
                 probability: probabilities[best],
                 probabilities,
@@ -634,20 +823,27 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
 struct Look {
     probabilities: [f64; INSTRUMENT_CLASSES],
     keypoints: [Keypoint; KEYPOINT_COUNT],
+    mask: Option<CropMask>,
 }
 
 /// Runs the instrument network on one crop of `image`: the spatial softmax of each keypoint's
 /// map, read at its peak, and the class (see [`read_maps`]).
-fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop) -> Look {
+fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop, with_mask: bool) -> Look {
     let size = net.crop_size();
     let mut input = Vec::with_capacity(3 * size * size);
     crop_planes(&crop.sample(image, size, false), &mut input);
     let m = size / CELL_PX;
-    let (probabilities, logits) = read_maps(&net.forward(&input), m * m);
+    let maps = net.forward(&input, with_mask);
+    let (probabilities, logits) = read_maps(&maps, m * m);
     let class = softmax(&logits);
     let mut peaks: Vec<([f64; 2], f64)> = probabilities.iter().map(|map| local_peak(map, m)).collect();
     separate_tips(&probabilities, m, &mut peaks);
     Look {
+        mask: maps.mask.map(|logits| CropMask {
+            crop,
+            cells: size / MASK_CELL_PX,
+            logits,
+        }),
         probabilities: std::array::from_fn(|c| class[c] as f64),
         keypoints: std::array::from_fn(|k| {
             let (p, mass) = peaks[k];
@@ -808,6 +1004,9 @@ mod tests {
                     kp(0.0, 0.0, 0.0),
                     kp(600.0, 500.0, 2.0), // far outside the crop
                 ],
+                mask: super::super::sample::InstanceMask::from_fn(640, 512, |x, y| {
+                    (200..320).contains(&x) && (100..180).contains(&y)
+                }),
             }],
         }
     }
@@ -1010,6 +1209,113 @@ mod tests {
     }
 
     #[test]
+    fn model_files_from_before_the_mask_head_read_without_one() {
+        let old: InstrumentConfig =
+            serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true}"#).unwrap();
+        assert!(!old.mask_head);
+        assert!(InstrumentConfig::default().mask_head);
+        let net = InstrumentNet::new(&old, &Device::flex());
+        assert_eq!(net.config(), old);
+        let fast = FastInstrumentNet::new(&net);
+        assert!(!fast.has_mask_head());
+        assert!(fast.forward(&vec![0.0; 3 * 96 * 96], true).mask.is_none());
+    }
+
+    #[test]
+    fn masking_the_first_crops_of_a_batch_gives_their_masks_of_the_whole_batch() {
+        let device = Device::flex();
+        device.seed(7);
+        let config = InstrumentConfig {
+            channels: [4, 8, 8, 8],
+            crop_size: 32,
+            ..InstrumentConfig::default()
+        };
+        let net = InstrumentNet::new(&config, &device);
+        let crops = Tensor::<4>::random([3, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let all: Vec<f32> = net
+            .forward(crops.clone())
+            .mask_logits
+            .unwrap()
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        let cells = config.mask_size().pow(2);
+        assert_eq!(all.len(), 3 * cells);
+        let first: Vec<f32> = net
+            .forward_masking(crops.clone(), 2)
+            .mask_logits
+            .unwrap()
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        assert_eq!(first.len(), 2 * cells);
+        let worst = first.iter().zip(&all).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(worst < 1e-5, "{worst}");
+        assert!(net.forward_masking(crops, 0).mask_logits.is_none());
+        // The fast path computes the same mask.
+        let fast = FastInstrumentNet::new(&net);
+        let one: Vec<f32> = Tensor::<4>::random([1, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        let input = Tensor::<4>::from_data(TensorData::new(one.clone(), [1, 3, 32, 32]), &device);
+        let slow: Vec<f32> = net
+            .forward(input)
+            .mask_logits
+            .unwrap()
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        let quick = fast.forward(&one, true).mask.expect("a mask");
+        let worst = quick.iter().zip(&slow).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(worst < 1e-4, "{worst}");
+        assert!(fast.forward(&one, false).mask.is_none());
+    }
+
+    #[test]
+    fn a_crop_mask_gives_the_image_pixels_of_positive_logit() {
+        // A 16-pixel crop over image pixels 100..132 (two image pixels per crop pixel): 8
+        // mask cells of 4 image pixels; cells 2..5 of rows 1..3 are the instrument's.
+        let crop = Crop::centred([116.0, 216.0], 32.0, 0.0, 16);
+        let cells = 16 / MASK_CELL_PX;
+        let logits: Vec<f32> = (0..cells * cells)
+            .map(|c| {
+                let (i, j) = (c % cells, c / cells);
+                if (2..5).contains(&i) && (1..3).contains(&j) {
+                    4.0
+                } else {
+                    -4.0
+                }
+            })
+            .collect();
+        let mask = CropMask { crop, cells, logits };
+        let pixels = mask.pixels(640, 512).expect("pixels");
+        // Logits are bilinear between cell centres, so the edge lies halfway between the
+        // centres of the last cell in and the first out: columns 100 + 4 * 5 = 120 and rows
+        // 200 + 4 * 3 = 212 are the first outside.
+        assert_eq!(pixels.bbox, [108.0, 204.0, 12.0, 8.0]);
+        // Less one pixel at each corner, where the bilinear logit's zero line curves inside.
+        assert_eq!(pixels.area, 12 * 8 - 4);
+        assert!(!pixels.mask[204 * 640 + 108] && pixels.mask[204 * 640 + 109]);
+        assert!(pixels.mask[205 * 640 + 110] && !pixels.mask[205 * 640 + 121] && !pixels.mask[300 * 640 + 110]);
+        assert_eq!(pixels.mask.iter().filter(|&&m| m).count(), pixels.area);
+        // Nothing positive: no pixels.
+        let none = CropMask {
+            crop,
+            cells,
+            logits: vec![-1.0; cells * cells],
+        };
+        assert!(none.pixels(640, 512).is_none());
+        // Cut at the image's edge.
+        let corner = CropMask {
+            crop: Crop::centred([4.0, 4.0], 32.0, 0.0, 16),
+            cells,
+            logits: vec![1.0; cells * cells],
+        };
+        assert_eq!(corner.pixels(640, 512).expect("pixels").bbox, [0.0, 0.0, 20.0, 20.0]);
+    }
+
+    #[test]
     fn the_local_peak_is_the_mean_near_the_mode_not_of_the_whole_map() {
         let m = 8;
         let mut map = vec![0f32; m * m];
@@ -1073,6 +1379,42 @@ mod tests {
         let (before, after) = read(&apart);
         assert_eq!(after, before);
         assert_eq!(after[0].0, at(4.0, 10.0));
+    }
+
+    #[test]
+    fn a_mask_target_is_the_instruments_share_of_each_cell_mirrored_with_the_crop() {
+        // An L-shaped instance: a bar and a foot at its right end.
+        let instance = InstanceMask::from_fn(640, 512, |x, y| {
+            (100..200).contains(&x) && (100..110).contains(&y) || (190..200).contains(&x) && (110..150).contains(&y)
+        });
+        let size = 16;
+        // One image pixel per crop pixel, the crop's top left at (96, 96).
+        let crop = Crop::centred([104.0, 104.0], 16.0, 0.0, size);
+        let target = mask_target(&instance, &crop, size, false);
+        let cells = size / MASK_CELL_PX;
+        assert_eq!(target.len(), cells * cells);
+        // Cell (i, j) covers image pixels 96 + 2i.. and 96 + 2j..: the bar starts at column
+        // 100 (cell 2) and row 100 (cell 2), ends at row 110 (cell 7 holds rows 110-111).
+        for j in 0..cells {
+            for i in 0..cells {
+                let want = if i >= 2 && (2..7).contains(&j) { 1.0 } else { 0.0 };
+                assert_eq!(target[j * cells + i], want, "cell ({i}, {j})");
+            }
+        }
+        // Half a cell: a crop whose cells straddle the bar's first column.
+        let shifted = Crop::centred([105.0, 104.0], 16.0, 0.0, size);
+        let half = mask_target(&instance, &shifted, size, false);
+        assert_eq!(half[3 * cells + 1], 0.5);
+        // Mirrored: column a of the mirrored crop shows column size - 1 - a.
+        let mirrored = mask_target(&instance, &crop, size, true);
+        for j in 0..cells {
+            for i in 0..cells {
+                assert_eq!(mirrored[j * cells + i], target[j * cells + cells - 1 - i]);
+            }
+        }
+        // The foot, around the bar's right end.
+        let foot = mask_target(&instance, &Crop::centred([195.0, 130.0], 16.0, 0.0, size), size, false);
+        assert!(foot.iter().filter(|&&v| v == 1.0).count() >= 8, "{foot:?}");
     }
 
     #[test]

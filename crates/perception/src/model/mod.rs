@@ -6,7 +6,8 @@
 //! crops of the full-resolution image (when the model has one, its readings replace the first
 //! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
 //! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]), with the instruments'
-//! masks sharpened at full resolution by [`sharpen`]; [`train`] fits both to a
+//! masks from the stage's mask head, or else sharpened at full resolution by [`sharpen`];
+//! [`train`] fits both to a
 //! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
 //!
 //! # Backend
@@ -40,7 +41,13 @@
 //! The third command made the whole-image network (4 epochs, 9.5 minutes on 2 cores, on
 //! 2026-12-15; epoch 3 kept) and an instrument stage with unturned looks; the fourth trains the
 //! stage with upright looks afresh on that network (80 epochs, 26 minutes on 2026-12-17), and
-//! `upright.safetensors` is what ships.
+//! `upright.safetensors` is what ships. Since 2026-12-18 the stage has a mask head
+//! ([`instruments::InstrumentConfig::mask_head`]): the fourth command with
+//! `--init crates/perception/models/default.safetensors` as it was that day (commit 037df1a)
+//! made the shipped stage in 23 min (kept epoch 67), on a day this machine ran the unchanged
+//! whole-image training a quarter slower than the day before and with tests sharing the cores
+//! at low priority; the whole-image network in the file is the one shipped before, tensor for
+//! tensor.
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
@@ -74,15 +81,17 @@
 //!
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
-//! eval`) are given in the README's results table: the tissues meet their targets; the
-//! instrument stage places the keypoints a median 1.9% (wrist) to 3.1% (second jaw tip or the
-//! hook's bend) of the instrument's size off, keypoint AP 0.36 at OKS sigma 0.025, and still
-//! takes a fifth of the LND and a quarter of the FBF for a PCH. Keypoint AP at that sigma asks
+//! eval`) are given in the README's results table: the tissues meet their targets; box AP is
+//! 0.895 (the stage's masks took it from 0.865); the instrument stage places the keypoints a
+//! median 2.1% (wrist) to 3.8% (second jaw tip or the hook's bend) of the instrument's size
+//! off, keypoint AP 0.30 at OKS sigma 0.025 (the stage shipped before the mask head, 0.36:
+//! retrained stages differ by that much), and still takes a quarter to a third of the LND and
+//! the FBF for a PCH. Keypoint AP at that sigma asks
 //! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
 //! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
 //! stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint AP from
 //! 0.16 to 0.24 (upright looks then to 0.34, separated jaw tips to 0.36), and both improved
-//! to the end of the schedule:
+//! to the end of the schedule (with the mask head it kept epoch 67):
 //! the training budget (30 minutes) is what holds the stage back here (the 50-epoch stage did
 //! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
 //! on both).

@@ -46,6 +46,55 @@ pub struct InstrumentTruth {
     pub bbox: [f64; 4],
     /// Keypoints in full-resolution pixels (COCO visibility in `v`).
     pub keypoints: [Keypoint; KEYPOINT_COUNT],
+    /// Its visible pixels (the instrument stage's mask target).
+    pub mask: InstanceMask,
+}
+
+/// One instance's pixels: a bitmap over the rectangle that holds them.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct InstanceMask {
+    /// The rectangle's first column and row, full-resolution pixels.
+    pub origin: [usize; 2],
+    /// The rectangle's `[width, height]`.
+    pub size: [usize; 2],
+    /// Row after row.
+    pub bits: Vec<bool>,
+}
+
+impl InstanceMask {
+    /// The mask of the pixels of a `width x height` image for which `inside(x, y)` holds.
+    pub fn from_fn(width: usize, height: usize, inside: impl Fn(usize, usize) -> bool) -> Self {
+        let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+        for y in 0..height {
+            for x in 0..width {
+                if inside(x, y) {
+                    (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+                }
+            }
+        }
+        if x0 == usize::MAX {
+            return Self::default();
+        }
+        let size = [x1 - x0, y1 - y0];
+        let bits = (y0..y1)
+            .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+            .map(|(x, y)| inside(x, y))
+            .collect();
+        Self {
+            origin: [x0, y0],
+            size,
+            bits,
+        }
+    }
+
+    /// Whether image point `(x, y)` (pixel `k` covering `[k, k + 1)`) is in the instance.
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        let (u, v) = (x.floor() - self.origin[0] as f64, y.floor() - self.origin[1] as f64);
+        if u < 0.0 || v < 0.0 || u >= self.size[0] as f64 || v >= self.size[1] as f64 {
+            return false;
+        }
+        self.bits[v as usize * self.size[0] + u as usize]
+    }
 }
 
 /// Reads an image file as RGB (any format the `image` crate was built with).
@@ -178,6 +227,7 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
                         class,
                         bbox,
                         keypoints: kps,
+                        mask: InstanceMask::from_fn(w, h, |x, y| mask[x * h + y]),
                     });
                 }
             }

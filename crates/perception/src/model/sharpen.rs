@@ -81,10 +81,28 @@ pub fn sharpen_instrument_masks(
     instruments: &mut [InstrumentKeypoints],
     options: &SharpenOptions,
 ) {
+    sharpen_instrument_masks_where(image, classes, instruments, |_| true, options);
+}
+
+/// [`sharpen_instrument_masks`] for the instruments `i` for which `wanted(i)` holds (the
+/// others, unchanged, still leave their pixels out of the rings).
+pub fn sharpen_instrument_masks_where(
+    image: RgbView<'_>,
+    classes: &[u8],
+    instruments: &mut [InstrumentKeypoints],
+    wanted: impl Fn(usize) -> bool + Sync,
+    options: &SharpenOptions,
+) {
     assert_eq!(classes.len(), image.width * image.height, "one class per pixel");
     let sharpened: Vec<Option<Sharpened>> = (0..instruments.len())
         .into_par_iter()
-        .map(|i| sharpen_one(image, classes, instruments, i, options))
+        .map(|i| {
+            if wanted(i) {
+                sharpen_one(image, classes, instruments, i, options)
+            } else {
+                None
+            }
+        })
         .collect();
     for (inst, sharp) in instruments.iter_mut().zip(sharpened) {
         let Some(sharp) = sharp else { continue };

@@ -126,6 +126,9 @@ pub struct EpochReport {
     /// units ([`super::OFFSET_UNIT_CELLS`] output cells), for the instrument stage the mean
     /// `|dx| + |dy|` of the soft-argmax positions in keypoint-map cells.
     pub keypoint_loss: f64,
+    /// The instrument stage's mean mask cross-entropy, with a mask head.
+    #[serde(default)]
+    pub mask_loss: Option<f64>,
     pub seconds: f64,
     pub validation: Validation,
     /// Whether this epoch became the kept model.
@@ -373,6 +376,7 @@ pub fn train(
             epoch: epoch + 1,
             class_loss: class_sum / steps_per_epoch as f64,
             keypoint_loss: keypoint_sum / steps_per_epoch as f64,
+            mask_loss: None,
             seconds: started.elapsed().as_secs_f64(),
             validation,
             kept,
@@ -509,6 +513,10 @@ pub struct InstrumentTrainOptions {
     /// 1 the class loss was still 0.8, from 1.0 for the class prior, after 60 epochs).
     #[serde(default = "unit_weight")]
     pub class_weight: f64,
+    /// Weight of the mask's binary cross-entropy (mean over the mask's cells), with a mask
+    /// head.
+    #[serde(default = "unit_weight")]
+    pub mask_weight: f64,
     pub seed: u64,
     pub net: InstrumentConfig,
     #[serde(skip, default = "CropAugment::training")]
@@ -526,6 +534,7 @@ impl Default for InstrumentTrainOptions {
             learning_rate: 5e-3,
             warmup_steps: 30,
             class_weight: 3.0,
+            mask_weight: 1.0,
             seed: 1,
             net: InstrumentConfig::default(),
             augment: CropAugment::training(),
@@ -540,7 +549,8 @@ impl Default for InstrumentTrainOptions {
 /// cross-entropy of the class (times `class_weight`), cross-entropy of each labelled
 /// keypoint's spatial softmax against its target map, and half the `|dx| + |dy|` distance, in
 /// keypoint-map cells, of its soft-argmax position from it (keypoints count where labelled and
-/// inside the crop).
+/// inside the crop), and with a mask head the mask's binary cross-entropy on the crops around
+/// the box (times `mask_weight`).
 /// Resumable (`OUT.train/instruments_*`) and seeded like [`train`], and as reproducible.
 pub fn train_instruments(
     train: &[Sample],
@@ -593,6 +603,7 @@ pub fn train_instruments(
                 o.learning_rate,
                 o.warmup_steps,
                 o.class_weight,
+                o.mask_weight,
                 o.seed,
                 o.net.clone(),
             )
@@ -628,6 +639,11 @@ pub fn train_instruments(
 
     let size = options.net.crop_size;
     let cells = options.net.map_size().pow(2);
+    let mask_cells = if options.net.mask_head {
+        options.net.mask_size().pow(2)
+    } else {
+        0
+    };
     let steps_per_epoch = pairs.len().div_ceil(options.batch_size);
     let total_steps = steps_per_epoch * options.epochs;
     let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
@@ -638,9 +654,9 @@ pub fn train_instruments(
         let started = Instant::now();
         let mut order: Vec<usize> = (0..pairs.len()).collect();
         order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, 0)));
-        let (mut class_sum, mut keypoint_sum) = (0.0, 0.0);
+        let (mut class_sum, mut keypoint_sum, mut mask_sum) = (0.0, 0.0, 0.0);
         for (step, batch) in order.chunks(options.batch_size).enumerate() {
-            let examples: Vec<_> = batch
+            let mut examples: Vec<_> = batch
                 .par_iter()
                 .map(|&k| {
                     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64 + 1, k as u64 + 1));
@@ -648,15 +664,23 @@ pub fn train_instruments(
                     crop_example(&train[s], i, &options.net, &options.augment, &mut rng)
                 })
                 .collect();
+            // The crops with a mask target first: the mask head runs on the first of the batch.
+            examples.sort_by_key(|ex| ex.mask_target.is_empty());
             let b = examples.len();
             let mut input = Vec::with_capacity(b * 3 * size * size);
             let mut targets = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
             let mut mask = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
             let mut onehot = vec![0f32; b * INSTRUMENT_CLASSES];
             let mut maps = Vec::with_capacity(b * KEYPOINT_COUNT * cells);
+            let mut mask_targets = Vec::with_capacity(b * mask_cells);
+            let mut n_masked = 0;
             for (n, ex) in examples.iter().enumerate() {
                 input.extend_from_slice(&ex.input);
                 maps.extend_from_slice(&ex.maps);
+                if !ex.mask_target.is_empty() {
+                    mask_targets.extend_from_slice(&ex.mask_target);
+                    n_masked += 1;
+                }
                 for k in 0..KEYPOINT_COUNT {
                     targets.extend_from_slice(&ex.targets[k]);
                     mask.extend_from_slice(&[ex.mask[k]; 2]);
@@ -668,7 +692,7 @@ pub fn train_instruments(
             let mask = Tensor::<3>::from_data(TensorData::new(mask, [b, KEYPOINT_COUNT, 2]), &device);
             let onehot = Tensor::<2>::from_data(TensorData::new(onehot, [b, INSTRUMENT_CLASSES]), &device);
             let maps = Tensor::<3>::from_data(TensorData::new(maps, [b, KEYPOINT_COUNT, cells]), &device);
-            let output = net.forward(x);
+            let output = net.forward_masking(x, n_masked);
             let class_loss = (log_softmax(output.class_logits, 1) * onehot).sum_dim(1).mean().neg();
             let labelled = mask.clone().sum().clamp_min(1.0);
             // Where each keypoint is: cross-entropy of its spatial softmax against the target
@@ -676,7 +700,15 @@ pub fn train_instruments(
             // head), plus the soft-argmax's distance, which asks for sub-cell precision.
             let map_loss = (output.log_probabilities * maps).sum().neg() / labelled.clone() * 2.0;
             let keypoint_loss = ((output.positions - targets).abs() * mask).sum() / labelled * (2.0 / CELL_PX as f64);
-            let loss = class_loss.clone() * options.class_weight + map_loss + keypoint_loss.clone() * 0.5;
+            let mut loss = class_loss.clone() * options.class_weight + map_loss + keypoint_loss.clone() * 0.5;
+            if let Some(z) = output.mask_logits {
+                let t = Tensor::<2>::from_data(TensorData::new(mask_targets, [n_masked, mask_cells]), &device);
+                let bce = (log_sigmoid(z.clone()) * t.clone() + log_sigmoid(z.neg()) * (t.neg() + 1.0))
+                    .neg()
+                    .mean();
+                mask_sum += bce.clone().into_scalar::<f32>() as f64;
+                loss = loss + bce * options.mask_weight;
+            }
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             let lr = learning_rate(
                 options.learning_rate,
@@ -703,6 +735,7 @@ pub fn train_instruments(
             epoch: epoch + 1,
             class_loss: class_sum / steps_per_epoch as f64,
             keypoint_loss: keypoint_sum / steps_per_epoch as f64,
+            mask_loss: options.net.mask_head.then(|| mask_sum / steps_per_epoch as f64),
             seconds: started.elapsed().as_secs_f64(),
             validation,
             kept,
