@@ -47,7 +47,9 @@
 //! made the shipped stage in 23 min (kept epoch 67), on a day this machine ran the unchanged
 //! whole-image training a quarter slower than the day before and with tests sharing the cores
 //! at low priority; the whole-image network in the file is the one shipped before, tensor for
-//! tensor.
+//! tensor. The third command with that code took 29 min 25 s with nothing else running
+//! (whole-image network 9.8 min, the same tensors as that morning's; stage 19.4 min, epoch 71
+//! kept).
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
