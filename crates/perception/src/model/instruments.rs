@@ -688,7 +688,7 @@ pub struct CropMask {
     pub logits: Vec<f32>,
 }
 
-/// An instrument's pixels in an image.
+/// An instrument's pixels in an image (from the mask head, or sharpened).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentPixels {
     /// Row after row.
@@ -739,12 +739,7 @@ impl CropMask {
         })
     }
 
-    /// The logit at image point `q`, bilinear between cell centres (`None` outside the crop).
-    pub fn logit_at(&self, q: [f64; 2]) -> Option<f64> {
-        self.logit_at_crop(self.crop.to_crop(q))
-    }
-
-    /// The logit at crop point `p`.
+    /// The logit at crop point `p`, bilinear between cell centres (`None` outside the crop).
     fn logit_at_crop(&self, p: [f64; 2]) -> Option<f64> {
         let n = self.cells;
         let side = (n * MASK_CELL_PX) as f64;

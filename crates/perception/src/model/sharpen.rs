@@ -35,6 +35,7 @@
 use rayon::prelude::*;
 
 use super::infer::{label_groups, InstrumentKeypoints};
+use super::instruments::InstrumentPixels;
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS};
 
 /// How instrument masks are sharpened.
@@ -94,7 +95,7 @@ pub fn sharpen_instrument_masks_where(
     options: &SharpenOptions,
 ) {
     assert_eq!(classes.len(), image.width * image.height, "one class per pixel");
-    let sharpened: Vec<Option<Sharpened>> = (0..instruments.len())
+    let sharpened: Vec<Option<InstrumentPixels>> = (0..instruments.len())
         .into_par_iter()
         .map(|i| {
             if wanted(i) {
@@ -121,13 +122,6 @@ struct Window {
     h: usize,
 }
 
-/// A sharpened mask with its area and COCO box.
-struct Sharpened {
-    mask: Vec<bool>,
-    area: usize,
-    bbox: [f64; 4],
-}
-
 /// The sharpened mask of instrument `index`, `None` where it stays as it is.
 fn sharpen_one(
     image: RgbView<'_>,
@@ -135,7 +129,7 @@ fn sharpen_one(
     instruments: &[InstrumentKeypoints],
     index: usize,
     options: &SharpenOptions,
-) -> Option<Sharpened> {
+) -> Option<InstrumentPixels> {
     let (width, height) = (image.width, image.height);
     let blob = &instruments[index].mask;
     let [x, y, bw, bh] = instruments[index].bbox;
@@ -278,7 +272,7 @@ fn sharpen_one(
     }
     // The window holds the whole blob, so the kept pixels are all of the mask.
     let bbox = [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64];
-    Some(Sharpened {
+    Some(InstrumentPixels {
         mask,
         area: kept_pixels,
         bbox,
