@@ -411,6 +411,74 @@ fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
 }
 
 #[test]
+fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
+    let dir = fresh_frames("stage-drops", 779_101);
+    let predictor = app::vision::load_predictor(None).unwrap();
+    let mut sharpening = app::vision::load_predictor(None).unwrap();
+    sharpening.options.stage_masks = false;
+    let (_, samples) = load_dataset(&dir, predictor.config.input_size).unwrap();
+    let side = 40;
+    let mut tried = 0;
+    for sample in &samples {
+        let [w, h] = sample.full_size;
+        let first = predictor.first_look(&sample.rgb, sample.image());
+        let Some(found) = first.instruments.first() else {
+            continue;
+        };
+        // A square of tissue with no instrument pixel within a square's side of it.
+        let clear = |x0: usize, y0: usize| {
+            (y0.saturating_sub(side)..(y0 + 2 * side).min(h)).all(|y| {
+                (x0.saturating_sub(side)..(x0 + 2 * side).min(w)).all(|x| {
+                    let class = sample.classes[y * w + x] as usize;
+                    !perception::model::is_instrument(class) && (class != 0 || !(x0..x0 + side).contains(&x))
+                })
+            })
+        };
+        // (Away from the image's edges, where the vignette darkens tissue to an instrument's
+        // grey.)
+        let Some((x0, y0)) = (2..(h - 3 * side) / 20)
+            .flat_map(|j| (2..(w - 3 * side) / 20).map(move |i| (20 * i, 20 * j)))
+            .find(|&(x, y)| clear(x, y))
+        else {
+            continue;
+        };
+        // The first network's blob of the instrument it found, moved onto that tissue.
+        let mut blob = found.clone();
+        blob.bbox = [x0 as f64, y0 as f64, side as f64, side as f64];
+        blob.mask = (0..w * h)
+            .map(|k| (x0..x0 + side).contains(&(k % w)) && (y0..y0 + side).contains(&(k / w)))
+            .collect();
+        blob.area = side * side;
+        let mut with_blob = first.clone();
+        with_blob.instruments.push(blob);
+        let expected = predictor.finish(sample.image(), first);
+        let got = predictor.finish(sample.image(), with_blob.clone());
+        let boxes =
+            |p: &perception::model::Prediction| p.instruments.iter().map(|i| (i.bbox, i.area)).collect::<Vec<_>>();
+        assert_eq!(
+            boxes(&got),
+            boxes(&expected),
+            "image {}: blob at {x0}, {y0}",
+            sample.image_id
+        );
+        assert!(got.instruments == expected.instruments, "image {}", sample.image_id);
+        // Sharpened rather than masked by the stage, the blob stays an instrument.
+        let sharpened = sharpening.finish(sample.image(), with_blob);
+        let (lo, hi) = ([x0 as f64, y0 as f64], [(x0 + side) as f64, (y0 + side) as f64]);
+        assert!(
+            sharpened.instruments.iter().any(
+                |i| (0..2).all(|k| i.bbox[k] >= lo[k] && i.bbox[k] + i.bbox[k + 2] <= hi[k] && i.bbox[k + 2] > 0.0)
+            ),
+            "image {}",
+            sample.image_id
+        );
+        tried += 1;
+    }
+    assert!(tried >= 4, "{tried} frames with a clear square");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
     let dir = fresh_frames("sharpen", 778_001);
     // Sharpening alone: the stage's mask head, which replaces sharpened masks, left out.

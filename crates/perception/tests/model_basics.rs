@@ -251,7 +251,7 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     for r in &a {
         assert!(perception::model::is_instrument(r.class));
         assert!(r.probability > 0.0 && r.probability <= 1.0);
-        let mask = r.mask.as_ref().expect("the mask head's logits");
+        let mask = r.masks.first().expect("the mask head's logits");
         assert_eq!(
             mask.logits.len(),
             (32 / perception::model::instruments::MASK_CELL_PX).pow(2)

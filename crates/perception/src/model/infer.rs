@@ -20,7 +20,8 @@
 //! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
 //!   class, score and keypoints by what the stage reads from crops of the image
 //!   ([`super::instruments::read_instruments`]), with a mask head takes the instrument's mask
-//!   and box from the stage's first look (sharpening only those it gives no pixels), scores
+//!   and box from the stage's looks ([`super::instruments::instrument_pixels`]; a blob given
+//!   no pixels is dropped, and none is sharpened), scores
 //!   it by how sure the stage is of its
 //!   keypoints too ([`InstrumentKeypoints::presence`]), and joins the pieces the first network
 //!   cut one instrument into ([`join_shaft_fragments`]);
@@ -32,7 +33,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::instruments::{read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
+use super::instruments::{instrument_pixels, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
 use super::net::{Net, NetConfig};
 use super::sharpen::{sharpen_instrument_masks_where, SharpenOptions};
 use super::{
@@ -298,20 +299,31 @@ impl Predictor {
             times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
             readings
         });
-        // With a mask head, an instrument is the pixels the stage gives it; the others (and
-        // any to which it gives none) are sharpened.
+        // With a mask head, an instrument is the pixels the stage gives it, and a blob to
+        // which it gives none is dropped: none of its three looks saw an instrument there (on
+        // the validation and test images, 14 such blobs, none touching an instrument; kept
+        // and sharpened, joining took one into a true instrument's box). Without a mask head
+        // instruments are sharpened.
         let start = Instant::now();
         let mut stage_pixels: Vec<Option<InstrumentPixels>> = match &readings {
             Some(readings) if self.options.stage_masks => readings
                 .par_iter()
-                .map(|r| r.mask.as_ref().and_then(|m| m.pixels(image.width, image.height)))
+                .map(|r| instrument_pixels(&r.masks, image.width, image.height))
                 .collect(),
             _ => Vec::new(),
         };
+        let masked_by_stage = |i: usize| {
+            readings
+                .as_ref()
+                .is_some_and(|r| self.options.stage_masks && !r[i].masks.is_empty())
+        };
         if let Some(sharpen) = &self.options.sharpen {
-            let wanted = |i: usize| stage_pixels.get(i).is_none_or(Option::is_none);
+            let wanted = |i: usize| !masked_by_stage(i);
             sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);
         }
+        let seen: Vec<bool> = (0..instruments.len())
+            .map(|i| !masked_by_stage(i) || stage_pixels[i].is_some())
+            .collect();
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
         if let Some(readings) = readings {
             let start = Instant::now();
@@ -330,6 +342,8 @@ impl Predictor {
                 inst.score = inst.presence * reading.probability;
                 inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width, image.height);
             }
+            let mut seen = seen.into_iter();
+            instruments.retain(|_| seen.next().unwrap_or(true));
             instruments = join_shaft_fragments(instruments, image.width);
             times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
         }

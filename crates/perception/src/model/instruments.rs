@@ -40,12 +40,12 @@
 //! Mask (with [`InstrumentConfig::mask_head`]): one more decoder level, at half the crop,
 //! gives per cell the logit of its being the instrument's ([`MASK_CELL_PX`] crop pixels a
 //! cell), trained on the binary cross-entropy against the share of the cell's pixels that are
-//! the instrument's. Only the first look's crop (around the box) is masked, at inference and
-//! in training, where the mask head runs on the crops of that kind alone. Inference takes the
-//! pixels of positive logit, bilinear between cell centres ([`CropMask::pixels`]), for the
-//! instrument's mask and box: the whole-image network's blob is at a quarter of the camera's
-//! resolution, and sharpening it by colour left tissue in and could not add the parts of a
-//! shaft the blob missed.
+//! the instrument's. Training masks only the first look's kind of crop (around the box: the
+//! mask head runs on the crops of that kind alone); inference masks all three looks and takes
+//! the pixels of positive logit, bilinear between cell centres, each pixel from the finest
+//! look that holds it ([`instrument_pixels`]), for the instrument's mask and box: the
+//! whole-image network's blob is at a quarter of the camera's resolution, and sharpening it by
+//! colour left tissue in and could not add the parts of a shaft the blob missed.
 
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
@@ -674,8 +674,8 @@ pub struct InstrumentReading {
     pub probabilities: [f64; INSTRUMENT_CLASSES],
     /// Image coordinates; `v` is the keypoint's spatial probability within one cell of it.
     pub keypoints: [Keypoint; KEYPOINT_COUNT],
-    /// The instrument's pixels in the first look's crop, with a mask head.
-    pub mask: Option<CropMask>,
+    /// With a mask head, each look's mask, coarsest first (see [`instrument_pixels`]).
+    pub masks: Vec<CropMask>,
 }
 
 /// A mask head's logits over one crop.
@@ -702,7 +702,12 @@ impl CropMask {
     /// The pixels of a `width x height` image inside the crop whose logit (at the pixel's
     /// centre) is positive; `None` when there are none.
     pub fn pixels(&self, width: usize, height: usize) -> Option<InstrumentPixels> {
-        // The crop's footprint: the box of its four corners.
+        instrument_pixels(std::slice::from_ref(self), width, height)
+    }
+
+    /// The image pixels the crop covers, `[u0, u1) x [v0, v1)` within a `width x height`
+    /// image: the box of its four corners.
+    fn footprint(&self, width: usize, height: usize) -> [usize; 4] {
         let side = (self.cells * MASK_CELL_PX) as f64;
         let corners = [[0.0, 0.0], [side, 0.0], [0.0, side], [side, side]].map(|p| self.crop.to_image(p));
         let span = |axis: usize, limit: usize| {
@@ -712,35 +717,12 @@ impl CropMask {
             (clamp(lo.floor()), clamp(hi.ceil()))
         };
         let ((u0, u1), (v0, v1)) = (span(0, width), span(1, height));
-        let mut mask = vec![false; width * height];
-        let (mut x0, mut y0, mut x1, mut y1, mut area) = (usize::MAX, usize::MAX, 0, 0, 0);
-        // Crop coordinates are affine in image coordinates: steps along a row and a column.
-        let origin = self.crop.to_crop([u0 as f64 + 0.5, v0 as f64 + 0.5]);
-        let along_u = self.crop.to_crop([u0 as f64 + 1.5, v0 as f64 + 0.5]);
-        let along_v = self.crop.to_crop([u0 as f64 + 0.5, v0 as f64 + 1.5]);
-        let du = [along_u[0] - origin[0], along_u[1] - origin[1]];
-        let dv = [along_v[0] - origin[0], along_v[1] - origin[1]];
-        for v in v0..v1 {
-            let (a, b) = ((v - v0) as f64 * dv[0], (v - v0) as f64 * dv[1]);
-            for u in u0..u1 {
-                let k = (u - u0) as f64;
-                let p = [origin[0] + a + k * du[0], origin[1] + b + k * du[1]];
-                if self.logit_at_crop(p).is_some_and(|z| z > 0.0) {
-                    mask[v * width + u] = true;
-                    (x0, y0, x1, y1) = (x0.min(u), y0.min(v), x1.max(u + 1), y1.max(v + 1));
-                    area += 1;
-                }
-            }
-        }
-        (area > 0).then(|| InstrumentPixels {
-            mask,
-            area,
-            bbox: [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64],
-        })
+        [u0, u1, v0, v1]
     }
 
-    /// The logit at crop point `p`, bilinear between cell centres (`None` outside the crop).
-    fn logit_at_crop(&self, p: [f64; 2]) -> Option<f64> {
+    /// Whether the logit at crop point `p`, bilinear between cell centres, is positive (`None`
+    /// outside the crop).
+    fn positive_at_crop(&self, p: [f64; 2]) -> Option<bool> {
         let n = self.cells;
         let side = (n * MASK_CELL_PX) as f64;
         if !(0.0..side).contains(&p[0]) || !(0.0..side).contains(&p[1]) {
@@ -755,12 +737,134 @@ impl CropMask {
             (x as usize).min(n.saturating_sub(2)),
             (y as usize).min(n.saturating_sub(2)),
         );
+        let k = j * n + i;
+        let (a, b, c, d) = (
+            self.logits[k],
+            self.logits[k + 1],
+            self.logits[k + n],
+            self.logits[k + n + 1],
+        );
+        // A bilinear value is a convex mix of the four corners: where they agree in sign, so
+        // does it (most of a crop), and only cells across the mask's edge need the weights.
+        if a > 0.0 && b > 0.0 && c > 0.0 && d > 0.0 {
+            return Some(true);
+        }
+        if a <= 0.0 && b <= 0.0 && c <= 0.0 && d <= 0.0 {
+            return Some(false);
+        }
         let (fx, fy) = (x - i as f64, y - j as f64);
-        let at = |i: usize, j: usize| self.logits[j * n + i] as f64;
-        Some(
-            (1.0 - fy) * ((1.0 - fx) * at(i, j) + fx * at(i + 1, j))
-                + fy * ((1.0 - fx) * at(i, j + 1) + fx * at(i + 1, j + 1)),
-        )
+        let [a, b, c, d] = [a, b, c, d].map(f64::from);
+        Some((1.0 - fy) * ((1.0 - fx) * a + fx * b) + fy * ((1.0 - fx) * c + fx * d) > 0.0)
+    }
+}
+
+/// An instrument's pixels from its looks' masks, coarsest first: each pixel is decided by the
+/// finest crop that holds it (positive logit at its centre); `None` when none is positive.
+/// Why: a crop's mask cell covers [`MASK_CELL_PX`] crop pixels, so around the box of a long
+/// shaft it spans up to 8 image pixels and loses a hook's wire or a jaw's end, where the box of
+/// the visible silhouette ends; the looks around the end effector see it at several times the
+/// resolution. With the second and third looks' masks (and blobs given no pixels dropped,
+/// see [`super::infer`]) box AP went from 0.892 to 0.899 on the validation images and from
+/// 0.895 to 0.913 on the test images; measured on validation before the dropping, the third
+/// look's alone gave 0.893, and a pixel kept where any look's mask was positive 0.889.
+pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
+    let walks: Vec<MaskWalk<'_>> = masks.iter().map(|m| MaskWalk::new(m, width, height)).collect();
+    let rows = walks.iter().fold((usize::MAX, 0), |(a, b), w| {
+        (a.min(w.footprint[2]), b.max(w.footprint[3]))
+    });
+    if rows.0 >= rows.1 {
+        return None;
+    }
+    let mut mask = vec![false; width * height];
+    // Rows in parallel (a frame often holds one instrument); each row's count and extent.
+    let extents: Vec<(usize, usize, usize)> = mask[rows.0 * width..rows.1 * width]
+        .par_chunks_mut(width)
+        .enumerate()
+        .map(|(r, row)| {
+            let v = rows.0 + r;
+            // Coarsest first, so that each finer look overwrites the pixels it holds.
+            let (mut lo, mut hi) = (usize::MAX, 0);
+            for walk in &walks {
+                let (u0, u1) = walk.row_span(v);
+                (lo, hi) = (lo.min(u0), hi.max(u1));
+                for (u, pixel) in row.iter_mut().enumerate().take(u1).skip(u0) {
+                    if let Some(positive) = walk.mask.positive_at_crop(walk.at(u, v)) {
+                        *pixel = positive;
+                    }
+                }
+            }
+            let part = &row[lo.min(hi)..hi];
+            (
+                part.iter().filter(|&&m| m).count(),
+                part.iter().position(|&m| m).map_or(usize::MAX, |u| lo + u),
+                part.iter().rposition(|&m| m).map_or(0, |u| lo + u + 1),
+            )
+        })
+        .collect();
+    let (mut x0, mut y0, mut x1, mut y1, mut area) = (usize::MAX, usize::MAX, 0, 0, 0);
+    for (r, &(n, first, end)) in extents.iter().enumerate().filter(|(_, e)| e.0 > 0) {
+        let v = rows.0 + r;
+        (x0, y0, x1, y1) = (x0.min(first), y0.min(v), x1.max(end), y1.max(v + 1));
+        area += n;
+    }
+    (area > 0).then(|| InstrumentPixels {
+        mask,
+        area,
+        bbox: [x0 as f64, y0 as f64, (x1 - x0) as f64, (y1 - y0) as f64],
+    })
+}
+
+/// A crop mask's walk over image pixels: crop coordinates are affine in image coordinates.
+struct MaskWalk<'a> {
+    mask: &'a CropMask,
+    /// `[u0, u1, v0, v1]`: the box of the crop's corners, within the image.
+    footprint: [usize; 4],
+    /// Crop point of the centre of pixel (0, 0), and its steps along a row and down a column.
+    origin: [f64; 2],
+    du: [f64; 2],
+    dv: [f64; 2],
+}
+
+impl<'a> MaskWalk<'a> {
+    fn new(mask: &'a CropMask, width: usize, height: usize) -> Self {
+        let origin = mask.crop.to_crop([0.5, 0.5]);
+        let along_u = mask.crop.to_crop([1.5, 0.5]);
+        let along_v = mask.crop.to_crop([0.5, 1.5]);
+        Self {
+            mask,
+            footprint: mask.footprint(width, height),
+            origin,
+            du: [along_u[0] - origin[0], along_u[1] - origin[1]],
+            dv: [along_v[0] - origin[0], along_v[1] - origin[1]],
+        }
+    }
+
+    fn at(&self, u: usize, v: usize) -> [f64; 2] {
+        let (a, b) = (u as f64, v as f64);
+        [
+            self.origin[0] + a * self.du[0] + b * self.dv[0],
+            self.origin[1] + a * self.du[1] + b * self.dv[1],
+        ]
+    }
+
+    /// The pixels `u0..u1` of row `v` that may lie inside the crop (a turned crop crosses a
+    /// row in one stretch; a pixel more at each end, which the crop's own test decides).
+    fn row_span(&self, v: usize) -> (usize, usize) {
+        let [f0, f1, r0, r1] = self.footprint;
+        if !(r0..r1).contains(&v) {
+            return (0, 0);
+        }
+        let side = (self.mask.cells * MASK_CELL_PX) as f64;
+        let (mut lo, mut hi) = (f0 as f64, f1 as f64);
+        for k in 0..2 {
+            let start = self.origin[k] + v as f64 * self.dv[k];
+            if self.du[k].abs() > 1e-12 {
+                let (a, b) = (-start / self.du[k], (side - start) / self.du[k]);
+                (lo, hi) = (lo.max(a.min(b).floor() - 1.0), hi.min(a.max(b).ceil() + 1.0));
+            }
+        }
+        let clamp = |x: f64| (x.max(f0 as f64) as usize).min(f1);
+        (clamp(lo), clamp(hi).max(clamp(lo)))
     }
 }
 
@@ -769,7 +873,7 @@ impl CropMask {
 /// holds a whole shaft, fills the crop), and a crop around the tips and wrist the second look
 /// found. The tips and the wrist come from the third look, `Edge` and `Head` from the second;
 /// the class probabilities are the mean of the last two looks' (the second sees the wrist and
-/// shaft end, the third the jaws or hook in detail).
+/// shaft end, the third the jaws or hook in detail); with a mask head, every look's mask.
 pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f64; 4]]) -> Vec<InstrumentReading> {
     let size = net.crop_size();
     // Instruments are read in parallel (each look's layers are parallel too, but a 96x96 crop
@@ -787,9 +891,9 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
                 }
             };
             let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
-            let span = look(net, image, second, false);
+            let span = look(net, image, second, true);
             let third = Crop::around_tips(&span.keypoints, turn(&span.keypoints), size).unwrap_or(second);
-            let tips = look(net, image, third, false);
+            let tips = look(net, image, third, true);
             // The class: the last two looks' average (adding the first look's lowered box AP
             // on the validation images, 0.845 to 0.842).
             let probabilities: [f64; INSTRUMENT_CLASSES] =
@@ -798,7 +902,7 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
                 .max_by(|&a, &b| probabilities[a].total_cmp(&probabilities[b]))
                 .expect("classes");
             InstrumentReading {
-                mask: coarse.mask,
+                masks: [coarse.mask, span.mask, tips.mask].into_iter().flatten().collect(),
                 class: FIRST_INSTRUMENT_CLASS + best,
                 probability: probabilities[best],
                 probabilities,
@@ -1332,6 +1436,70 @@ mod tests {
             map[j * m + i] = p;
         }
         map
+    }
+
+    #[test]
+    fn each_pixel_is_the_finest_looks_that_holds_it() {
+        let cells = 16 / MASK_CELL_PX;
+        let filled = |crop: Crop, logit: f32| CropMask {
+            crop,
+            cells,
+            logits: vec![logit; cells * cells],
+        };
+        // A coarse look over pixels 100..164 x 200..264 that calls all of it the
+        // instrument's, and a finer one over 120..136 x 210..226 that calls none of it so.
+        let coarse = filled(Crop::centred([132.0, 232.0], 64.0, 0.0, 16), 3.0);
+        let fine = filled(Crop::centred([128.0, 218.0], 16.0, 0.0, 16), -3.0);
+        let pixels = instrument_pixels(&[coarse.clone(), fine.clone()], 640, 512).expect("pixels");
+        assert_eq!(pixels.bbox, [100.0, 200.0, 64.0, 64.0]);
+        assert_eq!(pixels.area, 64 * 64 - 16 * 16, "the finer look's hole");
+        assert!(pixels.mask[200 * 640 + 100] && !pixels.mask[210 * 640 + 120] && !pixels.mask[225 * 640 + 135]);
+        assert!(pixels.mask[209 * 640 + 120] && pixels.mask[210 * 640 + 136]);
+        assert_eq!(pixels.mask.iter().filter(|&&m| m).count(), pixels.area);
+        // A finer look reaching beyond the coarse one adds its pixels there: a turned crop
+        // over the coarse one's right edge (its footprint's corners, outside it, decide nothing).
+        let beyond = filled(Crop::centred([164.0, 232.0], 16.0, 0.5, 16), 3.0);
+        let wider = instrument_pixels(&[coarse.clone(), beyond], 640, 512).expect("pixels");
+        assert!(
+            wider.bbox[2] > 64.0 + 6.0 && wider.bbox[2] < 64.0 + 11.5,
+            "{:?}",
+            wider.bbox
+        );
+        assert_eq!(wider.bbox[1], 200.0);
+        // Order matters: the coarse look given last decides everywhere it reaches.
+        assert_eq!(
+            instrument_pixels(&[fine.clone(), coarse.clone()], 640, 512),
+            coarse.pixels(640, 512)
+        );
+        // Turned crops with mixed logits, against each pixel's crop point worked out alone.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mixed = |crop: Crop, rng: &mut rand::rngs::StdRng| CropMask {
+            crop,
+            cells,
+            logits: (0..cells * cells).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        };
+        let looks = [
+            mixed(Crop::centred([20.0, 30.0], 90.0, 0.3, 16), &mut rng),
+            mixed(Crop::centred([40.0, 40.0], 40.0, -1.1, 16), &mut rng),
+            mixed(Crop::centred([50.0, 35.0], 13.0, 2.0, 16), &mut rng),
+        ];
+        let fast = instrument_pixels(&looks, 120, 90).expect("pixels");
+        let side = (cells * MASK_CELL_PX) as f64;
+        let slow: Vec<bool> = (0..120 * 90)
+            .map(|k| {
+                let q = [(k % 120) as f64 + 0.5, (k / 120) as f64 + 0.5];
+                looks.iter().rev().find_map(|look| {
+                    let p = look.crop.to_crop(q);
+                    ((0.0..side).contains(&p[0]) && (0.0..side).contains(&p[1]))
+                        .then(|| look.positive_at_crop(p).expect("inside"))
+                }) == Some(true)
+            })
+            .collect();
+        assert_eq!(fast.mask, slow);
+        assert_eq!(fast.area, slow.iter().filter(|&&m| m).count());
+        // Nothing positive anywhere: no pixels.
+        assert!(instrument_pixels(&[fine], 640, 512).is_none());
+        assert!(instrument_pixels(&[], 640, 512).is_none());
     }
 
     #[test]

@@ -84,7 +84,8 @@
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; box AP is
-//! 0.895 (the stage's masks took it from 0.865); the instrument stage places the keypoints a
+//! 0.913 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
+//! look's mask to 0.913); the instrument stage places the keypoints a
 //! median 2.1% (wrist) to 3.8% (second jaw tip or the hook's bend) of the instrument's size
 //! off, keypoint AP 0.30 at OKS sigma 0.025 (the stage shipped before the mask head, 0.36:
 //! retrained stages differ by that much), and still takes a quarter to a third of the LND and
