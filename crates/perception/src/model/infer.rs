@@ -33,7 +33,9 @@ use std::time::Instant;
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::instruments::{instrument_pixels, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
+use super::instruments::{
+    instrument_pixels, keypoint_point, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS,
+};
 use super::net::{Net, NetConfig};
 use super::sharpen::{sharpen_instrument_masks_where, SharpenOptions};
 use super::{
@@ -378,9 +380,10 @@ pub fn box_holding_tips(
         .iter()
         .filter(|k| k.v >= TIP_IN_BOX_CONFIDENCE)
     {
-        // A point at x lies in pixel floor(x) (pixel k covers [k, k + 1)): the box holds it.
-        (x0, y0) = (x0.min(k.x.floor()), y0.min(k.y.floor()));
-        (x1, y1) = (x1.max(k.x.floor() + 1.0), y1.max(k.y.floor() + 1.0));
+        // A keypoint is a pixel index (pixel k's centre at k): the box holds its pixel.
+        let [x, y] = keypoint_point(k).map(f64::floor);
+        (x0, y0) = (x0.min(x), y0.min(y));
+        (x1, y1) = (x1.max(x + 1.0), y1.max(y + 1.0));
     }
     let (x0, y0) = (x0.max(0.0), y0.max(0.0));
     let (x1, y1) = (x1.min(width as f64), y1.min(height as f64));

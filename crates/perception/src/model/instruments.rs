@@ -33,7 +33,7 @@
 //! R-CNN's keypoint head; strong gradients from the first step) plus the distance of its
 //! soft-argmax (expected position) from the keypoint, which asks for sub-cell precision; a
 //! keypoint is read as the probability-weighted mean of the cells near the map's peak (two
-//! jaw tips read at one place are moved apart where a map allows, [`separate_tips`]). The
+//! jaw tips read at one place are moved apart where a map allows, `separate_tips`). The
 //! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
 //! logits from the deepest features.
 //!
@@ -315,6 +315,25 @@ pub struct Crop {
     pub angle: f64,
 }
 
+/// Where keypoint `k` lies in continuous image coordinates, in which crops work (pixel `k`
+/// covers `[k, k + 1)`, as COCO's boxes and masks have it): COCO keypoints are pixel indices
+/// (the centre of pixel `k` at `k`, as the renderer and the camera model have it, and as
+/// Detectron2 reads COCO). Before this was kept apart, the stage's keypoints lay a median
+/// 0.4-0.6 px right of and below the truth on the test images, and removing that offset took
+/// keypoint AP from 0.305 to 0.320 (validation 0.320 to 0.325).
+pub fn keypoint_point(k: &Keypoint) -> [f64; 2] {
+    [k.x + 0.5, k.y + 0.5]
+}
+
+/// The keypoint at continuous image point `q` (the inverse of [`keypoint_point`]).
+pub fn point_keypoint(q: [f64; 2], v: f64) -> Keypoint {
+    Keypoint {
+        x: q[0] - 0.5,
+        y: q[1] - 0.5,
+        v,
+    }
+}
+
 impl Crop {
     /// The crop around a COCO box `[x, y, w, h]` for crops of `size` pixels.
     pub fn around(bbox: [f64; 4], size: usize) -> Self {
@@ -346,7 +365,8 @@ impl Crop {
         let (mut a0, mut b0, mut a1, mut b1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
         for k in labelled {
             // Coordinates along the crop's turned x and y axes.
-            let (a, b) = (c * k.x + s * k.y, -s * k.x + c * k.y);
+            let [x, y] = keypoint_point(k);
+            let (a, b) = (c * x + s * y, -s * x + c * y);
             (a0, b0, a1, b1) = (a0.min(a), b0.min(b), a1.max(a), b1.max(b));
         }
         let side = ((a1 - a0).max(b1 - b0) * margin).max(min_side);
@@ -594,7 +614,7 @@ pub fn crop_example(
     let mut targets = [[0f32; 2]; KEYPOINT_COUNT];
     let mut mask = [0f32; KEYPOINT_COUNT];
     for (k, kp) in keypoints.iter().enumerate() {
-        let mut p = crop.to_crop([kp.x, kp.y]);
+        let mut p = crop.to_crop(keypoint_point(kp));
         if mirror {
             p[0] = size as f64 - p[0];
         }
@@ -946,12 +966,7 @@ fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop, with_mask: bool
         probabilities: std::array::from_fn(|c| class[c] as f64),
         keypoints: std::array::from_fn(|k| {
             let (p, mass) = peaks[k];
-            let q = crop.to_image(p);
-            Keypoint {
-                x: q[0],
-                y: q[1],
-                v: mass.clamp(0.0, 1.0),
-            }
+            point_keypoint(crop.to_image(p), mass.clamp(0.0, 1.0))
         }),
     }
 }
@@ -975,10 +990,10 @@ pub fn read_maps(maps: &InstrumentMaps, cells: usize) -> (Vec<Vec<f32>>, Vec<f32
 }
 
 /// `TipLeft` and `TipRight` peaks closer than this many keypoint-map cells are taken for one
-/// tip read twice ([`separate_tips`]).
+/// tip read twice (`separate_tips`).
 pub const SAME_TIP_CELLS: f64 = 3.0;
 /// Least mass, over its peak's, of a tip map's best mode away from the other tip for
-/// [`separate_tips`] to move the tip there.
+/// `separate_tips` to move the tip there.
 pub const SECOND_TIP_MASS_RATIO: f64 = 0.4;
 
 /// Moves one of the two jaw tips (`peaks[0]`, `peaks[1]`, read from `maps[0]`, `maps[1]`) off
@@ -1136,14 +1151,14 @@ mod tests {
             let ex = crop_example(&sample, 0, &config, &CropAugment::none(), &mut rng);
             assert_eq!(ex.class, 2, "PCH is the third instrument class");
             let look = (0..3)
-                .find(|&l| (ex.targets[2][0] as f64 - looks[l].to_crop([230.0, 120.0])[0]).abs() < 1e-3)
+                .find(|&l| (ex.targets[2][0] as f64 - looks[l].to_crop([230.5, 120.5])[0]).abs() < 1e-3)
                 .expect("a box, span or tips crop");
             seen[look] += 1;
             assert_eq!(ex.mask, masks[look], "look {look}");
             let crop = looks[look];
             let m = config.map_size();
             for (k, kp) in kps.iter().enumerate().take(3) {
-                let p = crop.to_crop([kp.x, kp.y]);
+                let p = crop.to_crop(keypoint_point(kp));
                 assert!((ex.targets[k][0] as f64 - p[0]).abs() < 1e-3 && (ex.targets[k][1] as f64 - p[1]).abs() < 1e-3);
                 // The target distribution sums to one and peaks at the keypoint's cell.
                 let map = &ex.maps[k * m * m..(k + 1) * m * m];
@@ -1184,7 +1199,7 @@ mod tests {
                 let ex = crop_example(&sample, 0, &config, &mirrored, &mut rng);
                 // Where keypoint `k` of the image lands in a mirrored crop.
                 let at = |crop: &Crop, k: usize| {
-                    let p = crop.to_crop([kps[k].x, kps[k].y]);
+                    let p = crop.to_crop(keypoint_point(&kps[k]));
                     [96.0 - p[0], p[1]]
                 };
                 let crop = [box_crop, span_crop, tips_crop]
@@ -1268,6 +1283,31 @@ mod tests {
     }
 
     #[test]
+    fn a_keypoint_is_the_pixel_whose_centre_it_names() {
+        // One bright pixel at (130, 70): a keypoint there is that pixel's index.
+        let (w, h) = (200, 120);
+        let mut data = vec![0u8; w * h * 3];
+        data[(70 * w + 130) * 3..(70 * w + 130) * 3 + 3].copy_from_slice(&[255; 3]);
+        let image = RgbView::new(w, h, &data).unwrap();
+        let kp = Keypoint {
+            x: 130.0,
+            y: 70.0,
+            v: 2.0,
+        };
+        // A crop at one image pixel per crop pixel, its pixels on the image's.
+        let crop = Crop::centred([128.0, 64.0], 32.0, 0.0, 32);
+        let rgb = crop.sample(image, 32, false);
+        let bright = rgb.iter().position(|p| p[0] > 0.99).expect("the bright pixel");
+        let (a, b) = ((bright % 32) as f64, (bright / 32) as f64);
+        assert_eq!(rgb.iter().filter(|p| p[0] > 0.0).count(), 1);
+        // The training target is the centre of the crop pixel that shows it ...
+        assert_eq!(crop.to_crop(keypoint_point(&kp)), [a + 0.5, b + 0.5]);
+        // ... and a look that reads that centre gives the keypoint back.
+        let read = point_keypoint(crop.to_image([a + 0.5, b + 0.5]), 1.0);
+        assert_eq!((read.x, read.y), (130.0, 70.0));
+    }
+
+    #[test]
     fn a_turned_span_crop_is_the_square_of_the_span_along_its_axes() {
         // Points on a line at 45 degrees: unturned their span is 100 x 100 px, turned by 45
         // degrees 141 x 0.
@@ -1287,10 +1327,12 @@ mod tests {
         let turned = Crop::around_keypoints(&none, std::f64::consts::FRAC_PI_4, 96).unwrap();
         assert!((flat.scale * 96.0 - 100.0 * SPAN_MARGIN).abs() < 1e-9);
         assert!((turned.scale * 96.0 - 200f64.sqrt() * 10.0 * SPAN_MARGIN).abs() < 1e-9);
+        // Centred on the middle of the span: keypoint (150, 150) is the centre of pixel
+        // (150, 150), at 150.5 in the crops' continuous coordinates.
         for crop in [flat, turned] {
             let centre = crop.to_image([48.0, 48.0]);
             assert!(
-                (centre[0] - 150.0).abs() < 1e-9 && (centre[1] - 150.0).abs() < 1e-9,
+                (centre[0] - 150.5).abs() < 1e-9 && (centre[1] - 150.5).abs() < 1e-9,
                 "{centre:?}"
             );
         }

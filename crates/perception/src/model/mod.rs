@@ -86,9 +86,10 @@
 //! eval`) are given in the README's results table: the tissues meet their targets; box AP is
 //! 0.913 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
 //! look's mask to 0.913); the instrument stage places the keypoints a
-//! median 2.1% (wrist) to 3.8% (second jaw tip or the hook's bend) of the instrument's size
-//! off, keypoint AP 0.30 at OKS sigma 0.025 (the stage shipped before the mask head, 0.36:
-//! retrained stages differ by that much), and still takes a quarter to a third of the LND and
+//! median 1.9% (wrist) to 3.6% (second jaw tip or the hook's bend) of the instrument's size
+//! off, keypoint AP 0.32 at OKS sigma 0.025 (the stage shipped before the mask head, 0.36
+//! before keypoints were read as pixel indices, [`instruments::keypoint_point`]: retrained
+//! stages differ by that much), and still takes a quarter to a third of the LND and
 //! the FBF for a PCH. Keypoint AP at that sigma asks
 //! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
 //! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
