@@ -214,11 +214,11 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let resumed = dir.join("resumed.safetensors");
     let part = InstrumentTrainOptions {
         stop_after: Some(15),
-        ..options(40)
+        ..options(60)
     };
     let a = std::thread::scope(|s| {
         s.spawn(|| train_instruments(&samples, &set, &base, &part, &resumed, false, &mut |_| {}).unwrap());
-        train_instruments(&samples, &set, &base, &options(40), &out, false, &mut |_| {}).unwrap()
+        train_instruments(&samples, &set, &base, &options(60), &out, false, &mut |_| {}).unwrap()
     });
     let first = &a[0];
     let last = a.last().unwrap();
@@ -227,7 +227,8 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         first.class_loss, last.class_loss, first.keypoint_loss, last.keypoint_loss
     );
     // An epoch here is a few steps, so one epoch's loss is noisy (+-0.4 cells): the first five
-    // and the last ten are averaged (with upright crops they go from 4.4 to 3.8 cells here).
+    // and the last ten are averaged (4.4 to 3.3 cells here; after 40 epochs the fall, 4.4 to
+    // 4.0, was within the noise of the draws).
     let mean =
         |r: &[perception::model::train::EpochReport]| r.iter().map(|r| r.keypoint_loss).sum::<f64>() / r.len() as f64;
     let (early, late) = (mean(&a[..5]), mean(&a[a.len() - 10..]));
@@ -239,11 +240,11 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let (early, late) = (mask_loss(&a[..5]), mask_loss(&a[a.len() - 10..]));
     assert!(late < 0.7 * early, "masks learned: {late} late, {early} early");
     let (_, info) = weights::load(&out, &device).unwrap();
-    assert_eq!(info.instruments, Some(options(40).net));
+    assert_eq!(info.instruments, Some(options(60).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
-    // Stopped after 15 of 40 epochs and resumed: the same run, bit for bit.
-    let b = train_instruments(&samples, &set, &base, &options(40), &resumed, true, &mut |_| {}).unwrap();
-    assert_eq!(b.len(), 40);
+    // Stopped after 15 of 60 epochs and resumed: the same run, bit for bit.
+    let b = train_instruments(&samples, &set, &base, &options(60), &resumed, true, &mut |_| {}).unwrap();
+    assert_eq!(b.len(), 60);
     for (x, y) in a.iter().zip(&b) {
         assert!(
             (x.class_loss, x.keypoint_loss, x.mask_loss) == (y.class_loss, y.keypoint_loss, y.mask_loss),
