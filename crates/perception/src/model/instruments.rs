@@ -320,7 +320,8 @@ pub struct Crop {
 /// (the centre of pixel `k` at `k`, as the renderer and the camera model have it, and as
 /// Detectron2 reads COCO). Before this was kept apart, the stage's keypoints lay a median
 /// 0.4-0.6 px right of and below the truth on the test images, and removing that offset took
-/// keypoint AP from 0.305 to 0.320 (validation 0.320 to 0.325).
+/// keypoint AP from 0.305 to 0.320 (validation 0.320 to 0.325) with that stage; the stage
+/// retrained with the targets so placed scores 0.321 (validation 0.338).
 pub fn keypoint_point(k: &Keypoint) -> [f64; 2] {
     [k.x + 0.5, k.y + 0.5]
 }
@@ -785,7 +786,7 @@ impl CropMask {
 /// the visible silhouette ends; the looks around the end effector see it at several times the
 /// resolution. With the second and third looks' masks (and blobs given no pixels dropped,
 /// see [`super::infer`]) box AP went from 0.892 to 0.899 on the validation images and from
-/// 0.895 to 0.913 on the test images; measured on validation before the dropping, the third
+/// 0.895 to 0.913 on the test images, with the stage shipped then; measured on validation before the dropping, the third
 /// look's alone gave 0.893, and a pixel kept where any look's mask was positive 0.889.
 pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
     let walks: Vec<MaskWalk<'_>> = masks.iter().map(|m| MaskWalk::new(m, width, height)).collect();

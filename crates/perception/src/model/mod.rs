@@ -49,7 +49,10 @@
 //! at low priority; the whole-image network in the file is the one shipped before, tensor for
 //! tensor. The third command with that code took 29 min 25 s with nothing else running
 //! (whole-image network 9.8 min, the same tensors as that morning's; stage 19.4 min, epoch 71
-//! kept).
+//! kept). Later that day the stage was retrained with keypoints read as pixel indices
+//! ([`instruments::keypoint_point`]): the fourth command with `--init` the model as it was at
+//! commit f72774e made the shipped stage in 22 min 14 s (kept epoch 80), the whole-image
+//! tensors again unchanged.
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
@@ -84,13 +87,13 @@
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; box AP is
-//! 0.913 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
-//! look's mask to 0.913); the instrument stage places the keypoints a
-//! median 1.9% (wrist) to 3.6% (second jaw tip or the hook's bend) of the instrument's size
-//! off, keypoint AP 0.32 at OKS sigma 0.025 (the stage shipped before the mask head, 0.36
-//! before keypoints were read as pixel indices, [`instruments::keypoint_point`]: retrained
-//! stages differ by that much), and still takes a quarter to a third of the LND and
-//! the FBF for a PCH. Keypoint AP at that sigma asks
+//! 0.917 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
+//! look's mask to 0.913, the stage retrained with keypoints as pixel indices to 0.917); the
+//! instrument stage places the keypoints a median 1.6% (wrist) to 4.5% (second jaw tip or the
+//! hook's bend) of the instrument's size off, keypoint AP 0.32 at OKS sigma 0.025 (the stage
+//! shipped before the mask head, 0.36 before keypoints were read as pixel indices,
+//! [`instruments::keypoint_point`]: retrained stages differ by that much), and still takes a
+//! fifth of the LND and a sixth of the FBF for a PCH. Keypoint AP at that sigma asks
 //! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
 //! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
 //! stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint AP from
