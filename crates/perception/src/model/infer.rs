@@ -431,8 +431,10 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         if joined_into[a].is_some() {
             continue;
         }
-        let (edge, head) = (instruments[a].keypoints[EDGE], instruments[a].keypoints[HEAD]);
-        let axis = [head.x - edge.x, head.y - edge.y];
+        let (edge, head) = (&instruments[a].keypoints[EDGE], &instruments[a].keypoints[HEAD]);
+        // In the continuous coordinates of the pieces' centres.
+        let (edge_at, head_at) = (keypoint_point(edge), keypoint_point(head));
+        let axis = [head_at[0] - edge_at[0], head_at[1] - edge_at[1]];
         // Head is 10 mm behind Edge on a shaft 8.4 mm wide: their distance in the image is
         // about the shaft's width (less when the shaft points at the camera).
         let length = axis[0].hypot(axis[1]);
@@ -444,7 +446,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             let Some(c) = centres[b].filter(|_| joined_into[b].is_none()) else {
                 continue;
             };
-            let d = [c[0] - edge.x, c[1] - edge.y];
+            let d = [c[0] - edge_at[0], c[1] - edge_at[1]];
             let behind = d[0] * along[0] + d[1] * along[1];
             let off_axis = (d[0] * along[1] - d[1] * along[0]).abs();
             // The axis's direction is known to a few degrees: the band widens with distance.
@@ -469,9 +471,10 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             }
             let [x, y, w, h] = instruments[b].bbox;
             let holds = |k: &&Keypoint| {
+                let [kx, ky] = keypoint_point(k);
                 k.v >= JOIN_TIP_CONFIDENCE
-                    && (x - JOIN_TIP_MARGIN_PX..=x + w + JOIN_TIP_MARGIN_PX).contains(&k.x)
-                    && (y - JOIN_TIP_MARGIN_PX..=y + h + JOIN_TIP_MARGIN_PX).contains(&k.y)
+                    && (x - JOIN_TIP_MARGIN_PX..=x + w + JOIN_TIP_MARGIN_PX).contains(&kx)
+                    && (y - JOIN_TIP_MARGIN_PX..=y + h + JOIN_TIP_MARGIN_PX).contains(&ky)
             };
             if tips.iter().any(|k| holds(&k)) {
                 joined_into[b] = Some(a);

@@ -786,8 +786,9 @@ impl CropMask {
 /// the visible silhouette ends; the looks around the end effector see it at several times the
 /// resolution. With the second and third looks' masks (and blobs given no pixels dropped,
 /// see [`super::infer`]) box AP went from 0.892 to 0.899 on the validation images and from
-/// 0.895 to 0.913 on the test images, with the stage shipped then; measured on validation before the dropping, the third
-/// look's alone gave 0.893, and a pixel kept where any look's mask was positive 0.889.
+/// 0.895 to 0.913 on the test images, with the stage shipped then; measured on validation
+/// before the dropping, the third look's alone gave 0.893, and a pixel kept where any look's
+/// mask was positive 0.889.
 pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
     let walks: Vec<MaskWalk<'_>> = masks.iter().map(|m| MaskWalk::new(m, width, height)).collect();
     let rows = walks.iter().fold((usize::MAX, 0), |(a, b), w| {
