@@ -52,7 +52,10 @@
 //! kept). Later that day the stage was retrained with keypoints read as pixel indices
 //! ([`instruments::keypoint_point`]): the fourth command with `--init` the model as it was at
 //! commit f72774e made the shipped stage in 22 min 14 s (kept epoch 80), the whole-image
-//! tensors again unchanged.
+//! tensors again unchanged. The third command with that code (807da29) then took 31 min 9 s:
+//! whole-image network 11.3 min for the same tensors as the 29 min 25 s run's (the machine a
+//! seventh slower), stage 19.7 min with the same losses epoch for epoch as the retraining
+//! (epoch 69 kept, validated on that machine's whole-image network).
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
