@@ -385,9 +385,23 @@ fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
     let mut sharpened = app::vision::load_predictor(None).unwrap();
     sharpened.options.stage_masks = false;
     let (_, samples) = load_dataset(&dir, staged.config.input_size).unwrap();
+    let fast_stage = perception::model::fast::FastInstrumentNet::new(stage);
     // Each true instrument's best box IoU either way, where the sharpened one finds it.
     let mut ious = (0.0, 0.0, 0usize);
     for sample in &samples {
+        // Sharpened masks or not, the instruments carry the stage's readings.
+        let first = sharpened.first_look(&sample.rgb, sample.image());
+        let boxes: Vec<[f64; 4]> = first.instruments.iter().map(|i| i.bbox).collect();
+        let readings = perception::model::instruments::read_instruments(&fast_stage, sample.image(), &boxes);
+        for inst in &sharpened.finish(sample.image(), first).instruments {
+            assert!(
+                readings
+                    .iter()
+                    .any(|r| r.keypoints == inst.keypoints && r.class == inst.class),
+                "image {}: an instrument without the stage's reading",
+                sample.image_id
+            );
+        }
         let a = staged.predict_input(&sample.rgb, sample.image());
         let b = sharpened.predict_input(&sample.rgb, sample.image());
         for inst in &a.instruments {

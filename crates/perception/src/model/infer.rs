@@ -307,18 +307,22 @@ impl Predictor {
         // and sharpened, joining took one into a true instrument's box). Without a mask head
         // instruments are sharpened.
         let start = Instant::now();
-        let mut stage_pixels: Vec<Option<InstrumentPixels>> = match &readings {
-            Some(readings) if self.options.stage_masks => readings
-                .par_iter()
-                .map(|r| instrument_pixels(&r.masks, image.width, image.height))
-                .collect(),
-            _ => Vec::new(),
-        };
         let masked_by_stage = |i: usize| {
             readings
                 .as_ref()
                 .is_some_and(|r| self.options.stage_masks && !r[i].masks.is_empty())
         };
+        // One entry per reading (`None` where the stage gives no mask), so that the readings
+        // below are taken whether or not its masks are.
+        let mut stage_pixels: Vec<Option<InstrumentPixels>> = (0..readings.as_ref().map_or(0, Vec::len))
+            .into_par_iter()
+            .map(|i| {
+                let masks = &readings.as_ref().expect("readings")[i].masks;
+                masked_by_stage(i)
+                    .then(|| instrument_pixels(masks, image.width, image.height))
+                    .flatten()
+            })
+            .collect();
         if let Some(sharpen) = &self.options.sharpen {
             let wanted = |i: usize| !masked_by_stage(i);
             sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);

@@ -93,9 +93,9 @@ pub struct InstrumentConfig {
     /// crops they were trained on.
     #[serde(default)]
     pub upright_looks: bool,
-    /// Whether it has a mask head: the instrument's pixels in the first look's crop, at half
-    /// its resolution ([`InstrumentOutput::mask_logits`]); model files written before it
-    /// lack the field and read as `false`.
+    /// Whether it has a mask head: the instrument's pixels in each look's crop, at half its
+    /// resolution ([`InstrumentOutput::mask_logits`]); model files written before it lack the
+    /// field and read as `false`.
     #[serde(default)]
     pub mask_head: bool,
 }
@@ -237,8 +237,8 @@ impl InstrumentNet {
     }
 
     /// [`Self::forward`] with the mask logits of only the first `masked` crops (training puts
-    /// those of the first look's kind first, the only ones inference masks, and saves the rest
-    /// of the mask head's cost: a quarter of a step's time with all 24 crops masked).
+    /// those of the first look's kind first, the only kind it masks, and saves the rest of the
+    /// mask head's cost: a quarter of a step's time with all 24 crops masked).
     pub fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
         let f1 = self.level1.forward(self.down1.forward(crops));
         let f2 = self.level2.forward(self.down2.forward(f1.clone()));
