@@ -10,6 +10,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use perception::coco::{Annotation, Category, CocoDataset, Image, Keypoint, Rle, Segmentation};
+use perception::model::jaw_tips_out_of_side_order;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -127,15 +128,9 @@ pub fn world_options(req: &DatasetRequest, k: usize) -> WorldOptions {
 /// tips (its tip and its bend) keep their physical names.
 fn named_by_side(instrument: &str, uv: &[[f64; 2]], visible: &[bool]) -> (Vec<[f64; 2]>, Vec<bool>) {
     let (mut uv, mut visible) = (uv.to_vec(), visible.to_vec());
-    if matches!(instrument, "LND" | "FBF") && uv.len() == 5 {
-        let (c, e) = (uv[2], uv[3]);
-        let d = [c[0] - e[0], c[1] - e[1]];
-        // Negative on the left of d in image coordinates (v down).
-        let side = |p: [f64; 2]| d[0] * (p[1] - c[1]) - d[1] * (p[0] - c[0]);
-        if side(uv[0]) > side(uv[1]) {
-            uv.swap(0, 1);
-            visible.swap(0, 1);
-        }
+    if matches!(instrument, "LND" | "FBF") && uv.len() == 5 && jaw_tips_out_of_side_order(&uv) {
+        uv.swap(0, 1);
+        visible.swap(0, 1);
     }
     (uv, visible)
 }

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
 use perception::coco::rle::bbox_iou;
 use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
-use perception::model::instruments::{CropAugment, InstrumentConfig};
+use perception::model::instruments::{keypoint_point, CropAugment, InstrumentConfig};
+use perception::model::jaw_tips_out_of_side_order;
 use perception::model::sample::load_dataset;
 use perception::model::train::{
     relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, StageValidation,
@@ -270,7 +271,7 @@ const FRESH_FRAMES: usize = 8;
 
 #[test]
 fn validating_the_stage_from_first_looks_gives_the_figures_of_validating_afresh() {
-    let dir = fresh_frames("stage-validation", 777_003);
+    let dir = fresh_frames("stage-validation", 777_003, FRESH_FRAMES);
     let device = perception::model::default_device();
     let (whole, info) = perception::model::shipped_model(&device).unwrap();
     let (gt, samples) = load_dataset(&dir, info.net.input_size).unwrap();
@@ -295,13 +296,13 @@ fn validating_the_stage_from_first_looks_gives_the_figures_of_validating_afresh(
     assert_eq!(figures[0], figures[2]);
 }
 
-/// A dataset of [`FRESH_FRAMES`] camera-sized frames of both scenes, from `seed` (far from the
-/// seeds the shipped model was trained and validated on), in a fresh `temp(name)` folder.
-fn fresh_frames(name: &str, seed: u64) -> PathBuf {
+/// A dataset of `count` camera-sized frames of both scenes, from `seed` (far from the seeds
+/// the shipped model was trained and validated on), in a fresh `temp(name)` folder.
+fn fresh_frames(name: &str, seed: u64, count: usize) -> PathBuf {
     let dir = temp(name);
     let request = DatasetRequest {
         scenes: SceneChoice::Both,
-        count: FRESH_FRAMES,
+        count,
         seed,
         width: 640,
         height: 512,
@@ -312,7 +313,7 @@ fn fresh_frames(name: &str, seed: u64) -> PathBuf {
 
 #[test]
 fn the_shipped_model_meets_its_floor_on_fresh_images() {
-    let dir = fresh_frames("shipped", 777_001);
+    let dir = fresh_frames("shipped", 777_001, FRESH_FRAMES);
     let predictor = app::vision::load_predictor(None).unwrap();
     let images: Vec<PathBuf> = (0..FRESH_FRAMES)
         .map(|k| dir.join(format!("images/{k:06}.png")))
@@ -340,8 +341,8 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
         assert!(*ap >= 0.8, "{name}: segm AP {ap:.3}");
     }
     assert!(bbox.stats[0].value >= 0.4, "box AP {:.3}", bbox.stats[0].value);
-    // The instrument stage: keypoints within a fraction of the instrument's size (median 2.8%
-    // on the validation set, 3.7% here; the whole-image network's votes alone were 56-75% off).
+    // The instrument stage: keypoints within a fraction of the instrument's size (median 2.6%
+    // on the validation set, 2.3% here; the whole-image network's votes alone were 56-75% off).
     let keypoint_error = relative_keypoint_error(&gt, &dt);
     eprintln!(
         "median keypoint error {:.1}% of the instrument's size",
@@ -377,7 +378,7 @@ fn add_best_box_ious(
 
 #[test]
 fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
-    let dir = fresh_frames("stage-masks", 779_001);
+    let dir = fresh_frames("stage-masks", 779_001, FRESH_FRAMES);
     let staged = app::vision::load_predictor(None).unwrap();
     assert!(staged.options.stage_masks, "on by default");
     let stage = staged.instrument_stage().expect("a stage");
@@ -392,12 +393,18 @@ fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
         // Sharpened masks or not, the instruments carry the stage's readings.
         let first = sharpened.first_look(&sample.rgb, sample.image());
         let boxes: Vec<[f64; 4]> = first.instruments.iter().map(|i| i.bbox).collect();
-        let readings = perception::model::instruments::read_instruments(&fast_stage, sample.image(), &boxes);
+        let readings = perception::model::instruments::read_instruments(
+            &fast_stage,
+            sample.image(),
+            &boxes,
+            sharpened.options.mirrored_looks,
+        );
         for inst in &sharpened.finish(sample.image(), first).instruments {
+            // (A forceps' jaw tips possibly renamed by side.)
+            let swapped = |k: &[perception::coco::Keypoint; 5]| [k[1], k[0], k[2], k[3], k[4]];
             assert!(
-                readings
-                    .iter()
-                    .any(|r| r.keypoints == inst.keypoints && r.class == inst.class),
+                readings.iter().any(|r| r.class == inst.class
+                    && (r.keypoints == inst.keypoints || swapped(&r.keypoints) == inst.keypoints)),
                 "image {}: an instrument without the stage's reading",
                 sample.image_id
             );
@@ -426,8 +433,117 @@ fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
 }
 
 #[test]
+fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them() {
+    // (Forty-eight frames: about one in three shows a forceps the stage reads.)
+    let dir = fresh_frames("jaw-names", 779_201, 6 * FRESH_FRAMES);
+    let named = app::vision::load_predictor(None).unwrap();
+    assert!(named.options.name_jaws_by_side, "on by default");
+    let mut as_read = app::vision::load_predictor(None).unwrap();
+    as_read.options.name_jaws_by_side = false;
+    let (_, samples) = load_dataset(&dir, named.config.input_size).unwrap();
+    let points = |i: &perception::model::InstrumentKeypoints| i.keypoints.each_ref().map(keypoint_point);
+    // Of the renamed forceps that match a true one, how many have their two tips closer to
+    // the truth's, and how many farther.
+    let (mut renamed, mut closer, mut farther) = (0, 0, 0);
+    for sample in &samples {
+        let first = named.first_look(&sample.rgb, sample.image());
+        let a = named.finish(sample.image(), first.clone());
+        let b = as_read.finish(sample.image(), first);
+        assert_eq!(a.instruments.len(), b.instruments.len());
+        for (x, y) in a.instruments.iter().zip(&b.instruments) {
+            let forceps = perception::model::jaws_are_named_by_side(x.class);
+            if forceps {
+                assert!(!jaw_tips_out_of_side_order(&points(x)), "image {}", sample.image_id);
+            }
+            if x.keypoints == y.keypoints {
+                continue;
+            }
+            let tips_swapped = x.keypoints[0] == y.keypoints[1] && x.keypoints[1] == y.keypoints[0];
+            assert!(
+                forceps && tips_swapped,
+                "image {}: only a forceps' tips are renamed",
+                sample.image_id
+            );
+            assert_eq!(x.keypoints[2..], y.keypoints[2..]);
+            renamed += 1;
+            let truth = sample.instruments.iter().find(|t| {
+                perception::model::jaws_are_named_by_side(t.class) && bbox_iou(&t.bbox, &x.bbox, false) >= 0.5
+            });
+            if let Some(t) = truth {
+                let error = |i: &perception::model::InstrumentKeypoints| -> f64 {
+                    (0..2)
+                        .filter(|&k| t.keypoints[k].v > 0.0)
+                        .map(|k| (i.keypoints[k].x - t.keypoints[k].x).hypot(i.keypoints[k].y - t.keypoints[k].y))
+                        .sum()
+                };
+                if error(x) < error(y) {
+                    closer += 1;
+                } else if error(x) > error(y) {
+                    farther += 1;
+                }
+            }
+        }
+    }
+    eprintln!("{renamed} forceps renamed: {closer} of them closer to a true one's tips, {farther} farther");
+    assert!(
+        renamed >= 1,
+        "the stage read every forceps the right way round: nothing to show"
+    );
+    assert!(closer > farther, "{closer} closer, {farther} farther");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_shipped_stages_mirrored_looks_place_the_keypoints_closer_to_the_truth() {
+    let dir = fresh_frames("mirrored-looks", 779_301, FRESH_FRAMES);
+    let both = app::vision::load_predictor(None).unwrap();
+    assert!(both.options.mirrored_looks, "on by default");
+    let mut plain = app::vision::load_predictor(None).unwrap();
+    plain.options.mirrored_looks = false;
+    let (_, samples) = load_dataset(&dir, both.config.input_size).unwrap();
+    // Each labelled keypoint's distance from the truth over the instrument's size, for the
+    // true instruments found (box IoU at least 0.5).
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    for sample in &samples {
+        let first = both.first_look(&sample.rgb, sample.image());
+        let a = both.finish(sample.image(), first.clone());
+        let b = plain.finish(sample.image(), first);
+        for t in &sample.instruments {
+            let found = |p: &perception::model::Prediction| {
+                p.instruments
+                    .iter()
+                    .find(|i| bbox_iou(&i.bbox, &t.bbox, false) >= 0.5)
+                    .map(|i| i.keypoints)
+            };
+            let (Some(x), Some(y)) = (found(&a), found(&b)) else {
+                continue;
+            };
+            let size = (t.mask.bits.iter().filter(|&&b| b).count().max(1) as f64).sqrt();
+            for k in (0..5).filter(|&k| t.keypoints[k].v > 0.0) {
+                let off =
+                    |p: &perception::coco::Keypoint| (p.x - t.keypoints[k].x).hypot(p.y - t.keypoints[k].y) / size;
+                with.push(off(&x[k]));
+                without.push(off(&y[k]));
+            }
+        }
+    }
+    // Keypoint by keypoint: a median over a few dozen keypoints moves by noise (with the
+    // stage shipped before this one, 1.28% of the size with the mirrored looks against 1.24%
+    // without on these frames, 1.82% against 2.33% on three times as many).
+    let closer = with.iter().zip(&without).filter(|(a, b)| a < b).count();
+    let farther = with.iter().zip(&without).filter(|(a, b)| a > b).count();
+    eprintln!(
+        "{} keypoints: {closer} closer to the truth with mirrored looks, {farther} farther",
+        with.len()
+    );
+    assert!(with.len() >= 20, "{} keypoints", with.len());
+    assert!(closer > farther, "{closer} closer, {farther} farther");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
-    let dir = fresh_frames("stage-drops", 779_101);
+    let dir = fresh_frames("stage-drops", 779_101, FRESH_FRAMES);
     let predictor = app::vision::load_predictor(None).unwrap();
     let mut sharpening = app::vision::load_predictor(None).unwrap();
     sharpening.options.stage_masks = false;
@@ -495,7 +611,7 @@ fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
 
 #[test]
 fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
-    let dir = fresh_frames("sharpen", 778_001);
+    let dir = fresh_frames("sharpen", 778_001, FRESH_FRAMES);
     // Sharpening alone: the stage's mask head, which replaces sharpened masks, left out.
     let mut sharp = app::vision::load_predictor(None).unwrap();
     assert!(sharp.options.sharpen.is_some(), "on by default");

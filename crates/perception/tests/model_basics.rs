@@ -6,13 +6,14 @@ use perception::coco::Keypoint;
 use perception::model::fast::FastInstrumentNet;
 use perception::model::infer::StageTimes;
 use perception::model::infer::{
-    box_holding_tips, decode, join_shaft_fragments, to_detections, InferOptions, ALTERNATIVE_CLASS_PROBABILITY,
+    box_holding_tips, decode, join_shaft_fragments, name_jaws_by_side, to_detections, InferOptions,
+    ALTERNATIVE_CLASS_PROBABILITY,
 };
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
 use perception::model::{
-    weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, TissueMasks, NEAR_PLANE, OFFSET_PLANE,
-    OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+    jaw_tips_out_of_side_order, weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, TissueMasks,
+    NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
 
@@ -244,8 +245,13 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     let image: Vec<u8> = (0..200 * 150 * 3).map(|i| (i * 13 % 251) as u8).collect();
     let view = RgbView::new(200, 150, &image).unwrap();
     let boxes = [[20.0, 30.0, 80.0, 40.0], [150.0, 100.0, 60.0, 60.0]];
-    let a = read_instruments(&FastInstrumentNet::new(net.instruments().unwrap()), view, &boxes);
-    let b = read_instruments(&FastInstrumentNet::new(loaded.instruments().unwrap()), view, &boxes);
+    let a = read_instruments(&FastInstrumentNet::new(net.instruments().unwrap()), view, &boxes, true);
+    let b = read_instruments(
+        &FastInstrumentNet::new(loaded.instruments().unwrap()),
+        view,
+        &boxes,
+        true,
+    );
     assert_eq!(a, b, "loaded weights read the same");
     assert_eq!(a.len(), 2);
     for r in &a {
@@ -535,4 +541,47 @@ fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
         box_holding_tips([50.0, 10.0, 100.0, 40.0], &inside, 640, 512),
         [50.0, 10.0, 100.0, 40.0]
     );
+}
+
+#[test]
+fn a_forceps_tips_are_named_by_their_side_of_the_shaft_and_a_hooks_are_not() {
+    // A wrist at (100, 100), the shaft's end 20 px behind it along each of four directions;
+    // the tip turned a quarter to the left of the shaft's direction is on its left.
+    let kp = |p: [f64; 2], v: f64| Keypoint { x: p[0], y: p[1], v };
+    for (dx, dy) in [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.6, -0.8)] {
+        let centre = [100.0, 100.0];
+        let edge = [centre[0] - 20.0 * dx, centre[1] - 20.0 * dy];
+        // Image y points down: the left of (dx, dy) is (dy, -dx).
+        let left = [centre[0] + 10.0 * dx + 4.0 * dy, centre[1] + 10.0 * dy - 4.0 * dx];
+        let right = [centre[0] + 10.0 * dx - 4.0 * dy, centre[1] + 10.0 * dy + 4.0 * dx];
+        assert!(!jaw_tips_out_of_side_order(&[left, right, centre, edge]));
+        assert!(jaw_tips_out_of_side_order(&[right, left, centre, edge]));
+        // Both on the shaft's line: the order stays.
+        let ahead = [centre[0] + 10.0 * dx, centre[1] + 10.0 * dy];
+        assert!(!jaw_tips_out_of_side_order(&[ahead, ahead, centre, edge]));
+
+        let mut forceps = instrument([80, 80, 40, 40], edge, [0.0, 0.0], 0.8);
+        forceps.class = 5;
+        forceps.name = "LND";
+        forceps.keypoints[0] = kp(right, 0.3);
+        forceps.keypoints[1] = kp(left, 0.9);
+        forceps.keypoints[2] = kp(centre, 0.7);
+        let as_read = forceps.keypoints;
+        name_jaws_by_side(&mut forceps);
+        // The tips swap with their confidences; nothing else moves.
+        assert_eq!(forceps.keypoints[0], as_read[1]);
+        assert_eq!(forceps.keypoints[1], as_read[0]);
+        assert_eq!(forceps.keypoints[2..], as_read[2..]);
+        name_jaws_by_side(&mut forceps);
+        assert_eq!(forceps.keypoints[0], as_read[1], "named once, named for good");
+        // A hook's tips are its tip and its bend, not sides: they keep their names.
+        let mut hook = InstrumentKeypoints {
+            class: 7,
+            name: "PCH",
+            keypoints: as_read,
+            ..forceps.clone()
+        };
+        name_jaws_by_side(&mut hook);
+        assert_eq!(hook.keypoints, as_read);
+    }
 }

@@ -896,7 +896,14 @@ impl<'a> MaskWalk<'a> {
 /// found. The tips and the wrist come from the third look, `Edge` and `Head` from the second;
 /// the class probabilities are the mean of the last two looks' (the second sees the wrist and
 /// shaft end, the third the jaws or hook in detail); with a mask head, every look's mask.
-pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f64; 4]]) -> Vec<InstrumentReading> {
+/// With `mirrored_looks` the second and third crops are read mirrored as well, and each
+/// keypoint they give is the mean of the two readings ([`merge_mirrored`]).
+pub fn read_instruments(
+    net: &FastInstrumentNet,
+    image: RgbView<'_>,
+    boxes: &[[f64; 4]],
+    mirrored_looks: bool,
+) -> Vec<InstrumentReading> {
     let size = net.crop_size();
     // Instruments are read in parallel (each look's layers are parallel too, but a 96x96 crop
     // has too few rows to keep two cores busy).
@@ -904,7 +911,7 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
         .par_iter()
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
-            let coarse = look(net, image, first, true);
+            let (coarse, _) = looks(net, image, first, true, false);
             let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| {
                 if net.upright_looks() {
                     shaft_turn(keypoints).unwrap_or(0.0)
@@ -913,9 +920,31 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
                 }
             };
             let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
-            let span = look(net, image, second, true);
+            let (mut span, mirrored) = looks(net, image, second, true, mirrored_looks);
+            if let Some(mirrored) = mirrored {
+                // `Edge` and `Head` (the second look's tips are read again below), before the
+                // third crop is turned by them.
+                merge_mirrored(
+                    &mut span.keypoints[TIP_KEYPOINTS..],
+                    &mirrored.keypoints[TIP_KEYPOINTS..],
+                );
+            }
             let third = Crop::around_tips(&span.keypoints, turn(&span.keypoints), size).unwrap_or(second);
-            let tips = look(net, image, third, true);
+            let (mut tips, mirrored) = looks(net, image, third, true, mirrored_looks);
+            if let Some(mut mirrored) = mirrored {
+                // The mirrored crop's left tip is the other side's; which of its two tips is
+                // which is taken from where they lie, as a forceps' are named by side and a
+                // hook's tip and bend can be read the wrong way round.
+                let [a, b] = [tips.keypoints[0], tips.keypoints[1]];
+                let [c, d] = [mirrored.keypoints[0], mirrored.keypoints[1]];
+                if distance(a, d) + distance(b, c) < distance(a, c) + distance(b, d) {
+                    mirrored.keypoints.swap(0, 1);
+                }
+                merge_mirrored(
+                    &mut tips.keypoints[..TIP_KEYPOINTS],
+                    &mirrored.keypoints[..TIP_KEYPOINTS],
+                );
+            }
             // The class: the last two looks' average (adding the first look's lowered box AP
             // on the validation images, 0.845 to 0.842).
             let probabilities: [f64; INSTRUMENT_CLASSES] =
@@ -940,6 +969,28 @@ pub fn read_instruments(net: &FastInstrumentNet, image: RgbView<'_>, boxes: &[[f
         .collect()
 }
 
+fn distance(a: Keypoint, b: Keypoint) -> f64 {
+    (a.x - b.x).hypot(a.y - b.y)
+}
+
+/// Moves each of `keypoints` to its mean with the same keypoint read from the mirrored crop,
+/// weighted by the two readings' confidences; the confidence stays the unmirrored reading's
+/// (which the instrument's score is made of). Why: the network was trained on mirrored crops
+/// as often as on the others, and its errors in the two are partly independent. On the
+/// validation images, with the stage shipped before (and jaw tips named by side), keypoint
+/// AP 0.368 -> 0.382 with the third look mirrored, 0.411 with the second too (test images
+/// 0.339 -> 0.356 / 0.365; box AP 0.918 -> 0.909 on validation, one LND at the image's edge
+/// no longer joined, and 0.917 unchanged on test).
+/// Tried for the third look (with the confidences averaged too): an unweighted mean 0.374,
+/// the mirrored forceps' tips named by side instead of matched by place 0.343.
+pub fn merge_mirrored(keypoints: &mut [Keypoint], mirrored: &[Keypoint]) {
+    for (k, m) in keypoints.iter_mut().zip(mirrored) {
+        let w = k.v / (k.v + m.v).max(f64::MIN_POSITIVE);
+        k.x = w * k.x + (1.0 - w) * m.x;
+        k.y = w * k.y + (1.0 - w) * m.y;
+    }
+}
+
 /// What one look at one crop says.
 struct Look {
     probabilities: [f64; INSTRUMENT_CLASSES],
@@ -947,14 +998,43 @@ struct Look {
     mask: Option<CropMask>,
 }
 
-/// Runs the instrument network on one crop of `image`: the spatial softmax of each keypoint's
-/// map, read at its peak, and the class (see [`read_maps`]).
-fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop, with_mask: bool) -> Look {
+/// Runs the instrument network on one crop of `image` ([`read_look`]) and, with `mirrored`,
+/// on the same crop mirrored, side by side (one crop on its own keeps the two cores only half
+/// busy); the crop is sampled once.
+fn looks(
+    net: &FastInstrumentNet,
+    image: RgbView<'_>,
+    crop: Crop,
+    with_mask: bool,
+    mirrored: bool,
+) -> (Look, Option<Look>) {
     let size = net.crop_size();
     let mut input = Vec::with_capacity(3 * size * size);
     crop_planes(&crop.sample(image, size, false), &mut input);
+    if !mirrored {
+        return (read_look(net, &input, crop, with_mask, false), None);
+    }
+    // What `Crop::sample` gives mirrored: each row reversed.
+    let flipped: Vec<f32> = input
+        .chunks_exact(size)
+        .flat_map(|row| row.iter().rev().copied())
+        .collect();
+    let (look, mirrored) = rayon::join(
+        || read_look(net, &input, crop, with_mask, false),
+        || read_look(net, &flipped, crop, false, true),
+    );
+    (look, Some(mirrored))
+}
+
+/// One look: the spatial softmax of each keypoint's map, read at its peak, and the class (see
+/// [`read_maps`]), from `input`, the planes of `crop` ([`crop_planes`]), `mirror`ed or not; a
+/// mirrored crop's keypoints are mapped back to the image (under the names the mirrored crop
+/// reads them by).
+fn read_look(net: &FastInstrumentNet, input: &[f32], crop: Crop, with_mask: bool, mirror: bool) -> Look {
+    debug_assert!(!(with_mask && mirror), "a mirrored look's mask is not mapped back");
+    let size = net.crop_size();
     let m = size / CELL_PX;
-    let maps = net.forward(&input, with_mask);
+    let maps = net.forward(input, with_mask);
     let (probabilities, logits) = read_maps(&maps, m * m);
     let class = softmax(&logits);
     let mut peaks: Vec<([f64; 2], f64)> = probabilities.iter().map(|map| local_peak(map, m)).collect();
@@ -968,6 +1048,8 @@ fn look(net: &FastInstrumentNet, image: RgbView<'_>, crop: Crop, with_mask: bool
         probabilities: std::array::from_fn(|c| class[c] as f64),
         keypoints: std::array::from_fn(|k| {
             let (p, mass) = peaks[k];
+            // Mirrored, crop point x shows what size - x shows unmirrored.
+            let p = if mirror { [size as f64 - p[0], p[1]] } else { p };
             point_keypoint(crop.to_image(p), mass.clamp(0.0, 1.0))
         }),
     }
@@ -1362,6 +1444,69 @@ mod tests {
         let fast = FastInstrumentNet::new(&net);
         assert!(!fast.has_mask_head());
         assert!(fast.forward(&vec![0.0; 3 * 96 * 96], true).mask.is_none());
+    }
+
+    #[test]
+    fn a_mirrored_look_reads_what_the_mirrored_image_shows() {
+        // A random network on a random image: the mirrored look at a crop places each keypoint
+        // where a plain look at the mirrored image's crop of the same pixels places it,
+        // mirrored back.
+        let device = Device::flex();
+        device.seed(11);
+        let config = InstrumentConfig {
+            channels: [4, 8, 8, 8],
+            crop_size: 32,
+            ..InstrumentConfig::default()
+        };
+        let net = FastInstrumentNet::new(&InstrumentNet::new(&config, &device));
+        let (w, h) = (120, 90);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.random::<u8>()).collect();
+        let flipped: Vec<u8> = (0..h)
+            .flat_map(|y| (0..w).rev().map(move |x| (y, x)))
+            .flat_map(|(y, x)| rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].to_vec())
+            .collect();
+        let image = RgbView::new(w, h, &rgb).unwrap();
+        let flipped_image = RgbView::new(w, h, &flipped).unwrap();
+        // Below and above one image pixel per crop pixel (one and two taps per pixel).
+        for scale in [0.7, 1.6] {
+            let crop = Crop {
+                origin: [20.25, 11.5],
+                scale,
+                angle: 0.0,
+            };
+            let across = Crop {
+                origin: [w as f64 - 20.25 - scale * 32.0, 11.5],
+                ..crop
+            };
+            let (plain, mirrored) = looks(&net, image, crop, false, true);
+            let mirrored = mirrored.expect("asked for");
+            let (other, none) = looks(&net, flipped_image, across, false, false);
+            assert!(none.is_none());
+            for k in 0..KEYPOINT_COUNT {
+                let (m, o) = (mirrored.keypoints[k], other.keypoints[k]);
+                // Keypoints are pixel indices: x mirrors to w - 1 - x.
+                assert!((m.x - (w as f64 - 1.0 - o.x)).abs() < 1e-4, "{k}: {m:?} vs {o:?}");
+                assert!(
+                    (m.y - o.y).abs() < 1e-4 && (m.v - o.v).abs() < 1e-4,
+                    "{k}: {m:?} vs {o:?}"
+                );
+            }
+            // The plain look beside it is the look alone.
+            let (alone, _) = looks(&net, image, crop, false, false);
+            assert_eq!(plain.keypoints, alone.keypoints);
+        }
+    }
+
+    #[test]
+    fn a_mirrored_reading_moves_a_keypoint_by_its_share_of_the_confidence() {
+        let kp = |x, y, v| Keypoint { x, y, v };
+        let mut keypoints = [kp(10.0, 20.0, 0.75), kp(0.0, 0.0, 0.0)];
+        merge_mirrored(&mut keypoints, &[kp(14.0, 16.0, 0.25), kp(8.0, 6.0, 0.0)]);
+        // Three quarters of the weight stays; the confidence is the unmirrored reading's.
+        assert_eq!(keypoints[0], kp(11.0, 19.0, 0.75));
+        // Neither reading sure of itself: the mirrored one's place.
+        assert_eq!(keypoints[1], kp(8.0, 6.0, 0.0));
     }
 
     #[test]

@@ -21,7 +21,9 @@
 //! same way ([`fast::FastInstrumentNet`]; burn's forward pass took about 5 ms per 96x96 crop,
 //! mostly per-operation overhead, the folded one 0.9 ms, and sampling a crop 0.2-0.9 ms, on
 //! 2026-12-17 after the kernel work described in [`fast`]; before it 1.8 and 0.3-1.3 ms); the
-//! stage takes 7.6-8.5 ms per frame in all (three looks at each instrument found). One
+//! stage took 7.6-8.5 ms per frame in all (three looks at each instrument found), and with
+//! the second and third looks also read mirrored, beside the plain ones, 6.8-6.9 ms against
+//! 5.7-6.5 on 2026-12-18 (`dissect bench vision`, alternating with the binary before). One
 //! training step of 24 crops takes about 0.25 s (0.17 s on 2026-12-18, with the `dissect`
 //! binary keeping freed memory: see its `keep_freed_memory`). Figures: `cargo run --release -p
 //! dissect-perception --example model_speed` and `dissect bench vision`.
@@ -55,7 +57,13 @@
 //! tensors again unchanged. The third command with that code (807da29) then took 31 min 9 s:
 //! whole-image network 11.3 min for the same tensors as the 29 min 25 s run's (the machine a
 //! seventh slower), stage 19.7 min with the same losses epoch for epoch as the retraining
-//! (epoch 69 kept, validated on that machine's whole-image network).
+//! (epoch 69 kept, validated on that machine's whole-image network). The stage was then
+//! retrained once more, for the rules validation runs (the forceps' tips named by side,
+//! mirrored looks: [`infer::InferOptions`]) and the stage kept by the validation score rather
+//! than its median keypoint error ([`train::train_instruments`]): the fourth command with
+//! `--init` the model of f72774e, run with builds sharing the cores, took 21 min 17 s and kept
+//! epoch 79 of 80; the losses are the same epoch for epoch as the run before, and the
+//! whole-image tensors again unchanged (65 of 65).
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
@@ -90,13 +98,14 @@
 //! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
 //! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
 //! eval`) are given in the README's results table: the tissues meet their targets; box AP is
-//! 0.917 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
-//! look's mask to 0.913, the stage retrained with keypoints as pixel indices to 0.917); the
-//! instrument stage places the keypoints a median 1.6% (wrist) to 4.5% (second jaw tip or the
-//! hook's bend) of the instrument's size off, keypoint AP 0.32 at OKS sigma 0.025 (the stage
-//! shipped before the mask head, 0.36 before keypoints were read as pixel indices,
-//! [`instruments::keypoint_point`]: retrained stages differ by that much), and still takes a
-//! fifth of the LND and a sixth of the FBF for a PCH. Keypoint AP at that sigma asks
+//! 0.921 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
+//! look's mask to 0.913, the stage retrained with keypoints as pixel indices to 0.917, the
+//! last retraining to 0.921); the instrument stage places the keypoints a median 1.5% (wrist)
+//! to 3.4% (second jaw tip or the hook's bend) of the instrument's size off, keypoint AP 0.37
+//! at OKS sigma 0.025 (0.32 before the forceps' tips were named by side and the looks read
+//! mirrored too; the stage shipped before the mask head, 0.36 before keypoints were read as
+//! pixel indices, [`instruments::keypoint_point`]: retrained stages differ by that much), and
+//! still takes a fifth of the LND and of the FBF for a PCH. Keypoint AP at that sigma asks
 //! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
 //! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
 //! stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint AP from
@@ -107,7 +116,8 @@
 //! on both).
 //!
 //! # Conventions
-//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`]). Keypoint
+//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
+//! [`jaw_tips_out_of_side_order`], by which the predictor renames the stage's readings). Keypoint
 //! confidences are the spatial probability within a cell of the keypoint (instrument stage) or
 //! the share of votes that agree (whole-image network alone); tissue scores are mean class
 //! probabilities, instrument scores the probability of being an instrument times that of the
@@ -170,6 +180,28 @@ pub fn is_instrument(class: usize) -> bool {
 /// swaps them. The hook's are different points (tip and bend) and keep their names.
 pub fn jaws_are_named_by_side(class: usize) -> bool {
     matches!(CLASS_NAMES.get(class), Some(&"LND") | Some(&"FBF"))
+}
+
+/// Whether an instrument's first two keypoints (`TipLeft`, `TipRight`; then `TipCenter`,
+/// `Edge`, as image points) are the wrong way round for names by side
+/// ([`jaws_are_named_by_side`]): `TipLeft` is the one on the left when looking from `Edge`
+/// towards `TipCenter` (image `y` pointing down; a tie keeps the order). The one definition
+/// the dataset writer and the predictor both use.
+///
+/// ```
+/// use perception::model::jaw_tips_out_of_side_order;
+/// // A shaft pointing down the image (Edge above TipCenter): its left is the image's right.
+/// let named = [[12.0, 20.0], [8.0, 20.0], [10.0, 15.0], [10.0, 5.0]];
+/// assert!(!jaw_tips_out_of_side_order(&named));
+/// let swapped = [named[1], named[0], named[2], named[3]];
+/// assert!(jaw_tips_out_of_side_order(&swapped));
+/// ```
+pub fn jaw_tips_out_of_side_order(points: &[[f64; 2]]) -> bool {
+    let [left, right, centre, edge] = [points[0], points[1], points[2], points[3]];
+    let d = [centre[0] - edge[0], centre[1] - edge[1]];
+    // Negative on the left of d (image y down).
+    let side = |p: [f64; 2]| d[0] * (p[1] - centre[1]) - d[1] * (p[0] - centre[0]);
+    side(left) > side(right)
 }
 
 /// The class index of a COCO category name, if the model knows it.

@@ -545,7 +545,8 @@ impl Default for InstrumentTrainOptions {
 
 /// Trains the instrument stage on the instrument crops of `train` and adds it to the model
 /// in `base` (whose whole-image network finds the instruments at validation), writing the
-/// epoch with the lowest median keypoint error to `out` (which may be `base`). The loss:
+/// epoch with the best validation score (as [`train`] keeps its epoch) to `out` (which may be
+/// `base`). The loss:
 /// cross-entropy of the class (times `class_weight`), cross-entropy of each labelled
 /// keypoint's spatial softmax against its target map, and half the `|dx| + |dy|` distance, in
 /// keypoint-map cells, of its soft-argmax position from it (keypoints count where labelled and
@@ -728,9 +729,12 @@ pub fn train_instruments(
         }
         whole.instruments = Some(net.valid().to_device(&plain));
         let validation = stage_validation.validate(&whole, &base_info.net, validation)?;
-        // The stage is kept by its keypoints' median error (what it is for; its APs stay near
-        // zero long after the keypoints have moved from a box's width off to a tenth of it).
-        let kept = -validation.keypoint_error > state.best_score;
+        // The stage is kept by the validation score (the mean of segm, box and keypoint AP),
+        // the figures it is for. Until 2026-12-18 it was kept by its keypoints' median error,
+        // chosen when its APs were still near zero; with mirrored looks that kept epoch 63 of
+        // 80 (validation box AP 0.901, keypoint AP 0.369) where the score keeps 79 (0.913,
+        // 0.405): a median over a few hundred keypoints moves by noise from epoch to epoch.
+        let kept = validation.score > state.best_score;
         let report = EpochReport {
             epoch: epoch + 1,
             class_loss: class_sum / steps_per_epoch as f64,
@@ -741,7 +745,7 @@ pub fn train_instruments(
             kept,
         };
         if kept {
-            state.best_score = -report.validation.keypoint_error;
+            state.best_score = report.validation.score;
             let info = ModelInfo::new(
                 base_info.net.clone(),
                 serde_json::json!({
