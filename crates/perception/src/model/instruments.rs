@@ -1451,14 +1451,8 @@ mod tests {
         // A random network on a random image: the mirrored look at a crop places each keypoint
         // where a plain look at the mirrored image's crop of the same pixels places it,
         // mirrored back.
-        let device = Device::flex();
-        device.seed(11);
-        let config = InstrumentConfig {
-            channels: [4, 8, 8, 8],
-            crop_size: 32,
-            ..InstrumentConfig::default()
-        };
-        let net = FastInstrumentNet::new(&InstrumentNet::new(&config, &device));
+        let (_, _, net) = tiny_stage(11);
+        let net = FastInstrumentNet::new(&net);
         let (w, h) = (120, 90);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.random::<u8>()).collect();
@@ -1509,16 +1503,22 @@ mod tests {
         assert_eq!(keypoints[1], kp(8.0, 6.0, 0.0));
     }
 
-    #[test]
-    fn masking_the_first_crops_of_a_batch_gives_their_masks_of_the_whole_batch() {
+    /// A small stage with a mask head on 32-pixel crops, its weights drawn from `seed`.
+    fn tiny_stage(seed: u64) -> (Device, InstrumentConfig, InstrumentNet) {
         let device = Device::flex();
-        device.seed(7);
+        device.seed(seed);
         let config = InstrumentConfig {
             channels: [4, 8, 8, 8],
             crop_size: 32,
             ..InstrumentConfig::default()
         };
         let net = InstrumentNet::new(&config, &device);
+        (device, config, net)
+    }
+
+    #[test]
+    fn masking_the_first_crops_of_a_batch_gives_their_masks_of_the_whole_batch() {
+        let (device, config, net) = tiny_stage(7);
         let crops = Tensor::<4>::random([3, 3, 32, 32], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let all: Vec<f32> = net
             .forward(crops.clone())

@@ -186,7 +186,7 @@ pub fn jaws_are_named_by_side(class: usize) -> bool {
 /// `Edge`, as image points) are the wrong way round for names by side
 /// ([`jaws_are_named_by_side`]): `TipLeft` is the one on the left when looking from `Edge`
 /// towards `TipCenter` (image `y` pointing down; a tie keeps the order). The one definition
-/// the dataset writer and the predictor both use.
+/// the dataset writer and the predictor both use. Panics with fewer than four points.
 ///
 /// ```
 /// use perception::model::jaw_tips_out_of_side_order;
