@@ -63,7 +63,11 @@
 //! than its median keypoint error ([`train::train_instruments`]): the fourth command with
 //! `--init` the model of f72774e, run with builds sharing the cores, took 21 min 17 s and kept
 //! epoch 79 of 80; the losses are the same epoch for epoch as the run before, and the
-//! whole-image tensors again unchanged (65 of 65).
+//! whole-image tensors again unchanged (65 of 65). The third command with that code (dee254e),
+//! nothing else running, took 32 min 1 s (whole-image network 10.4 min, stage 21.5 min, both
+//! with the same losses epoch for epoch as before; stage epoch 70 kept on that machine's
+//! whole-image network): over the 30-minute budget on a day the same stage epochs took a
+//! median 16.0 s against 14.3 s.
 //!
 //! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
 //! - The instrument stage, with the code that trained it (commit 329177e). It learns from
