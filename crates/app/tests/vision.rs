@@ -263,6 +263,22 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("instruments_state.json"), "{e}");
+    // A state written before the stage was kept by its validation score (its best score a
+    // negated keypoint error) is not resumed: its next epoch would always look better.
+    let state_path = dir.join("resumed.safetensors.train/instruments_state.json");
+    let mut state: serde_json::Value = serde_json::from_slice(&std::fs::read(&state_path).unwrap()).unwrap();
+    assert_eq!(state["kept_by"], "validation_score");
+    let state = state.as_object_mut().unwrap();
+    state.remove("kept_by");
+    state.insert("best_score".into(), (-0.02).into());
+    std::fs::write(&state_path, serde_json::to_vec(&state).unwrap()).unwrap();
+    let e = train_instruments(&samples, &set, &base, &options(60), &resumed, true, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("instruments_state.json") && e.contains("median error"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -150,7 +150,21 @@ struct State<O> {
     options: O,
     epochs_done: usize,
     best_score: f64,
+    /// What `best_score` measures. Absent in states written before 2026-12-18, when the
+    /// instrument stage kept its epoch by its negated median keypoint error, which no
+    /// validation score can be compared with (the whole-image network was always kept by
+    /// its score).
+    #[serde(default)]
+    kept_by: Option<KeptBy>,
     history: Vec<EpochReport>,
+}
+
+/// The figure a run keeps its best epoch by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum KeptBy {
+    /// [`Validation::score`].
+    ValidationScore,
 }
 
 /// A validation set: ground truth and its samples.
@@ -280,6 +294,7 @@ pub fn train(
             options: options.clone(),
             epochs_done: 0,
             best_score: f64::NEG_INFINITY,
+            kept_by: Some(KeptBy::ValidationScore),
             history: Vec::new(),
         };
         (net, AdamConfig::new().init(), state)
@@ -616,6 +631,14 @@ pub fn train_instruments(
                 state.options
             )));
         }
+        if state.kept_by != Some(KeptBy::ValidationScore) {
+            return Err(PerceptionError::Training(format!(
+                "{}: kept its best epoch by the keypoints' median error (best_score {}), as the stage was until 2026-12-18; \
+                 it is now kept by the validation score, which cannot be compared with it: train afresh, without resuming",
+                dir.join(INSTRUMENT_FILES.state).display(),
+                state.best_score
+            )));
+        }
         let mut net = {
             let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
             InstrumentNet::new(&options.net, &device)
@@ -633,6 +656,7 @@ pub fn train_instruments(
             options: options.clone(),
             epochs_done: 0,
             best_score: f64::NEG_INFINITY,
+            kept_by: Some(KeptBy::ValidationScore),
             history: Vec::new(),
         };
         (net, AdamConfig::new().init(), state)
