@@ -8,7 +8,8 @@ use perception::coco::{write_detections, CocoDataset, Detection};
 use perception::model::infer::{to_detections, StageTimes};
 use perception::model::sample::{load_dataset, read_rgb};
 use perception::model::train::{
-    train, train_instruments, EpochReport, InstrumentTrainOptions, TrainEvent, TrainOptions, ValidationSet,
+    stage_state_exists, train, train_instruments, EpochReport, InstrumentTrainOptions, TrainEvent, TrainOptions,
+    ValidationSet,
 };
 use perception::model::{weights, Prediction, Predictor, RgbView, CLASS_NAMES};
 use rand::seq::SliceRandom;
@@ -107,7 +108,10 @@ pub fn run_training(req: &TrainRequest) -> Result<TrainReports> {
             options.epochs, options.batch_size, options.seed
         );
         let mut on_event = progress("instruments epoch", options.epochs, "keypoint error", 1.0);
-        instruments = train_instruments(&samples, &set, &base, options, &req.out, req.resume, &mut on_event)?;
+        // After a whole-image network trained in this run, a stage interrupted before its first
+        // epoch ended has no state yet: it starts afresh.
+        let resume = req.resume && (req.options.epochs == 0 || stage_state_exists(&req.out));
+        instruments = train_instruments(&samples, &set, &base, options, &req.out, resume, &mut on_event)?;
     }
     Ok(TrainReports {
         whole_image,

@@ -806,6 +806,16 @@ fn vision_train_then_predict_through_files() {
     assert!(o.status.success(), "{}", stderr(&o));
     let again: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(again["instruments"].as_array().unwrap().len(), 2);
+    // A stage with no state yet (as if stopped in its first epoch) starts afresh on resume,
+    // on the whole-image network in the file (its provenance that network's alone), and
+    // writes the same file.
+    std::fs::remove_file(dir.join("model.safetensors.train/instruments_state.json")).unwrap();
+    let o = train(&["--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        std::fs::read(&model).unwrap() == bytes,
+        "the same model from a stage started afresh"
+    );
 
     // Fine-tuning from the model; a model of another shape is refused, naming the file.
     let tuned = dir.join("tuned.safetensors");

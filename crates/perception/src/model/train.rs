@@ -173,6 +173,11 @@ pub struct ValidationSet<'a> {
     pub samples: &'a [Sample],
 }
 
+/// Whether `out` has an instrument stage's state to resume.
+pub fn stage_state_exists(out: &Path) -> bool {
+    state_dir(out).join(INSTRUMENT_FILES.state).exists()
+}
+
 /// The folder holding the resumable state of a model written to `out`.
 pub fn state_dir(out: &Path) -> PathBuf {
     let mut name = out.file_name().map(|n| n.to_os_string()).unwrap_or_default();
@@ -605,7 +610,14 @@ pub fn train_instruments(
     }
     options.net.check().map_err(PerceptionError::Training)?;
     let plain = super::default_device();
-    let (mut whole, base_info) = weights::load(base, &plain)?;
+    let (mut whole, mut base_info) = weights::load(base, &plain)?;
+    // A model with a stage already (a resumed run's own file, or a stage retrained): the
+    // provenance of its whole-image network, not of both.
+    if whole.instruments.is_some() {
+        if let Some(w) = base_info.training.get("whole_image") {
+            base_info.training = w.clone();
+        }
+    }
     let device = plain.clone().autodiff();
     let dir = state_dir(out);
     let mut first_step_lock = None;
