@@ -119,6 +119,35 @@
 //! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
 //! on both).
 //!
+//! # Training time
+//! The third command, 1,600 images, 4 + 80 epochs, 2 cores (the README's results table gives
+//! the latest figure; the target is 30 minutes):
+//! - 2026-12-15: 28 min 42 s (whole-image network 9.5 min, stage 19).
+//! - 2026-12-17: 42 min with builds sharing the cores for part of it (13.5 + 28.5), on a day
+//!   `dissect bench render` ran at 45 ms instead of 23-25; later that day, nothing else
+//!   running and the faster inference kernels (validation runs every epoch), 33 min 12 s
+//!   (10.8 + 22.3). The stage alone (the fourth command) took 26 min that day.
+//! - 2026-12-18: 25 min 55 s (9.9 + 16.0) with the stage validated from the whole-image
+//!   network's looks taken once and freed memory kept by the process (a few builds at low
+//!   priority sharing the cores); with the stage's mask head 29 min 25 s (9.8 + 19.4); with
+//!   keypoints read as pixel indices 31 min 9 s (11.3 + 19.7: the same whole-image tensors
+//!   as the 29 min 25 s run, the machine a seventh slower); with the final code of that day
+//!   (dee254e) 32 min 1 s (10.4 + 21.5; median stage epoch 16.0 s against 14.3 s in the
+//!   31 min 9 s run, the fastest 12.8 s against 12.6: the machine's pace, the mirrored looks
+//!   in each validation about 0.2 s). The same work took 29 min 25 s to 32 min 1 s that day.
+//!
+//! Tried and not kept, both giving the same bytes:
+//! - Each batch's augmentation in a helper thread while the step before runs (both
+//!   networks): 13.5 s against 13.4 s per stage epoch over ten epochs each, alternating.
+//! - Both networks at once, in two threads (the stage learns from ground-truth crops, so only
+//!   its validation needs the whole-image network; its epochs waited for it, their weights
+//!   kept, and were validated in order afterwards: the same file, same kept epoch 70): 31 min
+//!   38 s against 32 min 1 s one after the other (2026-12-18, nothing else running, 3.3 GB
+//!   resident). Alone each training keeps two cores busy about 1.45 of 2, yet beside each
+//!   other the whole-image epochs took 239-272 s instead of about 156 and the stage's about
+//!   twice as long: the two compete for memory bandwidth and caches more than they fill idle
+//!   cores.
+//!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
 //! [`jaw_tips_out_of_side_order`], by which the predictor renames the stage's readings). Keypoint
