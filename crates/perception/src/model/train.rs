@@ -612,9 +612,10 @@ pub fn train_instruments(
     let plain = super::default_device();
     let (mut whole, mut base_info) = weights::load(base, &plain)?;
     // A model with a stage already (a resumed run's own file, or a stage retrained): the
-    // provenance of its whole-image network, not of both.
+    // provenance of its whole-image network, not of both (models written before 2026-12-18
+    // nest each earlier stage's in it).
     if whole.instruments.is_some() {
-        if let Some(w) = base_info.training.get("whole_image") {
+        while let Some(w) = base_info.training.get("whole_image") {
             base_info.training = w.clone();
         }
     }
