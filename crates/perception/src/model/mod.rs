@@ -119,6 +119,66 @@
 //! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
 //! on both).
 //!
+//! # How the README's perception figures came to be
+//! The README gives the current figures; these are its rows as they stood on 2026-12-18,
+//! with how each rule, retraining and kernel change moved them (the same data and commands).
+//!
+//! - Accuracy (200 test images, seed 3000): tissue segm AP: pig_liver 0.997, pig_gallbladder 0.984,
+//!   chicken_meat 0.932, chicken_skin 0.928 (met); box AP 0.921 overall (met; tissues 0.96-0.98,
+//!   PCH 0.88, LND 0.83, FBF 0.84: 8 of 37 LND and 7 of 32 FBF found still classed as PCH, and
+//!   hidden tips leave the class to chance; with every instrument found given its true class it
+//!   would be 0.945); instrument segm AP LND 0.79, FBF 0.81, PCH 0.86. Since 2026-12-18 the
+//!   instrument stage's mask head gives the instruments' masks and boxes (box AP 0.865 -> 0.895,
+//!   instrument segm AP 0.63-0.70 -> 0.77-0.83); later that day each pixel comes from the finest of
+//!   the three looks' masks that holds it, and a blob none of them finds an instrument in is
+//!   dropped (box AP 0.895 -> 0.913, instrument segm AP LND 0.78, FBF 0.80, PCH 0.85; validation
+//!   0.892 -> 0.899), the stage retrained with that code (keypoints as pixel indices, below) took
+//!   box AP to 0.917 (validation 0.918), and the stage retrained for the rules below to 0.921
+//!   (validation 0.913); before that, sharpening the first network's masks at full resolution had
+//!   taken box AP from 0.78 to 0.84, and stray tissue dropped twice over, sharpening by each
+//!   tissue's own colour and joining the jaws cut off at the wrist from 0.84 to 0.86. Keypoint AP
+//!   0.37 (PCH 0.47, LND 0.31, FBF 0.33; validation 0.40) at OKS sigma 0.025, with median keypoint
+//!   errors of 1.5% (TipCenter), 2.3% (TipLeft), 2.4% (Edge, Head), 3.4% (TipRight) of the
+//!   instrument's size; at sigma 0.05 keypoint AP is 0.55, at 0.1 0.69 (PCH 0.81). On 2026-12-18
+//!   the forceps' jaw tips the stage reads were renamed by side by the rule that names them in the
+//!   datasets (it had a quarter of the LND's the wrong way round; keypoint AP 0.321 -> 0.339,
+//!   validation 0.338 -> 0.368), the second and third crops read mirrored as well, each keypoint
+//!   the confidence-weighted mean of both readings (-> 0.365, validation 0.411; about 1 ms more per
+//!   frame), and the stage, retrained with these rules and kept by its validation score instead of
+//!   its median keypoint error, scores 0.369. Keypoints are pixel indices, as COCO and the renderer
+//!   have them (the centre of pixel k at k): the stage had put them where crops put a pixel's
+//!   centre, half a pixel right and down, and keeping the two apart took keypoint AP from 0.305 to
+//!   0.320 with the stage trained before; the stage retrained with it scores 0.321 (validation
+//!   0.338 against 0.325), 0.52 / 0.67 at sigma 0.05 / 0.1 (0.55 / 0.71 before). The stage shipped
+//!   before the mask head scored 0.36 (moving apart two jaw tips read at one place took it from
+//!   0.34); retrained stages differ by that much run to run (one with a mask head that cannot touch
+//!   the shared layers scored 0.29). Upright second and third looks took keypoint AP from 0.24. At
+//!   sigma 0.025 even the ground truth plus 0.5 px of noise per axis scores only 0.94 (PCH 0.92),
+//!   and plus 1 px 0.80 (`cargo run --release -p dissect-perception --example oks_ceiling --
+//!   GT.json`)
+//! - Inference (`dissect bench vision`, 640x512): 23.0-26.6 ms median, p90 25.9-28.8 (resize
+//!   1.6-1.7, network 5.9-7.8, decoding with the masks' sharpening 6.1-7.6, instrument stage
+//!   7.6-8.5 ms: three looks per instrument found); five runs alternating with the binary from
+//!   before the kernel work of 2026-12-17 (wider AVX2 tiles, stride-2 loads without gathers, SSE
+//!   for narrow rows, crops sampled on both cores), which took 30.4-36.5 ms (network 9.2-11.7,
+//!   instrument stage 11.3-13.8), on a day `dissect bench render` took 34-37 ms instead of 23-25.
+//!   On 2026-12-18, seven runs alternating with that binary: 21.4-27.6 ms median (decoding 7.8-9.0
+//!   ms: the stray check repeats, and sharpening compares with each tissue's colour) against
+//!   20.9-25.4 (decoding 7.0-8.3); p90 up to 32.7 and 33.9 in the noisiest run of each. Later that
+//!   day, with the stage's mask head (its first look gives the instruments' pixels, and only
+//!   instruments it gives none are sharpened), three runs alternating with the binary and model of
+//!   2026-12-17: 19.9-23.0 ms median (decoding 6.8-7.6, instrument stage 5.3-7.0) against
+//!   21.1-24.1, p90 up to 26.8 against 29.0. With all three looks masked (two more mask-head
+//!   passes; the pixels walked row by row on both cores, the sign of four agreeing cell corners
+//!   taken without interpolating), five runs alternating with that binary: 21.4-27.6 ms median
+//!   (decoding 7.0-9.0, instrument stage 6.0-7.8) against 21.1-23.0 (decoding 7.1-7.6, instrument
+//!   stage 5.4-6.5), p90 up to 32.7 against 30.1 in the noisiest run of each; with the stage
+//!   retrained that day, three more: 22.0-28.3 ms against 21.0-27.3 (the slowest pair in a slow
+//!   stretch of the machine, network 7.4 against 7.5). Later that day, with the second and third
+//!   looks read mirrored as well (each beside its plain look on the other core, the crop sampled
+//!   once), four runs alternating with the binary before: 20.3-25.3 ms median (instrument stage
+//!   6.8-8.1) against 19.5-24.3 (5.7-6.5), p90 up to 31.5 against 26.9
+//!
 //! # Training time
 //! The third command, 1,600 images, 4 + 80 epochs, 2 cores (the README's results table gives
 //! the latest figure; the target is 30 minutes):
