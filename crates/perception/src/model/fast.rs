@@ -26,7 +26,7 @@ use super::net::{ConvBnRelu, Net};
 
 /// A feature map with a one-pixel zero border (see the module docs for the layout).
 #[derive(Clone, Debug)]
-struct Map {
+pub(crate) struct Map {
     c: usize,
     h: usize,
     w: usize,
@@ -34,7 +34,7 @@ struct Map {
 }
 
 impl Map {
-    fn zeros(c: usize, h: usize, w: usize) -> Self {
+    pub(crate) fn zeros(c: usize, h: usize, w: usize) -> Self {
         Self {
             c,
             h,
@@ -44,7 +44,7 @@ impl Map {
     }
 
     /// A map of `c` planes of `h x w` values, plane after plane.
-    fn from_planes(planes: &[f32], c: usize, h: usize, w: usize) -> Self {
+    pub(crate) fn from_planes(planes: &[f32], c: usize, h: usize, w: usize) -> Self {
         let mut x = Self::zeros(c, h, w);
         for ch in 0..c {
             for y in 0..h {
@@ -56,7 +56,7 @@ impl Map {
     }
 
     /// Its values as planes (the inverse of [`Map::from_planes`]).
-    fn planes(&self) -> Vec<f32> {
+    pub(crate) fn planes(&self) -> Vec<f32> {
         let (h, w) = (self.h, self.w);
         let mut out = vec![0f32; self.c * h * w];
         for c in 0..self.c {
@@ -82,7 +82,7 @@ impl Map {
 
     /// The padded row `py` (0 = top border) of channel `c`.
     #[inline(always)]
-    fn row(&self, py: usize, c: usize) -> &[f32] {
+    pub(crate) fn row(&self, py: usize, c: usize) -> &[f32] {
         let start = (py * self.c + c) * (self.w + 2);
         &self.data[start..start + self.w + 2]
     }
@@ -98,7 +98,7 @@ const SSE_TX: usize = 4;
 
 /// A convolution with its batch norm folded in.
 #[derive(Clone, Debug)]
-struct Conv {
+pub(crate) struct Conv {
     cin: usize,
     cout: usize,
     /// 1 or 3.
@@ -147,6 +147,39 @@ impl Conv {
             relu: true,
             weight: w,
             bias,
+            blocked: Vec::new(),
+        }
+        .with_blocked_weights()
+    }
+
+    /// A 3x3 convolution with padding 1 and neither bias nor ReLU (`weight`: `[cout][cin][3][3]`),
+    /// as training's forward and backward passes need ([`super::conv3x3`]).
+    pub(crate) fn plain3x3(weight: Vec<f32>, cout: usize, cin: usize, stride: usize) -> Self {
+        debug_assert_eq!(weight.len(), cout * cin * 9);
+        Self {
+            cin,
+            cout,
+            k: 3,
+            stride,
+            relu: false,
+            weight,
+            bias: vec![0.0; cout],
+            blocked: Vec::new(),
+        }
+        .with_blocked_weights()
+    }
+
+    /// A 1x1 convolution with neither bias nor ReLU (`weight`: `[cout][cin]`).
+    pub(crate) fn plain1x1(weight: Vec<f32>, cout: usize, cin: usize) -> Self {
+        debug_assert_eq!(weight.len(), cout * cin);
+        Self {
+            cin,
+            cout,
+            k: 1,
+            stride: 1,
+            relu: false,
+            weight,
+            bias: vec![0.0; cout],
             blocked: Vec::new(),
         }
         .with_blocked_weights()
@@ -209,7 +242,7 @@ impl Conv {
     }
 
     /// Applies the convolution (3x3 with padding 1, or 1x1) to `input`.
-    fn apply(&self, input: &Map) -> Map {
+    pub(crate) fn apply(&self, input: &Map) -> Map {
         debug_assert_eq!(input.c, self.cin);
         let (h, w) = (input.h / self.stride, input.w / self.stride);
         let mut out = Map::zeros(self.cout, h, w);
@@ -546,7 +579,7 @@ impl RowKernel {
 
 /// Whether the CPU has what the vector kernel is compiled for.
 #[cfg(target_arch = "x86_64")]
-fn avx2_available() -> bool {
+pub(crate) fn avx2_available() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 

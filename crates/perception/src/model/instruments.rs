@@ -57,7 +57,7 @@ use serde::{Deserialize, Serialize};
 
 use super::augment::{bilinear_rgb, colour_matrix, mul3};
 use super::fast::{FastInstrumentNet, InstrumentMaps};
-use super::net::{pointwise, upsample2, ConvBnRelu};
+use super::net::{apply_pointwise, pointwise, upsample2, ConvBnRelu};
 use super::sample::{InstanceMask, Sample};
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
 use crate::coco::Keypoint;
@@ -245,12 +245,10 @@ impl InstrumentNet {
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
         let f4 = self.level4.forward(self.down4.forward(f3.clone()));
         let [b, _, _, _] = f4.dims();
-        let global = self
-            .class_global
-            .forward(f4.clone().mean_dim(3).mean_dim(2))
-            .reshape([b, INSTRUMENT_CLASSES]);
-        let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
-        let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
+        let global =
+            apply_pointwise(&self.class_global, f4.clone().mean_dim(3).mean_dim(2)).reshape([b, INSTRUMENT_CLASSES]);
+        let u3 = self.up3.forward(upsample2(apply_pointwise(&self.project4, f4)) + f3);
+        let u2 = self.up2.forward(upsample2(apply_pointwise(&self.project3, u3)) + f2);
         let mask_logits = self.mask.as_ref().filter(|_| masked > 0).map(|head| {
             let n = masked.min(b);
             // A slice of the batch (`select` of the same rows cost as much as all of them).
@@ -259,11 +257,11 @@ impl InstrumentNet {
             } else {
                 (u2.clone().narrow(0, 0, n), f1.narrow(0, 0, n))
             };
-            let u1 = head.up1.forward(upsample2(head.project2.forward(u2)) + f1);
+            let u1 = head.up1.forward(upsample2(apply_pointwise(&head.project2, u2)) + f1);
             let [_, _, mh, mw] = u1.dims();
-            head.logits.forward(u1).reshape([n, mh * mw])
+            apply_pointwise(&head.logits, u1).reshape([n, mh * mw])
         });
-        let maps = self.keypoints.forward(u2.clone());
+        let maps = apply_pointwise(&self.keypoints, u2.clone());
         let [_, k, h, w] = maps.dims();
         let log_probabilities = log_softmax(maps.reshape([b, k, h * w]), 2);
         let probabilities = log_probabilities.clone().exp();
@@ -276,7 +274,7 @@ impl InstrumentNet {
         // crops and `class_weight` 3, the class loss fell to 0.68 in 40 epochs of 1,600 images,
         // against 0.80 in 60 of 800 without them).
         let end_effector = probabilities.clone().narrow(1, 0, TIP_KEYPOINTS).mean_dim(1).detach();
-        let class_map = self.class.forward(u2).reshape([b, INSTRUMENT_CLASSES, h * w]);
+        let class_map = apply_pointwise(&self.class, u2).reshape([b, INSTRUMENT_CLASSES, h * w]);
         let class_logits = (class_map * end_effector.expand([b, INSTRUMENT_CLASSES, h * w]))
             .sum_dim(2)
             .reshape([b, INSTRUMENT_CLASSES])

@@ -12,9 +12,12 @@
 //!
 //! # Backend
 //! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
-//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models). Measured
-//! here on this network (2 cores, while another job shared them): one training step of 8
-//! images at 320x256 takes about 1 s, and burn's forward pass of one image 35-100 ms, too slow
+//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models), with
+//! the 3x3 convolutions on kernels of our own ([`conv3x3`]) and the 1x1 ones as matrix
+//! products ([`net::apply_pointwise`]): burn's convolutions, forward and backward, took most
+//! of a training step. One training step of 8 images at 320x256 took 435-621 ms with them
+//! against 783-927 ms with burn's (2026-12-18, `--example model_speed`; about 1 s on
+//! 2026-12-15 with another job sharing the cores). Burn's forward pass of one image took 35-100 ms, too slow
 //! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
 //! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
 //! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs the
@@ -36,6 +39,27 @@
 //! ```text
 //! dissect sim dataset --scene both --count 1600 --seed 1000 --out train
 //! dissect sim dataset --scene both --count 100 --seed 2000 --out val
+//! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 100 --seed 1
+//! ```
+//!
+//! The third command made the shipped model, both networks, on 2026-12-18 (commit after
+//! 1fffff6, the first whose training convolutions are [`conv3x3`]'s and whose 1x1 ones are
+//! matrix products): 21 min 47 s on 2 cores with nothing else running (whole-image network 5.7
+//! min, 4 epochs, epoch 4 kept; stage 15.9 min, 100 epochs of 9.0-10.9 s, epoch 98 kept, its
+//! validation score 0.749: segm 0.912, box 0.923, keypoint AP 0.412). The stage has 100 epochs
+//! where it had 80 because the faster convolutions left the time for them within the
+//! 30-minute budget, and more epochs had helped before (64 instead of 80 had lowered test box
+//! AP from 0.921 to 0.874 and keypoint AP from 0.369 to 0.305). The same command with 80 stage
+//! epochs took 18 min 33 s (epoch 78 kept, validation score 0.743: box 0.915, keypoint AP
+//! 0.400) and scored lower on the test images (box AP 0.893, keypoint AP 0.346, tissues the
+//! same within 0.01); both runs were checked on them, and the 100-epoch one ships. Its test
+//! figures are the README's.
+//!
+//! How the models shipped before were made (the commands above, up to commit 1fffff6, with
+//! burn's convolutions; the fourth command retrained the stage alone on a model's whole-image
+//! network):
+//!
+//! ```text
 //! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 80 --seed 1
 //! dissect vision train --data train --val val --out upright.safetensors --init default.safetensors --epochs 0 --instrument-epochs 80 --seed 1
 //! ```
@@ -43,7 +67,7 @@
 //! The third command made the whole-image network (4 epochs, 9.5 minutes on 2 cores, on
 //! 2026-12-15; epoch 3 kept) and an instrument stage with unturned looks; the fourth trains the
 //! stage with upright looks afresh on that network (80 epochs, 26 minutes on 2026-12-17), and
-//! `upright.safetensors` is what ships. Since 2026-12-18 the stage has a mask head
+//! `upright.safetensors` was what shipped. Since 2026-12-18 the stage has a mask head
 //! ([`instruments::InstrumentConfig::mask_head`]): the fourth command with
 //! `--init crates/perception/models/default.safetensors` as it was that day (commit 037df1a)
 //! made the shipped stage in 23 min (kept epoch 67), on a day this machine ran the unchanged
@@ -99,10 +123,10 @@
 //! model; on the test images (epoch 4) 0.82 and 0.31 against 0.84 and 0.34. So the shipped
 //! network stays.
 //!
-//! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
-//! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
-//! eval`) are given in the README's results table: the tissues meet their targets; box AP is
-//! 0.921 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
+//! The scores of the model shipped up to 1fffff6 on 200 images rendered from seeds never used
+//! for training (`dissect sim dataset --scene both --count 200 --seed 3000`, then `dissect
+//! vision predict` and `dissect vision eval`; the README's results table gives the current
+//! model's): the tissues met their targets; box AP was 0.921 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
 //! look's mask to 0.913, the stage retrained with keypoints as pixel indices to 0.917, the
 //! last retraining to 0.921); the instrument stage places the keypoints a median 1.5% (wrist)
 //! to 3.4% (second jaw tip or the hook's bend) of the instrument's size off, keypoint AP 0.37
@@ -120,7 +144,8 @@
 //! on both).
 //!
 //! # How the README's perception figures came to be
-//! The README gives the current figures; these are its rows as they stood on 2026-12-18,
+//! The README gives the current figures; these are its rows as they stood on 2026-12-18 before
+//! the model was trained again with [`conv3x3`],
 //! with how each rule, retraining and kernel change moved them (the same data and commands).
 //!
 //! - Accuracy (200 test images, seed 3000): tissue segm AP: pig_liver 0.997, pig_gallbladder 0.984,
@@ -195,6 +220,12 @@
 //!   (dee254e) 32 min 1 s (10.4 + 21.5; median stage epoch 16.0 s against 14.3 s in the
 //!   31 min 9 s run, the fastest 12.8 s against 12.6: the machine's pace, the mirrored looks
 //!   in each validation about 0.2 s). The same work took 29 min 25 s to 32 min 1 s that day.
+//! - 2026-12-18, later: with the training convolutions on [`conv3x3`]'s kernels and the 1x1
+//!   ones as matrix products, 18 min 33 s (5.7 + 12.7; whole-image epochs 82-90 s against
+//!   about 156, stage epochs 8.9-10.9 s against 12-16), nothing else running. A profile before
+//!   the change had burn's convolutions, forward and backward, taking most of both trainings;
+//!   beside the same stage epochs of the binary before, run one after the other, 10 s against
+//!   13 s. With the stage's 100 epochs that now ship, 21 min 47 s (5.7 + 15.9).
 //!
 //! Tried and not kept, both giving the same bytes:
 //! - Each batch's augmentation in a helper thread while the step before runs (both
@@ -217,6 +248,7 @@
 //! class.
 
 pub mod augment;
+pub mod conv3x3;
 pub mod fast;
 pub mod infer;
 pub mod instruments;

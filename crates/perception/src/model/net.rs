@@ -79,14 +79,34 @@ impl ConvBnRelu {
         }
     }
 
+    /// With [`super::conv3x3`]'s kernels for the convolution (the weights stay burn's
+    /// `Conv2d`, so model files and the inference path are those of burn's convolution).
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.norm.forward(self.conv.forward(x)))
+        let y = super::conv3x3::conv3x3(x, self.conv.weight.val(), self.conv.stride[0]);
+        relu(self.norm.forward(y))
     }
 }
 
 /// 1x1 convolution (channel projection).
 pub(crate) fn pointwise(channels_in: usize, channels_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([channels_in, channels_out], [1, 1]).init(device)
+}
+
+/// A 1x1 convolution made by [`pointwise`] applied to `x`, as a matrix product over each
+/// image's pixels. Why: burn's convolution computes even a 1x1 one's weight gradient as a
+/// convolution over every pixel of the batch; as a product, one whole-image training step
+/// took 435-621 ms against 525-690 (`--example model_speed`, 2026-12-18, with
+/// [`super::conv3x3`] for the 3x3 ones in both).
+pub(crate) fn apply_pointwise(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [b, ci, h, w] = x.dims();
+    let weight = conv.weight.val();
+    let co = weight.dims()[0];
+    let y = weight.reshape([1, co, ci]).matmul(x.reshape([b, ci, h * w]));
+    let y = match &conv.bias {
+        Some(bias) => y + bias.val().reshape([1, co, 1]),
+        None => y,
+    };
+    y.reshape([b, co, h, w])
 }
 
 /// Nearest-neighbour upsampling by two.
@@ -167,11 +187,35 @@ impl Net {
         // Scene context: the image's mean deepest features, projected and added everywhere
         // (a white gallbladder and chicken skin look alike; the tissue next to them does not).
         let dims = f4.dims();
-        let context = relu(self.context.forward(f4.clone().mean_dim(2).mean_dim(3)));
+        let context = relu(apply_pointwise(&self.context, f4.clone().mean_dim(2).mean_dim(3)));
         let f4 = f4 + context.expand(dims);
-        let u3 = self.up3.forward(upsample2(self.project4.forward(f4)) + f3);
-        let u2 = self.up2.forward(upsample2(self.project3.forward(u3)) + f2);
-        let u1 = self.up1.forward(upsample2(self.project2.forward(u2)) + f1);
-        self.head.forward(u1)
+        let u3 = self.up3.forward(upsample2(apply_pointwise(&self.project4, f4)) + f3);
+        let u2 = self.up2.forward(upsample2(apply_pointwise(&self.project3, u3)) + f2);
+        let u1 = self.up1.forward(upsample2(apply_pointwise(&self.project2, u2)) + f1);
+        apply_pointwise(&self.head, u1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pointwise_product_is_burns_1x1_convolution() {
+        let device = super::super::default_device();
+        let conv = pointwise(5, 3, &device);
+        let values: Vec<f32> = (0..2 * 5 * 4 * 6)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let x = Tensor::<4>::from_data(TensorData::new(values, [2, 5, 4, 6]), &device);
+        let ours = apply_pointwise(&conv, x.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let burns = conv.forward(x).into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(ours.len(), burns.len());
+        for (a, b) in ours.iter().zip(&burns) {
+            assert!((a - b).abs() < 1e-5, "{a} against burn's {b}");
+        }
     }
 }

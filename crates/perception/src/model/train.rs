@@ -14,7 +14,9 @@
 //! shipped model's command (4 epochs on 1,600 images), hours apart and sharing the cores with
 //! builds, gave the same losses and weights to the last bit; the tests hold tiny runs and
 //! resumed runs to byte-equal files. The same build on another CPU may round differently (burn
-//! picks its SIMD kernels by instruction set at run time), and burn sums a tensor of 4M or more
+//! picks its SIMD kernels by instruction set at run time, and so do the training convolutions
+//! of [`super::conv3x3`], which sum each weight's gradient in one fixed order whatever the
+//! number of threads), and burn sums a tensor of 4M or more
 //! elements in parallel chunks, whose order could vary: at the default batch of 8 no tensor
 //! these losses sum is that large (the largest, the offset error's, has 1.6M elements; from a
 //! batch of 21 it would be). Validation runs the inference decoding ([`super::infer`]), so a
