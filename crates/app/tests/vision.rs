@@ -450,17 +450,23 @@ fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
 
 #[test]
 fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them() {
-    // (Forty-eight frames: about one in three shows a forceps the stage reads.)
-    let dir = fresh_frames("jaw-names", 779_201, 6 * FRESH_FRAMES);
+    // (96 frames: about one in three shows a forceps the stage reads, and the stage shipped on
+    // 2026-12-18 reads most of them the right way round: 48 frames gave one renamed forceps
+    // that matched a true one.)
+    let dir = fresh_frames("jaw-names", 779_201, 12 * FRESH_FRAMES);
     let named = app::vision::load_predictor(None).unwrap();
     assert!(named.options.name_jaws_by_side, "on by default");
     let mut as_read = app::vision::load_predictor(None).unwrap();
     as_read.options.name_jaws_by_side = false;
     let (_, samples) = load_dataset(&dir, named.config.input_size).unwrap();
     let points = |i: &perception::model::InstrumentKeypoints| i.keypoints.each_ref().map(keypoint_point);
-    // Of the renamed forceps that match a true one, how many have their two tips closer to
-    // the truth's, and how many farther.
-    let (mut renamed, mut closer, mut farther) = (0, 0, 0);
+    // Of the renamed forceps that match a true one: how far their two tips are from the
+    // truth's, renamed and as read, summed (a count of those closer against those farther
+    // weighs a swap of two tips a pixel apart as much as one that puts both on the right
+    // jaws; on the validation and test images, with the stage shipped on 2026-12-18, the
+    // counts were 3 against 5 and 10 against 5, the summed errors 93 against 174 px and 717
+    // against 755).
+    let (mut renamed, mut matched, mut named_error, mut read_error) = (0, 0, 0.0, 0.0);
     for sample in &samples {
         let first = named.first_look(&sample.rgb, sample.image());
         let a = named.finish(sample.image(), first.clone());
@@ -492,20 +498,23 @@ fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them()
                         .map(|k| (i.keypoints[k].x - t.keypoints[k].x).hypot(i.keypoints[k].y - t.keypoints[k].y))
                         .sum()
                 };
-                if error(x) < error(y) {
-                    closer += 1;
-                } else if error(x) > error(y) {
-                    farther += 1;
-                }
+                matched += 1;
+                named_error += error(x);
+                read_error += error(y);
             }
         }
     }
-    eprintln!("{renamed} forceps renamed: {closer} of them closer to a true one's tips, {farther} farther");
-    assert!(
-        renamed >= 1,
-        "the stage read every forceps the right way round: nothing to show"
+    eprintln!(
+        "{renamed} forceps renamed, {matched} matching a true one: their tips {named_error:.1} px from the truth's renamed, {read_error:.1} as read"
     );
-    assert!(closer > farther, "{closer} closer, {farther} farther");
+    assert!(
+        matched >= 3,
+        "{matched} renamed forceps match a true one: too few to show anything"
+    );
+    assert!(
+        named_error < read_error,
+        "{named_error:.1} px renamed against {read_error:.1} as read"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

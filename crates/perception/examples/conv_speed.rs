@@ -10,34 +10,32 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::Distribution;
 use perception::model::conv3x3::conv3x3;
+use perception::model::instruments::InstrumentConfig;
+use perception::model::train::{InstrumentTrainOptions, TrainOptions};
+use perception::model::NetConfig;
 
-/// `(batch, in, out, height, width, stride)` of each 3x3 convolution in one training step.
-const WHOLE_IMAGE: [(usize, usize, usize, usize, usize, usize); 11] = [
-    (8, 3, 16, 256, 320, 2),
-    (8, 16, 16, 128, 160, 1),
-    (8, 16, 24, 128, 160, 2),
-    (8, 24, 24, 64, 80, 1),
-    (8, 24, 40, 64, 80, 2),
-    (8, 40, 40, 32, 40, 1),
-    (8, 40, 64, 32, 40, 2),
-    (8, 64, 64, 16, 20, 1),
-    (8, 40, 40, 32, 40, 1),
-    (8, 24, 24, 64, 80, 1),
-    (8, 16, 16, 128, 160, 1),
-];
-const STAGE: [(usize, usize, usize, usize, usize, usize); 11] = [
-    (24, 3, 16, 96, 96, 2),
-    (24, 16, 16, 48, 48, 1),
-    (24, 16, 32, 48, 48, 2),
-    (24, 32, 32, 24, 24, 1),
-    (24, 32, 48, 24, 24, 2),
-    (24, 48, 48, 12, 12, 1),
-    (24, 48, 64, 12, 12, 2),
-    (24, 64, 64, 6, 6, 1),
-    (24, 48, 48, 12, 12, 1),
-    (24, 32, 32, 24, 24, 1),
-    (8, 16, 16, 48, 48, 1),
-];
+/// `(batch, in, out, height, width, stride)` of each 3x3 convolution in one training step of
+/// an encoder-decoder with `channels` (both networks' shape, see `perception::model::net`) on
+/// `batch` inputs of `height x width`, its last level on `last_batch` of them (the stage's
+/// mask head runs on the first look's crops only: about a third).
+fn layers(batch: usize, channels: [usize; 4], [height, width]: [usize; 2], last_batch: usize) -> Vec<[usize; 6]> {
+    let [c1, c2, c3, c4] = channels;
+    let at = |level: u32| (height >> level, width >> level);
+    let conv = |b: usize, ci: usize, co: usize, (h, w): (usize, usize), s: usize| [b, ci, co, h, w, s];
+    vec![
+        conv(batch, 3, c1, at(0), 2),
+        conv(batch, c1, c1, at(1), 1),
+        conv(batch, c1, c2, at(1), 2),
+        conv(batch, c2, c2, at(2), 1),
+        conv(batch, c2, c3, at(2), 2),
+        conv(batch, c3, c3, at(3), 1),
+        conv(batch, c3, c4, at(3), 2),
+        conv(batch, c4, c4, at(4), 1),
+        conv(batch, c3, c3, at(3), 1),
+        conv(batch, c2, c2, at(2), 1),
+        conv(last_batch, c1, c1, at(1), 1),
+    ]
+}
 
 fn largest_difference(a: Tensor<4>, b: Tensor<4>) -> f32 {
     let scale = a.clone().abs().max().into_scalar::<f32>().max(1e-12);
@@ -46,9 +44,20 @@ fn largest_difference(a: Tensor<4>, b: Tensor<4>) -> f32 {
 
 fn main() {
     let device = perception::model::default_device().autodiff();
-    for (name, layers) in [("whole-image", &WHOLE_IMAGE), ("stage", &STAGE)] {
+    let whole = NetConfig::default();
+    let stage = InstrumentConfig::default();
+    let (batch, crops) = (
+        TrainOptions::default().batch_size,
+        InstrumentTrainOptions::default().batch_size,
+    );
+    let [width, height] = whole.input_size;
+    let networks = [
+        ("whole-image", layers(batch, whole.channels, [height, width], batch)),
+        ("stage", layers(crops, stage.channels, [stage.crop_size; 2], crops / 3)),
+    ];
+    for (name, layers) in networks {
         let mut totals = [0.0f64; 2];
-        for &(b, ci, co, h, w, s) in layers.iter() {
+        for [b, ci, co, h, w, s] in layers {
             let x = Tensor::<4>::random([b, ci, h, w], Distribution::Normal(0.0, 1.0), &device).require_grad();
             let weight = Tensor::<4>::random([co, ci, 3, 3], Distribution::Normal(0.0, 0.2), &device).require_grad();
             let mut times = [f64::INFINITY; 2];

@@ -18,11 +18,12 @@
 //!   deterministic), eight partial sums at a time in AVX2 registers.
 //!
 //! Measured on 2026-12-18 (`cargo run --release -p dissect-perception --example conv_speed`,
-//! forward and backward of every 3x3 layer shape in one training step, nothing else running):
-//! the whole-image network's 503 ms took 279 (1.8x), the instrument stage's 127 ms took 93
-//! (1.4x), outputs and gradients within 2e-6 of burn's relative to their largest value. On
-//! maps under [`MIN_OUTPUT_PIXELS`] burn's was the faster and is kept. One whole-image
-//! training step (`--example model_speed`) took 525-690 ms against 783-927.
+//! forward and backward of every 3x3 layer shape in one training step, nothing else running,
+//! two runs): the whole-image network's 486-508 ms took 258-262 (1.9x), the instrument
+//! stage's 128-139 ms took 82-90 (1.5-1.6x), outputs and gradients within 2e-6 of burn's
+//! relative to their largest value. On maps under [`MIN_OUTPUT_PIXELS`] burn's was the faster
+//! and is kept. One whole-image training step (`--example model_speed`) took 435-621 ms
+//! against 783-927 with burn's convolutions (3x3 and 1x1, see [`super::net::apply_pointwise`]).
 //!
 //! Both networks train with it since 2026-12-18 (the shipped model was trained again with
 //! it; `perception::model`'s "Training time" gives the times before and after).
@@ -161,7 +162,7 @@ impl Conv3x3Ops for Flex {
             weight.layout().shape(),
             x.layout().shape()
         );
-        let conv = Conv::plain3x3(values(&weight), cout, cin, stride);
+        let conv = Conv::plain(values(&weight), cout, cin, 3, stride);
         let out = convolve_batch(&conv, &values(&x), batch, cin, h, w);
         tensor(out, [batch, cout, h.div_ceil(stride), w.div_ceil(stride)])
     }
@@ -178,7 +179,7 @@ impl Conv3x3Grads for Flex {
         let weight = values(&weight);
         let g = values(&grad);
         if stride == 1 {
-            let turned = Conv::plain3x3(turned_weight(&weight, cout, cin), cin, cout, 1);
+            let turned = Conv::plain(turned_weight(&weight, cout, cin), cin, cout, 3, 1);
             return tensor(convolve_batch(&turned, &g, batch, cout, h, w), [batch, cin, h, w]);
         }
         // Stride 2: what each tap takes from each output pixel's gradient (a 1x1 convolution
@@ -191,7 +192,7 @@ impl Conv3x3Grads for Flex {
                 }
             }
         }
-        let taps = Conv::plain1x1(by_tap, 9 * cin, cout);
+        let taps = Conv::plain(by_tap, 9 * cin, cout, 1, 1);
         let planes = convolve_batch(&taps, &g, batch, cout, gh, gw);
         let mut out = vec![0f32; batch * cin * h * w];
         out.par_chunks_mut(h * w).enumerate().for_each(|(bc, plane)| {

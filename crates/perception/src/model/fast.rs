@@ -12,7 +12,7 @@
 //! took 35-105 ms per frame for this small network on two cores shared with a training job,
 //! against the 30 ms a camera frame allows; this path gives the same numbers (to float rounding: a test holds it to 1e-4 of
 //! burn's output) in a fraction of the time. Training stays on burn (autodiff, optimisers, GPU
-//! backends); this is only the forward pass.
+//! backends), with these kernels for its 3x3 convolutions ([`super::conv3x3`]).
 //!
 //! Feature maps are stored row-interleaved with a zero border: channel `c` of `c_n` at `(x, y)`
 //! is `data[((y + 1) * c_n + c) * (w + 2) + (x + 1)]`, so one output row of every channel is
@@ -152,37 +152,11 @@ impl Conv {
         .with_blocked_weights()
     }
 
-    /// A 3x3 convolution with padding 1 and neither bias nor ReLU (`weight`: `[cout][cin][3][3]`),
-    /// as training's forward and backward passes need ([`super::conv3x3`]).
-    pub(crate) fn plain3x3(weight: Vec<f32>, cout: usize, cin: usize, stride: usize) -> Self {
-        debug_assert_eq!(weight.len(), cout * cin * 9);
-        Self {
-            cin,
-            cout,
-            k: 3,
-            stride,
-            relu: false,
-            weight,
-            bias: vec![0.0; cout],
-            blocked: Vec::new(),
-        }
-        .with_blocked_weights()
-    }
-
-    /// A 1x1 convolution with neither bias nor ReLU (`weight`: `[cout][cin]`).
-    pub(crate) fn plain1x1(weight: Vec<f32>, cout: usize, cin: usize) -> Self {
-        debug_assert_eq!(weight.len(), cout * cin);
-        Self {
-            cin,
-            cout,
-            k: 1,
-            stride: 1,
-            relu: false,
-            weight,
-            bias: vec![0.0; cout],
-            blocked: Vec::new(),
-        }
-        .with_blocked_weights()
+    /// A `k`x`k` convolution (padding 1 for 3x3) with neither bias nor ReLU (`weight`:
+    /// `[cout][cin][k][k]`), as training's forward and backward passes need
+    /// ([`super::conv3x3`]).
+    pub(crate) fn plain(weight: Vec<f32>, cout: usize, cin: usize, k: usize, stride: usize) -> Self {
+        Self::linear(weight, vec![0.0; cout], cin, k, stride)
     }
 
     fn pointwise(conv: &burn::nn::conv::Conv2d) -> Self {
@@ -192,13 +166,20 @@ impl Conv {
             .as_ref()
             .map(|b| values(b.val()))
             .unwrap_or_else(|| vec![0.0; cout]);
+        Self::linear(values4(conv.weight.val()), bias, cin, 1, 1)
+    }
+
+    /// A convolution without ReLU.
+    fn linear(weight: Vec<f32>, bias: Vec<f32>, cin: usize, k: usize, stride: usize) -> Self {
+        let cout = bias.len();
+        debug_assert_eq!(weight.len(), cout * cin * k * k);
         Self {
             cin,
             cout,
-            k: 1,
-            stride: 1,
+            k,
+            stride,
             relu: false,
-            weight: values4(conv.weight.val()),
+            weight,
             bias,
             blocked: Vec::new(),
         }

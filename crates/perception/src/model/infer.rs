@@ -319,8 +319,12 @@ impl Predictor {
         // With a mask head, an instrument is the pixels the stage gives it, and a blob to
         // which it gives none is dropped: none of its three looks saw an instrument there (on
         // the validation and test images, 14 such blobs, none touching an instrument; kept
-        // and sharpened, joining took one into a true instrument's box). Without a mask head
-        // instruments are sharpened.
+        // and sharpened, joining took one into a true instrument's box). So is one it gives
+        // fewer pixels than the smallest instrument kept (`min_instrument_area`): the stage
+        // trained on 2026-12-18 gave a single pixel to a blob moved onto bare tissue, and
+        // dropping such readings took 7 and 9 detections off the validation and test images
+        // with their APs unchanged to the third digit. Without a mask head instruments are
+        // sharpened.
         let start = Instant::now();
         let masked_by_stage = |i: usize| {
             readings
@@ -342,8 +346,9 @@ impl Predictor {
             let wanted = |i: usize| !masked_by_stage(i);
             sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);
         }
+        let min_area = self.options.min_instrument_area;
         let seen: Vec<bool> = (0..instruments.len())
-            .map(|i| !masked_by_stage(i) || stage_pixels[i].is_some())
+            .map(|i| !masked_by_stage(i) || stage_pixels[i].as_ref().is_some_and(|p| p.area >= min_area))
             .collect();
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
         if let Some(readings) = readings {
