@@ -487,6 +487,41 @@ mod tests {
         }
     }
 
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_portable_weight_gradient_sums_what_the_avx2_one_sums() {
+        if !super::super::fast::avx2_available() {
+            return;
+        }
+        // 29 pixels: three vectors and a tail.
+        let len = 29;
+        let value = |i: usize| ((i * 37 % 23) as f32 - 11.0) / 7.0;
+        let g: Vec<Vec<f32>> = (0..CO_BLOCK)
+            .map(|j| (0..len).map(|p| value(p + 31 * j)).collect())
+            .collect();
+        let taps: Vec<Vec<f32>> = (0..3)
+            .map(|kx| (0..len).map(|p| value(p * 3 + kx + 5)).collect())
+            .collect();
+        let g_block: [&[f32]; CO_BLOCK] = std::array::from_fn(|j| g[j].as_slice());
+        let row_taps: [&[f32]; 3] = std::array::from_fn(|kx| taps[kx].as_slice());
+        let start = std::array::from_fn(|j| std::array::from_fn(|kx| std::array::from_fn(|l| value(j + kx + l))));
+        let (mut portable, mut avx2) = (start, start);
+        accumulate(&mut portable, &g_block, &row_taps);
+        // SAFETY: checked above.
+        unsafe { accumulate_avx2(&mut avx2, &g_block, &row_taps) };
+        for j in 0..CO_BLOCK {
+            for kx in 0..3 {
+                for l in 0..LANES {
+                    let (a, b) = (portable[j][kx][l], avx2[j][kx][l]);
+                    assert!((a - b).abs() < 1e-5, "[{j}][{kx}][{l}]: {a} against {b}");
+                    let expected: f32 =
+                        start[j][kx][l] + (l..len).step_by(LANES).map(|p| g[j][p] * taps[kx][p]).sum::<f32>();
+                    assert!((a - expected).abs() < 1e-5, "[{j}][{kx}][{l}]: {a} against {expected}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn the_weight_gradient_is_the_same_bits_every_time() {
         let shape = [4, 6, 8, 40, 48];
