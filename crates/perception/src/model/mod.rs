@@ -53,8 +53,8 @@
 //! epochs took 18 min 33 s (epoch 78 kept, validation score 0.743: box 0.915, keypoint AP
 //! 0.400) and scored lower on the test images (box AP 0.893, keypoint AP 0.346, tissues the
 //! same within 0.01); both runs were checked on them, and the 100-epoch one ships. Its test
-//! figures are the README's. Run again at the next commit (the inference rule that drops a
-//! blob given fewer pixels than `min_instrument_area` added), the command took 21 min 51 s and
+//! figures are the README's. Run again with the code of 0612ffd (which adds the inference rule
+//! that drops a blob given fewer pixels than `min_instrument_area`), the command took 21 min 51 s and
 //! made the same tensors bit for bit and kept the same epoch; only the validation figures in
 //! the file's metadata moved (box AP 0.92318 to 0.92328), and the shipped file is that run's.
 //!
