@@ -221,6 +221,7 @@ impl Conv3x3Grads for Flex {
         let [_, cout, gh, gw] = dims4(grad.layout().shape());
         let xs = values(&x);
         let maps: Vec<Map> = (0..batch)
+            .into_par_iter()
             .map(|b| Map::from_planes(&xs[b * cin * h * w..][..cin * h * w], cin, h, w))
             .collect();
         let g = values(&grad);

@@ -34,7 +34,7 @@ pub(crate) struct Map {
 }
 
 impl Map {
-    pub(crate) fn zeros(c: usize, h: usize, w: usize) -> Self {
+    fn zeros(c: usize, h: usize, w: usize) -> Self {
         Self {
             c,
             h,
