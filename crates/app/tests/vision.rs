@@ -208,6 +208,7 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         },
         augment: CropAugment::none(),
         stop_after: None,
+        device: Default::default(),
     };
     let out = dir.join("staged.safetensors");
     // The first 15 epochs of the same run, at the same time in another thread (each must take
@@ -672,5 +673,105 @@ fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
     assert!(matched >= 4, "{matched} instruments found");
     assert!(removed > 0, "sharpening removed nothing");
     assert!(iou_sharp > iou_blunt, "{iou_sharp:.3} vs {iou_blunt:.3}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Training on a GPU backend follows training on the CPU: from the same initial weights (drawn
+/// from the seed on the CPU whatever the device), the same steps give the same losses within
+/// rounding, for both
+/// networks (burn's convolutions there, [`perception::model::conv3x3`]'s here). Built only with the
+/// `wgpu` feature, and run where wgpu finds an adapter; any Vulkan driver will do, a GPU's or
+/// Mesa's lavapipe on the CPU (Debian: `apt-get install mesa-vulkan-drivers`):
+/// `cargo test --release -p dissect-app --features wgpu --test vision training_on_wgpu`.
+#[cfg(feature = "wgpu")]
+#[test]
+fn training_on_wgpu_follows_training_on_the_cpu() {
+    use perception::model::TrainDevice;
+    let dir = temp("wgpu");
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count: 8,
+        seed: 41,
+        width: 320,
+        height: 256,
+    };
+    write_dataset(&dir.join("data"), &request).unwrap();
+    let net = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [80, 64],
+    };
+    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    let set = ValidationSet {
+        gt: &gt,
+        samples: &samples,
+    };
+    // The stage goes on top of an untrained whole-image network, as in the test above.
+    let init = dir.join("init.safetensors");
+    weights::save(
+        &init,
+        &seeded_net(&net, 1, &perception::model::default_device()),
+        &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
+    )
+    .unwrap();
+    let whole = |device: TrainDevice| {
+        let options = TrainOptions {
+            epochs: 3,
+            batch_size: 4,
+            seed: 3,
+            net: net.clone(),
+            device,
+            ..TrainOptions::default()
+        };
+        let out = dir.join(format!("whole-{device}.safetensors"));
+        train(&samples, &set, &options, &out, false, &mut |_| {}).unwrap()
+    };
+    let stage = |device: TrainDevice| {
+        let options = InstrumentTrainOptions {
+            epochs: 3,
+            batch_size: 6,
+            seed: 4,
+            net: InstrumentConfig {
+                channels: [8, 8, 16, 16],
+                crop_size: 48,
+                upright_looks: true,
+                mask_head: true,
+            },
+            augment: CropAugment::none(),
+            device,
+            ..InstrumentTrainOptions::default()
+        };
+        let out = dir.join(format!("stage-{device}.safetensors"));
+        train_instruments(&samples, &set, &init, &options, &out, false, &mut |_| {}).unwrap()
+    };
+    let losses = |r: &[perception::model::train::EpochReport]| {
+        r.iter()
+            .map(|e| [e.class_loss, e.keypoint_loss, e.mask_loss.unwrap_or(0.0)])
+            .collect::<Vec<_>>()
+    };
+    for (what, cpu, gpu) in [
+        (
+            "whole-image",
+            losses(&whole(TrainDevice::Flex)),
+            losses(&whole(TrainDevice::Wgpu)),
+        ),
+        (
+            "stage",
+            losses(&stage(TrainDevice::Flex)),
+            losses(&stage(TrainDevice::Wgpu)),
+        ),
+    ] {
+        eprintln!("{what}: cpu {cpu:?}\n{what}: gpu {gpu:?}");
+        for (epoch, (c, g)) in cpu.iter().zip(&gpu).enumerate() {
+            for (a, b) in c.iter().zip(g) {
+                // Measured on Mesa's lavapipe (2026-12-18): within 4e-7 of the CPU's, relative,
+                // over all three epochs of both networks.
+                assert!(
+                    (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+                    "{what} epoch {}: cpu {c:?}, gpu {g:?}",
+                    epoch + 1
+                );
+            }
+        }
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use perception::coco::{evaluate_summary, read_detections, CocoDataset, EvalParams, IouType};
 use perception::model::train::{InstrumentTrainOptions, TrainOptions};
+use perception::model::TrainDevice;
 
 use crate::parse;
 
@@ -67,6 +68,11 @@ pub enum VisionCommand {
         /// Start from this model's weights (fine-tuning) instead of a seeded initialisation.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Where the training steps run: flex (burn's CPU backend), wgpu (a GPU through
+        /// Vulkan, Metal or DirectX; needs a build with `--features wgpu`), cuda or cuda:N
+        /// (needs `--features cuda`). Validation runs on the CPU either way.
+        #[arg(long, default_value = "flex")]
+        device: String,
         /// Print the epoch reports as JSON at the end.
         #[arg(long)]
         json: bool,
@@ -144,14 +150,19 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
             channels,
             resume,
             init,
+            device,
             json,
         } => {
+            let device: TrainDevice = device.parse().context("--device")?;
+            // Fails here, before the datasets load, when this build lacks the backend.
+            device.burn_device().context("--device")?;
             let mut options = TrainOptions {
                 init,
                 epochs,
                 seed,
                 batch_size: batch,
                 learning_rate: lr,
+                device,
                 ..TrainOptions::default()
             };
             if !(lr.is_finite() && lr > 0.0) {
@@ -178,6 +189,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
                 instruments: (instrument_epochs > 0).then(|| InstrumentTrainOptions {
                     epochs: instrument_epochs,
                     seed,
+                    device,
                     ..InstrumentTrainOptions::default()
                 }),
                 resume,

@@ -931,5 +931,20 @@ fn vision_train_then_predict_through_files() {
     );
     let o = bare(&["--epochs", "0"]);
     assert!(!o.status.success() && stderr(&o).contains("--init"), "{}", stderr(&o));
+    // A device that is not one, and (in a build without the feature) one that is not built.
+    let o = bare(&["--device", "tpu"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--device") && stderr(&o).contains("'tpu'"),
+        "{}",
+        stderr(&o)
+    );
+    if !cfg!(feature = "wgpu") {
+        let o = bare(&["--device", "wgpu"]);
+        assert!(
+            !o.status.success() && stderr(&o).contains("--features wgpu"),
+            "{}",
+            stderr(&o)
+        );
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -12,7 +12,8 @@
 //!
 //! # Backend
 //! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
-//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models), with
+//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models, chosen by
+//! [`TrainDevice`], `dissect vision train --device`), with
 //! the 3x3 convolutions on kernels of our own ([`conv3x3`]) and the 1x1 ones as matrix
 //! products ([`net::apply_pointwise`]): burn's convolutions, forward and backward, took most
 //! of a training step. One training step of 8 images at 320x256 took 435-621 ms with them
@@ -340,6 +341,110 @@ pub fn class_of(name: &str) -> Option<usize> {
 /// The burn device the model runs on by default: the flex CPU backend.
 pub fn default_device() -> burn::prelude::Device {
     burn::prelude::Device::flex()
+}
+
+/// Where training runs: burn's flex CPU backend (the default, always built), or a GPU through
+/// burn's `wgpu` backend (Vulkan, Metal or DirectX, with the crate's `wgpu` feature) or its
+/// `cuda` backend (with the `cuda` feature). Inference and validation always run on the CPU
+/// path ([`fast`]), so only the training steps move. Why a choice: the networks are sized
+/// for a CPU budget; a GPU trains wider ones (`--channels`) or more epochs in the same time.
+///
+/// The initial weights are drawn from the seed on the CPU whatever the device, so one seed
+/// starts the same run everywhere; devices round differently, so runs on two devices agree to
+/// rounding, not to the bit (on Mesa's lavapipe, a Vulkan driver that runs on the CPU, both
+/// networks' losses over three epochs were within 4e-7 of flex's: test
+/// `training_on_wgpu_follows_training_on_the_cpu`, built with `--features wgpu`). A seed
+/// reproduces a run bit for bit on one device. On a device other than flex the 3x3
+/// convolutions are burn's ([`conv3x3`] is a flex kernel).
+///
+/// ```
+/// use perception::model::TrainDevice;
+/// let device: TrainDevice = "flex".parse()?;
+/// assert_eq!(device, TrainDevice::Flex);
+/// assert_eq!("cuda:1".parse::<TrainDevice>()?, TrainDevice::Cuda(1));
+/// assert!("tpu".parse::<TrainDevice>().is_err());
+/// // Parsing names what was asked; building a device needs its feature compiled in.
+/// assert!(TrainDevice::Flex.burn_device().is_ok());
+/// # Ok::<(), perception::PerceptionError>(())
+/// ```
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TrainDevice {
+    /// burn's pure-Rust CPU backend.
+    #[default]
+    Flex,
+    /// The default adapter of burn's wgpu backend (a discrete GPU where there is one).
+    Wgpu,
+    /// The CUDA GPU of this index.
+    Cuda(usize),
+}
+
+impl TrainDevice {
+    /// The burn device; an error naming the cargo feature when this build lacks the backend.
+    pub fn burn_device(self) -> crate::Result<burn::prelude::Device> {
+        let missing = |feature: &str| {
+            crate::PerceptionError::Training(format!(
+                "device {self}: this build has no {feature} backend; build with `--features {feature}`"
+            ))
+        };
+        match self {
+            Self::Flex => Ok(default_device()),
+            #[cfg(feature = "wgpu")]
+            Self::Wgpu => self.started(burn::prelude::Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[cfg(not(feature = "wgpu"))]
+            Self::Wgpu => Err(missing("wgpu")),
+            #[cfg(feature = "cuda")]
+            Self::Cuda(index) => self.started(burn::prelude::Device::cuda(index)),
+            #[cfg(not(feature = "cuda"))]
+            Self::Cuda(_) => Err(missing("cuda")),
+        }
+    }
+
+    /// `device` once one tensor has been made on it: GPU backends start lazily and panic where
+    /// they find no adapter or driver, which this turns into an error naming the device.
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
+    fn started(self, device: burn::prelude::Device) -> crate::Result<burn::prelude::Device> {
+        let probe = device.clone();
+        let started = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+            burn::prelude::Tensor::<1>::zeros([1], &probe).into_data()
+        }));
+        started.map(|_| device).map_err(|panic| {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("it panicked");
+            crate::PerceptionError::Training(format!("device {self}: could not start: {why}"))
+        })
+    }
+}
+
+impl std::fmt::Display for TrainDevice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Flex => f.write_str("flex"),
+            Self::Wgpu => f.write_str("wgpu"),
+            Self::Cuda(index) => write!(f, "cuda:{index}"),
+        }
+    }
+}
+
+impl std::str::FromStr for TrainDevice {
+    type Err = crate::PerceptionError;
+
+    /// `flex`, `wgpu`, `cuda` (device 0) or `cuda:N`.
+    fn from_str(text: &str) -> crate::Result<Self> {
+        let bad = || crate::PerceptionError::Training(format!("device '{text}': expected flex, wgpu, cuda or cuda:N"));
+        match text {
+            "flex" => Ok(Self::Flex),
+            "wgpu" => Ok(Self::Wgpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            _ => text
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(bad),
+        }
+    }
 }
 
 /// A borrowed RGB image: `height * width * 3` bytes, row after row.

@@ -47,7 +47,7 @@ use super::instruments::{crop_example, CropAugment, InstrumentConfig, Instrument
 use super::net::{Net, NetConfig};
 use super::sample::Sample;
 use super::weights::{self, ModelInfo};
-use super::{CLASS_COUNT, KEYPOINT_COUNT, NEAR_PLANE, OFFSET_PLANE};
+use super::{TrainDevice, CLASS_COUNT, KEYPOINT_COUNT, NEAR_PLANE, OFFSET_PLANE};
 use crate::coco::rle::bbox_iou;
 use crate::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use crate::{PerceptionError, Result};
@@ -80,6 +80,10 @@ pub struct TrainOptions {
     /// the optimiser and schedule start afresh).
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Where the training steps run (validation runs on the CPU path); a resumed run may
+    /// continue on another device.
+    #[serde(skip)]
+    pub device: TrainDevice,
 }
 
 impl Default for TrainOptions {
@@ -97,6 +101,7 @@ impl Default for TrainOptions {
             augment: AugmentOptions::training(),
             stop_after: None,
             init: None,
+            device: TrainDevice::Flex,
         }
     }
 }
@@ -254,7 +259,7 @@ pub fn train(
         )));
     }
     options.net.check().map_err(PerceptionError::Training)?;
-    let device = super::default_device().autodiff();
+    let device = options.device.burn_device()?.autodiff();
     let dir = state_dir(out);
     let state_path = dir.join("state.json");
     let (mut net, mut optimizer, mut state) = if resume {
@@ -294,6 +299,13 @@ pub fn train(
                     )));
                 }
                 net
+            }
+            // On another device the weights are drawn on the CPU and moved, as the stage's
+            // are (see `train_instruments`): one seed, one initial network on every device.
+            None if options.device != TrainDevice::Flex => {
+                seeded_net(&options.net, options.seed, &super::default_device())
+                    .to_device(&options.device.burn_device()?)
+                    .train()
             }
             None => seeded_net(&options.net, options.seed, &device),
         };
@@ -546,6 +558,9 @@ pub struct InstrumentTrainOptions {
     /// Stop (resumably) after this many epochs of the schedule.
     #[serde(skip)]
     pub stop_after: Option<usize>,
+    /// Where the training steps run, as [`TrainOptions::device`].
+    #[serde(skip)]
+    pub device: TrainDevice,
 }
 
 impl Default for InstrumentTrainOptions {
@@ -561,6 +576,7 @@ impl Default for InstrumentTrainOptions {
             net: InstrumentConfig::default(),
             augment: CropAugment::training(),
             stop_after: None,
+            device: TrainDevice::Flex,
         }
     }
 }
@@ -621,7 +637,7 @@ pub fn train_instruments(
             base_info.training = w.clone();
         }
     }
-    let device = plain.clone().autodiff();
+    let device = options.device.burn_device()?.autodiff();
     let dir = state_dir(out);
     let mut first_step_lock = None;
     let (mut net, mut optimizer, mut state) = if resume {
@@ -664,9 +680,23 @@ pub fn train_instruments(
         // Seeded; burn draws the weights at the first training step below (in the order its
         // forward pass uses them), under the lock until that step is done.
         let guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        device.seed(options.seed);
-        let net = InstrumentNet::new(&options.net, &device);
-        first_step_lock = Some(guard);
+        let net = if options.device == TrainDevice::Flex {
+            device.seed(options.seed);
+            let net = InstrumentNet::new(&options.net, &device);
+            first_step_lock = Some(guard);
+            net
+        } else {
+            // On another device the weights are drawn on the CPU as a flex run draws them (a
+            // forward pass of the plain network draws them in the same order, and leaves
+            // batch norm's statistics alone), then moved: one seed gives one initial stage on
+            // every device, as a whole-image network's `--init` file does.
+            plain.seed(options.seed);
+            let drawn = InstrumentNet::new(&options.net, &plain);
+            let s = options.net.crop_size;
+            drawn.forward(Tensor::<4>::zeros([1, 3, s, s], &plain));
+            drop(guard);
+            drawn.to_device(&options.device.burn_device()?).train()
+        };
         let state = State {
             options: options.clone(),
             epochs_done: 0,
