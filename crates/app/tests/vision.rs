@@ -763,7 +763,7 @@ fn training_on_wgpu_follows_training_on_the_cpu() {
         eprintln!("{what}: cpu {cpu:?}\n{what}: gpu {gpu:?}");
         for (epoch, (c, g)) in cpu.iter().zip(&gpu).enumerate() {
             for (a, b) in c.iter().zip(g) {
-                // Measured on Mesa's lavapipe (2026-12-18): within 4e-7 of the CPU's, relative,
+                // Measured on Mesa's lavapipe (2026-12-18): within 1.3e-7 of the CPU's, relative,
                 // over all three epochs of both networks.
                 assert!(
                     (a - b).abs() <= 1e-5 * a.abs().max(1e-3),

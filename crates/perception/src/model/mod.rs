@@ -347,15 +347,19 @@ pub fn default_device() -> burn::prelude::Device {
 /// burn's `wgpu` backend (Vulkan, Metal or DirectX, with the crate's `wgpu` feature) or its
 /// `cuda` backend (with the `cuda` feature). Inference and validation always run on the CPU
 /// path ([`fast`]), so only the training steps move. Why a choice: the networks are sized
-/// for a CPU budget; a GPU trains wider ones (`--channels`) or more epochs in the same time.
+/// for a CPU budget, and a GPU is for wider ones (`--channels`) or more epochs than that budget
+/// allows (how much faster a GPU trains them is not measured: this project's machines have
+/// none).
 ///
 /// The initial weights are drawn from the seed on the CPU whatever the device, so one seed
 /// starts the same run everywhere; devices round differently, so runs on two devices agree to
 /// rounding, not to the bit (on Mesa's lavapipe, a Vulkan driver that runs on the CPU, both
-/// networks' losses over three epochs were within 4e-7 of flex's: test
+/// networks' losses over three epochs were within 1.3e-7 of flex's: test
 /// `training_on_wgpu_follows_training_on_the_cpu`, built with `--features wgpu`). A seed
 /// reproduces a run bit for bit on one device. On a device other than flex the 3x3
-/// convolutions are burn's ([`conv3x3`] is a flex kernel).
+/// convolutions are burn's ([`conv3x3`] is a flex kernel). The `cuda` feature is neither
+/// built nor tested here: its build script downloads an LLVM bundle from outside the package
+/// registries (burn's `tracel-llvm-bundler`), which this project's machines cannot reach.
 ///
 /// ```
 /// use perception::model::TrainDevice;

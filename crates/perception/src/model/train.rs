@@ -80,8 +80,8 @@ pub struct TrainOptions {
     /// the optimiser and schedule start afresh).
     #[serde(default)]
     pub init: Option<PathBuf>,
-    /// Where the training steps run (validation runs on the CPU path); a resumed run may
-    /// continue on another device.
+    /// Where the training steps run (validation runs on the CPU path). Not part of the saved
+    /// state: a run resumes on whichever device it is given.
     #[serde(skip)]
     pub device: TrainDevice,
 }
@@ -259,7 +259,8 @@ pub fn train(
         )));
     }
     options.net.check().map_err(PerceptionError::Training)?;
-    let device = options.device.burn_device()?.autodiff();
+    let target = options.device.burn_device()?;
+    let device = target.clone().autodiff();
     let dir = state_dir(out);
     let state_path = dir.join("state.json");
     let (mut net, mut optimizer, mut state) = if resume {
@@ -304,7 +305,7 @@ pub fn train(
             // are (see `train_instruments`): one seed, one initial network on every device.
             None if options.device != TrainDevice::Flex => {
                 seeded_net(&options.net, options.seed, &super::default_device())
-                    .to_device(&options.device.burn_device()?)
+                    .to_device(&target)
                     .train()
             }
             None => seeded_net(&options.net, options.seed, &device),
@@ -637,7 +638,8 @@ pub fn train_instruments(
             base_info.training = w.clone();
         }
     }
-    let device = options.device.burn_device()?.autodiff();
+    let target = options.device.burn_device()?;
+    let device = target.clone().autodiff();
     let dir = state_dir(out);
     let mut first_step_lock = None;
     let (mut net, mut optimizer, mut state) = if resume {
@@ -695,7 +697,7 @@ pub fn train_instruments(
             let s = options.net.crop_size;
             drawn.forward(Tensor::<4>::zeros([1, 3, s, s], &plain));
             drop(guard);
-            drawn.to_device(&options.device.burn_device()?).train()
+            drawn.to_device(&target).train()
         };
         let state = State {
             options: options.clone(),
