@@ -23,7 +23,7 @@
 //! stage's 128-139 ms took 82-90 (1.5-1.6x), outputs and gradients within 2e-6 of burn's
 //! relative to their largest value. On maps under [`MIN_OUTPUT_PIXELS`] burn's was the faster
 //! and is kept. One whole-image training step (`--example model_speed`) took 435-621 ms
-//! against 783-927 with burn's convolutions (3x3 and 1x1, see [`super::net::apply_pointwise`]).
+//! against 783-927 with burn's convolutions (3x3 and 1x1, see `net::apply_pointwise`).
 //!
 //! Both networks train with it since 2026-12-18 (the shipped model was trained again with
 //! it; `perception::model`'s "Training time" gives the times before and after).

@@ -15,7 +15,7 @@
 //! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models, chosen by
 //! [`TrainDevice`], `dissect vision train --device`), with
 //! the 3x3 convolutions on kernels of our own ([`conv3x3`]) and the 1x1 ones as matrix
-//! products ([`net::apply_pointwise`]): burn's convolutions, forward and backward, took most
+//! products (`net::apply_pointwise`): burn's convolutions, forward and backward, took most
 //! of a training step. One training step of 8 images at 320x256 took 435-621 ms with them
 //! against 783-927 ms with burn's (2026-12-18, `--example model_speed`; about 1 s on
 //! 2026-12-15 with another job sharing the cores). Burn's forward pass of one image took 35-100 ms, too slow
@@ -146,6 +146,26 @@
 //! the training budget (30 minutes) is what holds the stage back here (the 50-epoch stage did
 //! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
 //! on both).
+//!
+//! # What holds keypoint AP back
+//! `cargo run --release -p dissect-perception --example keypoint_budget -- GT.json DT.json`
+//! gives a detector's keypoint errors in pixels and what keypoint AP it would score with one
+//! kind of error taken away. For the shipped model on the 200 test images (2026-12-18, OKS
+//! sigma 0.025, keypoint AP 0.371): visible keypoints are a median 1.0-1.8 px off on the hook's
+//! tips, 1.8-3.4 px on the forceps' and 3.0-4.2 px at `Edge` and `Head`, with tails (p90) of
+//! 4-34 px; hidden ones (a tip under tissue: 64 of the 427 tips labelled) a median 4-43 px. No single
+//! kind of error holds it back: each keypoint on the truth would give 0.41-0.49, every error
+//! halved 0.55, the forceps' jaw tips named as the truth names them 0.41, the true classes
+//! 0.39, and every keypoint on the truth 0.90 (the rest is missed and misclassed
+//! instruments). Tried for `Edge` and `Head` on 2026-12-18 and not kept: a fourth look around
+//! the two at twice the second look's resolution, trained as a fourth kind of crop (the later
+//! looks two ninths of the crops each) put them further off (the hook's `Edge` a median 4.6
+//! px against 3.8) and scored lower (validation keypoint AP 0.384 against 0.412, test 0.349
+//! against 0.371, box AP 0.890 against 0.915); the same look with a stage not trained for it
+//! lowered keypoint AP by up to 0.12. Reading the second look again around its own
+//! keypoints, or the third again at other margins and averaging, moved it by -0.014 to
+//! +0.024, within the spread between the validation and test images; so did scaling each
+//! instrument's score by its keypoints' mean confidence (which lowered box AP).
 //!
 //! # How the README's perception figures came to be
 //! The README gives the current figures; these are its rows as they stood on 2026-12-18 before
