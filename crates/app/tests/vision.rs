@@ -9,7 +9,7 @@ use perception::coco::rle::bbox_iou;
 use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
 use perception::model::instruments::{keypoint_point, CropAugment, InstrumentConfig};
 use perception::model::jaw_tips_out_of_side_order;
-use perception::model::sample::load_dataset;
+use perception::model::sample::{load_dataset, Sample};
 use perception::model::train::{
     relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, StageValidation,
     TrainOptions, ValidationSet,
@@ -21,6 +21,34 @@ fn temp(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+/// A dataset of `count` simulated images (both scenes, 320x256) from `seed` in `dir/data`, the
+/// small whole-image network the stage tests put under the stage, and that network untrained
+/// in `dir/base.safetensors` (the stage learns from ground-truth crops; validation runs the
+/// whole model).
+fn stage_fixture(dir: &Path, count: usize, seed: u64) -> (NetConfig, CocoDataset, Vec<Sample>, PathBuf) {
+    let request = DatasetRequest {
+        scenes: SceneChoice::Both,
+        count,
+        seed,
+        width: 320,
+        height: 256,
+    };
+    write_dataset(&dir.join("data"), &request).unwrap();
+    let net = NetConfig {
+        channels: [4, 8, 8, 8],
+        input_size: [80, 64],
+    };
+    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    let base = dir.join("base.safetensors");
+    weights::save(
+        &base,
+        &seeded_net(&net, 1, &perception::model::default_device()),
+        &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
+    )
+    .unwrap();
+    (net, gt, samples, base)
 }
 
 #[test]
@@ -161,19 +189,7 @@ fn training_is_deterministic_and_resumes_where_it_stopped() {
 #[test]
 fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     let dir = temp("stage");
-    let request = DatasetRequest {
-        scenes: SceneChoice::Both,
-        count: 16,
-        seed: 31,
-        width: 320,
-        height: 256,
-    };
-    write_dataset(&dir.join("data"), &request).unwrap();
-    let net = NetConfig {
-        channels: [4, 8, 8, 8],
-        input_size: [80, 64],
-    };
-    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    let (net, gt, samples, base) = stage_fixture(&dir, 16, 31);
     assert!(
         samples.iter().map(|s| s.instruments.len()).sum::<usize>() >= 8,
         "instruments drawn"
@@ -182,16 +198,6 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         gt: &gt,
         samples: &samples,
     };
-    // The stage goes on top of a whole-image network (untrained here: the stage learns from
-    // the ground-truth crops; validation runs the whole model).
-    let base = dir.join("base.safetensors");
-    let device = perception::model::default_device();
-    weights::save(
-        &base,
-        &seeded_net(&net, 1, &device),
-        &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
-    )
-    .unwrap();
     let options = |epochs| InstrumentTrainOptions {
         epochs,
         batch_size: 6,
@@ -241,7 +247,7 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
     };
     let (early, late) = (mask_loss(&a[..5]), mask_loss(&a[a.len() - 10..]));
     assert!(late < 0.7 * early, "masks learned: {late} late, {early} early");
-    let (_, info) = weights::load(&out, &device).unwrap();
+    let (_, info) = weights::load(&out, &perception::model::default_device()).unwrap();
     assert_eq!(info.instruments, Some(options(60).net));
     assert_eq!(info.net, net, "the whole-image network is the base's");
     // Stopped after 15 of 60 epochs and resumed: the same run, bit for bit.
@@ -688,31 +694,11 @@ fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
 fn training_on_wgpu_follows_training_on_the_cpu() {
     use perception::model::TrainDevice;
     let dir = temp("wgpu");
-    let request = DatasetRequest {
-        scenes: SceneChoice::Both,
-        count: 8,
-        seed: 41,
-        width: 320,
-        height: 256,
-    };
-    write_dataset(&dir.join("data"), &request).unwrap();
-    let net = NetConfig {
-        channels: [4, 8, 8, 8],
-        input_size: [80, 64],
-    };
-    let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
+    let (net, gt, samples, base) = stage_fixture(&dir, 8, 41);
     let set = ValidationSet {
         gt: &gt,
         samples: &samples,
     };
-    // The stage goes on top of an untrained whole-image network, as in the test above.
-    let init = dir.join("init.safetensors");
-    weights::save(
-        &init,
-        &seeded_net(&net, 1, &perception::model::default_device()),
-        &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
-    )
-    .unwrap();
     let whole = |device: TrainDevice| {
         let options = TrainOptions {
             epochs: 3,
@@ -741,7 +727,7 @@ fn training_on_wgpu_follows_training_on_the_cpu() {
             ..InstrumentTrainOptions::default()
         };
         let out = dir.join(format!("stage-{device}.safetensors"));
-        train_instruments(&samples, &set, &init, &options, &out, false, &mut |_| {}).unwrap()
+        train_instruments(&samples, &set, &base, &options, &out, false, &mut |_| {}).unwrap()
     };
     let losses = |r: &[perception::model::train::EpochReport]| {
         r.iter()
