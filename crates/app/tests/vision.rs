@@ -51,6 +51,16 @@ fn stage_fixture(dir: &Path, count: usize, seed: u64) -> (NetConfig, CocoDataset
     (net, gt, samples, base)
 }
 
+/// The small instrument stage the stage tests train.
+fn tiny_stage() -> InstrumentConfig {
+    InstrumentConfig {
+        channels: [8, 8, 16, 16],
+        crop_size: 48,
+        upright_looks: true,
+        mask_head: true,
+    }
+}
+
 #[test]
 fn a_short_training_run_improves_ap_on_a_tiny_dataset() {
     let dir = temp("train");
@@ -206,12 +216,7 @@ fn the_instrument_stage_learns_on_a_tiny_dataset_and_resumes() {
         class_weight: InstrumentTrainOptions::default().class_weight,
         mask_weight: 1.0,
         seed: 4,
-        net: InstrumentConfig {
-            channels: [8, 8, 16, 16],
-            crop_size: 48,
-            upright_looks: true,
-            mask_head: true,
-        },
+        net: tiny_stage(),
         augment: CropAugment::none(),
         stop_after: None,
         device: Default::default(),
@@ -716,12 +721,7 @@ fn training_on_wgpu_follows_training_on_the_cpu() {
             epochs: 3,
             batch_size: 6,
             seed: 4,
-            net: InstrumentConfig {
-                channels: [8, 8, 16, 16],
-                crop_size: 48,
-                upright_looks: true,
-                mask_head: true,
-            },
+            net: tiny_stage(),
             augment: CropAugment::none(),
             device,
             ..InstrumentTrainOptions::default()
