@@ -405,6 +405,7 @@ pub enum TrainDevice {
 impl TrainDevice {
     /// The burn device; an error naming the cargo feature when this build lacks the backend.
     pub fn burn_device(self) -> crate::Result<burn::prelude::Device> {
+        #[cfg(not(all(feature = "wgpu", feature = "cuda")))]
         let missing = |feature: &str| {
             crate::PerceptionError::Training(format!(
                 "device {self}: this build has no {feature} backend; build with `--features {feature}`"
