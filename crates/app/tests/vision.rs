@@ -689,10 +689,10 @@ fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
 
 /// Training on a GPU backend follows training on the CPU: from the same initial weights (drawn
 /// from the seed on the CPU whatever the device), the same steps give the same losses within
-/// rounding, for both
-/// networks (burn's convolutions there, [`perception::model::conv3x3`]'s here). Built only with the
-/// `wgpu` feature, and run where wgpu finds an adapter; any Vulkan driver will do, a GPU's or
-/// Mesa's lavapipe on the CPU (Debian: `apt-get install mesa-vulkan-drivers`):
+/// rounding, for both networks (burn's convolutions there, `perception::model::conv3x3`'s
+/// here). Built only with the `wgpu` feature, and run where wgpu finds an adapter; any Vulkan
+/// driver will do, a GPU's or Mesa's lavapipe on the CPU (Debian: `apt-get install
+/// mesa-vulkan-drivers`):
 /// `cargo test --release -p dissect-app --features wgpu --test vision training_on_wgpu`.
 #[cfg(feature = "wgpu")]
 #[test]
