@@ -32,6 +32,16 @@
 //! binary keeping freed memory: see its `keep_freed_memory`). Figures: `cargo run --release -p
 //! dissect-perception --example model_speed` and `dissect bench vision`.
 //!
+//! Why burn and not candle, measured on these two networks (`bench/candle_compare`, a package
+//! outside the workspace that writes both networks out layer for layer in candle 0.11 and in
+//! burn's own layers, with the same parameter counts, and alternates them in one run; two runs
+//! on 2 cores, 2026-12-18): a training step of the whole-image network (8 images of 320x256)
+//! took 564-626 ms as we train it, 929-979 with burn's layers and 3015-3157 with candle's; one
+//! of the stage (24 crops of 96x96) 165-187, 236-307 and 775-953 ms. So candle is about 3.2
+//! times slower than burn `flex` alone, and 5 times slower than the training that ships. For
+//! one frame's inference, candle's forward pass of the whole-image network took 79-95 ms
+//! against burn's 33-42 and our folded path's 6.7-9.4.
+//!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
 //! commands (the datasets are byte-for-byte reproducible, and so is training on one machine:
