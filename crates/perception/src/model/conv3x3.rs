@@ -26,7 +26,7 @@
 //! against 783-927 with burn's convolutions (3x3 and 1x1, see `net::apply_pointwise`).
 //!
 //! Both networks train with it since 2026-12-18 (the shipped model was trained again with
-//! it; `perception::model`'s "Training time" gives the times before and after).
+//! it; `crates/perception/MODEL_HISTORY.md`'s "Training time" gives the times before and after).
 //!
 //! Other backends (the GPU ones) keep burn's convolution ([`conv3x3`] picks).
 //!

@@ -11,36 +11,32 @@
 //! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
 //!
 //! # Backend
-//! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm;
-//! the crate's `cuda` and `wgpu` features add burn's GPU backends for larger models, chosen by
-//! [`TrainDevice`], `dissect vision train --device`), with
-//! the 3x3 convolutions on kernels of our own ([`conv3x3`]) and the 1x1 ones as matrix
-//! products (`net::apply_pointwise`): burn's convolutions, forward and backward, took most
-//! of a training step. One training step of 8 images at 320x256 took 435-621 ms with them
-//! against 783-927 ms with burn's (2026-12-18, `--example model_speed`; about 1 s on
-//! 2026-12-15 with another job sharing the cores). Burn's forward pass of one image took 35-100 ms, too slow
-//! for the 30 ms frame budget, so inference runs on [`fast::FastNet`] (batch norm folded,
-//! direct AVX2 convolutions): about 20 ms of one core per image, numerically equal to burn's
-//! output (test `the_fast_path_computes_what_burn_computes`). The instrument stage runs the
-//! same way ([`fast::FastInstrumentNet`]; burn's forward pass took about 5 ms per 96x96 crop,
-//! mostly per-operation overhead, the folded one 0.9 ms, and sampling a crop 0.2-0.9 ms, on
-//! 2026-12-17 after the kernel work described in [`fast`]; before it 1.8 and 0.3-1.3 ms); the
-//! stage took 7.6-8.5 ms per frame in all (three looks at each instrument found), and with
-//! the second and third looks also read mirrored, beside the plain ones, 6.8-6.9 ms against
-//! 5.7-6.5 on 2026-12-18 (`dissect bench vision`, alternating with the binary before). One
-//! training step of 24 crops takes about 0.25 s (0.17 s on 2026-12-18, with the `dissect`
-//! binary keeping freed memory: see its `keep_freed_memory`). Figures: `cargo run --release -p
-//! dissect-perception --example model_speed` and `dissect bench vision`.
+//! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm),
+//! with the 3x3 convolutions on kernels of our own ([`conv3x3`]) and the 1x1 ones as matrix
+//! products (`net::apply_pointwise`), because burn's convolutions, forward and backward, took
+//! most of a training step. The crate's `cuda` and `wgpu` features add burn's GPU backends for
+//! larger models, chosen by [`TrainDevice`] (`dissect vision train --device`). Inference runs
+//! on [`fast::FastNet`] and [`fast::FastInstrumentNet`] (batch norm folded, direct AVX2
+//! convolutions), numerically equal to burn's output (test
+//! `the_fast_path_computes_what_burn_computes`), because burn's forward pass of one image
+//! (35-100 ms) does not fit the 30 ms frame budget.
 //!
-//! Why burn and not candle, measured on these two networks (`bench/candle_compare`, a package
-//! outside the workspace that writes both networks out layer for layer in candle 0.11 and in
-//! burn's own layers, with the same parameter counts, and alternates them in one run; two runs
-//! on 2 cores, 2026-12-18): a training step of the whole-image network (8 images of 320x256)
-//! took 564-626 ms as we train it, 929-979 with burn's layers and 3015-3157 with candle's; one
-//! of the stage (24 crops of 96x96) 165-187, 236-307 and 775-953 ms. So candle is about 3.2
-//! times slower than burn `flex` alone, and 5 times slower than the training that ships. For
-//! one frame's inference, candle's forward pass of the whole-image network took 79-95 ms
-//! against burn's 33-42 and our folded path's 6.7-9.4.
+//! Measured on these two networks, side by side in one run (`bench/candle_compare`, a package
+//! outside the workspace that writes both out layer for layer in candle 0.11 and in burn's own
+//! layers; two runs on 2 cores, 2026-12-18):
+//!
+//! | | ours | burn's layers | candle 0.11 |
+//! |---|---|---|---|
+//! | training step, whole-image network (8 images of 320x256) | 564-626 ms | 929-979 ms | 3015-3157 ms |
+//! | training step, instrument stage (24 crops of 96x96) | 165-187 ms | 236-307 ms | 775-953 ms |
+//! | inference, whole-image network (one 320x256 input) | 6.7-9.4 ms | 33-42 ms | 79-95 ms |
+//! | inference, instrument stage (one 96x96 crop) | 1.3-1.7 ms | 4.7-6.0 ms | 9.7-13.5 ms |
+//!
+//! candle trains them about 3.2 times slower than burn `flex` alone, and 5 times slower than
+//! the training that ships; hence burn. Per-stage figures on this machine: `cargo run
+//! --release -p dissect-perception --example model_speed`, `--example conv_speed` and
+//! `dissect bench vision`. How these figures moved with each kernel change:
+//! `crates/perception/MODEL_HISTORY.md`.
 //!
 //! # The shipped model
 //! [`SHIPPED_MODEL`] (`models/default.safetensors`, 1.1 MB: both networks) was made with these
@@ -69,93 +65,24 @@
 //! made the same tensors bit for bit and kept the same epoch; only the validation figures in
 //! the file's metadata moved (box AP 0.92318 to 0.92328), and the shipped file is that run's.
 //!
-//! How the models shipped before were made (the commands above, up to commit 1fffff6, with
-//! burn's convolutions; the fourth command retrained the stage alone on a model's whole-image
-//! network):
+//! Training on another instruction set may give other whole-image tensors (burn picks its SIMD
+//! kernels at run time); the instrument stage learns from ground-truth crops, and reruns with
+//! the same code remade it tensor for tensor. The models shipped before, what reproduced bit for bit and
+//! what did not, and every training time measured: `crates/perception/MODEL_HISTORY.md`.
 //!
-//! ```text
-//! dissect vision train --data train --val val --out default.safetensors --epochs 4 --instrument-epochs 80 --seed 1
-//! dissect vision train --data train --val val --out upright.safetensors --init default.safetensors --epochs 0 --instrument-epochs 80 --seed 1
-//! ```
+//! Its scores on 200 images rendered from seeds never used for training (`dissect sim dataset
+//! --scene both --count 200 --seed 3000`, then `dissect vision predict` and `dissect vision
+//! eval`) are the README's results table. Keypoint AP at other OKS sigmas (the same sigma for
+//! all five keypoints, `--kpt-sigmas`), 2026-12-18:
 //!
-//! The third command made the whole-image network (4 epochs, 9.5 minutes on 2 cores, on
-//! 2026-12-15; epoch 3 kept) and an instrument stage with unturned looks; the fourth trains the
-//! stage with upright looks afresh on that network (80 epochs, 26 minutes on 2026-12-17), and
-//! `upright.safetensors` was what shipped. Since 2026-12-18 the stage has a mask head
-//! ([`instruments::InstrumentConfig::mask_head`]): the fourth command with
-//! `--init crates/perception/models/default.safetensors` as it was that day (commit 037df1a)
-//! made the shipped stage in 23 min (kept epoch 67), on a day this machine ran the unchanged
-//! whole-image training a quarter slower than the day before and with tests sharing the cores
-//! at low priority; the whole-image network in the file is the one shipped before, tensor for
-//! tensor. The third command with that code took 29 min 25 s with nothing else running
-//! (whole-image network 9.8 min, the same tensors as that morning's; stage 19.4 min, epoch 71
-//! kept). Later that day the stage was retrained with keypoints read as pixel indices
-//! ([`instruments::keypoint_point`]): the fourth command with `--init` the model as it was at
-//! commit f72774e made the shipped stage in 22 min 14 s (kept epoch 80), the whole-image
-//! tensors again unchanged. The third command with that code (807da29) then took 31 min 9 s:
-//! whole-image network 11.3 min for the same tensors as the 29 min 25 s run's (the machine a
-//! seventh slower), stage 19.7 min with the same losses epoch for epoch as the retraining
-//! (epoch 69 kept, validated on that machine's whole-image network). The stage was then
-//! retrained once more, for the rules validation runs (the forceps' tips named by side,
-//! mirrored looks: [`infer::InferOptions`]) and the stage kept by the validation score rather
-//! than its median keypoint error ([`train::train_instruments`]): the fourth command with
-//! `--init` the model of f72774e, run with builds sharing the cores, took 21 min 17 s and kept
-//! epoch 79 of 80; the losses are the same epoch for epoch as the run before, and the
-//! whole-image tensors again unchanged (65 of 65). The third command with that code (dee254e),
-//! nothing else running, took 32 min 1 s (whole-image network 10.4 min, stage 21.5 min, both
-//! with the same losses epoch for epoch as before; stage epoch 70 kept on that machine's
-//! whole-image network): over the 30-minute budget on a day the same stage epochs took a
-//! median 16.0 s against 14.3 s.
+//! | sigma | 0.025 (default) | 0.05 | 0.1 | 0.25 | 0.5 | 1.0 |
+//! |---|---|---|---|---|---|---|
+//! | keypoint AP | 0.371 | 0.554 | 0.696 | 0.810 | 0.866 | 0.897 |
+//! | PCH / LND / FBF | 0.50 / 0.29 / 0.32 | 0.71 / 0.49 / 0.47 | 0.83 / 0.67 / 0.59 | 0.89 / 0.80 / 0.73 | 0.92 / 0.85 / 0.83 | 0.94 / 0.87 / 0.88 |
 //!
-//! What reproduces bit for bit, measured on 2026-12-17 (a machine with AVX2 and no AVX-512):
-//! - The instrument stage, with the code that trained it (commit 329177e). It learns from
-//!   ground-truth crops, not from the whole-image network, so its weights do not depend on
-//!   which network it is added to (only the epoch kept does, through validation). The third
-//!   command alone, run with that code that day, made a stage equal to the shipped one tensor
-//!   for tensor, and kept the same epoch (78); so with that code the fourth command with
-//!   `--init crates/perception/models/default.safetensors` remakes the shipped stage. Since
-//!   then this crate reads JSON floats exactly (serde_json's `float_roundtrip`, as Python reads
-//!   them), and with it the same command's stage losses differ from epoch 5 on, in the ninth
-//!   digit (likely a dataset coordinate the old parser read one unit in the last place off):
-//!   it made a stage that kept epoch 79 and scores the same within noise (with the shipped
-//!   whole-image network, validation box AP 0.84 and keypoint AP 0.32, against 0.84 and 0.33).
-//! - Whole-image training, run to run: three runs of the third command hours apart (one with
-//!   builds sharing the cores, one with the exact float reading) gave the same losses and the
-//!   same weights.
-//! - The third command, rerun on 2026-12-18 with that day's code (new decoding rules in
-//!   [`infer`] and [`sharpen`], which validation runs, and the faster validation of the stage),
-//!   kept the same epochs (4 and 79) and made the same tensors as the run of 2026-12-17, in
-//!   25 min 55 s (whole-image network 9.9 min, stage 16.0).
-//!
-//! What does not: that machine's whole-image network. With the same code, data and command as
-//! on 2026-12-15, every one of its tensors differs from the shipped one at epoch 3, and its own
-//! validation kept epoch 4. The likely cause is the instruction set: burn picks its SIMD
-//! kernels at run time (its SIMD library has AVX-512 ones), and this project's stereo
-//! benchmarks of that period ran on a machine with AVX-512. Its networks, with the shipped stage added, score
-//! lower (`dissect vision predict`, then `eval`): on the validation images box AP 0.82 and
-//! keypoint AP 0.31 (epoch 3) and 0.84 and 0.31 (epoch 4), against 0.84 and 0.33 for the shipped
-//! model; on the test images (epoch 4) 0.82 and 0.31 against 0.84 and 0.34. So the shipped
-//! network stays.
-//!
-//! The scores of the model shipped up to 1fffff6 on 200 images rendered from seeds never used
-//! for training (`dissect sim dataset --scene both --count 200 --seed 3000`, then `dissect
-//! vision predict` and `dissect vision eval`; the README's results table gives the current
-//! model's): the tissues met their targets; box AP was 0.921 (the stage's masks took it from 0.865 to 0.895, taking each pixel from the finest
-//! look's mask to 0.913, the stage retrained with keypoints as pixel indices to 0.917, the
-//! last retraining to 0.921); the instrument stage places the keypoints a median 1.5% (wrist)
-//! to 3.4% (second jaw tip or the hook's bend) of the instrument's size off, keypoint AP 0.37
-//! at OKS sigma 0.025 (0.32 before the forceps' tips were named by side and the looks read
-//! mirrored too; the stage shipped before the mask head, 0.36 before keypoints were read as
-//! pixel indices, [`instruments::keypoint_point`]: retrained stages differ by that much), and
-//! still takes a fifth of the LND and of the FBF for a PCH. Keypoint AP at that sigma asks
-//! for nearly exact keypoints: the ground truth itself plus 0.5 px of noise per axis scores
-//! 0.94 (`cargo run --release -p dissect-perception --example oks_ceiling -- GT.json`). The
-//! stage's 80 epochs (50 before) took the class loss from 0.59 to 0.49 and keypoint AP from
-//! 0.16 to 0.24 (upright looks then to 0.34, separated jaw tips to 0.36), and both improved
-//! to the end of the schedule (with the mask head it kept epoch 67):
-//! the training budget (30 minutes) is what holds the stage back here (the 50-epoch stage did
-//! as well on its 1,600 training images as on new ones: keypoint AP 0.17 and 0.16, box AP 0.76
-//! on both).
+//! At the loosest sigmas what is left is the 30 of the 170 test instruments missed (6) or given
+//! the wrong class in their highest-scored listing (24); 10 of those 24 are forceps with only
+//! one of their three tips in sight, called a hook.
 //!
 //! # What holds keypoint AP back
 //! `cargo run --release -p dissect-perception --example keypoint_budget -- GT.json DT.json`
@@ -176,102 +103,6 @@
 //! keypoints, or the third again at other margins and averaging, moved it by -0.014 to
 //! +0.024, within the spread between the validation and test images; so did scaling each
 //! instrument's score by its keypoints' mean confidence (which lowered box AP).
-//!
-//! # How the README's perception figures came to be
-//! The README gives the current figures; these are its rows as they stood on 2026-12-18 before
-//! the model was trained again with [`conv3x3`],
-//! with how each rule, retraining and kernel change moved them (the same data and commands).
-//!
-//! - Accuracy (200 test images, seed 3000): tissue segm AP: pig_liver 0.997, pig_gallbladder 0.984,
-//!   chicken_meat 0.932, chicken_skin 0.928 (met); box AP 0.921 overall (met; tissues 0.96-0.98,
-//!   PCH 0.88, LND 0.83, FBF 0.84: 8 of 37 LND and 7 of 32 FBF found still classed as PCH, and
-//!   hidden tips leave the class to chance; with every instrument found given its true class it
-//!   would be 0.945); instrument segm AP LND 0.79, FBF 0.81, PCH 0.86. Since 2026-12-18 the
-//!   instrument stage's mask head gives the instruments' masks and boxes (box AP 0.865 -> 0.895,
-//!   instrument segm AP 0.63-0.70 -> 0.77-0.83); later that day each pixel comes from the finest of
-//!   the three looks' masks that holds it, and a blob none of them finds an instrument in is
-//!   dropped (box AP 0.895 -> 0.913, instrument segm AP LND 0.78, FBF 0.80, PCH 0.85; validation
-//!   0.892 -> 0.899), the stage retrained with that code (keypoints as pixel indices, below) took
-//!   box AP to 0.917 (validation 0.918), and the stage retrained for the rules below to 0.921
-//!   (validation 0.913); before that, sharpening the first network's masks at full resolution had
-//!   taken box AP from 0.78 to 0.84, and stray tissue dropped twice over, sharpening by each
-//!   tissue's own colour and joining the jaws cut off at the wrist from 0.84 to 0.86. Keypoint AP
-//!   0.37 (PCH 0.47, LND 0.31, FBF 0.33; validation 0.40) at OKS sigma 0.025, with median keypoint
-//!   errors of 1.5% (TipCenter), 2.3% (TipLeft), 2.4% (Edge, Head), 3.4% (TipRight) of the
-//!   instrument's size; at sigma 0.05 keypoint AP is 0.55, at 0.1 0.69 (PCH 0.81). On 2026-12-18
-//!   the forceps' jaw tips the stage reads were renamed by side by the rule that names them in the
-//!   datasets (it had a quarter of the LND's the wrong way round; keypoint AP 0.321 -> 0.339,
-//!   validation 0.338 -> 0.368), the second and third crops read mirrored as well, each keypoint
-//!   the confidence-weighted mean of both readings (-> 0.365, validation 0.411; about 1 ms more per
-//!   frame), and the stage, retrained with these rules and kept by its validation score instead of
-//!   its median keypoint error, scores 0.369. Keypoints are pixel indices, as COCO and the renderer
-//!   have them (the centre of pixel k at k): the stage had put them where crops put a pixel's
-//!   centre, half a pixel right and down, and keeping the two apart took keypoint AP from 0.305 to
-//!   0.320 with the stage trained before; the stage retrained with it scores 0.321 (validation
-//!   0.338 against 0.325), 0.52 / 0.67 at sigma 0.05 / 0.1 (0.55 / 0.71 before). The stage shipped
-//!   before the mask head scored 0.36 (moving apart two jaw tips read at one place took it from
-//!   0.34); retrained stages differ by that much run to run (one with a mask head that cannot touch
-//!   the shared layers scored 0.29). Upright second and third looks took keypoint AP from 0.24. At
-//!   sigma 0.025 even the ground truth plus 0.5 px of noise per axis scores only 0.94 (PCH 0.92),
-//!   and plus 1 px 0.80 (`cargo run --release -p dissect-perception --example oks_ceiling --
-//!   GT.json`)
-//! - Inference (`dissect bench vision`, 640x512): 23.0-26.6 ms median, p90 25.9-28.8 (resize
-//!   1.6-1.7, network 5.9-7.8, decoding with the masks' sharpening 6.1-7.6, instrument stage
-//!   7.6-8.5 ms: three looks per instrument found); five runs alternating with the binary from
-//!   before the kernel work of 2026-12-17 (wider AVX2 tiles, stride-2 loads without gathers, SSE
-//!   for narrow rows, crops sampled on both cores), which took 30.4-36.5 ms (network 9.2-11.7,
-//!   instrument stage 11.3-13.8), on a day `dissect bench render` took 34-37 ms instead of 23-25.
-//!   On 2026-12-18, seven runs alternating with that binary: 21.4-27.6 ms median (decoding 7.8-9.0
-//!   ms: the stray check repeats, and sharpening compares with each tissue's colour) against
-//!   20.9-25.4 (decoding 7.0-8.3); p90 up to 32.7 and 33.9 in the noisiest run of each. Later that
-//!   day, with the stage's mask head (its first look gives the instruments' pixels, and only
-//!   instruments it gives none are sharpened), three runs alternating with the binary and model of
-//!   2026-12-17: 19.9-23.0 ms median (decoding 6.8-7.6, instrument stage 5.3-7.0) against
-//!   21.1-24.1, p90 up to 26.8 against 29.0. With all three looks masked (two more mask-head
-//!   passes; the pixels walked row by row on both cores, the sign of four agreeing cell corners
-//!   taken without interpolating), five runs alternating with that binary: 21.4-27.6 ms median
-//!   (decoding 7.0-9.0, instrument stage 6.0-7.8) against 21.1-23.0 (decoding 7.1-7.6, instrument
-//!   stage 5.4-6.5), p90 up to 32.7 against 30.1 in the noisiest run of each; with the stage
-//!   retrained that day, three more: 22.0-28.3 ms against 21.0-27.3 (the slowest pair in a slow
-//!   stretch of the machine, network 7.4 against 7.5). Later that day, with the second and third
-//!   looks read mirrored as well (each beside its plain look on the other core, the crop sampled
-//!   once), four runs alternating with the binary before: 20.3-25.3 ms median (instrument stage
-//!   6.8-8.1) against 19.5-24.3 (5.7-6.5), p90 up to 31.5 against 26.9
-//!
-//! # Training time
-//! The third command, 1,600 images, 4 + 80 epochs, 2 cores (the README's results table gives
-//! the latest figure; the target is 30 minutes):
-//! - 2026-12-15: 28 min 42 s (whole-image network 9.5 min, stage 19).
-//! - 2026-12-17: 42 min with builds sharing the cores for part of it (13.5 + 28.5), on a day
-//!   `dissect bench render` ran at 45 ms instead of 23-25; later that day, nothing else
-//!   running and the faster inference kernels (validation runs every epoch), 33 min 12 s
-//!   (10.8 + 22.3). The stage alone (the fourth command) took 26 min that day.
-//! - 2026-12-18: 25 min 55 s (9.9 + 16.0) with the stage validated from the whole-image
-//!   network's looks taken once and freed memory kept by the process (a few builds at low
-//!   priority sharing the cores); with the stage's mask head 29 min 25 s (9.8 + 19.4); with
-//!   keypoints read as pixel indices 31 min 9 s (11.3 + 19.7: the same whole-image tensors
-//!   as the 29 min 25 s run, the machine a seventh slower); with the final code of that day
-//!   (dee254e) 32 min 1 s (10.4 + 21.5; median stage epoch 16.0 s against 14.3 s in the
-//!   31 min 9 s run, the fastest 12.8 s against 12.6: the machine's pace, the mirrored looks
-//!   in each validation about 0.2 s). The same work took 29 min 25 s to 32 min 1 s that day.
-//! - 2026-12-18, later: with the training convolutions on [`conv3x3`]'s kernels and the 1x1
-//!   ones as matrix products, 18 min 33 s (5.7 + 12.7; whole-image epochs 82-90 s against
-//!   about 156, stage epochs 8.9-10.9 s against 12-16), nothing else running. A profile before
-//!   the change had burn's convolutions, forward and backward, taking most of both trainings;
-//!   beside the same stage epochs of the binary before, run one after the other, 10 s against
-//!   13 s. With the stage's 100 epochs that now ship, 21 min 47 s (5.7 + 15.9).
-//!
-//! Tried and not kept, both giving the same bytes:
-//! - Each batch's augmentation in a helper thread while the step before runs (both
-//!   networks): 13.5 s against 13.4 s per stage epoch over ten epochs each, alternating.
-//! - Both networks at once, in two threads (the stage learns from ground-truth crops, so only
-//!   its validation needs the whole-image network; its epochs waited for it, their weights
-//!   kept, and were validated in order afterwards: the same file, same kept epoch 70): 31 min
-//!   38 s against 32 min 1 s one after the other (2026-12-18, nothing else running, 3.3 GB
-//!   resident). Alone each training keeps two cores busy about 1.45 of 2, yet beside each
-//!   other the whole-image epochs took 239-272 s instead of about 156 and the stage's about
-//!   twice as long: the two compete for memory bandwidth and caches more than they fill idle
-//!   cores.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
