@@ -104,6 +104,16 @@
 //! +0.024, within the spread between the validation and test images; so did scaling each
 //! instrument's score by its keypoints' mean confidence (which lowered box AP).
 //!
+//! Longer training helps, and the training budget is what stops it here. The third command
+//! with `--instrument-epochs 120` instead of 100 (2026-12-18, nothing else running) made the
+//! same whole-image network, tensor for tensor, and a stage that kept epoch 98 (validation
+//! keypoint AP 0.439 against 0.412). On the test images it scores keypoint AP 0.411 (PCH 0.51,
+//! LND 0.31, FBF 0.41) against 0.371, 0.731 at sigma 0.1 and 0.904 at 1.0 (PCH 0.94, LND and
+//! FBF 0.89); box AP 0.915 and the tissues as before. But the run took 31 min 16 s, over the
+//! 30-minute budget, on a machine running a sixth slower than on the day the shipped model
+//! was timed (whole-image epochs 92-123 s against 82-90, stage epochs a median 11.9 s against
+//! 9.0-10.9), so it does not ship.
+//!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
 //! [`jaw_tips_out_of_side_order`], by which the predictor renames the stage's readings). Keypoint
