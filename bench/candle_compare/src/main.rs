@@ -17,6 +17,7 @@ use std::time::Instant;
 use burn::module::Module as _;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::Tensor as BurnTensor;
+use burn::tensor::TensorData;
 use candle_core::{DType, Device as CandleDevice, ModuleT, Tensor, D};
 use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, Optimizer as _, VarBuilder, VarMap};
 use perception::model::fast::FastInstrumentNet;
@@ -500,10 +501,25 @@ impl Timings {
     }
 }
 
+/// Runs `step` `steps` times and records each time but the first (warm-up) in `times`.
+fn timed_steps(steps: usize, times: &mut Vec<f64>, mut step: impl FnMut()) {
+    for k in 0..steps {
+        let ms = time_ms(&mut step);
+        if k > 0 {
+            times.push(ms);
+        }
+    }
+}
+
 fn time_ms(f: impl FnOnce()) -> f64 {
     let start = Instant::now();
     f();
     start.elapsed().as_secs_f64() * 1e3
+}
+
+fn usage(problem: &str) -> ! {
+    eprintln!("candle-compare: {problem}\nusage: candle-compare [--rounds N (>= 1)] [--steps N (>= 2)]");
+    std::process::exit(2);
 }
 
 fn main() -> Result<()> {
@@ -511,14 +527,16 @@ fn main() -> Result<()> {
     let mut steps = 5;
     let args: Vec<String> = std::env::args().skip(1).collect();
     for pair in args.chunks(2) {
-        let value = pair.get(1).and_then(|v| v.parse().ok());
-        match (pair[0].as_str(), value) {
-            ("--rounds", Some(v)) => rounds = v,
-            ("--steps", Some(v)) => steps = v,
-            _ => {
-                eprintln!("usage: candle-compare [--rounds N] [--steps N] (got {:?})", args);
-                std::process::exit(2);
-            }
+        // At least one round, and two steps a round: the first is not counted.
+        let (slot, least) = match pair[0].as_str() {
+            "--rounds" => (&mut rounds, 1),
+            "--steps" => (&mut steps, 2),
+            other => usage(&format!("unknown option {other:?}")),
+        };
+        match pair.get(1).map(|v| (v, v.parse::<usize>())) {
+            Some((_, Ok(n))) if n >= least => *slot = n,
+            Some((v, _)) => usage(&format!("{}: {v:?} is not a whole number >= {least}", pair[0])),
+            None => usage(&format!("{} needs a value", pair[0])),
         }
     }
 
@@ -577,93 +595,53 @@ fn main() -> Result<()> {
 
     let image_values = inputs(batch * 3 * h * w, 1);
     let crop_values = inputs(crops * 3 * s * s, 2);
+    let burn_images = || BurnTensor::<4>::from_data(TensorData::new(image_values.clone(), [batch, 3, h, w]), &adevice);
+    let burn_crops = || BurnTensor::<4>::from_data(TensorData::new(crop_values.clone(), [crops, 3, s, s]), &adevice);
     let (mut net_step, mut stage_step) = (Timings::new(), Timings::new());
     for _ in 0..rounds {
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = BurnTensor::<4>::from_data(
-                    burn::tensor::TensorData::new(image_values.clone(), [batch, 3, h, w]),
-                    &adevice,
-                );
-                let loss = burn_net.forward(x).powi_scalar(2).mean();
-                let grads = GradientsParams::from_grads(loss.backward(), &burn_net);
-                burn_net = burn_net_adam.step(1e-3, burn_net.clone(), grads);
-            });
-            if step > 0 {
-                net_step.ours_ms.push(ms);
-            }
-        }
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = BurnTensor::<4>::from_data(
-                    burn::tensor::TensorData::new(image_values.clone(), [batch, 3, h, w]),
-                    &adevice,
-                );
-                let loss = stock_net.forward(x).powi_scalar(2).mean();
-                let grads = GradientsParams::from_grads(loss.backward(), &stock_net);
-                stock_net = stock_net_adam.step(1e-3, stock_net.clone(), grads);
-            });
-            if step > 0 {
-                net_step.stock_ms.push(ms);
-            }
-        }
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = Tensor::from_vec(image_values.clone(), (batch, 3, h, w), &cpu).unwrap();
-                let loss = candle_net.forward(&x, true).unwrap().sqr().unwrap().mean_all().unwrap();
-                candle_net_adam.backward_step(&loss).unwrap();
-            });
-            if step > 0 {
-                net_step.candle_ms.push(ms);
-            }
-        }
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = BurnTensor::<4>::from_data(
-                    burn::tensor::TensorData::new(crop_values.clone(), [crops, 3, s, s]),
-                    &adevice,
-                );
-                let out = burn_stage.forward_masking(x, masked);
-                let loss = out.positions.powi_scalar(2).mean() * 1e-3 - out.log_probabilities.mean()
-                    + out.class_logits.powi_scalar(2).mean()
-                    + out
-                        .mask_logits
-                        .expect("the default stage has a mask head")
-                        .powi_scalar(2)
-                        .mean();
-                let grads = GradientsParams::from_grads(loss.backward(), &burn_stage);
-                burn_stage = burn_stage_adam.step(1e-3, burn_stage.clone(), grads);
-            });
-            if step > 0 {
-                stage_step.ours_ms.push(ms);
-            }
-        }
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = BurnTensor::<4>::from_data(
-                    burn::tensor::TensorData::new(crop_values.clone(), [crops, 3, s, s]),
-                    &adevice,
-                );
-                let loss = stock_stage.loss(x, masked);
-                let grads = GradientsParams::from_grads(loss.backward(), &stock_stage);
-                stock_stage = stock_stage_adam.step(1e-3, stock_stage.clone(), grads);
-            });
-            if step > 0 {
-                stage_step.stock_ms.push(ms);
-            }
-        }
-        for step in 0..steps {
-            let ms = time_ms(|| {
-                let x = Tensor::from_vec(crop_values.clone(), (crops, 3, s, s), &cpu).unwrap();
-                let out = candle_stage.forward(&x, masked, true).unwrap();
-                candle_stage_adam
-                    .backward_step(&candle_stage_loss(&out).unwrap())
-                    .unwrap();
-            });
-            if step > 0 {
-                stage_step.candle_ms.push(ms);
-            }
-        }
+        timed_steps(steps, &mut net_step.ours_ms, || {
+            let x = burn_images();
+            let loss = burn_net.forward(x).powi_scalar(2).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &burn_net);
+            burn_net = burn_net_adam.step(1e-3, burn_net.clone(), grads);
+        });
+        timed_steps(steps, &mut net_step.stock_ms, || {
+            let x = burn_images();
+            let loss = stock_net.forward(x).powi_scalar(2).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &stock_net);
+            stock_net = stock_net_adam.step(1e-3, stock_net.clone(), grads);
+        });
+        timed_steps(steps, &mut net_step.candle_ms, || {
+            let x = Tensor::from_vec(image_values.clone(), (batch, 3, h, w), &cpu).unwrap();
+            let loss = candle_net.forward(&x, true).unwrap().sqr().unwrap().mean_all().unwrap();
+            candle_net_adam.backward_step(&loss).unwrap();
+        });
+        timed_steps(steps, &mut stage_step.ours_ms, || {
+            let x = burn_crops();
+            let out = burn_stage.forward_masking(x, masked);
+            let loss = out.positions.powi_scalar(2).mean() * 1e-3 - out.log_probabilities.mean()
+                + out.class_logits.powi_scalar(2).mean()
+                + out
+                    .mask_logits
+                    .expect("the default stage has a mask head")
+                    .powi_scalar(2)
+                    .mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &burn_stage);
+            burn_stage = burn_stage_adam.step(1e-3, burn_stage.clone(), grads);
+        });
+        timed_steps(steps, &mut stage_step.stock_ms, || {
+            let x = burn_crops();
+            let loss = stock_stage.loss(x, masked);
+            let grads = GradientsParams::from_grads(loss.backward(), &stock_stage);
+            stock_stage = stock_stage_adam.step(1e-3, stock_stage.clone(), grads);
+        });
+        timed_steps(steps, &mut stage_step.candle_ms, || {
+            let x = Tensor::from_vec(crop_values.clone(), (crops, 3, s, s), &cpu).unwrap();
+            let out = candle_stage.forward(&x, masked, true).unwrap();
+            candle_stage_adam
+                .backward_step(&candle_stage_loss(&out).unwrap())
+                .unwrap();
+        });
     }
     net_step.print(&format!("training step, whole-image network (batch {batch})"));
     stage_step.print(&format!("training step, instrument stage (batch {crops})"));
@@ -689,16 +667,14 @@ fn main() -> Result<()> {
                 std::hint::black_box(candle_net.forward(&x, false).unwrap());
             });
             let stock_ms = time_ms(|| {
-                let x =
-                    BurnTensor::<4>::from_data(burn::tensor::TensorData::new(one_image.clone(), [1, 3, h, w]), &device);
+                let x = BurnTensor::<4>::from_data(TensorData::new(one_image.clone(), [1, 3, h, w]), &device);
                 std::hint::black_box(stock_inner.forward(x).into_data());
             });
             let stage_ms = time_ms(|| {
                 std::hint::black_box(fast_stage.forward(&one_crop, false));
             });
             let stock_stage_ms = time_ms(|| {
-                let x =
-                    BurnTensor::<4>::from_data(burn::tensor::TensorData::new(one_crop.clone(), [1, 3, s, s]), &device);
+                let x = BurnTensor::<4>::from_data(TensorData::new(one_crop.clone(), [1, 3, s, s]), &device);
                 let [p, _, c, m] = stock_stage_inner.forward(x, 1);
                 std::hint::black_box((p.into_data(), c.into_data(), m.into_data()));
             });
