@@ -1,14 +1,15 @@
-//! The perception model's two networks trained and run on candle's CPU backend beside the
-//! burn `flex` backend (with this project's training kernels) that `dissect vision train`
-//! uses: the same layers, batch sizes and input sizes, so that the choice of backend recorded
-//! in `perception::model`'s docs rests on the real model rather than on a toy network.
+//! The perception model's two networks trained and run on candle's CPU backend, and on burn
+//! `flex` with burn's own layers, beside what `dissect vision train` runs (burn `flex` with
+//! this project's training kernels): the same layers, batch sizes and input sizes, so that the
+//! choice of backend recorded in `perception::model`'s docs rests on the real model rather
+//! than on a toy network.
 //!
-//! The candle networks are written out here layer for layer after `perception::model::net`
-//! and `perception::model::instruments` (3x3 convolution + batch norm + ReLU, 1x1 projections
-//! as matrix products, nearest upsampling, additive skips, the stage's spatial softmax and
-//! mask head). Every step minimises the same stand-in loss on both backends, built from every
-//! output (speed does not depend on what the loss means). Rounds alternate between the two so
-//! that a change in the machine's pace falls on both.
+//! Both mirrors are written out here layer for layer after `perception::model::net` and
+//! `perception::model::instruments` (3x3 convolution + batch norm + ReLU, 1x1 projections,
+//! nearest upsampling, additive skips, the stage's spatial softmax and mask head); candle's
+//! 1x1 projections are matrix products, as ours are. Every step minimises the same stand-in
+//! loss, built from every output (speed does not depend on what the loss means). Rounds
+//! alternate between the three so that a change in the machine's pace falls on all of them.
 //!
 //! `cargo run --release -- [--rounds N] [--steps N]` in `bench/candle_compare`.
 
