@@ -10,7 +10,7 @@ use clap::Subcommand;
 pub enum MarkersCommand {
     /// Detect ArUco markers (and their poses, given the camera and the marker side).
     ///
-    /// Prints [{"id","corners":[[x,y] x4, clockwise from top-left],"pose":{"position","rotation"}}].
+    /// Prints `[{"id","corners":[[x,y] x4, clockwise from top-left],"pose":{"position","rotation"}}]`.
     Detect {
         #[arg(long)]
         image: PathBuf,
