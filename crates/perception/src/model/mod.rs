@@ -105,14 +105,18 @@
 //! instrument's score by its keypoints' mean confidence (which lowered box AP).
 //!
 //! Longer training helps, and the training budget is what stops it here. The third command
-//! with `--instrument-epochs 120` instead of 100 (2026-12-18, nothing else running) made the
-//! same whole-image network, tensor for tensor, and a stage that kept epoch 98 (validation
-//! keypoint AP 0.439 against 0.412). On the test images it scores keypoint AP 0.411 (PCH 0.51,
-//! LND 0.31, FBF 0.41) against 0.371, 0.731 at sigma 0.1 and 0.904 at 1.0 (PCH 0.94, LND and
-//! FBF 0.89); box AP 0.915 and the tissues as before. But the run took 31 min 16 s, over the
-//! 30-minute budget, on a machine running a sixth slower than on the day the shipped model
-//! was timed (whole-image epochs 92-123 s against 82-90, stage epochs a median 11.9 s against
-//! 9.0-10.9), so it does not ship.
+//! with `--instrument-epochs 120` instead of 100 (2026-12-18) made the same whole-image
+//! network, tensor for tensor, and a stage that kept epoch 98 (validation keypoint AP 0.439
+//! against 0.412). On the test images it scores keypoint AP 0.411 (PCH 0.51, LND 0.31, FBF
+//! 0.41) against 0.371, 0.613 at sigma 0.05, 0.731 at 0.1 and 0.904 at 1.0 (PCH 0.94, LND and
+//! FBF 0.89); box AP 0.915 and the tissues as before. It took 23 min 58 s with nothing else
+//! running (the 100-epoch command, rerun that evening, 21 min 54 s, remaking the shipped file
+//! byte for byte), and 31 min 16 s in an earlier run on a machine running a sixth slower
+//! (the same file byte for byte). It is not shipped yet: with it, two tests of the rules the
+//! predictor applies to the stage's readings fail on their fresh frames (naming the forceps'
+//! jaw tips by side put 5 forceps' tips 186 px in all from the truth against 174 as read, and
+//! the mirrored looks did not bring the keypoints closer). Those rules were chosen with the
+//! 100-epoch stage; they need checking again on the validation images with the new one.
 //!
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
