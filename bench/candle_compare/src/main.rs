@@ -38,7 +38,7 @@ mod stock {
     use burn::tensor::activation::{log_softmax, relu};
     use burn::tensor::module::interpolate;
     use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
-    use perception::model::instruments::{InstrumentConfig, CELL_PX, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
+    use perception::model::instruments::{InstrumentConfig, INSTRUMENT_CLASSES, TIP_KEYPOINTS};
     use perception::model::{NetConfig, KEYPOINT_COUNT, OUTPUT_CHANNELS};
 
     #[derive(Module, Debug)]
@@ -220,12 +220,7 @@ mod stock {
                 + global;
             let device = probabilities.device();
             let grid = |along_x: bool| {
-                let values: Vec<f32> = (0..h * w)
-                    .map(|c| {
-                        let cell = if along_x { c % w } else { c / w };
-                        (cell * CELL_PX) as f32 + CELL_PX as f32 / 2.0
-                    })
-                    .collect();
+                let values = super::cell_centres(h, w, along_x);
                 Tensor::<3>::from_data(TensorData::new(values, [1, 1, h * w]), &device).expand([b, k, h * w])
             };
             let x = (probabilities.clone() * grid(true)).sum_dim(2);
@@ -289,6 +284,17 @@ impl Pointwise {
             .broadcast_add(&self.bias.reshape((1, co, 1))?)?
             .reshape((b, co, h, w))
     }
+}
+
+/// Each keypoint map cell's centre in crop pixels along x or y, row after row (the grid of the
+/// stage's soft-argmax, as `InstrumentNet::forward_masking` builds it).
+fn cell_centres(h: usize, w: usize, along_x: bool) -> Vec<f32> {
+    (0..h * w)
+        .map(|c| {
+            let cell = if along_x { c % w } else { c / w };
+            (cell * CELL_PX) as f32 + CELL_PX as f32 / 2.0
+        })
+        .collect()
 }
 
 fn upsample2(x: &Tensor) -> Result<Tensor> {
@@ -436,13 +442,7 @@ impl CandleStage {
         let class_map = self.class.forward(&u2)?.reshape((b, INSTRUMENT_CLASSES, h * w))?;
         let class_logits = (class_map.broadcast_mul(&end_effector)?.sum(2)? + global)?;
         let grid = |along_x: bool| -> Result<Tensor> {
-            let values: Vec<f32> = (0..h * w)
-                .map(|c| {
-                    let cell = if along_x { c % w } else { c / w };
-                    (cell * CELL_PX) as f32 + CELL_PX as f32 / 2.0
-                })
-                .collect();
-            Tensor::from_vec(values, (1, 1, h * w), crops.device())
+            Tensor::from_vec(cell_centres(h, w, along_x), (1, 1, h * w), crops.device())
         };
         let x = probabilities.broadcast_mul(&grid(true)?)?.sum_keepdim(2)?;
         let y = probabilities.broadcast_mul(&grid(false)?)?.sum_keepdim(2)?;
