@@ -283,6 +283,9 @@ pub enum Violation {
     NoCheck,
     #[error("bad command: {message}")]
     BadCommand { message: String },
+    /// The loop gave up (IK failed, the tip was lost, Ctrl-C): [`Supervisor::abort`].
+    #[error("aborted: {reason}")]
+    Aborted { reason: String },
 }
 
 /// The outcome of one [`Supervisor::check`].
@@ -418,6 +421,12 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
     /// the one case the supervisor cannot make safe by itself.
     pub fn energy_off_error(&self) -> Option<&DeviceError> {
         self.energy_off_error.as_ref()
+    }
+
+    /// Trips on the loop's own behalf (IK failed, the tip was lost, the user pressed Ctrl-C):
+    /// energy off, the arm holds, the reason latched as any violation.
+    pub fn abort(&mut self, reason: impl Into<String>) {
+        self.trip(Violation::Aborted { reason: reason.into() });
     }
 
     /// Hands back the wrapped devices and the clock.
