@@ -400,11 +400,14 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
         self.latched.as_ref()
     }
 
-    /// Clears the latch and returns what it held. Energy stays off; motion needs a new
-    /// passing check.
+    /// Clears the latch and returns what it held (nothing happens when nothing is latched).
+    /// Energy stays off; motion and energy need a new passing check.
     pub fn acknowledge(&mut self) -> Option<Violation> {
-        self.passed = None;
-        self.latched.take()
+        let latched = self.latched.take();
+        if latched.is_some() {
+            self.passed = None;
+        }
+        latched
     }
 
     /// The energy mode the supervisor switched on and has not switched off.
@@ -615,7 +618,8 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
         error
     }
 
-    /// The passing check this cycle's command acts on.
+    /// The passing check this cycle's command acts on. An overdue one trips (energy may be
+    /// on); none at all (before the first check, after a trip or an arm motion) refuses.
     fn current_check(&mut self) -> Result<Passed, DeviceError> {
         if let Some(latched) = &self.latched {
             return Err(self.refusal(latched));
@@ -628,7 +632,8 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
                 let age_s = now_s - passed.at_s;
                 Err(self.refuse_and_trip(Violation::CheckOverdue { age_s, limit_s }))
             }
-            None => Err(self.refuse_and_trip(Violation::NoCheck)),
+            // Nothing is on and nothing was commanded since: refusing is enough.
+            None => Err(self.refusal(&Violation::NoCheck)),
         }
     }
 
