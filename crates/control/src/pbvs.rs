@@ -239,6 +239,53 @@ mod tests {
     }
 
     #[test]
+    fn a_new_path_keeps_the_goal_index() {
+        let mut pbvs = Pbvs::new(vec![v(0.0, 0.0, 0.0), v(0.01, 0.0, 0.0)], PbvsParams::default()).unwrap();
+        pbvs.step(&v(0.0, 0.0, 0.0)).unwrap();
+        assert_eq!(pbvs.goal_index(), 1);
+        // The tissue moved 1 mm: the same goals, shifted.
+        pbvs.set_path(vec![v(0.0, 0.001, 0.0), v(0.01, 0.001, 0.0)], 1).unwrap();
+        assert_eq!(pbvs.active_segment_c(), Some([v(0.0, 0.001, 0.0), v(0.01, 0.001, 0.0)]));
+        pbvs.set_path(vec![v(0.0, 0.0, 0.0)], 5).unwrap();
+        assert!(pbvs.is_done());
+        assert!(pbvs.set_path(vec![], 0).is_err());
+    }
+
+    proptest::proptest! {
+        /// With a perfect arm (the tip goes where it is sent) every goal is reached in order,
+        /// no step is longer than `step_m`, and the cycles are what the path length needs.
+        #[test]
+        fn a_perfect_arm_reaches_every_goal(
+            points in proptest::collection::vec(proptest::array::uniform3(-0.01f64..0.01), 1..8),
+            start in proptest::array::uniform3(-0.01f64..0.01),
+        ) {
+            let params = PbvsParams::default();
+            let path: Vec<_> = points.iter().map(|p| Vector3::from(*p)).collect();
+            let mut pbvs = Pbvs::new(path.clone(), params.clone()).unwrap();
+            let mut tip = Vector3::from(start);
+            let mut length = 0.0;
+            let mut from = tip;
+            for p in &path {
+                length += (p - from).norm();
+                from = *p;
+            }
+            let bound = (length / params.step_m).ceil() as usize + path.len() + 1;
+            let mut last_index = 0;
+            for _ in 0..=bound {
+                let s = pbvs.step(&tip).unwrap();
+                proptest::prop_assert!(s.goal_index >= last_index);
+                last_index = s.goal_index;
+                proptest::prop_assert!((s.tip_goal_c - tip).norm() <= params.step_m + 1e-15);
+                if s.done {
+                    return Ok(());
+                }
+                tip = s.tip_goal_c;
+            }
+            proptest::prop_assert!(false, "not done after {bound} cycles, goal {}", pbvs.goal_index());
+        }
+    }
+
+    #[test]
     fn path_distance() {
         let path = [v(0.0, 0.0, 0.0), v(1.0, 0.0, 0.0), v(1.0, 1.0, 0.0)];
         assert!((distance_to_path(&v(0.5, 0.2, 0.0), &path) - 0.2).abs() < 1e-12);

@@ -326,8 +326,9 @@ struct Passed {
 }
 
 /// Wraps an arm `A` and an energy switch `E`, timed by clock `K`; see the module docs.
+/// Dropping it (a normal end, an early return, a panic unwinding) switches energy off.
 #[derive(Debug)]
-pub struct Supervisor<A, E, K> {
+pub struct Supervisor<A: Arm, E: EnergySwitch, K: Clock> {
     arm: A,
     energy: E,
     clock: K,
@@ -430,11 +431,6 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
     /// energy off, the arm holds, the reason latched as any violation.
     pub fn abort(&mut self, reason: impl Into<String>) {
         self.trip(Violation::Aborted { reason: reason.into() });
-    }
-
-    /// Hands back the wrapped devices and the clock.
-    pub fn into_inner(self) -> (A, E, K) {
-        (self.arm, self.energy, self.clock)
     }
 
     /// One cycle's check: reads the arm, applies every rule, trips on a violation.
@@ -682,6 +678,13 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
             }),
             None => Ok(()),
         }
+    }
+}
+
+impl<A: Arm, E: EnergySwitch, K: Clock> Drop for Supervisor<A, E, K> {
+    fn drop(&mut self) {
+        // Off is the safe state; nothing is left to report an error to.
+        let _ = self.energy.set(None);
     }
 }
 

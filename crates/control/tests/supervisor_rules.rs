@@ -647,6 +647,18 @@ fn motion_verbs_with_energy_on_are_refused_and_disable_switches_off() {
 }
 
 #[test]
+fn dropping_the_supervisor_switches_energy_off() {
+    let rig = Rig::energised();
+    let energy = rig.energy.clone();
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+        let _rig = rig;
+        panic!("the loop panicked with energy on");
+    }));
+    assert!(result.is_err());
+    assert_eq!(energy.on(), None);
+}
+
+#[test]
 fn parameters_are_checked_and_read_with_defaults() {
     let clock = SimClock::new();
     let bad = |params: SupervisorParams| {
