@@ -508,6 +508,19 @@ fn joint_step_over_bound() {
 }
 
 #[test]
+fn malformed_goal() {
+    let mut rig = Rig::energised();
+    assert!(rig.sup.servo_jp(&Q[..5]).is_err());
+    let v = rig.assert_tripped(|v| matches!(v, Violation::BadCommand { .. }));
+    assert!(v.to_string().contains("expected 6 joint values, got 5"), "{v}");
+    let mut rig = Rig::energised();
+    let mut goal = Q;
+    goal[4] = f64::NAN;
+    assert!(rig.sup.servo_jp(&goal).is_err());
+    rig.assert_tripped(|v| matches!(v, Violation::BadCommand { message } if message.contains("joint 4")));
+}
+
+#[test]
 fn cartesian_step_over_bound() {
     let mut rig = Rig::energised();
     let mut goal = Q;
