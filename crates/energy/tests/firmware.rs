@@ -81,8 +81,13 @@ impl Sim {
         BufReader::new(child.stdout.take().expect("simulator stdout"))
             .read_line(&mut line)
             .expect("read the simulator's pty path");
+        let mut stderr = child.stderr.take().expect("simulator stderr");
+        if line.trim().is_empty() {
+            let mut why = String::new();
+            let _ = stderr.read_to_string(&mut why);
+            panic!("the simulated Arduino did not start (it needs a pseudo-terminal, /dev/ptmx): {why}");
+        }
         let log = Arc::new(Mutex::new(Vec::new()));
-        let stderr = child.stderr.take().expect("simulator stderr");
         let sink = log.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
