@@ -2,11 +2,12 @@
  * A simulated Arduino: the firmware's protocol core on a pseudo-terminal, so the host driver can
  * be tested against the same code the board runs.
  *
- *   sim_arduino [--pedal] [--no-legacy]
+ *   sim_arduino [--pedal] [--no-legacy] [--boot-ms N]
  *
  * Opens a pty, prints the path of its serial end (the "device") on stdout, then serves the core
- * on it until stdin closes or it is killed. The pedal reads pressed with --pedal. Output changes
- * are logged on stderr.
+ * on it until stdin closes or it is killed. The pedal reads pressed with --pedal. With --boot-ms,
+ * bytes are dropped for the first N ms, as an Arduino's boot loader does after the port opens.
+ * Output changes are logged on stderr.
  */
 #define _XOPEN_SOURCE 600
 
@@ -62,6 +63,8 @@ static int write_all(int fd, const uint8_t *p, size_t n) {
 int main(int argc, char **argv) {
     bool pedal = false;
     bool legacy = true;
+    long boot_ms = 0;
+    uint32_t started;
     int i, master, slave;
     char *slave_name;
     de_core core;
@@ -72,8 +75,16 @@ int main(int argc, char **argv) {
             pedal = true;
         } else if (strcmp(argv[i], "--no-legacy") == 0) {
             legacy = false;
+        } else if (strcmp(argv[i], "--boot-ms") == 0 && i + 1 < argc) {
+            char *end;
+            boot_ms = strtol(argv[++i], &end, 10);
+            if (*end != '\0' || boot_ms < 0 || boot_ms > 60000) {
+                fprintf(stderr, "sim_arduino: --boot-ms %s: expected 0..=60000 milliseconds\n", argv[i]);
+                return 2;
+            }
         } else {
-            fprintf(stderr, "sim_arduino: unknown option %s (expected --pedal or --no-legacy)\n", argv[i]);
+            fprintf(stderr, "sim_arduino: unknown option %s (expected --pedal, --no-legacy or --boot-ms N)\n",
+                    argv[i]);
             return 2;
         }
     }
@@ -88,7 +99,8 @@ int main(int argc, char **argv) {
         perror("sim_arduino: pty serial end");
         return 1;
     }
-    de_init(&core, legacy, now_ms());
+    started = now_ms();
+    de_init(&core, legacy, started);
     de_set_pedal(&core, pedal);
     printf("%s\n", slave_name);
     fflush(stdout);
@@ -116,6 +128,9 @@ int main(int argc, char **argv) {
             if (n < 0 && errno != EINTR && errno != EAGAIN) {
                 perror("sim_arduino: read");
                 return 1;
+            }
+            if ((uint32_t)(now_ms() - started) < (uint32_t)boot_ms) {
+                continue; /* the boot loader eats them */
             }
             for (k = 0; k < n; k++) {
                 uint8_t reply[DE_REPLY_MAX];

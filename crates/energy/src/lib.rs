@@ -203,7 +203,6 @@ pub struct SerialEnergySwitch {
     on: Option<EnergyMode>,
     fault: Option<String>,
     last_status: Option<Status>,
-    pedal_pressed: bool,
     /// Opening: a missing reply is retried on the same port instead of dropping it.
     connecting: bool,
 }
@@ -231,7 +230,6 @@ impl SerialEnergySwitch {
             on: None,
             fault: None,
             last_status: None,
-            pedal_pressed: false,
             connecting: false,
         };
         switch.connect()?;
@@ -460,7 +458,6 @@ impl SerialEnergySwitch {
         self.write_bytes(&protocol::encode_command(seq, command))?;
         let status = self.read_until("a status reply", |buf| protocol::take_status(buf, seq))?;
         self.last_status = Some(status);
-        self.pedal_pressed = status.pedal_pressed;
         self.on = status.output;
         if let Some(fault) = status.fault {
             if self.fault.is_none() {
@@ -481,7 +478,6 @@ impl SerialEnergySwitch {
             let found = buf.iter().position(|b| *b == b'0' || *b == b'1')?;
             Some(buf[found] == b'1')
         })?;
-        self.pedal_pressed = pressed;
         Ok(pressed)
     }
 

@@ -369,6 +369,27 @@ fn bench_actions_against_the_simulator() {
 }
 
 #[test]
+fn open_waits_for_a_booting_board() {
+    for protocol in [Protocol::Safe, Protocol::Sitl] {
+        let sim = Sim::start(&["--boot-ms", "300"]);
+        let mut opts = options(&sim.path, protocol);
+        opts.reply_timeout = Duration::from_millis(50);
+        opts.open_timeout = Duration::from_millis(3000);
+        let mut switch = SerialEnergySwitch::open(opts).unwrap();
+        assert_eq!(switch.state().unwrap(), None);
+        assert_eq!(switch.fault(), None);
+    }
+    // A board that never answers: a clear error once the open timeout has passed.
+    let sim = Sim::start(&["--boot-ms", "60000"]);
+    let mut opts = options(&sim.path, Protocol::Safe);
+    opts.reply_timeout = Duration::from_millis(50);
+    opts.open_timeout = Duration::from_millis(200);
+    let error = SerialEnergySwitch::open(opts).unwrap_err();
+    assert!(matches!(error, DeviceError::Timeout { .. }), "{error:?}");
+    assert!(error.to_string().contains(&sim.path), "{error}");
+}
+
+#[test]
 fn bad_options_are_named() {
     let mut opts = SerialOptions::new("/dev/null-energy", Protocol::Safe);
     opts.watchdog = Duration::from_millis(5);
