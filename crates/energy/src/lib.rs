@@ -5,7 +5,8 @@
 //!
 //! - [`Protocol::Sitl`]: the seed authors' single bytes at 57600 baud: `R` asks for the pedal
 //!   (`1` pressed, `0` not), `H` switches on, `L` off. No checksum, no acknowledgement and no
-//!   watchdog: if the host dies with energy on, it stays on. For compatibility only.
+//!   watchdog: if the host dies with energy on, it stays on. For compatibility only; `H` means
+//!   [`SerialOptions::legacy_mode`] (monopolar in our firmware).
 //! - [`Protocol::Safe`]: framed, checksummed and sequence-numbered commands, a status reply to
 //!   every frame, and a firmware watchdog.
 //!
@@ -259,10 +260,11 @@ impl SerialEnergySwitch {
     }
 
     /// Clears a latched fault: reopens the port if needed and starts a fresh session (energy
-    /// off). With the legacy protocol only the driver's own fault exists.
+    /// off, our watchdog time set again). With the legacy protocol only the driver's own fault
+    /// exists.
     pub fn clear_fault(&mut self) -> Result<(), DeviceError> {
         if self.port.is_some() && self.options.protocol == Protocol::Safe {
-            self.transact(Command::Hello)?;
+            self.start_session()?;
         } else {
             self.ensure_port()?;
         }

@@ -358,6 +358,8 @@ fn bench_actions_against_the_simulator() {
                 "{text}"
             );
             assert!(text.contains("fault: firmware: watchdog"), "{text}");
+            let cleared = &report.steps.last().unwrap().status;
+            assert_eq!((cleared.fault.as_deref(), cleared.watchdog_ms), (None, Some(1000)));
         }
         let report = bench::on(&opts, EnergyMode::Monopolar, Duration::from_millis(150)).unwrap();
         assert_eq!(report.steps[0].status.output, Some(EnergyMode::Monopolar));
