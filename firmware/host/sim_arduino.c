@@ -2,12 +2,14 @@
  * A simulated Arduino: the firmware's protocol core on a pseudo-terminal, so the host driver can
  * be tested against the same code the board runs.
  *
- *   sim_arduino [--pedal] [--no-legacy] [--boot-ms N]
+ *   sim_arduino [--pedal] [--no-legacy] [--boot-ms N] [--manual-clock]
  *
  * Opens a pty, prints the path of its serial end (the "device") on stdout, then serves the core
  * on it until stdin closes or it is killed. The pedal reads pressed with --pedal. With --boot-ms,
  * bytes are dropped for the first N ms, as an Arduino's boot loader does after the port opens.
- * Output changes are logged on stderr.
+ * With --manual-clock, time stands still except when a line "advance N" on stdin moves it N ms
+ * on; each such line is answered by "now T" on stdout once the core has ticked, so tests of the
+ * watchdog do not depend on how busy the machine is. Output changes are logged on stderr.
  */
 #define _XOPEN_SOURCE 600
 
@@ -23,8 +25,14 @@
 
 #include "de_protocol.h"
 
+static bool manual_clock = false;
+static uint32_t manual_now_ms = 1000;
+
 static uint32_t now_ms(void) {
     struct timespec ts;
+    if (manual_clock) {
+        return manual_now_ms;
+    }
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (uint32_t)((uint64_t)ts.tv_sec * 1000u + (uint64_t)ts.tv_nsec / 1000000u);
 }
@@ -69,12 +77,16 @@ int main(int argc, char **argv) {
     char *slave_name;
     de_core core;
     de_outputs shown = {false, false};
+    char line[64];
+    size_t line_len = 0;
 
     for (i = 1; i < argc; i++) {
         if (strcmp(argv[i], "--pedal") == 0) {
             pedal = true;
         } else if (strcmp(argv[i], "--no-legacy") == 0) {
             legacy = false;
+        } else if (strcmp(argv[i], "--manual-clock") == 0) {
+            manual_clock = true;
         } else if (strcmp(argv[i], "--boot-ms") == 0 && i + 1 < argc) {
             char *end;
             boot_ms = strtol(argv[++i], &end, 10);
@@ -83,7 +95,7 @@ int main(int argc, char **argv) {
                 return 2;
             }
         } else {
-            fprintf(stderr, "sim_arduino: unknown option %s (expected --pedal, --no-legacy or --boot-ms N)\n",
+            fprintf(stderr, "sim_arduino: unknown option %s (expected --pedal, --no-legacy, --boot-ms N or --manual-clock)\n",
                     argv[i]);
             return 2;
         }
@@ -118,8 +130,26 @@ int main(int argc, char **argv) {
         }
         if (fds[1].revents & (POLLIN | POLLHUP | POLLERR)) {
             ssize_t n = read(STDIN_FILENO, in, sizeof in);
+            ssize_t k;
             if (n <= 0) {
                 return 0; /* whoever started us is gone */
+            }
+            for (k = 0; k < n && manual_clock; k++) {
+                if (in[k] != '\n' && line_len < sizeof line - 1) {
+                    line[line_len++] = (char)in[k];
+                } else if (in[k] == '\n') {
+                    unsigned long step;
+                    line[line_len] = '\0';
+                    line_len = 0;
+                    if (sscanf(line, "advance %lu", &step) != 1) {
+                        fprintf(stderr, "sim_arduino: bad clock line \"%s\" (expected \"advance N\")\n", line);
+                        return 2;
+                    }
+                    manual_now_ms += (uint32_t)step;
+                    de_tick(&core, manual_now_ms);
+                    printf("now %lu\n", (unsigned long)manual_now_ms);
+                    fflush(stdout);
+                }
             }
         }
         if (fds[0].revents & POLLIN) {

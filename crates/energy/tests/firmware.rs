@@ -4,7 +4,7 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
@@ -64,7 +64,8 @@ struct Sim {
     child: Child,
     path: String,
     log: Arc<Mutex<Vec<String>>>,
-    _stdin: ChildStdin,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
 }
 
 impl Sim {
@@ -78,9 +79,8 @@ impl Sim {
             .expect("start the simulated Arduino");
         let stdin = child.stdin.take().expect("simulator stdin");
         let mut line = String::new();
-        BufReader::new(child.stdout.take().expect("simulator stdout"))
-            .read_line(&mut line)
-            .expect("read the simulator's pty path");
+        let mut stdout = BufReader::new(child.stdout.take().expect("simulator stdout"));
+        stdout.read_line(&mut line).expect("read the simulator's pty path");
         let mut stderr = child.stderr.take().expect("simulator stderr");
         if line.trim().is_empty() {
             let mut why = String::new();
@@ -98,8 +98,17 @@ impl Sim {
             child,
             path: line.trim().to_string(),
             log,
-            _stdin: stdin,
+            stdin,
+            stdout,
         }
+    }
+
+    /// Moves a `--manual-clock` simulator's time on by `ms` and waits until it has ticked.
+    fn advance(&mut self, ms: u32) {
+        writeln!(self.stdin, "advance {ms}").expect("write to the simulator's clock");
+        let mut line = String::new();
+        self.stdout.read_line(&mut line).expect("read the simulator's clock");
+        assert!(line.starts_with("now "), "simulator clock answered {line:?}");
     }
 
     /// The firmware's output changes so far, as its log shows them (ground truth).
@@ -124,8 +133,8 @@ impl Drop for Sim {
 fn options(path: &str, protocol: Protocol) -> SerialOptions {
     SerialOptions {
         // Generous: the test machine may be busy; nothing here measures speed.
-        reply_timeout: Duration::from_millis(500),
-        open_timeout: Duration::from_millis(1000),
+        reply_timeout: Duration::from_millis(2000),
+        open_timeout: Duration::from_millis(2000),
         // Tests that are not about the watchdog must not trip it when the machine stalls.
         watchdog: Duration::from_millis(1000),
         ..SerialOptions::new(path, protocol)
@@ -176,16 +185,25 @@ fn safe_protocol_switches_each_mode_and_reports_status() {
     );
 }
 
-#[test]
-fn safe_watchdog_switches_off_when_refreshes_stop() {
-    let sim = Sim::start(&[]);
+/// The watchdog tests run the simulator on a clock they move themselves: the firmware sees
+/// exactly the gaps the test makes, however busy the machine is.
+fn manual_clock_switch() -> (Sim, SerialEnergySwitch) {
+    let sim = Sim::start(&["--manual-clock"]);
     let mut opts = options(&sim.path, Protocol::Safe);
     opts.watchdog = Duration::from_millis(100);
-    let mut switch = SerialEnergySwitch::open(opts).unwrap();
+    let switch = SerialEnergySwitch::open(opts).unwrap();
+    (sim, switch)
+}
+
+#[test]
+fn safe_watchdog_switches_off_when_refreshes_stop() {
+    let (mut sim, mut switch) = manual_clock_switch();
     assert_eq!(switch.status().unwrap().watchdog_ms, Some(100));
     switch.set(Some(EnergyMode::Monopolar)).unwrap();
-    // The control loop stalls: no refresh for four watchdog times.
-    std::thread::sleep(Duration::from_millis(400));
+    // The control loop stalls: no refresh.
+    sim.advance(99);
+    assert_eq!(switch.state().unwrap(), Some(EnergyMode::Monopolar));
+    sim.advance(1);
     assert_eq!(switch.state().unwrap(), None);
     let fault = switch.fault().expect("a watchdog fault");
     assert!(fault.contains("watchdog"), "{fault}");
@@ -206,21 +224,21 @@ fn safe_watchdog_switches_off_when_refreshes_stop() {
 
 #[test]
 fn safe_refreshes_keep_energy_on_past_the_watchdog() {
-    let sim = Sim::start(&[]);
-    let mut opts = options(&sim.path, Protocol::Safe);
-    // The largest watchdog, so that only a stall of a whole second on a busy machine trips it.
-    opts.watchdog = Duration::from_millis(1000);
-    let mut switch = SerialEnergySwitch::open(opts).unwrap();
-    assert_eq!(switch.status().unwrap().watchdog_ms, Some(1000));
+    let (mut sim, mut switch) = manual_clock_switch();
     switch.set(Some(EnergyMode::Monopolar)).unwrap();
-    // 50 cycles of 50 ms: two and a half watchdog times.
-    for _ in 0..50 {
-        std::thread::sleep(Duration::from_millis(50));
+    // 30 control cycles of 90 ms against a 100 ms watchdog: 27 watchdog times.
+    for _ in 0..30 {
+        sim.advance(90);
         switch.refresh().unwrap();
     }
     assert_eq!(switch.state().unwrap(), Some(EnergyMode::Monopolar));
     assert_eq!(switch.fault(), None);
     assert_eq!(sim.log(), ["sim_arduino: monopolar=1 bipolar=0 fault=0"]);
+    // Status queries are no refresh: off 100 ms after the last refresh.
+    sim.advance(50);
+    assert_eq!(switch.state().unwrap(), Some(EnergyMode::Monopolar));
+    sim.advance(50);
+    assert_eq!(switch.state().unwrap(), None);
 }
 
 #[test]
@@ -278,20 +296,22 @@ fn sitl_speaks_the_seed_protocol() {
 
 /// A stable name for the device, like `/dev/serial/by-id/...`, re-pointed when it comes back.
 fn point(link: &Path, sim: &Sim) {
-    let _ = std::fs::remove_file(link);
     std::os::unix::fs::symlink(&sim.path, link).unwrap();
 }
 
 fn lost_port_then_recovery(protocol: Protocol) {
     let link = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("ttyENERGY-{protocol:?}-{}", std::process::id()));
     let link_name = link.to_str().unwrap().to_string();
+    let _ = std::fs::remove_file(&link);
     let mut sim = Sim::start(&[]);
     point(&link, &sim);
     let mut switch = SerialEnergySwitch::open(options(&link_name, protocol)).unwrap();
     switch.set(Some(EnergyMode::Monopolar)).unwrap();
 
-    // Unplugged.
+    // Unplugged: the device and its stable name vanish (the name must not lead to another
+    // test's pty, which may get the same /dev/pts number).
     sim.kill();
+    std::fs::remove_file(&link).unwrap();
     let error = switch.set(Some(EnergyMode::Monopolar)).unwrap_err();
     let message = error.to_string();
     eprintln!("{protocol:?} after unplugging: {message}");
