@@ -50,7 +50,8 @@
 //!
 //! An I/O error, a closed port or a missing reply drops the port, makes the driver report energy
 //! off and hold a fault naming the port, and returns [`DeviceError::Link`] (or `Timeout`). The
-//! next call reopens the port (a fresh session: HELLO, energy off): `set(None)` and `state()` work
+//! next call reopens the port (a fresh session: HELLO, energy off; it may block up to
+//! `open_timeout` while a board boots): `set(None)` and `state()` work
 //! again as soon as the device is back; `set(Some(_))` is refused until
 //! [`SerialEnergySwitch::clear_fault`].
 //!
