@@ -1,28 +1,24 @@
 //! Nearest-neighbour queries over image points, on `kiddo`'s KD-tree.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use kiddo::SquaredEuclidean;
 
 /// A KD-tree over 2D points (pixels); answers with indices into the slice it was built from.
 pub(crate) struct PointIndex {
-    tree: Option<ImmutableKdTree<f64, 2>>,
+    tree: Option<ImmutableKdTree<f64, u32, 2, 32>>,
 }
 
 impl PointIndex {
-    /// `None` inside only for an empty set (or more points than `u32` counts, which an image
-    /// cannot hold), so queries answer "nothing near".
+    /// No tree for an empty set (kiddo needs points), so queries answer "nothing near".
     pub(crate) fn new(points: &[[f64; 2]]) -> Self {
-        let tree = if points.is_empty() {
-            None
-        } else {
-            ImmutableKdTree::new_from_slice(points).ok()
-        };
+        let tree = (!points.is_empty()).then(|| ImmutableKdTree::new_from_slice(points));
         Self { tree }
     }
 
     /// The nearest point and its distance.
     pub(crate) fn nearest(&self, p: &[f64; 2]) -> Option<(usize, f64)> {
         let tree = self.tree.as_ref()?;
-        let hit = tree.query(p).nearest_one::<SquaredEuclidean<f64>>().execute();
+        let hit = tree.nearest_one::<SquaredEuclidean>(p);
         Some((hit.item as usize, hit.distance.sqrt()))
     }
 
@@ -30,9 +26,7 @@ impl PointIndex {
     pub(crate) fn within(&self, p: &[f64; 2], radius: f64) -> Vec<usize> {
         match &self.tree {
             Some(tree) => tree
-                .query(p)
-                .within::<SquaredEuclidean<f64>>(radius * radius)
-                .execute()
+                .within_unsorted::<SquaredEuclidean>(p, radius * radius)
                 .into_iter()
                 .map(|hit| hit.item as usize)
                 .collect(),

@@ -82,7 +82,8 @@ pub struct Rejections {
     pub sparse_window: usize,
     /// Edge points whose window did not agree on one smooth surface.
     pub window_residual: usize,
-    /// Edge points with too few neighbours along the boundary.
+    /// Edge points with too few neighbours along the boundary, or in a small cluster of
+    /// their own.
     pub isolated: usize,
     /// Edge points off the boundary's fitted depth profile.
     pub off_surface: usize,

@@ -33,6 +33,9 @@ pub struct BoundaryParams {
     pub profile_radius_px: f64,
     /// Fewer boundary points than this within `profile_radius_px`: the point is isolated.
     pub min_neighbours: usize,
+    /// Edge points in a cluster (joined within `profile_radius_px`) of fewer than this are
+    /// isolated: a fleck of one tissue in the other, not the boundary.
+    pub min_cluster_points: usize,
     /// A point whose disparity is farther than this from its neighbourhood's profile is off
     /// the fitted surface, pixels.
     pub max_profile_residual_px: f64,
@@ -55,10 +58,11 @@ impl Default for BoundaryParams {
             min_valid_fraction: 0.4,
             outlier_sigmas: 3.0,
             min_sigma_px: 0.1,
-            layer_gap_px: 0.1,
+            layer_gap_px: 0.2,
             max_window_rms_px: 0.5,
             profile_radius_px: 12.0,
             min_neighbours: 8,
+            min_cluster_points: 40,
             max_profile_residual_px: 0.4,
             max_global_residual_px: 1.0,
             max_depth_jump_m: 0.001,

@@ -32,11 +32,13 @@ pub(crate) fn fit_profile(samples: &[EdgeSample], params: &BoundaryParams) -> Ve
     let pixels: Vec<[f64; 2]> = samples.iter().map(|s| s.pixel).collect();
     let index = PointIndex::new(&pixels);
     let r = params.profile_radius_px;
+    let cluster = cluster_sizes(&pixels, &index, r);
     samples
         .iter()
-        .map(|s| {
+        .zip(&cluster)
+        .map(|(s, &cluster_size)| {
             let near = index.within(&s.pixel, r);
-            if near.len() < params.min_neighbours.max(3) {
+            if near.len() < params.min_neighbours.max(3) || cluster_size < params.min_cluster_points {
                 return Profiled::Isolated;
             }
             // Principal direction of the neighbourhood.
@@ -134,6 +136,32 @@ pub(crate) fn on_global_surface(samples: &[EdgeSample], params: &BoundaryParams)
             (y - fit.coef.iter().zip(x).map(|(c, xi)| c * xi).sum::<f64>()).abs() <= params.max_global_residual_px
         })
         .collect()
+}
+
+/// For each point, the size of its cluster: points joined when within `radius`.
+fn cluster_sizes(pixels: &[[f64; 2]], index: &PointIndex, radius: f64) -> Vec<usize> {
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let mut parent: Vec<usize> = (0..pixels.len()).collect();
+    for (i, p) in pixels.iter().enumerate() {
+        for j in index.within(p, radius) {
+            let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+            if a != b {
+                parent[a.max(b)] = a.min(b);
+            }
+        }
+    }
+    let roots: Vec<usize> = (0..pixels.len()).map(|i| root(&mut parent, i)).collect();
+    let mut size = vec![0usize; pixels.len()];
+    for &r in &roots {
+        size[r] += 1;
+    }
+    roots.iter().map(|&r| size[r]).collect()
 }
 
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
