@@ -8,11 +8,12 @@ mod common;
 
 use std::time::Instant;
 
-use planning::{extract_boundary, BoundaryParams};
+use planning::{extract_boundary, extract_boundary_refined, BoundaryParams, RectifiedPair};
 use sim::scene::SceneKind;
 
 fn main() {
     let seeds: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(10);
+    let refined = std::env::args().nth(2).as_deref() == Some("refined");
     let params = BoundaryParams::default();
     println!(
         "spacing {} mm, window {} px; errors are distances to the true boundary line in C",
@@ -29,8 +30,23 @@ fn main() {
             let case = common::case(kind, seed);
             let (b_mean, b_max) = common::baseline(&case);
             let start = Instant::now();
-            let path = extract_boundary(&case.labels, common::TISSUES, &case.disparity, &case.camera, &params)
-                .expect("a boundary path");
+            let pair = RectifiedPair {
+                left: &case.left,
+                right: &case.right,
+            };
+            let path = if refined {
+                extract_boundary_refined(
+                    &case.labels,
+                    common::TISSUES,
+                    &case.disparity,
+                    &case.camera,
+                    Some(pair),
+                    &params,
+                )
+            } else {
+                extract_boundary(&case.labels, common::TISSUES, &case.disparity, &case.camera, &params)
+            }
+            .expect("a boundary path");
             let ms = start.elapsed().as_secs_f64() * 1e3;
             let s = common::score(&case, &path, params.spacing_m);
             let r = path.rejected;

@@ -53,10 +53,12 @@ mod fit;
 mod index;
 pub mod params;
 mod path;
+mod refine;
 mod window;
 
 pub use error::{PlanningError, Result};
 pub use params::BoundaryParams;
+pub use refine::RectifiedPair;
 use stereo::{Disparity, GrayImage, RectifiedStereo};
 
 use crate::error::invalid;
@@ -137,6 +139,19 @@ pub fn extract_boundary(
     camera: &RectifiedStereo,
     params: &BoundaryParams,
 ) -> Result<BoundaryPath> {
+    extract_boundary_refined(labels, tissues, disparity, camera, None, params)
+}
+
+/// [`extract_boundary`], with each edge point's disparity matched again on the rectified
+/// `pair` where one is given (see `refine_radius_px`).
+pub fn extract_boundary_refined(
+    labels: &GrayImage,
+    tissues: [u8; 2],
+    disparity: &Disparity,
+    camera: &RectifiedStereo,
+    pair: Option<RectifiedPair<'_>>,
+    params: &BoundaryParams,
+) -> Result<BoundaryPath> {
     params.validate()?;
     validate_camera(camera)?;
     if (labels.width(), labels.height()) != disparity.size() {
@@ -159,7 +174,27 @@ pub fn extract_boundary(
         match window::fit_window(labels, tissues, disparity, pixel, params) {
             Ok(fit) => samples.push(EdgeSample {
                 pixel,
-                disparity_px: fit.disparity_px,
+                disparity_px: pair
+                    .as_ref()
+                    .and_then(|pair| {
+                        let both = tissues;
+                        let one = fit.support.map(|c| [c]);
+                        let classes: &[u8] = match &one {
+                            Some(c) => c,
+                            None => &both,
+                        };
+                        refine::refine(
+                            pair,
+                            labels,
+                            classes,
+                            pixel,
+                            fit.disparity_px,
+                            fit.gradient_px,
+                            params.refine_radius_px,
+                            1.0,
+                        )
+                    })
+                    .unwrap_or(fit.disparity_px),
                 confidence: fit.valid_fraction.min(1.0)
                     * fit.inlier_fraction
                     * (-(fit.rms_px / params.max_window_rms_px).powi(2)).exp(),

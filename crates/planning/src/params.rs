@@ -26,6 +26,9 @@ pub struct BoundaryParams {
     /// Where the two tissues' own fits in a window differ by more than this at the edge point
     /// (pixels of disparity), the window holds two depth layers and the nearer is taken.
     pub layer_gap_px: f64,
+    /// Half side of the matching window of the photometric refinement (when the rectified
+    /// pair is given), pixels.
+    pub refine_radius_px: usize,
     /// A window whose inliers scatter more than this about the fit (RMS) is rejected.
     pub max_window_rms_px: f64,
     /// Radius of the neighbourhood along the boundary over which its depth profile is fitted
@@ -60,6 +63,7 @@ impl Default for BoundaryParams {
             min_sigma_px: 0.1,
             layer_gap_px: 0.2,
             max_window_rms_px: 0.5,
+            refine_radius_px: 2,
             profile_radius_px: 12.0,
             min_neighbours: 8,
             min_cluster_points: 40,

@@ -16,6 +16,10 @@ use crate::params::BoundaryParams;
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct WindowFit {
     pub disparity_px: f64,
+    /// Disparity change per pixel along `u` and `v` at the edge point.
+    pub gradient_px: [f64; 2],
+    /// The tissue whose pixels made the estimate, where the window held two layers.
+    pub support: Option<u8>,
     /// Valid tissue pixels over the window's nominal pixel count.
     pub valid_fraction: f64,
     /// Inliers of the fit over the valid pixels.
@@ -101,15 +105,15 @@ pub(crate) fn fit_window(
         let r = one_side(want);
         (r.len() >= min_side).then(|| fit(&r).map(|f| (f, r.len()))).flatten()
     };
-    let (chosen, count) = match (side_fit(true), side_fit(false)) {
+    let (chosen, count, support) = match (side_fit(true), side_fit(false)) {
         (Some(fa), Some(fb)) if (fa.0.coef[0] - fb.0.coef[0]).abs() > params.layer_gap_px => {
             if fa.0.coef[0] > fb.0.coef[0] {
-                fa
+                (fa.0, fa.1, Some(tissues[0]))
             } else {
-                fb
+                (fb.0, fb.1, Some(tissues[1]))
             }
         }
-        _ => (first, rows.len()),
+        _ => (first, rows.len(), None),
     };
     let (disparity_px, inliers, rms_px) = (chosen.coef[0], chosen.inliers, chosen.rms);
     // No extrapolation beyond the disparities the window holds (a one-sided fit at an image
@@ -126,6 +130,8 @@ pub(crate) fn fit_window(
     }
     Ok(WindowFit {
         disparity_px,
+        gradient_px: [chosen.coef[1] / half, chosen.coef[2] / half],
+        support,
         valid_fraction,
         inlier_fraction,
         rms_px,

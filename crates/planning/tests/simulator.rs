@@ -4,18 +4,35 @@
 
 mod common;
 
-use planning::{extract_boundary, BoundaryParams};
+use planning::{extract_boundary, extract_boundary_refined, BoundaryParams, RectifiedPair};
 use sim::scene::SceneKind;
 
-fn check(kind: SceneKind, seed: u64, max_mean_mm: f64, max_mm: f64) {
+/// Plans on one frame (matching edge points again on the pair when `refined`) and checks the
+/// goals against the true boundary.
+fn check(kind: SceneKind, seed: u64, refined: bool, max_mean_mm: f64, max_mm: f64) {
     let case = common::case(kind, seed);
     let params = BoundaryParams::default();
-    let path = extract_boundary(&case.labels, common::TISSUES, &case.disparity, &case.camera, &params)
-        .expect("a boundary path");
+    let pair = RectifiedPair {
+        left: &case.left,
+        right: &case.right,
+    };
+    let path = if refined {
+        extract_boundary_refined(
+            &case.labels,
+            common::TISSUES,
+            &case.disparity,
+            &case.camera,
+            Some(pair),
+            &params,
+        )
+    } else {
+        extract_boundary(&case.labels, common::TISSUES, &case.disparity, &case.camera, &params)
+    }
+    .expect("a boundary path");
     let s = common::score(&case, &path, params.spacing_m);
     let (baseline_mean, baseline_max) = common::baseline(&case);
     eprintln!(
-        "{kind:?} seed {seed}: {} goals, mean {:.3} mm, max {:.3} mm, coverage {:.0} %; \
+        "{kind:?} seed {seed} refined {refined}: {} goals, mean {:.3} mm, max {:.3} mm, coverage {:.0} %; \
          baseline (10x10 mean at the true boundary) {baseline_mean:.2} / {baseline_max:.2} mm; {:?}",
         s.points,
         s.mean_mm,
@@ -52,12 +69,23 @@ fn check(kind: SceneKind, seed: u64, max_mean_mm: f64, max_mm: f64) {
     }
 }
 
+// The targets (issue 25): mean <= 0.5 mm, none beyond 2 mm. Measured on seed 1 with the
+// pair: liver 0.15 / 0.80 mm, chicken 0.13 / 0.35 mm (the example prints more seeds).
+
 #[test]
 fn liver_boundary_matches_the_truth() {
-    check(SceneKind::Liver, 1, 0.55, 2.0);
+    check(SceneKind::Liver, 1, true, 0.5, 2.0);
 }
 
 #[test]
 fn chicken_boundary_matches_the_truth() {
-    check(SceneKind::Chicken, 1, 0.5, 2.0);
+    check(SceneKind::Chicken, 1, true, 0.5, 2.0);
+}
+
+// From SGM's disparity alone (no pair): SGM pulls the crest's disparity towards the tissue
+// behind, so the liver misses the mean target (0.50 / 1.21 mm; chicken 0.33 / 0.90 mm).
+#[test]
+fn without_the_pair_the_boundary_is_still_within_2_mm() {
+    check(SceneKind::Liver, 1, false, 0.55, 2.0);
+    check(SceneKind::Chicken, 1, false, 0.5, 2.0);
 }

@@ -1,7 +1,7 @@
 //! Small synthetic scenes with a known boundary: ordering, spacing, the near layer at a step,
 //! outlier rejection, isolated islands and bad input.
 
-use planning::{extract_boundary, BoundaryParams, PlanningError};
+use planning::{extract_boundary, extract_boundary_refined, BoundaryParams, PlanningError, RectifiedPair};
 use stereo::{Disparity, GrayImage, RectifiedStereo};
 
 const W: usize = 240;
@@ -243,4 +243,50 @@ fn params_read_from_json_with_defaults_and_refuse_unknown_fields() {
     assert_eq!(p.window_px, BoundaryParams::default().window_px);
     let err = serde_json::from_str::<BoundaryParams>(r#"{"spacing": 0.003}"#).unwrap_err();
     assert!(err.to_string().contains("spacing"), "{err}");
+}
+
+#[test]
+fn matching_again_on_the_pair_removes_a_disparity_bias() {
+    // A random texture seen 12 px further left by the right camera; the disparity map says
+    // 11.7 px everywhere (a biased matcher).
+    let mut state = 99u32;
+    let tex: Vec<u8> = (0..(W + 32) * H)
+        .map(|_| {
+            state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+            (state >> 24) as u8
+        })
+        .collect();
+    // Smooth the texture along rows a little so sub-pixel shifts interpolate well.
+    let view = |shift: usize| -> GrayImage {
+        let data = (0..W * H)
+            .map(|i| {
+                let (x, y) = (i % W + shift, i / W);
+                let row = &tex[y * (W + 32)..(y + 1) * (W + 32)];
+                ((row[x] as u32 + 2 * row[x + 1] as u32 + row[x + 2] as u32) / 4) as u8
+            })
+            .collect();
+        GrayImage::new(W, H, data).expect("view")
+    };
+    let (left, right) = (view(0), view(12));
+    let labels = slanted_labels(120.0, 0.0);
+    let disparity = Disparity::new(W, H, vec![11.7; W * H]).expect("disparity");
+    let params = BoundaryParams::default();
+    let z_true = FX * BASELINE / 12.0;
+    let plain = extract_boundary(&labels, [1, 2], &disparity, &camera(), &params).expect("a path");
+    assert!(plain.points.iter().all(|g| (g.xyz_c[2] - z_true).abs() > 1e-3));
+    let pair = RectifiedPair {
+        left: &left,
+        right: &right,
+    };
+    let refined =
+        extract_boundary_refined(&labels, [1, 2], &disparity, &camera(), Some(pair), &params).expect("a path");
+    assert!(refined.points.len() >= 5);
+    for g in &refined.points {
+        assert!(
+            (g.xyz_c[2] - z_true).abs() < 0.1e-3,
+            "depth {:.3} mm, true {:.3} mm",
+            g.xyz_c[2] * 1e3,
+            z_true * 1e3
+        );
+    }
 }

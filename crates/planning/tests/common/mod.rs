@@ -28,6 +28,9 @@ pub struct Case {
     pub bad_or_missing: f64,
     /// The true disparity (+inf where unknown): for diagnostics only.
     pub true_disparity: Vec<f32>,
+    /// The rectified grey views SGM matched.
+    pub left: GrayImage,
+    pub right: GrayImage,
 }
 
 /// Renders `kind` with `seed` as `dissect run` does (640x512, the hook in view), and matches
@@ -54,9 +57,8 @@ pub fn case(kind: SceneKind, seed: u64) -> Case {
             .expect("an RGB frame")
             .to_gray()
     };
-    let disparity = matcher
-        .compute(&grey(&frame.left_rect), &grey(&frame.right_rect))
-        .expect("a disparity map");
+    let (left, right) = (grey(&frame.left_rect), grey(&frame.right_rect));
+    let disparity = matcher.compute(&left, &right).expect("a disparity map");
     let (mut with_truth, mut good) = (0usize, 0usize);
     for (d, t) in disparity.data().iter().zip(&frame.disparity_px) {
         if t.is_finite() {
@@ -95,6 +97,8 @@ pub fn case(kind: SceneKind, seed: u64) -> Case {
         truth_visible,
         bad_or_missing: 1.0 - good as f64 / with_truth.max(1) as f64,
         true_disparity: frame.disparity_px.clone(),
+        left,
+        right,
     }
 }
 
