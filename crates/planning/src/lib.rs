@@ -1,29 +1,50 @@
 //! Tissue boundary extraction: from the tissue labels, the disparity map and the rectified
-//! camera, the ordered 3D goal points along the boundary between two tissues, in the left
-//! rectified camera frame C (metres; x right, y down, z forward), each with its pixel in the
-//! left image and a confidence.
+//! camera (and, best, the rectified pair), the ordered 3D goal points along the boundary
+//! between two tissues, in the left rectified camera frame C (metres; x right, y down,
+//! z forward), each with its pixel in the left image and a confidence.
 //!
 //! The steps follow the seed paper ("Control Algorithm"), with the checks a goal for the arm
 //! needs:
 //! 1. **Pairs across the boundary**: every contour pixel of the first tissue is paired with the
 //!    nearest contour pixel of the second (a `kiddo` KD-tree query) within
 //!    [`BoundaryParams::max_pair_gap_px`]; the edge point is where the disparity peaks between
-//!    the two (the midpoint when they touch).
+//!    the two (the midpoint when they touch; across a gap only unlabelled pixels, class 0).
 //! 2. **3D by window sampling**: a robust quadratic of disparity over the window's valid tissue
 //!    pixels ([`BoundaryParams::window_px`], the paper's 10x10), refitted on its inliers (MAD),
-//!    evaluated at the edge point. Windows with too few valid pixels or an incoherent surface
-//!    are rejected.
-//! 3. **The boundary's depth profile**: along the boundary, each point's neighbours fit a
-//!    smooth disparity profile; points off it are rejected, points with too few neighbours are
-//!    isolated, and the rest move onto it (smoothing).
-//! 4. **Farthest-first downsampling** to [`BoundaryParams::spacing_m`], **ordering** along the
+//!    evaluated at the edge point. Where each tissue's own fit disagrees by more than
+//!    [`BoundaryParams::layer_gap_px`] (the view grazes the crest, the other tissue is seen
+//!    behind it) the nearer one is taken. Windows with too few valid pixels, an incoherent
+//!    surface or a value outside their data are rejected.
+//! 3. **Matching again on the pair** ([`extract_boundary_refined`]): zero-mean normalised
+//!    cross-correlation over a small window on the fitted plane, within 1 px of it. SGM's
+//!    census windows pull the crest's disparity towards the tissue behind; this removes most
+//!    of that pull (see the table).
+//! 4. **The boundary's depth profile**: along the boundary, each point's neighbours fit a
+//!    smooth disparity profile; points off it are rejected, points with too few neighbours or
+//!    in a small cluster are isolated, and the rest move onto it (smoothing). A quadratic over
+//!    the whole boundary rejects runs of wrong points that agree with each other.
+//! 5. **Farthest-first downsampling** to [`BoundaryParams::spacing_m`], **ordering** along the
 //!    minimum spanning tree's longest path, **depth-jump rejection** and **smoothing** along the
 //!    path.
+//!
+//! Measured (`examples/boundary_error.rs`, simulator at 640x512 with the hook in view, the
+//! TRUE labels, SGM defaults; distance of each goal to the true boundary line in C, mm):
+//!
+//! | scene, seeds 1-10 | baseline: 10x10 mean at the true pixels, mean / worst | SGM only, mean / worst | with the pair, mean / worst |
+//! |---|---|---|---|
+//! | liver | 15.7 / 4718 | 0.56 / 2.81 | 0.43 / 3.90 |
+//! | chicken | 19.9 / 7365 | 0.41 / 3.83 | 0.15 / 2.60 |
+//!
+//! With the pair, 15 of the 20 frames meet both targets (mean <= 0.5 mm, none beyond 2 mm).
+//! Liver seeds 4, 7 and 8 miss the mean (SGM is wrong by 0.5-1.3 px over a band along a
+//! crest the view grazes, beyond what a 1 px search recovers); liver 9 and chicken 9 have one
+//! goal 2.3 and 2.6 mm off.
 //!
 //! Sampling works in disparity, not in 3D: over a plane in 3D the disparity is affine in the
 //! pixel position, so a local quadratic follows the surface, and SGM's error is the same size
 //! in disparity everywhere. The point image is therefore not an input: it is
-//! `stereo::reconstruct(disparity, camera)`.
+//! `stereo::reconstruct(disparity, camera)`. Class 0 means "no class" (the simulator's and
+//! perception's convention).
 //!
 //! Labels are one class id per pixel (a [`GrayImage`]); `tissues` names the two classes that
 //! meet at the boundary. Pixels of other classes (an instrument, nothing) are never sampled.
@@ -105,6 +126,9 @@ pub struct BoundaryPath {
     pub edge_points: usize,
     pub rejected: Rejections,
 }
+
+/// How far the refinement searches around the window's disparity, pixels.
+const REFINE_SEARCH_PX: f64 = 1.0;
 
 fn validate_camera(camera: &RectifiedStereo) -> Result<()> {
     let positive = |name: &'static str, v: f64| {
@@ -191,7 +215,7 @@ pub fn extract_boundary_refined(
                             fit.disparity_px,
                             fit.gradient_px,
                             params.refine_radius_px,
-                            1.0,
+                            REFINE_SEARCH_PX,
                         )
                     })
                     .unwrap_or(fit.disparity_px),
