@@ -49,7 +49,8 @@ fn local_disparity(disparity: &Disparity, x: usize, y: usize) -> Option<f32> {
 
 /// Edge points (sub-pixel image positions) between tissues `a` and `b`: every contour pixel
 /// of `a` with a contour pixel of `b` within `max_gap_px` gives one, at the midpoint when the
-/// two touch, else at the peak disparity on the segment between them.
+/// two touch, else at the peak disparity on the segment between them (a segment crossing a
+/// third class, such as an instrument, gives none).
 pub(crate) fn edge_points(
     labels: &GrayImage,
     [a, b]: [u8; 2],
@@ -75,7 +76,21 @@ pub(crate) fn edge_points(
         }
         // A gap between the masks: the boundary is where the surface peaks between them (the
         // ridge the raised tissue meets the other along), ties resolved towards the midpoint.
+        // Only across unlabelled pixels (class 0): across an instrument the boundary is hidden.
         let steps = dist.ceil() as usize;
+        let (w, data) = (labels.width(), labels.data());
+        let hidden = (0..=steps).any(|s| {
+            let t = s as f64 / steps as f64;
+            let (x, y) = (
+                (p[0] + t * (q[0] - p[0])).round() as usize,
+                (p[1] + t * (q[1] - p[1])).round() as usize,
+            );
+            let class = data[y * w + x];
+            class != 0 && class != a && class != b
+        });
+        if hidden {
+            continue;
+        }
         let mut best: Option<(f32, f64, [f64; 2])> = None;
         for s in 0..=steps {
             let t = s as f64 / steps as f64;

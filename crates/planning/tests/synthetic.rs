@@ -290,3 +290,30 @@ fn matching_again_on_the_pair_removes_a_disparity_bias() {
         );
     }
 }
+
+#[test]
+fn no_pairs_across_an_instrument() {
+    // As in the gap test, but the gap is an instrument (class 3) nearer the camera: the
+    // boundary under it is hidden, and its disparity must not become a goal.
+    let data = (0..W * H)
+        .map(|i| match i % W {
+            u if u < 100 => 1,
+            u if u >= 104 => 2,
+            _ => 3,
+        })
+        .collect();
+    let labels = GrayImage::new(W, H, data).expect("labels");
+    let disp = (0..W * H)
+        .map(|i| {
+            if (100..104).contains(&(i % W)) {
+                disparity_at(0.04)
+            } else {
+                disparity_at(0.08)
+            }
+        })
+        .collect();
+    let disparity = Disparity::new(W, H, disp).expect("disparity");
+    let path = extract_boundary(&labels, [1, 2], &disparity, &camera(), &BoundaryParams::default()).expect("a path");
+    assert_eq!(path.edge_points, 0);
+    assert!(path.points.is_empty());
+}
