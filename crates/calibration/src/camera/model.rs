@@ -79,9 +79,19 @@ impl CameraModel {
         distort(&self.distortion, xn)
     }
 
-    /// Inverts [`Self::distort`] by Newton's method; exact to ~1e-12 inside the image.
+    /// Inverts [`Self::distort`]; exact to ~1e-12 where an inverse exists. A point beyond the
+    /// largest radius the distortion reaches (see [`Self::max_ray_radius`]) has no ray: it
+    /// gets the ray at that radius in its direction, never a point outside the model's range.
     pub fn undistort_normalized(&self, xd: Vector2<f64>) -> Vector2<f64> {
-        undistort(&self.distortion, xd)
+        undistort(&self.distortion, xd).0
+    }
+
+    /// Largest radius of a normalised ray (x/z, y/z) that the distortion maps one to one: where
+    /// the radial term `r (1 + k1 r^2 + k2 r^4 + k3 r^6)` stops growing. Beyond it (a negative
+    /// k3, say) rays fold back into the picture, so they are outside the model. Infinite where
+    /// the term never stops growing.
+    pub fn max_ray_radius(&self) -> f64 {
+        max_ray_radius(&self.distortion)
     }
 
     /// Pixel of a normalised (already distorted) point.
@@ -103,9 +113,16 @@ impl CameraModel {
         Some(self.to_pixel(self.distort(xn)))
     }
 
-    /// The undistorted normalised coordinates (ray x/z, y/z) of a pixel.
+    /// The undistorted normalised coordinates (ray x/z, y/z) of a pixel (see
+    /// [`Self::undistort_normalized`] for pixels beyond the model's range).
     pub fn undistort_pixel(&self, px: Vector2<f64>) -> Vector2<f64> {
         self.undistort_normalized(self.from_pixel(px))
+    }
+
+    /// The ray of a pixel, or `None` where no ray within [`Self::max_ray_radius`] images there.
+    pub fn try_undistort_pixel(&self, px: Vector2<f64>) -> Option<Vector2<f64>> {
+        let (x, exact) = undistort(&self.distortion, self.from_pixel(px));
+        exact.then_some(x)
     }
 }
 
@@ -138,39 +155,138 @@ fn distort_jacobian(d: &[f64; 5], xn: Vector2<f64>) -> nalgebra::Matrix2<f64> {
     )
 }
 
-pub(crate) fn undistort(d: &[f64; 5], xd: Vector2<f64>) -> Vector2<f64> {
-    if d.iter().all(|v| *v == 0.0) {
-        return xd;
+/// Squared ray radius (about 89.4 degrees off axis) beyond which a distortion counts as never
+/// folding.
+const MAX_RAY_RADIUS_SQ: f64 = 1e4;
+
+/// See [`CameraModel::max_ray_radius`].
+pub(crate) fn max_ray_radius(d: &[f64; 5]) -> f64 {
+    let [k1, k2, _, _, k3] = *d;
+    // d/dr of r (1 + k1 r^2 + k2 r^4 + k3 r^6), written in s = r^2.
+    let slope = |s: f64| 1.0 + s * (3.0 * k1 + s * (5.0 * k2 + s * 7.0 * k3));
+    let (mut lo, mut s) = (0.0, 1e-4);
+    while s <= MAX_RAY_RADIUS_SQ {
+        if slope(s) <= 0.0 {
+            let mut hi = s;
+            for _ in 0..80 {
+                let mid = 0.5 * (lo + hi);
+                if slope(mid) > 0.0 {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            return lo.sqrt();
+        }
+        lo = s;
+        s *= 1.05;
     }
-    // Fixed-point start (as OpenCV), then Newton polish.
-    let [k1, k2, p1, p2, k3] = *d;
+    f64::INFINITY
+}
+
+/// The radius r in `[0, r_max]` whose radial image `r (1 + k1 r^2 + k2 r^4 + k3 r^6)` is `rho`
+/// (the term grows there, so r is unique); `r_max` where `rho` is beyond its reach.
+fn invert_radial(d: &[f64; 5], rho: f64, r_max: f64) -> f64 {
+    let [k1, k2, _, _, k3] = *d;
+    let g = |r: f64| {
+        let s = r * r;
+        r * (1.0 + s * (k1 + s * (k2 + s * k3)))
+    };
+    let dg = |r: f64| {
+        let s = r * r;
+        1.0 + s * (3.0 * k1 + s * (5.0 * k2 + s * 7.0 * k3))
+    };
+    let mut hi = if r_max.is_finite() {
+        if g(r_max) <= rho {
+            return r_max;
+        }
+        r_max
+    } else {
+        let mut h = rho.max(1.0);
+        while g(h) < rho && h < 1e3 {
+            h *= 2.0;
+        }
+        h
+    };
+    let mut lo = 0.0;
+    // Newton, falling back to bisection whenever a step leaves the bracket.
+    let mut r = rho.clamp(lo, hi);
+    for _ in 0..200 {
+        let f = g(r) - rho;
+        if f == 0.0 {
+            return r;
+        }
+        if f > 0.0 {
+            hi = r;
+        } else {
+            lo = r;
+        }
+        let newton = r - f / dg(r);
+        let next = if newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+        if (next - r).abs() <= 1e-16 * r.max(1e-12) || hi - lo <= 1e-16 * hi {
+            return next;
+        }
+        r = next;
+    }
+    r
+}
+
+/// The tangential part of [`distort`] at a normalised point.
+fn tangential(d: &[f64; 5], x: Vector2<f64>) -> Vector2<f64> {
+    let [_, _, p1, p2, _] = *d;
+    let r2 = x.x * x.x + x.y * x.y;
+    Vector2::new(
+        2.0 * p1 * x.x * x.y + p2 * (r2 + 2.0 * x.x * x.x),
+        p1 * (r2 + 2.0 * x.y * x.y) + 2.0 * p2 * x.x * x.y,
+    )
+}
+
+/// The ray whose distorted image is `xd`, never beyond [`max_ray_radius`], and whether it is
+/// exact (`distort` of it gives `xd` back to 1e-9). Each step removes the tangential part and
+/// inverts the radial part on its one-to-one range, so that a point with no inverse (beyond the
+/// fold) lands on the fold instead of wherever an unconstrained iteration wanders.
+pub(crate) fn undistort(d: &[f64; 5], xd: Vector2<f64>) -> (Vector2<f64>, bool) {
+    if d.iter().all(|v| *v == 0.0) {
+        return (xd, true);
+    }
+    let r_max = max_ray_radius(d);
     let mut x = xd;
-    for _ in 0..8 {
-        let r2 = x.x * x.x + x.y * x.y;
-        let icdist = 1.0 / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)));
-        if !icdist.is_finite() || icdist <= 0.0 {
-            x = xd;
+    for _ in 0..50 {
+        let y = xd - tangential(d, x);
+        let rho = y.norm();
+        let next = if rho > 0.0 {
+            y * (invert_radial(d, rho, r_max) / rho)
+        } else {
+            Vector2::zeros()
+        };
+        let moved = (next - x).norm();
+        x = next;
+        if moved < 1e-15 {
             break;
         }
-        let dx = 2.0 * p1 * x.x * x.y + p2 * (r2 + 2.0 * x.x * x.x);
-        let dy = p1 * (r2 + 2.0 * x.y * x.y) + 2.0 * p2 * x.x * x.y;
-        x = Vector2::new((xd.x - dx) * icdist, (xd.y - dy) * icdist);
     }
-    for _ in 0..20 {
-        let f = distort(d, x) - xd;
-        if f.norm() < 1e-14 {
+    // Newton polish, kept only while it lowers the residual inside the range.
+    let mut residual = (distort(d, x) - xd).norm();
+    for _ in 0..5 {
+        if residual < 1e-15 {
             break;
         }
         let Some(jinv) = distort_jacobian(d, x).try_inverse() else {
             break;
         };
-        let step = jinv * f;
-        x -= step;
-        if step.norm() < 1e-15 {
+        let next = x - jinv * (distort(d, x) - xd);
+        let r_next = (distort(d, next) - xd).norm();
+        if !(next.norm() <= r_max && r_next < residual) {
             break;
         }
+        x = next;
+        residual = r_next;
     }
-    x
+    (x, residual < 1e-9)
 }
 
 #[cfg(test)]
@@ -196,8 +312,51 @@ mod tests {
         let d = [-0.28, 0.1, 0.001, -0.0005, -0.02];
         for &(x, y) in &[(0.0, 0.0), (0.4, 0.3), (-0.5, 0.2), (0.1, -0.45)] {
             let xn = Vector2::new(x, y);
-            let back = undistort(&d, distort(&d, xn));
-            assert!((back - xn).norm() < 1e-10);
+            let (back, exact) = undistort(&d, distort(&d, xn));
+            assert!(exact && (back - xn).norm() < 1e-10);
         }
+    }
+
+    /// The left camera of issue 24's 1920x1080 endoscope calibration: k3 = -0.2 folds the
+    /// radial term at ray radius ~1.003 (distorted ~0.875), inside the image's corners.
+    #[test]
+    fn beyond_the_fold_undistortion_stays_on_the_fold() {
+        let mut cam = CameraModel::pinhole(1920, 1080, 1128.78, 1126.64, 913.94, 598.37);
+        cam.distortion = [-0.0249, 0.1016, -0.00017, -0.00067, -0.2020];
+        let r_max = cam.max_ray_radius();
+        let [k1, k2, _, _, k3] = cam.distortion;
+        let slope = |r: f64| 1.0 + 3.0 * k1 * r * r + 5.0 * k2 * r.powi(4) + 7.0 * k3 * r.powi(6);
+        assert!((r_max - 1.003).abs() < 0.002, "{r_max}");
+        assert!(slope(r_max - 1e-6) > 0.0 && slope(r_max + 1e-6) < 0.0);
+        // Inside: exact inverse. The corners: no ray, the result on the fold in their direction.
+        let centre = Vector2::new(900.0, 600.0);
+        let ray = cam.try_undistort_pixel(centre).unwrap();
+        assert!((cam.to_pixel(cam.distort(ray)) - centre).norm() < 1e-9);
+        for px in [[0.0, 0.0], [1919.0, 0.0], [0.0, 1079.0], [1919.0, 1079.0]] {
+            let px = Vector2::new(px[0], px[1]);
+            assert!(cam.try_undistort_pixel(px).is_none(), "{px}");
+            let ray = cam.undistort_pixel(px);
+            assert!((ray.norm() - r_max).abs() < 0.01, "{px}: {ray}");
+            let dir = cam.from_pixel(px);
+            assert!(ray.normalize().dot(&dir.normalize()) > 0.999, "{px}: {ray} vs {dir}");
+        }
+        // Every pixel's ray stays within the range, and never jumps: neighbours stay close.
+        for v in (0..1080).step_by(20) {
+            let mut last: Option<Vector2<f64>> = None;
+            for u in (0..1920).step_by(20) {
+                let ray = cam.undistort_pixel(Vector2::new(u as f64, v as f64));
+                assert!(ray.norm() <= r_max + 1e-12, "({u}, {v}): {ray}");
+                if let Some(l) = last {
+                    assert!((ray - l).norm() < 0.1 && ray.x > l.x, "({u}, {v}): {ray} after {l}");
+                }
+                last = Some(ray);
+            }
+        }
+        // A distortion that never folds has no limit.
+        let mut plain = cam.clone();
+        plain.distortion = [-0.1, 0.02, 0.0, 0.0, 0.0];
+        assert!(plain.max_ray_radius() > 3.0);
+        plain.distortion = [0.1, 0.02, 0.0, 0.0, 0.0];
+        assert!(plain.max_ray_radius().is_infinite());
     }
 }

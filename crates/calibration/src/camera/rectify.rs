@@ -98,7 +98,8 @@ fn p_rows(p: &Matrix3x4<f64>) -> [[f64; 4]; 3] {
 }
 
 /// OpenCV's `undistortPoints` with R and P: the pixels of a camera mapped to a rectified
-/// (rotated by `r`, reprojected by the left 3x3 of `p`) view.
+/// (rotated by `r`, reprojected by the left 3x3 of `p`) view. A pixel beyond the distortion's
+/// range maps to the fold its ray ends on (see [`CameraModel::undistort_normalized`]).
 pub fn rectify_points(
     camera: &CameraModel,
     r: &Matrix3<f64>,
@@ -116,52 +117,80 @@ pub fn rectify_points(
         .collect()
 }
 
+/// Spacing (source px) of the border samples behind the valid regions. OpenCV's 9 per edge can
+/// step over an edge's innermost point (it sits level with the principal point, not with a
+/// sample), and then the region admits pixels without a source.
+const BORDER_STEP_PX: f64 = 4.0;
+
 /// Inner (only valid pixels) and outer (all source pixels) rectangles of the rectified image,
-/// `(x0, y0, x1, y1)`, from a 9x9 grid of source pixels.
+/// `(x0, y0, x1, y1)`, as OpenCV's, from samples along the source border. Border pixels
+/// beyond the distortion's range have no ray; they stand for the fold their rays end on, the
+/// edge of what the rectified image can show.
 fn rectangles(camera: &CameraModel, r: &Matrix3<f64>, p: &Matrix3x4<f64>) -> ([f64; 4], [f64; 4]) {
-    const N: usize = 9;
-    let (w, h) = (camera.width as f64, camera.height as f64);
-    let mut grid = Vec::with_capacity(N * N);
-    for i in 0..N {
-        for j in 0..N {
-            grid.push(Vector2::new(
-                j as f64 * (w - 1.0) / (N - 1) as f64,
-                i as f64 * (h - 1.0) / (N - 1) as f64,
-            ));
-        }
-    }
-    let pts = rectify_points(camera, r, p, &grid);
-    let mut inner = [f64::MIN, f64::MIN, f64::MAX, f64::MAX];
+    let (w, h) = ((camera.width - 1) as f64, (camera.height - 1) as f64);
+    let edge = |len: f64, at: &dyn Fn(f64) -> Vector2<f64>| {
+        let n = ((len / BORDER_STEP_PX).ceil() as usize).max(8);
+        let pts: Vec<_> = (0..=n).map(|i| at(len * i as f64 / n as f64)).collect();
+        rectify_points(camera, r, p, &pts)
+    };
+    let top = edge(w, &|t| Vector2::new(t, 0.0));
+    let bottom = edge(w, &|t| Vector2::new(t, h));
+    let left = edge(h, &|t| Vector2::new(0.0, t));
+    let right = edge(h, &|t| Vector2::new(w, t));
+    let inner = [
+        left.iter().map(|q| q.x).fold(f64::MIN, f64::max),
+        top.iter().map(|q| q.y).fold(f64::MIN, f64::max),
+        right.iter().map(|q| q.x).fold(f64::MAX, f64::min),
+        bottom.iter().map(|q| q.y).fold(f64::MAX, f64::min),
+    ];
     let mut outer = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
-    for i in 0..N {
-        for j in 0..N {
-            let q = pts[i * N + j];
-            outer[0] = outer[0].min(q.x);
-            outer[1] = outer[1].min(q.y);
-            outer[2] = outer[2].max(q.x);
-            outer[3] = outer[3].max(q.y);
-            if j == 0 {
-                inner[0] = inner[0].max(q.x);
-            }
-            if j == N - 1 {
-                inner[2] = inner[2].min(q.x);
-            }
-            if i == 0 {
-                inner[1] = inner[1].max(q.y);
-            }
-            if i == N - 1 {
-                inner[3] = inner[3].min(q.y);
-            }
-        }
+    for q in top.iter().chain(&bottom).chain(&left).chain(&right) {
+        outer[0] = outer[0].min(q.x);
+        outer[1] = outer[1].min(q.y);
+        outer[2] = outer[2].max(q.x);
+        outer[3] = outer[3].max(q.y);
     }
     (inner, outer)
 }
 
+/// Where a camera's view is centred in a rectified frame (rotation `r`, focal `f`, principal
+/// point at 0): OpenCV's mean of the four undistorted image corners where the distortion
+/// inverts them all. Corners beyond its range have no ray, and their mean would say little
+/// (OpenCV's five fixed-point steps return arbitrary points there; the corners are also where
+/// the fit is least supported), so such a view is centred on the middle of the row and of the
+/// column through its principal point: the four edge points level with it.
+fn view_centre(camera: &CameraModel, r: &Matrix3<f64>, f: f64) -> Vector2<f64> {
+    let (w, h) = ((camera.width - 1) as f64, (camera.height - 1) as f64);
+    let corners = [
+        Vector2::new(0.0, 0.0),
+        Vector2::new(w, 0.0),
+        Vector2::new(0.0, h),
+        Vector2::new(w, h),
+    ];
+    let p0 = Matrix3x4::new(f, 0.0, 0.0, 0.0, 0.0, f, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+    if corners.iter().all(|c| camera.try_undistort_pixel(*c).is_some()) {
+        let pts = rectify_points(camera, r, &p0, &corners);
+        return pts.iter().fold(Vector2::zeros(), |a, p| a + p) / 4.0;
+    }
+    let (cx, cy) = (camera.cx.clamp(0.0, w), camera.cy.clamp(0.0, h));
+    let edges = [
+        Vector2::new(0.0, cy),
+        Vector2::new(w, cy),
+        Vector2::new(cx, 0.0),
+        Vector2::new(cx, h),
+    ];
+    let q = rectify_points(camera, r, &p0, &edges);
+    Vector2::new((q[0].x + q[1].x) / 2.0, (q[2].y + q[3].y) / 2.0)
+}
+
+/// The pixels inside an inner rectangle (kept a hair inside, so that rounding never admits a
+/// pixel on its edge), clipped to the image.
 fn roi_of(inner: [f64; 4], width: u32, height: u32) -> Roi {
-    let x0 = inner[0].ceil().clamp(0.0, width as f64);
-    let y0 = inner[1].ceil().clamp(0.0, height as f64);
-    let x1 = inner[2].floor().clamp(0.0, width as f64);
-    let y1 = inner[3].floor().clamp(0.0, height as f64);
+    const MARGIN: f64 = 1e-6;
+    let x0 = (inner[0] + MARGIN).ceil().clamp(0.0, width as f64);
+    let y0 = (inner[1] + MARGIN).ceil().clamp(0.0, height as f64);
+    let x1 = (inner[2] - MARGIN).floor().clamp(0.0, width as f64);
+    let y1 = (inner[3] - MARGIN).floor().clamp(0.0, height as f64);
     Roi {
         x: x0 as u32,
         y: y0 as u32,
@@ -226,18 +255,10 @@ pub fn stereo_rectify(
     } else {
         (left.fx + right.fx) / 2.0
     };
-    let corners = [
-        Vector2::new(0.0, 0.0),
-        Vector2::new(nx - 1.0, 0.0),
-        Vector2::new(0.0, ny - 1.0),
-        Vector2::new(nx - 1.0, ny - 1.0),
-    ];
-    let p0 = Matrix3x4::new(fc_new, 0.0, 0.0, 0.0, 0.0, fc_new, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0);
     let mut cc = [Vector2::zeros(); 2];
     for (k, (cam, r)) in [(left, &r1), (right, &r2)].into_iter().enumerate() {
-        let pts = rectify_points(cam, r, &p0, &corners);
-        let avg = pts.iter().fold(Vector2::zeros(), |a, p| a + p) / 4.0;
-        cc[k] = Vector2::new((nx - 1.0) / 2.0 - avg.x, (ny - 1.0) / 2.0 - avg.y);
+        let centre = view_centre(cam, r, fc_new);
+        cc[k] = Vector2::new((nx - 1.0) / 2.0 - centre.x, (ny - 1.0) / 2.0 - centre.y);
     }
     if options.zero_disparity {
         let m = (cc[0] + cc[1]) / 2.0;
@@ -261,29 +282,31 @@ pub fn stereo_rectify(
     if let Some(alpha) = options.alpha {
         let (in1, out1) = rectangles(left, &r1, &p1);
         let (in2, out2) = rectangles(right, &r2, &p2);
-        let (w, h) = (nx, ny);
-        let scale_in = |inn: [f64; 4], c: Vector2<f64>| {
-            let (cx, cy) = (c.x, c.y);
-            (cx / (cx - inn[0]))
-                .max(cy / (cy - inn[1]))
-                .max((w - cx) / (inn[2] - cx))
-                .max((h - cy) / (inn[3] - cy))
+        // Pixel centres run from 0 to size - 1.
+        let (w, h) = (nx - 1.0, ny - 1.0);
+        // The zoom that moves each side of a rectangle onto the image's edge (principal point fixed).
+        let zooms = |rect: [f64; 4], c: Vector2<f64>| {
+            [
+                c.x / (c.x - rect[0]),
+                c.y / (c.y - rect[1]),
+                (w - c.x) / (rect[2] - c.x),
+                (h - c.y) / (rect[3] - c.y),
+            ]
         };
-        let scale_out = |out: [f64; 4], c: Vector2<f64>| {
-            let (cx, cy) = (c.x, c.y);
-            (cx / (cx - out[0]))
-                .min(cy / (cy - out[1]))
-                .min((w - cx) / (out[2] - cx))
-                .min((h - cy) / (out[3] - cy))
-        };
-        let s0 = scale_in(in1, cc[0]).max(scale_in(in2, cc[1]));
-        let s1 = scale_out(out1, cc[0]).min(scale_out(out2, cc[1]));
-        let s = s0 * (1.0 - alpha) + s1 * alpha;
-        if !(s.is_finite() && s > 0.0) {
+        let all = [
+            zooms(in1, cc[0]),
+            zooms(in2, cc[1]),
+            zooms(out1, cc[0]),
+            zooms(out2, cc[1]),
+        ];
+        if let Some(bad) = all.iter().flatten().find(|z| !(z.is_finite() && **z > 0.0)) {
             return Err(CameraError::Numerical(format!(
-                "rectification scale {s} for alpha {alpha}"
+                "rectified principal point outside a valid region (zoom {bad}) for alpha {alpha}"
             )));
         }
+        let s0 = all[..2].iter().flatten().fold(f64::MIN, |a, z| a.max(*z));
+        let s1 = all[2..].iter().flatten().fold(f64::MAX, |a, z| a.min(*z));
+        let s = s0 * (1.0 - alpha) + s1 * alpha;
         fc_new *= s;
         // As OpenCV: the principal points stay, the focal length scales.
         let made = make_p(fc_new, &cc);
@@ -315,7 +338,8 @@ pub fn stereo_rectify(
 }
 
 /// Per-pixel source coordinates of a rectified image (OpenCV's `initUndistortRectifyMap`,
-/// float maps). `NaN` marks pixels whose source lies outside the image.
+/// float maps). `NaN` marks pixels whose source lies outside the image or whose ray lies beyond
+/// the distortion's range ([`CameraModel::max_ray_radius`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct RemapTable {
     pub width: u32,
@@ -332,6 +356,8 @@ impl RemapTable {
             .try_inverse()
             .ok_or_else(|| CameraError::Numerical("rectification P*R is singular".into()))?;
         let (w, h) = (camera.width, camera.height);
+        // Rays beyond the fold would image back inside the picture (a mirrored swirl).
+        let r_max_sq = camera.max_ray_radius().powi(2);
         let (mut map_x, mut map_y) = (vec![0f32; (w * h) as usize], vec![0f32; (w * h) as usize]);
         map_x
             .par_chunks_mut(w as usize)
@@ -340,8 +366,9 @@ impl RemapTable {
             .for_each(|(v, (mx, my))| {
                 for u in 0..w as usize {
                     let ray = inv * Vector3::new(u as f64, v as f64, 1.0);
-                    let (sx, sy) = if ray.z > 0.0 {
-                        let src = camera.to_pixel(camera.distort(Vector2::new(ray.x / ray.z, ray.y / ray.z)));
+                    let xn = Vector2::new(ray.x / ray.z, ray.y / ray.z);
+                    let (sx, sy) = if ray.z > 0.0 && xn.norm_squared() <= r_max_sq {
+                        let src = camera.to_pixel(camera.distort(xn));
                         (src.x, src.y)
                     } else {
                         (f64::NAN, f64::NAN)
