@@ -1,75 +1,16 @@
 //! Stereo endoscope frames and the camera that delivers them.
 
+use imaging::RgbImage;
+
 use crate::DeviceError;
-
-/// An 8-bit image, row-major, channels interleaved (`channels = 3` is RGB8, 1 is grey).
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Image {
-    pub width: usize,
-    pub height: usize,
-    pub channels: usize,
-    /// `height * width * channels` bytes, row after row.
-    pub data: Vec<u8>,
-}
-
-impl Image {
-    /// An image of the given size filled with zeros.
-    pub fn zeros(width: usize, height: usize, channels: usize) -> Self {
-        Self {
-            width,
-            height,
-            channels,
-            data: vec![0; width * height * channels],
-        }
-    }
-
-    /// Wraps `data`, checking that its length matches the size (it comes from outside: a
-    /// decoder, a ROS message, a renderer).
-    pub fn from_data(width: usize, height: usize, channels: usize, data: Vec<u8>) -> Result<Self, DeviceError> {
-        let expected = width.checked_mul(height).and_then(|n| n.checked_mul(channels));
-        if expected != Some(data.len()) || channels == 0 {
-            return Err(DeviceError::Link {
-                device: "image".into(),
-                message: format!(
-                    "{width}x{height}x{channels} image needs {expected:?} bytes, got {}",
-                    data.len()
-                ),
-            });
-        }
-        Ok(Self {
-            width,
-            height,
-            channels,
-            data,
-        })
-    }
-
-    /// The channels of pixel (`x`, `y`), or `None` outside the image.
-    pub fn pixel(&self, x: usize, y: usize) -> Option<&[u8]> {
-        if x >= self.width || y >= self.height {
-            return None;
-        }
-        let start = (y * self.width + x) * self.channels;
-        self.data.get(start..start + self.channels)
-    }
-
-    /// Mutable channels of pixel (`x`, `y`), or `None` outside the image.
-    pub fn pixel_mut(&mut self, x: usize, y: usize) -> Option<&mut [u8]> {
-        if x >= self.width || y >= self.height {
-            return None;
-        }
-        let start = (y * self.width + x) * self.channels;
-        self.data.get_mut(start..start + self.channels)
-    }
-}
 
 /// A left/right pair captured at one instant (raw, not rectified).
 #[derive(Clone, Debug, PartialEq)]
 pub struct StereoFrame {
     /// Capture time on the device's clock, seconds.
     pub stamp_s: f64,
-    pub left: Image,
-    pub right: Image,
+    pub left: RgbImage,
+    pub right: RgbImage,
 }
 
 /// A stereo endoscope.
@@ -128,24 +69,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn image_size_is_checked_and_pixels_are_row_major() {
-        assert!(Image::from_data(4, 3, 3, vec![0; 35]).is_err());
-        assert!(Image::from_data(4, 3, 0, vec![]).is_err());
-        assert!(Image::from_data(usize::MAX, 2, 3, vec![]).is_err());
-        let data: Vec<u8> = (0..36).collect();
-        let mut image = Image::from_data(4, 3, 3, data).unwrap();
-        assert_eq!(image.pixel(1, 2), Some(&[27u8, 28, 29][..]));
-        assert_eq!(image.pixel(4, 0), None);
-        image.pixel_mut(0, 1).unwrap()[2] = 200;
-        assert_eq!(image.data[14], 200);
-    }
-
-    #[test]
     fn replay_camera_plays_in_order_then_ends() {
         let frame = |t| StereoFrame {
             stamp_s: t,
-            left: Image::zeros(2, 2, 3),
-            right: Image::zeros(2, 2, 3),
+            left: RgbImage::filled(2, 2, 0),
+            right: RgbImage::filled(2, 2, 0),
         };
         let mut camera = ReplayCamera::new("rec", vec![frame(0.0), frame(0.033)]);
         assert_eq!(camera.capture().unwrap().stamp_s, 0.0);

@@ -3,7 +3,7 @@
 //!
 //! Conventions: joint values are the arm's readings in SI units (rad, or m for prismatic
 //! joints), in the joint order dVRK uses; times are seconds on the device's [`Clock`]; images
-//! are row-major RGB8. The traits are kept small so that a safety wrapper (joint limits, a
+//! are `imaging::RgbImage` (row-major RGB8). The traits are kept small so that a safety wrapper (joint limits, a
 //! watchdog, an energy interlock) can wrap any implementation by implementing the same trait
 //! around an inner device; the simulator (`sim::robot`), the ROS 2 backend (`dvrk`) and the
 //! serial energy switch (`energy`) implement them. Every failure is a [`DeviceError`].
@@ -60,7 +60,8 @@ mod energy;
 mod error;
 
 pub use arm::{check_joint_goal, wait_while_busy, Arm, CrtkState, JointState, OperatingState};
-pub use camera::{Image, ReplayCamera, StereoCamera, StereoFrame};
+pub use camera::{ReplayCamera, StereoCamera, StereoFrame};
+pub use imaging::RgbImage;
 pub use clock::{seconds_to_ns, Clock, SimClock, SystemClock};
 pub use energy::{EnergyMode, EnergySwitch};
 pub use error::DeviceError;

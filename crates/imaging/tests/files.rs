@@ -146,3 +146,17 @@ fn bilinear_reads_between_centres_and_fades_outside() {
     assert_eq!(img.view().bilinear_clamped(5.0, -3.0), Some([10.0]));
     assert_eq!(img.view().bilinear_clamped(f64::NAN, 0.0), None);
 }
+
+#[test]
+fn pair_reading_checks_sizes_and_names_files() {
+    let dir = temp_dir("pair");
+    imaging::write_png(dir.join("a.png"), &GrayImage::filled(8, 4, 10)).unwrap();
+    imaging::write_png(dir.join("b.png"), &GrayImage::filled(7, 4, 20)).unwrap();
+    let (l, r) = imaging::read_gray_pair(dir.join("a.png"), dir.join("a.png")).unwrap();
+    assert_eq!((l.size(), r.get(3, 2)), ((8, 4), 10));
+    let err = imaging::read_gray_pair(dir.join("a.png"), dir.join("b.png")).unwrap_err();
+    assert!(matches!(err, ImageError::SizeMismatch { left: (8, 4), right: (7, 4), .. }), "{err}");
+    let err = imaging::read_gray_pair(dir.join("a.png"), dir.join("missing_right.png")).unwrap_err();
+    assert!(err.to_string().contains("missing_right.png"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

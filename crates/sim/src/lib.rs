@@ -17,7 +17,7 @@
 //! let mut world = SimWorld::new(&options).unwrap();
 //! // What the controller sees: raw stereo frames and joint readings...
 //! let frame = world.camera.capture().unwrap();
-//! assert_eq!(frame.left.data.len(), 160 * 128 * 3);
+//! assert_eq!(frame.left.data().len(), 160 * 128 * 3);
 //! let q = world.psm.as_mut().unwrap().measured_js().unwrap().position;
 //! assert_eq!(q.len(), 6);
 //! // ...and what only metrics may read: the ground truth of that frame.

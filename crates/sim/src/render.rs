@@ -16,20 +16,7 @@ use crate::instrument::{Instrument, PartMaterial, KEYPOINT_NAMES};
 use crate::noise::NoiseStream;
 use crate::scene::Scene;
 
-/// An 8-bit RGB image, row-major.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RgbImage {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<u8>,
-}
-
-impl RgbImage {
-    pub fn pixel(&self, u: usize, v: usize) -> [u8; 3] {
-        let k = 3 * (v * self.width + u);
-        [self.data[k], self.data[k + 1], self.data[k + 2]]
-    }
-}
+pub use imaging::RgbImage;
 
 /// Instance ids in the label image: 0 none, then the two tissues, then instruments in order.
 pub const BACKGROUND_TISSUE_ID: u16 = 1;
@@ -822,11 +809,7 @@ pub fn render(
     let ((left, (left_lin, left_labels)), (right, (right_lin, _))) = (left_lin, right_lin);
 
     // Rectified outputs: the central crop; raw outputs: resampled through each raw camera.
-    let image = |data: Vec<u8>| RgbImage {
-        width: w,
-        height: h,
-        data,
-    };
+    let image = |data: Vec<u8>| RgbImage::new(w, h, data).expect("one RGB pixel per output pixel");
     let s = frame_seed.wrapping_mul(0x2545_F491_4F6C_DD1D);
     let noise = options.noise_levels;
     let shaded = |lin| Shaded { lin, wm, hm, margin };

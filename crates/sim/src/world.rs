@@ -588,7 +588,7 @@ impl devices::StereoCamera for SimCamera {
         let frame = self.render_now();
         let stamp_s = devices::Clock::now_s(&self.clock);
         let image = |img: &Option<crate::render::RgbImage>| match img {
-            Some(img) => devices::Image::from_data(img.width, img.height, 3, img.data.clone()),
+            Some(img) => Ok(img.clone()),
             None => Err(devices::DeviceError::Link {
                 device: "simulated endoscope".into(),
                 message: "rendered without raw views".into(),

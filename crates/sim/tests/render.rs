@@ -35,7 +35,7 @@ fn rendered(kind: SceneKind, seed: u64, instrument: Option<InstrumentKind>) -> R
 }
 
 fn grey(img: &sim::render::RgbImage, u: usize, v: usize) -> f32 {
-    let p = img.pixel(u, v);
+    let p = img.get(u, v);
     (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0
 }
 

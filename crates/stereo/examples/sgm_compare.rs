@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 use stereo::{
-    evaluate, load_gray, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode, SgmMatcher, SgmParams,
+    evaluate, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode, SgmMatcher, SgmParams,
 };
 
 struct Args {
@@ -119,17 +119,17 @@ fn parse() -> Result<Args, String> {
 
 fn run(a: &Args) -> Result<(), Box<dyn std::error::Error>> {
     let (w, h) = a.size;
-    let left = load_gray(a.data.join("aloeL.jpg"))?.resize_area(w, h)?;
-    let right = load_gray(a.data.join("aloeR.jpg"))?.resize_area(w, h)?;
+    let left = imaging::read_gray(a.data.join("aloeL.jpg"))?.resize_area(w, h)?;
+    let right = imaging::read_gray(a.data.join("aloeR.jpg"))?.resize_area(w, h)?;
     let gt = load_middlebury_gt(a.data.join("aloeGT.png"), w, h)?;
     if let Some(dir) = &a.dump {
         std::fs::create_dir_all(dir)?;
-        stereo::image::save_gray_png(dir.join("left.png"), &left)?;
-        stereo::image::save_gray_png(dir.join("right.png"), &right)?;
+        imaging::write_png(dir.join("left.png"), &left)?;
+        imaging::write_png(dir.join("right.png"), &right)?;
         // Colour views too: OpenCV's reference settings (P1 = 8*3*25) are for 3 channels.
         for (side, file) in [("left", "aloeL.jpg"), ("right", "aloeR.jpg")] {
-            let rgb = stereo::load_rgb(a.data.join(file))?.resize_area(w, h)?;
-            stereo::image::save_rgb_png(dir.join(format!("{side}_rgb.png")), &rgb)?;
+            let rgb = imaging::read_rgb(a.data.join(file))?.resize_area(w, h)?;
+            imaging::write_png(dir.join(format!("{side}_rgb.png")), &rgb)?;
         }
         write_pfm(dir.join("gt.pfm"), &gt)?;
     }

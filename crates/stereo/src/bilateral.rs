@@ -1,7 +1,7 @@
 //! Edge-preserving bilateral prefilter (the seed paper smooths both views before SGM).
 
 use crate::error::{invalid, Result};
-use crate::image::GrayImage;
+use imaging::GrayImage;
 use rayon::prelude::*;
 
 /// Bilateral filter settings.
@@ -82,5 +82,5 @@ pub fn bilateral_filter(img: &GrayImage, params: &BilateralParams) -> Result<Gra
             *o = (num / den).round().clamp(0.0, 255.0) as u8;
         }
     });
-    GrayImage::new(w, h, out)
+    Ok(GrayImage::new(w, h, out)?)
 }

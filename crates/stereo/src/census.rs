@@ -3,7 +3,7 @@
 //! Census compares each neighbour with the window centre and keeps only the order, so the cost
 //! is unaffected by the gain and offset differences between the two endoscope cameras.
 
-use crate::image::GrayImage;
+use imaging::GrayImage;
 use crate::sgm::Kernel;
 use crate::simd::dispatch;
 use rayon::prelude::*;

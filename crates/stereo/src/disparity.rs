@@ -1,8 +1,8 @@
 //! Disparity maps: left-view disparity `d = x_left - x_right` in pixels, `f32`, `+inf` where
 //! no reliable match exists.
 
-use crate::error::{Result, StereoError};
-use crate::image::GrayImage;
+use crate::error::Result;
+use imaging::GrayImage;
 
 /// A left-view disparity map, row-major `data[y * width + x]`; invalid pixels hold `+inf`.
 #[derive(Debug, Clone, PartialEq)]
@@ -16,13 +16,14 @@ impl Disparity {
     /// Wraps a buffer; any non-finite value is normalised to `+inf` (the invalid marker).
     pub fn new(width: usize, height: usize, mut data: Vec<f32>) -> Result<Self> {
         if width.checked_mul(height) != Some(data.len()) {
-            return Err(StereoError::BufferLength {
+            return Err(imaging::ImageError::BufferLength {
                 width,
                 height,
                 channels: 1,
                 expected: width.saturating_mul(height),
                 got: data.len(),
-            });
+            }
+            .into());
         }
         for v in &mut data {
             if !v.is_finite() {
@@ -58,6 +59,11 @@ impl Disparity {
         &self.data
     }
 
+    /// The values as a float image view (`+inf` where invalid).
+    pub fn view(&self) -> imaging::FloatView<'_> {
+        imaging::FloatView::new(self.width, self.height, &self.data).expect("one value per pixel")
+    }
+
     /// Disparity in pixels at `(x, y)`, or `None` where invalid.
     pub fn get(&self, x: usize, y: usize) -> Option<f32> {
         let v = self.data[y * self.width + x];
@@ -79,7 +85,7 @@ impl Disparity {
                 }
             })
             .collect();
-        GrayImage::from_parts(self.width, self.height, data)
+        GrayImage::new(self.width, self.height, data).expect("one value per pixel")
     }
 
     /// Fraction of pixels holding a valid disparity.

@@ -2,7 +2,6 @@
 
 use crate::disparity::Disparity;
 use crate::error::{Result, StereoError};
-use crate::image::load_gray;
 use std::path::Path;
 
 /// How a disparity map compares with ground truth, over pixels that have ground truth.
@@ -53,7 +52,7 @@ pub fn evaluate(disp: &Disparity, gt: &Disparity, threshold_px: f32) -> Result<A
 /// resampled to `width x height` by nearest neighbour, with disparities scaled by the
 /// horizontal size ratio.
 pub fn load_middlebury_gt(path: impl AsRef<Path>, width: usize, height: usize) -> Result<Disparity> {
-    let full = load_gray(path)?;
+    let full = imaging::read_gray(path)?;
     let (fw, fh) = full.size();
     let sx = fw as f64 / width as f64;
     let sy = fh as f64 / height as f64;

@@ -2,7 +2,7 @@
 //! header names), written to a temp file then renamed.
 
 use crate::error::{Result, StereoError};
-use crate::image::RgbImage;
+use imaging::RgbImage;
 use crate::reconstruct::PointImage;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -90,5 +90,5 @@ pub fn write_ply(
             }
         }
     }
-    crate::fsio::write_atomically(path, &bytes)
+    Ok(imaging::write_atomic(path, &bytes)?)
 }

@@ -28,7 +28,7 @@ use crate::bilateral::{bilateral_filter, BilateralParams};
 use crate::census::{census_transform_into, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
-use crate::image::GrayImage;
+use imaging::GrayImage;
 use crate::simd::dispatch;
 use rayon::prelude::*;
 use std::time::{Duration, Instant};
@@ -1035,9 +1035,10 @@ fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_
         .par_iter()
         .map(|&(y0, y1)| label_components(&disp[y0 * w..y1 * w], w, range_px))
         .collect();
-    // Global label = strip offset + local label.
-    let offset = [0u32, labelled[0].1.len() as u32];
-    let mut size: Vec<u32> = labelled.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+    // Global label = strip offset + local label (0 stays "no label"; sizes[0] is 0).
+    let offset = [0u32, (labelled[0].1.len() - 1) as u32];
+    let mut size: Vec<u32> = labelled[0].1.clone();
+    size.extend_from_slice(&labelled[1].1[1..]);
     let mut parent: Vec<u32> = (0..size.len() as u32).collect();
     fn root(parent: &mut [u32], mut a: u32) -> u32 {
         while parent[a as usize] != a {
@@ -1050,7 +1051,7 @@ fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_
         let (above, below) = (&labelled[0].0[(mid - 1) * w..mid * w], &labelled[1].0[..w]);
         for x in 0..w {
             let (la, lb) = (above[x], below[x]);
-            if la == UNLABELLED || lb == UNLABELLED {
+            if la == 0 || lb == 0 {
                 continue;
             }
             if (disp[(mid - 1) * w + x] - disp[mid * w + x]).abs() > range_px {
@@ -1071,57 +1072,25 @@ fn filter_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, range_
         let (strip, y_local) = if y < mid { (0, y) } else { (1, y - mid) };
         let labels = &labelled[strip].0[y_local * w..(y_local + 1) * w];
         for (v, &l) in row.iter_mut().zip(labels) {
-            if l != UNLABELLED && small[(l + offset[strip]) as usize] {
+            if l != 0 && small[(l + offset[strip]) as usize] {
                 *v = f32::INFINITY;
             }
         }
     });
 }
 
-const UNLABELLED: u32 = u32::MAX;
-
-/// Flood-fill labels of the valid pixels of `disp` (rows of width `w`): 4-neighbours within
-/// `range_px` share a label. Returns the labels (`UNLABELLED` where invalid) and each label's
-/// pixel count.
+/// Labels of the valid pixels of `disp` (rows of width `w`): 4-neighbours within `range_px`
+/// share a label. Returns the labels (0 where invalid, else from 1) and each label's pixel
+/// count (`sizes[0]` is 0).
 fn label_components(disp: &[f32], w: usize, range_px: f32) -> (Vec<u32>, Vec<u32>) {
-    let h = disp.len() / w;
-    let mut label = vec![UNLABELLED; w * h];
-    let mut sizes = Vec::new();
-    let mut stack = Vec::new();
-    for start in 0..w * h {
-        if label[start] != UNLABELLED || !disp[start].is_finite() {
-            continue;
-        }
-        let next = sizes.len() as u32;
-        label[start] = next;
-        stack.push(start);
-        let mut count = 0u32;
-        while let Some(p) = stack.pop() {
-            count += 1;
-            let (x, y) = (p % w, p / w);
-            let v = disp[p];
-            let mut visit = |q: usize| {
-                if label[q] == UNLABELLED && disp[q].is_finite() && (disp[q] - v).abs() <= range_px {
-                    label[q] = next;
-                    stack.push(q);
-                }
-            };
-            if x > 0 {
-                visit(p - 1);
-            }
-            if x + 1 < w {
-                visit(p + 1);
-            }
-            if y > 0 {
-                visit(p - w);
-            }
-            if y + 1 < h {
-                visit(p + w);
-            }
-        }
-        sizes.push(count);
-    }
-    (label, sizes)
+    let c = imaging::label_components(
+        w,
+        disp.len() / w,
+        imaging::Connectivity::Four,
+        |i| disp[i].is_finite(),
+        |i, j| (disp[i] - disp[j]).abs() <= range_px,
+    );
+    (c.labels, c.sizes)
 }
 
 /// Fills each run of invalid pixels in a row with the smaller of the valid values bounding it.
@@ -1177,7 +1146,7 @@ mod tests {
     fn speckles_reference(disp: &mut [f32], w: usize, max_size: usize, range_px: f32) {
         let (labels, sizes) = label_components(disp, w, range_px);
         for (v, l) in disp.iter_mut().zip(labels) {
-            if l != UNLABELLED && (sizes[l as usize] as usize) < max_size {
+            if l != 0 && (sizes[l as usize] as usize) < max_size {
                 *v = f32::INFINITY;
             }
         }

@@ -20,7 +20,7 @@
 
 use std::path::PathBuf;
 use stereo::{
-    evaluate, evaluate_where, load_gray, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams,
+    evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams,
 };
 
 fn data(name: &str) -> PathBuf {
@@ -30,8 +30,8 @@ fn data(name: &str) -> PathBuf {
 }
 
 fn half_size_pair() -> (GrayImage, GrayImage, stereo::Disparity) {
-    let l = load_gray(data("aloeL.jpg")).expect("left image");
-    let r = load_gray(data("aloeR.jpg")).expect("right image");
+    let l = imaging::read_gray(data("aloeL.jpg")).expect("left image");
+    let r = imaging::read_gray(data("aloeR.jpg")).expect("right image");
     let (w, h) = (l.width() / 2, l.height() / 2);
     assert_eq!((w, h), (641, 555));
     let gt = load_middlebury_gt(data("aloeGT.png"), w, h).expect("ground truth");

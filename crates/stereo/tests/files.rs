@@ -86,10 +86,10 @@ fn malformed_pfm_is_rejected_with_reason() {
         let p = dir.join(name);
         std::fs::write(&p, bytes).unwrap();
         let err = read_pfm(&p).unwrap_err();
-        assert!(matches!(err, StereoError::PfmFormat { .. }), "{name}: {err:?}");
+        assert!(matches!(err, StereoError::Image(imaging::ImageError::Pfm { .. })), "{name}: {err:?}");
         assert!(err.to_string().contains(name), "{err}");
     }
-    assert!(matches!(read_pfm(dir.join("absent.pfm")), Err(StereoError::Io { .. })));
+    assert!(matches!(read_pfm(dir.join("absent.pfm")), Err(StereoError::Image(imaging::ImageError::Io { .. }))));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -152,27 +152,6 @@ fn ply_binary_and_ascii_hold_the_known_points() {
             })
         ));
     }
-    std::fs::remove_dir_all(&dir).unwrap();
-}
-
-#[test]
-fn pair_loading_checks_sizes_and_names_files() {
-    let dir = tmp_dir("pair");
-    let a = stereo::GrayImage::filled(8, 4, 10);
-    let b = stereo::GrayImage::filled(7, 4, 20);
-    stereo::save_gray_png(dir.join("a.png"), &a).unwrap();
-    stereo::save_gray_png(dir.join("b.png"), &b).unwrap();
-    let (l, r) = stereo::load_gray_pair(dir.join("a.png"), dir.join("a.png")).unwrap();
-    assert_eq!((l.size(), r.get(3, 2)), ((8, 4), 10));
-    assert!(matches!(
-        stereo::load_gray_pair(dir.join("a.png"), dir.join("b.png")),
-        Err(StereoError::SizeMismatch {
-            left: (8, 4),
-            right: (7, 4)
-        })
-    ));
-    let err = stereo::load_gray_pair(dir.join("a.png"), dir.join("missing_right.png")).unwrap_err();
-    assert!(err.to_string().contains("missing_right.png"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

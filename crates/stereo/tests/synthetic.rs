@@ -206,45 +206,15 @@ fn bad_parameters_are_rejected_by_name() {
 }
 
 #[test]
-fn missing_image_file_error_names_the_file() {
-    let err = stereo::load_gray("/nonexistent/dir/left_0001.png").unwrap_err();
-    assert!(matches!(err, StereoError::ImageRead { .. }));
-    assert!(err.to_string().contains("left_0001.png"), "{err}");
-}
-
-#[test]
-fn corrupt_image_file_error_names_the_file() {
-    let dir = std::env::temp_dir().join(format!("stereo_corrupt_{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join("broken.png");
-    std::fs::write(&p, b"\x89PNG\r\n\x1a\nnot really").unwrap();
-    let err = stereo::load_gray(&p).unwrap_err();
-    assert!(err.to_string().contains("broken.png"), "{err}");
-    std::fs::remove_dir_all(&dir).unwrap();
-}
-
-#[test]
-fn pixel_buffer_length_is_checked() {
-    assert!(matches!(
-        GrayImage::new(4, 4, vec![0; 15]),
-        Err(StereoError::BufferLength {
-            expected: 16,
-            got: 15,
-            ..
-        })
-    ));
-}
-
-#[test]
 fn every_kernel_gives_bit_identical_disparities() {
-    let l = stereo::load_gray(concat!(
+    let l = imaging::read_gray(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/tests/data/middlebury_aloe/aloeL.jpg"
     ))
     .unwrap()
     .resize_area(320, 277)
     .unwrap();
-    let r = stereo::load_gray(concat!(
+    let r = imaging::read_gray(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/tests/data/middlebury_aloe/aloeR.jpg"
     ))
@@ -309,14 +279,14 @@ fn tiny_and_degenerate_inputs_do_not_panic() {
 
 #[test]
 fn thread_count_does_not_change_the_result() {
-    let l = stereo::load_gray(concat!(
+    let l = imaging::read_gray(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/tests/data/middlebury_aloe/aloeL.jpg"
     ))
     .unwrap()
     .resize_area(200, 173)
     .unwrap();
-    let r = stereo::load_gray(concat!(
+    let r = imaging::read_gray(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/tests/data/middlebury_aloe/aloeR.jpg"
     ))
