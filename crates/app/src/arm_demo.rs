@@ -13,7 +13,6 @@ use geometry::{Pose, Vector3};
 use kinematics::{ArmKind, ModelFile};
 use serde::Serialize;
 
-use crate::io::write_atomic;
 
 /// What the demo does.
 #[derive(Clone, Debug)]
@@ -158,7 +157,7 @@ pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
         let report = fit_arm(&data, &FitOptions::default())?;
         let evaluation = evaluate(&data, &report)?;
         let model_file = ModelFile::from_model(arm, data.tool, &report.model);
-        write_atomic(
+        imaging::write_atomic(
             &settings.out.join(format!("{}_model.json", arm.name())),
             model_file.to_json().as_bytes(),
         )?;
@@ -214,7 +213,7 @@ pub fn run_arm_demo(settings: &DemoSettings) -> Result<DemoReport> {
 
 fn write_report(out: &Path, report: &DemoReport) -> Result<()> {
     let json = serde_json::to_string_pretty(report)?;
-    write_atomic(&out.join("report.json"), json.as_bytes())?;
-    write_atomic(&out.join("report.md"), report.markdown().as_bytes())?;
+    imaging::write_atomic(&out.join("report.json"), json.as_bytes())?;
+    imaging::write_atomic(&out.join("report.md"), report.markdown().as_bytes())?;
     Ok(())
 }

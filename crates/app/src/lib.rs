@@ -11,7 +11,6 @@
 //! ```
 
 pub mod arm_demo;
-pub mod images;
 pub mod io;
 pub mod progress;
 pub mod sim_dataset;

@@ -20,7 +20,6 @@ use sim::render::{Frame, BACKGROUND_TISSUE_ID, RAISED_TISSUE_ID};
 use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 
-use crate::images::{write_pfm, write_rgb_png};
 use crate::progress::Progress;
 
 /// Which scenes a dataset draws from.
@@ -230,14 +229,9 @@ pub fn write_dataset(out: &Path, req: &DatasetRequest) -> Result<CocoDataset> {
             let frame = world.camera.render_with(false);
             let name = format!("{k:06}");
             let (w, h) = (req.width, req.height);
-            write_rgb_png(&images_dir.join(format!("{name}.png")), w, h, &frame.left_rect.data)?;
-            write_pfm(&images_dir.join(format!("{name}_depth.pfm")), w, h, &frame.depth_m)?;
-            write_pfm(
-                &images_dir.join(format!("{name}_disparity.pfm")),
-                w,
-                h,
-                &frame.disparity_px,
-            )?;
+            imaging::write_png(&images_dir.join(format!("{name}.png")), &frame.left_rect)?;
+            imaging::write_pfm(&images_dir.join(format!("{name}_depth.pfm")), imaging::FloatView::new(w, h, &frame.depth_m)?)?;
+            imaging::write_pfm(&images_dir.join(format!("{name}_disparity.pfm")), imaging::FloatView::new(w, h, &frame.disparity_px)?)?;
             let image_id = k as i64 + 1;
             let annotations = annotate(&frame, scene, w, h, image_id)?;
             progress.tick();

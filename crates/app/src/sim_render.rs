@@ -11,8 +11,6 @@ use sim::render::{Frame, BACKGROUND_TISSUE_ID, RAISED_TISSUE_ID};
 use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 
-use crate::images::{write_gray16_png, write_pfm, write_rgb_png};
-use crate::io::write_atomic;
 
 /// What to render.
 #[derive(Clone, Debug)]
@@ -125,14 +123,14 @@ pub fn write_rendered(out: &Path, r: &mut Rendered) -> Result<()> {
         (Some(l), Some(r)) => (l, r),
         _ => bail!("the frame was rendered without its raw views"),
     };
-    write_rgb_png(&out.join("left.png"), w, h, &left_raw.data)?;
-    write_rgb_png(&out.join("right.png"), w, h, &right_raw.data)?;
-    write_rgb_png(&out.join("left_rect.png"), w, h, &f.left_rect.data)?;
-    write_rgb_png(&out.join("right_rect.png"), w, h, &f.right_rect.data)?;
-    write_pfm(&out.join("disparity.pfm"), w, h, &f.disparity_px)?;
-    write_pfm(&out.join("depth.pfm"), w, h, &f.depth_m)?;
-    write_gray16_png(&out.join("labels.png"), w, h, &f.labels)?;
-    write_atomic(
+    imaging::write_png(&out.join("left.png"), left_raw)?;
+    imaging::write_png(&out.join("right.png"), right_raw)?;
+    imaging::write_png(&out.join("left_rect.png"), &f.left_rect)?;
+    imaging::write_png(&out.join("right_rect.png"), &f.right_rect)?;
+    imaging::write_pfm(&out.join("disparity.pfm"), imaging::FloatView::new(w, h, &f.disparity_px)?)?;
+    imaging::write_pfm(&out.join("depth.pfm"), imaging::FloatView::new(w, h, &f.depth_m)?)?;
+    imaging::write_png(&out.join("labels.png"), &imaging::ImageView::<u16, 1>::new(w, h, &f.labels)?)?;
+    imaging::write_atomic(
         &out.join("scene.json"),
         serde_json::to_string_pretty(&scene_json(r))?.as_bytes(),
     )?;

@@ -13,7 +13,6 @@ use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 use stereo::{GrayImage, RectifiedStereo, SgmMatcher, SgmParams, WindowSampling};
 
-use crate::images::{write_pfm, write_rgb_png};
 
 /// What the stereo stage achieved on one simulated frame.
 #[derive(Clone, Debug, Serialize)]
@@ -52,9 +51,8 @@ pub struct PerceptionReport {
 /// Runs the shipped model on a rendered frame and scores it against the frame's truth.
 pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(PerceptionReport, Vec<u8>)> {
     let predictor = crate::vision::load_predictor(None)?;
-    let (w, h) = (frame.left_rect.width, frame.left_rect.height);
     let start = Instant::now();
-    let prediction = predictor.predict(perception::model::RgbView::new(w, h, &frame.left_rect.data)?);
+    let prediction = predictor.predict(frame.left_rect.view());
     let predict_ms = start.elapsed().as_secs_f64() * 1e3;
     let [background, raised] = kind.categories();
     let mut tissue_iou = Vec::new();
@@ -89,7 +87,7 @@ pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(Percepti
         }
         None => Vec::new(),
     };
-    let overlay = crate::vision::draw_overlay(&frame.left_rect.data, &prediction);
+    let overlay = crate::vision::draw_overlay(frame.left_rect.data(), &prediction);
     Ok((
         PerceptionReport {
             predict_ms,
@@ -136,9 +134,9 @@ pub fn disparity_accuracy(estimate: &[f32], truth: &[f32]) -> DisparityAccuracy 
     }
 }
 
-/// The grey image SGM matches (the stereo crate's BT.601 luma of the 8-bit RGB frame).
-pub fn grey(img: &sim::render::RgbImage) -> Result<GrayImage> {
-    Ok(stereo::RgbImage::new(img.width, img.height, img.data.clone())?.to_gray())
+/// The grey image SGM matches (imaging's BT.601 luma of the 8-bit RGB frame).
+pub fn grey(img: &imaging::RgbImage) -> Result<GrayImage> {
+    Ok(img.to_gray())
 }
 
 /// Runs the stereo stage on a simulated `kind` scene and writes its images into `out`.
@@ -201,26 +199,11 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
             Some(d * 1e3)
         })
         .collect();
-    write_rgb_png(
-        &out.join(format!("{}_left.png", kind.name())),
-        w,
-        h,
-        &frame.left_rect.data,
-    )?;
-    write_pfm(
-        &out.join(format!("{}_disparity_sgm.pfm", kind.name())),
-        w,
-        h,
-        disparity.data(),
-    )?;
-    write_pfm(
-        &out.join(format!("{}_disparity_true.pfm", kind.name())),
-        w,
-        h,
-        &frame.disparity_px,
-    )?;
+    imaging::write_png(&out.join(format!("{}_left.png", kind.name())), &frame.left_rect)?;
+    imaging::write_pfm(&out.join(format!("{}_disparity_sgm.pfm", kind.name())), disparity.view())?;
+    imaging::write_pfm(&out.join(format!("{}_disparity_true.pfm", kind.name())), imaging::FloatView::new(w, h, &frame.disparity_px)?)?;
     let (perception, overlay) = perceive(&frame, kind)?;
-    write_rgb_png(&out.join(format!("{}_perception.png", kind.name())), w, h, &overlay)?;
+    imaging::write_png(&out.join(format!("{}_perception.png", kind.name())), &imaging::RgbView::new(w, h, &overlay)?)?;
     let n = errors.len().max(1) as f64;
     Ok(StereoReport {
         scene: kind.name().into(),

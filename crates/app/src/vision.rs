@@ -6,17 +6,16 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use perception::coco::{write_detections, CocoDataset, Detection};
 use perception::model::infer::{to_detections, StageTimes};
-use perception::model::sample::{load_dataset, read_rgb};
+use perception::model::sample::load_dataset;
 use perception::model::train::{
     stage_state_exists, train, train_instruments, EpochReport, InstrumentTrainOptions, TrainEvent, TrainOptions,
     ValidationSet,
 };
-use perception::model::{weights, Prediction, Predictor, RgbView, CLASS_NAMES};
+use perception::model::{weights, Prediction, Predictor, CLASS_NAMES};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::images::write_rgb_png;
 use crate::progress::Progress;
 
 /// What `dissect vision train` was asked.
@@ -197,7 +196,8 @@ pub fn run_prediction(
     let mut detections: Vec<Detection> = Vec::new();
     let mut totals = StageTimes::default();
     for (k, path) in images.iter().enumerate() {
-        let (w, h, rgb) = read_rgb(path)?;
+        let image = imaging::read_rgb(path)?;
+        let (w, h, rgb) = (image.width(), image.height(), image.data());
         let name = path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -219,7 +219,7 @@ pub fn run_prediction(
             });
             id
         };
-        let prediction = predictor.predict(RgbView::new(w, h, &rgb)?);
+        let prediction = predictor.predict(image.view());
         totals.prepare_ms += prediction.times.prepare_ms;
         totals.network_ms += prediction.times.network_ms;
         totals.decode_ms += prediction.times.decode_ms;
@@ -233,8 +233,8 @@ pub fn run_prediction(
                 .file_stem()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or(name);
-            let overlay = draw_overlay(&rgb, &prediction);
-            write_rgb_png(&dir.join(format!("{stem}_overlay.png")), w, h, &overlay)?;
+            let overlay = draw_overlay(rgb, &prediction);
+            imaging::write_png(&dir.join(format!("{stem}_overlay.png")), &imaging::RgbView::new(w, h, &overlay)?)?;
         }
         progress.tick();
     }

@@ -45,6 +45,22 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 20)]
         frames: usize,
     },
+    /// Stereo matching: warm milliseconds per frame of SGM with 8 and with 4 paths (median of
+    /// `--repeats`), on a given rectified pair or on a rendered 640x480 liver frame.
+    Stereo {
+        /// Rectified left image; with `--right`. A rendered 640x480 frame when left out.
+        #[arg(long, requires = "right")]
+        left: Option<std::path::PathBuf>,
+        #[arg(long, requires = "left")]
+        right: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 128)]
+        num_disp: usize,
+        #[arg(long, default_value_t = 15)]
+        repeats: usize,
+        /// Print `{"paths8_ms":..,"paths4_ms":..}` (medians) instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -99,6 +115,13 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             height,
             frames,
         } => bench_vision(model.as_deref(), width, height, frames),
+        BenchCommand::Stereo {
+            left,
+            right,
+            num_disp,
+            repeats,
+            json,
+        } => bench_stereo(left.as_deref().zip(right.as_deref()), num_disp, repeats, json),
         BenchCommand::Calib { repeats } => {
             for arm in [ArmKind::Psm, ArmKind::Ecm] {
                 let data = simulate_sweeps(&SweepSettings::new(arm, 1));
@@ -173,21 +196,18 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
         width,
         height,
     };
-    let images: Vec<Vec<u8>> = (0..request.count)
-        .map(|k| -> Result<Vec<u8>> {
+    let images: Vec<imaging::RgbImage> = (0..request.count)
+        .map(|k| -> Result<imaging::RgbImage> {
             let mut world = sim::world::SimWorld::new(&app::sim_dataset::world_options(&request, k))?;
-            Ok(world.camera.render_with(false).left_rect.data)
+            Ok(world.camera.render_with(false).left_rect)
         })
         .collect::<Result<_>>()?;
-    fn view(width: usize, height: usize, rgb: &[u8]) -> perception::Result<perception::model::RgbView<'_>> {
-        perception::model::RgbView::new(width, height, rgb)
-    }
-    std::hint::black_box(predictor.predict(view(width, height, &images[0])?)); // warm-up
+    std::hint::black_box(predictor.predict(images[0].view())); // warm-up
     let (mut prepare, mut network, mut decode, mut instruments, mut total) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rgb in &images {
         let start = Instant::now();
-        let p = predictor.predict(view(width, height, rgb)?);
+        let p = predictor.predict(rgb.view());
         total.push(start.elapsed().as_secs_f64() * 1e3);
         prepare.push(p.times.prepare_ms);
         network.push(p.times.network_ms);
@@ -210,5 +230,61 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
         total.len(),
         rayon_threads()
     );
+    Ok(())
+}
+
+/// Median warm milliseconds of SGM per frame, 8 and 4 paths, alternating so both see the same
+/// machine state.
+fn bench_stereo(pair: Option<(&std::path::Path, &std::path::Path)>, num_disp: usize, repeats: usize, json: bool) -> Result<()> {
+    anyhow::ensure!(repeats >= 1, "--repeats: {repeats} must be at least 1");
+    let (left, right, what) = match pair {
+        Some((l, r)) => {
+            let (gl, gr) = imaging::read_gray_pair(l, r)?;
+            (gl, gr, format!("{} / {}", l.display(), r.display()))
+        }
+        None => {
+            let mut options = sim::world::WorldOptions::new(sim::scene::SceneKind::Liver, 1);
+            options.rig.width = 640;
+            options.rig.height = 480;
+            let mut world = sim::world::SimWorld::new(&options)?;
+            let frame = world.camera.render_with(false);
+            (
+                frame.left_rect.to_gray(),
+                frame.right_rect.to_gray(),
+                "rendered liver frame".to_string(),
+            )
+        }
+    };
+    let mut matchers = Vec::new();
+    for paths in [stereo::PathMode::Eight, stereo::PathMode::Four] {
+        let params = stereo::SgmParams {
+            num_disp,
+            paths,
+            ..stereo::SgmParams::default()
+        };
+        let mut m = stereo::SgmMatcher::new(params)?;
+        std::hint::black_box(m.compute(&left, &right)?); // warm-up: buffers and thread pool
+        matchers.push(m);
+    }
+    let mut times = [Vec::new(), Vec::new()];
+    for _ in 0..repeats {
+        for (m, t) in matchers.iter_mut().zip(times.iter_mut()) {
+            let start = Instant::now();
+            std::hint::black_box(m.compute(&left, &right)?);
+            t.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    for t in &mut times {
+        t.sort_by(f64::total_cmp);
+    }
+    let (p8, p4) = (percentile(&times[0], 0.5), percentile(&times[1], 0.5));
+    if json {
+        println!("{}", serde_json::json!({"paths8_ms": p8, "paths4_ms": p4}));
+    } else {
+        let (w, h) = left.size();
+        println!("SGM, {w}x{h}, {num_disp} disparities, {what}, {repeats} warm frames each");
+        println!("8 paths: median {p8:.1} ms (min {:.1}, max {:.1})", times[0][0], times[0][repeats - 1]);
+        println!("4 paths: median {p4:.1} ms (min {:.1}, max {:.1})", times[1][0], times[1][repeats - 1]);
+    }
     Ok(())
 }

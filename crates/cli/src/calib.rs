@@ -91,7 +91,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
             }
             settings.heldout = heldout;
             let data = simulate_sweeps(&settings);
-            app::io::write_atomic(&out, data.to_file().to_json().as_bytes())?;
+            imaging::write_atomic(&out, data.to_file().to_json().as_bytes())?;
             eprintln!(
                 "{} sweep samples and {} held-out motions written to {}",
                 data.samples.len(),
@@ -117,7 +117,7 @@ pub fn run(cmd: CalibCommand) -> Result<()> {
             let report = fit_arm(&dataset, &options).with_context(|| format!("{}", data.display()))?;
             let table = evaluate(&dataset, &report)?;
             let model = ModelFile::from_model(dataset.arm, dataset.tool, &report.model);
-            app::io::write_atomic(&out, model.to_json().as_bytes())?;
+            imaging::write_atomic(&out, model.to_json().as_bytes())?;
             if json {
                 let summary = json!({
                     "arm": dataset.arm.name(),

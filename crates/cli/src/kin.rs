@@ -197,7 +197,7 @@ pub fn run(cmd: KinCommand) -> Result<()> {
                 lines_out += &serde_json::to_string(&result)?;
                 lines_out.push('\n');
             }
-            app::io::write_atomic(&out, lines_out.as_bytes())?;
+            imaging::write_atomic(&out, lines_out.as_bytes())?;
             eprintln!("{solved} solved, {failed} unreachable; written to {}", out.display());
             Ok(())
         }

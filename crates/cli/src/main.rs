@@ -9,6 +9,7 @@ use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 mod bench;
 mod calib;
+mod energycmd;
 mod kin;
 mod markers;
 mod parse;
@@ -53,6 +54,8 @@ enum Command {
     /// Perception: COCO evaluation of detections.
     #[command(subcommand)]
     Vision(vision::VisionCommand),
+    /// Energy switch: bench checks over its serial port (test, on, off, status).
+    Energy(energycmd::EnergyArgs),
     /// Benchmarks of the figures users care about (IK solves per second, fit time).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -140,6 +143,7 @@ fn main() -> ExitCode {
         Command::Markers(cmd) => markers::run(cmd),
         Command::Vision(cmd) => vision::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Energy(args) => energycmd::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -209,7 +209,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             // Points scale with the baseline.
             camera.baseline_m *= scale;
             let points = stereo::reconstruct(&disparity, &camera)?;
-            let colours = stereo::RgbImage::new(l.width() as usize, l.height() as usize, l.into_raw())?;
+            let colours = imaging::RgbImage::new(l.width() as usize, l.height() as usize, l.into_raw())?;
             stereo::write_ply(
                 &out,
                 &points,
@@ -242,7 +242,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 other => bail!("--paths: {other} is not 8 or 4"),
             };
             let (l, r) = match calib {
-                None => stereo::load_gray_pair(&left, &right)?,
+                None => imaging::read_gray_pair(&left, &right)?,
                 Some(path) => {
                     let rect = Rectification::new(&StereoCalibration::load_json(&path)?)?;
                     let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
@@ -263,7 +263,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             stereo::write_pfm(&out, &disparity)?;
             if let Some(p) = preview {
                 let lo = min_disp as f32;
-                stereo::save_gray_png(&p, &disparity.to_gray_image(lo, lo + num_disp as f32))?;
+                imaging::write_png(&p, &disparity.to_gray_image(lo, lo + num_disp as f32))?;
             }
             if json {
                 println!("{}", serde_json::json!({"ms": ms, "density": disparity.density()}));
@@ -281,10 +281,11 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
     }
 }
 
+/// An image file for the calibration crate's rectification (which takes `image` crate buffers).
 fn read_rgb(path: &Path) -> Result<image::RgbImage> {
-    Ok(image::open(path)
-        .with_context(|| format!("cannot read image {}", path.display()))?
-        .to_rgb8())
+    let img = imaging::read_rgb(path)?;
+    let (w, h) = (img.width() as u32, img.height() as u32);
+    image::RgbImage::from_raw(w, h, img.into_data()).context("one RGB pixel per pixel")
 }
 
 /// A unit name must be one non-empty line (it goes into file headers).
@@ -295,9 +296,9 @@ fn check_unit(unit: &str) -> Result<()> {
     Ok(())
 }
 
-/// The stereo crate's BT.601 luma, the same conversion everywhere SGM is fed.
-fn to_gray(img: &image::RgbImage) -> Result<stereo::GrayImage> {
-    Ok(stereo::RgbImage::new(img.width() as usize, img.height() as usize, img.as_raw().clone())?.to_gray())
+/// imaging's BT.601 luma, the same conversion everywhere SGM is fed.
+fn to_gray(img: &image::RgbImage) -> Result<imaging::GrayImage> {
+    Ok(imaging::RgbView::new(img.width() as usize, img.height() as usize, img.as_raw())?.to_gray())
 }
 
 /// The rectified pinhole pair: focal length and principal point from P1, baseline from P2 (in

@@ -37,6 +37,9 @@ pub enum PerceptionError {
     /// An image that cannot be used (wrong size, undecodable), named in the message.
     #[error("{0}")]
     Image(String),
+    /// An image or image file that cannot be used (the `imaging` crate's error, naming the file).
+    #[error(transparent)]
+    ImageFile(#[from] imaging::ImageError),
     /// A model file that cannot be read or does not match the network it should fill.
     #[error("model {path}: {problem}")]
     Model { path: PathBuf, problem: String },

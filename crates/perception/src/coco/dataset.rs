@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde_json::{json, Map, Value};
 
-use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item};
+use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, Item};
 use super::rle::Rle;
 use super::{polygon, Keypoint, Segmentation};
 use crate::error::{PerceptionError, Result};
@@ -262,7 +262,7 @@ impl CocoDataset {
             origin: path.as_ref().display().to_string(),
             source,
         })?;
-        write_atomically(path.as_ref(), &text)
+        Ok(imaging::write_atomic(path.as_ref(), &text)?)
     }
 }
 

@@ -5,7 +5,7 @@ use std::path::Path;
 use serde_json::{json, Value};
 
 use super::dataset::{check_geometry, invalid, CocoDataset};
-use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, write_atomically, Item};
+use super::json::{keypoints_to_json, parse_json, read_text, segmentation_to_json, Item};
 use super::{Keypoint, Segmentation};
 use crate::error::{PerceptionError, Result};
 
@@ -120,5 +120,5 @@ pub fn write_detections(path: impl AsRef<Path>, detections: &[Detection], gt: &C
         origin: path.as_ref().display().to_string(),
         source,
     })?;
-    write_atomically(path.as_ref(), &text)
+    Ok(imaging::write_atomic(path.as_ref(), &text)?)
 }

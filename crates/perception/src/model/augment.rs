@@ -12,7 +12,7 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::sample::Sample;
-use super::{NetConfig, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT, NEAR_RADIUS_CELLS, OFFSET_UNIT_CELLS};
+use super::{NetConfig, RgbView, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT, NEAR_RADIUS_CELLS, OFFSET_UNIT_CELLS};
 
 /// How strongly to augment. `none()` gives the plain resized sample (validation, tests).
 #[derive(Clone, Debug, PartialEq)]
@@ -186,13 +186,14 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
     let noise = rng.random::<f64>() * options.noise;
     let normal = Normal::new(0.0, noise.max(1e-12)).expect("finite standard deviation");
 
+    let small = RgbView::new(w, h, &sample.rgb).expect("a sample's input holds w x h RGB pixels");
     let mut input = vec![0f32; 3 * w * h];
     let plane = w * h;
     for y in 0..h {
         for x in 0..w {
             let p = [x as f64 + 0.5, y as f64 + 0.5];
             let q = t.inverse(p);
-            let mut rgb = bilinear_rgb(&sample.rgb, w, h, q[0] - 0.5, q[1] - 0.5);
+            let mut rgb = bilinear_rgb(small, q[0] - 0.5, q[1] - 0.5);
             rgb = mul3(&colour, rgb);
             let r2 = (p[0] - vc[0]).powi(2) + (p[1] - vc[1]).powi(2);
             let fall = 1.0 - vignette * (r2 / r2max).min(1.5);
@@ -282,23 +283,8 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
 }
 
 /// RGB (0..1) at continuous pixel position `(x, y)` (pixel centres at integers), black outside.
-pub(super) fn bilinear_rgb(rgb: &[u8], w: usize, h: usize, x: f64, y: f64) -> [f64; 3] {
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let mut out = [0.0; 3];
-    for (dy, wy) in [(0, 1.0 - fy), (1, fy)] {
-        for (dx, wx) in [(0, 1.0 - fx), (1, fx)] {
-            let (u, v) = (x0 as i64 + dx, y0 as i64 + dy);
-            if u < 0 || v < 0 || u >= w as i64 || v >= h as i64 {
-                continue;
-            }
-            let idx = (v as usize * w + u as usize) * 3;
-            for c in 0..3 {
-                out[c] += wx * wy * rgb[idx + c] as f64 / 255.0;
-            }
-        }
-    }
-    out
+pub(super) fn bilinear_rgb(image: RgbView<'_>, x: f64, y: f64) -> [f64; 3] {
+    image.bilinear(x, y).map(|v| v / 255.0)
 }
 
 pub(super) fn mul3(m: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {

@@ -272,8 +272,8 @@ impl Predictor {
             &raw,
             ow,
             oh,
-            image.width,
-            image.height,
+            image.width(),
+            image.height(),
             &self.options,
             self.fast_instruments.is_none(),
         );
@@ -338,7 +338,7 @@ impl Predictor {
             .map(|i| {
                 let masks = &readings.as_ref().expect("readings")[i].masks;
                 masked_by_stage(i)
-                    .then(|| instrument_pixels(masks, image.width, image.height))
+                    .then(|| instrument_pixels(masks, image.width(), image.height()))
                     .flatten()
             })
             .collect();
@@ -366,11 +366,11 @@ impl Predictor {
                 let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
                 inst.presence = inst.instrument_probability * confidence;
                 inst.score = inst.presence * reading.probability;
-                inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width, image.height);
+                inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width(), image.height());
             }
             let mut seen = seen.into_iter();
             instruments.retain(|_| seen.next().unwrap_or(true));
-            instruments = join_shaft_fragments(instruments, image.width);
+            instruments = join_shaft_fragments(instruments, image.width());
             if self.options.name_jaws_by_side {
                 instruments.iter_mut().for_each(name_jaws_by_side);
             }
@@ -898,34 +898,7 @@ fn area_and_box<T: Copy>(values: &[T], width: usize, keep: impl Fn(T) -> bool) -
 
 /// 8-connected groups of the cells where `keep` holds, numbered from 1 in scan order.
 pub(crate) fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> Vec<u32> {
-    let mut labels = vec![0u32; w * h];
-    let mut next = 0u32;
-    let mut stack = Vec::new();
-    for start in 0..w * h {
-        if labels[start] != 0 || !keep(cells[start]) {
-            continue;
-        }
-        next += 1;
-        labels[start] = next;
-        stack.push(start);
-        while let Some(k) = stack.pop() {
-            let (x, y) = ((k % w) as i64, (k / w) as i64);
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let (nx, ny) = (x + dx, y + dy);
-                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
-                        continue;
-                    }
-                    let n = ny as usize * w + nx as usize;
-                    if labels[n] == 0 && keep(cells[n]) {
-                        labels[n] = next;
-                        stack.push(n);
-                    }
-                }
-            }
-        }
-    }
-    labels
+    imaging::label_components(w, h, imaging::Connectivity::Eight, |i| keep(cells[i]), |_, _| true).labels
 }
 
 /// One keypoint from the cells of `[i0, i1, j0, j1]` whose nearness logit is positive (or

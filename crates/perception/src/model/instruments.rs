@@ -433,7 +433,7 @@ impl Crop {
                             b as f64 + (tb as f64 + 0.5) / taps as f64,
                         ];
                         let q = self.to_image_turned(turn, p);
-                        let rgb = bilinear_rgb(image.data, image.width, image.height, q[0] - 0.5, q[1] - 0.5);
+                        let rgb = bilinear_rgb(image, q[0] - 0.5, q[1] - 0.5);
                         for c in 0..3 {
                             sum[c] += rgb[c];
                         }

@@ -327,64 +327,20 @@ impl std::str::FromStr for TrainDevice {
     }
 }
 
-/// A borrowed RGB image: `height * width * 3` bytes, row after row.
-#[derive(Clone, Copy, Debug)]
-pub struct RgbView<'a> {
-    pub width: usize,
-    pub height: usize,
-    pub data: &'a [u8],
-}
-
-impl<'a> RgbView<'a> {
-    /// Checks the length.
-    pub fn new(width: usize, height: usize, data: &'a [u8]) -> crate::Result<Self> {
-        if width == 0 || height == 0 || data.len() != width * height * 3 {
-            return Err(crate::PerceptionError::Image(format!(
-                "an RGB image of {width}x{height} needs {} bytes, got {}",
-                width * height * 3,
-                data.len()
-            )));
-        }
-        Ok(Self { width, height, data })
-    }
-}
+pub use imaging::RgbView;
 
 /// Mean and spread the network's input is normalised with (per channel, on 0..1 values).
 pub(crate) const INPUT_MEAN: f32 = 0.45;
 pub(crate) const INPUT_SCALE: f32 = 1.0 / 0.25;
 
-/// Area-averaging resize of an RGB image to `[w, h]` (exact 2x2 means for the usual
-/// halving, a box filter over the covered source pixels otherwise). Used identically in
-/// training and inference so both see the same blur.
+/// Area-averaging resize of an RGB image to `[w, h]` (`imaging`'s, exact block means for
+/// whole-number factors). Used identically in training and inference so both see the same
+/// blur. An empty image gives a black input.
 pub fn resize_rgb(image: RgbView<'_>, size: [usize; 2]) -> Vec<u8> {
-    if [image.width, image.height] == size {
-        return image.data.to_vec();
+    match image.resize_area(size[0], size[1]) {
+        Ok(small) => small.into_data(),
+        Err(_) => vec![0; size[0] * size[1] * 3],
     }
-    let [w, h] = size;
-    let (sx, sy) = (image.width as f64 / w as f64, image.height as f64 / h as f64);
-    let mut out = vec![0u8; w * h * 3];
-    for y in 0..h {
-        let y0 = (y as f64 * sy).floor() as usize;
-        let y1 = (((y + 1) as f64 * sy).ceil() as usize).clamp(y0 + 1, image.height);
-        for x in 0..w {
-            let x0 = (x as f64 * sx).floor() as usize;
-            let x1 = (((x + 1) as f64 * sx).ceil() as usize).clamp(x0 + 1, image.width);
-            let mut sum = [0u32; 3];
-            for v in y0..y1 {
-                let row = &image.data[(v * image.width + x0) * 3..(v * image.width + x1) * 3];
-                for px in row.chunks_exact(3) {
-                    sum[0] += px[0] as u32;
-                    sum[1] += px[1] as u32;
-                    sum[2] += px[2] as u32;
-                }
-            }
-            let n = ((y1 - y0) * (x1 - x0)) as u32;
-            for c in 0..3 {
-                out[(y * w + x) * 3 + c] = ((sum[c] + n / 2) / n) as u8;
-            }
-        }
-    }
-    out
 }
 
 /// The default model, built into the binary (trained on simulator data of both scenes; the

@@ -29,11 +29,7 @@ pub struct Sample {
 impl Sample {
     /// The full-resolution image.
     pub fn image(&self) -> RgbView<'_> {
-        RgbView {
-            width: self.full_size[0],
-            height: self.full_size[1],
-            data: &self.full_rgb,
-        }
+        RgbView::new(self.full_size[0], self.full_size[1], &self.full_rgb).expect("checked when the sample was read")
     }
 }
 
@@ -97,15 +93,6 @@ impl InstanceMask {
     }
 }
 
-/// Reads an image file as RGB (any format the `image` crate was built with).
-pub fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<u8>)> {
-    let img = image::open(path)
-        .map_err(|e| PerceptionError::Image(format!("{}: cannot decode: {e}", path.display())))?
-        .to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    Ok((w, h, img.into_raw()))
-}
-
 /// The dataset's images folder: `DIR/images` when it exists (what `dissect sim dataset`
 /// writes), `DIR` otherwise.
 pub fn images_dir(dataset_dir: &Path) -> PathBuf {
@@ -152,7 +139,10 @@ pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -
                     problem: "missing: training needs the image file".into(),
                 })?;
             let path = images_dir.join(name);
-            let (w, h, rgb) = read_rgb(&path)?;
+            let (w, h, rgb) = {
+                let img = imaging::read_rgb(&path)?;
+                (img.width(), img.height(), img.into_data())
+            };
             if (w, h) != (image.width as usize, image.height as usize) {
                 return Err(PerceptionError::Image(format!(
                     "{}: is {w}x{h} but image {} in annotations.json says {}x{}",

@@ -94,7 +94,7 @@ pub fn sharpen_instrument_masks_where(
     wanted: impl Fn(usize) -> bool + Sync,
     options: &SharpenOptions,
 ) {
-    assert_eq!(classes.len(), image.width * image.height, "one class per pixel");
+    assert_eq!(classes.len(), image.width() * image.height(), "one class per pixel");
     let sharpened: Vec<Option<InstrumentPixels>> = (0..instruments.len())
         .into_par_iter()
         .map(|i| {
@@ -130,7 +130,7 @@ fn sharpen_one(
     index: usize,
     options: &SharpenOptions,
 ) -> Option<InstrumentPixels> {
-    let (width, height) = (image.width, image.height);
+    let (width, height) = image.size();
     let blob = &instruments[index].mask;
     let [x, y, bw, bh] = instruments[index].bbox;
     if blob.len() != width * height || bw <= 0.0 || bh <= 0.0 {
@@ -216,7 +216,7 @@ fn sharpen_one(
                 let p = at(u, v) * 3;
                 for s in std::iter::once(0).chain((slot != 0).then_some(slot)) {
                     let row = &mut rows[s];
-                    for (sum, &value) in row.iter_mut().zip(&image.data[p..p + 3]) {
+                    for (sum, &value) in row.iter_mut().zip(&image.data()[p..p + 3]) {
                         *sum += value as u32;
                     }
                     row[3] += 1;
@@ -249,7 +249,7 @@ fn sharpen_one(
                 let sum = box_sum(slot, u, v);
                 sum[3] >= options.min_ring_pixels && {
                     let d2: f64 = (0..3)
-                        .map(|c| (image.data[p + c] as f64 - sum[c] as f64 / sum[3] as f64).powi(2))
+                        .map(|c| (image.data()[p + c] as f64 - sum[c] as f64 / sum[3] as f64).powi(2))
                         .sum();
                     d2 < limit
                 }

@@ -495,7 +495,7 @@ fn save_state<M: ModuleSnapshot, O: Serialize>(
     std::fs::rename(&model_tmp, &model).map_err(io_error(&model))?;
     std::fs::rename(&optim_tmp, &optim).map_err(io_error(&optim))?;
     let json = serde_json::to_vec_pretty(state).expect("state serialises");
-    crate::coco::json::write_atomically(&dir.join(files.state), &json)
+    Ok(imaging::write_atomic(&dir.join(files.state), &json)?)
 }
 
 /// Reads a resumable state's JSON.

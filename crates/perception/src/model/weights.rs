@@ -100,7 +100,7 @@ fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
 /// Writes the model atomically (temporary file, then rename).
 pub fn save(path: &Path, net: &Net, info: &ModelInfo) -> Result<()> {
     let bytes = to_bytes(net, info)?;
-    crate::coco::json::write_atomically(path, &bytes)
+    Ok(imaging::write_atomic(path, &bytes)?)
 }
 
 /// Reads only the metadata of a safetensors file (its JSON header).

@@ -52,12 +52,7 @@ pub fn case(kind: SceneKind, seed: u64) -> Case {
         ..SgmParams::default()
     })
     .expect("SGM parameters");
-    let grey = |img: &sim::render::RgbImage| {
-        stereo::RgbImage::new(img.width, img.height, img.data.clone())
-            .expect("an RGB frame")
-            .to_gray()
-    };
-    let (left, right) = (grey(&frame.left_rect), grey(&frame.right_rect));
+    let (left, right) = (frame.left_rect.to_gray(), frame.right_rect.to_gray());
     let disparity = matcher.compute(&left, &right).expect("a disparity map");
     let (mut with_truth, mut good) = (0usize, 0usize);
     for (d, t) in disparity.data().iter().zip(&frame.disparity_px) {
