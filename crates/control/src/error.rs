@@ -39,6 +39,9 @@ pub enum ControlError {
         #[source]
         source: geometry::GeometryError,
     },
+    /// A camera-to-arm registration that the given points cannot determine.
+    #[error("registration: {reason}")]
+    Registration { reason: String },
     /// The wrapped device failed while the supervisor was being set up.
     #[error(transparent)]
     Device(#[from] devices::DeviceError),

@@ -78,10 +78,17 @@
 
 mod error;
 pub mod pbvs;
+pub mod registration;
 mod servo;
 pub mod supervisor;
+pub mod tip;
 
 pub use error::ControlError;
 pub use pbvs::{distance_to_path, distance_to_segment, Pbvs, PbvsParams, PbvsStep};
+pub use registration::{register_camera_to_arm, Registration};
 pub use servo::{JointGoal, TipServo};
 pub use supervisor::{CycleInputs, Supervisor, SupervisorParams, Verdict, Violation, WorkspaceBox};
+pub use tip::{
+    tip_disparity, DisparityProbe, ErrorStats, HookKeypoints, Keypoint, TipEstimate, TipLocaliser, TipObservation,
+    TipParams, VisionUse,
+};

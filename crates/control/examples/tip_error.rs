@@ -1,0 +1,37 @@
+//! Tip localisation error on the simulated world: fused, vision-only and kinematics-only,
+//! median and 95th percentile over N fresh frames.
+//!
+//! `cargo run -p dissect-control --example tip_error -- --frames 200 --seed 1 [--no-disparity]`
+//!
+//! `--no-disparity`: no tip disparity at all (the thin hook never matched): the depth is then
+//! the kinematics' alone.
+
+#[path = "../tests/support/tip_sim.rs"]
+mod tip_sim;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let mut frames = 200;
+    let mut seed = 1;
+    let mut no_disparity = false;
+    let mut args = std::env::args().skip(1);
+    while let Some(arg) = args.next() {
+        let mut value = |name: &str| -> Result<u64, Box<dyn std::error::Error>> {
+            let v = args.next().ok_or(format!("{name} needs a value"))?;
+            Ok(v.parse().map_err(|e| format!("{name} = {v}: {e}"))?)
+        };
+        match arg.as_str() {
+            "--frames" => frames = value("--frames")? as usize,
+            "--seed" => seed = value("--seed")?,
+            "--no-disparity" => no_disparity = true,
+            other => return Err(format!("unknown argument {other} (--frames N --seed S --no-disparity)").into()),
+        }
+    }
+    let mut cfg = tip_sim::SimTipConfig::new(seed, frames);
+    if no_disparity {
+        cfg.disparity_rate = 0.0;
+    }
+    let report = tip_sim::run(&cfg, &control::TipParams::default())?;
+    println!("seed {seed}, {frames} frames");
+    println!("{}", report.lines());
+    Ok(())
+}
