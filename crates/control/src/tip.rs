@@ -74,7 +74,8 @@ pub struct TipObservation {
 pub struct TipParams {
     /// Keypoint noise (one axis), pixels.
     pub pixel_sd_px: f64,
-    /// Noise of the tip disparity, pixels.
+    /// Error of the tip disparity, pixels: more than the matcher's noise, because a thin
+    /// hook's disparity is often partly the tissue's behind it (a bias the gate cannot see).
     pub disparity_sd_px: f64,
     /// Keypoints below this confidence count as missing.
     pub min_keypoint_confidence: f64,
@@ -101,7 +102,7 @@ pub struct TipParams {
     pub reacquire_after: usize,
     /// Confidence halves for every this many seconds without accepted vision.
     pub confidence_half_life_s: f64,
-    /// Offset uncertainty (root of the covariance trace) at which the confidence is halved.
+    /// Offset uncertainty across the camera ray at which the confidence is halved, metres.
     pub confident_sd_m: f64,
 }
 
@@ -109,7 +110,7 @@ impl Default for TipParams {
     fn default() -> Self {
         Self {
             pixel_sd_px: 1.0,
-            disparity_sd_px: 0.5,
+            disparity_sd_px: 1.5,
             min_keypoint_confidence: 0.3,
             gate_chi2_pixel: 13.82,
             gate_chi2_pixel_disparity: 16.27,
@@ -120,7 +121,7 @@ impl Default for TipParams {
             offset_drift_per_m: 0.15,
             reacquire_after: 8,
             confidence_half_life_s: 0.25,
-            confident_sd_m: 0.001,
+            confident_sd_m: 0.0005,
         }
     }
 }
@@ -182,13 +183,17 @@ pub struct TipEstimate {
     pub vision_c: Option<Vector3<f64>>,
     /// Kinematics alone: the model's working point through the registration.
     pub kinematic_c: Vector3<f64>,
-    /// In [0, 1]: falls while vision is missing or rejected and while the offset is uncertain.
+    /// In [0, 1]: halves every `confidence_half_life_s` without accepted vision, and falls as
+    /// the offset across the camera ray grows uncertain. The depth along the ray is not in
+    /// it: without disparity it is the kinematics' (registration-level error) by design.
     pub confidence: f64,
     /// This cycle's vision corrected the estimate.
     pub used_vision: bool,
     pub vision: VisionUse,
     /// Root of the offset covariance's trace, metres.
     pub offset_sd_m: f64,
+    /// The same across the camera ray only (what the keypoint pins down), metres.
+    pub across_ray_sd_m: f64,
 }
 
 /// The fusion filter. See the module documentation.
@@ -363,18 +368,23 @@ impl TipLocaliser {
             }
         }
         let offset_sd_m = self.cov.trace().max(0.0).sqrt();
+        let tip_c = kinematic_c + self.offset_c;
+        let ray = tip_c.try_normalize(1e-9).unwrap_or_else(Vector3::z);
+        let across = Matrix3::identity() - ray * ray.transpose();
+        let across_ray_sd_m = (across * self.cov * across).trace().max(0.0).sqrt();
         let freshness = self
             .last_accepted_s
             .map_or(0.0, |t| 0.5f64.powf((stamp_s - t) / self.params.confidence_half_life_s));
-        let certainty = 1.0 / (1.0 + (offset_sd_m / self.params.confident_sd_m).powi(2));
+        let certainty = 1.0 / (1.0 + (across_ray_sd_m / self.params.confident_sd_m).powi(2));
         Ok(TipEstimate {
-            tip_c: kinematic_c + self.offset_c,
+            tip_c,
             vision_c,
             kinematic_c,
             confidence: (freshness * certainty).clamp(0.0, 1.0),
             used_vision,
             vision,
             offset_sd_m,
+            across_ray_sd_m,
         })
     }
 
@@ -394,8 +404,15 @@ impl TipLocaliser {
         }
     }
 
-    /// An extended Kalman update with the projection `(u, v[, d])` of `kinematic + offset`;
-    /// `Err(nis)` when the normalised innovation squared exceeds `gate` (state unchanged).
+    /// A Kalman update with the keypoint's ray and, if given, the disparity; `Err(nis)` when
+    /// the normalised innovation squared exceeds `gate` (state unchanged).
+    ///
+    /// The pixel is used as "the tip lies on the ray through it": the distance of
+    /// `kinematic + offset` from the measured ray, along two directions across it, should be
+    /// zero. That is linear in the offset, with the measured ray itself as the unobservable
+    /// direction; linearising the projection at the predicted point instead would leave the
+    /// predicted ray unobservable, and the small angle between the two rays turns pixel noise
+    /// into depth creep (tens of times the noise).
     fn try_correct(
         &mut self,
         kinematic_c: &Vector3<f64>,
@@ -403,29 +420,29 @@ impl TipLocaliser {
         disparity: Option<f64>,
         gate: f64,
     ) -> Result<(), f64> {
-        let cam = &self.camera;
+        let cam = self.camera;
         let p = kinematic_c + self.offset_c;
         if p.z <= 1e-6 {
             return Err(f64::INFINITY);
         }
-        let (x, y, z) = (p.x, p.y, p.z);
+        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0).normalize();
+        let (e1, e2) = geometry::tangent_basis(&ray);
+        let range = p.dot(&ray).max(1e-6);
         let m = if disparity.is_some() { 3 } else { 2 };
         let mut h = DMatrix::<f64>::zeros(m, 3);
         let mut innovation = DVector::<f64>::zeros(m);
         let mut r = DMatrix::<f64>::zeros(m, m);
-        h[(0, 0)] = cam.fx_px / z;
-        h[(0, 2)] = -cam.fx_px * x / (z * z);
-        h[(1, 1)] = cam.fy_px / z;
-        h[(1, 2)] = -cam.fy_px * y / (z * z);
-        innovation[0] = px[0] - (cam.fx_px * x / z + cam.cx_px);
-        innovation[1] = px[1] - (cam.fy_px * y / z + cam.cy_px);
-        let sp = self.params.pixel_sd_px.powi(2);
-        r[(0, 0)] = sp;
-        r[(1, 1)] = sp;
+        for (row, e) in [e1, e2].iter().enumerate() {
+            for j in 0..3 {
+                h[(row, j)] = e[j];
+            }
+            innovation[row] = -e.dot(&p);
+            r[(row, row)] = (self.params.pixel_sd_px * range / cam.fx_px.min(cam.fy_px)).powi(2);
+        }
         if let Some(d) = disparity {
             let fb = cam.fx_px * cam.baseline_m;
-            h[(2, 2)] = -fb / (z * z);
-            innovation[2] = d - (fb / z - cam.doffs_px);
+            h[(2, 2)] = -fb / (p.z * p.z);
+            innovation[2] = d - (fb / p.z - cam.doffs_px);
             r[(2, 2)] = self.params.disparity_sd_px.powi(2);
         }
         let cov = DMatrix::from_column_slice(3, 3, self.cov.as_slice());
@@ -435,15 +452,40 @@ impl TipLocaliser {
         if !nis.is_finite() || nis > gate {
             return Err(nis);
         }
-        let gain = &cov * h.transpose() * &s_inv;
-        let delta = &gain * &innovation;
-        let i_kh = DMatrix::<f64>::identity(3, 3) - &gain * &h;
-        // Joseph form: stays symmetric and positive definite.
-        let new_cov = &i_kh * &cov * i_kh.transpose() + &gain * &r * gain.transpose();
-        self.offset_c += Vector3::new(delta[0], delta[1], delta[2]);
-        let new_cov = Matrix3::from_column_slice(new_cov.as_slice());
-        self.cov = 0.5 * (new_cov + new_cov.transpose());
+        // Across the ray: a gain that moves the offset only across the measured ray. The
+        // optimal gain would also move it along the ray where the covariance is long and
+        // tilted from it, and rays that all pass through the camera centre would then
+        // "triangulate" the tip toward the camera.
+        let across = Matrix3::identity() - ray * ray.transpose();
+        let h2 = nalgebra::Matrix2x3::from_rows(&[e1.transpose(), e2.transpose()]);
+        let r2 = nalgebra::Matrix2::from_diagonal_element(r[(0, 0)]);
+        let s2 = h2 * self.cov * h2.transpose() + r2;
+        let s2_inv = s2.try_inverse().ok_or(f64::INFINITY)?;
+        let gain = across * self.cov * across * h2.transpose() * s2_inv;
+        self.offset_c += gain * nalgebra::Vector2::new(innovation[0], innovation[1]);
+        self.joseph(&(gain * h2), &(gain * r2 * gain.transpose()));
+        // Then the disparity, along the depth, at the corrected point.
+        if let Some(d) = disparity {
+            let p = kinematic_c + self.offset_c;
+            let fb = cam.fx_px * cam.baseline_m;
+            let hd = Vector3::new(0.0, 0.0, -fb / (p.z * p.z));
+            let rd = r[(2, 2)];
+            let sd = (hd.transpose() * self.cov * hd)[(0, 0)] + rd;
+            let gain = self.cov * hd / sd;
+            self.offset_c += gain * (d - (fb / p.z - cam.doffs_px));
+            self.joseph(&(gain * hd.transpose()), &(gain * gain.transpose() * rd));
+        }
         Ok(())
+    }
+}
+
+impl TipLocaliser {
+    /// `P = (I - KH) P (I - KH)^T + K R K^T` given `KH` and `K R K^T`: valid for any gain, and
+    /// stays symmetric positive definite.
+    fn joseph(&mut self, kh: &Matrix3<f64>, krk: &Matrix3<f64>) {
+        let i_kh = Matrix3::identity() - kh;
+        let cov = i_kh * self.cov * i_kh.transpose() + krk;
+        self.cov = 0.5 * (cov + cov.transpose());
     }
 }
 
@@ -540,5 +582,259 @@ impl ErrorStats {
             max_m: e[e.len() - 1],
             mean_m: e.iter().sum::<f64>() / e.len() as f64,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kinematics::{psm_nominal, PsmTool};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    const Q: [f64; 6] = [0.1, -0.1, 0.12, 0.2, 0.1, -0.1];
+
+    fn camera() -> RectifiedStereo {
+        RectifiedStereo {
+            fx_px: 475.0,
+            fy_px: 475.0,
+            cx_px: 319.5,
+            cy_px: 255.5,
+            baseline_m: 0.0045,
+            doffs_px: 0.0,
+        }
+    }
+
+    /// A localiser whose camera sits 80 mm above the model's tip, looking at it, and the true
+    /// tip `offset` away from the kinematic one.
+    fn setup() -> (TipLocaliser, Vector3<f64>) {
+        let model = psm_nominal(PsmTool::Hook)
+            .to_poe()
+            .with_tip_offset(Pose::from_translation(Vector3::from(kinematics::HOOK_WORKING_POINT_M)));
+        let tip_r = model.fk(&Q).translation;
+        let g_rc = Pose::new(
+            Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
+            tip_r + Vector3::new(-0.01, 0.005, 0.08),
+        );
+        let localiser = TipLocaliser::new(camera(), model, g_rc, TipParams::default()).unwrap();
+        let true_tip_c = localiser.kinematic_tip_c(&Q).unwrap() + Vector3::new(0.002, -0.001, 0.003);
+        (localiser, true_tip_c)
+    }
+
+    fn observe(p: &Vector3<f64>, rng: &mut ChaCha8Rng, with_disparity: bool) -> TipObservation {
+        let c = camera();
+        let n = Normal::new(0.0, 1.0).unwrap();
+        let px = [
+            c.fx_px * p.x / p.z + c.cx_px + n.sample(rng),
+            c.fy_px * p.y / p.z + c.cy_px + n.sample(rng),
+        ];
+        TipObservation {
+            keypoints: HookKeypoints {
+                tip_left: Some(Keypoint { px, confidence: 0.9 }),
+                ..HookKeypoints::default()
+            },
+            tip_disparity_px: with_disparity.then(|| c.fx_px * c.baseline_m / p.z + 0.5 * n.sample(rng)),
+        }
+    }
+
+    #[test]
+    fn converges_to_the_true_tip_and_rejects_a_single_gross_outlier() {
+        let (mut loc, truth) = setup();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let kin_error = (loc.kinematic_tip_c(&Q).unwrap() - truth).norm();
+        let mut t = 0.0;
+        let mut last = None;
+        for _ in 0..300 {
+            t += 0.05;
+            last = Some(loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap());
+        }
+        let last = last.unwrap();
+        let error = (last.tip_c - truth).norm();
+        assert!(error < 0.3e-3, "fused error {error} m (kinematics {kin_error} m)");
+        assert!(last.confidence > 0.5, "{}", last.confidence);
+        // A keypoint 40 px off: rejected, the estimate does not move.
+        let mut bad = observe(&truth, &mut rng, true);
+        bad.keypoints.tip_left.as_mut().unwrap().px[0] += 40.0;
+        t += 0.05;
+        let after = loc.update(t, &Q, &bad).unwrap();
+        assert!(
+            matches!(after.vision, VisionUse::Rejected { nis } if nis > 100.0),
+            "{:?}",
+            after.vision
+        );
+        assert!(!after.used_vision);
+        assert!((after.tip_c - last.tip_c).norm() < 1e-6);
+        // And the next good one is used again.
+        t += 0.05;
+        let next = loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap();
+        assert!(next.used_vision);
+        assert!((next.tip_c - truth).norm() < 0.3e-3);
+    }
+
+    #[test]
+    fn a_disparity_from_the_tissue_behind_is_dropped_and_the_pixel_kept() {
+        let (mut loc, truth) = setup();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut t = 0.0;
+        for _ in 0..200 {
+            t += 0.05;
+            loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap();
+        }
+        let before = loc.predict(&Q).unwrap();
+        // The tissue 30 mm behind the tip (8 px less disparity): dropped, the pixel kept.
+        let mut obs = observe(&truth, &mut rng, true);
+        obs.tip_disparity_px = Some(loc.predicted_disparity_px(&(truth * ((truth.z + 0.03) / truth.z))));
+        t += 0.05;
+        let estimate = loc.update(t, &Q, &obs).unwrap();
+        assert_eq!(estimate.vision, VisionUse::Pixel);
+        assert!(
+            (estimate.tip_c - truth).norm() < 0.5e-3,
+            "{}",
+            (estimate.tip_c - truth).norm()
+        );
+        // 8 mm behind (2.4 px) passes the gate, but one such frame moves the depth little.
+        let mut obs = observe(&truth, &mut rng, true);
+        obs.tip_disparity_px = Some(loc.predicted_disparity_px(&(truth * ((truth.z + 0.008) / truth.z))));
+        t += 0.05;
+        let estimate = loc.update(t, &Q, &obs).unwrap();
+        assert!(
+            (estimate.tip_c.z - before.z).abs() < 0.3e-3,
+            "{} vs {}",
+            estimate.tip_c.z,
+            before.z
+        );
+    }
+
+    #[test]
+    fn without_disparity_the_tip_lies_on_the_keypoint_ray_at_the_kinematic_depth() {
+        let (mut loc, truth) = setup();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut t = 0.0;
+        let mut e = None;
+        for _ in 0..100 {
+            t += 0.05;
+            e = Some(loc.update(t, &Q, &observe(&truth, &mut rng, false)).unwrap());
+        }
+        let e = e.unwrap();
+        assert!(e.vision_c.is_none());
+        let ray = truth.normalize();
+        let across = (e.tip_c - ray * e.tip_c.dot(&ray)).norm();
+        assert!(across < 0.1e-3, "{across} m off the ray");
+        // Along the ray the kinematics decide: the estimate is the point of the ray nearest to
+        // the kinematic tip, and the true tip's depth error along the ray stays.
+        let nearest = ray * e.kinematic_c.dot(&ray);
+        assert!(
+            (e.tip_c - nearest).norm() < 0.1e-3,
+            "{} {e:?} {nearest} {truth}",
+            (e.tip_c - nearest).norm()
+        );
+        assert!((e.tip_c - truth).norm() > 2e-3);
+    }
+
+    #[test]
+    fn confidence_decays_with_dropouts_and_returns_with_vision() {
+        let (mut loc, truth) = setup();
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut t = 0.0;
+        assert_eq!(loc.update(t, &Q, &TipObservation::default()).unwrap().confidence, 0.0);
+        for _ in 0..200 {
+            t += 0.05;
+            loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap();
+        }
+        let mut previous = loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap().confidence;
+        assert!(previous > 0.5, "{previous}");
+        let low = TipObservation {
+            keypoints: HookKeypoints {
+                tip_left: Some(Keypoint {
+                    px: [300.0, 200.0],
+                    confidence: 0.1,
+                }),
+                ..HookKeypoints::default()
+            },
+            tip_disparity_px: None,
+        };
+        for i in 0..20 {
+            t += 0.05;
+            let obs = if i % 2 == 0 { TipObservation::default() } else { low };
+            let e = loc.update(t, &Q, &obs).unwrap();
+            assert_eq!(e.vision, VisionUse::Missing);
+            assert!(e.confidence < previous, "{} !< {previous}", e.confidence);
+            previous = e.confidence;
+        }
+        assert!(previous < 0.1, "after 1 s without vision: {previous}");
+        t += 0.05;
+        let back = loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap();
+        assert!(back.used_vision && back.confidence > 0.5, "{}", back.confidence);
+    }
+
+    #[test]
+    fn reacquires_after_the_offset_jumps() {
+        let (mut loc, truth) = setup();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut t = 0.0;
+        for _ in 0..100 {
+            t += 0.05;
+            loc.update(t, &Q, &observe(&truth, &mut rng, true)).unwrap();
+        }
+        // The instrument was re-seated: 6 mm sideways, every frame.
+        let moved = truth + Vector3::new(0.006, 0.0, 0.0);
+        let mut e = None;
+        for _ in 0..60 {
+            t += 0.05;
+            e = Some(loc.update(t, &Q, &observe(&moved, &mut rng, true)).unwrap());
+        }
+        let e = e.unwrap();
+        assert!((e.tip_c - moved).norm() < 0.5e-3, "{}", (e.tip_c - moved).norm());
+    }
+
+    #[test]
+    fn bad_input_names_the_field() {
+        let (mut loc, _) = setup();
+        let err = loc.update(0.0, &Q[..5], &TipObservation::default()).unwrap_err();
+        assert!(err.to_string().contains("expected 6"), "{err}");
+        loc.update(1.0, &Q, &TipObservation::default()).unwrap();
+        let err = loc.update(0.5, &Q, &TipObservation::default()).unwrap_err();
+        assert!(err.to_string().contains("stamp_s"), "{err}");
+        let params = TipParams {
+            pixel_sd_px: -1.0,
+            ..TipParams::default()
+        };
+        let model = psm_nominal(PsmTool::Hook).to_poe();
+        let err = TipLocaliser::new(camera(), model.clone(), Pose::identity(), params).unwrap_err();
+        assert!(err.to_string().contains("tip.pixel_sd_px"), "{err}");
+        let cam = RectifiedStereo { fx_px: 0.0, ..camera() };
+        let err = TipLocaliser::new(cam, model, Pose::identity(), TipParams::default()).unwrap_err();
+        assert!(err.to_string().contains("camera.fx_px"), "{err}");
+    }
+
+    #[test]
+    fn tip_disparity_takes_the_hook_not_the_tissue_behind() {
+        // Tissue at 8 px everywhere, the hook (10 px) on a 2-pixel-wide line through the tip.
+        let (w, h) = (40, 30);
+        let mut data = vec![8.0f32; w * h];
+        for y in 0..h {
+            for x in 19..21 {
+                data[y * w + x] = 10.0 + 0.05 * (y as f32 - 15.0);
+            }
+        }
+        let map = Disparity::new(w, h, data).unwrap();
+        let probe = DisparityProbe::default();
+        let d = tip_disparity(&map, [19.6, 15.2], 10.4, &probe).unwrap();
+        assert!((d - 10.0).abs() < 0.11, "{d}");
+        // Predicted far from both: nothing.
+        assert_eq!(tip_disparity(&map, [19.6, 15.2], 14.0, &probe), None);
+        // Only tissue around: nothing near the prediction.
+        assert_eq!(tip_disparity(&map, [5.0, 5.0], 10.4, &probe), None);
+        assert_eq!(tip_disparity(&map, [-50.0, 5.0], 10.4, &probe), None);
+        assert_eq!(tip_disparity(&map, [f64::NAN, 5.0], 10.4, &probe), None);
+    }
+
+    #[test]
+    fn error_stats_use_nearest_rank() {
+        let e: Vec<f64> = (1..=100).map(|i| i as f64).collect();
+        let s = ErrorStats::from_errors(&e).unwrap();
+        assert_eq!((s.n, s.median_m, s.p95_m, s.max_m), (100, 50.0, 95.0, 100.0));
+        assert!(ErrorStats::from_errors(&[]).is_none());
     }
 }

@@ -70,6 +70,9 @@ impl SimTipConfig {
 #[derive(Clone, Debug)]
 pub struct SimTipReport {
     pub registration: Registration,
+    /// The nominal model's own error at the registration poses (|nominal FK - true FK| in
+    /// the PSM base, rms): what the registration cannot absorb is its residual.
+    pub model_error_rms_m: f64,
     pub fused: ErrorStats,
     /// Over the frames that had a vision-only estimate.
     pub vision: Option<ErrorStats>,
@@ -93,10 +96,11 @@ impl SimTipReport {
             )
         };
         let mut out = format!(
-            "registration: rms {:.3} mm, max {:.3} mm over {} poses\n",
+            "registration: rms {:.3} mm, max {:.3} mm over {} poses (nominal model error there: rms {:.3} mm)\n",
             self.registration.rms_m * 1e3,
             self.registration.max_m * 1e3,
-            self.registration.residuals_m.len()
+            self.registration.residuals_m.len(),
+            self.model_error_rms_m * 1e3
         );
         out += &format!("fused:            {}\n", mm(&self.fused));
         match &self.vision {
@@ -220,21 +224,26 @@ pub fn run(cfg: &SimTipConfig, params: &TipParams) -> Result<SimTipReport, Box<d
     };
     let mut points_c = Vec::new();
     let mut points_r = Vec::new();
+    let mut model_error2 = Vec::new();
     let mut tries = 0;
     while points_c.len() < cfg.registration_poses {
         tries += 1;
         if tries > 50 * cfg.registration_poses {
             return Err("could not find registration poses with the tip in view".into());
         }
-        let delta = [
-            rng.random_range(-0.12..0.12),
-            rng.random_range(-0.12..0.12),
-            rng.random_range(-0.012..0.012),
-            rng.random_range(-0.5..0.5),
-            rng.random_range(-0.4..0.4),
-            rng.random_range(-0.4..0.4),
-        ];
-        let q: Vec<f64> = q0.iter().zip(delta).map(|(a, b)| a + b).collect();
+        // Poses like the ones the procedure works in: the tool's orientation as at the start,
+        // the tip spread over +-15 mm (+-8 mm in depth) around where it starts.
+        let g0 = nominal.fk(&q0);
+        let d = Vector3::new(
+            rng.random_range(-0.015..0.015),
+            rng.random_range(-0.015..0.015),
+            rng.random_range(-0.008..0.008),
+        );
+        let target = geometry::Pose::new(g0.rotation, g0.translation + d);
+        let Ok(solution) = kinematics::solve_ik(&nominal, &target, &q0, &kinematics::IkOptions::default()) else {
+            continue;
+        };
+        let q = solution.q;
         if !nominal.limits.contains(&q, 0.0) {
             continue;
         }
@@ -263,6 +272,8 @@ pub fn run(cfg: &SimTipConfig, params: &TipParams) -> Result<SimTipReport, Box<d
         points_c.push(Vector3::new(x, y, z));
         let q_read = arm.measured_js()?.position;
         points_r.push(nominal.fk(&q_read).translation);
+        let true_r = arm.with(|a| a.true_tip_pose().translation);
+        model_error2.push((nominal.fk(&q_read).translation - true_r).norm_squared());
     }
     let registration = register_camera_to_arm(&points_c, &points_r)?;
 
@@ -339,6 +350,7 @@ pub fn run(cfg: &SimTipConfig, params: &TipParams) -> Result<SimTipReport, Box<d
         confidence += estimate.confidence;
     }
     Ok(SimTipReport {
+        model_error_rms_m: (model_error2.iter().sum::<f64>() / model_error2.len() as f64).sqrt(),
         registration,
         fused: ErrorStats::from_errors(&fused).ok_or("no frames")?,
         vision: ErrorStats::from_errors(&vision),
