@@ -8,6 +8,13 @@
 //! [`devices::EnergySwitch`], implements both itself, and trips (energy off, arm holding,
 //! reason latched) on any broken rule.
 //!
+//! Tip localisation ([`tip`]) gives the measured tip the step law and the supervisor use:
+//! [`register_camera_to_arm`] fits the registration `g_rc` (closed-form point-set fit, residual
+//! reported) from tips seen at N arm poses against the arm model, and [`TipLocaliser`] adds to
+//! the model's tip a kinematic offset filtered from the tip keypoint's ray (and the tip
+//! disparity when there is one), with a chi-square gate on every measurement and a confidence
+//! for [`CycleInputs::tip_confidence`]. `examples/tip_error.rs` measures it on the simulator.
+//!
 //! Conventions: points in the left rectified camera frame C (`_c`) or the PSM base R (`_r`),
 //! metres; `g_rc` is the camera pose in the PSM base (`p_r = g_rc * p_c`); stamps are seconds
 //! on the supervisor's clock.

@@ -23,6 +23,49 @@
 //! stays the kinematics'). A measurement whose innovation fails a chi-square gate is rejected
 //! (a gross keypoint error, the tissue behind the hook); a disparity alone that fails is
 //! dropped and the pixel kept. Confidence falls while vision is missing or rejected.
+//!
+//! ```
+//! use control::{HookKeypoints, Keypoint, TipLocaliser, TipObservation, TipParams, VisionUse};
+//! use geometry::Pose;
+//! use kinematics::{psm_nominal, PsmTool, HOOK_WORKING_POINT_M};
+//! use nalgebra::{Matrix3, Vector3};
+//! use stereo::RectifiedStereo;
+//!
+//! let camera = RectifiedStereo { fx_px: 475.0, fy_px: 475.0, cx_px: 319.5, cy_px: 255.5,
+//!                                baseline_m: 0.0045, doffs_px: 0.0 };
+//! let model = psm_nominal(PsmTool::Hook).to_poe()
+//!     .with_tip_offset(Pose::from_translation(Vector3::from(HOOK_WORKING_POINT_M)));
+//! let q = [0.1, -0.1, 0.12, 0.2, 0.1, -0.1];
+//! // The camera 80 mm above the model's tip, looking down at it.
+//! let g_rc = Pose::new(Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
+//!                      model.fk(&q).translation + Vector3::new(0.0, 0.0, 0.08));
+//! let mut tip = TipLocaliser::new(camera, model, g_rc, TipParams::default())?;
+//! // The camera sees the tip 10 px right of where the model puts it (0.17 mm per px here).
+//! let seen = TipObservation {
+//!     keypoints: HookKeypoints {
+//!         tip_left: Some(Keypoint { px: [329.5, 255.5], confidence: 0.9 }),
+//!         ..HookKeypoints::default()
+//!     },
+//!     tip_disparity_px: None,
+//! };
+//! let mut estimate = tip.update(0.0, &q, &seen)?;
+//! for i in 1..20 {
+//!     estimate = tip.update(0.05 * i as f64, &q, &seen)?;
+//! }
+//! assert_eq!(estimate.vision, VisionUse::Pixel);
+//! let moved = estimate.tip_c - estimate.kinematic_c;
+//! assert!((moved.x - 10.0 * 0.08 / 475.0).abs() < 2e-5, "{moved}");
+//! // A keypoint 50 px away is an outlier, not a motion.
+//! let outlier = TipObservation {
+//!     keypoints: HookKeypoints {
+//!         tip_left: Some(Keypoint { px: [379.5, 255.5], confidence: 0.9 }),
+//!         ..HookKeypoints::default()
+//!     },
+//!     tip_disparity_px: None,
+//! };
+//! assert!(matches!(tip.update(1.0, &q, &outlier)?.vision, VisionUse::Rejected { .. }));
+//! # Ok::<(), control::ControlError>(())
+//! ```
 
 use geometry::Pose;
 use kinematics::PoeModel;
