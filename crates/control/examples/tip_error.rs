@@ -3,6 +3,7 @@
 //!
 //! `cargo run -p dissect-control --example tip_error -- --frames 200 --seed 1 [--no-disparity]`
 //!
+//! `--params '{"disparity_sd_px": 3.0}'`: fusion parameters other than the defaults.
 //! `--no-disparity`: no tip disparity at all (the thin hook never matched): the depth is then
 //! the kinematics' alone.
 
@@ -13,6 +14,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut frames = 200;
     let mut seed = 1;
     let mut no_disparity = false;
+    let mut params = control::TipParams::default();
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
         let mut value = |name: &str| -> Result<u64, Box<dyn std::error::Error>> {
@@ -23,14 +25,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "--frames" => frames = value("--frames")? as usize,
             "--seed" => seed = value("--seed")?,
             "--no-disparity" => no_disparity = true,
-            other => return Err(format!("unknown argument {other} (--frames N --seed S --no-disparity)").into()),
+            "--params" => {
+                let v = args.next().ok_or("--params needs a JSON object")?;
+                params = serde_json::from_str(&v).map_err(|e| format!("--params {v}: {e}"))?;
+            }
+            other => {
+                return Err(
+                    format!("unknown argument {other} (--frames N --seed S --no-disparity --params JSON)").into(),
+                )
+            }
         }
     }
     let mut cfg = tip_sim::SimTipConfig::new(seed, frames);
     if no_disparity {
         cfg.disparity_rate = 0.0;
     }
-    let report = tip_sim::run(&cfg, &control::TipParams::default())?;
+    params.validate()?;
+    let report = tip_sim::run(&cfg, &params)?;
     println!("seed {seed}, {frames} frames");
     println!("{}", report.lines());
     Ok(())

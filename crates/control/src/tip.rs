@@ -120,6 +120,9 @@ pub struct TipParams {
     /// Error of the tip disparity, pixels: more than the matcher's noise, because a thin
     /// hook's disparity is often partly the tissue's behind it (a bias the gate cannot see).
     pub disparity_sd_px: f64,
+    /// A disparity further than this many standard deviations (of its predicted innovation)
+    /// from the predicted one is dropped before the joint gate.
+    pub disparity_gate_sigma: f64,
     /// Keypoints below this confidence count as missing.
     pub min_keypoint_confidence: f64,
     /// Chi-square gate on the normalised innovation (99.9 % for 2 and 3 dimensions by default).
@@ -153,7 +156,8 @@ impl Default for TipParams {
     fn default() -> Self {
         Self {
             pixel_sd_px: 1.0,
-            disparity_sd_px: 1.5,
+            disparity_sd_px: 1.0,
+            disparity_gate_sigma: 2.0,
             min_keypoint_confidence: 0.3,
             gate_chi2_pixel: 13.82,
             gate_chi2_pixel_disparity: 16.27,
@@ -173,6 +177,7 @@ impl TipParams {
     pub fn validate(&self) -> Result<(), ControlError> {
         check_positive("tip.pixel_sd_px", self.pixel_sd_px)?;
         check_positive("tip.disparity_sd_px", self.disparity_sd_px)?;
+        check_positive("tip.disparity_gate_sigma", self.disparity_gate_sigma)?;
         check_positive("tip.gate_chi2_pixel", self.gate_chi2_pixel)?;
         check_positive("tip.gate_chi2_pixel_disparity", self.gate_chi2_pixel_disparity)?;
         check_positive("tip.initial_offset_sd_m", self.initial_offset_sd_m)?;
@@ -433,6 +438,15 @@ impl TipLocaliser {
 
     /// The measurement update: pixel and disparity if both pass the gate, else the pixel alone.
     fn correct(&mut self, kinematic_c: &Vector3<f64>, px: [f64; 2], disparity: Option<f64>) -> VisionUse {
+        // The disparity alone first, on a tighter gate: the tissue behind the hook biases it
+        // one way only (farther), and a wide joint gate would let the near misses through.
+        let disparity = disparity.filter(|d| {
+            let p = kinematic_c + self.offset_c;
+            let fb = self.camera.fx_px * self.camera.baseline_m;
+            let slope = fb / (p.z * p.z);
+            let s = slope * slope * self.cov[(2, 2)] + self.params.disparity_sd_px.powi(2);
+            (d - (fb / p.z - self.camera.doffs_px)).abs() <= self.params.disparity_gate_sigma * s.sqrt()
+        });
         if let Some(d) = disparity {
             if self
                 .try_correct(kinematic_c, px, Some(d), self.params.gate_chi2_pixel_disparity)

@@ -33,8 +33,10 @@ fn fused_tip_beats_both_sources_on_fresh_frames() {
         assert!(report.rejected_frames > 0, "the gross errors are caught");
         fused.push(report.fused);
     }
-    // Measured (seeds 1-3): medians 0.46 / 0.22 / 0.25 mm, p95 0.78 / 0.44 / 0.62 mm. The
-    // issue's target (median <= 0.3 mm, p95 <= 1.0 mm) holds for two of the three seeds.
+    // Measured (seeds 1-3): medians 0.32 / 0.24 / 0.28 mm, p95 0.82 / 0.63 / 0.90 mm. The
+    // issue's target (median <= 0.3 mm, p95 <= 1.0 mm) holds for seeds 2 and 3, not quite for
+    // 1; over seeds 1-8 for 4 of 8 (seed 4: 0.77 / 1.43 mm). What limits it is the depth:
+    // one pixel of disparity is 3-5 mm here, and the tissue behind the hook biases it.
     for s in &fused {
         assert!(s.median_m < 0.6e-3 && s.p95_m < 1.2e-3, "{s:?}");
     }
