@@ -120,6 +120,11 @@ pub struct TipParams {
     /// Error of the tip disparity, pixels: more than the matcher's noise, because a thin
     /// hook's disparity is often partly the tissue's behind it (a bias the gate cannot see).
     pub disparity_sd_px: f64,
+    /// Subtracted from every tip disparity, pixels: SGM on the simulator's rendered frames
+    /// gives the tip +0.25 px on average (the thin hook's nearer parts win the matching
+    /// window; `examples/tip_disparity_probe.rs`), 0.6-1 mm too near at 80 mm. Measure it on
+    /// the real matcher before setting it.
+    pub disparity_bias_px: f64,
     /// A disparity further than this many standard deviations (of its predicted innovation)
     /// from the predicted one is dropped before the joint gate.
     pub disparity_gate_sigma: f64,
@@ -157,6 +162,7 @@ impl Default for TipParams {
         Self {
             pixel_sd_px: 1.0,
             disparity_sd_px: 1.0,
+            disparity_bias_px: 0.0,
             disparity_gate_sigma: 2.0,
             min_keypoint_confidence: 0.3,
             gate_chi2_pixel: 13.82,
@@ -187,6 +193,7 @@ impl TipParams {
         check_positive("tip.confident_sd_m", self.confident_sd_m)?;
         for (field, v) in [
             ("tip.min_keypoint_confidence", self.min_keypoint_confidence),
+            ("tip.disparity_bias_px (absolute value)", self.disparity_bias_px.abs()),
             ("tip.offset_drift_sd_m_per_sqrt_s", self.offset_drift_sd_m_per_sqrt_s),
             ("tip.offset_drift_per_m", self.offset_drift_per_m),
         ] {
@@ -393,7 +400,10 @@ impl TipLocaliser {
             .tip_left
             .filter(|k| k.confidence.is_finite() && k.confidence >= p.min_keypoint_confidence)
             .filter(|k| k.px.iter().all(|v| v.is_finite()));
-        let disparity = observation.tip_disparity_px.filter(|d| d.is_finite());
+        let disparity = observation
+            .tip_disparity_px
+            .filter(|d| d.is_finite())
+            .map(|d| d - p.disparity_bias_px);
         let vision_c = tip.and_then(|k| {
             disparity
                 .and_then(|d| self.camera.point(k.px[0], k.px[1], d))
