@@ -11,7 +11,9 @@
 //!   pixel of disparity is 3 mm of depth at 80 mm. And the hook is thin (1.2-1.6 mm): the
 //!   matcher often has no disparity of its own there, or gives the tissue behind it, which is
 //!   farther by the hover height. [`tip_disparity`] only takes disparities consistent with the
-//!   predicted tip depth, and the filter's gate catches what still gets through.
+//!   predicted tip depth, and the filter's gate catches what still gets through. (On the
+//!   simulator's rendered frames SGM does find the tip's own disparity in nearly every frame,
+//!   but about +0.25 px biased, 0.6-1 mm too near: [`TipParams::disparity_bias_px`].)
 //!
 //! The fusion ([`TipLocaliser`]) estimates the kinematic offset `b = tip - kinematic tip` in C
 //! with a Kalman filter (random walk, faster while the arm moves): each cycle's tip is the

@@ -56,3 +56,29 @@ fn without_any_disparity_the_depth_is_the_kinematics_and_the_ray_the_cameras() {
     );
     assert!(report.fused.p95_m < 1.0e-3, "{}", report.lines());
 }
+
+/// The tip disparity as SGM gives it on the simulator's rendered frames
+/// (`examples/tip_disparity_probe.rs`: found almost always, about +0.25 px biased, little
+/// spread), with the bias known to the filter: the target holds.
+#[test]
+fn with_an_sgm_like_tip_disparity_the_target_holds() {
+    let params = control::TipParams {
+        disparity_bias_px: 0.25,
+        disparity_sd_px: 0.5,
+        ..control::TipParams::default()
+    };
+    for seed in [1, 2, 3] {
+        let mut cfg = SimTipConfig::new(seed, 200);
+        cfg.disparity_rate = 0.95;
+        cfg.disparity_sd_px = 0.15;
+        cfg.disparity_bias_px = 0.25;
+        cfg.tissue_behind_rate = 0.0;
+        let report = run(&cfg, &params).unwrap();
+        println!("seed {seed}\n{}", report.lines());
+        // Measured: medians 0.20 / 0.21 / 0.22 mm, p95 0.30 / 0.38 / 0.38 mm.
+        assert!(report.fused.median_m <= 0.3e-3, "{}", report.lines());
+        assert!(report.fused.p95_m <= 1.0e-3, "{}", report.lines());
+        let vision = report.vision.expect("vision-only estimates");
+        assert!(report.fused.median_m < vision.median_m, "{}", report.lines());
+    }
+}

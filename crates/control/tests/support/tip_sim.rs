@@ -39,6 +39,8 @@ pub struct SimTipConfig {
     /// Share of frames with a tip disparity at all.
     pub disparity_rate: f64,
     pub disparity_sd_px: f64,
+    /// Added to every true disparity (a matcher's bias), pixels.
+    pub disparity_bias_px: f64,
     /// Share of the disparities that are the tissue behind the hook instead.
     pub tissue_behind_rate: f64,
     /// How far behind, metres.
@@ -60,6 +62,7 @@ impl SimTipConfig {
             dropout_rate: 0.10,
             disparity_rate: 0.6,
             disparity_sd_px: 0.5,
+            disparity_bias_px: 0.0,
             tissue_behind_rate: 0.1,
             tissue_behind_m: (0.002, 0.008),
         }
@@ -163,7 +166,7 @@ fn observe(rig: &Rig, tip_c: &Vector3<f64>, cfg: &SimTipConfig, rng: &mut ChaCha
             let behind = rng.random_range(cfg.tissue_behind_m.0..cfg.tissue_behind_m.1);
             rig.disparity(&(tip_c * ((tip_c.z + behind) / tip_c.z))) + d_noise.sample(rng)
         } else {
-            rig.disparity(tip_c) + d_noise.sample(rng)
+            rig.disparity(tip_c) + cfg.disparity_bias_px + d_noise.sample(rng)
         }
     });
     TipObservation {
