@@ -8,6 +8,13 @@
 //! [`devices::EnergySwitch`], implements both itself, and trips (energy off, arm holding,
 //! reason latched) on any broken rule.
 //!
+//! Tip localisation ([`tip`]) gives the measured tip the step law and the supervisor use:
+//! [`register_camera_to_arm`] fits the registration `g_rc` (closed-form point-set fit, residual
+//! reported) from tips seen at N arm poses against the arm model, and [`TipLocaliser`] adds to
+//! the model's tip a kinematic offset filtered from the tip keypoint's ray (and the tip
+//! disparity when there is one), with a chi-square gate on every measurement and a confidence
+//! for [`CycleInputs::tip_confidence`]. `examples/tip_error.rs` measures it on the simulator.
+//!
 //! Conventions: points in the left rectified camera frame C (`_c`) or the PSM base R (`_r`),
 //! metres; `g_rc` is the camera pose in the PSM base (`p_r = g_rc * p_c`); stamps are seconds
 //! on the supervisor's clock.
@@ -78,10 +85,17 @@
 
 mod error;
 pub mod pbvs;
+pub mod registration;
 mod servo;
 pub mod supervisor;
+pub mod tip;
 
 pub use error::ControlError;
 pub use pbvs::{distance_to_path, distance_to_segment, Pbvs, PbvsParams, PbvsStep};
+pub use registration::{register_camera_to_arm, Registration};
 pub use servo::{JointGoal, TipServo};
 pub use supervisor::{CycleInputs, Supervisor, SupervisorParams, Verdict, Violation, WorkspaceBox};
+pub use tip::{
+    tip_disparity, DisparityProbe, ErrorStats, HookKeypoints, Keypoint, TipEstimate, TipLocaliser, TipObservation,
+    TipParams, VisionUse,
+};
