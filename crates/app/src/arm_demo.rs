@@ -13,7 +13,6 @@ use geometry::{Pose, Vector3};
 use kinematics::{ArmKind, ModelFile};
 use serde::Serialize;
 
-
 /// What the demo does.
 #[derive(Clone, Debug)]
 pub struct DemoSettings {

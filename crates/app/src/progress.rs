@@ -10,9 +10,10 @@ pub struct Progress {
 impl Progress {
     pub fn new(what: impl Into<String>, total: usize) -> Self {
         let bar = ProgressBar::with_draw_target(Some(total as u64), ProgressDrawTarget::stderr());
-        let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ({per_sec}, {elapsed} elapsed, eta {eta})")
-            .expect("a valid template")
-            .progress_chars("#>.");
+        let style =
+            ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ({per_sec}, {elapsed} elapsed, eta {eta})")
+                .expect("a valid template")
+                .progress_chars("#>.");
         bar.set_style(style);
         bar.set_message(what.into());
         Self { bar }

@@ -11,7 +11,6 @@ use sim::render::{Frame, BACKGROUND_TISSUE_ID, RAISED_TISSUE_ID};
 use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 
-
 /// What to render.
 #[derive(Clone, Debug)]
 pub struct RenderRequest {
@@ -127,9 +126,15 @@ pub fn write_rendered(out: &Path, r: &mut Rendered) -> Result<()> {
     imaging::write_png(&out.join("right.png"), right_raw)?;
     imaging::write_png(&out.join("left_rect.png"), &f.left_rect)?;
     imaging::write_png(&out.join("right_rect.png"), &f.right_rect)?;
-    imaging::write_pfm(&out.join("disparity.pfm"), imaging::FloatView::new(w, h, &f.disparity_px)?)?;
+    imaging::write_pfm(
+        &out.join("disparity.pfm"),
+        imaging::FloatView::new(w, h, &f.disparity_px)?,
+    )?;
     imaging::write_pfm(&out.join("depth.pfm"), imaging::FloatView::new(w, h, &f.depth_m)?)?;
-    imaging::write_png(&out.join("labels.png"), &imaging::ImageView::<u16, 1>::new(w, h, &f.labels)?)?;
+    imaging::write_png(
+        &out.join("labels.png"),
+        &imaging::ImageView::<u16, 1>::new(w, h, &f.labels)?,
+    )?;
     imaging::write_atomic(
         &out.join("scene.json"),
         serde_json::to_string_pretty(&scene_json(r))?.as_bytes(),

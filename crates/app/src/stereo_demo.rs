@@ -13,7 +13,6 @@ use sim::scene::SceneKind;
 use sim::world::{SimWorld, WorldOptions};
 use stereo::{GrayImage, RectifiedStereo, SgmMatcher, SgmParams, WindowSampling};
 
-
 /// What the stereo stage achieved on one simulated frame.
 #[derive(Clone, Debug, Serialize)]
 pub struct StereoReport {
@@ -200,10 +199,19 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
         })
         .collect();
     imaging::write_png(&out.join(format!("{}_left.png", kind.name())), &frame.left_rect)?;
-    imaging::write_pfm(&out.join(format!("{}_disparity_sgm.pfm", kind.name())), disparity.view())?;
-    imaging::write_pfm(&out.join(format!("{}_disparity_true.pfm", kind.name())), imaging::FloatView::new(w, h, &frame.disparity_px)?)?;
+    imaging::write_pfm(
+        &out.join(format!("{}_disparity_sgm.pfm", kind.name())),
+        disparity.view(),
+    )?;
+    imaging::write_pfm(
+        &out.join(format!("{}_disparity_true.pfm", kind.name())),
+        imaging::FloatView::new(w, h, &frame.disparity_px)?,
+    )?;
     let (perception, overlay) = perceive(&frame, kind)?;
-    imaging::write_png(&out.join(format!("{}_perception.png", kind.name())), &imaging::RgbView::new(w, h, &overlay)?)?;
+    imaging::write_png(
+        &out.join(format!("{}_perception.png", kind.name())),
+        &imaging::RgbView::new(w, h, &overlay)?,
+    )?;
     let n = errors.len().max(1) as f64;
     Ok(StereoReport {
         scene: kind.name().into(),

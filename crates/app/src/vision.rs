@@ -234,7 +234,10 @@ pub fn run_prediction(
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or(name);
             let overlay = draw_overlay(rgb, &prediction);
-            imaging::write_png(&dir.join(format!("{stem}_overlay.png")), &imaging::RgbView::new(w, h, &overlay)?)?;
+            imaging::write_png(
+                &dir.join(format!("{stem}_overlay.png")),
+                &imaging::RgbView::new(w, h, &overlay)?,
+            )?;
         }
         progress.tick();
     }

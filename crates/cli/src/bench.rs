@@ -54,7 +54,7 @@ pub enum BenchCommand {
         #[arg(long, requires = "left")]
         right: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 128)]
-        num_disp: usize,
+        num_disp: u32,
         #[arg(long, default_value_t = 15)]
         repeats: usize,
         /// Print `{"paths8_ms":..,"paths4_ms":..}` (medians) instead of a table.
@@ -235,7 +235,12 @@ pub fn bench_vision(model: Option<&std::path::Path>, width: usize, height: usize
 
 /// Median warm milliseconds of SGM per frame, 8 and 4 paths, alternating so both see the same
 /// machine state.
-fn bench_stereo(pair: Option<(&std::path::Path, &std::path::Path)>, num_disp: usize, repeats: usize, json: bool) -> Result<()> {
+fn bench_stereo(
+    pair: Option<(&std::path::Path, &std::path::Path)>,
+    num_disp: u32,
+    repeats: usize,
+    json: bool,
+) -> Result<()> {
     anyhow::ensure!(repeats >= 1, "--repeats: {repeats} must be at least 1");
     let (left, right, what) = match pair {
         Some((l, r)) => {
@@ -283,8 +288,16 @@ fn bench_stereo(pair: Option<(&std::path::Path, &std::path::Path)>, num_disp: us
     } else {
         let (w, h) = left.size();
         println!("SGM, {w}x{h}, {num_disp} disparities, {what}, {repeats} warm frames each");
-        println!("8 paths: median {p8:.1} ms (min {:.1}, max {:.1})", times[0][0], times[0][repeats - 1]);
-        println!("4 paths: median {p4:.1} ms (min {:.1}, max {:.1})", times[1][0], times[1][repeats - 1]);
+        println!(
+            "8 paths: median {p8:.1} ms (min {:.1}, max {:.1})",
+            times[0][0],
+            times[0][repeats - 1]
+        );
+        println!(
+            "4 paths: median {p4:.1} ms (min {:.1}, max {:.1})",
+            times[1][0],
+            times[1][repeats - 1]
+        );
     }
     Ok(())
 }

@@ -61,7 +61,7 @@ mod error;
 
 pub use arm::{check_joint_goal, wait_while_busy, Arm, CrtkState, JointState, OperatingState};
 pub use camera::{ReplayCamera, StereoCamera, StereoFrame};
-pub use imaging::RgbImage;
 pub use clock::{seconds_to_ns, Clock, SimClock, SystemClock};
 pub use energy::{EnergyMode, EnergySwitch};
 pub use error::DeviceError;
+pub use imaging::RgbImage;

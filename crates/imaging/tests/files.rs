@@ -155,7 +155,17 @@ fn pair_reading_checks_sizes_and_names_files() {
     let (l, r) = imaging::read_gray_pair(dir.join("a.png"), dir.join("a.png")).unwrap();
     assert_eq!((l.size(), r.get(3, 2)), ((8, 4), 10));
     let err = imaging::read_gray_pair(dir.join("a.png"), dir.join("b.png")).unwrap_err();
-    assert!(matches!(err, ImageError::SizeMismatch { left: (8, 4), right: (7, 4), .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            ImageError::SizeMismatch {
+                left: (8, 4),
+                right: (7, 4),
+                ..
+            }
+        ),
+        "{err}"
+    );
     let err = imaging::read_gray_pair(dir.join("a.png"), dir.join("missing_right.png")).unwrap_err();
     assert!(err.to_string().contains("missing_right.png"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();

@@ -15,9 +15,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
-use stereo::{
-    evaluate, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode, SgmMatcher, SgmParams,
-};
+use stereo::{evaluate, load_middlebury_gt, write_pfm, BilateralParams, Kernel, PathMode, SgmMatcher, SgmParams};
 
 struct Args {
     size: (usize, usize),

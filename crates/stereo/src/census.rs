@@ -3,9 +3,9 @@
 //! Census compares each neighbour with the window centre and keeps only the order, so the cost
 //! is unaffected by the gain and offset differences between the two endoscope cameras.
 
-use imaging::GrayImage;
 use crate::sgm::Kernel;
 use crate::simd::dispatch;
+use imaging::GrayImage;
 use rayon::prelude::*;
 
 /// Census window width (odd); 9x7 gives 62 comparison bits, which fit one `u64`.
