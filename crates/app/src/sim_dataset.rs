@@ -229,13 +229,13 @@ pub fn write_dataset(out: &Path, req: &DatasetRequest) -> Result<CocoDataset> {
             let frame = world.camera.render_with(false);
             let name = format!("{k:06}");
             let (w, h) = (req.width, req.height);
-            imaging::write_png(&images_dir.join(format!("{name}.png")), &frame.left_rect)?;
+            imaging::write_png(images_dir.join(format!("{name}.png")), &frame.left_rect)?;
             imaging::write_pfm(
-                &images_dir.join(format!("{name}_depth.pfm")),
+                images_dir.join(format!("{name}_depth.pfm")),
                 imaging::FloatView::new(w, h, &frame.depth_m)?,
             )?;
             imaging::write_pfm(
-                &images_dir.join(format!("{name}_disparity.pfm")),
+                images_dir.join(format!("{name}_disparity.pfm")),
                 imaging::FloatView::new(w, h, &frame.disparity_px)?,
             )?;
             let image_id = k as i64 + 1;

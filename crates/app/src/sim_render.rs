@@ -122,17 +122,17 @@ pub fn write_rendered(out: &Path, r: &mut Rendered) -> Result<()> {
         (Some(l), Some(r)) => (l, r),
         _ => bail!("the frame was rendered without its raw views"),
     };
-    imaging::write_png(&out.join("left.png"), left_raw)?;
-    imaging::write_png(&out.join("right.png"), right_raw)?;
-    imaging::write_png(&out.join("left_rect.png"), &f.left_rect)?;
-    imaging::write_png(&out.join("right_rect.png"), &f.right_rect)?;
+    imaging::write_png(out.join("left.png"), left_raw)?;
+    imaging::write_png(out.join("right.png"), right_raw)?;
+    imaging::write_png(out.join("left_rect.png"), &f.left_rect)?;
+    imaging::write_png(out.join("right_rect.png"), &f.right_rect)?;
     imaging::write_pfm(
-        &out.join("disparity.pfm"),
+        out.join("disparity.pfm"),
         imaging::FloatView::new(w, h, &f.disparity_px)?,
     )?;
-    imaging::write_pfm(&out.join("depth.pfm"), imaging::FloatView::new(w, h, &f.depth_m)?)?;
+    imaging::write_pfm(out.join("depth.pfm"), imaging::FloatView::new(w, h, &f.depth_m)?)?;
     imaging::write_png(
-        &out.join("labels.png"),
+        out.join("labels.png"),
         &imaging::ImageView::<u16, 1>::new(w, h, &f.labels)?,
     )?;
     imaging::write_atomic(

@@ -198,18 +198,15 @@ pub fn run_stereo_demo(kind: SceneKind, seed: u64, out: &Path) -> Result<StereoR
             Some(d * 1e3)
         })
         .collect();
-    imaging::write_png(&out.join(format!("{}_left.png", kind.name())), &frame.left_rect)?;
+    imaging::write_png(out.join(format!("{}_left.png", kind.name())), &frame.left_rect)?;
+    imaging::write_pfm(out.join(format!("{}_disparity_sgm.pfm", kind.name())), disparity.view())?;
     imaging::write_pfm(
-        &out.join(format!("{}_disparity_sgm.pfm", kind.name())),
-        disparity.view(),
-    )?;
-    imaging::write_pfm(
-        &out.join(format!("{}_disparity_true.pfm", kind.name())),
+        out.join(format!("{}_disparity_true.pfm", kind.name())),
         imaging::FloatView::new(w, h, &frame.disparity_px)?,
     )?;
     let (perception, overlay) = perceive(&frame, kind)?;
     imaging::write_png(
-        &out.join(format!("{}_perception.png", kind.name())),
+        out.join(format!("{}_perception.png", kind.name())),
         &imaging::RgbView::new(w, h, &overlay)?,
     )?;
     let n = errors.len().max(1) as f64;

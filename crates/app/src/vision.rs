@@ -235,7 +235,7 @@ pub fn run_prediction(
                 .unwrap_or(name);
             let overlay = draw_overlay(rgb, &prediction);
             imaging::write_png(
-                &dir.join(format!("{stem}_overlay.png")),
+                dir.join(format!("{stem}_overlay.png")),
                 &imaging::RgbView::new(w, h, &overlay)?,
             )?;
         }
