@@ -9,8 +9,8 @@
 use std::path::PathBuf;
 
 use calibration::camera::{
-    calibrate_camera, calibrate_stereo_points, find_chessboard, load_gray, BoardSize, CalibrationOptions,
-    ChessboardOptions, StereoOptions,
+    calibrate_camera, calibrate_stereo_points, find_chessboard, BoardSize, CalibrationOptions, ChessboardOptions,
+    StereoOptions,
 };
 use nalgebra::Vector2;
 
@@ -46,7 +46,7 @@ fn ours(opts: &ChessboardOptions) -> (Corners, Corners) {
         IDS.iter()
             .map(|i| {
                 let p = dir().join(format!("{s}{i:02}.jpg"));
-                find_chessboard(&load_gray(&p).unwrap(), b, opts, s).unwrap()
+                find_chessboard(&imaging::read_gray(&p).unwrap(), b, opts, s).unwrap()
             })
             .collect()
     };
@@ -81,13 +81,13 @@ fn summary(name: &str, l: &Corners, r: &Corners, drop_outliers: bool) -> f64 {
         cal.rms_left_px,
         cal.rms_right_px,
         cal.rms_stereo_px,
-        cal.baseline(),
-        100.0 * (cal.baseline() / 3.345 - 1.0),
+        cal.baseline_m(),
+        100.0 * (cal.baseline_m() / 3.345 - 1.0),
         cal.left.fx,
         cal.right.fx,
         cal.pairs_used.len()
     );
-    cal.baseline()
+    cal.baseline_m()
 }
 
 /// Per-corner reprojection residuals of a set under its own single-camera calibration.
@@ -160,7 +160,7 @@ fn main() {
     let mut back = Vec::new();
     for (side, c, o) in [("left", &cl, &ol), ("right", &cr, &or)] {
         for (v, id) in IDS.iter().enumerate() {
-            let img = load_gray(&dir().join(format!("{side}{id:02}.jpg"))).unwrap();
+            let img = imaging::read_gray(&dir().join(format!("{side}{id:02}.jpg"))).unwrap();
             for (a, b) in c[v].iter().zip(&o[v]) {
                 if (a - b).norm() > 1.0 {
                     let mut q = [*a];
@@ -253,7 +253,7 @@ fn main() {
 /// Vertical disparity of matched corners after rectification with the calibration of the same
 /// corners: rms, share below 0.5 px, worst, and the worst corners.
 pub fn rectified_dy(name: &str, l: &Corners, r: &Corners) {
-    use calibration::camera::rectify_points;
+    use stereo::rectify_points;
     let b = BoardSize::new(9, 6).unwrap();
     let cal = calibrate_stereo_points(b, 1.0, l, r, 640, 480, &StereoOptions::default()).unwrap();
     let rect = &cal.rectification;

@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use calibration::aruco::{
-    decode_gray_image, detect_markers, estimate_marker_pose, load_gray_image, marker_image, DetectorParams, Dictionary,
-    MarkerCamera, MarkerError, BUILTIN_DICTIONARIES_JSON,
+    detect_markers, estimate_marker_pose, marker_image, DetectorParams, Dictionary, MarkerCamera, MarkerError,
+    BUILTIN_DICTIONARIES_JSON,
 };
 
 #[test]
@@ -59,9 +59,14 @@ fn malformed_dictionary_files_are_rejected() {
 
 #[test]
 fn malformed_images_are_rejected() {
-    let e = decode_gray_image(b"not an image at all", "junk.png").unwrap_err();
+    // Files come in through imaging's reader; its errors name the file.
+    let dir = std::env::temp_dir().join(format!("dissect-aruco-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let junk = dir.join("junk.png");
+    std::fs::write(&junk, b"not an image at all").unwrap();
+    let e = MarkerError::from(imaging::read_gray(&junk).unwrap_err());
     assert!(
-        matches!(e, MarkerError::Image { .. }) && e.to_string().contains("junk.png"),
+        matches!(e, MarkerError::Image(_)) && e.to_string().contains("junk.png"),
         "{e}"
     );
     // A truncated JPEG.
@@ -70,21 +75,27 @@ fn malformed_images_are_rejected() {
         "/tests/data/aruco/singlemarkersoriginal.jpg"
     ))
     .unwrap();
-    assert!(decode_gray_image(&jpg[..200], "cut.jpg").is_err());
-    let e = load_gray_image(Path::new("/nonexistent/img.png")).unwrap_err();
-    assert!(matches!(e, MarkerError::Io { .. }) && e.to_string().contains("/nonexistent/img.png"));
+    let cut = dir.join("cut.jpg");
+    std::fs::write(&cut, &jpg[..200]).unwrap();
+    assert!(imaging::read_gray(&cut).is_err());
+    std::fs::remove_dir_all(&dir).ok();
+    let e = MarkerError::from(imaging::read_gray(Path::new("/nonexistent/img.png")).unwrap_err());
+    assert!(
+        matches!(e, MarkerError::Image(imaging::ImageError::Io { .. }))
+            && e.to_string().contains("/nonexistent/img.png")
+    );
     let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
-    let tiny = image::GrayImage::new(4, 100);
+    let tiny = imaging::GrayImage::filled(4, 100, 0);
     let e = detect_markers(&tiny, &dict, &DetectorParams::default()).unwrap_err();
     assert!(e.to_string().contains("4x100"), "{e}");
-    let empty = image::GrayImage::new(0, 0);
+    let empty = imaging::GrayImage::filled(0, 0, 0);
     assert!(detect_markers(&empty, &dict, &DetectorParams::default()).is_err());
 }
 
 #[test]
 fn bad_parameters_are_rejected() {
     let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
-    let img = image::GrayImage::from_pixel(64, 64, image::Luma([200]));
+    let img = imaging::GrayImage::filled(64, 64, 200);
     let cases: Vec<(DetectorParams, &str)> = vec![
         (
             DetectorParams {

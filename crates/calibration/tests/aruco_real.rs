@@ -3,8 +3,7 @@
 use std::path::PathBuf;
 
 use calibration::aruco::{
-    detect_markers, detect_records, estimate_poses, load_gray_image, marker_records, DetectorParams, Dictionary,
-    MarkerCamera,
+    detect_markers, detect_records, estimate_poses, marker_records, DetectorParams, Dictionary, MarkerCamera,
 };
 
 fn data(name: &str) -> PathBuf {
@@ -30,7 +29,7 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 
 #[test]
 fn finds_the_six_markers_of_the_tutorial_photo() {
-    let img = load_gray_image(&data("singlemarkersoriginal.jpg")).unwrap();
+    let img = imaging::read_gray(data("singlemarkersoriginal.jpg")).unwrap();
     let dict = Dictionary::from_json_file(&data("dictionaries.json"), "DICT_6X6_250").unwrap();
     let t = std::time::Instant::now();
     let found = detect_markers(&img, &dict, &DetectorParams::default()).unwrap();
@@ -141,7 +140,7 @@ fn finds_the_six_markers_of_the_tutorial_photo() {
 
 #[test]
 fn other_dictionaries_find_nothing_on_the_sheet() {
-    let img = load_gray_image(&data("singlemarkersoriginal.jpg")).unwrap();
+    let img = imaging::read_gray(data("singlemarkersoriginal.jpg")).unwrap();
     for name in ["DICT_4X4_50", "DICT_5X5_250", "DICT_APRILTAG_36h11"] {
         let dict = Dictionary::builtin(name).unwrap();
         let found = detect_markers(&img, &dict, &DetectorParams::default()).unwrap();

@@ -47,14 +47,15 @@ fn corner_accuracy_over_size_blur_and_noise() {
             }
             let m = Matrix3::from_columns(&[r.column(0).into_owned(), r.column(1).into_owned(), t]);
             let h = |l: f64| k * m * Matrix3::new(l, 0.0, -l / 2.0, 0.0, -l, l / 2.0, 0.0, 0.0, 1.0);
-            let mut img = image::GrayImage::from_pixel(640, 480, image::Luma([100]));
+            let mut img = imaging::GrayImage::filled(640, 480, 100);
             draw_marker(&mut img, &sheet, 0, &h(length * 1.5), 2, 230, 230).unwrap();
             let id = rng.random_range(0..250);
             draw_marker(&mut img, &dict, id, &h(length), 4, 30, 230).unwrap();
-            let mut img = image::imageops::blur(&img, sigma);
+            let blurred = image::imageops::blur(&image::GrayImage::from_raw(640, 480, img.into_data()).unwrap(), sigma);
+            let mut img = imaging::GrayImage::new(640, 480, blurred.into_raw()).unwrap();
             let n = Normal::new(0.0, noise).unwrap();
-            for p in img.pixels_mut() {
-                p[0] = (f64::from(p[0]) + n.sample(&mut rng)).round().clamp(0.0, 255.0) as u8;
+            for p in img.data_mut() {
+                *p = (f64::from(*p) + n.sample(&mut rng)).round().clamp(0.0, 255.0) as u8;
             }
             let found = detect_markers(&img, &dict, &DetectorParams::default()).unwrap();
             assert_eq!(

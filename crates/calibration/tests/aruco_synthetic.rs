@@ -5,6 +5,7 @@ use calibration::aruco::{
     marker_corners_in_marker, DetectorParams, Dictionary, MarkerCamera,
 };
 use geometry::{rotation_angle_between, so3_exp, Pose};
+use imaging::GrayImage;
 use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -25,16 +26,30 @@ fn image_from_marker(cam: &MarkerCamera, g_cm: &Pose, length: f64) -> Matrix3<f6
     k * m * a
 }
 
-fn blur_and_noise(img: &image::GrayImage, sigma: f32, noise: f64, seed: u64) -> image::GrayImage {
+/// A blank `W x H` image of grey `v`.
+fn blank(v: u8) -> GrayImage {
+    GrayImage::filled(W as usize, H as usize, v)
+}
+
+/// The `image` crate's copy, for its blur and rotation.
+fn to_image_crate(img: &GrayImage) -> image::GrayImage {
+    image::GrayImage::from_raw(img.width() as u32, img.height() as u32, img.data().to_vec()).unwrap()
+}
+
+fn from_image_crate(img: image::GrayImage) -> GrayImage {
+    GrayImage::new(img.width() as usize, img.height() as usize, img.into_raw()).unwrap()
+}
+
+fn blur_and_noise(img: &GrayImage, sigma: f32, noise: f64, seed: u64) -> GrayImage {
     let mut out = if sigma > 0.0 {
-        image::imageops::blur(img, sigma)
+        from_image_crate(image::imageops::blur(&to_image_crate(img), sigma))
     } else {
         img.clone()
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let n = Normal::new(0.0, noise).unwrap();
-    for p in out.pixels_mut() {
-        p[0] = (f64::from(p[0]) + n.sample(&mut rng)).round().clamp(0.0, 255.0) as u8;
+    for p in out.data_mut() {
+        *p = (f64::from(*p) + n.sample(&mut rng)).round().clamp(0.0, 255.0) as u8;
     }
     out
 }
@@ -110,7 +125,7 @@ fn rendered_markers_give_id_corners_and_pose() {
     let mut worst_pos = 0.0f64;
     for (k, case) in cases.iter().enumerate() {
         let dict = Dictionary::builtin(case.dict).unwrap();
-        let mut img = image::GrayImage::from_pixel(W, H, image::Luma([210]));
+        let mut img = blank(210);
         // A white sheet around the marker (quiet zone), as printed markers have.
         let sheet = Pose::new(case.pose.rotation, case.pose.translation);
         let hs = image_from_marker(&cam, &sheet, length * 1.6);
@@ -208,7 +223,7 @@ fn error_correction_up_to_the_dictionary_capacity() {
         let draw = |bits: &[usize]| {
             let code = flip_bits(dict.code(id).unwrap(), bits);
             let fake = Dictionary::from_codes("flipped", n, 0, vec![code]).unwrap();
-            let mut img = image::GrayImage::from_pixel(W, H, image::Luma([230]));
+            let mut img = blank(230);
             draw_marker(&mut img, &fake, 0, &h, 4, 20, 235).unwrap();
             blur_and_noise(&img, 0.7, 1.5, 3)
         };
@@ -235,7 +250,7 @@ fn error_correction_up_to_the_dictionary_capacity() {
 fn many_markers_in_one_image_and_none_in_a_blank_one() {
     let cam = camera();
     let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
-    let mut img = image::GrayImage::from_pixel(W, H, image::Luma([220]));
+    let mut img = blank(220);
     let mut ids = Vec::new();
     for row in 0..3 {
         for col in 0..4 {
@@ -252,7 +267,7 @@ fn many_markers_in_one_image_and_none_in_a_blank_one() {
     eprintln!("12 markers, 640x480: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
     ids.sort_unstable();
     assert_eq!(found.iter().map(|d| d.id).collect::<Vec<_>>(), ids);
-    let blank = blur_and_noise(&image::GrayImage::from_pixel(W, H, image::Luma([128])), 0.0, 10.0, 5);
+    let blank = blur_and_noise(&blank(128), 0.0, 10.0, 5);
     assert!(detect_markers(&blank, &dict, &DetectorParams::default())
         .unwrap()
         .is_empty());
@@ -260,10 +275,10 @@ fn many_markers_in_one_image_and_none_in_a_blank_one() {
 
 /// Renders a marker (and a white sheet around it) through a distorted camera by casting a ray
 /// through each sub-pixel sample.
-fn render_distorted(cam: &MarkerCamera, dict: &Dictionary, id: usize, g_cm: &Pose, length: f64) -> image::GrayImage {
+fn render_distorted(cam: &MarkerCamera, dict: &Dictionary, id: usize, g_cm: &Pose, length: f64) -> GrayImage {
     let bits = dict.bits(id).unwrap();
     let cells = bits.len() + 2;
-    let mut img = image::GrayImage::from_pixel(W, H, image::Luma([90]));
+    let mut img = blank(90);
     let n = g_cm.rotation.column(2).into_owned();
     let value = |px: f64, py: f64| -> f64 {
         let d = cam.undistort([px, py]);
@@ -300,7 +315,7 @@ fn render_distorted(cam: &MarkerCamera, dict: &Dictionary, id: usize, g_cm: &Pos
                     );
                 }
             }
-            img.put_pixel(x, y, image::Luma([(acc / 9.0).round() as u8]));
+            img.set(x as usize, y as usize, (acc / 9.0).round() as u8);
         }
     }
     img
@@ -398,6 +413,6 @@ fn printable_marker_turned_by_quarters_keeps_its_corner_order() {
                 "quarter {quarter} corner {i}: {c:?} vs {e:?}"
             );
         }
-        turned = image::imageops::rotate90(&turned);
+        turned = from_image_crate(image::imageops::rotate90(&to_image_crate(&turned)));
     }
 }

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use calibration::camera::{find_chessboard, load_gray, BoardSize, CameraError, ChessboardOptions};
-use image::GrayImage;
+use calibration::camera::{find_chessboard, BoardSize, CameraError, ChessboardOptions};
+use imaging::{read_gray as load_gray, GrayImage, ImageError};
 use nalgebra::Vector2;
 
 fn data_dir() -> PathBuf {
@@ -78,7 +78,7 @@ fn subpixel_refinement_lands_on_the_saddle_of_a_synthetic_corner() {
     let img = GrayImage::from_fn(80, 64, |x, y| {
         let sx = ((x as f64 - cx) / 0.9).tanh();
         let sy = ((y as f64 - cy) / 0.9).tanh();
-        image::Luma([(128.0 + 100.0 * sx * sy) as u8])
+        [(128.0 + 100.0 * sx * sy) as u8]
     });
     let mut pts = vec![Vector2::new(41.5, 30.6)];
     calibration::camera::refine_corners(&img, &mut pts, 5, 40, 1e-4);
@@ -92,7 +92,8 @@ fn degrade(img: &GrayImage) -> GrayImage {
 /// Blur of `sigma` px, contrast scaled by `contrast` about mid-grey, then the light, a glare
 /// blob of peak `glare` grey levels and noise.
 fn degrade_with(img: &GrayImage, sigma: f32, contrast: f64, glare: f64) -> GrayImage {
-    let blurred = image::imageops::blur(img, sigma);
+    let (iw, ih) = (img.width() as u32, img.height() as u32);
+    let blurred = image::imageops::blur(&image::GrayImage::from_raw(iw, ih, img.data().to_vec()).unwrap(), sigma);
     let (w, h) = (img.width() as f64, img.height() as f64);
     // Deterministic noise (a fixed LCG), uneven light (dark to the left and the bottom),
     // and a saturated specular glare blob on the board.
@@ -105,9 +106,9 @@ fn degrade_with(img: &GrayImage, sigma: f32, contrast: f64, glare: f64) -> GrayI
         let light = 0.35 + 0.65 * (x as f64 / w) * (1.0 - 0.4 * y as f64 / h);
         let (gx, gy) = (x as f64 - 330.0, y as f64 - 150.0);
         let glare = glare * (-(gx * gx + gy * gy) / (2.0 * 16.0 * 16.0)).exp();
-        let base = 128.0 + (blurred.get_pixel(x, y)[0] as f64 - 128.0) * contrast;
+        let base = 128.0 + (blurred.get_pixel(x as u32, y as u32)[0] as f64 - 128.0) * contrast;
         let v = base * light + glare + noise;
-        image::Luma([v.clamp(0.0, 255.0) as u8])
+        [v.clamp(0.0, 255.0) as u8]
     })
 }
 
@@ -168,21 +169,21 @@ fn rejects_bad_images_and_board_sizes() {
     std::fs::create_dir_all(&dir).unwrap();
     let garbage = dir.join("garbage.jpg");
     std::fs::write(&garbage, b"\xff\xd8\xff\xe0 not really a jpeg").unwrap();
-    match load_gray(&garbage) {
-        Err(CameraError::Image { path, .. }) => assert_eq!(path, garbage),
+    match load_gray(&garbage).map_err(CameraError::from) {
+        Err(CameraError::Image(ImageError::Decode { path, .. })) => assert_eq!(path, garbage),
         other => panic!("expected an image error, got {other:?}"),
     }
     let missing = dir.join("missing.png");
-    assert!(matches!(load_gray(&missing), Err(CameraError::Io { .. })));
-    let err = load_gray(&missing).unwrap_err().to_string();
+    assert!(matches!(load_gray(&missing), Err(ImageError::Io { .. })));
+    let err = CameraError::from(load_gray(&missing).unwrap_err()).to_string();
     assert!(err.contains("missing.png"), "{err}");
 
-    let tiny = GrayImage::new(8, 8);
+    let tiny = GrayImage::filled(8, 8, 0);
     assert!(matches!(
         find_chessboard(&tiny, board(), &ChessboardOptions::default(), "tiny"),
         Err(CameraError::BadParameter { .. })
     ));
-    let blank = GrayImage::from_pixel(320, 240, image::Luma([128]));
+    let blank = GrayImage::filled(320, 240, 128);
     match find_chessboard(&blank, board(), &ChessboardOptions::default(), "blank.png") {
         Err(e @ CameraError::BoardNotFound { .. }) => assert!(e.to_string().contains("blank.png")),
         other => panic!("expected board not found, got {other:?}"),

@@ -7,11 +7,12 @@ use std::sync::OnceLock;
 use std::time::Instant;
 
 use calibration::camera::{
-    calibrate_stereo, calibrate_stereo_points, find_chessboard, load_gray, rectify_pair, rectify_points, BoardSize,
-    CameraError, ChessboardOptions, Rectification, RectifyOptions, StereoCalibration, StereoOptions, Views,
+    calibrate_stereo, calibrate_stereo_points, find_chessboard, BoardSize, CameraError, ChessboardOptions,
+    StereoCalibration, StereoOptions, Views,
 };
-use image::RgbImage;
+use imaging::{read_gray as load_gray, ImageError, RgbImage};
 use nalgebra::Vector2;
+use stereo::{rectify_pair, rectify_points, RectifyOptions, StereoError};
 
 /// OpenCV 4.14 / 5.1 on the same images (see tests/data/stereo_calib/SOURCES.md).
 const OPENCV_RMS_LEFT: f64 = 0.408;
@@ -50,7 +51,7 @@ fn calibration() -> &'static StereoCalibration {
             cal.rms_left_px,
             cal.rms_right_px,
             cal.rms_stereo_px,
-            cal.baseline(),
+            cal.baseline_m(),
             cal.pairs_used
         );
         cal
@@ -96,7 +97,7 @@ fn calibration_maths_reproduce_opencv_on_its_corners() {
         cal.rms_left_px,
         cal.rms_right_px,
         cal.rms_stereo_px,
-        cal.baseline()
+        cal.baseline_m()
     );
     assert!(within(cal.rms_left_px, OPENCV_RMS_LEFT, 0.02), "{}", cal.rms_left_px);
     assert!(within(cal.rms_right_px, OPENCV_RMS_RIGHT, 0.02), "{}", cal.rms_right_px);
@@ -105,7 +106,7 @@ fn calibration_maths_reproduce_opencv_on_its_corners() {
         "{}",
         cal.rms_stereo_px
     );
-    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.003), "{}", cal.baseline());
+    assert!(within(cal.baseline_m(), OPENCV_BASELINE, 0.003), "{}", cal.baseline_m());
     // OpenCV's rectified focal length there: 538.805 px (mean of the two fy).
     assert!((cal.rectification.focal_px() - 538.805).abs() < 0.01);
 }
@@ -248,8 +249,8 @@ fn opencv_baseline_rests_on_its_misplaced_edge_corners() {
     options.calibration.outlier_median_factor = None;
     let corrected = calibrate_stereo_points(board(), 1.0, &fixed(&cl, ol, 0), &fixed(&cr, or, 1), 640, 480, &options)
         .unwrap()
-        .baseline();
-    let ours = calibration().baseline();
+        .baseline_m();
+    let ours = calibration().baseline_m();
     eprintln!("baseline: OpenCV 3.345, OpenCV with those corners corrected {corrected:.4}, ours {ours:.4}");
     assert!(!within(corrected, OPENCV_BASELINE, 0.003), "{corrected}");
     assert!(within(ours, corrected, 0.003), "{ours} vs {corrected}");
@@ -275,8 +276,8 @@ fn end_to_end_figures_on_the_real_set() {
     assert!(cal.rms_stereo_px < 0.3, "{}", cal.rms_stereo_px);
     // The baseline is 0.5 % below OpenCV's 3.345, the effect of OpenCV's misplaced edge
     // corners (see `opencv_baseline_rests_on_its_misplaced_edge_corners`); measured 3.3281.
-    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.01), "{}", cal.baseline());
-    assert!((cal.baseline() - 3.3281).abs() < 0.002, "{}", cal.baseline());
+    assert!(within(cal.baseline_m(), OPENCV_BASELINE, 0.01), "{}", cal.baseline_m());
+    assert!((cal.baseline_m() - 3.3281).abs() < 0.002, "{}", cal.baseline_m());
     assert!(cal.t().x < 0.0, "right camera sits to the right of the left one");
     assert!(
         cal.per_pair_rms_px.iter().all(|e| *e < 0.5),
@@ -377,10 +378,17 @@ fn rectification_makes_epipolar_lines_horizontal() {
 fn rectified_images_keep_rows_and_valid_region() {
     let cal = calibration();
     let t = Instant::now();
-    let rect = Rectification::new(cal).unwrap();
+    let (rect, camera) = cal.rectified().unwrap();
     let build_s = t.elapsed().as_secs_f64();
-    let l = image::open(data_dir().join("left01.jpg")).unwrap().to_rgb8();
-    let r = image::open(data_dir().join("right01.jpg")).unwrap().to_rgb8();
+    // The rectified pair for triangulation: P1's focal and principal point, T's baseline.
+    assert!((camera.baseline_m - cal.baseline_m()).abs() < 1e-9 * cal.baseline_m());
+    assert_eq!(
+        (camera.fx_px, camera.cx_px),
+        (rect.params.p1[0][0], rect.params.p1[0][2])
+    );
+    assert_eq!(camera.doffs_px, 0.0);
+    let l = imaging::read_rgb(data_dir().join("left01.jpg")).unwrap();
+    let r = imaging::read_rgb(data_dir().join("right01.jpg")).unwrap();
     let t = Instant::now();
     let (ol, or) = rectify_pair(&rect, &l, &r).unwrap();
     eprintln!(
@@ -388,9 +396,9 @@ fn rectified_images_keep_rows_and_valid_region() {
         build_s * 1e3,
         t.elapsed().as_secs_f64() * 1e3
     );
-    assert_eq!(ol.dimensions(), (640, 480));
-    let gl = image::DynamicImage::ImageRgb8(ol).to_luma8();
-    let gr = image::DynamicImage::ImageRgb8(or).to_luma8();
+    assert_eq!(ol.size(), (640, 480));
+    let gl = ol.to_gray();
+    let gr = or.to_gray();
     let opts = ChessboardOptions::default();
     let cl = find_chessboard(&gl, board(), &opts, "rectified left").unwrap();
     let cr = find_chessboard(&gr, board(), &opts, "rectified right").unwrap();
@@ -407,23 +415,12 @@ fn rectified_images_keep_rows_and_valid_region() {
             assert!(rect.left.is_valid(u, v), "({u}, {v}) inside {roi:?}");
         }
     }
-    // Files.
-    let dir = std::env::temp_dir().join(format!("dissect-camera-rect-{}", std::process::id()));
-    let (pl, pr) = rect
-        .rectify_files(&data_dir().join("left01.jpg"), &data_dir().join("right01.jpg"), &dir)
-        .unwrap();
-    assert_eq!(image::open(&pl).unwrap().to_rgb8().dimensions(), (640, 480));
-    assert!(pr.ends_with("right_rect.png"));
-    let e = rect.rectify_files(&dir.join("none.png"), &pr, &dir).unwrap_err();
-    assert!(e.to_string().contains("none.png"), "{e}");
-    std::fs::remove_dir_all(&dir).ok();
     // Size mismatch.
-    let small = RgbImage::new(320, 240);
+    let small = RgbImage::filled(320, 240, 0);
     match rectify_pair(&rect, &small, &r) {
-        Err(CameraError::SizeMismatch {
-            got_width: 320,
-            expected_width: 640,
-            ..
+        Err(StereoError::SizeMismatch {
+            left: (640, 480),
+            right: (320, 240),
         }) => {}
         other => panic!("expected a size mismatch, got {other:?}"),
     }
@@ -432,7 +429,7 @@ fn rectified_images_keep_rows_and_valid_region() {
 #[test]
 fn free_scaling_alpha_zero_leaves_no_invalid_pixels() {
     let cal = calibration();
-    let rect = calibration::camera::rectify::stereo_rectify(
+    let rect = stereo::stereo_rectify(
         &cal.left,
         &cal.right,
         &cal.r(),
@@ -445,10 +442,10 @@ fn free_scaling_alpha_zero_leaves_no_invalid_pixels() {
     .unwrap();
     let mut c2 = cal.clone();
     c2.rectification = rect;
-    let maps = Rectification::new(&c2).unwrap();
+    let (maps, _) = c2.rectified().unwrap();
     let invalid = maps.left.map_x.iter().filter(|v| v.is_nan()).count();
     assert!(invalid < 640 * 480 / 200, "{invalid} invalid pixels with alpha = 0");
-    let wide = calibration::camera::rectify::stereo_rectify(
+    let wide = stereo::stereo_rectify(
         &cal.left,
         &cal.right,
         &cal.r(),
@@ -460,7 +457,7 @@ fn free_scaling_alpha_zero_leaves_no_invalid_pixels() {
     )
     .unwrap();
     assert!(wide.focal_px() < c2.rectification.focal_px());
-    assert!(calibration::camera::rectify::stereo_rectify(
+    assert!(stereo::stereo_rectify(
         &cal.left,
         &cal.right,
         &cal.r(),
@@ -490,7 +487,7 @@ fn outlier_pairs_are_dropped() {
     assert!(!cal.pairs_used.contains(&1), "{:?}", cal.pairs_used);
     assert_eq!(cal.pairs_used.len(), 11);
     assert!(cal.rms_stereo_px < OPENCV_RMS_STEREO);
-    assert!(within(cal.baseline(), OPENCV_BASELINE, 0.01));
+    assert!(within(cal.baseline_m(), OPENCV_BASELINE, 0.01));
 }
 
 #[test]
@@ -502,7 +499,7 @@ fn files_round_trip_and_bad_files_are_rejected() {
     cal.save_json(&path).unwrap();
     let back = StereoCalibration::load_json(&path).unwrap();
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * a.abs().max(1.0);
-    assert!(close(back.baseline(), cal.baseline()));
+    assert!(close(back.baseline_m(), cal.baseline_m()));
     assert!(close(back.left.fx, cal.left.fx) && close(back.right.distortion[4], cal.right.distortion[4]));
     assert!(close(back.rectification.p2[0][3], cal.rectification.p2[0][3]));
     assert_eq!(back.pairs_used, cal.pairs_used);
@@ -534,18 +531,20 @@ fn files_round_trip_and_bad_files_are_rejected() {
     broken.save_json(&bad).unwrap();
     let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
     assert!(e.contains("rotation"), "{e}");
-    // The unit's name, when given, travels with the file; an empty one is refused.
-    assert_eq!(back.unit, None);
-    assert_eq!(cal.length_unit(), "unit of the board square (square = 1)");
-    let mut named = cal.clone();
-    named.unit = Some("mm".into());
-    named.save_json(&bad).unwrap();
-    let back = StereoCalibration::load_json(&bad).unwrap();
-    assert_eq!((back.unit.as_deref(), back.length_unit().as_str()), (Some("mm"), "mm"));
-    named.unit = Some(" ".into());
-    named.save_json(&bad).unwrap();
+    // The square size travels in metres; a zero one, and a version-1 file (lengths in board
+    // squares of an unnamed unit), are refused naming the field.
+    assert_eq!(back.square_m, 1.0);
+    let mut zero = cal.clone();
+    zero.square_m = 0.0;
+    zero.save_json(&bad).unwrap();
     let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
-    assert!(e.contains("unit"), "{e}");
+    assert!(e.contains("square_m"), "{e}");
+    let old = text
+        .replace("\"version\": 2", "\"version\": 1")
+        .replace("\"square_m\"", "\"square\"");
+    std::fs::write(&bad, old).unwrap();
+    let e = StereoCalibration::load_json(&bad).unwrap_err().to_string();
+    assert!(e.contains("calibration.square_m") && e.contains("recalibrate"), "{e}");
     let mut broken = cal.clone();
     broken.left.fx = -1.0;
     broken.save_json(&bad).unwrap();
@@ -565,7 +564,7 @@ fn bad_parameters_and_size_mismatches_are_rejected() {
     for square in [0.0, -1.0, f64::NAN, f64::INFINITY] {
         let e = calibrate_stereo_points(board(), square, &l, &r, 640, 480, &o).unwrap_err();
         assert!(
-            matches!(&e, CameraError::BadParameter { name, .. } if name == "square"),
+            matches!(&e, CameraError::BadParameter { name, .. } if name == "square_m"),
             "{e}"
         );
     }
@@ -585,7 +584,7 @@ fn bad_parameters_and_size_mismatches_are_rejected() {
 
     // Images of different sizes.
     let img = load_gray(&data_dir().join("left01.jpg")).unwrap();
-    let small = image::imageops::resize(&img, 320, 240, image::imageops::FilterType::Triangle);
+    let small = img.resize_area(320, 240).unwrap();
     let left = vec![img.clone(), img.clone(), img.clone()];
     let right = vec![img.clone(), small, img.clone()];
     match calibrate_stereo(Views::Images(&left), Views::Images(&right), board(), 1.0, &o) {
@@ -602,7 +601,7 @@ fn bad_parameters_and_size_mismatches_are_rejected() {
     let (mut lp, rp) = pair_paths();
     lp[5] = junk.clone();
     match calibrate_stereo(Views::Paths(&lp), Views::Paths(&rp), board(), 1.0, &o) {
-        Err(CameraError::Image { path, .. }) => assert_eq!(path, junk),
+        Err(CameraError::Image(ImageError::Decode { path, .. })) => assert_eq!(path, junk),
         other => panic!("expected an image error, got {other:?}"),
     }
     std::fs::remove_dir_all(&dir).ok();

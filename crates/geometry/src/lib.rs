@@ -1,5 +1,6 @@
 //! Rigid-body geometry for dissect: SE(3) poses, twists, exponential and logarithm maps,
-//! Product-of-Exponentials chains, adjoints and the seed paper's pose distance.
+//! Product-of-Exponentials chains, adjoints, the seed paper's pose distance, and the one camera
+//! model ([`CameraModel`]: pinhole with radial-tangential distortion, see [`camera`]).
 //!
 //! Conventions (shared by every crate):
 //! - `g_ab` is the pose of frame B expressed in frame A, so `p_a = g_ab * p_b` and inner letters
@@ -24,11 +25,13 @@
 //! assert!(pose_distance(&g, &Pose::identity()) > 0.0);
 //! ```
 
+pub mod camera;
 mod pose;
 mod quaternion;
 mod so3;
 mod twist;
 
+pub use camera::CameraModel;
 pub use pose::{mean_pose, nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 pub use quaternion::{quaternion_from_rotation, rotation_angle_between};
 pub use so3::{hat, so3_exp, so3_log, tangent_basis};
@@ -49,4 +52,21 @@ pub enum GeometryError {
         orthogonality_error: f64,
         det: f64,
     },
+    /// A camera parameter outside its valid range (`field` names it, e.g. `left.fx`).
+    #[error("bad camera parameter {field} = {value}: {message}")]
+    Camera {
+        field: String,
+        value: String,
+        message: String,
+    },
+}
+
+impl GeometryError {
+    pub(crate) fn camera(field: &str, value: impl ToString, message: &str) -> Self {
+        GeometryError::Camera {
+            field: field.to_string(),
+            value: value.to_string(),
+            message: message.to_string(),
+        }
+    }
 }

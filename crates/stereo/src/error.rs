@@ -12,6 +12,12 @@ pub enum StereoError {
         left: (usize, usize),
         right: (usize, usize),
     },
+    /// A camera model with a bad parameter (the field is named, e.g. `left.fx`).
+    #[error(transparent)]
+    Camera(#[from] geometry::GeometryError),
+    /// A rectification that cannot be computed for these cameras.
+    #[error("rectification failed: {0}")]
+    Numerical(String),
     /// A parameter is outside its allowed range.
     #[error("invalid parameter `{name}`: {reason}")]
     InvalidParameter { name: &'static str, reason: String },

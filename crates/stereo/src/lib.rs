@@ -1,8 +1,9 @@
-//! Stereo endoscope processing: bilateral prefilter, Semi-Global Matching, disparity to 3D
-//! points in the left rectified camera frame C, window sampling with outlier rejection, PFM and
-//! PLY files.
+//! Stereo endoscope processing: rectification ([`rectify`]: Bouguet's rectifying rotations,
+//! remap tables, the rectified pinhole pair in metres), bilateral prefilter, Semi-Global
+//! Matching, disparity to 3D points in the left rectified camera frame C, window sampling with
+//! outlier rejection, PFM and PLY files.
 //!
-//! Conventions: images are rectified (epipolar lines are rows). Disparity is the left-view
+//! Conventions: the matcher's images are rectified (epipolar lines are rows). Disparity is the left-view
 //! disparity `d = x_left - x_right` in pixels as `f32`; invalid pixels hold `+inf` (in memory
 //! and in PFM files). The searched range is `min_disp .. min_disp + num_disp` and `min_disp`
 //! may be negative. Points are in metres in frame C (x right, y down, z forward):
@@ -83,6 +84,7 @@ pub mod eval;
 pub mod pfm;
 pub mod ply;
 pub mod reconstruct;
+pub mod rectify;
 pub mod sgm;
 mod simd;
 
@@ -94,4 +96,7 @@ pub use imaging::{GrayImage, RgbImage};
 pub use pfm::{read_pfm, write_pfm};
 pub use ply::{write_ply, PlyFormat};
 pub use reconstruct::{reconstruct, sample_window, PointImage, RectifiedStereo, WindowSample, WindowSampling};
+pub use rectify::{
+    rectify_pair, rectify_points, stereo_rectify, Rectification, RectifyOptions, RemapTable, Roi, StereoRectification,
+};
 pub use sgm::{compute_disparity, Kernel, PathMode, SgmMatcher, SgmParams, StageTimes};

@@ -168,24 +168,6 @@ fn perimeter(c: &[[f64; 2]; 4]) -> f64 {
         .sum()
 }
 
-/// Loads an image file (PNG or JPEG) as 8-bit grey.
-pub fn load_gray_image(path: &std::path::Path) -> Result<image::GrayImage, MarkerError> {
-    let bytes = std::fs::read(path).map_err(|source| MarkerError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
-    decode_gray_image(&bytes, &path.display().to_string())
-}
-
-/// Decodes an in-memory image (PNG or JPEG) as 8-bit grey; `what` names it in errors.
-pub fn decode_gray_image(bytes: &[u8], what: &str) -> Result<image::GrayImage, MarkerError> {
-    let img = image::load_from_memory(bytes).map_err(|e| MarkerError::Image {
-        path: what.to_string(),
-        message: e.to_string(),
-    })?;
-    Ok(img.to_luma8())
-}
-
 /// A quadrilateral candidate, corners clockwise on screen.
 #[derive(Clone, Debug)]
 struct Candidate {
@@ -194,7 +176,7 @@ struct Candidate {
 
 /// Detects the markers of `dictionary` in a grey image.
 pub fn detect_markers(
-    image: &image::GrayImage,
+    image: &imaging::GrayImage,
     dictionary: &Dictionary,
     params: &DetectorParams,
 ) -> Result<Vec<MarkerDetection>, MarkerError> {
@@ -205,7 +187,7 @@ pub fn detect_markers(
 /// refinement accounts for its lens distortion (the marker's edges are straight only after
 /// undistortion), which matters for markers far from the image centre.
 pub fn detect_markers_with_camera(
-    image: &image::GrayImage,
+    image: &imaging::GrayImage,
     dictionary: &Dictionary,
     params: &DetectorParams,
     camera: Option<&MarkerCamera>,
@@ -214,7 +196,7 @@ pub fn detect_markers_with_camera(
     if let Some(cam) = camera {
         cam.validate()?;
     }
-    let (w, h) = (image.width() as usize, image.height() as usize);
+    let (w, h) = image.size();
     if w < 8 || h < 8 {
         return Err(MarkerError::BadImage {
             what: "input".into(),

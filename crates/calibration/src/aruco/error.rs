@@ -11,9 +11,9 @@ pub enum MarkerError {
         #[source]
         source: std::io::Error,
     },
-    /// An image could not be decoded.
-    #[error("cannot decode image {path}: {message}")]
-    Image { path: String, message: String },
+    /// An image file could not be read (the `imaging` crate's error, naming the file).
+    #[error(transparent)]
+    Image(#[from] imaging::ImageError),
     /// An image that cannot hold a marker (empty or too small).
     #[error("image {what}: {message}")]
     BadImage { what: String, message: String },

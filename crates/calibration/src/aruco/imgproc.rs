@@ -13,11 +13,11 @@ pub(crate) struct Gray {
 }
 
 impl Gray {
-    pub fn from_luma(img: &image::GrayImage) -> Gray {
+    pub fn from_luma(img: &imaging::GrayImage) -> Gray {
         Gray {
-            w: img.width() as usize,
-            h: img.height() as usize,
-            data: img.as_raw().iter().map(|&v| f32::from(v)).collect(),
+            w: img.width(),
+            h: img.height(),
+            data: img.data().iter().map(|&v| f32::from(v)).collect(),
         }
     }
 

@@ -36,7 +36,7 @@
 //!
 //! let dict = Dictionary::builtin("DICT_6X6_250").unwrap();
 //! // Draw marker 23 as a 160-pixel square at (40, 40) in a white 240x240 image.
-//! let mut img = image::GrayImage::from_pixel(240, 240, image::Luma([255]));
+//! let mut img = imaging::GrayImage::filled(240, 240, 255);
 //! let h = Matrix3::new(160.0, 0.0, 39.5, 0.0, 160.0, 39.5, 0.0, 0.0, 1.0);
 //! draw_marker(&mut img, &dict, 23, &h, 4, 0, 255).unwrap();
 //! let found = detect_markers(&img, &dict, &DetectorParams::default()).unwrap();
@@ -69,9 +69,7 @@ pub use average::{
     average_marker_over_frames, average_markers_over_frames, average_poses, AverageOptions, AveragedPose,
 };
 pub use camera::MarkerCamera;
-pub use detect::{
-    decode_gray_image, detect_markers, detect_markers_with_camera, load_gray_image, DetectorParams, MarkerDetection,
-};
+pub use detect::{detect_markers, detect_markers_with_camera, DetectorParams, MarkerDetection};
 pub use dictionary::{Dictionary, BUILTIN_DICTIONARIES_JSON};
 pub use error::MarkerError;
 pub use pose::{

@@ -263,7 +263,7 @@ pub fn marker_records(
 /// given a camera and the marker side length, their poses (the camera's distortion is then also
 /// used by the corner refinement).
 pub fn detect_records(
-    image: &image::GrayImage,
+    image: &imaging::GrayImage,
     dictionary: &super::Dictionary,
     params: &super::DetectorParams,
     camera: Option<(&MarkerCamera, f64)>,

@@ -29,26 +29,27 @@ pub fn marker_image(
     id: usize,
     cell_px: u32,
     quiet_cells: u32,
-) -> Result<image::GrayImage, MarkerError> {
+) -> Result<imaging::GrayImage, MarkerError> {
     if cell_px == 0 {
         return Err(MarkerError::param("cell_px", 0, "must be positive"));
     }
     let bits = dictionary.bits(id)?;
     let cells = bits.len() as u32 + 2;
     let side = (cells + 2 * quiet_cells) * cell_px;
-    Ok(image::GrayImage::from_fn(side, side, |x, y| {
+    Ok(imaging::GrayImage::from_fn(side as usize, side as usize, |x, y| {
+        let (x, y) = (x as u32, y as u32);
         let cx = (x / cell_px) as i64 - i64::from(quiet_cells);
         let cy = (y / cell_px) as i64 - i64::from(quiet_cells);
         if cx < 0 || cy < 0 || cx >= i64::from(cells) || cy >= i64::from(cells) {
-            return image::Luma([255]);
+            return [255];
         }
         let u = (cx as f64 + 0.5) / f64::from(cells);
         let v = (cy as f64 + 0.5) / f64::from(cells);
-        image::Luma([if marker_value(&bits, u, v).unwrap_or(true) {
+        [if marker_value(&bits, u, v).unwrap_or(true) {
             255
         } else {
             0
-        }])
+        }]
     }))
 }
 
@@ -58,7 +59,7 @@ pub fn marker_image(
 /// `supersample` x `supersample` samples; pixels whose samples all miss the marker are kept.
 /// `black` and `white` are the grey levels of the cells.
 pub fn draw_marker(
-    image: &mut image::GrayImage,
+    image: &mut imaging::GrayImage,
     dictionary: &Dictionary,
     id: usize,
     image_from_marker: &Matrix3<f64>,
@@ -111,7 +112,7 @@ pub fn draw_marker(
     let s = supersample as f64;
     for y in y0..=y1 {
         for x in x0..=x1 {
-            let old = f64::from(image.get_pixel(x, y)[0]);
+            let old = f64::from(image.get(x as usize, y as usize));
             let (mut acc, mut hit) = (0.0, 0usize);
             for j in 0..supersample {
                 for i in 0..supersample {
@@ -132,7 +133,7 @@ pub fn draw_marker(
                 }
             }
             if hit > 0 {
-                image.put_pixel(x, y, image::Luma([(acc / (s * s)).round().clamp(0.0, 255.0) as u8]));
+                image.set(x as usize, y as usize, (acc / (s * s)).round().clamp(0.0, 255.0) as u8);
             }
         }
     }

@@ -3,11 +3,9 @@
 //! inner corners, row-major, `cols` corners a row, starting at the corner nearest the image's
 //! top-left.
 
-use std::path::Path;
-
 use calib_targets::chessboard::ChessboardParams;
 use calib_targets::detect;
-use image::GrayImage;
+use imaging::GrayImage;
 use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -94,18 +92,11 @@ impl Default for ChessboardOptions {
     }
 }
 
-/// Reads an image file as 8-bit grey.
-pub fn load_gray(path: &Path) -> Result<GrayImage, CameraError> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| CameraError::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| CameraError::io(path, e))?
-        .decode()
-        .map_err(|e| CameraError::Image {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-    Ok(img.to_luma8())
+/// The one conversion into the `image` crate's type, for the kept crates that take it
+/// (calib-targets' detector, `image::imageops::blur`).
+pub(crate) fn to_image_crate(img: &GrayImage) -> image::GrayImage {
+    let (w, h) = img.size();
+    image::GrayImage::from_raw(w as u32, h as u32, img.data().to_vec()).expect("buffer of width * height samples")
 }
 
 /// Finds the chessboard's `board.count()` inner corners in `img`, ordered row-major (see the
@@ -130,7 +121,8 @@ pub fn find_chessboard(
     let sweep = ChessboardParams::sweep_default();
     let cfg = detect::default_chess_config();
     let mut last = String::from("no corners");
-    let mut try_image = |candidate: &GrayImage, max_missing: usize| -> Option<(Vec<Vector2<f64>>, f64)> {
+    let raw = to_image_crate(img);
+    let mut try_image = |candidate: &image::GrayImage, max_missing: usize| -> Option<(Vec<Vector2<f64>>, f64)> {
         match detect::detect_chessboard_best(candidate, &cfg, &sweep) {
             Ok(det) => {
                 let labelled: Vec<(i32, i32, Vector2<f64>)> = det
@@ -169,10 +161,10 @@ pub fn find_chessboard(
     'outer: for max_missing in [0, MAX_MISSING] {
         for k in 0..4 {
             let r = match k {
-                0 => try_image(img, max_missing),
-                1 => try_image(&detect::preprocess(img, 1.0), max_missing),
-                2 => try_image(&flatten_illumination(img), max_missing),
-                _ => try_image(&detect::preprocess(&flatten_illumination(img), 1.5), max_missing),
+                0 => try_image(&raw, max_missing),
+                1 => try_image(&detect::preprocess(&raw, 1.0), max_missing),
+                2 => try_image(&flatten_illumination(&raw), max_missing),
+                _ => try_image(&detect::preprocess(&flatten_illumination(&raw), 1.5), max_missing),
             };
             if r.is_some() {
                 found = r;
@@ -347,7 +339,7 @@ fn start_top_left(pts: &mut [Vector2<f64>]) {
 
 /// Divides the image by a heavily blurred copy of itself and stretches the result: removes
 /// slow illumination changes (vignetting, uneven light) and tames glare.
-pub fn flatten_illumination(img: &GrayImage) -> GrayImage {
+fn flatten_illumination(img: &image::GrayImage) -> image::GrayImage {
     if img.width() == 0 || img.height() == 0 {
         return img.clone();
     }
@@ -368,19 +360,12 @@ pub fn flatten_illumination(img: &GrayImage) -> GrayImage {
         .iter()
         .map(|r| (((r - lo) / (hi - lo)) * 255.0).clamp(0.0, 255.0) as u8)
         .collect();
-    GrayImage::from_raw(img.width(), img.height(), data).unwrap_or_else(|| img.clone())
+    image::GrayImage::from_raw(img.width(), img.height(), data).unwrap_or_else(|| img.clone())
 }
 
+/// Bilinear grey value at `(x, y)`, the position clamped into the image.
 fn sample(img: &GrayImage, x: f64, y: f64) -> f64 {
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let x = x.clamp(0.0, (w - 1) as f64);
-    let y = y.clamp(0.0, (h - 1) as f64);
-    let (x0, y0) = (x.floor() as i64, y.floor() as i64);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-    let raw = img.as_raw();
-    let at = |xx: i64, yy: i64| raw[(yy * w + xx) as usize] as f64;
-    (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x1, y0)) + fy * ((1.0 - fx) * at(x0, y1) + fx * at(x1, y1))
+    img.view().bilinear_clamped(x, y).map_or(0.0, |[v]| v)
 }
 
 /// Refines saddle-point corners in place: at the true corner q, every image gradient g(p) in
@@ -461,7 +446,7 @@ mod tests {
     /// A 10x7-square board (9x6 inner corners), 4x4 supersampled, slightly blurred.
     fn render() -> GrayImage {
         let (s, co) = ANGLE.sin_cos();
-        let img = GrayImage::from_fn(480, 360, |x, y| {
+        let img = image::GrayImage::from_fn(480, 360, |x, y| {
             let mut acc = 0.0;
             for sy in 0..4 {
                 for sx in 0..4 {
@@ -475,7 +460,8 @@ mod tests {
             }
             image::Luma([(acc / 16.0) as u8])
         });
-        image::imageops::blur(&img, 0.8)
+        let img = image::imageops::blur(&img, 0.8);
+        GrayImage::new(480, 360, img.into_raw()).unwrap()
     }
 
     fn labelled_truth() -> Vec<(i32, i32, Vector2<f64>)> {
@@ -541,9 +527,9 @@ mod tests {
         assert!((pts[20] - corner(2.0, 2.0)).norm() < 0.1, "{:?}", pts[20]);
         // Saturate the place of that corner (glare): no saddle there, so no board.
         let p = corner(2.0, 2.0);
-        for y in (p.y as u32 - 12)..(p.y as u32 + 12) {
-            for x in (p.x as u32 - 12)..(p.x as u32 + 12) {
-                img.put_pixel(x, y, image::Luma([255]));
+        for y in (p.y as usize - 12)..(p.y as usize + 12) {
+            for x in (p.x as usize - 12)..(p.x as usize + 12) {
+                img.set(x, y, 255);
             }
         }
         assert!(fill_missing(&img, slots, board, CELL).is_err());

@@ -13,9 +13,12 @@ pub enum CameraError {
         #[source]
         source: std::io::Error,
     },
-    /// An image file could not be decoded.
-    #[error("{path}: not a readable image: {message}")]
-    Image { path: PathBuf, message: String },
+    /// An image file could not be read (the `imaging` crate's error, naming the file).
+    #[error(transparent)]
+    Image(#[from] imaging::ImageError),
+    /// Rectification failed (the `stereo` crate's error).
+    #[error(transparent)]
+    Stereo(#[from] stereo::StereoError),
     /// A camera or calibration file is malformed.
     #[error("{path}: {field}: {message}")]
     Parse {
@@ -53,6 +56,22 @@ pub enum CameraError {
     /// The optimisation or a closed-form step failed numerically.
     #[error("calibration failed: {0}")]
     Numerical(String),
+}
+
+/// Camera parameters are checked by the model in `geometry`; its complaint becomes a bad
+/// parameter here, naming the same field.
+impl From<geometry::GeometryError> for CameraError {
+    fn from(e: geometry::GeometryError) -> Self {
+        match e {
+            geometry::GeometryError::Camera { field, value, message } => CameraError::BadParameter {
+                name: field,
+                value,
+                message,
+            },
+            geometry::GeometryError::NotFinite { field, value } => CameraError::bad(&field, value, "must be finite"),
+            other @ geometry::GeometryError::NotARotation { .. } => CameraError::bad("rotation", "", other.to_string()),
+        }
+    }
 }
 
 impl CameraError {

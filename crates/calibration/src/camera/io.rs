@@ -14,8 +14,9 @@ use super::CameraError;
 
 /// Format tag of the JSON calibration file.
 pub const FORMAT: &str = "dissect-stereo-calibration";
-/// Version of the JSON calibration file.
-pub const VERSION: u32 = 1;
+/// Version of the JSON calibration file: 2 holds lengths in metres (`square_m`); version 1
+/// held them in board squares of an unnamed unit and is refused (recalibrate).
+pub const VERSION: u32 = 2;
 
 #[derive(Serialize)]
 struct FileOut<'a> {
@@ -28,24 +29,11 @@ struct FileOut<'a> {
 struct FileIn {
     format: String,
     version: u32,
-    calibration: StereoCalibration,
+    calibration: serde_json::Value,
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CameraError> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| CameraError::bad("path", path.display(), "not a file path"))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| CameraError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        CameraError::io(path, e)
-    })
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CameraError> {
+    Ok(imaging::write_atomic(path, bytes)?)
 }
 
 impl StereoCalibration {
@@ -76,24 +64,31 @@ impl StereoCalibration {
         if file.format != FORMAT {
             return Err(parse("format", format!("is {:?}, expected {FORMAT:?}", file.format)));
         }
+        if file.version == 1 || file.calibration.get("square_m").is_none() {
+            let square = file.calibration.get("square").map_or("none".into(), |v| v.to_string());
+            return Err(parse(
+                "calibration.square_m",
+                format!(
+                    "missing: this file (version {}, square = {square}) holds lengths in board squares of \
+                     an unnamed unit; recalibrate with the square size in metres",
+                    file.version
+                ),
+            ));
+        }
         if file.version != VERSION {
             return Err(parse(
                 "version",
                 format!("is {}, this build reads {VERSION}", file.version),
             ));
         }
-        let c = file.calibration;
+        let c: StereoCalibration =
+            serde_json::from_value(file.calibration).map_err(|e| parse("calibration", e.to_string()))?;
         BoardSize::new(c.board.cols, c.board.rows).map_err(|e| parse("calibration.board", e.to_string()))?;
-        if !(c.square.is_finite() && c.square > 0.0) {
+        if !(c.square_m.is_finite() && c.square_m > 0.0) {
             return Err(parse(
-                "calibration.square",
-                format!("{} is not a positive length", c.square),
+                "calibration.square_m",
+                format!("{} is not a positive length in metres", c.square_m),
             ));
-        }
-        if let Some(u) = &c.unit {
-            if u.trim().is_empty() || u.contains(['\n', '\r']) {
-                return Err(parse("calibration.unit", format!("{u:?} is not a unit name")));
-            }
         }
         c.left
             .validate("left")

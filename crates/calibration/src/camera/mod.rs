@@ -1,12 +1,15 @@
-//! Camera and stereo calibration: chessboard detection with subpixel corners, Zhang's
-//! single-camera calibration with radial-tangential distortion, stereo extrinsics, Bouguet
-//! rectification with remap tables, and calibration files (JSON, ROS camera_info YAML, OpenCV
-//! FileStorage YAML).
+//! Camera and stereo calibration: chessboard detection with subpixel corners in
+//! [`imaging::GrayImage`]s, Zhang's single-camera calibration with radial-tangential distortion
+//! (the camera model is [`geometry::CameraModel`]), stereo extrinsics with the Bouguet
+//! rectification of [`stereo::rectify`], and calibration files (JSON, ROS camera_info YAML,
+//! OpenCV FileStorage YAML). [`StereoCalibration::rectified`] gives the remap tables and the
+//! rectified pinhole pair in metres that the matcher's 3D points need.
 //!
 //! Conventions: pixels with the origin at the centre of the top-left pixel (as OpenCV);
 //! camera frames as OpenCV (x right, y down, z forward); the stereo extrinsics `g_rl` map
-//! left-camera points into the right camera (`p_r = R p_l + T`, OpenCV's R and T), in units of
-//! the board square given at calibration.
+//! left-camera points into the right camera (`p_r = R p_l + T`, OpenCV's R and T), in metres:
+//! the board square is given in metres (`square_m`). The figures below were measured with a
+//! square of 1 (the sample set's square size is not given), so they read in squares.
 //!
 //! Checked against OpenCV 5.1 (a throwaway script, not a dependency) on the OpenCV sample
 //! stereo set: fed OpenCV's own corners, [`calibrate_stereo_points`] reproduces OpenCV's
@@ -46,15 +49,13 @@ mod error;
 pub mod io;
 mod lm;
 pub mod model;
-pub mod rectify;
 pub mod stereo;
 pub mod zhang;
 
-pub use chessboard::{find_chessboard, load_gray, refine_corners, BoardSize, ChessboardOptions};
+pub use chessboard::{find_chessboard, refine_corners, BoardSize, ChessboardOptions};
 pub use error::CameraError;
 pub use io::{parse_camera_yaml, read_camera_yaml, read_opencv_yaml, CameraFile, OpencvCamera};
 pub use model::CameraModel;
-pub use rectify::{rectify_pair, rectify_points, Rectification, RectifyOptions, RemapTable, Roi, StereoRectification};
 pub use stereo::{
     calibrate_stereo, calibrate_stereo_points, CalibrationSummary, StereoCalibration, StereoOptions, Views,
 };

@@ -5,15 +5,15 @@
 use std::path::PathBuf;
 
 use geometry::{so3_exp, so3_log, Pose};
-use image::GrayImage;
+use imaging::GrayImage;
 use nalgebra::{Matrix3, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use stereo::{stereo_rectify, Rectification, RectifiedStereo, RectifyOptions, StereoRectification};
 
-use super::chessboard::{find_chessboard, load_gray, BoardSize, ChessboardOptions};
+use super::chessboard::{find_chessboard, BoardSize, ChessboardOptions};
 use super::lm::{self, Problem};
 use super::model::CameraModel;
-use super::rectify::{stereo_rectify, RectifyOptions, StereoRectification};
 use super::zhang::{
     calibrate_camera, check_views, outlier_positions, params_to_pose, pose_to_params, push_residuals,
     CalibrationOptions, CameraCalibration,
@@ -28,23 +28,18 @@ pub struct StereoOptions {
     pub rectify: RectifyOptions,
 }
 
-/// A calibrated stereo pair. Lengths (T, baseline) are in the unit of the board square given
-/// at calibration.
+/// A calibrated stereo pair. Lengths (T, the baseline, Q) are in metres: the board square is
+/// given in metres at calibration and recorded as `square_m`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StereoCalibration {
     pub board: BoardSize,
-    /// Side of a board square, in the calibration's length unit.
-    pub square: f64,
-    /// Name of that length unit (`"mm"`, `"m"`, ...) when the user gave one; `None` means
-    /// "the unit `square` was given in", unnamed. T, the baseline, Q and everything
-    /// triangulated with them are in this unit.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub unit: Option<String>,
+    /// Side of a board square, metres.
+    pub square_m: f64,
     pub left: CameraModel,
     pub right: CameraModel,
     /// OpenCV's R, row-major: `p_right = R p_left + T`.
     pub rotation: [[f64; 3]; 3],
-    /// OpenCV's T.
+    /// OpenCV's T, metres.
     pub translation: [f64; 3],
     /// RMS reprojection error of the left camera's own calibration (px).
     pub rms_left_px: f64,
@@ -78,18 +73,18 @@ impl StereoCalibration {
         Pose::new(self.r(), self.t())
     }
 
-    /// Distance between the optical centres, in square units.
-    pub fn baseline(&self) -> f64 {
+    /// Distance between the optical centres, metres.
+    pub fn baseline_m(&self) -> f64 {
         self.t().norm()
     }
 
-    /// The length unit of T, the baseline and triangulated points, in words: the unit's name
-    /// if the calibration has one, else `"unit of the board square (square = S)"`.
-    pub fn length_unit(&self) -> String {
-        match &self.unit {
-            Some(u) => u.clone(),
-            None => format!("unit of the board square (square = {})", self.square),
-        }
+    /// The rectified geometry of the pair: the remap tables of the stored rectification and
+    /// the rectified pinhole pair in metres that [`stereo::reconstruct`] takes. Fails for
+    /// cameras stacked vertically (the matcher works along rows).
+    pub fn rectified(&self) -> Result<(Rectification, RectifiedStereo), CameraError> {
+        let rect = Rectification::from_params(&self.left, &self.right, self.rectification.clone())?;
+        let camera = rect.camera()?;
+        Ok((rect, camera))
     }
 
     /// The figures the CLI prints (`--json`).
@@ -98,24 +93,24 @@ impl StereoCalibration {
             rms_left: self.rms_left_px,
             rms_right: self.rms_right_px,
             rms_stereo: self.rms_stereo_px,
-            baseline: self.baseline(),
+            baseline_m: self.baseline_m(),
             pairs_used: self.pairs_used.len(),
         }
     }
 }
 
-/// Headline figures of a stereo calibration: RMS reprojection errors (px), baseline (square
-/// units) and the number of pairs used.
+/// Headline figures of a stereo calibration: RMS reprojection errors (px), baseline (metres)
+/// and the number of pairs used.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationSummary {
     pub rms_left: f64,
     pub rms_right: f64,
     pub rms_stereo: f64,
-    pub baseline: f64,
+    pub baseline_m: f64,
     pub pairs_used: usize,
 }
 
-pub(crate) fn mat_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+fn mat_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
     [
         [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
         [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
@@ -155,7 +150,7 @@ fn detect_all(
                 }
                 Views::Paths(p) => {
                     name = p[i].display().to_string();
-                    owned = load_gray(&p[i])?;
+                    owned = imaging::read_gray(&p[i])?;
                     &owned
                 }
             };
@@ -164,7 +159,7 @@ fn detect_all(
                 Err(CameraError::BoardNotFound { .. }) => None,
                 Err(e) => return Err(e),
             };
-            Ok((found, img.width(), img.height(), name))
+            Ok((found, img.width() as u32, img.height() as u32, name))
         })
         .collect();
     let mut out = Vec::with_capacity(n);
@@ -195,12 +190,13 @@ fn detect_all(
 }
 
 /// Detects the board in every pair and calibrates the stereo camera. `left[i]` and `right[i]`
-/// form pair `i`; pairs where either image shows no complete board are skipped.
+/// form pair `i`; pairs where either image shows no complete board are skipped. `square_m` is
+/// the side of a board square in metres, so that T and the baseline come out in metres.
 pub fn calibrate_stereo(
     left: Views,
     right: Views,
     board: BoardSize,
-    square: f64,
+    square_m: f64,
     options: &StereoOptions,
 ) -> Result<StereoCalibration, CameraError> {
     let (nl, nr) = match (&left, &right) {
@@ -216,7 +212,7 @@ pub fn calibrate_stereo(
             format!("{nl} left images but {nr} right images; they must pair up"),
         ));
     }
-    check_square(square)?;
+    check_square(square_m)?;
     let (dl, wl, hl) = detect_all(&left, board, &options.chessboard, "left")?;
     let (dr, wr, hr) = detect_all(&right, board, &options.chessboard, "right")?;
     if (wl, hl) != (wr, hr) {
@@ -239,35 +235,36 @@ pub fn calibrate_stereo(
     let ids: Vec<usize> = pairs.iter().map(|p| p.0).collect();
     let lv: Vec<Vec<Vector2<f64>>> = pairs.iter().map(|p| p.1.clone()).collect();
     let rv: Vec<Vec<Vector2<f64>>> = pairs.into_iter().map(|p| p.2).collect();
-    let mut cal = calibrate_stereo_points(board, square, &lv, &rv, wl, hl, options)?;
+    let mut cal = calibrate_stereo_points(board, square_m, &lv, &rv, wl, hl, options)?;
     cal.pairs_used = cal.pairs_used.iter().map(|k| ids[*k]).collect();
     cal.pairs_without_board = missing;
     Ok(cal)
 }
 
-fn check_square(square: f64) -> Result<(), CameraError> {
-    if !(square.is_finite() && square > 0.0) {
+fn check_square(square_m: f64) -> Result<(), CameraError> {
+    if !(square_m.is_finite() && square_m > 0.0) {
         return Err(CameraError::bad(
-            "square",
-            square,
-            "the board square must be finite and positive",
+            "square_m",
+            square_m,
+            "the side of a board square, in metres, must be finite and positive",
         ));
     }
     Ok(())
 }
 
 /// Stereo calibration from corners already detected: `left[i]`, `right[i]` are the board's
-/// corners (row-major, see [`BoardSize::object_points`]) in pair `i`.
+/// corners (row-major, see [`BoardSize::object_points`]) in pair `i`; `square_m` in metres.
 pub fn calibrate_stereo_points(
     board: BoardSize,
-    square: f64,
+    square_m: f64,
     left: &[Vec<Vector2<f64>>],
     right: &[Vec<Vector2<f64>>],
     width: u32,
     height: u32,
     options: &StereoOptions,
 ) -> Result<StereoCalibration, CameraError> {
-    check_square(square)?;
+    check_square(square_m)?;
+    let square = square_m;
     options.calibration.validate()?;
     if left.len() != right.len() {
         return Err(CameraError::bad(
@@ -322,8 +319,7 @@ pub fn calibrate_stereo_points(
         )?;
         return Ok(StereoCalibration {
             board,
-            square,
-            unit: None,
+            square_m,
             left: cl.camera.clone(),
             right: cr.camera.clone(),
             rotation: mat_rows(&g_rl.rotation),

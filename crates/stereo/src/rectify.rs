@@ -1,20 +1,25 @@
 //! Bouguet stereo rectification (the algorithm of OpenCV's `stereoRectify`): rectifying
 //! rotations R1, R2 that split the rotation between the cameras and align the baseline with
 //! the image rows (or columns), new projection matrices P1, P2, the disparity-to-depth matrix
-//! Q, valid regions, remap tables and bilinear remapping.
+//! Q, valid regions, remap tables and bilinear remapping of [`imaging`] images, and the
+//! rectified pinhole pair the matcher's 3D points need ([`Rectification::camera`]).
+//!
+//! Conventions: the cameras are [`CameraModel`]s related by `p_right = R p_left + T` (OpenCV's
+//! R and T, so `g_rl`); T in metres gives the baseline and the points in metres. Pixels have
+//! the origin at the centre of the top-left pixel.
+//!
+//! Checked against OpenCV 5.1 on its sample stereo set (see the `calibration` crate's camera
+//! docs): the rectifying rotations agree to 1e-15, the rectified principal point to 0.1 px
+//! and the remap tables exactly for the same R and P.
 
-use std::path::{Path, PathBuf};
-
-use geometry::{so3_exp, so3_log};
-use image::{GrayImage, RgbImage};
+use geometry::{so3_exp, so3_log, CameraModel};
+use imaging::{Image, RgbImage};
 use nalgebra::{Matrix3, Matrix3x4, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::io::write_atomic;
-use super::model::CameraModel;
-use super::stereo::{mat_rows, StereoCalibration};
-use super::CameraError;
+use crate::error::{invalid, Result, StereoError};
+use crate::reconstruct::RectifiedStereo;
 
 /// Options of the rectification.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -80,11 +85,41 @@ impl StereoRectification {
     pub fn focal_px(&self) -> f64 {
         self.p1[0][0]
     }
-    /// Baseline in square units, positive (from P2's fourth column).
+    /// Baseline, positive (from P2's fourth column), in the unit of the T rectified (metres
+    /// for a calibration in metres).
     pub fn baseline(&self) -> f64 {
         let k = if self.horizontal { 0 } else { 1 };
         (self.p2[k][3] / self.p2[k][k]).abs()
     }
+
+    /// The rectified pinhole pair for triangulation: focal length and principal point from P1,
+    /// baseline from P2 (in T's unit, metres when T is), `doffs` the principal points' offset.
+    /// Only side-by-side pairs (epipolar lines are rows) are matched.
+    pub fn camera(&self) -> Result<RectifiedStereo> {
+        if !self.horizontal {
+            return Err(invalid(
+                "rectification.horizontal",
+                "the cameras are stacked vertically; only side-by-side pairs are matched",
+            ));
+        }
+        let (p1, p2) = (&self.p1, &self.p2);
+        Ok(RectifiedStereo {
+            fx_px: p1[0][0],
+            fy_px: p1[1][1],
+            cx_px: p1[0][2],
+            cy_px: p1[1][2],
+            baseline_m: self.baseline(),
+            doffs_px: p2[0][2] - p1[0][2],
+        })
+    }
+}
+
+fn mat_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [
+        [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+        [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+        [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+    ]
 }
 
 fn p_rows(p: &Matrix3x4<f64>) -> [[f64; 4]; 3] {
@@ -206,28 +241,27 @@ pub fn stereo_rectify(
     rotation: &Matrix3<f64>,
     translation: &Vector3<f64>,
     options: &RectifyOptions,
-) -> Result<StereoRectification, CameraError> {
+) -> Result<StereoRectification> {
     left.validate("left")?;
     right.validate("right")?;
     if (left.width, left.height) != (right.width, right.height) {
-        return Err(CameraError::SizeMismatch {
-            what: "right camera".into(),
-            expected_width: left.width,
-            expected_height: left.height,
-            got_width: right.width,
-            got_height: right.height,
+        return Err(StereoError::SizeMismatch {
+            left: (left.width as usize, left.height as usize),
+            right: (right.width as usize, right.height as usize),
         });
     }
     if let Some(a) = options.alpha {
         if !(0.0..=1.0).contains(&a) {
-            return Err(CameraError::bad("alpha", a, "must lie in [0, 1]"));
+            return Err(invalid("alpha", format!("{a} must lie in [0, 1]")));
         }
     }
+    if !rotation.iter().all(|v| v.is_finite()) {
+        return Err(invalid("rotation", format!("{rotation:?} must be finite")));
+    }
     if !translation.iter().all(|v| v.is_finite()) || translation.norm() <= 0.0 {
-        return Err(CameraError::bad(
+        return Err(invalid(
             "translation",
-            format!("{translation:?}"),
-            "the cameras must have distinct centres",
+            format!("{translation:?}: the cameras must have distinct centres"),
         ));
     }
     let om = so3_log(rotation);
@@ -300,7 +334,7 @@ pub fn stereo_rectify(
             zooms(out2, cc[1]),
         ];
         if let Some(bad) = all.iter().flatten().find(|z| !(z.is_finite() && **z > 0.0)) {
-            return Err(CameraError::Numerical(format!(
+            return Err(StereoError::Numerical(format!(
                 "rectified principal point outside a valid region (zoom {bad}) for alpha {alpha}"
             )));
         }
@@ -350,11 +384,12 @@ pub struct RemapTable {
 
 impl RemapTable {
     /// The table of a camera rectified by rotation `r` and projection `p`.
-    pub fn new(camera: &CameraModel, r: &Matrix3<f64>, p: &Matrix3x4<f64>) -> Result<Self, CameraError> {
+    pub fn new(camera: &CameraModel, r: &Matrix3<f64>, p: &Matrix3x4<f64>) -> Result<Self> {
+        camera.validate("camera")?;
         let pr = p.fixed_view::<3, 3>(0, 0) * r;
         let inv = pr
             .try_inverse()
-            .ok_or_else(|| CameraError::Numerical("rectification P*R is singular".into()))?;
+            .ok_or_else(|| StereoError::Numerical("rectification P*R is singular".into()))?;
         let (w, h) = (camera.width, camera.height);
         // Rays beyond the fold would image back inside the picture (a mirrored swirl).
         let r_max_sq = camera.max_ray_radius().powi(2);
@@ -391,58 +426,37 @@ impl RemapTable {
         u < self.width && v < self.height && !self.map_x[(v * self.width + u) as usize].is_nan()
     }
 
-    fn check(&self, w: u32, h: u32, what: &str) -> Result<(), CameraError> {
-        if (w, h) != (self.width, self.height) {
-            return Err(CameraError::SizeMismatch {
-                what: what.to_string(),
-                expected_width: self.width,
-                expected_height: self.height,
-                got_width: w,
-                got_height: h,
-            });
+    fn check(&self, size: (usize, usize)) -> Result<()> {
+        let own = (self.width as usize, self.height as usize);
+        if size != own {
+            return Err(StereoError::SizeMismatch { left: own, right: size });
         }
         Ok(())
     }
 
-    /// Bilinear remap of an RGB image; pixels without a source are black.
-    pub fn remap_rgb(&self, src: &RgbImage) -> Result<RgbImage, CameraError> {
-        self.check(src.width(), src.height(), "image to rectify")?;
-        RgbImage::from_raw(self.width, self.height, self.remap_raw::<3>(src.as_raw()))
-            .ok_or_else(|| CameraError::Numerical("remap buffer size".into()))
-    }
-
-    /// Bilinear remap of a grey image; pixels without a source are black.
-    pub fn remap_gray(&self, src: &GrayImage) -> Result<GrayImage, CameraError> {
-        self.check(src.width(), src.height(), "image to rectify")?;
-        GrayImage::from_raw(self.width, self.height, self.remap_raw::<1>(src.as_raw()))
-            .ok_or_else(|| CameraError::Numerical("remap buffer size".into()))
-    }
-
-    fn remap_raw<const C: usize>(&self, src: &[u8]) -> Vec<u8> {
-        let (w, h) = (self.width as usize, self.height as usize);
-        let mut out = vec![0u8; w * h * C];
+    /// Bilinear remap ([`imaging::ImageView::bilinear_clamped`]) of an 8-bit image of the
+    /// table's size, grey or RGB; pixels without a source are black.
+    pub fn remap<const C: usize>(&self, src: &Image<u8, C>) -> Result<Image<u8, C>> {
+        self.check(src.size())?;
+        let w = self.width as usize;
+        let view = src.view();
+        let mut out = vec![0u8; w * self.height as usize * C];
         out.par_chunks_mut(w * C).enumerate().for_each(|(v, row)| {
             for u in 0..w {
                 let (sx, sy) = (self.map_x[v * w + u], self.map_y[v * w + u]);
-                if sx.is_nan() {
-                    continue;
-                }
-                let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
-                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-                let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
-                for c in 0..C {
-                    let at = |x: usize, y: usize| src[(y * w + x) * C + c] as f32;
-                    let val = (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x1, y0))
-                        + fy * ((1.0 - fx) * at(x0, y1) + fx * at(x1, y1));
-                    row[u * C + c] = (val + 0.5).clamp(0.0, 255.0) as u8;
+                // NaN (no source) is not finite: those pixels stay black.
+                if let Some(val) = view.bilinear_clamped(sx as f64, sy as f64) {
+                    for (o, x) in row[u * C..(u + 1) * C].iter_mut().zip(val) {
+                        *o = x.round().clamp(0.0, 255.0) as u8;
+                    }
                 }
             }
         });
-        out
+        Ok(Image::new(w, self.height as usize, out)?)
     }
 }
 
-/// Remap tables of both cameras of a calibration, ready to rectify image pairs.
+/// A rectification and the remap tables of both cameras, ready to rectify image pairs.
 #[derive(Clone, Debug)]
 pub struct Rectification {
     pub params: StereoRectification,
@@ -451,65 +465,48 @@ pub struct Rectification {
 }
 
 impl Rectification {
-    pub fn new(calib: &StereoCalibration) -> Result<Self, CameraError> {
-        let p = &calib.rectification;
+    /// Rectifies cameras related by `p_right = rotation * p_left + translation` (T in metres
+    /// for a baseline in metres) and builds both remap tables.
+    pub fn new(
+        left: &CameraModel,
+        right: &CameraModel,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        options: &RectifyOptions,
+    ) -> Result<Self> {
+        let params = stereo_rectify(left, right, rotation, translation, options)?;
+        Self::from_params(left, right, params)
+    }
+
+    /// The remap tables of a rectification already computed (e.g. stored with a calibration).
+    pub fn from_params(left: &CameraModel, right: &CameraModel, params: StereoRectification) -> Result<Self> {
+        for (cam, what) in [(left, "left"), (right, "right")] {
+            if (cam.width, cam.height) != (params.width, params.height) {
+                return Err(invalid(
+                    "rectification.size",
+                    format!(
+                        "{}x{} but the {what} camera is {}x{}",
+                        params.width, params.height, cam.width, cam.height
+                    ),
+                ));
+            }
+        }
         Ok(Rectification {
-            left: RemapTable::new(&calib.left, &p.r1(), &p.p1())?,
-            right: RemapTable::new(&calib.right, &p.r2(), &p.p2())?,
-            params: p.clone(),
+            left: RemapTable::new(left, &params.r1(), &params.p1())?,
+            right: RemapTable::new(right, &params.r2(), &params.p2())?,
+            params,
         })
     }
-}
 
-impl Rectification {
-    /// Reads a left and a right image, rectifies them and writes `left_rect.png` and
-    /// `right_rect.png` into `out_dir` (created if needed; temp file then rename). Returns the
-    /// written paths.
-    pub fn rectify_files(&self, left: &Path, right: &Path, out_dir: &Path) -> Result<(PathBuf, PathBuf), CameraError> {
-        let read = |p: &Path| -> Result<RgbImage, CameraError> {
-            let img = image::ImageReader::open(p)
-                .map_err(|e| CameraError::io(p, e))?
-                .with_guessed_format()
-                .map_err(|e| CameraError::io(p, e))?
-                .decode()
-                .map_err(|e| CameraError::Image {
-                    path: p.to_path_buf(),
-                    message: e.to_string(),
-                })?;
-            Ok(img.to_rgb8())
-        };
-        let (l, r) = (read(left)?, read(right)?);
-        self.left.check(l.width(), l.height(), &left.display().to_string())?;
-        self.right.check(r.width(), r.height(), &right.display().to_string())?;
-        let (ol, or) = rectify_pair(self, &l, &r)?;
-        std::fs::create_dir_all(out_dir).map_err(|e| CameraError::io(out_dir, e))?;
-        let mut written = Vec::new();
-        for (img, name) in [(ol, "left_rect.png"), (or, "right_rect.png")] {
-            let path = out_dir.join(name);
-            let mut bytes = Vec::new();
-            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-                .map_err(|e| CameraError::Image {
-                    path: path.clone(),
-                    message: e.to_string(),
-                })?;
-            write_atomic(&path, &bytes)?;
-            written.push(path);
-        }
-        let right_path = written.pop().unwrap_or_default();
-        let left_path = written.pop().unwrap_or_default();
-        Ok((left_path, right_path))
+    /// The rectified pinhole pair (see [`StereoRectification::camera`]).
+    pub fn camera(&self) -> Result<RectifiedStereo> {
+        self.params.camera()
     }
 }
 
 /// Rectifies a pair of RGB images (each must have the calibration's size).
-pub fn rectify_pair(
-    rect: &Rectification,
-    left: &RgbImage,
-    right: &RgbImage,
-) -> Result<(RgbImage, RgbImage), CameraError> {
-    rect.left.check(left.width(), left.height(), "left image")?;
-    rect.right.check(right.width(), right.height(), "right image")?;
-    Ok((rect.left.remap_rgb(left)?, rect.right.remap_rgb(right)?))
+pub fn rectify_pair(rect: &Rectification, left: &RgbImage, right: &RgbImage) -> Result<(RgbImage, RgbImage)> {
+    Ok((rect.left.remap(left)?, rect.right.remap(right)?))
 }
 
 #[cfg(test)]
@@ -571,14 +568,14 @@ mod tests {
         let o = RectifyOptions::default();
         assert!(matches!(
             stereo_rectify(&cam, &other, &r, &t, &o),
-            Err(CameraError::SizeMismatch { .. })
+            Err(StereoError::SizeMismatch { .. })
         ));
         assert!(stereo_rectify(&cam, &cam, &r, &Vector3::zeros(), &o).is_err());
         let mut bad = cam.clone();
         bad.fx = f64::NAN;
         assert!(matches!(
             stereo_rectify(&bad, &cam, &r, &t, &o),
-            Err(CameraError::BadParameter { .. })
+            Err(StereoError::Camera(geometry::GeometryError::Camera { .. }))
         ));
     }
 }

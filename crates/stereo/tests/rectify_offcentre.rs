@@ -4,10 +4,9 @@
 //! there), keep rows aligned, and leave valid regions that cover most of the image and show no
 //! mirrored swirl.
 
-use calibration::camera::rectify::{rectify_points, stereo_rectify};
-use calibration::camera::{CameraModel, RectifyOptions, RemapTable, StereoRectification};
-use geometry::so3_exp;
+use geometry::{so3_exp, CameraModel};
 use nalgebra::{Matrix3, Vector2, Vector3};
+use stereo::rectify::{rectify_points, stereo_rectify, RectifyOptions, RemapTable, StereoRectification};
 
 /// OpenCV's rectified cx for this calibration (as measured for the issue, alpha = -1,
 /// `CALIB_ZERO_DISPARITY`). It was measured with the real R and T, of which the issue gives
@@ -225,4 +224,86 @@ fn free_scaling_works_on_a_folding_distortion() {
             "{name}: {lo}..{hi} against 0..{right_end}"
         );
     }
+}
+
+/// Identical centred pinhole cameras side by side with no rotation need no rectification: the
+/// remap is the identity, the image comes back unchanged and the rectified pair is the rig.
+#[test]
+fn identity_rig_gives_an_identity_remap() {
+    use stereo::Rectification;
+    let cam = CameraModel::pinhole(640, 480, 500.0, 500.0, 319.5, 239.5);
+    let rect = Rectification::new(
+        &cam,
+        &cam,
+        &Matrix3::identity(),
+        &Vector3::new(-0.004, 0.0, 0.0),
+        &RectifyOptions::default(),
+    )
+    .unwrap();
+    let mut worst: f64 = 0.0;
+    for table in [&rect.left, &rect.right] {
+        for v in 0..480usize {
+            for u in 0..640usize {
+                let k = v * 640 + u;
+                worst = worst
+                    .max((table.map_x[k] as f64 - u as f64).abs())
+                    .max((table.map_y[k] as f64 - v as f64).abs());
+            }
+        }
+    }
+    assert!(worst < 1e-9, "{worst}");
+    let img = imaging::RgbImage::from_fn(640, 480, |x, y| {
+        [(x % 256) as u8, (y % 256) as u8, ((x * y) % 251) as u8]
+    });
+    let (l, r) = stereo::rectify_pair(&rect, &img, &img).unwrap();
+    assert!(l == img && r == img);
+    let camera = rect.camera().unwrap();
+    assert_eq!(
+        (camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.doffs_px),
+        (500.0, 500.0, 319.5, 239.5, 0.0)
+    );
+    assert!((camera.baseline_m - 0.004).abs() < 1e-15);
+}
+
+/// The remap samples through imaging's `bilinear_clamped` (f64) where it had its own f32
+/// sampler: on the issue's calibration the two agree to one grey level, differing only where
+/// the value lies within f32 rounding of a half.
+#[test]
+fn remap_matches_the_former_f32_sampler() {
+    let rect = rectify();
+    let (left, _) = tables(&rect);
+    let (w, h) = (1920usize, 1080usize);
+    let mut state = 7u32;
+    let src = imaging::GrayImage::from_fn(w, h, |_, _| {
+        state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+        [(state >> 24) as u8]
+    });
+    let new = left.remap(&src).unwrap();
+    let (mut differ, mut worst) = (0usize, 0i32);
+    for v in 0..h {
+        for u in 0..w {
+            let (sx, sy) = (left.map_x[v * w + u], left.map_y[v * w + u]);
+            let old = if sx.is_nan() {
+                0
+            } else {
+                let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
+                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+                let at = |x: usize, y: usize| src.get(x, y) as f32;
+                let val = (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x1, y0))
+                    + fy * ((1.0 - fx) * at(x0, y1) + fx * at(x1, y1));
+                (val + 0.5).clamp(0.0, 255.0) as u8
+            };
+            let d = (new.get(u, v) as i32 - old as i32).abs();
+            if d > 0 {
+                differ += 1;
+            }
+            worst = worst.max(d);
+        }
+    }
+    eprintln!(
+        "remap against the f32 sampler: {differ} of {} pixels differ, by at most {worst}",
+        w * h
+    );
+    assert!(worst <= 1 && differ < w * h / 1000, "{differ} differ, worst {worst}");
 }
