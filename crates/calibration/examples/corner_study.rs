@@ -160,7 +160,7 @@ fn main() {
     let mut back = Vec::new();
     for (side, c, o) in [("left", &cl, &ol), ("right", &cr, &or)] {
         for (v, id) in IDS.iter().enumerate() {
-            let img = imaging::read_gray(&dir().join(format!("{side}{id:02}.jpg"))).unwrap();
+            let img = imaging::read_gray(dir().join(format!("{side}{id:02}.jpg"))).unwrap();
             for (a, b) in c[v].iter().zip(&o[v]) {
                 if (a - b).norm() > 1.0 {
                     let mut q = [*a];

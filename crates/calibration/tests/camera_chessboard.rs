@@ -189,7 +189,7 @@ fn rejects_bad_images_and_board_sizes() {
         other => panic!("expected board not found, got {other:?}"),
     }
     // A 7x6 board is not in the 9x6 images.
-    let img = load_gray(&data_dir().join("left01.jpg")).unwrap();
+    let img = load_gray(data_dir().join("left01.jpg")).unwrap();
     assert!(find_chessboard(&img, BoardSize::new(7, 5).unwrap(), &ChessboardOptions::default(), "x").is_err());
 
     assert_eq!(BoardSize::parse("9x6").unwrap(), board());

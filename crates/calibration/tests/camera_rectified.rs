@@ -9,9 +9,12 @@ use nalgebra::{Vector2, Vector3};
 const BASELINE_M: f64 = 0.0045;
 const SQUARE_M: f64 = 0.005;
 
+/// Board corners of each view.
+type Views = Vec<Vec<Vector2<f64>>>;
+
 /// Board corners seen by both cameras of a rig (`p_r = p_l + (-baseline, 0, 0)`, no rotation)
 /// from eight board poses 9-13 cm away, tilted up to ~20 degrees.
-fn corners(left: &CameraModel, right: &CameraModel) -> (Vec<Vec<Vector2<f64>>>, Vec<Vec<Vector2<f64>>>) {
+fn corners(left: &CameraModel, right: &CameraModel) -> (Views, Views) {
     let board = BoardSize::new(9, 6).unwrap();
     let object = board.object_points(SQUARE_M);
     let g_rl = Pose::new(nalgebra::Matrix3::identity(), Vector3::new(-BASELINE_M, 0.0, 0.0));
@@ -86,11 +89,11 @@ fn identity_rig_gives_an_identity_remap() {
             let k = v * 640 + u;
             let (x, y) = (rect.left.map_x[k] as f64, rect.left.map_y[k] as f64);
             let (xr, yr) = (rect.right.map_x[k] as f64, rect.right.map_y[k] as f64);
+            assert!([x, y, xr, yr].iter().all(|c| c.is_finite()), "({u}, {v}) has no source");
             worst = worst.max((x - u as f64).abs()).max((y - v as f64).abs());
             worst = worst.max((xr - u as f64).abs()).max((yr - v as f64).abs());
         }
     }
     eprintln!("identity rig: remap off by at most {worst:.2e} px (calibrated R, T, K from exact corners)");
-    // The calibration is fitted, so R and K are exact only to the fit's precision.
-    assert!(worst < 1e-4, "{worst}");
+    assert!(worst < 1e-9, "{worst}");
 }

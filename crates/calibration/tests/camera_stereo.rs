@@ -583,7 +583,7 @@ fn bad_parameters_and_size_mismatches_are_rejected() {
     assert!(calibrate_stereo_points(board(), 1.0, &l, &r, 640, 480, &bad).is_err());
 
     // Images of different sizes.
-    let img = load_gray(&data_dir().join("left01.jpg")).unwrap();
+    let img = load_gray(data_dir().join("left01.jpg")).unwrap();
     let small = img.resize_area(320, 240).unwrap();
     let left = vec![img.clone(), img.clone(), img.clone()];
     let right = vec![img.clone(), small, img.clone()];

@@ -7,7 +7,7 @@
 //! cameras share the rectified centres but are rotated by `r_c_left` / `r_c_right`.
 
 use geometry::{so3_exp, Pose, Vector3};
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -21,7 +21,8 @@ pub struct Intrinsics {
     pub cy: f64,
 }
 
-/// OpenCV's radial-tangential model (k1, k2, p1, p2, k3).
+/// OpenCV's radial-tangential model (k1, k2, p1, p2, k3): the coefficients by name; the
+/// formulas are the project's one model, [`geometry::camera`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Distortion {
     pub k1: f64,
@@ -32,25 +33,22 @@ pub struct Distortion {
 }
 
 impl Distortion {
-    /// Distorts normalised coordinates.
-    pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
-        let r2 = x * x + y * y;
-        let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
-        (
-            x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x),
-            y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y,
-        )
+    /// `[k1, k2, p1, p2, k3]`, the order of [`geometry::CameraModel::distortion`].
+    pub fn coefficients(&self) -> [f64; 5] {
+        [self.k1, self.k2, self.p1, self.p2, self.k3]
     }
 
-    /// Undistorts by fixed-point iteration (converges for the mild distortion of endoscopes).
+    /// Distorts normalised coordinates.
+    pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
+        let d = geometry::camera::distort(&self.coefficients(), Vector2::new(x, y));
+        (d.x, d.y)
+    }
+
+    /// Undistorts normalised coordinates (exact where the distortion is one to one; see
+    /// [`geometry::camera::undistort`]).
     pub fn remove(&self, xd: f64, yd: f64) -> (f64, f64) {
-        let (mut x, mut y) = (xd, yd);
-        for _ in 0..20 {
-            let (dx, dy) = self.apply(x, y);
-            x -= dx - xd;
-            y -= dy - yd;
-        }
-        (x, y)
+        let (u, _) = geometry::camera::undistort(&self.coefficients(), Vector2::new(xd, yd));
+        (u.x, u.y)
     }
 }
 
@@ -183,13 +181,16 @@ impl StereoRig {
     /// For every raw pixel of a camera, where it samples the rectified image (pixels).
     pub fn raw_to_rectified_map(&self, camera: &RawCamera) -> Vec<(f32, f32)> {
         let k = &camera.intrinsics;
+        let d = camera.distortion.coefficients();
+        // The fold radius once per camera, not per pixel.
+        let r_max = geometry::camera::max_ray_radius(&d);
         let mut map = Vec::with_capacity(self.width * self.height);
         for v in 0..self.height {
             for u in 0..self.width {
                 let xd = (u as f64 - k.cx) / k.fx;
                 let yd = (v as f64 - k.cy) / k.fy;
-                let (x, y) = camera.distortion.remove(xd, yd);
-                let ray = camera.r_rect_raw * Vector3::new(x, y, 1.0);
+                let (x, _) = geometry::camera::undistort_within(&d, Vector2::new(xd, yd), r_max);
+                let ray = camera.r_rect_raw * Vector3::new(x.x, x.y, 1.0);
                 let (ur, vr) = self.project_rectified(&ray);
                 map.push((ur as f32, vr as f32));
             }

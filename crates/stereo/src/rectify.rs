@@ -371,6 +371,10 @@ pub fn stereo_rectify(
     })
 }
 
+/// How far (px) outside the source image a remap position may fall and still count as on its
+/// edge.
+const EDGE_PX: f64 = 1e-6;
+
 /// Per-pixel source coordinates of a rectified image (OpenCV's `initUndistortRectifyMap`,
 /// float maps). `NaN` marks pixels whose source lies outside the image or whose ray lies beyond
 /// the distortion's range ([`CameraModel::max_ray_radius`]).
@@ -408,9 +412,12 @@ impl RemapTable {
                     } else {
                         (f64::NAN, f64::NAN)
                     };
-                    let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64;
-                    mx[u] = if inside { sx as f32 } else { f32::NAN };
-                    my[u] = if inside { sy as f32 } else { f32::NAN };
+                    // Rounding must not drop the border of an image that needs no change (an
+                    // identity map lands on w - 1 + 1e-13): a hair outside counts as on the edge.
+                    let (xm, ym) = ((w - 1) as f64, (h - 1) as f64);
+                    let inside = sx >= -EDGE_PX && sy >= -EDGE_PX && sx <= xm + EDGE_PX && sy <= ym + EDGE_PX;
+                    mx[u] = if inside { sx.clamp(0.0, xm) as f32 } else { f32::NAN };
+                    my[u] = if inside { sy.clamp(0.0, ym) as f32 } else { f32::NAN };
                 }
             });
         Ok(RemapTable {

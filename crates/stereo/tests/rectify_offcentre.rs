@@ -245,9 +245,9 @@ fn identity_rig_gives_an_identity_remap() {
         for v in 0..480usize {
             for u in 0..640usize {
                 let k = v * 640 + u;
-                worst = worst
-                    .max((table.map_x[k] as f64 - u as f64).abs())
-                    .max((table.map_y[k] as f64 - v as f64).abs());
+                let (x, y) = (table.map_x[k] as f64, table.map_y[k] as f64);
+                assert!(x.is_finite() && y.is_finite(), "({u}, {v}) has no source");
+                worst = worst.max((x - u as f64).abs()).max((y - v as f64).abs());
             }
         }
     }
