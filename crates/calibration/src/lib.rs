@@ -2,7 +2,9 @@
 //! - [`arm`]: the dVRK arms from fiducial-marker observations, fitting the seed paper's PoE
 //!   model (twists plus a linear map of each joint reading) by nonlinear least squares, its
 //!   evaluation against the nominal model, and the helper-frame chain to the camera;
-//! - [`camera`]: chessboard detection, camera and stereo calibration, rectification;
+//! - [`camera`]: chessboard detection, camera and stereo calibration (lengths in metres), and
+//!   from a stereo calibration to the rectified geometry ([`camera::StereoCalibration::rectified`];
+//!   the rectification itself is `stereo::rectify`, the camera model `geometry::CameraModel`);
 //! - [`aruco`]: ArUco marker detection, marker pose and pose averaging over frames.
 //!
 //! ```

@@ -11,6 +11,26 @@
 //! Checked against OpenCV 5.1 on its sample stereo set (see the `calibration` crate's camera
 //! docs): the rectifying rotations agree to 1e-15, the rectified principal point to 0.1 px
 //! and the remap tables exactly for the same R and P.
+//!
+//! ```
+//! use geometry::CameraModel;
+//! use nalgebra::{Matrix3, Vector3};
+//! use stereo::{rectify_pair, RectifyOptions, Rectification, RgbImage};
+//!
+//! // Two distorted cameras 4.5 mm apart (T in metres), the right one turned by 0.3 degrees.
+//! let mut left = CameraModel::pinhole(320, 240, 250.0, 251.0, 161.0, 118.0);
+//! left.distortion = [-0.15, 0.04, 0.0005, -0.0003, 0.0];
+//! let right = CameraModel { cx: 157.0, ..left.clone() };
+//! let r = geometry::so3_exp(&Vector3::new(0.0, 0.3f64.to_radians(), 0.0));
+//! let rect = Rectification::new(&left, &right, &r, &Vector3::new(-0.0045, 0.0, 0.0), &RectifyOptions::default())?;
+//! // The rectified pinhole pair that `reconstruct` takes, baseline in metres.
+//! let camera = rect.camera()?;
+//! assert!((camera.baseline_m - 0.0045).abs() < 1e-12);
+//! let img = RgbImage::filled(320, 240, 128);
+//! let (l, _r) = rectify_pair(&rect, &img, &img)?;
+//! assert_eq!(l.get(160, 120), [128, 128, 128]);
+//! # Ok::<(), stereo::StereoError>(())
+//! ```
 
 use geometry::{so3_exp, so3_log, CameraModel};
 use imaging::{Image, RgbImage};
