@@ -1,7 +1,7 @@
 //! Camera and stereo calibration: chessboard detection with subpixel corners in
 //! [`imaging::GrayImage`]s, Zhang's single-camera calibration with radial-tangential distortion
 //! (the camera model is [`geometry::CameraModel`]), stereo extrinsics with the Bouguet
-//! rectification of [`stereo::rectify`], and calibration files (JSON, ROS camera_info YAML,
+//! rectification of [`::stereo::rectify`], and calibration files (JSON, ROS camera_info YAML,
 //! OpenCV FileStorage YAML). [`StereoCalibration::rectified`] gives the remap tables and the
 //! rectified pinhole pair in metres that the matcher's 3D points need.
 //!

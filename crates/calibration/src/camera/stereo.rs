@@ -79,7 +79,7 @@ impl StereoCalibration {
     }
 
     /// The rectified geometry of the pair: the remap tables of the stored rectification and
-    /// the rectified pinhole pair in metres that [`stereo::reconstruct`] takes. Fails for
+    /// the rectified pinhole pair in metres that [`::stereo::reconstruct()`] takes. Fails for
     /// cameras stacked vertically (the matcher works along rows).
     pub fn rectified(&self) -> Result<(Rectification, RectifiedStereo), CameraError> {
         let rect = Rectification::from_params(&self.left, &self.right, self.rectification.clone())?;
