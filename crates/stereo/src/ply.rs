@@ -2,8 +2,8 @@
 //! header names), written to a temp file then renamed.
 
 use crate::error::{Result, StereoError};
-use crate::reconstruct::PointImage;
 use imaging::RgbImage;
+use crate::reconstruct::PointImage;
 use std::fmt::Write as _;
 use std::path::Path;
 

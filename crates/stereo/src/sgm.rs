@@ -28,8 +28,8 @@ use crate::bilateral::{bilateral_filter, BilateralParams};
 use crate::census::{census_transform_into, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
-use crate::simd::dispatch;
 use imaging::GrayImage;
+use crate::simd::dispatch;
 use rayon::prelude::*;
 use std::time::{Duration, Instant};
 

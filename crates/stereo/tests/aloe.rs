@@ -19,7 +19,9 @@
 //! prints these splits for any setting.
 
 use std::path::PathBuf;
-use stereo::{evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams};
+use stereo::{
+    evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams,
+};
 
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -86,16 +86,10 @@ fn malformed_pfm_is_rejected_with_reason() {
         let p = dir.join(name);
         std::fs::write(&p, bytes).unwrap();
         let err = read_pfm(&p).unwrap_err();
-        assert!(
-            matches!(err, StereoError::Image(imaging::ImageError::Pfm { .. })),
-            "{name}: {err:?}"
-        );
+        assert!(matches!(err, StereoError::Image(imaging::ImageError::Pfm { .. })), "{name}: {err:?}");
         assert!(err.to_string().contains(name), "{err}");
     }
-    assert!(matches!(
-        read_pfm(dir.join("absent.pfm")),
-        Err(StereoError::Image(imaging::ImageError::Io { .. }))
-    ));
+    assert!(matches!(read_pfm(dir.join("absent.pfm")), Err(StereoError::Image(imaging::ImageError::Io { .. }))));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
