@@ -16,4 +16,5 @@ pub mod progress;
 pub mod sim_dataset;
 pub mod sim_render;
 pub mod stereo_demo;
+pub mod stereo_files;
 pub mod vision;

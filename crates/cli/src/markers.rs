@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use calibration::aruco::{detect_records, load_gray_image, DetectorParams, Dictionary, MarkerCamera};
+use calibration::aruco::{detect_records, DetectorParams, Dictionary, MarkerCamera};
 use clap::Subcommand;
 
 #[derive(Subcommand, Debug)]
@@ -39,7 +39,7 @@ pub fn run(cmd: MarkersCommand) -> Result<()> {
             json,
         } => {
             let dictionary = Dictionary::builtin(&dict)?;
-            let gray = load_gray_image(&image)?;
+            let gray = imaging::read_gray(&image)?;
             let camera = match camera {
                 Some(path) => Some(MarkerCamera::from_opencv_yaml_file(&path)?),
                 None => None,

@@ -1,12 +1,12 @@
 //! `dissect stereo calibrate|rectify|match|cloud`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use calibration::camera::{rectify_pair, BoardSize, Rectification, StereoCalibration, StereoOptions, Views};
+use calibration::camera::{BoardSize, StereoOptions, Views};
 use clap::Subcommand;
-use stereo::{PathMode, RectifiedStereo, SgmMatcher, SgmParams};
+use stereo::{PathMode, SgmMatcher, SgmParams};
 
 #[derive(Subcommand, Debug)]
 pub enum StereoCommand {
@@ -23,19 +23,15 @@ pub enum StereoCommand {
         /// Inner corners, columns x rows (e.g. 9x6).
         #[arg(long)]
         board: String,
-        /// Square side, in the unit the baseline should come out in.
+        /// Square side in metres (e.g. 0.0025); the calibration's lengths are in metres.
         #[arg(long)]
         square: f64,
-        /// Name of the unit of --square (e.g. mm, m), recorded in the calibration so that
-        /// point clouds can say what their coordinates are in.
-        #[arg(long)]
-        unit: Option<String>,
         #[arg(long)]
         out: PathBuf,
         /// Also write ROS camera_info YAML for left and right into this folder.
         #[arg(long)]
         camera_info: Option<PathBuf>,
-        /// Print {"rms_left","rms_right","rms_stereo","baseline","pairs_used"}.
+        /// Print {"rms_left","rms_right","rms_stereo","baseline_m","pairs_used"}.
         #[arg(long)]
         json: bool,
     },
@@ -52,20 +48,10 @@ pub enum StereoCommand {
     },
     /// Rectify, match and triangulate a raw pair into a coloured PLY point cloud.
     ///
-    /// Points are in the left rectified camera frame C, in the calibration's length unit (its
-    /// --unit, or that of its --square when it has none) times --scale; the PLY header names
-    /// the unit.
+    /// Points are in metres in the left rectified camera frame C; the PLY header says so.
     Cloud {
         #[arg(long)]
         calib: PathBuf,
-        /// Multiply the coordinates by this factor (e.g. 0.001 for a calibration in mm and a
-        /// cloud in metres); needs --unit.
-        #[arg(long, default_value_t = 1.0)]
-        scale: f64,
-        /// Name of the unit the scaled coordinates are in (e.g. m); with --scale 1 it overrides
-        /// the calibration's unit name.
-        #[arg(long)]
-        unit: Option<String>,
         #[arg(long)]
         left: PathBuf,
         #[arg(long)]
@@ -119,17 +105,10 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             right,
             board,
             square,
-            unit,
             out,
             camera_info,
             json,
         } => {
-            if !(square.is_finite() && square > 0.0) {
-                bail!("--square: {square} must be a positive number");
-            }
-            if let Some(u) = &unit {
-                check_unit(u)?;
-            }
             let board = BoardSize::parse(&board).with_context(|| format!("--board '{board}'"))?;
             let (lefts, rights) = (
                 crate::parse::glob(&left, "--left")?,
@@ -148,8 +127,8 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 board,
                 square,
                 &StereoOptions::default(),
-            )?;
-            let calib = StereoCalibration { unit, ..calib };
+            )
+            .context("--square")?;
             calib.save_json(&out)?;
             if let Some(dir) = camera_info {
                 calib.write_camera_info(&dir)?;
@@ -169,57 +148,27 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             right,
             out,
         } => {
-            let rect = Rectification::new(&StereoCalibration::load_json(&calib)?)?;
-            let (l, r) = rect.rectify_files(&left, &right, &out)?;
+            let (l, r) = app::stereo_files::rectify_files(&calib, &left, &right, &out)?;
             eprintln!("written {} and {}", l.display(), r.display());
             Ok(())
         }
         StereoCommand::Cloud {
             calib,
-            scale,
-            unit,
             left,
             right,
             num_disp,
             min_disp,
             out,
         } => {
-            if !(scale.is_finite() && scale > 0.0) {
-                bail!("--scale: {scale} must be a positive number");
-            }
-            if let Some(u) = &unit {
-                check_unit(u)?;
-            }
-            let calib = StereoCalibration::load_json(&calib)?;
-            let length_unit = match unit {
-                Some(u) => u,
-                None if scale == 1.0 => calib.length_unit(),
-                None => bail!("--scale {scale} needs --unit to name the unit the scaled points are in"),
-            };
-            let rect = Rectification::new(&calib)?;
-            let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
-            let (gl, gr) = (to_gray(&l)?, to_gray(&r)?);
             let params = SgmParams {
                 min_disp,
                 num_disp,
                 ..SgmParams::default()
             };
-            let disparity = SgmMatcher::new(params)?.compute(&gl, &gr)?;
-            let mut camera = rectified_camera(&rect)?;
-            // Points scale with the baseline.
-            camera.baseline_m *= scale;
-            let points = stereo::reconstruct(&disparity, &camera)?;
-            let colours = imaging::RgbImage::new(l.width() as usize, l.height() as usize, l.into_raw())?;
-            stereo::write_ply(
-                &out,
-                &points,
-                Some(&colours),
-                stereo::PlyFormat::BinaryLittleEndian,
-                &length_unit,
-            )?;
+            let cloud = app::stereo_files::write_cloud(&calib, &left, &right, params, &out)?;
             eprintln!(
-                "{:.1}% of pixels triangulated; point cloud ({length_unit}) written to {}",
-                100.0 * disparity.density(),
+                "{:.1}% of pixels triangulated; point cloud (metres) written to {}",
+                100.0 * cloud.density,
                 out.display()
             );
             Ok(())
@@ -241,14 +190,7 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
                 4 => PathMode::Four,
                 other => bail!("--paths: {other} is not 8 or 4"),
             };
-            let (l, r) = match calib {
-                None => imaging::read_gray_pair(&left, &right)?,
-                Some(path) => {
-                    let rect = Rectification::new(&StereoCalibration::load_json(&path)?)?;
-                    let (l, r) = rectify_pair(&rect, &read_rgb(&left)?, &read_rgb(&right)?)?;
-                    (to_gray(&l)?, to_gray(&r)?)
-                }
-            };
+            let (l, r) = app::stereo_files::grey_pair(&left, &right, calib.as_deref())?;
             let params = SgmParams {
                 min_disp,
                 num_disp,
@@ -279,42 +221,4 @@ pub fn run(cmd: StereoCommand) -> Result<()> {
             Ok(())
         }
     }
-}
-
-/// An image file for the calibration crate's rectification (which takes `image` crate buffers).
-fn read_rgb(path: &Path) -> Result<image::RgbImage> {
-    let img = imaging::read_rgb(path)?;
-    let (w, h) = (img.width() as u32, img.height() as u32);
-    image::RgbImage::from_raw(w, h, img.into_data()).context("one RGB pixel per pixel")
-}
-
-/// A unit name must be one non-empty line (it goes into file headers).
-fn check_unit(unit: &str) -> Result<()> {
-    if unit.trim().is_empty() || unit.contains(['\n', '\r']) {
-        bail!("--unit: {unit:?} must be a non-empty single line");
-    }
-    Ok(())
-}
-
-/// imaging's BT.601 luma, the same conversion everywhere SGM is fed.
-fn to_gray(img: &image::RgbImage) -> Result<imaging::GrayImage> {
-    Ok(imaging::RgbView::new(img.width() as usize, img.height() as usize, img.as_raw())?.to_gray())
-}
-
-/// The rectified pinhole pair: focal length and principal point from P1, baseline from P2 (in
-/// the calibration's length unit, the unit of its `--square`).
-fn rectified_camera(rect: &Rectification) -> Result<RectifiedStereo> {
-    let (p1, p2) = (&rect.params.p1, &rect.params.p2);
-    if !rect.params.horizontal {
-        bail!("the calibration's cameras are stacked vertically; only side-by-side pairs are matched");
-    }
-    let fx = p1[0][0];
-    Ok(RectifiedStereo {
-        fx_px: fx,
-        fy_px: p1[1][1],
-        cx_px: p1[0][2],
-        cy_px: p1[1][2],
-        baseline_m: (-p2[0][3] / fx).abs(),
-        doffs_px: p2[0][2] - p1[0][2],
-    })
 }

@@ -574,7 +574,7 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
         "--board",
         "9x6",
         "--square",
-        "1",
+        "0.03",
         "--out",
         calib.to_str().unwrap(),
         "--camera-info",
@@ -585,7 +585,9 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["pairs_used"], 13);
     assert!(v["rms_stereo"].as_f64().unwrap() < 0.456, "{v}"); // OpenCV: 0.447 (+2%)
-    assert!((v["baseline"].as_f64().unwrap() - 3.345).abs() < 0.035, "{v}");
+                                                               // The boards' true square size is not published; with squares of 30 mm the baseline is
+                                                               // 3.345 squares (OpenCV's figure) in metres.
+    assert!((v["baseline_m"].as_f64().unwrap() / 0.03 - 3.345).abs() < 0.035, "{v}");
     assert!(info.join("left.yaml").exists() && info.join("right.yaml").exists());
     let (l, r) = (data.join("left01.jpg"), data.join("right01.jpg"));
     let o = dissect(&[
@@ -633,17 +635,13 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
             .collect();
         zs.iter().sum::<f64>() / zs.len() as f64
     };
-    // Calibrated with --square 1 and no --unit: the header says what the unit is, not metres.
+    // Points are in metres, and the header says so.
     let h = header(&ply);
     assert!(h.starts_with("ply\n"));
-    assert!(
-        h.contains("comment frame C (left rectified camera), unit: unit of the board square (square = 1)\n"),
-        "{h}"
-    );
-    assert!(!h.contains("metre"), "{h}");
-    let z_squares = mean_z(&ply);
-    // A calibration that names its unit (squares of 30 mm), and a cloud scaled to metres.
-    let calib_mm = dir.join("calib_mm.json");
+    assert!(h.contains("comment frame C (left rectified camera), unit: m\n"), "{h}");
+    let z_m = mean_z(&ply);
+    assert!(z_m > 0.1 && z_m < 2.0, "mean depth {z_m} m");
+    // A square size that is not a positive length in metres is refused by name.
     let o = dissect(&[
         "stereo",
         "calibrate",
@@ -654,47 +652,11 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
         "--board",
         "9x6",
         "--square",
-        "30",
-        "--unit",
-        "mm",
+        "0",
         "--out",
-        calib_mm.to_str().unwrap(),
+        calib.to_str().unwrap(),
     ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let cloud = |extra: &[&str], out: &std::path::Path| {
-        let mut args = vec![
-            "stereo",
-            "cloud",
-            "--calib",
-            calib_mm.to_str().unwrap(),
-            "--left",
-            l.to_str().unwrap(),
-            "--right",
-            r.to_str().unwrap(),
-            "--num-disp",
-            "64",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        dissect(&args)
-    };
-    let (ply_mm, ply_m) = (dir.join("cloud_mm.ply"), dir.join("cloud_m.ply"));
-    let o = cloud(&[], &ply_mm);
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert!(header(&ply_mm).contains("unit: mm\n"), "{}", header(&ply_mm));
-    let o = cloud(&["--scale", "0.001", "--unit", "m"], &ply_m);
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert!(header(&ply_m).contains("unit: m\n"), "{}", header(&ply_m));
-    let (z_mm, z_m) = (mean_z(&ply_mm), mean_z(&ply_m));
-    assert!(
-        (z_mm / z_squares / 30.0 - 1.0).abs() < 0.01,
-        "{z_mm} mm vs {z_squares} squares"
-    );
-    assert!((z_m * 1000.0 / z_mm - 1.0).abs() < 1e-5, "{z_m} m vs {z_mm} mm");
-    // Scaling without naming the result is refused.
-    let o = cloud(&["--scale", "0.001"], &ply_m);
-    assert!(!o.status.success() && stderr(&o).contains("--unit"), "{}", stderr(&o));
+    assert!(!o.status.success() && stderr(&o).contains("square_m"), "{}", stderr(&o));
     // Unequal globs and a bad board are refused by name.
     let o = dissect(&[
         "stereo",
