@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use perception::model::sample::load_dataset;
 
-fn write_png(path: &Path, w: u32, h: u32) {
-    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 90]));
-    img.save(path).unwrap();
+fn write_png(path: &Path, w: usize, h: usize) {
+    let img = imaging::RgbImage::from_fn(w, h, |x, y| [(x % 256) as u8, (y % 256) as u8, 90]);
+    imaging::write_png(path, &img).unwrap();
 }
 
 fn dataset(name: &str, annotations: &str, categories: &str, images: &str) -> PathBuf {
