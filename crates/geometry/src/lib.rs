@@ -29,12 +29,14 @@ pub mod camera;
 mod pose;
 mod quaternion;
 mod so3;
+mod stats;
 mod twist;
 
 pub use camera::CameraModel;
 pub use pose::{mean_pose, nearest_rotation, pose_distance, Pose, PoseFile, ROTATION_WEIGHT, TRANSLATION_WEIGHT};
 pub use quaternion::{quaternion_from_rotation, rotation_angle_between};
 pub use so3::{hat, so3_exp, so3_log, tangent_basis};
+pub use stats::median;
 pub use twist::{product_of_exponentials, Adjoint, Twist};
 
 pub use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};

@@ -14,16 +14,6 @@ pub(crate) struct RobustFit<const N: usize> {
     pub rms: f64,
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_unstable_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 fn least_squares<const N: usize>(rows: &[([f64; N], f64)], keep: &[bool]) -> Option<[f64; N]> {
     let mut ata = SMatrix::<f64, N, N>::zeros();
     let mut atb = SVector::<f64, N>::zeros();
@@ -67,12 +57,12 @@ pub(crate) fn robust_fit<const N: usize>(
         return None;
     }
     let mut ys: Vec<f64> = rows.iter().map(|r| r.1).collect();
-    let med = median(&mut ys);
+    let med = geometry::median(&mut ys);
     let mut keep: Vec<bool> = rows.iter().map(|r| (r.1 - med).abs() <= start_band).collect();
     let mut coef = least_squares(rows, &keep)?;
     for _ in 0..8 {
         let mut abs_res: Vec<f64> = rows.iter().map(|(x, y)| (y - predict(&coef, x)).abs()).collect();
-        let limit = sigmas * (1.4826 * median(&mut abs_res.clone())).max(min_sigma);
+        let limit = sigmas * (1.4826 * geometry::median(&mut abs_res.clone())).max(min_sigma);
         let next: Vec<bool> = abs_res.iter_mut().map(|r| *r <= limit).collect();
         if next == keep {
             break;

@@ -160,19 +160,10 @@ pub fn sample_window(points: &PointImage, u: usize, v: usize, cfg: &WindowSampli
     if pts.is_empty() {
         return None;
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_unstable_by(f64::total_cmp);
-        let n = v.len();
-        if n % 2 == 1 {
-            v[n / 2]
-        } else {
-            0.5 * (v[n / 2 - 1] + v[n / 2])
-        }
-    };
     let mut z: Vec<f64> = pts.iter().map(|p| p[2]).collect();
-    let z_med = median(&mut z);
+    let z_med = geometry::median(&mut z);
     let mut dev: Vec<f64> = pts.iter().map(|p| (p[2] - z_med).abs()).collect();
-    let sigma = (1.4826 * median(&mut dev)).max(cfg.min_deviation_m);
+    let sigma = (1.4826 * geometry::median(&mut dev)).max(cfg.min_deviation_m);
     let limit = cfg.mad_threshold * sigma;
     let mut sum = [0f64; 3];
     let mut used = 0;

@@ -47,16 +47,6 @@ fn chordal_mean(rots: &[&Matrix3<f64>]) -> Matrix3<f64> {
     nearest_rotation(&(sum / rots.len() as f64))
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 /// Averages poses: mean position and chordal mean rotation of the samples that lie within the
 /// outlier bounds of the robust centre (component-wise median position, chordal mean rotation
 /// of the samples nearest it).
@@ -85,12 +75,12 @@ pub fn average_poses(poses: &[Pose], options: &AverageOptions) -> Result<Average
     }
     // Robust centre.
     let med = Vector3::new(
-        median(poses.iter().map(|p| p.translation.x).collect()),
-        median(poses.iter().map(|p| p.translation.y).collect()),
-        median(poses.iter().map(|p| p.translation.z).collect()),
+        geometry::median(&mut poses.iter().map(|p| p.translation.x).collect::<Vec<_>>()),
+        geometry::median(&mut poses.iter().map(|p| p.translation.y).collect::<Vec<_>>()),
+        geometry::median(&mut poses.iter().map(|p| p.translation.z).collect::<Vec<_>>()),
     );
     let dist: Vec<f64> = poses.iter().map(|p| (p.translation - med).norm()).collect();
-    let md = median(dist.clone());
+    let md = geometry::median(&mut dist.clone());
     let near: Vec<&Matrix3<f64>> = poses
         .iter()
         .zip(&dist)
@@ -100,7 +90,7 @@ pub fn average_poses(poses: &[Pose], options: &AverageOptions) -> Result<Average
     let mut r0 = chordal_mean(&near);
     // Rotation centre from the samples with the smaller angles (a chordal median step).
     let ang: Vec<f64> = poses.iter().map(|p| rotation_angle_between(&p.rotation, &r0)).collect();
-    let ma = median(ang.clone());
+    let ma = geometry::median(&mut ang.clone());
     let close: Vec<&Matrix3<f64>> = poses
         .iter()
         .zip(&ang)
@@ -109,7 +99,7 @@ pub fn average_poses(poses: &[Pose], options: &AverageOptions) -> Result<Average
         .collect();
     r0 = chordal_mean(&close);
     let ang: Vec<f64> = poses.iter().map(|p| rotation_angle_between(&p.rotation, &r0)).collect();
-    let ma = median(ang.clone());
+    let ma = geometry::median(&mut ang.clone());
     let t_cut = options.outlier_factor * md + options.min_translation_tolerance;
     let a_cut = options.outlier_factor * ma + options.min_angle_tolerance_rad;
     let inliers: Vec<usize> = (0..poses.len())

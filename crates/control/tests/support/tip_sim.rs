@@ -178,16 +178,6 @@ fn observe(rig: &Rig, tip_c: &Vector3<f64>, cfg: &SimTipConfig, rng: &mut ChaCha
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 /// Runs the experiment. Deterministic in `cfg.seed`.
 pub fn run(cfg: &SimTipConfig, params: &TipParams) -> Result<SimTipReport, Box<dyn std::error::Error>> {
     let mut world = sim::world::SimWorld::new(&sim::world::WorldOptions::new(sim::scene::SceneKind::Liver, cfg.seed))?;
@@ -271,7 +261,7 @@ pub fn run(cfg: &SimTipConfig, params: &TipParams) -> Result<SimTipReport, Box<d
         if xs[0].len() < 3 {
             continue;
         }
-        let [x, y, z] = xs.map(median);
+        let [x, y, z] = xs.map(|mut v| geometry::median(&mut v));
         points_c.push(Vector3::new(x, y, z));
         let q_read = arm.measured_js()?.position;
         points_r.push(nominal.fk(&q_read).translation);
