@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use calibration::camera::StereoCalibration;
 use imaging::{GrayImage, RgbImage};
 use stereo::{Rectification, RectifiedStereo, SgmMatcher, SgmParams};
@@ -53,12 +53,10 @@ pub struct CloudSummary {
 
 /// Rectifies and matches a raw pair and writes its coloured points (metres, frame C) as PLY.
 pub fn write_cloud(calib: &Path, left: &Path, right: &Path, params: SgmParams, out: &Path) -> Result<CloudSummary> {
+    let mut matcher = SgmMatcher::new(params)?; // checks the parameters before any file is read
     let (rect, camera) = load_rectification(calib)?;
     let (l, r) = rectified_pair(&rect, left, right)?;
-    if params.num_disp == 0 {
-        bail!("--num-disp must be positive");
-    }
-    let disparity = SgmMatcher::new(params)?.compute(&l.to_gray(), &r.to_gray())?;
+    let disparity = matcher.compute(&l.to_gray(), &r.to_gray())?;
     let points = stereo::reconstruct(&disparity, &camera)?;
     stereo::write_ply(out, &points, Some(&l), stereo::PlyFormat::BinaryLittleEndian, "m")?;
     Ok(CloudSummary {
