@@ -12,9 +12,58 @@
 
 pub mod arm_demo;
 pub mod io;
+pub mod procedure;
 pub mod progress;
+pub mod run_config;
+pub mod run_report;
 pub mod sim_dataset;
 pub mod sim_render;
 pub mod stereo_demo;
 pub mod stereo_files;
+pub mod tip_match;
 pub mod vision;
+
+/// Runs the procedure on the simulator and writes its report into `out` (also when it
+/// aborted); returns the report.
+pub fn run_sim_and_report(
+    config: &run_config::RunConfig,
+    out: &std::path::Path,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<run_report::RunReport> {
+    let mut progress: Option<indicatif::ProgressBar> = None;
+    let mut events = |event: procedure::Event| match event {
+        procedure::Event::Stage(name) => {
+            if let Some(bar) = progress.take() {
+                bar.finish_and_clear();
+            }
+            eprintln!("{name}");
+        }
+        procedure::Event::Cycle {
+            goal_index,
+            path_points,
+        } => {
+            let bar = progress.get_or_insert_with(|| {
+                let bar = indicatif::ProgressBar::with_draw_target(
+                    Some(path_points as u64),
+                    indicatif::ProgressDrawTarget::stderr(),
+                );
+                bar.set_style(
+                    indicatif::ProgressStyle::with_template("path point {pos}/{len} [{bar:30}] {elapsed}")
+                        .expect("a valid template")
+                        .progress_chars("#>."),
+                );
+                bar
+            });
+            bar.set_position(goal_index as u64);
+        }
+    };
+    let outcome = procedure::run_sim(config, out, stop, &mut events)?;
+    if let Some(bar) = progress.take() {
+        bar.finish_and_clear();
+    }
+    let report = run_report::RunReport::new(config, &outcome);
+    report.write(out)?;
+    let trace = serde_json::json!({ "path": outcome.path, "cycles": outcome.cycles });
+    imaging::write_atomic(&out.join("trace.json"), serde_json::to_string(&trace)?.as_bytes())?;
+    Ok(report)
+}

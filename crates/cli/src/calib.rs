@@ -56,6 +56,22 @@ pub enum CalibCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The stages measured side by side on the simulator: both arms' calibration, the
+    /// camera-frame chain, stereo reconstruction and perception on a frame of each scene.
+    ///
+    /// Writes report.json, report.md, the fitted models and the stereo images to --out.
+    Demo {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "dissect-stages")]
+        out: PathBuf,
+        /// Marker position noise per frame, millimetres (per axis).
+        #[arg(long, default_value_t = 0.5)]
+        noise_mm: f64,
+        /// Marker rotation noise per frame, degrees (per axis).
+        #[arg(long, default_value_t = 0.3)]
+        noise_deg: f64,
+    },
 }
 
 fn row(name: &str, e: &AxisErrors) {
@@ -67,6 +83,24 @@ fn row(name: &str, e: &AxisErrors) {
 
 pub fn run(cmd: CalibCommand) -> Result<()> {
     match cmd {
+        CalibCommand::Demo {
+            seed,
+            out,
+            noise_mm,
+            noise_deg,
+        } => {
+            parse::check_noise(noise_mm, noise_deg)?;
+            let settings = app::arm_demo::DemoSettings {
+                seed,
+                noise_mm,
+                noise_deg,
+                out: out.clone(),
+            };
+            let report = app::arm_demo::run_arm_demo(&settings)?;
+            println!("{}", report.markdown());
+            eprintln!("Report written to {}/report.md and report.json", out.display());
+            Ok(())
+        }
         CalibCommand::ArmSim {
             arm,
             tool,

@@ -31,10 +31,13 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run the main job on the built-in simulator and write a report.
+    /// Run the main job: an autonomous energy delivery along the tissue boundary on the
+    /// built-in simulator, and its report.
     ///
-    /// Today: arm calibration of a PSM and an ECM from simulated marker sweeps, and the
-    /// camera-frame chain; the closed dissection loop replaces it as it lands.
+    /// Calibrates the endoscope, registers camera to arm, plans the boundary from a frame and
+    /// servoes the hook along it with energy under the safety supervisor; writes report.json,
+    /// report.md and report.html to --out. Ctrl-C aborts safely (energy off, arm holding,
+    /// report written). Exits 1 when the procedure did not complete.
     Run(RunArgs),
     /// Kinematics: forward and inverse kinematics of dVRK arms.
     #[command(subcommand)]
@@ -63,31 +66,64 @@ enum Command {
 
 #[derive(clap::Args, Debug)]
 struct RunArgs {
+    /// Settings in TOML (every field optional; `--print-config` writes them all).
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// Scene: liver or chicken (overrides the configuration's).
+    #[arg(long)]
+    scene: Option<String>,
     /// Seed of the simulated world; the same seed reproduces the run exactly.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Folder for report.json, report.md and the fitted models.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Folder for report.json, report.md, report.html, the pictures and the calibrations.
     #[arg(long, default_value = "dissect-report")]
     out: std::path::PathBuf,
-    /// Marker position noise per frame, millimetres (per axis).
-    #[arg(long, default_value_t = 0.5)]
-    noise_mm: f64,
-    /// Marker rotation noise per frame, degrees (per axis).
-    #[arg(long, default_value_t = 0.3)]
-    noise_deg: f64,
+    /// Print report.json to standard output instead of the Markdown report.
+    #[arg(long)]
+    json: bool,
+    /// Print the whole configuration (defaults filled in) as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
-    parse::check_noise(args.noise_mm, args.noise_deg)?;
-    let settings = app::arm_demo::DemoSettings {
-        seed: args.seed,
-        noise_mm: args.noise_mm,
-        noise_deg: args.noise_deg,
-        out: args.out.clone(),
+    let mut config = match &args.config {
+        Some(path) => app::run_config::RunConfig::load(path)?,
+        None => app::run_config::RunConfig::default(),
     };
-    let report = app::arm_demo::run_arm_demo(&settings)?;
-    println!("{}", report.markdown());
-    println!("Report written to {}/report.md and report.json", args.out.display());
+    if let Some(scene) = args.scene {
+        config.scene = scene;
+    }
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    config.validate()?;
+    if args.print_config {
+        print!("{}", config.to_toml()?);
+        return Ok(());
+    }
+    // Ctrl-C only raises a flag; the loop sees it within one cycle, switches energy off,
+    // holds the arm and writes the report.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    let report = app::run_sim_and_report(&config, &args.out, &stop)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", report.markdown());
+        eprintln!(
+            "Report written to {}/report.md, report.html and report.json",
+            args.out.display()
+        );
+    }
+    if !report.completed {
+        anyhow::bail!(
+            "the procedure did not complete: {}",
+            report.abort_reason.as_deref().unwrap_or("unknown reason")
+        );
+    }
     Ok(())
 }
 

@@ -273,9 +273,9 @@ fn ik_lines_in_lines_out_with_typed_unreachable() {
 }
 
 #[test]
-fn run_writes_a_report() {
-    let dir = scratch("run");
-    let o = dissect(&["run", "--out", dir.to_str().unwrap(), "--seed", "2"]);
+fn calib_demo_writes_the_stage_report() {
+    let dir = scratch("calib-demo");
+    let o = dissect(&["calib", "demo", "--out", dir.to_str().unwrap(), "--seed", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();

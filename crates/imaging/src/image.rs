@@ -142,6 +142,25 @@ impl<T: Copy, const C: usize> Image<T, C> {
     pub fn map<U: Copy, const D: usize>(&self, f: impl FnMut([T; C]) -> [U; D]) -> Image<U, D> {
         self.view().map(f)
     }
+
+    /// A copy of the `width` x `height` region whose top-left pixel is `(x, y)`, clipped to
+    /// the image (so it may come out smaller, or empty).
+    pub fn crop(&self, x: usize, y: usize, width: usize, height: usize) -> Image<T, C> {
+        let (x0, y0) = (x.min(self.width), y.min(self.height));
+        let (x1, y1) = (
+            x.saturating_add(width).min(self.width),
+            y.saturating_add(height).min(self.height),
+        );
+        let mut data = Vec::with_capacity((x1 - x0) * (y1 - y0) * C);
+        for row in y0..y1 {
+            data.extend_from_slice(&self.row(row)[x0 * C..x1 * C]);
+        }
+        Image {
+            width: x1 - x0,
+            height: y1 - y0,
+            data,
+        }
+    }
 }
 
 impl<'a, T: Copy, const C: usize> ImageView<'a, T, C> {

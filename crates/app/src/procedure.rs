@@ -1,0 +1,857 @@
+//! The procedure: one autonomous energy delivery along the tissue boundary, on the simulator.
+//!
+//! 1. **Endoscope**: the stereo calibration from rendered chessboard views (cached in the
+//!    output folder), its rectification; the loop never reads the renderer's intrinsics.
+//! 2. **Registration**: the tip seen by the camera (keypoint and its disparity) at N arm poses
+//!    against the arm model's forward kinematics, a point-set fit (`control::register_camera_to_arm`).
+//! 3. **Plan**: one frame at the start pose, rectified, matched (SGM), perceived (tissue masks),
+//!    and the boundary extracted (`planning`) as ordered goal points; the tip approaches the
+//!    first from above and leaves the last the same way.
+//! 4. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, SGM
+//!    matches only a window around the tip (the hook is the only thing that moves), the tip
+//!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
+//!    goal at most one step along the path, and the joint goal goes to the arm through the
+//!    safety supervisor, which alone switches energy, only along boundary segments.
+//! 5. **End**: energy off, the arm holding, whether the path was done or the run aborted.
+//!
+//! Ground truth is read only into [`Truth`] records for the report, never by the loop.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use control::{
+    distance_to_path, register_camera_to_arm, CycleInputs, HookKeypoints, Keypoint, Pbvs, Registration, Supervisor,
+    TipLocaliser, TipObservation, TipServo, Verdict,
+};
+use devices::{wait_while_busy, Arm, Clock, EnergyMode, EnergySwitch, StereoCamera};
+use geometry::{Pose, Vector3};
+use imaging::{GrayImage, RgbImage};
+use kinematics::{IkOptions, PoeModel};
+use perception::model::{Prediction, Predictor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use sim::world::{SimWorld, WorldOptions};
+use stereo::rectify::Rectification;
+use stereo::{Disparity, RectifiedStereo, SgmMatcher, SgmParams};
+
+use crate::run_config::RunConfig;
+
+/// What the procedure tells whoever shows its progress.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// A stage started.
+    Stage(&'static str),
+    /// One servo cycle: the goal being approached among the path's points.
+    Cycle { goal_index: usize, path_points: usize },
+}
+
+/// The endoscope as the loop knows it: its calibration's rectification.
+pub struct Endoscope {
+    /// `None`: the simulator's own rectified views are used (INTERIM, until the calibration lands).
+    pub rectification: Option<Rectification>,
+    pub camera: RectifiedStereo,
+    /// GROUND TRUTH for the report: the pose taking points of our rectified left frame into
+    /// the simulator's.
+    pub g_sim_c: Pose,
+    pub summary: EndoscopeSummary,
+}
+
+/// One rectified stereo frame.
+struct Rectified {
+    stamp_s: f64,
+    left: RgbImage,
+    left_grey: GrayImage,
+    right_grey: GrayImage,
+}
+
+/// Milliseconds per stage, summed over cycles.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct StageMs {
+    pub render: f64,
+    pub rectify: f64,
+    pub perception: f64,
+    pub stereo: f64,
+    pub control: f64,
+}
+
+impl StageMs {
+    /// The pipeline's share: everything but the renderer (which stands in for a camera).
+    pub fn pipeline(&self) -> f64 {
+        self.rectify + self.perception + self.stereo + self.control
+    }
+}
+
+/// One servo cycle as the report draws it.
+#[derive(Clone, Debug, Serialize)]
+pub struct CycleRecord {
+    pub t_s: f64,
+    /// Fused tip estimate, our camera frame C, metres.
+    pub tip_c: [f64; 3],
+    /// Vision-only tip (keypoint and disparity), when there was one.
+    pub vision_tip_c: Option<[f64; 3]>,
+    /// GROUND TRUTH: the true tip in our camera frame.
+    pub true_tip_c: [f64; 3],
+    pub goal_index: usize,
+    pub energy_on: bool,
+    /// The cycle is on the boundary part of the path (energy allowed there).
+    pub on_boundary: bool,
+    pub tip_confidence: f64,
+    pub pipeline_ms: f64,
+}
+
+/// The planned path.
+#[derive(Clone, Debug, Serialize)]
+pub struct PlannedPath {
+    /// Every waypoint the tip goes through, in order: where it started, above the first
+    /// boundary point, the boundary points, above the last. Our camera frame, metres.
+    pub waypoints_c: Vec<[f64; 3]>,
+    /// `waypoints_c[boundary.0..=boundary.1]` are the boundary's goal points.
+    pub boundary: (usize, usize),
+    pub goal_pixels: Vec<[f64; 2]>,
+    pub boundary_pixels: Vec<[f64; 2]>,
+    pub confidence: Vec<f64>,
+    pub plan_ms: f64,
+}
+
+impl PlannedPath {
+    pub fn boundary_c(&self) -> &[[f64; 3]] {
+        &self.waypoints_c[self.boundary.0..=self.boundary.1]
+    }
+}
+
+/// GROUND TRUTH kept for the report (the loop never reads it).
+#[derive(Clone, Debug, Default)]
+pub struct Truth {
+    /// The left rectified camera of the simulator in the world at the start.
+    pub g_w_sim: Pose,
+    /// The true boundary line in the simulator's camera frame at the start.
+    pub boundary_sim: Vec<[f64; 3]>,
+    /// The first planning frame's labels (simulator ids) for the report's picture.
+    pub first_left: Option<RgbImage>,
+    /// Energy marks (true positions of delivery, world frame) and their dwell.
+    pub marks_w: Vec<([f64; 3], f64)>,
+    pub energy_on_s: f64,
+    /// The switch reported energy off after the run.
+    pub energy_off_at_end: bool,
+}
+
+/// Everything the run measured; the report is made from it.
+pub struct RunOutcome {
+    pub completed: bool,
+    pub abort_reason: Option<String>,
+    pub endoscope: EndoscopeSummary,
+    pub registration: Option<Registration>,
+    pub path: Option<PlannedPath>,
+    pub cycles: Vec<CycleRecord>,
+    pub first_prediction: Option<Prediction>,
+    pub times: StageMs,
+    pub duration_sim_s: f64,
+    pub wall_s: f64,
+    pub supervisor_trips: usize,
+    /// Holds waiting for the tip to be seen again, the run going on after.
+    pub recoveries: usize,
+    pub truth: Truth,
+    pub g_sim_c: Pose,
+}
+
+/// The world a configuration describes.
+pub fn world_options(config: &RunConfig) -> Result<WorldOptions> {
+    let mut options = WorldOptions::new(config.scene_kind()?, config.seed);
+    options.rig.width = config.camera.width;
+    options.rig.height = config.camera.height;
+    options.instrument = Some(sim::instrument::InstrumentKind::Pch);
+    if config.world.tissue_motion {
+        options.motion = Some(sim::world::TissueMotion {
+            amplitude_m: config.world.motion_amplitude_m,
+            period_s: config.world.motion_period_s,
+        });
+    }
+    Ok(options)
+}
+
+/// The disparity search that covers the configured depth range, as SGM wants it (a multiple
+/// of 16 disparities).
+pub fn sgm_params_for(camera: &RectifiedStereo, depth_range_m: [f64; 2], base: &SgmParams) -> SgmParams {
+    let d = |z: f64| camera.fx_px * camera.baseline_m / z - camera.doffs_px;
+    let (d_near, d_far) = (d(depth_range_m[0]), d(depth_range_m[1]));
+    let min_disp = (d_far.floor() as i32 - 2).max(0);
+    let num_disp = (((d_near.ceil() as i32 + 2 - min_disp).max(16) as u32).div_ceil(16)) * 16;
+    SgmParams {
+        min_disp,
+        num_disp,
+        ..base.clone()
+    }
+}
+
+/// Runs the procedure on the simulator. `stop` is polled every cycle (Ctrl-C): when raised the
+/// run aborts safely. The outcome is returned whether the run completed or aborted; `Err` only
+/// for what stopped it before anything moved (a bad configuration, an unreadable model).
+pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut dyn FnMut(Event)) -> Result<RunOutcome> {
+    config.validate()?;
+    let wall = Instant::now();
+    let options = world_options(config)?;
+    let mut world = SimWorld::new(&options).context("building the simulated world")?;
+    let clock = world.clock.clone();
+    let mut truth = Truth {
+        g_w_sim: world.camera.g_tissue_c(),
+        ..Truth::default()
+    };
+
+    events(Event::Stage("calibrating the endoscope"));
+    let endoscope = calibrate_endoscope(&world, config, out)?;
+    let g_sim_c = endoscope.g_sim_c;
+    let predictor = crate::vision::load_predictor(None)?;
+    let kind = config.scene_kind()?;
+    let tissue_classes = kind
+        .categories()
+        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues"));
+
+    let mut outcome = RunOutcome {
+        completed: false,
+        abort_reason: None,
+        endoscope: endoscope.summary.clone(),
+        registration: None,
+        path: None,
+        cycles: Vec::new(),
+        first_prediction: None,
+        times: StageMs::default(),
+        duration_sim_s: 0.0,
+        wall_s: 0.0,
+        supervisor_trips: 0,
+        recoveries: 0,
+        truth: Truth::default(),
+        g_sim_c,
+    };
+    let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
+    // The dVRK's nominal kinematics with the hook's working point: deliberately not the
+    // arm's true model; the registration and the tip filter absorb the difference.
+    let model = psm.with(|a| a.config().nominal_model());
+    psm.enable().context("enabling the PSM")?;
+    psm.home().context("homing the PSM")?;
+    wait_while_busy(&mut psm, &clock, 0.01, 20.0).context("homing the PSM")?;
+
+    let mut session = Session {
+        config,
+        endoscope: &endoscope,
+        predictor: &predictor,
+        tissue_classes,
+        model: model.clone(),
+        tip_match: crate::tip_match::TipMatch::default(),
+        times: StageMs::default(),
+    };
+
+    events(Event::Stage("registering camera to arm"));
+    let registration = match session.register(&mut world, &mut psm, stop) {
+        Ok(r) => r,
+        Err(e) => {
+            outcome.abort_reason = Some(format!("registration failed: {e:#}"));
+            return Ok(session.finish(outcome, &mut world, truth, wall));
+        }
+    };
+    outcome.registration = Some(registration.clone());
+    if registration.rms_m > config.procedure.max_registration_rms_m {
+        outcome.abort_reason = Some(format!(
+            "registration residual {:.2} mm rms is above the limit {:.2} mm",
+            registration.rms_m * 1e3,
+            config.procedure.max_registration_rms_m * 1e3
+        ));
+        return Ok(session.finish(outcome, &mut world, truth, wall));
+    }
+
+    events(Event::Stage("planning the boundary"));
+    let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
+    let frame = session.acquire(&mut world)?;
+    if let Some(t) = world.camera.truth() {
+        truth.boundary_sim = t.boundary.xyz_c.clone();
+    }
+    truth.first_left = Some(frame.left.clone());
+    let q = psm.measured_js()?.position;
+    let prediction = session.perceive(&frame.left);
+    // Settle the tip filter at the start pose before the path starts from where the tip is.
+    let mut tip_c = localiser.predict(&q)?;
+    for _ in 0..10 {
+        let obs = session.observe(&frame, &prediction, &localiser, &tip_c);
+        tip_c = localiser.update(frame.stamp_s, &q, &obs)?.tip_c;
+    }
+    let path = match session.plan(&frame, &prediction, &tip_c) {
+        Ok(p) => p,
+        Err(e) => {
+            outcome.first_prediction = Some(prediction);
+            outcome.abort_reason = Some(format!("planning failed: {e:#}"));
+            return Ok(session.finish(outcome, &mut world, truth, wall));
+        }
+    };
+    outcome.first_prediction = Some(prediction);
+    outcome.path = Some(path.clone());
+
+    events(Event::Stage("servoing along the boundary"));
+    let waypoints: Vec<Vector3<f64>> = path.waypoints_c.iter().map(|p| Vector3::from(*p)).collect();
+    let mut pbvs = Pbvs::new(waypoints.clone(), config.pbvs.clone())?;
+    let servo = TipServo::new(model.clone(), registration.g_rc, IkOptions::default())?;
+    let mut supervisor = Supervisor::new(
+        psm.clone(),
+        world.energy.clone(),
+        clock.clone(),
+        model.clone(),
+        &registration.g_rc,
+        config.supervisor.clone(),
+    )?;
+    let start_s = clock.now_s();
+    // Energy only on segments between two boundary points: goal indices in this range.
+    let energised_goals = path.boundary.0 + 1..=path.boundary.1;
+    let mut completed = false;
+    let mut abort_reason = None;
+    // Since when the arm has held waiting for the tip to be seen again.
+    let mut holding_since: Option<f64> = None;
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
+            break;
+        }
+        if clock.now_s() - start_s > config.procedure.max_duration_s {
+            abort_reason = Some(format!(
+                "the path was not done within {:.0} s",
+                config.procedure.max_duration_s
+            ));
+            break;
+        }
+        clock.advance(config.procedure.period_s);
+        let times_before = session.times;
+        let frame = match session.acquire(&mut world) {
+            Ok(f) => f,
+            Err(e) => {
+                abort_reason = Some(format!("camera: {e:#}"));
+                break;
+            }
+        };
+        let prediction = session.perceive(&frame.left);
+        let control_start = Instant::now();
+        let q = match supervisor.measured_js() {
+            Ok(js) => js.position,
+            Err(e) => {
+                abort_reason = Some(format!("arm state: {e}"));
+                break;
+            }
+        };
+        let predicted = localiser.predict(&q)?;
+        let obs = session.observe(&frame, &prediction, &localiser, &predicted);
+        let estimate = match localiser.update(frame.stamp_s, &q, &obs) {
+            Ok(e) => e,
+            Err(e) => {
+                abort_reason = Some(format!("tip localisation: {e}"));
+                break;
+            }
+        };
+        let step = pbvs.step(&estimate.tip_c)?;
+        events(Event::Cycle {
+            goal_index: step.goal_index,
+            path_points: waypoints.len(),
+        });
+        if step.done {
+            completed = true;
+            break;
+        }
+        let on_boundary = energised_goals.contains(&step.goal_index);
+        // Off the boundary's segments energy goes off before the check (which would trip on
+        // energy left on without a segment).
+        if !on_boundary && supervisor.energy_on().is_some() {
+            if let Err(e) = supervisor.set(None) {
+                abort_reason = Some(format!("energy switch: {e}"));
+                break;
+            }
+        }
+        let inputs = CycleInputs {
+            camera_stamp_s: frame.stamp_s,
+            perception_stamp_s: frame.stamp_s,
+            perception_confidence: tissue_confidence(&prediction, &tissue_classes),
+            tip_c: estimate.tip_c,
+            tip_confidence: estimate.confidence,
+            segment_c: if on_boundary { pbvs.active_segment_c() } else { None },
+        };
+        let verdict = supervisor.check(&inputs);
+        if let Verdict::Abort(v) = &verdict {
+            let tip_lost = matches!(
+                v,
+                control::Violation::LowConfidence {
+                    estimate: control::supervisor::Estimate::Tip,
+                    ..
+                }
+            );
+            if tip_lost && holding_since.is_none() && outcome.recoveries < config.procedure.max_recoveries {
+                // Energy is off and the arm holds (the trip did both): wait for the tip.
+                holding_since = Some(clock.now_s());
+                outcome.recoveries += 1;
+            }
+            match holding_since {
+                Some(since) if tip_lost && clock.now_s() - since <= config.procedure.recovery_timeout_s => {
+                    let recovered = estimate.confidence >= config.supervisor.min_tip_confidence + 0.05;
+                    if recovered {
+                        supervisor.acknowledge();
+                        holding_since = None;
+                    }
+                    continue;
+                }
+                _ => {
+                    abort_reason = Some(format!("supervisor: {v}"));
+                    break;
+                }
+            }
+        }
+        holding_since = None;
+        let goal = match servo.joint_goal(&q, &estimate.tip_c, &step.tip_goal_c) {
+            Ok(g) => g,
+            Err(e) => {
+                supervisor.abort(format!("no joint goal: {e}"));
+                abort_reason = Some(format!("no joint goal: {e}"));
+                break;
+            }
+        };
+        if let Err(e) = supervisor.servo_jp(&goal.q) {
+            abort_reason = Some(format!("servo command refused: {e}"));
+            break;
+        }
+        let want_energy = config.procedure.energy && on_boundary && verdict.may_energise();
+        if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
+            abort_reason = Some(format!("energy switch: {e}"));
+            break;
+        }
+        session.times.control += control_start.elapsed().as_secs_f64() * 1e3;
+        let true_tip_sim = true_tip_sim(&mut world)?;
+        outcome.cycles.push(CycleRecord {
+            t_s: clock.now_s() - start_s,
+            tip_c: estimate.tip_c.into(),
+            vision_tip_c: estimate.vision_c.map(Into::into),
+            true_tip_c: g_sim_c.inverse().transform_point(&true_tip_sim).into(),
+            goal_index: step.goal_index,
+            energy_on: supervisor.energy_on().is_some(),
+            on_boundary,
+            tip_confidence: estimate.confidence,
+            pipeline_ms: session.times.pipeline() - times_before.pipeline(),
+        });
+    }
+    if let Some(reason) = &abort_reason {
+        supervisor.abort(reason.clone());
+    }
+    // Energy off and the arm holding, whatever happened.
+    let _ = supervisor.set(None);
+    let _ = supervisor.hold();
+    outcome.supervisor_trips = supervisor.trips();
+    if let Some(e) = supervisor.energy_off_error() {
+        abort_reason.get_or_insert_with(|| format!("energy switch did not confirm off: {e}"));
+    }
+    drop(supervisor);
+    outcome.completed = completed && abort_reason.is_none();
+    outcome.abort_reason = abort_reason;
+    outcome.duration_sim_s = clock.now_s() - start_s;
+    Ok(session.finish(outcome, &mut world, truth, wall))
+}
+
+/// GROUND TRUTH: the true tip in the simulator's camera frame (the camera holds still).
+fn true_tip_sim(world: &mut SimWorld) -> Result<Vector3<f64>> {
+    let tip = world.camera.tip_in_tissue().context("no tip")?;
+    Ok(world.camera.g_tissue_c().inverse().transform_point(&tip))
+}
+
+/// The mean score of the two tissues the boundary runs between (0 when one is missing).
+fn tissue_confidence(prediction: &Prediction, classes: &[usize; 2]) -> f64 {
+    let score = |class: usize| {
+        prediction
+            .masks
+            .tissues
+            .iter()
+            .filter(|t| t.class == class)
+            .map(|t| t.score)
+            .fold(0.0, f64::max)
+    };
+    0.5 * (score(classes[0]) + score(classes[1]))
+}
+
+/// What one run shares between its stages.
+struct Session<'a> {
+    config: &'a RunConfig,
+    endoscope: &'a Endoscope,
+    predictor: &'a Predictor,
+    tissue_classes: [usize; 2],
+    model: PoeModel,
+    tip_match: crate::tip_match::TipMatch,
+    times: StageMs,
+}
+
+impl Session<'_> {
+    /// Captures a raw frame and rectifies it with our calibration.
+    fn acquire(&mut self, world: &mut SimWorld) -> Result<Rectified> {
+        let start = Instant::now();
+        let raw = world.camera.capture().context("capturing a frame")?;
+        self.times.render += start.elapsed().as_secs_f64() * 1e3;
+        let start = Instant::now();
+        let (left, right) = match &self.endoscope.rectification {
+            Some(r) => stereo::rectify::rectify_pair(r, &raw.left, &raw.right)?,
+            None => {
+                let t = world.camera.truth().context("no frame")?;
+                (t.left_rect.clone(), t.right_rect.clone())
+            }
+        };
+        let frame = Rectified {
+            stamp_s: raw.stamp_s,
+            left_grey: left.to_gray(),
+            right_grey: right.to_gray(),
+            left,
+        };
+        self.times.rectify += start.elapsed().as_secs_f64() * 1e3;
+        Ok(frame)
+    }
+
+    fn perceive(&mut self, left: &RgbImage) -> Prediction {
+        let start = Instant::now();
+        let prediction = self.predictor.predict(left.view());
+        self.times.perception += start.elapsed().as_secs_f64() * 1e3;
+        prediction
+    }
+
+    /// The hook's keypoints in the prediction (the most confident instrument).
+    fn hook_keypoints(prediction: &Prediction) -> HookKeypoints {
+        let Some(instrument) = prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score)) else {
+            return HookKeypoints::default();
+        };
+        let k = |i: usize| {
+            let kp = &instrument.keypoints[i];
+            (kp.v > 0.0 && kp.x.is_finite() && kp.y.is_finite()).then_some(Keypoint {
+                px: [kp.x, kp.y],
+                confidence: kp.v.clamp(0.0, 1.0),
+            })
+        };
+        HookKeypoints {
+            tip_left: k(0),
+            tip_right: k(1),
+            tip_center: k(2),
+            edge: k(3),
+            head: k(4),
+        }
+    }
+
+    /// The tip's observation this cycle: its keypoint and, from SGM on a window around it,
+    /// its own disparity near the one `predicted_c` implies.
+    fn observe(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        localiser: &TipLocaliser,
+        predicted_c: &Vector3<f64>,
+    ) -> TipObservation {
+        let keypoints = Self::hook_keypoints(prediction);
+        let tip_disparity_px = keypoints.tip_left.and_then(|k| {
+            let predicted_px = localiser.predicted_disparity_px(predicted_c);
+            let gate = self.config.probe.gate_px;
+            self.match_tip(frame, prediction, k.px, [predicted_px - gate, predicted_px + gate])
+        });
+        TipObservation {
+            keypoints,
+            tip_disparity_px,
+        }
+    }
+
+    /// The tip's disparity matched on the hook's own pixels ([`crate::tip_match`]).
+    fn match_tip(&mut self, frame: &Rectified, prediction: &Prediction, px: [f64; 2], range: [f64; 2]) -> Option<f64> {
+        let start = Instant::now();
+        let instrument = prediction
+            .instruments
+            .iter()
+            .max_by(|a, b| a.score.total_cmp(&b.score))?;
+        let d = crate::tip_match::match_tip(
+            &frame.left_grey,
+            &frame.right_grey,
+            &instrument.mask,
+            px,
+            range,
+            &self.tip_match,
+        );
+        self.times.stereo += start.elapsed().as_secs_f64() * 1e3;
+        d
+    }
+
+    /// SGM on a window around `px` (with the disparity range's margin to its left so every
+    /// window pixel has its match in view); the map and the window's top-left corner.
+    fn tip_window_disparity(&mut self, frame: &Rectified, px: [f64; 2]) -> Option<(Disparity, usize, usize)> {
+        let start = Instant::now();
+        let params = sgm_params_for(
+            &self.endoscope.camera,
+            self.config.procedure.depth_range_m,
+            &self.config.stereo,
+        );
+        let half = self.config.procedure.tip_window_px as f64;
+        let (w, h) = (frame.left_grey.width() as f64, frame.left_grey.height() as f64);
+        if !(px[0] >= 0.0 && px[1] >= 0.0 && px[0] < w && px[1] < h) {
+            return None;
+        }
+        let reach = (params.min_disp.max(0) as u32 + params.num_disp) as f64;
+        let x0 = (px[0] - half - reach).max(0.0) as usize;
+        let x1 = ((px[0] + half).min(w)) as usize;
+        let y0 = (px[1] - half).max(0.0) as usize;
+        let y1 = ((px[1] + half).min(h)) as usize;
+        let left = frame.left_grey.crop(x0, y0, x1 - x0, y1 - y0);
+        let right = frame.right_grey.crop(x0, y0, x1 - x0, y1 - y0);
+        let result = SgmMatcher::new(params).and_then(|mut m| m.compute(&left, &right)).ok();
+        self.times.stereo += start.elapsed().as_secs_f64() * 1e3;
+        result.map(|d| (d, x0, y0))
+    }
+
+    /// The tip seen by the camera at N arm poses against the model's forward kinematics.
+    fn register(
+        &mut self,
+        world: &mut SimWorld,
+        psm: &mut sim::world::SharedArm,
+        stop: &AtomicBool,
+    ) -> Result<Registration> {
+        let p = &self.config.procedure;
+        let clock = world.clock.clone();
+        let q0 = psm.measured_js()?.position;
+        let g0 = self.model.fk(&q0);
+        // Towards the tip along the shaft (from the remote centre of motion).
+        let shaft_r = match self.model.rcm_point() {
+            Some(rcm) => (g0.translation - rcm).normalize(),
+            None => bail!("the arm model has no remote centre of motion"),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed ^ 0x5E6_0C0A);
+        let (mut points_c, mut points_r) = (Vec::new(), Vec::new());
+        let mut tries = 0;
+        while points_c.len() < p.registration_poses {
+            if stop.load(Ordering::SeqCst) {
+                bail!("interrupted (Ctrl-C)");
+            }
+            tries += 1;
+            if tries > 6 * p.registration_poses {
+                bail!(
+                    "the tip was seen at only {} of {} poses tried (need {})",
+                    points_c.len(),
+                    tries - 1,
+                    p.registration_poses
+                );
+            }
+            // The first pose is the start; the others spread around it with the tool's
+            // orientation held, as the path will use it: across the shaft, and back along it
+            // only (never further in: the tissue is somewhere below the tip, and a tip inside
+            // it is not seen where it is).
+            let q = if tries == 1 {
+                q0.clone()
+            } else {
+                let s = p.registration_spread_m;
+                let (a, b) = geometry::tangent_basis(&shaft_r);
+                let d = a * rng.random_range(-s[0]..s[0]) + b * rng.random_range(-s[1]..s[1])
+                    - shaft_r * rng.random_range(0.0..s[2]);
+                let target = Pose::new(g0.rotation, g0.translation + d);
+                match kinematics::solve_ik(&self.model, &target, &q0, &IkOptions::default()) {
+                    Ok(s) if self.model.limits.contains(&s.q, 0.0) => s.q,
+                    _ => continue,
+                }
+            };
+            psm.move_jp(&q)?;
+            wait_while_busy(psm, &clock, 0.01, 10.0)?;
+            clock.advance(0.1);
+            let mut xs = [Vec::new(), Vec::new(), Vec::new()];
+            for _ in 0..p.frames_per_pose {
+                clock.advance(self.config.procedure.period_s);
+                let frame = self.acquire(world)?;
+                let prediction = self.perceive(&frame.left);
+                let Some(tip) = Self::hook_keypoints(&prediction).tip_left else {
+                    continue;
+                };
+                if tip.confidence < self.config.tip.min_keypoint_confidence {
+                    continue;
+                }
+                let Some((disparity, x0, y0)) = self.tip_window_disparity(&frame, tip.px) else {
+                    continue;
+                };
+                // No estimate yet to gate the tip's disparity with: the hook is nearer than
+                // the tissue around it, so take the nearest consistent disparities.
+                let (u, v) = (tip.px[0] - x0 as f64, tip.px[1] - y0 as f64);
+                let Some(near) = nearest_disparity(&disparity, u, v, 3) else {
+                    continue;
+                };
+                let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0]) else {
+                    continue;
+                };
+                let d = d - self.config.tip.disparity_bias_px;
+                if let Some(pc) = self.endoscope.camera.point(tip.px[0], tip.px[1], d) {
+                    for i in 0..3 {
+                        xs[i].push(pc[i]);
+                    }
+                }
+            }
+            if xs[0].len() * 2 < p.frames_per_pose.max(2) {
+                continue;
+            }
+            let [x, y, z] = xs.map(|mut v| geometry::median(&mut v));
+            points_c.push(Vector3::new(x, y, z));
+            let q_read = psm.measured_js()?.position;
+            points_r.push(self.model.fk(&q_read).translation);
+        }
+        psm.move_jp(&q0)?;
+        wait_while_busy(psm, &clock, 0.01, 10.0)?;
+        clock.advance(0.1);
+        robust_registration(points_c, points_r)
+    }
+
+    /// The boundary from one frame, as waypoints starting at the tip.
+    fn plan(&mut self, frame: &Rectified, prediction: &Prediction, tip_c: &Vector3<f64>) -> Result<PlannedPath> {
+        let start = Instant::now();
+        let params = sgm_params_for(
+            &self.endoscope.camera,
+            self.config.procedure.depth_range_m,
+            &self.config.stereo,
+        );
+        let disparity = SgmMatcher::new(params)?.compute(&frame.left_grey, &frame.right_grey)?;
+        let [a, b] = self.tissue_classes;
+        let labels = GrayImage::new(
+            frame.left.width(),
+            frame.left.height(),
+            prediction
+                .masks
+                .classes
+                .iter()
+                .map(|&c| match c as usize {
+                    c if c == a => 1,
+                    c if c == b => 2,
+                    _ => 0,
+                })
+                .collect(),
+        )?;
+        let boundary = planning::extract_boundary_refined(
+            &labels,
+            [1, 2],
+            &disparity,
+            &self.endoscope.camera,
+            Some(planning::RectifiedPair {
+                left: &frame.left_grey,
+                right: &frame.right_grey,
+            }),
+            &self.config.planning,
+        )?;
+        let plan_ms = start.elapsed().as_secs_f64() * 1e3;
+        let p = &self.config.procedure;
+        let mut goals = boundary.points.clone();
+        if goals.len() < p.min_path_points {
+            bail!(
+                "{} goal points on the boundary (need {}); {} edge points found",
+                goals.len(),
+                p.min_path_points,
+                boundary.edge_points
+            );
+        }
+        // Start at the end nearer the tip.
+        let d = |g: &planning::GoalPoint| (Vector3::from(g.xyz_c) - tip_c).norm();
+        if d(&goals[goals.len() - 1]) < d(&goals[0]) {
+            goals.reverse();
+        }
+        if p.max_path_points > 0 {
+            goals.truncate(p.max_path_points.max(p.min_path_points));
+        }
+        // "Above" is towards the camera, along the ray through the point.
+        let above = |g: &planning::GoalPoint, height_m: f64| -> [f64; 3] {
+            let x = Vector3::from(g.xyz_c);
+            (x - x.normalize() * height_m).into()
+        };
+        let mut waypoints_c = vec![(*tip_c).into(), above(&goals[0], p.approach_height_m)];
+        waypoints_c.extend(goals.iter().map(|g| above(g, p.contact_height_m)));
+        waypoints_c.push(above(&goals[goals.len() - 1], p.approach_height_m));
+        Ok(PlannedPath {
+            boundary: (2, 1 + goals.len()),
+            waypoints_c,
+            goal_pixels: goals.iter().map(|g| g.pixel).collect(),
+            boundary_pixels: boundary.boundary_pixels,
+            confidence: goals.iter().map(|g| g.confidence).collect(),
+            plan_ms,
+        })
+    }
+
+    /// Energy off, the arm holding; the truth the report needs.
+    fn finish(&mut self, mut outcome: RunOutcome, world: &mut SimWorld, mut truth: Truth, wall: Instant) -> RunOutcome {
+        let _ = world.energy.set(None);
+        if let Some(psm) = world.psm.as_mut() {
+            let _ = psm.hold();
+        }
+        // One more tick so the switch logs the last interval.
+        world.camera.tick_energy();
+        world.energy.with(|e| {
+            truth.energy_off_at_end = matches!(EnergySwitch::state(e), Ok(None));
+            truth.marks_w = e.marks().iter().map(|m| (m.center_w, m.dwell_s)).collect();
+            truth.energy_on_s = e.on_s();
+        });
+        outcome.times = self.times;
+        outcome.truth = truth;
+        outcome.wall_s = wall.elapsed().as_secs_f64();
+        outcome
+    }
+}
+
+/// The point-set registration, refitted without its worst pair while that pair is an outlier
+/// (more than 1 mm and three times the median residual off), down to two thirds of the poses:
+/// a tip the model took for another part of the hook is one wrong pair.
+fn robust_registration(mut points_c: Vec<Vector3<f64>>, mut points_r: Vec<Vector3<f64>>) -> Result<Registration> {
+    let keep = (2 * points_c.len()).div_ceil(3).max(4);
+    loop {
+        let fit = register_camera_to_arm(&points_c, &points_r)?;
+        let mut sorted = fit.residuals_m.clone();
+        let median = geometry::median(&mut sorted);
+        let (worst, &max) = fit
+            .residuals_m
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .expect("at least one pair");
+        if points_c.len() <= keep || max <= (3.0 * median).max(0.001) {
+            return Ok(fit);
+        }
+        points_c.remove(worst);
+        points_r.remove(worst);
+    }
+}
+
+/// The largest disparity with at least two others within 0.5 px of it, in a window of
+/// `radius` around `(u, v)`: the nearest surface there.
+fn nearest_disparity(disparity: &Disparity, u: f64, v: f64, radius: usize) -> Option<f64> {
+    let (u, v) = (u.round() as isize, v.round() as isize);
+    let r = radius as isize;
+    let mut values: Vec<f64> = (-r..=r)
+        .flat_map(|dy| (-r..=r).map(move |dx| (u + dx, v + dy)))
+        .filter(|&(x, y)| x >= 0 && y >= 0)
+        .filter_map(|(x, y)| disparity.get(x as usize, y as usize))
+        .map(f64::from)
+        .filter(|d| d.is_finite())
+        .collect();
+    values.sort_by(|a, b| b.total_cmp(a));
+    values
+        .iter()
+        .find(|&&d| values.iter().filter(|&&o| (o - d).abs() <= 0.5).count() >= 3)
+        .copied()
+}
+
+/// Distance of `p` to the polyline through `line` (points), metres.
+pub fn distance_to_polyline(p: &Vector3<f64>, line: &[[f64; 3]]) -> f64 {
+    let points: Vec<Vector3<f64>> = line.iter().map(|x| Vector3::from(*x)).collect();
+    distance_to_path(p, &points)
+}
+
+/// The endoscope's calibration for this run (see [`crate::endoscope`]).
+fn calibrate_endoscope(world: &SimWorld, _config: &RunConfig, _out: &Path) -> Result<Endoscope> {
+    let rig = world.camera.rig();
+    Ok(Endoscope {
+        rectification: None,
+        camera: RectifiedStereo {
+            fx_px: rig.rectified.fx,
+            fy_px: rig.rectified.fy,
+            cx_px: rig.rectified.cx,
+            cy_px: rig.rectified.cy,
+            baseline_m: rig.baseline_m,
+            doffs_px: 0.0,
+        },
+        g_sim_c: Pose::identity(),
+        summary: EndoscopeSummary::default(),
+    })
+}
+
+/// INTERIM until the calibration lands.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct EndoscopeSummary {}

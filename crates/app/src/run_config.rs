@@ -1,0 +1,280 @@
+//! The procedure's settings: one TOML file, every field optional (defaults filled in), unknown
+//! fields refused, every value checked before anything moves. `dissect run --print-config`
+//! writes the whole file with its defaults, so a lab starts from a complete one.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// Everything `dissect run` can be told.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// `liver` or `chicken`.
+    pub scene: String,
+    /// Seed of the simulated world; the same seed reproduces the run exactly.
+    pub seed: u64,
+    pub camera: CameraConfig,
+    pub world: WorldConfig,
+    pub procedure: ProcedureConfig,
+    pub stereo: stereo::SgmParams,
+    pub planning: planning::BoundaryParams,
+    pub pbvs: control::PbvsParams,
+    pub tip: control::TipParams,
+    pub probe: control::DisparityProbe,
+    pub supervisor: control::SupervisorParams,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            scene: "liver".into(),
+            seed: 1,
+            camera: CameraConfig::default(),
+            world: WorldConfig::default(),
+            procedure: ProcedureConfig::default(),
+            stereo: stereo::SgmParams::default(),
+            planning: planning::BoundaryParams::default(),
+            pbvs: control::PbvsParams::default(),
+            tip: control::TipParams {
+                // The shipped model's working-tip keypoint on the simulator's frames, when the
+                // tip is in sight: 0.2-0.6 px off (measured at the registration poses).
+                pixel_sd_px: 0.5,
+                ..control::TipParams::default()
+            },
+            probe: control::DisparityProbe::default(),
+            supervisor: control::SupervisorParams::default(),
+        }
+    }
+}
+
+/// The endoscope's images.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width: usize,
+    pub height: usize,
+    /// Chessboard views rendered for the endoscope's calibration.
+    pub calibration_views: usize,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width: 640,
+            height: 512,
+            calibration_views: 16,
+        }
+    }
+}
+
+/// The simulated world beyond scene and seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldConfig {
+    /// Breathing-like tissue motion (off: the tissue holds still).
+    pub tissue_motion: bool,
+    /// Peak displacement of the motion per axis (world frame), metres.
+    pub motion_amplitude_m: [f64; 3],
+    pub motion_period_s: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        Self {
+            tissue_motion: false,
+            motion_amplitude_m: [0.001, 0.0005, 0.002],
+            motion_period_s: 4.0,
+        }
+    }
+}
+
+/// How the procedure runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProcedureConfig {
+    /// One control cycle (one camera frame), seconds.
+    pub period_s: f64,
+    /// Depths the stereo matcher searches, metres (nearest, farthest): sets the disparity range.
+    pub depth_range_m: [f64; 2],
+    /// Arm poses at which the camera sees the tip for the camera-to-arm registration.
+    pub registration_poses: usize,
+    /// Frames averaged (median) at each registration pose.
+    pub frames_per_pose: usize,
+    /// How far the registration poses spread around the start (x, y, depth), metres.
+    pub registration_spread_m: [f64; 3],
+    /// A registration whose residual RMS is above this is refused, metres.
+    pub max_registration_rms_m: f64,
+    /// The tip first goes this far above the first boundary point (towards the camera), and
+    /// leaves the last one the same way, metres.
+    pub approach_height_m: f64,
+    /// The hook follows the boundary this far above the surface (towards the camera), metres:
+    /// a tip pressed into the tissue hides from the camera (and the simulated switch delivers
+    /// within 1 mm of the surface).
+    pub contact_height_m: f64,
+    /// Fewer goal points than this on the boundary: nothing to do, the run stops.
+    pub min_path_points: usize,
+    /// At most this many goal points are followed (0: all of them).
+    pub max_path_points: usize,
+    /// Energy along the boundary (off: a dry run that only follows the path).
+    pub energy: bool,
+    /// Re-plan the boundary from every frame (on by itself with tissue motion).
+    pub replan_every_frame: bool,
+    /// The run is aborted when it has not finished after this much simulated time, seconds.
+    pub max_duration_s: f64,
+    /// When the supervisor trips on the tip estimate's confidence alone (the hook hidden for a
+    /// moment, e.g. behind the raised tissue), the arm holds with energy off for at most this
+    /// long, seconds, waiting for the camera to see the tip again; then the run goes on (the
+    /// latch acknowledged) or aborts.
+    pub recovery_timeout_s: f64,
+    /// At most this many such holds per run.
+    pub max_recoveries: usize,
+    /// Half size of the image window matched around the tip each cycle, pixels.
+    pub tip_window_px: usize,
+}
+
+impl Default for ProcedureConfig {
+    fn default() -> Self {
+        Self {
+            period_s: 1.0 / 15.0,
+            depth_range_m: [0.04, 0.16],
+            registration_poses: 12,
+            frames_per_pose: 3,
+            registration_spread_m: [0.012, 0.012, 0.006],
+            max_registration_rms_m: 0.003,
+            approach_height_m: 0.004,
+            contact_height_m: 0.0008,
+            min_path_points: 3,
+            max_path_points: 0,
+            energy: true,
+            replan_every_frame: false,
+            max_duration_s: 120.0,
+            recovery_timeout_s: 1.5,
+            max_recoveries: 5,
+            tip_window_px: 40,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Reads and checks a TOML file; errors name the file and the field.
+    pub fn load(path: &Path) -> Result<RunConfig> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let config: RunConfig = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        config.validate().with_context(|| format!("{}", path.display()))?;
+        Ok(config)
+    }
+
+    /// The whole configuration as TOML, defaults included.
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+
+    pub fn scene_kind(&self) -> Result<sim::scene::SceneKind> {
+        sim::scene::SceneKind::parse(&self.scene)
+            .with_context(|| format!("scene: {:?} is not a scene (liver or chicken)", self.scene))
+    }
+
+    /// Checks every value; the error names the field and the value.
+    pub fn validate(&self) -> Result<()> {
+        self.scene_kind()?;
+        let c = &self.camera;
+        if !(64..=4096).contains(&c.width) || !(64..=4096).contains(&c.height) {
+            bail!(
+                "camera.width/height: {}x{} must be 64 to 4096 pixels",
+                c.width,
+                c.height
+            );
+        }
+        if c.calibration_views < 4 {
+            bail!("camera.calibration_views: {} (at least 4)", c.calibration_views);
+        }
+        let w = &self.world;
+        if !(w.motion_period_s.is_finite() && w.motion_period_s > 0.0) {
+            bail!("world.motion_period_s: {} must be positive", w.motion_period_s);
+        }
+        if w.motion_amplitude_m.iter().any(|a| !a.is_finite() || a.abs() > 0.02) {
+            bail!(
+                "world.motion_amplitude_m: {:?} (each within 20 mm)",
+                w.motion_amplitude_m
+            );
+        }
+        let p = &self.procedure;
+        let positive = |field: &str, v: f64| -> Result<()> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bail!("procedure.{field}: {v} must be a positive number")
+            }
+        };
+        positive("period_s", p.period_s)?;
+        positive("max_registration_rms_m", p.max_registration_rms_m)?;
+        positive("approach_height_m", p.approach_height_m)?;
+        if !(p.contact_height_m.is_finite() && (0.0..0.002).contains(&p.contact_height_m)) {
+            bail!(
+                "procedure.contact_height_m: {} must be in [0, 2 mm)",
+                p.contact_height_m
+            );
+        }
+        positive("max_duration_s", p.max_duration_s)?;
+        positive("recovery_timeout_s", p.recovery_timeout_s)?;
+        let [near, far] = p.depth_range_m;
+        if !(near.is_finite() && far.is_finite() && 0.0 < near && near < far) {
+            bail!(
+                "procedure.depth_range_m: {:?} needs 0 < nearest < farthest",
+                p.depth_range_m
+            );
+        }
+        if p.registration_poses < 4 {
+            bail!("procedure.registration_poses: {} (at least 4)", p.registration_poses);
+        }
+        if p.frames_per_pose == 0 {
+            bail!("procedure.frames_per_pose: 0 (at least 1)");
+        }
+        if p.registration_spread_m.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            bail!(
+                "procedure.registration_spread_m: {:?} must be positive",
+                p.registration_spread_m
+            );
+        }
+        if p.min_path_points < 2 {
+            bail!("procedure.min_path_points: {} (at least 2)", p.min_path_points);
+        }
+        if p.tip_window_px < 8 {
+            bail!("procedure.tip_window_px: {} (at least 8)", p.tip_window_px);
+        }
+        stereo::SgmMatcher::new(self.stereo.clone()).context("stereo")?;
+        self.planning.validate().context("planning")?;
+        self.pbvs.validate().context("pbvs")?;
+        self.tip.validate().context("tip")?;
+        self.supervisor.validate(6).context("supervisor")?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn printed_defaults_read_back_the_same() {
+        let config = RunConfig::default();
+        let text = config.to_toml().unwrap();
+        let back: RunConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back, config);
+        config.validate().unwrap();
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_values_are_named() {
+        let err = toml::from_str::<RunConfig>("[procedure]\nperiod = 0.1\n").unwrap_err();
+        assert!(err.to_string().contains("period"), "{err}");
+        let config: RunConfig = toml::from_str("[procedure]\nperiod_s = -1.0\n").unwrap();
+        let err = format!("{:#}", config.validate().unwrap_err());
+        assert!(err.contains("procedure.period_s") && err.contains("-1"), "{err}");
+        let config: RunConfig = toml::from_str("scene = \"kidney\"\n").unwrap();
+        let err = format!("{:#}", config.validate().unwrap_err());
+        assert!(err.contains("kidney"), "{err}");
+    }
+}

@@ -1,0 +1,258 @@
+//! The procedure's report: `report.json` (the command contract's fields first), `report.md`
+//! laid out like the seed paper's trajectory table, and the ground-truth figures only the
+//! simulator can give (the report may read ground truth; the loop may not).
+
+use std::path::Path;
+
+use anyhow::Result;
+use geometry::Vector3;
+use serde::Serialize;
+
+use crate::procedure::{distance_to_polyline, RunOutcome};
+use crate::run_config::RunConfig;
+
+/// Mean and standard deviation, millimetres.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+}
+
+/// Mean and largest, millimetres.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct MeanMax {
+    pub mean: f64,
+    pub max: f64,
+}
+
+/// One energy delivery: a spot where the hook touched tissue with energy on.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct DeliveryRecord {
+    /// TRUE position, the simulator's left rectified camera frame of the starting view, metres.
+    pub xyz_c: [f64; 3],
+    /// Time energy dwelt there, seconds.
+    pub duration_s: f64,
+    /// Distance to the true tissue boundary, millimetres.
+    pub to_boundary_mm: f64,
+}
+
+/// `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub scene: String,
+    pub seed: u64,
+    pub completed: bool,
+    pub abort_reason: Option<String>,
+    /// The paper's metric: the measured tip against the planned path (piecewise linear), on
+    /// the boundary part of the path.
+    pub tracking_mm: MeanStd,
+    /// The same for the TRUE tip.
+    pub true_tip_to_path_mm: MeanStd,
+    pub delivery_to_true_boundary_mm: MeanMax,
+    pub deliveries_off_boundary_1mm: usize,
+    pub energy_on_s: f64,
+    /// The energy switch itself reported off once the run ended (completed or not).
+    pub energy_off_at_end: bool,
+    pub duration_sim_s: f64,
+    pub wall_s: f64,
+    /// Cycles per second of the pipeline (rectification, perception, stereo, control; not the
+    /// renderer).
+    pub loop_hz: f64,
+    pub sim_render_ms: f64,
+    pub path_points: usize,
+    pub deliveries: Vec<DeliveryRecord>,
+    /// Planned boundary points against the true boundary line, millimetres.
+    pub planned_to_true_boundary_mm: MeanMax,
+    /// Fused tip estimate against the true tip over the servo cycles, millimetres.
+    pub tip_error_mm: MeanMax,
+    pub registration_rms_mm: Option<f64>,
+    pub cycles: usize,
+    pub supervisor_trips: usize,
+    /// Times the arm held with energy off until the tip was seen again.
+    pub recoveries: usize,
+    /// Mean milliseconds per cycle of each stage.
+    pub stage_ms: crate::procedure::StageMs,
+    pub plan_ms: Option<f64>,
+}
+
+fn mean_std(values: &[f64]) -> MeanStd {
+    if values.is_empty() {
+        return MeanStd {
+            mean: f64::NAN,
+            std: f64::NAN,
+        };
+    }
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    MeanStd { mean, std: var.sqrt() }
+}
+
+fn mean_max(values: &[f64]) -> MeanMax {
+    if values.is_empty() {
+        return MeanMax {
+            mean: f64::NAN,
+            max: f64::NAN,
+        };
+    }
+    MeanMax {
+        mean: values.iter().sum::<f64>() / values.len() as f64,
+        max: values.iter().cloned().fold(f64::MIN, f64::max),
+    }
+}
+
+impl RunReport {
+    /// The report's figures from what the run measured.
+    pub fn new(config: &RunConfig, outcome: &RunOutcome) -> RunReport {
+        let to_sim = |p: &[f64; 3]| outcome.g_sim_c.transform_point(&Vector3::from(*p));
+        let (mut tracking, mut true_err, mut tip_err) = (Vec::new(), Vec::new(), Vec::new());
+        let mut planned = Vec::new();
+        if let Some(path) = &outcome.path {
+            let boundary: Vec<Vector3<f64>> = path.boundary_c().iter().map(|p| Vector3::from(*p)).collect();
+            for c in outcome.cycles.iter().filter(|c| c.on_boundary) {
+                tracking.push(1e3 * control::distance_to_path(&Vector3::from(c.tip_c), &boundary));
+                true_err.push(1e3 * control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary));
+            }
+            if !outcome.truth.boundary_sim.is_empty() {
+                planned = path
+                    .boundary_c()
+                    .iter()
+                    .map(|p| 1e3 * distance_to_polyline(&to_sim(p), &outcome.truth.boundary_sim))
+                    .collect();
+            }
+        }
+        for c in &outcome.cycles {
+            tip_err.push(1e3 * (Vector3::from(c.tip_c) - Vector3::from(c.true_tip_c)).norm());
+        }
+        let g_sim_w = outcome.truth.g_w_sim.inverse();
+        let deliveries: Vec<DeliveryRecord> = outcome
+            .truth
+            .marks_w
+            .iter()
+            .map(|(p_w, dwell_s)| {
+                let p = g_sim_w.transform_point(&Vector3::from(*p_w));
+                DeliveryRecord {
+                    xyz_c: p.into(),
+                    duration_s: *dwell_s,
+                    to_boundary_mm: if outcome.truth.boundary_sim.is_empty() {
+                        f64::NAN
+                    } else {
+                        1e3 * distance_to_polyline(&p, &outcome.truth.boundary_sim)
+                    },
+                }
+            })
+            .collect();
+        let to_boundary: Vec<f64> = deliveries.iter().map(|d| d.to_boundary_mm).collect();
+        let n = outcome.cycles.len().max(1) as f64;
+        let t = &outcome.times;
+        let per_cycle = crate::procedure::StageMs {
+            render: t.render / n,
+            rectify: t.rectify / n,
+            perception: t.perception / n,
+            stereo: t.stereo / n,
+            control: t.control / n,
+        };
+        let pipeline_ms: f64 = outcome.cycles.iter().map(|c| c.pipeline_ms).sum();
+        RunReport {
+            scene: config.scene.clone(),
+            seed: config.seed,
+            completed: outcome.completed,
+            abort_reason: outcome.abort_reason.clone(),
+            tracking_mm: mean_std(&tracking),
+            true_tip_to_path_mm: mean_std(&true_err),
+            delivery_to_true_boundary_mm: mean_max(&to_boundary),
+            deliveries_off_boundary_1mm: to_boundary.iter().filter(|d| **d > 1.0).count(),
+            energy_on_s: outcome.truth.energy_on_s,
+            energy_off_at_end: outcome.truth.energy_off_at_end,
+            duration_sim_s: outcome.duration_sim_s,
+            wall_s: outcome.wall_s,
+            loop_hz: if pipeline_ms > 0.0 {
+                outcome.cycles.len() as f64 / (pipeline_ms * 1e-3)
+            } else {
+                0.0
+            },
+            sim_render_ms: per_cycle.render,
+            path_points: outcome.path.as_ref().map_or(0, |p| p.boundary_c().len()),
+            deliveries,
+            planned_to_true_boundary_mm: mean_max(&planned),
+            tip_error_mm: mean_max(&tip_err),
+            registration_rms_mm: outcome.registration.as_ref().map(|r| r.rms_m * 1e3),
+            cycles: outcome.cycles.len(),
+            supervisor_trips: outcome.supervisor_trips,
+            recoveries: outcome.recoveries,
+            stage_ms: per_cycle,
+            plan_ms: outcome.path.as_ref().map(|p| p.plan_ms),
+        }
+    }
+
+    /// The report as Markdown.
+    pub fn markdown(&self) -> String {
+        let status = if self.completed {
+            "completed".to_string()
+        } else {
+            format!(
+                "**aborted**: {}",
+                self.abort_reason.as_deref().unwrap_or("unknown reason")
+            )
+        };
+        let mut s = format!(
+            "# dissect run: {} scene, seed {}\n\nThe procedure {status}. {} boundary points, {} servo cycles, {:.1} s simulated ({:.1} s wall).\n\n",
+            self.scene, self.seed, self.path_points, self.cycles, self.duration_sim_s, self.wall_s
+        );
+        s += "## Trajectory (the seed paper's table)\n\n| metric | mean (mm) | std (mm) |\n|---|---|---|\n";
+        s += &format!(
+            "| recorded tip to planned path | {:.3} | {:.3} |\n| TRUE tip to planned path | {:.3} | {:.3} |\n\nDuration {:.1} s.\n\n",
+            self.tracking_mm.mean,
+            self.tracking_mm.std,
+            self.true_tip_to_path_mm.mean,
+            self.true_tip_to_path_mm.std,
+            self.duration_sim_s
+        );
+        s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
+        s += &format!(
+            "| planned boundary points to the true boundary, mean / max | {:.3} / {:.3} mm |\n",
+            self.planned_to_true_boundary_mm.mean, self.planned_to_true_boundary_mm.max
+        );
+        s += &format!(
+            "| energy deliveries to the true boundary, mean / max | {:.3} / {:.3} mm |\n",
+            self.delivery_to_true_boundary_mm.mean, self.delivery_to_true_boundary_mm.max
+        );
+        s += &format!(
+            "| deliveries more than 1 mm off | {} of {} |\n| energy on | {:.2} s |\n",
+            self.deliveries_off_boundary_1mm,
+            self.deliveries.len(),
+            self.energy_on_s
+        );
+        s += &format!(
+            "| fused tip estimate to the true tip, mean / max | {:.3} / {:.3} mm |\n",
+            self.tip_error_mm.mean, self.tip_error_mm.max
+        );
+        if let Some(r) = self.registration_rms_mm {
+            s += &format!("| camera-to-arm registration residual (rms) | {r:.3} mm |\n");
+        }
+        s += &format!(
+            "| supervisor trips (holds until the tip was seen again) | {} ({}) |\n\n",
+            self.supervisor_trips, self.recoveries
+        );
+        let m = &self.stage_ms;
+        s += &format!(
+            "## Speed\n\nPipeline {:.1} Hz per cycle: rectify {:.1} ms, perception {:.1} ms, stereo {:.1} ms, control {:.1} ms (the renderer, standing in for the camera: {:.1} ms).{}\n",
+            self.loop_hz,
+            m.rectify,
+            m.perception,
+            m.stereo,
+            m.control,
+            self.sim_render_ms,
+            self.plan_ms.map_or(String::new(), |p| format!(" Planning from the first frame: {p:.0} ms."))
+        );
+        s
+    }
+
+    /// Writes `report.json` and `report.md` into `out` (each through a temporary file).
+    pub fn write(&self, out: &Path) -> Result<()> {
+        let json = serde_json::to_string_pretty(self)?;
+        imaging::write_atomic(&out.join("report.json"), json.as_bytes())?;
+        imaging::write_atomic(&out.join("report.md"), self.markdown().as_bytes())?;
+        Ok(())
+    }
+}

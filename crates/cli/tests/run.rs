@@ -1,0 +1,110 @@
+//! `dissect run`: the configuration it prints reads back; Ctrl-C (a real SIGINT) mid-path
+//! leaves energy off, the arm holding and a report saying why.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("dissect-run-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn print_config_writes_every_default_and_reads_back() {
+    let dir = scratch("config");
+    let o = Command::new(env!("CARGO_BIN_EXE_dissect"))
+        .args(["run", "--print-config", "--scene", "chicken", "--seed", "7"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    for key in [
+        "scene = \"chicken\"",
+        "seed = 7",
+        "[procedure]",
+        "[supervisor]",
+        "[planning]",
+        "step_m",
+    ] {
+        assert!(text.contains(key), "--print-config lacks {key}:\n{text}");
+    }
+    let path = dir.join("run.toml");
+    std::fs::write(&path, &text).unwrap();
+    let again = Command::new(env!("CARGO_BIN_EXE_dissect"))
+        .args(["run", "--print-config", "--config", path.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(String::from_utf8(again.stdout).unwrap(), text);
+    // A bad value is named, with the file.
+    std::fs::write(&path, text.replace("period_s = ", "period_s = -")).unwrap();
+    let bad = Command::new(env!("CARGO_BIN_EXE_dissect"))
+        .args(["run", "--config", path.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(err.contains("procedure.period_s") && err.contains("run.toml"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn ctrl_c_mid_path_aborts_with_energy_off_and_writes_the_report() {
+    let dir = scratch("ctrl-c");
+    let config = dir.join("small.toml");
+    std::fs::write(
+        &config,
+        "[camera]\nwidth = 320\nheight = 256\n[procedure]\nregistration_poses = 6\n",
+    )
+    .unwrap();
+    let out = dir.join("report");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dissect"))
+        .args([
+            "run",
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Drain standard error on a thread (a closed pipe would fail the child's writes) and
+    // tell the test when the servoing starts.
+    let stderr = BufReader::new(child.stderr.take().unwrap());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let drain = std::thread::spawn(move || {
+        let mut seen = Vec::new();
+        for line in stderr.lines().map_while(Result::ok) {
+            if line.contains("servoing along the boundary") {
+                let _ = tx.send(());
+            }
+            seen.push(line);
+        }
+        seen
+    });
+    let started = rx.recv_timeout(std::time::Duration::from_secs(600)).is_ok();
+    assert!(started, "the run never reached the path: {:?}", drain.join().unwrap());
+    // Let it servo for a moment, then interrupt it as a user would.
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    // SAFETY: kill only sends a signal to the child we spawned.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let status = child.wait().unwrap();
+    let seen = drain.join().unwrap();
+    println!("{}", seen.join("\n"));
+    assert_eq!(status.code(), Some(1), "an interrupted run is not a success");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["completed"], false);
+    assert!(
+        report["abort_reason"].as_str().unwrap().contains("interrupted"),
+        "{}",
+        report["abort_reason"]
+    );
+    assert_eq!(report["energy_off_at_end"], true);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
