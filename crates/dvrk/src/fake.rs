@@ -66,8 +66,9 @@ impl<A: Arm> FakeArmNode<A> {
         }
     }
 
-    /// Applies the commands that arrived (state commands in order, then the newest goal of
-    /// each kind, then `hold`), then publishes `measured_js`, `setpoint_js` and
+    /// Applies the commands that arrived (state commands in order, then `hold`, then the
+    /// newest goal of each kind: topics do not keep their relative order, and a goal sent
+    /// right after a hold means "go on from here"), then publishes `measured_js`, `setpoint_js` and
     /// `operating_state`, stamped with the wall clock as dVRK does. A zero stamp would mean
     /// "invalid"; a reading that fails is not published at all.
     pub fn step(&mut self) -> Result<(), DvrkError> {
@@ -91,6 +92,10 @@ impl<A: Arm> FakeArmNode<A> {
             };
             self.note(verb, result);
         }
+        if !holds.is_empty() {
+            let result = self.arm.hold();
+            self.note("hold", result);
+        }
         if let Some(goal) = moves.into_iter().last() {
             let result = self.arm.move_jp(&goal.position);
             self.note("move_jp", result);
@@ -98,10 +103,6 @@ impl<A: Arm> FakeArmNode<A> {
         if let Some(goal) = servo.into_iter().last() {
             let result = self.arm.servo_jp(&goal.position);
             self.note("servo_jp", result);
-        }
-        if !holds.is_empty() {
-            let result = self.arm.hold();
-            self.note("hold", result);
         }
         self.publish()
     }

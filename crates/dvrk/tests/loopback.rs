@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 
 use devices::{wait_while_busy, Arm, CrtkState, DeviceError, SimClock, SystemClock};
 use dvrk::fake::FakeArmNode;
+use dvrk::msg;
+use dvrk::wire::Participant;
 use dvrk::{DvrkArm, DvrkArmConfig};
 use sim::robot::{SimArm, SimArmConfig};
 
@@ -173,6 +175,20 @@ fn dvrk_arm_drives_a_simulated_psm_over_loopback_dds() {
     });
     println!("measured_js reached the servo goal: {:?}", reached.position);
 
+    // move_jp: a trajectory; the arm is busy until it arrives.
+    let target = [-0.1, 0.1, 0.05, -0.2, 0.1, 0.1];
+    arm.move_jp(&target).expect("move_jp");
+    let after = wait_while_busy(&mut arm, &SystemClock::new(), 0.01, 30.0).expect("move");
+    assert_eq!(after.state, CrtkState::Enabled);
+    wait_for("measured_js at the move_jp goal", 10.0, || {
+        arm.measured_js().ok().filter(|js| close(&js.position, &target, 1e-4))
+    });
+    arm.hold().expect("hold");
+    arm.servo_jp(&goal).expect("servo_jp back");
+    wait_for("measured_js back at the servo goal", 10.0, || {
+        arm.measured_js().ok().filter(|js| close(&js.position, &goal, 1e-3))
+    });
+
     // A jump the arm cannot track faults it; FAULT blocks motion until enabled again.
     arm.servo_jp(&[0.9, -0.02, 0.01, 0.05, 0.02, -0.02])
         .expect("servo_jp jump");
@@ -192,6 +208,23 @@ fn dvrk_arm_drives_a_simulated_psm_over_loopback_dds() {
     std::thread::sleep(Duration::from_millis(800));
     let err = arm.measured_js().expect_err("stale measured_js must fail");
     assert!(err.to_string().contains("stale"), "{err}");
+
+    // A zero header stamp is dVRK's "invalid": never used as a reading.
+    let other = Participant::new("other", DOMAIN_ID).expect("participant");
+    let writer = other.writer::<msg::JointState>("/PSM1/measured_js", 1).expect("writer");
+    let err = wait_for("the zero-stamped sample refused", 10.0, || {
+        let invalid = msg::JointState {
+            position: vec![0.0; 6],
+            ..Default::default()
+        };
+        writer.write(invalid, None).expect("write");
+        arm.measured_js()
+            .err()
+            .filter(|e| e.to_string().contains("zero header stamp"))
+    });
+    println!("{err}");
+    drop(writer);
+
     paused.store(false, Ordering::Relaxed);
     wait_for("fresh measured_js again", 10.0, || arm.measured_js().ok());
 
