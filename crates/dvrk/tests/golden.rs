@@ -237,3 +237,71 @@ fn stamps_convert_and_zero_is_invalid() {
     assert!(!Time::now().is_zero());
     assert!(Time::from_secs_f64(f64::NAN).is_zero());
 }
+
+/// Decodes `bytes` as every message type; only checks that nothing panics.
+fn decode_all(bytes: &[u8]) -> usize {
+    [
+        Time::from_cdr(bytes).is_ok(),
+        Header::from_cdr(bytes).is_ok(),
+        Bool::from_cdr(bytes).is_ok(),
+        StringMsg::from_cdr(bytes).is_ok(),
+        Empty::from_cdr(bytes).is_ok(),
+        JointState::from_cdr(bytes).is_ok(),
+        Image::from_cdr(bytes).is_ok(),
+        CameraInfo::from_cdr(bytes).is_ok(),
+        Point::from_cdr(bytes).is_ok(),
+        Quaternion::from_cdr(bytes).is_ok(),
+        Pose::from_cdr(bytes).is_ok(),
+        PoseStamped::from_cdr(bytes).is_ok(),
+        OperatingState::from_cdr(bytes).is_ok(),
+        StringStamped::from_cdr(bytes).is_ok(),
+    ]
+    .iter()
+    .filter(|ok| **ok)
+    .count()
+}
+
+#[test]
+fn corrupted_fixtures_never_panic_any_decoder() {
+    // A fixed-seed xorshift: the same corruptions on every run.
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let names = [
+        "time",
+        "header",
+        "bool",
+        "string",
+        "empty",
+        "joint_state",
+        "image",
+        "camera_info",
+        "point",
+        "quaternion",
+        "pose",
+        "pose_stamped",
+        "operating_state",
+        "string_stamped",
+    ];
+    let mut decoded = 0;
+    let mut tries = 0;
+    for name in names {
+        let original = golden(name);
+        assert!(decode_all(&original) >= 1, "{name} decodes as itself");
+        for _ in 0..500 {
+            let mut bytes = original.clone();
+            for _ in 0..1 + next() % 4 {
+                let at = 4 + (next() as usize) % (bytes.len() - 4);
+                bytes[at] = next() as u8;
+            }
+            bytes.truncate(4 + (next() as usize) % (bytes.len() - 3));
+            decoded += decode_all(&bytes);
+            tries += 14;
+        }
+    }
+    println!("{decoded} of {tries} decodes of corrupted bytes succeeded, none panicked");
+}
