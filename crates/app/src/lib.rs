@@ -13,6 +13,7 @@
 pub mod arm_demo;
 pub mod io;
 pub mod progress;
+pub mod report_plots;
 pub mod sim_dataset;
 pub mod sim_render;
 pub mod stereo_demo;
