@@ -14,6 +14,7 @@ pub mod arm_demo;
 pub mod io;
 pub mod procedure;
 pub mod progress;
+pub mod report_plots;
 pub mod run_config;
 pub mod run_report;
 pub mod sim_dataset;
