@@ -29,6 +29,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod camera;
+pub mod chessboard;
 pub mod instrument;
 pub mod noise;
 pub mod render;
