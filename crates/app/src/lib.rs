@@ -11,6 +11,7 @@
 //! ```
 
 pub mod arm_demo;
+pub mod endoscope;
 pub mod io;
 pub mod progress;
 pub mod sim_dataset;
