@@ -69,9 +69,9 @@ pub struct ChessboardOptions {
     /// Side of a square, metres (default 4 mm: the 48 x 36 mm card then covers 40-55 % of the
     /// view's width at 65-90 mm).
     pub square_m: f64,
-    /// White paper around the squares, in squares (default 1).
+    /// White paper around the squares, in squares (default 0.5: corners nearer the edges).
     pub margin_squares: f64,
-    /// Number of poses (default 15).
+    /// Number of poses (default 20).
     pub views: usize,
     /// Range of the board centre's depth, metres (default 65-90 mm, the working distance).
     pub distance_m: (f64, f64),
@@ -79,7 +79,7 @@ pub struct ChessboardOptions {
     pub max_tilt_rad: f64,
     /// Largest turn of the board in the image plane (default 15 degrees).
     pub max_roll_rad: f64,
-    /// The whole card stays at least this far inside both raw views (default 4 px).
+    /// The whole card stays at least this far inside both raw views (default 2 px).
     pub edge_margin_px: f64,
     /// Subsamples per side of a pixel an edge crosses (default 8).
     pub supersampling: usize,
@@ -101,12 +101,12 @@ impl Default for ChessboardOptions {
             cols: 9,
             rows: 6,
             square_m: 0.004,
-            margin_squares: 1.0,
-            views: 15,
+            margin_squares: 0.5,
+            views: 20,
             distance_m: (0.065, 0.09),
             max_tilt_rad: 35f64.to_radians(),
             max_roll_rad: 15f64.to_radians(),
-            edge_margin_px: 4.0,
+            edge_margin_px: 2.0,
             supersampling: 8,
             noise_levels: 2.0,
             exposure: 0.9,

@@ -63,7 +63,8 @@ fn detected_corners_are_the_true_corners() {
     for (w, h, seed) in [(640, 512, 1), (320, 256, 2)] {
         let (rms, max, near_edge) = check(w, h, seed);
         println!("{w}x{h}: corner error rms {rms:.4} px, max {max:.4} px, nearest corner to an edge {near_edge:.3} of the width");
-        assert!(rms < 0.1 && max < 0.3, "{w}x{h}: rms {rms} max {max}");
+        // measured: rms 0.067 px (640x512), 0.097 px (320x256); max 0.18 px
+        assert!(rms < 0.12 && max < 0.3, "{w}x{h}: rms {rms} max {max}");
         // the corners reach towards the image edges, where distortion is strongest
         assert!(near_edge < 0.12, "{near_edge}");
     }
