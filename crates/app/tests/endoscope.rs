@@ -114,6 +114,9 @@ fn epipolar_check(rig_opts: &RigOptions, seed: u64, fit: &EndoscopeCalibration) 
     (row, disp, depth, n)
 }
 
+/// Where a point in C images in a rectified pair: (left, right) pixels.
+type Predict<'a> = dyn Fn(&Vector3<f64>) -> (Vector2<f64>, Vector2<f64>) + 'a;
+
 fn bilinear(img: &[f64], w: usize, h: usize, x: f64, y: f64) -> Option<f64> {
     if !(x >= 0.0 && y >= 0.0 && x < (w - 1) as f64 && y < (h - 1) as f64) {
         return None;
@@ -133,7 +136,7 @@ fn bilinear(img: &[f64], w: usize, h: usize, x: f64, y: f64) -> Option<f64> {
 fn image_check(
     rig: &StereoRig,
     frame: &sim::render::Frame,
-    predict: &dyn Fn(&Vector3<f64>) -> (Vector2<f64>, Vector2<f64>),
+    predict: &Predict<'_>,
     left_rect: &imaging::RgbImage,
     right_rect: &imaging::RgbImage,
 ) -> (f64, f64) {
