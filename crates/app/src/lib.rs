@@ -11,6 +11,7 @@
 //! ```
 
 pub mod arm_demo;
+pub mod endoscope;
 pub mod io;
 pub mod procedure;
 pub mod progress;
