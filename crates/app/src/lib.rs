@@ -65,6 +65,7 @@ pub fn run_sim_and_report(
     }
     let report = run_report::RunReport::new(config, &outcome);
     report.write(out)?;
+    run_report::write_html(out, &report, &outcome)?;
     let trace = serde_json::json!({ "path": outcome.path, "cycles": outcome.cycles });
     imaging::write_atomic(&out.join("trace.json"), serde_json::to_string(&trace)?.as_bytes())?;
     Ok(report)

@@ -50,8 +50,7 @@ pub enum Event {
 
 /// The endoscope as the loop knows it: its calibration's rectification.
 pub struct Endoscope {
-    /// `None`: the simulator's own rectified views are used (INTERIM, until the calibration lands).
-    pub rectification: Option<Rectification>,
+    pub rectification: Rectification,
     pub camera: RectifiedStereo,
     /// GROUND TRUTH for the report: the pose taking points of our rectified left frame into
     /// the simulator's.
@@ -355,9 +354,15 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             break;
         }
         let on_boundary = energised_goals.contains(&step.goal_index);
-        // Off the boundary's segments energy goes off before the check (which would trip on
-        // energy left on without a segment).
-        if !on_boundary && supervisor.energy_on().is_some() {
+        // The loop's own, tighter rule inside the supervisor's: energy goes off before the
+        // check when the tip leaves the boundary's segments or drifts towards the tolerance
+        // (the supervisor would trip on energy left on there, and end the run).
+        let tolerance_m = config.supervisor.path_tolerance_m;
+        let off_segment_m = match (on_boundary, pbvs.active_segment_c()) {
+            (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
+            _ => f64::INFINITY,
+        };
+        if off_segment_m > 0.75 * tolerance_m && supervisor.energy_on().is_some() {
             if let Err(e) = supervisor.set(None) {
                 abort_reason = Some(format!("energy switch: {e}"));
                 break;
@@ -413,7 +418,8 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             abort_reason = Some(format!("servo command refused: {e}"));
             break;
         }
-        let want_energy = config.procedure.energy && on_boundary && verdict.may_energise();
+        let want_energy =
+            config.procedure.energy && on_boundary && off_segment_m <= 0.5 * tolerance_m && verdict.may_energise();
         if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
             abort_reason = Some(format!("energy switch: {e}"));
             break;
@@ -487,13 +493,7 @@ impl Session<'_> {
         let raw = world.camera.capture().context("capturing a frame")?;
         self.times.render += start.elapsed().as_secs_f64() * 1e3;
         let start = Instant::now();
-        let (left, right) = match &self.endoscope.rectification {
-            Some(r) => stereo::rectify::rectify_pair(r, &raw.left, &raw.right)?,
-            None => {
-                let t = world.camera.truth().context("no frame")?;
-                (t.left_rect.clone(), t.right_rect.clone())
-            }
-        };
+        let (left, right) = stereo::rectify::rectify_pair(&self.endoscope.rectification, &raw.left, &raw.right)?;
         let frame = Rectified {
             stamp_s: raw.stamp_s,
             left_grey: left.to_gray(),
@@ -835,23 +835,46 @@ pub fn distance_to_polyline(p: &Vector3<f64>, line: &[[f64; 3]]) -> f64 {
 }
 
 /// The endoscope's calibration for this run (see [`crate::endoscope`]).
-fn calibrate_endoscope(world: &SimWorld, _config: &RunConfig, _out: &Path) -> Result<Endoscope> {
+fn calibrate_endoscope(world: &SimWorld, config: &RunConfig, out: &Path) -> Result<Endoscope> {
     let rig = world.camera.rig();
+    let options = sim::chessboard::ChessboardOptions {
+        views: config.camera.calibration_views,
+        ..sim::chessboard::ChessboardOptions::default()
+    };
+    let (calibration, source) = crate::endoscope::load_or_calibrate(out, rig, &options, config.seed)
+        .context("calibrating the endoscope from rendered chessboard views")?;
+    let (rectification, camera) = calibration.rectified()?;
+    let summary = calibration.summary();
     Ok(Endoscope {
-        rectification: None,
-        camera: RectifiedStereo {
-            fx_px: rig.rectified.fx,
-            fy_px: rig.rectified.fy,
-            cx_px: rig.rectified.cx,
-            cy_px: rig.rectified.cy,
-            baseline_m: rig.baseline_m,
-            doffs_px: 0.0,
+        rectification,
+        camera,
+        g_sim_c: crate::endoscope::sim_frame_from_calibrated(rig, &calibration),
+        summary: EndoscopeSummary {
+            source: match source {
+                crate::endoscope::CalibrationSource::Cached => "cached".into(),
+                crate::endoscope::CalibrationSource::Fitted => "fitted".into(),
+                crate::endoscope::CalibrationSource::Refitted { warning } => format!("refitted ({warning})"),
+            },
+            views_used: summary.pairs_used,
+            rms_stereo_px: summary.rms_stereo,
+            baseline_m: summary.baseline_m,
+            true_baseline_m: rig.baseline_m,
+            fx_px: camera.fx_px,
+            true_fx_px: rig.rectified.fx,
         },
-        g_sim_c: Pose::identity(),
-        summary: EndoscopeSummary::default(),
     })
 }
 
-/// INTERIM until the calibration lands.
+/// The endoscope's calibration as the report shows it (`true_*`: the simulator's, for
+/// comparison only).
 #[derive(Clone, Debug, Default, Serialize)]
-pub struct EndoscopeSummary {}
+pub struct EndoscopeSummary {
+    /// `fitted`, `cached` or `refitted (why)`.
+    pub source: String,
+    pub views_used: usize,
+    pub rms_stereo_px: f64,
+    pub baseline_m: f64,
+    pub true_baseline_m: f64,
+    pub fx_px: f64,
+    pub true_fx_px: f64,
+}

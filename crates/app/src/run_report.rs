@@ -66,6 +66,7 @@ pub struct RunReport {
     /// Fused tip estimate against the true tip over the servo cycles, millimetres.
     pub tip_error_mm: MeanMax,
     pub registration_rms_mm: Option<f64>,
+    pub endoscope: crate::procedure::EndoscopeSummary,
     pub cycles: usize,
     pub supervisor_trips: usize,
     /// Times the arm held with energy off until the tip was seen again.
@@ -177,6 +178,7 @@ impl RunReport {
             planned_to_true_boundary_mm: mean_max(&planned),
             tip_error_mm: mean_max(&tip_err),
             registration_rms_mm: outcome.registration.as_ref().map(|r| r.rms_m * 1e3),
+            endoscope: outcome.endoscope.clone(),
             cycles: outcome.cycles.len(),
             supervisor_trips: outcome.supervisor_trips,
             recoveries: outcome.recoveries,
@@ -207,6 +209,17 @@ impl RunReport {
             self.true_tip_to_path_mm.mean,
             self.true_tip_to_path_mm.std,
             self.duration_sim_s
+        );
+        let e = &self.endoscope;
+        s += &format!(
+            "## Endoscope calibration\n\nFrom rendered 9x6 chessboard views ({}): {} views, stereo RMS {:.3} px; baseline {:.3} mm (true {:.3} mm), focal length {:.1} px (true {:.1} px).\n\n",
+            e.source,
+            e.views_used,
+            e.rms_stereo_px,
+            e.baseline_m * 1e3,
+            e.true_baseline_m * 1e3,
+            e.fx_px,
+            e.true_fx_px
         );
         s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
         s += &format!(
@@ -255,4 +268,155 @@ impl RunReport {
         imaging::write_atomic(&out.join("report.md"), self.markdown().as_bytes())?;
         Ok(())
     }
+}
+
+/// The pictures' data in our camera frame C from what the run measured.
+fn trace(outcome: &RunOutcome, report: &RunReport) -> crate::report_plots::RunTrace {
+    let g_c_sim = outcome.g_sim_c.inverse();
+    let to_c = |p: &[f64; 3]| -> [f64; 3] { g_c_sim.transform_point(&Vector3::from(*p)).into() };
+    let boundary: Vec<Vector3<f64>> = outcome
+        .path
+        .as_ref()
+        .map(|p| p.boundary_c().iter().map(|x| Vector3::from(*x)).collect())
+        .unwrap_or_default();
+    crate::report_plots::RunTrace {
+        path_c: outcome.path.as_ref().map(|p| p.waypoints_c.clone()).unwrap_or_default(),
+        samples: outcome
+            .cycles
+            .iter()
+            .map(|c| crate::report_plots::TraceSample {
+                t_s: c.t_s,
+                tip_c: c.tip_c,
+                true_tip_c: Some(c.true_tip_c),
+                energy_on: c.energy_on,
+                tracking_error_m: control::distance_to_path(&Vector3::from(c.tip_c), &boundary),
+                true_error_m: Some(control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary)),
+                goal_index: c.goal_index,
+            })
+            .collect(),
+        true_boundary_c: outcome.truth.boundary_sim.iter().map(to_c).collect(),
+        deliveries_c: report.deliveries.iter().map(|d| to_c(&d.xyz_c)).collect(),
+    }
+}
+
+/// Writes `report.html` and its pictures (`overlay.png`; the charts are inline SVG) into `out`.
+pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Result<()> {
+    use crate::report_plots::{
+        energy_along_path_svg, error_over_time_svg, html_page, overlay_png_image, path_views_svg, HtmlFigure,
+        HtmlSection, HtmlTable,
+    };
+    let mm = |v: f64| format!("{v:.3}");
+    let status = if report.completed {
+        "The procedure completed.".to_string()
+    } else {
+        format!(
+            "The procedure ABORTED: {}.",
+            report.abort_reason.as_deref().unwrap_or("unknown reason")
+        )
+    };
+    let mut sections = vec![HtmlSection {
+        heading: "Outcome".into(),
+        paragraphs: vec![
+            status,
+            format!(
+                "{} boundary points, {} servo cycles, {:.1} s simulated, {:.1} s wall; pipeline {:.1} Hz.",
+                report.path_points, report.cycles, report.duration_sim_s, report.wall_s, report.loop_hz
+            ),
+        ],
+        table: Some(HtmlTable {
+            header: vec!["metric".into(), "mean (mm)".into(), "std (mm)".into()],
+            rows: vec![
+                vec![
+                    "recorded tip to planned path (the paper's table)".into(),
+                    mm(report.tracking_mm.mean),
+                    mm(report.tracking_mm.std),
+                ],
+                vec![
+                    "TRUE tip to planned path".into(),
+                    mm(report.true_tip_to_path_mm.mean),
+                    mm(report.true_tip_to_path_mm.std),
+                ],
+            ],
+        }),
+        figures: vec![],
+    }];
+    sections.push(HtmlSection {
+        heading: "Against ground truth".into(),
+        paragraphs: vec![],
+        table: Some(HtmlTable {
+            header: vec!["figure".into(), "value".into()],
+            rows: vec![
+                vec![
+                    "planned boundary points to the true boundary, mean / max".into(),
+                    format!(
+                        "{} / {} mm",
+                        mm(report.planned_to_true_boundary_mm.mean),
+                        mm(report.planned_to_true_boundary_mm.max)
+                    ),
+                ],
+                vec![
+                    "energy deliveries to the true boundary, mean / max".into(),
+                    format!(
+                        "{} / {} mm",
+                        mm(report.delivery_to_true_boundary_mm.mean),
+                        mm(report.delivery_to_true_boundary_mm.max)
+                    ),
+                ],
+                vec![
+                    "deliveries more than 1 mm off".into(),
+                    format!("{} of {}", report.deliveries_off_boundary_1mm, report.deliveries.len()),
+                ],
+                vec!["energy on".into(), format!("{:.2} s", report.energy_on_s)],
+                vec![
+                    "energy off when the run ended".into(),
+                    if report.energy_off_at_end { "yes" } else { "NO" }.into(),
+                ],
+                vec![
+                    "supervisor trips (holds until the tip was seen again)".into(),
+                    format!("{} ({})", report.supervisor_trips, report.recoveries),
+                ],
+            ],
+        }),
+        figures: vec![],
+    });
+    let mut figures = Vec::new();
+    if let (Some(left), Some(prediction)) = (&outcome.truth.first_left, &outcome.first_prediction) {
+        let (boundary_px, path_px) = outcome
+            .path
+            .as_ref()
+            .map(|p| (p.boundary_pixels.clone(), p.goal_pixels.clone()))
+            .unwrap_or_default();
+        let overlay = overlay_png_image(left, &prediction.masks.classes, &boundary_px, &path_px, None)?;
+        imaging::write_png(out.join("overlay.png"), &overlay)?;
+        figures.push(HtmlFigure::Png {
+            file: "overlay.png".into(),
+            alt: "first frame with tissues, boundary and path".into(),
+            caption: "The planning frame (left, rectified): tissues as the model segmented them, the boundary found, the goal points in order.".into(),
+        });
+    }
+    let trace = trace(outcome, report);
+    figures.push(HtmlFigure::Svg {
+        svg: path_views_svg(&trace)?,
+        caption:
+            "The planned path against the recorded (fused) and true tip positions, from the camera and from the side."
+                .into(),
+    });
+    figures.push(HtmlFigure::Svg {
+        svg: error_over_time_svg(&trace)?,
+        caption: "Distance of the recorded and true tips to the planned boundary path over time; energy on shaded."
+            .into(),
+    });
+    figures.push(HtmlFigure::Svg {
+        svg: energy_along_path_svg(&trace)?,
+        caption: "Energy on and off along the path.".into(),
+    });
+    sections.push(HtmlSection {
+        heading: "Pictures".into(),
+        paragraphs: vec![],
+        table: None,
+        figures,
+    });
+    let title = format!("dissect run: {} scene, seed {}", report.scene, report.seed);
+    imaging::write_atomic(&out.join("report.html"), html_page(&title, &sections).as_bytes())?;
+    Ok(())
 }

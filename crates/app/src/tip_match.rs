@@ -43,10 +43,10 @@ pub fn match_tip(
     params: &TipMatch,
 ) -> Option<f64> {
     let (w, h) = (left.width(), left.height());
-    if instrument.len() != w * h || right.size() != (w, h) || !(range_px[0] < range_px[1]) {
+    if !tip_px.iter().all(|v| v.is_finite()) || !range_px.iter().all(|v| v.is_finite()) {
         return None;
     }
-    if !tip_px.iter().all(|v| v.is_finite()) || !range_px.iter().all(|v| v.is_finite()) {
+    if instrument.len() != w * h || right.size() != (w, h) || range_px[0] >= range_px[1] {
         return None;
     }
     let (u, v) = (tip_px[0].round() as isize, tip_px[1].round() as isize);

@@ -38,7 +38,7 @@ fn print_config_writes_every_default_and_reads_back() {
         .unwrap();
     assert_eq!(String::from_utf8(again.stdout).unwrap(), text);
     // A bad value is named, with the file.
-    std::fs::write(&path, text.replace("period_s = ", "period_s = -")).unwrap();
+    std::fs::write(&path, text.replace("\nperiod_s = ", "\nperiod_s = -")).unwrap();
     let bad = Command::new(env!("CARGO_BIN_EXE_dissect"))
         .args(["run", "--config", path.to_str().unwrap()])
         .output()
@@ -55,7 +55,9 @@ fn ctrl_c_mid_path_aborts_with_energy_off_and_writes_the_report() {
     let config = dir.join("small.toml");
     std::fs::write(
         &config,
-        "[camera]\nwidth = 320\nheight = 256\n[procedure]\nregistration_poses = 6\n",
+        // Small images; holds (instead of aborts) while the tip is not seen, so that the only
+        // way this run ends early is the interrupt.
+        "[camera]\nwidth = 320\nheight = 256\n[procedure]\nregistration_poses = 6\nmax_registration_rms_m = 0.006\nmax_recoveries = 100000\nrecovery_timeout_s = 1000.0\n",
     )
     .unwrap();
     let out = dir.join("report");
