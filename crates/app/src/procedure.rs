@@ -97,6 +97,10 @@ pub struct CycleRecord {
     pub energy_on: bool,
     /// The cycle is on the boundary part of the path (energy allowed there).
     pub on_boundary: bool,
+    /// The arm held this cycle (energy off) waiting for the tip to be seen again.
+    pub holding: bool,
+    /// What the tip filter did with this cycle's vision.
+    pub vision: String,
     pub tip_confidence: f64,
     pub pipeline_ms: f64,
 }
@@ -354,6 +358,20 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             break;
         }
         let on_boundary = energised_goals.contains(&step.goal_index);
+        let true_tip_c = g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
+        let cycle_record = CycleRecord {
+            t_s: clock.now_s() - start_s,
+            tip_c: estimate.tip_c.into(),
+            vision_tip_c: estimate.vision_c.map(Into::into),
+            true_tip_c: true_tip_c.into(),
+            goal_index: step.goal_index,
+            energy_on: false,
+            on_boundary,
+            holding: true,
+            vision: format!("{:?}", estimate.vision),
+            tip_confidence: estimate.confidence,
+            pipeline_ms: session.times.pipeline() - times_before.pipeline(),
+        };
         // The loop's own, tighter rule inside the supervisor's: energy goes off before the
         // check when the tip leaves the boundary's segments or drifts towards the tolerance
         // (the supervisor would trip on energy left on there, and end the run).
@@ -397,6 +415,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
                         supervisor.acknowledge();
                         holding_since = None;
                     }
+                    outcome.cycles.push(cycle_record);
                     continue;
                 }
                 _ => {
@@ -425,18 +444,13 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             break;
         }
         session.times.control += control_start.elapsed().as_secs_f64() * 1e3;
-        let true_tip_sim = true_tip_sim(&mut world)?;
-        outcome.cycles.push(CycleRecord {
-            t_s: clock.now_s() - start_s,
-            tip_c: estimate.tip_c.into(),
-            vision_tip_c: estimate.vision_c.map(Into::into),
-            true_tip_c: g_sim_c.inverse().transform_point(&true_tip_sim).into(),
-            goal_index: step.goal_index,
+        let record = CycleRecord {
             energy_on: supervisor.energy_on().is_some(),
-            on_boundary,
-            tip_confidence: estimate.confidence,
+            holding: false,
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
-        });
+            ..cycle_record
+        };
+        outcome.cycles.push(record);
     }
     if let Some(reason) = &abort_reason {
         supervisor.abort(reason.clone());
@@ -544,8 +558,10 @@ impl Session<'_> {
         let keypoints = Self::hook_keypoints(prediction);
         let tip_disparity_px = keypoints.tip_left.and_then(|k| {
             let predicted_px = localiser.predicted_disparity_px(predicted_c);
-            let gate = self.config.probe.gate_px;
-            self.match_tip(frame, prediction, k.px, [predicted_px - gate, predicted_px + gate])
+            // Wide enough that a wrong depth in the estimate cannot lock its own correction out
+            // (the filter gates the result against its uncertainty).
+            let range = self.config.procedure.tip_match_range_px;
+            self.match_tip(frame, prediction, k.px, [predicted_px - range, predicted_px + range])
         });
         TipObservation {
             keypoints,

@@ -41,6 +41,14 @@ impl Default for RunConfig {
                 // The shipped model's working-tip keypoint on the simulator's frames, when the
                 // tip is in sight: 0.2-0.6 px off (measured at the registration poses).
                 pixel_sd_px: 0.5,
+                // The nominal model's error left by the registration varies slowly over the
+                // few centimetres a path spans (1.4-1.7 mm rms residual at 640x512).
+                offset_prior_sd_m: 0.0015,
+                offset_drift_per_m: 0.05,
+                confidence_half_life_s: 0.5,
+                // Re-acquiring on a keypoint the filter keeps rejecting trusts the camera over
+                // the filter; while the hook is hidden the camera is the one that is wrong.
+                reacquire_after: 30,
                 ..control::TipParams::default()
             },
             probe: control::DisparityProbe::default(),
@@ -130,6 +138,9 @@ pub struct ProcedureConfig {
     pub recovery_timeout_s: f64,
     /// At most this many such holds per run.
     pub max_recoveries: usize,
+    /// The tip's disparity is searched this far either side of the one the estimate predicts,
+    /// pixels.
+    pub tip_match_range_px: f64,
     /// Half size of the image window matched around the tip each cycle, pixels.
     pub tip_window_px: usize,
 }
@@ -151,6 +162,7 @@ impl Default for ProcedureConfig {
             replan_every_frame: false,
             max_duration_s: 120.0,
             recovery_timeout_s: 1.5,
+            tip_match_range_px: 4.0,
             max_recoveries: 5,
             tip_window_px: 40,
         }
@@ -219,6 +231,7 @@ impl RunConfig {
         }
         positive("max_duration_s", p.max_duration_s)?;
         positive("recovery_timeout_s", p.recovery_timeout_s)?;
+        positive("tip_match_range_px", p.tip_match_range_px)?;
         let [near, far] = p.depth_range_m;
         if !(near.is_finite() && far.is_finite() && 0.0 < near && near < far) {
             bail!(

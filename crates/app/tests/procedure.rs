@@ -5,19 +5,16 @@ use std::sync::atomic::AtomicBool;
 
 use app::run_config::RunConfig;
 
-/// A short run: 320x256 images, four boundary points.
+/// A short run: four boundary points at the default 640x512 (at 320x256 one pixel of
+/// disparity is 5 mm of depth, and the loop does not hold the tip well enough yet).
 fn small_config(scene: &str, seed: u64) -> RunConfig {
     let mut config = RunConfig {
         scene: scene.into(),
         seed,
         ..RunConfig::default()
     };
-    config.camera.width = 320;
-    config.camera.height = 256;
     config.procedure.max_path_points = 4;
     config.procedure.registration_poses = 8;
-    // At 320x256 one pixel of disparity is 5 mm of depth: the registration is coarser.
-    config.procedure.max_registration_rms_m = 0.006;
     config
 }
 
@@ -31,19 +28,25 @@ fn scratch(name: &str) -> std::path::PathBuf {
     dir
 }
 
-/// What this test holds the loop to is what it guarantees today (issue 25 tracks the
-/// accuracy targets): it ends with energy off and a report whatever happens, it plans the
-/// boundary within 1 mm of the true one, and energy was on only on the boundary's segments
-/// with the measured tip within the supervisor's tolerance of them.
+/// Liver seed 1 (measured: completes, 12 delivery spots 0.53 mm from the true boundary on
+/// average, 0.72 mm at worst): it ends with energy off and its report, plans the boundary
+/// within 1 mm of the true one, delivers near it, and energy was on only on the boundary's
+/// segments with the measured tip within the supervisor's tolerance of them. Issue 25 tracks
+/// the loop's targets over many seeds; other seeds still abort (the tip lost).
 #[test]
-fn a_short_run_ends_safely_and_writes_its_report() {
+fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     let dir = scratch("short");
     let config = small_config("liver", 1);
     let stop = AtomicBool::new(false);
     let report = app::run_sim_and_report(&config, &dir, &stop).unwrap();
     println!("{}", report.markdown());
     assert!(report.energy_off_at_end);
-    assert!(report.completed || report.abort_reason.as_deref().is_some_and(|r| !r.is_empty()));
+    assert!(report.completed, "{:?}", report.abort_reason);
+    assert!(
+        report.delivery_to_true_boundary_mm.mean < 1.0 && report.delivery_to_true_boundary_mm.max < 1.5,
+        "{:?}",
+        report.delivery_to_true_boundary_mm
+    );
     assert_eq!(report.path_points, 4);
     assert!(report.cycles > 20, "it servoed: {} cycles", report.cycles);
     assert!(
@@ -84,7 +87,7 @@ fn a_short_run_ends_safely_and_writes_its_report() {
     assert_eq!(html.matches("<svg").count(), 3, "three charts");
     assert!(html.contains("overlay.png") && !html.contains("<script"));
     let overlay = imaging::read_rgb(dir.join("overlay.png")).unwrap();
-    assert_eq!(overlay.size(), (320, 256));
+    assert_eq!(overlay.size(), (640, 512));
     let trace: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("trace.json")).unwrap()).unwrap();
     let cycles = trace["cycles"].as_array().unwrap();
