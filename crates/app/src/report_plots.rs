@@ -244,6 +244,43 @@ fn equal_aspect(x: (f64, f64), y: (f64, f64), px_w: f64, px_h: f64) -> ((f64, f6
     (widen(x, px_w), widen(y, px_h))
 }
 
+/// One chart line: its points (`None` breaks it), colour and legend label.
+type ErrorLine<'a> = (&'a Vec<Option<(f64, f64)>>, [u8; 3], &'static str);
+
+/// The measured and true tips' error lines (NaN gaps break them) with their legend.
+fn draw_error_lines<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    series: [ErrorLine<'_>; 2],
+) -> Result<()> {
+    for (points, colour, label) in series {
+        let c = rgb(colour);
+        let mut labelled = false;
+        for run in finite_runs(thin(points)) {
+            let s = chart
+                .draw_series(LineSeries::new(run, c.stroke_width(2)))
+                .map_err(draw_err)?;
+            if !labelled {
+                s.label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                labelled = true;
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(draw_err)?;
+    Ok(())
+}
+
 fn draw_err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("drawing a report chart: {e}")
 }
@@ -584,31 +621,13 @@ pub fn error_over_time_svg(trace: &RunTrace) -> Result<String> {
                 .label("energy on")
                 .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 20, y + 6)], shade.mix(0.15).filled()));
         }
-        for (series, colour, label) in [
-            (&tracking, colours::MEASURED, "tracking error (measured tip)"),
-            (&truth, colours::TRUE_TIP, "true tip error"),
-        ] {
-            let c = rgb(colour);
-            let mut labelled = false;
-            for run in finite_runs(thin(series)) {
-                let s = chart
-                    .draw_series(LineSeries::new(run, c.stroke_width(2)))
-                    .map_err(draw_err)?;
-                if !labelled {
-                    s.label(label)
-                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-                    labelled = true;
-                }
-            }
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(draw_err)?;
+        draw_error_lines(
+            &mut chart,
+            [
+                (&tracking, colours::MEASURED, "tracking error (measured tip)"),
+                (&truth, colours::TRUE_TIP, "true tip error"),
+            ],
+        )?;
         if trace.samples.is_empty() {
             note(&area, "no samples")?;
         }
@@ -717,31 +736,13 @@ pub fn energy_along_path_svg(trace: &RunTrace) -> Result<String> {
             .label_style((FONT, 14))
             .draw()
             .map_err(draw_err)?;
-        for (series, colour, label) in [
-            (&measured, colours::MEASURED, "measured tip"),
-            (&truth, colours::TRUE_TIP, "true tip"),
-        ] {
-            let c = rgb(colour);
-            let mut labelled = false;
-            for run in finite_runs(thin(series)) {
-                let s = chart
-                    .draw_series(LineSeries::new(run, c.stroke_width(2)))
-                    .map_err(draw_err)?;
-                if !labelled {
-                    s.label(label)
-                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-                    labelled = true;
-                }
-            }
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(draw_err)?;
+        draw_error_lines(
+            &mut chart,
+            [
+                (&measured, colours::MEASURED, "measured tip"),
+                (&truth, colours::TRUE_TIP, "true tip"),
+            ],
+        )?;
         if trace.samples.is_empty() && !goal_s.is_empty() {
             note(&dist_area, "no samples")?;
         }

@@ -187,6 +187,45 @@ impl RunReport {
         }
     }
 
+    /// The ground-truth table's rows (figure, value), for the Markdown and the HTML report.
+    pub fn truth_rows(&self) -> Vec<[String; 2]> {
+        let mean_max = |m: &MeanMax| format!("{:.3} / {:.3} mm", m.mean, m.max);
+        let mut rows = vec![
+            [
+                "planned boundary points to the true boundary, mean / max".to_string(),
+                mean_max(&self.planned_to_true_boundary_mm),
+            ],
+            [
+                "energy deliveries to the true boundary, mean / max".to_string(),
+                mean_max(&self.delivery_to_true_boundary_mm),
+            ],
+            [
+                "deliveries more than 1 mm off".to_string(),
+                format!("{} of {}", self.deliveries_off_boundary_1mm, self.deliveries.len()),
+            ],
+            ["energy on".to_string(), format!("{:.2} s", self.energy_on_s)],
+            [
+                "energy off when the run ended".to_string(),
+                if self.energy_off_at_end { "yes" } else { "NO" }.to_string(),
+            ],
+            [
+                "fused tip estimate to the true tip, mean / max".to_string(),
+                mean_max(&self.tip_error_mm),
+            ],
+        ];
+        if let Some(r) = self.registration_rms_mm {
+            rows.push([
+                "camera-to-arm registration residual (rms)".to_string(),
+                format!("{r:.3} mm"),
+            ]);
+        }
+        rows.push([
+            "supervisor trips (holds until the tip was seen again)".to_string(),
+            format!("{} ({})", self.supervisor_trips, self.recoveries),
+        ]);
+        rows
+    }
+
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         let status = if self.completed {
@@ -222,31 +261,10 @@ impl RunReport {
             e.true_fx_px
         );
         s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
-        s += &format!(
-            "| planned boundary points to the true boundary, mean / max | {:.3} / {:.3} mm |\n",
-            self.planned_to_true_boundary_mm.mean, self.planned_to_true_boundary_mm.max
-        );
-        s += &format!(
-            "| energy deliveries to the true boundary, mean / max | {:.3} / {:.3} mm |\n",
-            self.delivery_to_true_boundary_mm.mean, self.delivery_to_true_boundary_mm.max
-        );
-        s += &format!(
-            "| deliveries more than 1 mm off | {} of {} |\n| energy on | {:.2} s |\n",
-            self.deliveries_off_boundary_1mm,
-            self.deliveries.len(),
-            self.energy_on_s
-        );
-        s += &format!(
-            "| fused tip estimate to the true tip, mean / max | {:.3} / {:.3} mm |\n",
-            self.tip_error_mm.mean, self.tip_error_mm.max
-        );
-        if let Some(r) = self.registration_rms_mm {
-            s += &format!("| camera-to-arm registration residual (rms) | {r:.3} mm |\n");
+        for [figure, value] in self.truth_rows() {
+            s += &format!("| {figure} | {value} |\n");
         }
-        s += &format!(
-            "| supervisor trips (holds until the tip was seen again) | {} ({}) |\n\n",
-            self.supervisor_trips, self.recoveries
-        );
+        s += "\n";
         let m = &self.stage_ms;
         s += &format!(
             "## Speed\n\nPipeline {:.1} Hz per cycle: rectify {:.1} ms, perception {:.1} ms, stereo {:.1} ms, control {:.1} ms (the renderer, standing in for the camera: {:.1} ms).{}\n",
@@ -345,37 +363,7 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
         paragraphs: vec![],
         table: Some(HtmlTable {
             header: vec!["figure".into(), "value".into()],
-            rows: vec![
-                vec![
-                    "planned boundary points to the true boundary, mean / max".into(),
-                    format!(
-                        "{} / {} mm",
-                        mm(report.planned_to_true_boundary_mm.mean),
-                        mm(report.planned_to_true_boundary_mm.max)
-                    ),
-                ],
-                vec![
-                    "energy deliveries to the true boundary, mean / max".into(),
-                    format!(
-                        "{} / {} mm",
-                        mm(report.delivery_to_true_boundary_mm.mean),
-                        mm(report.delivery_to_true_boundary_mm.max)
-                    ),
-                ],
-                vec![
-                    "deliveries more than 1 mm off".into(),
-                    format!("{} of {}", report.deliveries_off_boundary_1mm, report.deliveries.len()),
-                ],
-                vec!["energy on".into(), format!("{:.2} s", report.energy_on_s)],
-                vec![
-                    "energy off when the run ended".into(),
-                    if report.energy_off_at_end { "yes" } else { "NO" }.into(),
-                ],
-                vec![
-                    "supervisor trips (holds until the tip was seen again)".into(),
-                    format!("{} ({})", report.supervisor_trips, report.recoveries),
-                ],
-            ],
+            rows: report.truth_rows().into_iter().map(Vec::from).collect(),
         }),
         figures: vec![],
     });
