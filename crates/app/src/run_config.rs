@@ -173,9 +173,19 @@ impl RunConfig {
     /// Reads and checks a TOML file; errors name the file and the field.
     pub fn load(path: &Path) -> Result<RunConfig> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let config: RunConfig = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        let config = RunConfig::from_toml(&text).with_context(|| format!("{}", path.display()))?;
         config.validate().with_context(|| format!("{}", path.display()))?;
         Ok(config)
+    }
+
+    /// The configuration a TOML text describes: every value it leaves out is this type's
+    /// default, field by field (a `[tip]` section that sets one value keeps the procedure's
+    /// other tip settings, not the library's), and unknown fields are refused.
+    pub fn from_toml(text: &str) -> Result<RunConfig> {
+        let given: toml::Table = toml::from_str(text)?;
+        let mut merged = toml::Table::try_from(RunConfig::default())?;
+        merge(&mut merged, given);
+        Ok(merged.try_into()?)
     }
 
     /// The whole configuration as TOML, defaults included.
@@ -266,6 +276,18 @@ impl RunConfig {
     }
 }
 
+/// Puts `given` over `base`, table by table.
+fn merge(base: &mut toml::Table, given: toml::Table) {
+    for (key, value) in given {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(g)) => merge(b, g),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -274,19 +296,30 @@ mod tests {
     fn printed_defaults_read_back_the_same() {
         let config = RunConfig::default();
         let text = config.to_toml().unwrap();
-        let back: RunConfig = toml::from_str(&text).unwrap();
+        let back = RunConfig::from_toml(&text).unwrap();
         assert_eq!(back, config);
         config.validate().unwrap();
     }
 
     #[test]
+    fn a_partial_section_keeps_the_other_defaults_of_the_procedure() {
+        let config = RunConfig::from_toml("seed = 4\n[tip]\ndisparity_sd_px = 0.3\n").unwrap();
+        let default = RunConfig::default();
+        assert_eq!(config.seed, 4);
+        assert_eq!(config.tip.disparity_sd_px, 0.3);
+        assert_eq!(config.tip.pixel_sd_px, default.tip.pixel_sd_px);
+        assert_ne!(default.tip.pixel_sd_px, control::TipParams::default().pixel_sd_px);
+        assert_eq!(config.procedure, default.procedure);
+    }
+
+    #[test]
     fn unknown_fields_and_bad_values_are_named() {
-        let err = toml::from_str::<RunConfig>("[procedure]\nperiod = 0.1\n").unwrap_err();
+        let err = RunConfig::from_toml("[procedure]\nperiod = 0.1\n").unwrap_err();
         assert!(err.to_string().contains("period"), "{err}");
-        let config: RunConfig = toml::from_str("[procedure]\nperiod_s = -1.0\n").unwrap();
+        let config = RunConfig::from_toml("[procedure]\nperiod_s = -1.0\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("procedure.period_s") && err.contains("-1"), "{err}");
-        let config: RunConfig = toml::from_str("scene = \"kidney\"\n").unwrap();
+        let config = RunConfig::from_toml("scene = \"kidney\"\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("kidney"), "{err}");
     }

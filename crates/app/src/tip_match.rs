@@ -121,21 +121,23 @@ pub fn match_tip(
 mod tests {
     use super::*;
 
-    /// A thin bright bar at disparity 7.3 px over a textured background at 3 px.
+    /// A thin bright bar (4 px, soft 1 px edges as a renderer's anti-aliasing leaves them) at
+    /// disparity 7.3 px over a textured background at 3 px.
     fn scene() -> (GrayImage, GrayImage, Vec<bool>) {
         let (w, h) = (64, 32);
         let texture = |x: f64, y: f64| 80.0 + 40.0 * (0.7 * x).sin() * (0.45 * y).cos();
-        let bar = |x: f64, y: f64| (x - 30.0 - 0.3 * y).abs() < 1.5;
+        // How much of the pixel at (x, y) the bar covers.
+        let cover = |x: f64, y: f64| (2.5 - (x - 30.0 - 0.3 * y).abs()).clamp(0.0, 1.0);
         let intensity = |x: f64, y: f64, d_bar: f64, d_bg: f64| {
-            if bar(x + d_bar, y) {
-                200.0 + 30.0 * ((x + d_bar) * 0.9).sin() + 2.0 * y
-            } else {
-                texture(x + d_bg, y)
-            }
+            let (xb, xg) = (x + d_bar, x + d_bg);
+            let c = cover(xb, y);
+            c * (170.0 + 25.0 * (0.9 * xb).sin() + y) + (1.0 - c) * texture(xg, y)
         };
-        let left = GrayImage::from_fn(w, h, |x, y| [intensity(x as f64, y as f64, 0.0, 0.0) as u8]);
-        let right = GrayImage::from_fn(w, h, |x, y| [intensity(x as f64, y as f64, 7.3, 3.0) as u8]);
-        let mask = (0..w * h).map(|i| bar((i % w) as f64, (i / w) as f64)).collect();
+        let left = GrayImage::from_fn(w, h, |x, y| [intensity(x as f64, y as f64, 0.0, 0.0).round() as u8]);
+        let right = GrayImage::from_fn(w, h, |x, y| [intensity(x as f64, y as f64, 7.3, 3.0).round() as u8]);
+        let mask = (0..w * h)
+            .map(|i| cover((i % w) as f64, (i / w) as f64) > 0.5)
+            .collect();
         (left, right, mask)
     }
 
