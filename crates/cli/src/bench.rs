@@ -61,6 +61,99 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The procedure (`dissect run`) over seeds 1..=N of each scene: the table.
+    ///
+    /// Each run writes its report under --out/SCENE-SEED/.
+    Run {
+        #[arg(long, default_value_t = 10)]
+        seeds: u64,
+        /// Settings for every run (as `dissect run --config`).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// At most this many boundary points per run (0: the whole boundary).
+        #[arg(long, default_value_t = 0)]
+        points: usize,
+        #[arg(long, default_value = "dissect-bench-run")]
+        out: std::path::PathBuf,
+        /// Print every run's report.json as one JSON array instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `dissect bench run`: one row per run, then each scene's means.
+fn bench_run(
+    seeds: u64,
+    config: Option<&std::path::Path>,
+    points: usize,
+    out: &std::path::Path,
+    json: bool,
+) -> Result<()> {
+    if seeds == 0 {
+        anyhow::bail!("--seeds: 0 (at least 1)");
+    }
+    let base = match config {
+        Some(path) => app::run_config::RunConfig::load(path)?,
+        None => app::run_config::RunConfig::default(),
+    };
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let mut reports = Vec::new();
+    if !json {
+        println!("| scene | seed | completed | boundary points | tracking mean / std (mm) | true tip to path (mm) | deliveries to true boundary mean / max (mm) | > 1 mm off | energy on (s) | duration (s) | pipeline (Hz) | abort reason |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    }
+    for scene in ["liver", "chicken"] {
+        for seed in 1..=seeds {
+            let mut config = base.clone();
+            config.scene = scene.into();
+            config.seed = seed;
+            if points > 0 {
+                config.procedure.max_path_points = points;
+            }
+            let report = app::run_sim_and_report(&config, &out.join(format!("{scene}-{seed}")), &stop)?;
+            if !json {
+                println!(
+                    "| {scene} | {seed} | {} | {} | {:.3} / {:.3} | {:.3} | {:.3} / {:.3} | {} of {} | {:.2} | {:.1} | {:.1} | {} |",
+                    if report.completed { "yes" } else { "no" },
+                    report.path_points,
+                    report.tracking_mm.mean,
+                    report.tracking_mm.std,
+                    report.true_tip_to_path_mm.mean,
+                    report.delivery_to_true_boundary_mm.mean,
+                    report.delivery_to_true_boundary_mm.max,
+                    report.deliveries_off_boundary_1mm,
+                    report.deliveries.len(),
+                    report.energy_on_s,
+                    report.duration_sim_s,
+                    report.loop_hz,
+                    report.abort_reason.as_deref().unwrap_or("-")
+                );
+            }
+            reports.push(report);
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&reports)?);
+        return Ok(());
+    }
+    for scene in ["liver", "chicken"] {
+        let runs: Vec<_> = reports.iter().filter(|r| r.scene == scene).collect();
+        let mean = |f: &dyn Fn(&app::run_report::RunReport) -> f64| {
+            let v: Vec<f64> = runs.iter().map(|r| f(r)).filter(|v| v.is_finite()).collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        println!(
+            "\n{scene}: {} of {} completed; means over runs: tracking {:.3} mm, true tip to path {:.3} mm, deliveries to the true boundary {:.3} mm, {} deliveries more than 1 mm off in all, pipeline {:.1} Hz",
+            runs.iter().filter(|r| r.completed).count(),
+            runs.len(),
+            mean(&|r| r.tracking_mm.mean),
+            mean(&|r| r.true_tip_to_path_mm.mean),
+            mean(&|r| r.delivery_to_true_boundary_mm.mean),
+            runs.iter().map(|r| r.deliveries_off_boundary_1mm).sum::<usize>(),
+            mean(&|r| r.loop_hz)
+        );
+    }
+    Ok(())
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -72,6 +165,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Run {
+            seeds,
+            config,
+            points,
+            out,
+            json,
+        } => bench_run(seeds, config.as_deref(), points, &out, json),
         BenchCommand::Ik { count, seed } => {
             let [x, y, z] = kinematics::HOOK_WORKING_POINT_M;
             let model = psm_nominal(PsmTool::Hook)
