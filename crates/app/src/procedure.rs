@@ -894,3 +894,117 @@ pub struct EndoscopeSummary {
     pub fx_px: f64,
     pub true_fx_px: f64,
 }
+
+/// Tip localisation measured against the simulator's true tip ([`bench_tip`]).
+#[derive(Clone, Debug, Serialize)]
+pub struct TipBench {
+    pub frames: usize,
+    pub registration_rms_mm: f64,
+    /// The fused estimate (kinematics plus the filtered offset).
+    pub fused_mm: ErrorMm,
+    /// Keypoint and matched disparity alone, over the frames that had both.
+    pub vision_mm: Option<ErrorMm>,
+    /// The model's tip through the registration alone.
+    pub kinematic_mm: ErrorMm,
+    /// Frames whose vision the filter used.
+    pub vision_used: usize,
+}
+
+/// Distances to the truth, millimetres.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct ErrorMm {
+    pub n: usize,
+    pub median: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+impl ErrorMm {
+    fn of(errors_m: &[f64]) -> Option<ErrorMm> {
+        control::ErrorStats::from_errors(errors_m).map(|s| ErrorMm {
+            n: s.n,
+            median: s.median_m * 1e3,
+            p95: s.p95_m * 1e3,
+            max: s.max_m * 1e3,
+        })
+    }
+}
+
+/// The loop's tip localisation on `frames` fresh frames: the procedure's endoscope
+/// calibration and registration, then the tip moved along a smooth figure (8 x 8 x 3 mm
+/// around the start, the tool's orientation held, at most about half a millimetre per
+/// frame) through the nominal model, each frame perceived and fused as in the loop.
+pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBench> {
+    config.validate()?;
+    let mut world = SimWorld::new(&world_options(config)?).context("building the simulated world")?;
+    let clock = world.clock.clone();
+    let endoscope = calibrate_endoscope(&world, config, out)?;
+    let predictor = crate::vision::load_predictor(None)?;
+    let tissue_classes = config
+        .scene_kind()?
+        .categories()
+        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues"));
+    let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
+    let model = psm.with(|a| a.config().nominal_model());
+    psm.enable()?;
+    psm.home()?;
+    wait_while_busy(&mut psm, &clock, 0.01, 20.0)?;
+    let mut session = Session {
+        config,
+        endoscope: &endoscope,
+        predictor: &predictor,
+        tissue_classes,
+        model: model.clone(),
+        tip_match: crate::tip_match::TipMatch::default(),
+        times: StageMs::default(),
+    };
+    let registration = session.register(&mut world, &mut psm, &AtomicBool::new(false))?;
+    let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
+    let q0 = psm.measured_js()?.position;
+    let g0 = model.fk(&q0);
+    // Upwards along the shaft only (never into the tissue), across it freely.
+    let shaft = (g0.translation - model.rcm_point().context("no remote centre of motion")?).normalize();
+    let (a, b) = geometry::tangent_basis(&shaft);
+    let target = |k: f64| {
+        let t = std::f64::consts::TAU * k;
+        let d = a * 0.004 * (t / 160.0).sin() + b * 0.004 * (t / 120.0 + 1.0).sin()
+            - shaft * 0.0015 * (1.0 - (t / 200.0).cos());
+        Pose::new(g0.rotation, g0.translation + d)
+    };
+    let (mut fused, mut vision, mut kinematic, mut used) = (Vec::new(), Vec::new(), Vec::new(), 0);
+    let mut q_goal = q0.clone();
+    let warmup = 20;
+    for frame in 0..warmup + frames {
+        let k = frame.saturating_sub(warmup) as f64;
+        if let Ok(s) = kinematics::solve_ik(&model, &target(k), &q_goal, &IkOptions::default()) {
+            q_goal = s.q;
+        }
+        psm.servo_jp(&q_goal)?;
+        clock.advance(config.procedure.period_s);
+        let rectified = session.acquire(&mut world)?;
+        let prediction = session.perceive(&rectified.left);
+        let q = psm.measured_js()?.position;
+        let predicted = localiser.predict(&q)?;
+        let obs = session.observe(&rectified, &prediction, &localiser, &predicted);
+        let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
+        if frame < warmup {
+            continue;
+        }
+        // GROUND TRUTH, for the errors only.
+        let truth = endoscope.g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
+        fused.push((estimate.tip_c - truth).norm());
+        kinematic.push((estimate.kinematic_c - truth).norm());
+        if let Some(v) = estimate.vision_c {
+            vision.push((v - truth).norm());
+        }
+        used += usize::from(estimate.used_vision);
+    }
+    Ok(TipBench {
+        frames,
+        registration_rms_mm: registration.rms_m * 1e3,
+        fused_mm: ErrorMm::of(&fused).context("no frames")?,
+        vision_mm: ErrorMm::of(&vision),
+        kinematic_mm: ErrorMm::of(&kinematic).context("no frames")?,
+        vision_used: used,
+    })
+}

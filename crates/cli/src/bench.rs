@@ -61,6 +61,22 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Tip localisation as the loop does it, against the true tip, on --frames fresh frames
+    /// (after the procedure's calibration and registration): fused, vision only, kinematics only.
+    Tip {
+        #[arg(long, default_value_t = 200)]
+        frames: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "liver")]
+        scene: String,
+        /// Folder for the endoscope calibration's cache.
+        #[arg(long, default_value = "dissect-bench-tip")]
+        out: std::path::PathBuf,
+        /// Print `{"fused_mm":{"median":..,"p95":..},"vision_mm":{..},..}` instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// The procedure (`dissect run`) over seeds 1..=N of each scene: the table.
     ///
     /// Each run writes its report under --out/SCENE-SEED/.
@@ -165,6 +181,42 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Tip {
+            frames,
+            seed,
+            scene,
+            out,
+            json,
+        } => {
+            if frames == 0 {
+                anyhow::bail!("--frames: 0 (at least 1)");
+            }
+            let config = app::run_config::RunConfig {
+                scene,
+                seed,
+                ..app::run_config::RunConfig::default()
+            };
+            let bench = app::procedure::bench_tip(&config, frames, &out)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&bench)?);
+            } else {
+                let row = |name: &str, e: Option<&app::procedure::ErrorMm>| match e {
+                    Some(e) => println!(
+                        "{name:<16} median {:.3} mm  p95 {:.3} mm  max {:.3} mm  (n = {})",
+                        e.median, e.p95, e.max, e.n
+                    ),
+                    None => println!("{name:<16} no frame"),
+                };
+                println!(
+                    "Tip localisation, {} scene, seed {seed}, {frames} frames (registration rms {:.3} mm; vision used in {} frames)",
+                    config.scene, bench.registration_rms_mm, bench.vision_used
+                );
+                row("fused", Some(&bench.fused_mm));
+                row("vision only", bench.vision_mm.as_ref());
+                row("kinematics only", Some(&bench.kinematic_mm));
+            }
+            Ok(())
+        }
         BenchCommand::Run {
             seeds,
             config,
