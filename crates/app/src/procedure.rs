@@ -166,12 +166,6 @@ pub fn world_options(config: &RunConfig) -> Result<WorldOptions> {
     options.rig.width = config.camera.width;
     options.rig.height = config.camera.height;
     options.instrument = Some(sim::instrument::InstrumentKind::Pch);
-    if config.world.tissue_motion {
-        options.motion = Some(sim::world::TissueMotion {
-            amplitude_m: config.world.motion_amplitude_m,
-            period_s: config.world.motion_period_s,
-        });
-    }
     Ok(options)
 }
 

@@ -16,7 +16,6 @@ pub struct RunConfig {
     /// Seed of the simulated world; the same seed reproduces the run exactly.
     pub seed: u64,
     pub camera: CameraConfig,
-    pub world: WorldConfig,
     pub procedure: ProcedureConfig,
     pub stereo: stereo::SgmParams,
     pub planning: planning::BoundaryParams,
@@ -32,7 +31,6 @@ impl Default for RunConfig {
             scene: "liver".into(),
             seed: 1,
             camera: CameraConfig::default(),
-            world: WorldConfig::default(),
             procedure: ProcedureConfig::default(),
             stereo: stereo::SgmParams::default(),
             planning: planning::BoundaryParams::default(),
@@ -77,27 +75,6 @@ impl Default for CameraConfig {
     }
 }
 
-/// The simulated world beyond scene and seed.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct WorldConfig {
-    /// Breathing-like tissue motion (off: the tissue holds still).
-    pub tissue_motion: bool,
-    /// Peak displacement of the motion per axis (world frame), metres.
-    pub motion_amplitude_m: [f64; 3],
-    pub motion_period_s: f64,
-}
-
-impl Default for WorldConfig {
-    fn default() -> Self {
-        Self {
-            tissue_motion: false,
-            motion_amplitude_m: [0.001, 0.0005, 0.002],
-            motion_period_s: 4.0,
-        }
-    }
-}
-
 /// How the procedure runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -127,8 +104,6 @@ pub struct ProcedureConfig {
     pub max_path_points: usize,
     /// Energy along the boundary (off: a dry run that only follows the path).
     pub energy: bool,
-    /// Re-plan the boundary from every frame (on by itself with tissue motion).
-    pub replan_every_frame: bool,
     /// The run is aborted when it has not finished after this much simulated time, seconds.
     pub max_duration_s: f64,
     /// When the supervisor trips on the tip estimate's confidence alone (the hook hidden for a
@@ -159,7 +134,6 @@ impl Default for ProcedureConfig {
             min_path_points: 3,
             max_path_points: 0,
             energy: true,
-            replan_every_frame: false,
             max_duration_s: 120.0,
             recovery_timeout_s: 1.5,
             tip_match_range_px: 4.0,
@@ -211,16 +185,6 @@ impl RunConfig {
         }
         if c.calibration_views < 4 {
             bail!("camera.calibration_views: {} (at least 4)", c.calibration_views);
-        }
-        let w = &self.world;
-        if !(w.motion_period_s.is_finite() && w.motion_period_s > 0.0) {
-            bail!("world.motion_period_s: {} must be positive", w.motion_period_s);
-        }
-        if w.motion_amplitude_m.iter().any(|a| !a.is_finite() || a.abs() > 0.02) {
-            bail!(
-                "world.motion_amplitude_m: {:?} (each within 20 mm)",
-                w.motion_amplitude_m
-            );
         }
         let p = &self.procedure;
         let positive = |field: &str, v: f64| -> Result<()> {

@@ -170,3 +170,15 @@ fn pair_reading_checks_sizes_and_names_files() {
     assert!(err.to_string().contains("missing_right.png"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_crop_copies_its_region_and_clips_at_the_border() {
+    let image = imaging::GrayImage::from_fn(5, 4, |x, y| [(10 * y + x) as u8]);
+    let crop = image.crop(1, 2, 3, 2);
+    assert_eq!(crop.size(), (3, 2));
+    assert_eq!(crop.data(), &[21, 22, 23, 31, 32, 33]);
+    let clipped = image.crop(3, 1, 10, 10);
+    assert_eq!(clipped.size(), (2, 3));
+    assert_eq!(clipped.data(), &[13, 14, 23, 24, 33, 34]);
+    assert_eq!(image.crop(9, 9, 2, 2).size(), (0, 0));
+}
