@@ -201,10 +201,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let endoscope = calibrate_endoscope(&world, config, out)?;
     let g_sim_c = endoscope.g_sim_c;
     let predictor = crate::vision::load_predictor(None)?;
-    let kind = config.scene_kind()?;
-    let tissue_classes = kind
-        .categories()
-        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues"));
+    let tissue_classes = tissue_classes(config)?;
 
     let mut outcome = RunOutcome {
         completed: false,
@@ -222,23 +219,8 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         truth: Truth::default(),
         g_sim_c,
     };
-    let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
-    // The dVRK's nominal kinematics with the hook's working point: deliberately not the
-    // arm's true model; the registration and the tip filter absorb the difference.
-    let model = psm.with(|a| a.config().nominal_model());
-    psm.enable().context("enabling the PSM")?;
-    psm.home().context("homing the PSM")?;
-    wait_while_busy(&mut psm, &clock, 0.01, 20.0).context("homing the PSM")?;
-
-    let mut session = Session {
-        config,
-        endoscope: &endoscope,
-        predictor: &predictor,
-        tissue_classes,
-        model: model.clone(),
-        tip_match: crate::tip_match::TipMatch::default(),
-        times: StageMs::default(),
-    };
+    let (mut psm, model) = ready_psm(&world)?;
+    let mut session = Session::new(config, &endoscope, &predictor, tissue_classes, model.clone());
 
     events(Event::Stage("registering camera to arm"));
     let registration = match session.register(&mut world, &mut psm, stop) {
@@ -463,6 +445,26 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     Ok(session.finish(outcome, &mut world, truth, wall))
 }
 
+/// The model's class ids of the scene's two tissues.
+fn tissue_classes(config: &RunConfig) -> Result<[usize; 2]> {
+    Ok(config
+        .scene_kind()?
+        .categories()
+        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues")))
+}
+
+/// The world's PSM enabled and homed, with the model the loop uses for it: the dVRK's nominal
+/// kinematics with the hook's working point, deliberately not the arm's true model (the
+/// registration and the tip filter absorb the difference).
+fn ready_psm(world: &SimWorld) -> Result<(sim::world::SharedArm, PoeModel)> {
+    let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
+    let model = psm.with(|a| a.config().nominal_model());
+    psm.enable().context("enabling the PSM")?;
+    psm.home().context("homing the PSM")?;
+    wait_while_busy(&mut psm, &world.clock, 0.01, 20.0).context("homing the PSM")?;
+    Ok((psm, model))
+}
+
 /// GROUND TRUTH: the true tip in the simulator's camera frame (the camera holds still).
 fn true_tip_sim(world: &mut SimWorld) -> Result<Vector3<f64>> {
     let tip = world.camera.tip_in_tissue().context("no tip")?;
@@ -494,7 +496,25 @@ struct Session<'a> {
     times: StageMs,
 }
 
-impl Session<'_> {
+impl<'a> Session<'a> {
+    fn new(
+        config: &'a RunConfig,
+        endoscope: &'a Endoscope,
+        predictor: &'a Predictor,
+        tissue_classes: [usize; 2],
+        model: PoeModel,
+    ) -> Self {
+        Session {
+            config,
+            endoscope,
+            predictor,
+            tissue_classes,
+            model,
+            tip_match: crate::tip_match::TipMatch::default(),
+            times: StageMs::default(),
+        }
+    }
+
     /// Captures a raw frame and rectifies it with our calibration.
     fn acquire(&mut self, world: &mut SimWorld) -> Result<Rectified> {
         let start = Instant::now();
@@ -934,24 +954,8 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
     let clock = world.clock.clone();
     let endoscope = calibrate_endoscope(&world, config, out)?;
     let predictor = crate::vision::load_predictor(None)?;
-    let tissue_classes = config
-        .scene_kind()?
-        .categories()
-        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues"));
-    let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
-    let model = psm.with(|a| a.config().nominal_model());
-    psm.enable()?;
-    psm.home()?;
-    wait_while_busy(&mut psm, &clock, 0.01, 20.0)?;
-    let mut session = Session {
-        config,
-        endoscope: &endoscope,
-        predictor: &predictor,
-        tissue_classes,
-        model: model.clone(),
-        tip_match: crate::tip_match::TipMatch::default(),
-        times: StageMs::default(),
-    };
+    let (mut psm, model) = ready_psm(&world)?;
+    let mut session = Session::new(config, &endoscope, &predictor, tissue_classes(config)?, model.clone());
     let registration = session.register(&mut world, &mut psm, &AtomicBool::new(false))?;
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let q0 = psm.measured_js()?.position;
