@@ -7,8 +7,8 @@
 //! 3. **Plan**: one frame at the start pose, rectified, matched (SGM), perceived (tissue masks),
 //!    and the boundary extracted (`planning`) as ordered goal points; the tip approaches the
 //!    first from above and leaves the last the same way.
-//! 4. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, SGM
-//!    matches only a window around the tip (the hook is the only thing that moves), the tip
+//! 4. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, the
+//!    tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
 //!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
 //!    goal at most one step along the path, and the joint goal goes to the arm through the
 //!    safety supervisor, which alone switches energy, only along boundary segments.
@@ -132,7 +132,7 @@ pub struct Truth {
     pub g_w_sim: Pose,
     /// The true boundary line in the simulator's camera frame at the start.
     pub boundary_sim: Vec<[f64; 3]>,
-    /// The first planning frame's labels (simulator ids) for the report's picture.
+    /// The planning frame's left rectified image, for the report's picture.
     pub first_left: Option<RgbImage>,
     /// Energy marks (true positions of delivery, world frame) and their dwell.
     pub marks_w: Vec<([f64; 3], f64)>,
@@ -386,6 +386,8 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             }
             match holding_since {
                 Some(since) if tip_lost && clock.now_s() - since <= config.procedure.recovery_timeout_s => {
+                    // A little above the supervisor's floor, so that one good frame does not
+                    // resume motion that the next frame stops again.
                     let recovered = estimate.confidence >= config.supervisor.min_tip_confidence + 0.05;
                     if recovered {
                         supervisor.acknowledge();
@@ -485,6 +487,12 @@ fn tissue_confidence(prediction: &Prediction, classes: &[usize; 2]) -> f64 {
     0.5 * (score(classes[0]) + score(classes[1]))
 }
 
+/// The instrument the loop takes for the hook: the most confident one (the simulated scene
+/// holds one instrument).
+fn hook(prediction: &Prediction) -> Option<&perception::model::infer::InstrumentKeypoints> {
+    prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score))
+}
+
 /// What one run shares between its stages.
 struct Session<'a> {
     config: &'a RunConfig,
@@ -539,9 +547,9 @@ impl<'a> Session<'a> {
         prediction
     }
 
-    /// The hook's keypoints in the prediction (the most confident instrument).
+    /// The hook's keypoints in the prediction ([`hook`]).
     fn hook_keypoints(prediction: &Prediction) -> HookKeypoints {
-        let Some(instrument) = prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score)) else {
+        let Some(instrument) = hook(prediction) else {
             return HookKeypoints::default();
         };
         let k = |i: usize| {
@@ -560,8 +568,8 @@ impl<'a> Session<'a> {
         }
     }
 
-    /// The tip's observation this cycle: its keypoint and, from SGM on a window around it,
-    /// its own disparity near the one `predicted_c` implies.
+    /// The tip's observation this cycle: its keypoint and its own disparity, matched near the
+    /// one `predicted_c` implies.
     fn observe(
         &mut self,
         frame: &Rectified,
@@ -586,10 +594,7 @@ impl<'a> Session<'a> {
     /// The tip's disparity matched on the hook's own pixels ([`crate::tip_match`]).
     fn match_tip(&mut self, frame: &Rectified, prediction: &Prediction, px: [f64; 2], range: [f64; 2]) -> Option<f64> {
         let start = Instant::now();
-        let instrument = prediction
-            .instruments
-            .iter()
-            .max_by(|a, b| a.score.total_cmp(&b.score))?;
+        let instrument = hook(prediction)?;
         let d = crate::tip_match::match_tip(
             &frame.left_grey,
             &frame.right_grey,

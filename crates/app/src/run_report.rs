@@ -226,29 +226,36 @@ impl RunReport {
         rows
     }
 
-    /// The report as Markdown.
-    pub fn markdown(&self) -> String {
-        let status = if self.completed {
+    /// `completed`, or `aborted: why`.
+    pub fn status(&self) -> String {
+        if self.completed {
             "completed".to_string()
         } else {
-            format!(
-                "**aborted**: {}",
-                self.abort_reason.as_deref().unwrap_or("unknown reason")
-            )
-        };
+            format!("aborted: {}", self.abort_reason.as_deref().unwrap_or("unknown reason"))
+        }
+    }
+
+    /// The paper's trajectory table's rows (metric, mean mm, std mm).
+    pub fn trajectory_rows(&self) -> Vec<[String; 3]> {
+        let row = |name: &str, m: &MeanStd| [name.to_string(), format!("{:.3}", m.mean), format!("{:.3}", m.std)];
+        vec![
+            row("recorded tip to planned path", &self.tracking_mm),
+            row("TRUE tip to planned path", &self.true_tip_to_path_mm),
+        ]
+    }
+
+    /// The report as Markdown.
+    pub fn markdown(&self) -> String {
+        let status = self.status();
         let mut s = format!(
             "# dissect run: {} scene, seed {}\n\nThe procedure {status}. {} boundary points, {} servo cycles, {:.1} s simulated ({:.1} s wall).\n\n",
             self.scene, self.seed, self.path_points, self.cycles, self.duration_sim_s, self.wall_s
         );
         s += "## Trajectory (the seed paper's table)\n\n| metric | mean (mm) | std (mm) |\n|---|---|---|\n";
-        s += &format!(
-            "| recorded tip to planned path | {:.3} | {:.3} |\n| TRUE tip to planned path | {:.3} | {:.3} |\n\nDuration {:.1} s.\n\n",
-            self.tracking_mm.mean,
-            self.tracking_mm.std,
-            self.true_tip_to_path_mm.mean,
-            self.true_tip_to_path_mm.std,
-            self.duration_sim_s
-        );
+        for [metric, mean, std] in self.trajectory_rows() {
+            s += &format!("| {metric} | {mean} | {std} |\n");
+        }
+        s += &format!("\nDuration {:.1} s.\n\n", self.duration_sim_s);
         let e = &self.endoscope;
         s += &format!(
             "## Endoscope calibration\n\nFrom rendered 9x6 chessboard views ({}): {} views, stereo RMS {:.3} px; baseline {:.3} mm (true {:.3} mm), focal length {:.1} px (true {:.1} px).\n\n",
@@ -323,15 +330,7 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
         energy_along_path_svg, error_over_time_svg, html_page, overlay_png_image, path_views_svg, HtmlFigure,
         HtmlSection, HtmlTable,
     };
-    let mm = |v: f64| format!("{v:.3}");
-    let status = if report.completed {
-        "The procedure completed.".to_string()
-    } else {
-        format!(
-            "The procedure ABORTED: {}.",
-            report.abort_reason.as_deref().unwrap_or("unknown reason")
-        )
-    };
+    let status = format!("The procedure {}.", report.status());
     let mut sections = vec![HtmlSection {
         heading: "Outcome".into(),
         paragraphs: vec![
@@ -343,18 +342,7 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
         ],
         table: Some(HtmlTable {
             header: vec!["metric".into(), "mean (mm)".into(), "std (mm)".into()],
-            rows: vec![
-                vec![
-                    "recorded tip to planned path (the paper's table)".into(),
-                    mm(report.tracking_mm.mean),
-                    mm(report.tracking_mm.std),
-                ],
-                vec![
-                    "TRUE tip to planned path".into(),
-                    mm(report.true_tip_to_path_mm.mean),
-                    mm(report.true_tip_to_path_mm.std),
-                ],
-            ],
+            rows: report.trajectory_rows().into_iter().map(Vec::from).collect(),
         }),
         figures: vec![],
     }];
