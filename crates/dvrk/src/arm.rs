@@ -27,9 +27,10 @@ pub struct DvrkArmConfig {
     pub joint_names: Vec<String>,
     /// ROS_DOMAIN_ID.
     pub domain_id: u16,
-    /// Oldest `measured_js` / `setpoint_js` (by local arrival time) still used, seconds;
-    /// older is an error, never an old value. dVRK publishes at 100 Hz.
-    pub max_state_age_s: f64,
+    /// Our heartbeat (dVRK has none): when no valid `measured_js` / `setpoint_js` (non-zero
+    /// header stamp) arrived within this many seconds, by local arrival time, the state is
+    /// stale: reads fail and motion commands are refused. dVRK publishes at 100 Hz.
+    pub state_timeout_s: f64,
     /// After `home` or `move_jp`, how long the arm counts as busy while its `operating_state`
     /// does not yet say so (the command and the state travel on different topics), seconds.
     pub busy_grace_s: f64,
@@ -41,12 +42,12 @@ pub const PSM_JOINTS: [&str; 6] = ["yaw", "pitch", "insertion", "roll", "wrist_p
 pub const ECM_JOINTS: [&str; 4] = ["yaw", "pitch", "insertion", "roll"];
 
 impl DvrkArmConfig {
-    /// A PSM (`"PSM1"`, `"PSM2"`, `"PSM3"`) on domain 0 with a 50 ms staleness bound.
+    /// A PSM (`"PSM1"`, `"PSM2"`, `"PSM3"`) on domain 0 with a 100 ms state timeout.
     pub fn psm(arm: impl Into<String>) -> Self {
         Self::new(arm, &PSM_JOINTS)
     }
 
-    /// An ECM (`"ECM"`) on domain 0 with a 50 ms staleness bound.
+    /// An ECM (`"ECM"`) on domain 0 with a 100 ms state timeout.
     pub fn ecm(arm: impl Into<String>) -> Self {
         Self::new(arm, &ECM_JOINTS)
     }
@@ -57,7 +58,7 @@ impl DvrkArmConfig {
             namespace: String::new(),
             joint_names: joints.iter().map(|s| s.to_string()).collect(),
             domain_id: 0,
-            max_state_age_s: 0.05,
+            state_timeout_s: 0.1,
             busy_grace_s: 0.5,
         }
     }
@@ -96,10 +97,10 @@ impl DvrkArmConfig {
         if self.joint_names.is_empty() {
             return bad("joint_names", "no joints".into());
         }
-        if !(self.max_state_age_s.is_finite() && self.max_state_age_s > 0.0) {
+        if !(self.state_timeout_s.is_finite() && self.state_timeout_s > 0.0) {
             return bad(
-                "max_state_age_s",
-                format!("{} is not a positive time", self.max_state_age_s),
+                "state_timeout_s",
+                format!("{} is not a positive time", self.state_timeout_s),
             );
         }
         if !(self.busy_grace_s.is_finite() && self.busy_grace_s >= 0.0) {
@@ -109,16 +110,82 @@ impl DvrkArmConfig {
     }
 }
 
+/// One joint-state topic as our heartbeat sees it: the newest valid sample (non-zero header
+/// stamp) with its local arrival time, and whether a zero-stamped sample came after it.
+#[derive(Clone, Debug, Default)]
+struct Tracked {
+    valid: Option<(msg::JointState, Instant)>,
+    /// The newest sample had a zero header stamp (dVRK's "invalid").
+    newest_invalid: bool,
+    /// Zero-stamped samples received so far.
+    invalid_count: u64,
+}
+
+impl Tracked {
+    fn observe(&mut self, m: msg::JointState, at: Instant) {
+        if m.header.stamp.is_zero() {
+            self.newest_invalid = true;
+            self.invalid_count += 1;
+        } else {
+            self.newest_invalid = false;
+            self.valid = Some((m, at));
+        }
+    }
+
+    /// The newest valid sample if it arrived within `timeout_s` of `now` and no invalid one
+    /// came after it; otherwise why not, naming `topic` and the age.
+    fn fresh(&self, topic: &str, now: Instant, timeout_s: f64) -> Result<&msg::JointState, String> {
+        let Some((m, at)) = &self.valid else {
+            return Err(if self.invalid_count > 0 {
+                format!(
+                    "{topic}: no valid sample yet ({} with a zero header stamp, dVRK's invalid)",
+                    self.invalid_count
+                )
+            } else {
+                format!("nothing received on {topic} yet")
+            });
+        };
+        if self.newest_invalid {
+            return Err(format!("{topic}: invalid sample (zero header stamp)"));
+        }
+        let age_s = now.saturating_duration_since(*at).as_secs_f64();
+        if age_s > timeout_s {
+            return Err(format!(
+                "{topic}: stale: no valid sample for {age_s:.3} s (state_timeout_s {timeout_s:.3})"
+            ));
+        }
+        Ok(m)
+    }
+}
+
+/// FAULT is terminal for a connection: a FAULT that follows any other state seen by this
+/// client latches for good. A FAULT already there when the client connects does not latch
+/// (the arm can be enabled from it), but it refuses motion like any FAULT.
+#[derive(Clone, Copy, Debug, Default)]
+struct FaultLatch {
+    seen_other_state: bool,
+    latched_at: Option<Instant>,
+}
+
+impl FaultLatch {
+    fn observe(&mut self, state: &str, at: Instant) {
+        if state != "FAULT" {
+            self.seen_other_state = true;
+        } else if self.seen_other_state && self.latched_at.is_none() {
+            self.latched_at = Some(at);
+        }
+    }
+}
+
 /// Newest samples of the state topics, with their local arrival times.
 #[derive(Default)]
 struct Latest {
-    measured_js: Option<(msg::JointState, Instant)>,
-    setpoint_js: Option<(msg::JointState, Instant)>,
+    measured_js: Tracked,
+    setpoint_js: Tracked,
     operating_state: Option<(msg::OperatingState, Instant)>,
     /// Arrival of the newest `operating_state` saying busy.
     busy_at: Option<Instant>,
-    /// Arrival of the newest `operating_state` saying FAULT.
-    fault_at: Option<Instant>,
+    fault: FaultLatch,
     /// Samples that could not be decoded (the newest reason).
     decode_errors: u64,
     last_decode_error: Option<String>,
@@ -146,19 +213,17 @@ impl StateReaders {
         }
         let now = Instant::now();
         let mut latest = latest.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(m) = measured.into_iter().last() {
-            latest.measured_js = Some((m, now));
+        for m in measured {
+            latest.measured_js.observe(m, now);
         }
-        if let Some(m) = setpoint.into_iter().last() {
-            latest.setpoint_js = Some((m, now));
+        for m in setpoint {
+            latest.setpoint_js.observe(m, now);
         }
         for s in states {
             if s.is_busy {
                 latest.busy_at = Some(now);
             }
-            if s.state == "FAULT" {
-                latest.fault_at = Some(now);
-            }
+            latest.fault.observe(&s.state, now);
             latest.operating_state = Some((s, now));
         }
         for e in e1.into_iter().chain(e2).chain(e3) {
@@ -171,10 +236,14 @@ impl StateReaders {
 /// A dVRK arm over ROS 2 (CRTK): reads `measured_js`, `setpoint_js`, `operating_state`;
 /// sends `servo_jp`, `move_jp`, `state_command`, `hold`.
 ///
-/// Safety rules kept here, on the client side: a zero header stamp is invalid (dVRK's marker);
-/// state older than [`DvrkArmConfig::max_state_age_s`] is an error, never an old value; once
-/// FAULT is seen, motion is refused until [`Arm::enable`] is called and the arm reports a
-/// state other than FAULT afterwards; motion is refused unless the arm says ENABLED and homed.
+/// Safety rules kept here, on the client side (dVRK has no watchdog on its clients):
+/// - a zero header stamp is invalid (dVRK's marker), never a reading;
+/// - heartbeat / dead-man: when no valid `measured_js` arrived within
+///   [`DvrkArmConfig::state_timeout_s`], reads fail naming the topic and the age, and
+///   `servo_jp` / `move_jp` refuse to send, so a lost link cannot keep a goal stream going;
+/// - FAULT is terminal: after a FAULT during this connection, motion stays refused even if
+///   the arm is enabled again; a new [`DvrkArm`] (a reconnect) is needed;
+/// - motion is refused unless the arm says ENABLED and homed.
 pub struct DvrkArm {
     config: DvrkArmConfig,
     latest: Arc<Mutex<Latest>>,
@@ -184,14 +253,6 @@ pub struct DvrkArm {
     move_jp: Writer<msg::JointState>,
     state_command: Writer<StringStamped>,
     hold: Writer<Empty>,
-    /// When `enable` was last sent.
-    enable_sent_at: Option<Instant>,
-    /// Arrival of the FAULT sample that latched the fault; `None` when not latched. Cleared
-    /// only by a non-FAULT state that arrived after an `enable` sent after it and after the
-    /// newest FAULT.
-    fault_latched_at: Option<Instant>,
-    /// The newest FAULT arrival already taken into account.
-    fault_seen: Option<Instant>,
     /// When `home` or `move_jp` was last sent, until the arm reports busy or the grace ends.
     motion_sent_at: Option<Instant>,
     /// Kept alive as long as the readers and writers.
@@ -243,9 +304,6 @@ impl DvrkArm {
             move_jp,
             state_command,
             hold,
-            enable_sent_at: None,
-            fault_latched_at: None,
-            fault_seen: None,
             motion_sent_at: None,
             _participant: participant,
         })
@@ -272,19 +330,26 @@ impl DvrkArm {
         }
     }
 
-    fn joint_state(&self, which: &str, sample: Option<(msg::JointState, Instant)>) -> Result<JointState, DeviceError> {
+    /// How long ago this connection saw the arm go to FAULT (then motion is refused for
+    /// good), `None` if it has not.
+    pub fn fault_latched_s(&self) -> Option<f64> {
+        self.lock().fault.latched_at.map(|at| at.elapsed().as_secs_f64())
+    }
+
+    fn joint_state(&self, which: &str) -> Result<JointState, DeviceError> {
         let topic = self.config.topic(which);
-        let (m, at) = sample.ok_or_else(|| self.link(format!("nothing received on {topic} yet")))?;
-        if m.header.stamp.is_zero() {
-            return Err(self.link(format!("{topic}: invalid sample (zero header stamp)")));
-        }
-        let age_s = at.elapsed().as_secs_f64();
-        if age_s > self.config.max_state_age_s {
-            return Err(self.link(format!(
-                "{topic}: stale: newest sample is {age_s:.3} s old (bound {:.3} s)",
-                self.config.max_state_age_s
-            )));
-        }
+        let m = {
+            let latest = self.lock();
+            let tracked = if which == "measured_js" {
+                &latest.measured_js
+            } else {
+                &latest.setpoint_js
+            };
+            tracked
+                .fresh(&topic, Instant::now(), self.config.state_timeout_s)
+                .cloned()
+                .map_err(|message| self.link(message))?
+        };
         let dof = self.dof();
         if m.position.len() != dof || !(m.velocity.is_empty() || m.velocity.len() == dof) {
             return Err(self.link(format!(
@@ -313,15 +378,31 @@ impl DvrkArm {
         })
     }
 
-    /// Refuses motion unless the arm is enabled, homed and not (since the last enable) faulted.
-    fn check_motion(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
+    /// Refuses motion after a FAULT on this connection, without a fresh valid `measured_js`
+    /// (the dead-man), or unless the arm is enabled and homed.
+    fn check_motion(&mut self, verb: &str, goal: &[f64]) -> Result<(), DeviceError> {
         let names: Vec<&str> = self.config.joint_names.iter().map(String::as_str).collect();
         check_joint_goal(&self.config.arm, &names, self.dof(), goal)?;
-        let state = self.operating_state()?;
-        if state.state == CrtkState::Fault || self.fault_latched_at.is_some() {
+        if let Some(ago_s) = self.fault_latched_s() {
             return Err(DeviceError::Fault {
                 device: self.config.arm.clone(),
-                reason: "the arm reported FAULT; enable it again (and check why it faulted)".into(),
+                reason: format!(
+                    "{} reported FAULT {ago_s:.1} s ago; FAULT is terminal for this connection: \
+                     find the cause, then reconnect (a new DvrkArm) and enable; {verb} refused",
+                    self.config.topic("operating_state")
+                ),
+            });
+        }
+        let topic = self.config.topic("measured_js");
+        self.lock()
+            .measured_js
+            .fresh(&topic, Instant::now(), self.config.state_timeout_s)
+            .map_err(|why| self.link(format!("{verb} refused (dead-man): {why}")))?;
+        let state = self.operating_state()?;
+        if state.state == CrtkState::Fault {
+            return Err(DeviceError::Fault {
+                device: self.config.arm.clone(),
+                reason: format!("the arm is in FAULT; enable it first; {verb} refused"),
             });
         }
         if state.state != CrtkState::Enabled {
@@ -338,28 +419,8 @@ impl DvrkArm {
         Ok(())
     }
 
-    /// FAULT is terminal for this client: once seen, motion stays refused until the arm has
-    /// been enabled again and has said so.
-    fn update_fault_latch(&mut self, state: CrtkState, arrived: Instant, fault_at: Option<Instant>) {
-        if fault_at > self.fault_seen {
-            self.fault_seen = fault_at;
-            if self.fault_latched_at.is_none() {
-                self.fault_latched_at = fault_at;
-            }
-        }
-        if let (Some(latched), Some(enabled)) = (self.fault_latched_at, self.enable_sent_at) {
-            let recovered = state != CrtkState::Fault
-                && enabled > latched
-                && arrived > enabled
-                && fault_at.is_none_or(|f| arrived > f);
-            if recovered {
-                self.fault_latched_at = None;
-            }
-        }
-    }
-
     fn send_goal(&mut self, verb: &str, goal: &[f64]) -> Result<(), DeviceError> {
-        self.check_motion(goal)?;
+        self.check_motion(verb, goal)?;
         let message = msg::JointState {
             header: Header::now(""),
             name: self.config.joint_names.clone(),
@@ -418,13 +479,11 @@ impl Arm for DvrkArm {
     }
 
     fn measured_js(&mut self) -> Result<JointState, DeviceError> {
-        let sample = self.lock().measured_js.clone();
-        self.joint_state("measured_js", sample)
+        self.joint_state("measured_js")
     }
 
     fn setpoint_js(&mut self) -> Result<JointState, DeviceError> {
-        let sample = self.lock().setpoint_js.clone();
-        self.joint_state("setpoint_js", sample)
+        self.joint_state("setpoint_js")
     }
 
     fn servo_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
@@ -441,15 +500,14 @@ impl Arm for DvrkArm {
     /// Right after `home` or `move_jp` it reads busy until the arm says so itself or
     /// [`DvrkArmConfig::busy_grace_s`] has passed, so `wait_while_busy` cannot return early.
     fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
-        let (sample, busy_at, fault_at) = {
+        let (sample, busy_at) = {
             let latest = self.lock();
-            (latest.operating_state.clone(), latest.busy_at, latest.fault_at)
+            (latest.operating_state.clone(), latest.busy_at)
         };
         let topic = self.config.topic("operating_state");
-        let (m, arrived) = sample.ok_or_else(|| self.link(format!("nothing received on {topic} yet")))?;
+        let (m, _arrived) = sample.ok_or_else(|| self.link(format!("nothing received on {topic} yet")))?;
         let state =
             parse_crtk_state(&m.state).ok_or_else(|| self.link(format!("{topic}: unknown state {:?}", m.state)))?;
-        self.update_fault_latch(state, arrived, fault_at);
         let mut is_busy = m.is_busy;
         if let Some(sent) = self.motion_sent_at {
             let acknowledged = busy_at.is_some_and(|b| b > sent);
@@ -467,11 +525,9 @@ impl Arm for DvrkArm {
     }
 
     fn enable(&mut self) -> Result<(), DeviceError> {
-        // Take in any FAULT that arrived before this enable, so the enable can clear it.
-        let _ = self.operating_state();
-        self.command("enable")?;
-        self.enable_sent_at = Some(Instant::now());
-        Ok(())
+        // Sent even after a FAULT (the arm may need it), but this connection keeps refusing
+        // motion: see `check_motion`.
+        self.command("enable")
     }
 
     fn disable(&mut self) -> Result<(), DeviceError> {
@@ -511,8 +567,68 @@ mod tests {
         config.arm = "PSM 1".into();
         assert!(matches!(config.validate(), Err(DvrkError::Config { field, .. }) if field == "arm"));
         let mut config = DvrkArmConfig::psm("PSM1");
-        config.max_state_age_s = 0.0;
-        assert!(matches!(config.validate(), Err(DvrkError::Config { field, .. }) if field == "max_state_age_s"));
+        config.state_timeout_s = 0.0;
+        assert!(matches!(config.validate(), Err(DvrkError::Config { field, .. }) if field == "state_timeout_s"));
+        config.state_timeout_s = f64::NAN;
+        assert!(matches!(config.validate(), Err(DvrkError::Config { field, .. }) if field == "state_timeout_s"));
+    }
+
+    fn sample(sec: i32, q: f64) -> msg::JointState {
+        msg::JointState {
+            header: Header {
+                stamp: msg::Time { sec, nanosec: 0 },
+                frame_id: String::new(),
+            },
+            position: vec![q],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn heartbeat_goes_stale_after_the_timeout_and_zero_stamps_never_count() {
+        let t0 = Instant::now();
+        let ms = |n: u64| t0 + Duration::from_millis(n);
+        let topic = "/PSM1/measured_js";
+        let mut tracked = Tracked::default();
+        let err = tracked.fresh(topic, t0, 0.1).unwrap_err();
+        assert_eq!(err, "nothing received on /PSM1/measured_js yet");
+        // Only zero stamps: never valid.
+        tracked.observe(sample(0, 1.0), ms(0));
+        let err = tracked.fresh(topic, ms(1), 0.1).unwrap_err();
+        assert!(err.contains("no valid sample yet (1 with a zero header stamp"), "{err}");
+        tracked.observe(sample(5, 2.0), ms(10));
+        assert_eq!(tracked.fresh(topic, ms(110), 0.1).unwrap().position, vec![2.0]);
+        // 101 ms after the last valid sample: stale, naming the topic and the age.
+        let err = tracked.fresh(topic, ms(111), 0.1).unwrap_err();
+        assert_eq!(
+            err,
+            "/PSM1/measured_js: stale: no valid sample for 0.101 s (state_timeout_s 0.100)"
+        );
+        // A newer zero-stamped sample hides the older valid one, and does not renew it.
+        tracked.observe(sample(6, 3.0), ms(200));
+        tracked.observe(sample(0, 4.0), ms(201));
+        let err = tracked.fresh(topic, ms(202), 0.1).unwrap_err();
+        assert_eq!(err, "/PSM1/measured_js: invalid sample (zero header stamp)");
+        tracked.observe(sample(7, 5.0), ms(250));
+        assert_eq!(tracked.fresh(topic, ms(300), 0.1).unwrap().position, vec![5.0]);
+        assert!(tracked.fresh(topic, ms(351), 0.1).is_err());
+        assert_eq!(tracked.invalid_count, 2);
+    }
+
+    #[test]
+    fn a_fault_during_the_connection_latches_for_good() {
+        let t0 = Instant::now();
+        let mut latch = FaultLatch::default();
+        // A FAULT already there on connecting can be enabled away.
+        latch.observe("FAULT", t0);
+        assert_eq!(latch.latched_at, None);
+        latch.observe("ENABLED", t0 + Duration::from_millis(1));
+        let fault_at = t0 + Duration::from_millis(2);
+        latch.observe("FAULT", fault_at);
+        assert_eq!(latch.latched_at, Some(fault_at));
+        latch.observe("ENABLED", t0 + Duration::from_millis(3));
+        latch.observe("FAULT", t0 + Duration::from_millis(4));
+        assert_eq!(latch.latched_at, Some(fault_at), "stays latched at the first FAULT");
     }
 
     #[test]

@@ -23,6 +23,8 @@ pub struct FakeArmNode<A: Arm> {
     hold: Reader<Empty>,
     /// Why commands were refused or failed, newest last (dVRK reports these on `error`).
     errors: Vec<String>,
+    /// Publish zero header stamps (dVRK's "invalid"), as dVRK does while its data is not valid.
+    stamps_invalid: bool,
     _participant: Participant,
 }
 
@@ -43,6 +45,7 @@ impl<A: Arm> FakeArmNode<A> {
             arm,
             config,
             errors: Vec::new(),
+            stamps_invalid: false,
             _participant: participant,
         })
     }
@@ -53,6 +56,12 @@ impl<A: Arm> FakeArmNode<A> {
 
     pub fn arm_mut(&mut self) -> &mut A {
         &mut self.arm
+    }
+
+    /// From now on, stamp the published state with zero (dVRK's "invalid") or, again, with
+    /// the wall clock: for testing clients' handling of invalid data.
+    pub fn set_stamps_invalid(&mut self, invalid: bool) {
+        self.stamps_invalid = invalid;
     }
 
     /// Commands refused or failed so far, oldest first.
@@ -112,7 +121,11 @@ impl<A: Arm> FakeArmNode<A> {
             device: self.config.arm.clone(),
             message: format!("{topic}: {e}"),
         };
-        let stamp = Time::now();
+        let stamp = if self.stamps_invalid {
+            Time::default()
+        } else {
+            Time::now()
+        };
         let joint_state = |js: devices::JointState| msg::JointState {
             header: Header {
                 stamp,

@@ -4,10 +4,9 @@
 //! network namespace that has only loopback (`unshare --net`, needs root); where that is not
 //! allowed it says so and skips without touching the network.
 
-use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use devices::{wait_while_busy, Arm, CrtkState, DeviceError, SimClock, SystemClock};
 use dvrk::fake::FakeArmNode;
@@ -16,67 +15,22 @@ use dvrk::wire::Participant;
 use dvrk::{DvrkArm, DvrkArmConfig};
 use sim::robot::{SimArm, SimArmConfig};
 
-/// Set in the re-executed test process, inside the namespace.
-const INSIDE: &str = "DVRK_TEST_IN_LOOPBACK_NETNS";
+mod common;
+use common::{assert_only_loopback, run_in_loopback_namespace, wait_for};
+
 const DOMAIN_ID: u16 = 17;
-
-/// Runs the test `name` of this binary in a loopback-only network namespace. `None`: we are
-/// the inner process, run the body. `Some(())`: the outer process is done (passed or skipped).
-fn run_in_loopback_namespace(name: &str) -> Option<()> {
-    if std::env::var_os(INSIDE).is_some() {
-        return None;
-    }
-    let allowed = Command::new("unshare").args(["--net", "--", "true"]).status();
-    if !matches!(allowed, Ok(s) if s.success()) {
-        eprintln!(
-            "SKIPPED {name}: cannot create a network namespace (`unshare --net` needs root); \
-             DDS tests never run on real interfaces"
-        );
-        return Some(());
-    }
-    let exe = std::env::current_exe().expect("test binary path");
-    let status = Command::new("unshare")
-        .args([
-            "--net",
-            "--",
-            "sh",
-            "-c",
-            r#"ip link set lo up && exec "$0" --exact "$1" --nocapture --test-threads 1"#,
-        ])
-        .arg(exe)
-        .arg(name)
-        .env(INSIDE, "1")
-        .status()
-        .expect("run the test inside the namespace");
-    assert!(
-        status.success(),
-        "{name} failed inside the loopback namespace: {status}"
-    );
-    Some(())
-}
-
-/// Polls `f` until it gives a value, for at most `timeout_s` of wall time (a bound on a hung
-/// test, not a timing assertion).
-fn wait_for<T>(what: &str, timeout_s: f64, mut f: impl FnMut() -> Option<T>) -> T {
-    let start = Instant::now();
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(
-            start.elapsed().as_secs_f64() < timeout_s,
-            "timed out waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
-}
 
 fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
 }
 
 /// The simulated PSM served on `/PSM1/...`; sim time moves 5 ms per step, roughly real time.
-fn serve(stop: Arc<AtomicBool>, paused: Arc<AtomicBool>, initial_q: Vec<f64>) -> std::thread::JoinHandle<Vec<String>> {
+fn serve(
+    stop: Arc<AtomicBool>,
+    paused: Arc<AtomicBool>,
+    invalid: Arc<AtomicBool>,
+    initial_q: Vec<f64>,
+) -> std::thread::JoinHandle<Vec<String>> {
     std::thread::spawn(move || {
         let clock = SimClock::new();
         let mut config = SimArmConfig::psm("PSM1", 7);
@@ -89,6 +43,7 @@ fn serve(stop: Arc<AtomicBool>, paused: Arc<AtomicBool>, initial_q: Vec<f64>) ->
         let mut node = FakeArmNode::new(arm, node_config).expect("fake dVRK node");
         while !stop.load(Ordering::Relaxed) {
             if !paused.load(Ordering::Relaxed) {
+                node.set_stamps_invalid(invalid.load(Ordering::Relaxed));
                 clock.advance(0.005);
                 node.step().expect("publish");
             }
@@ -103,30 +58,18 @@ fn dvrk_arm_drives_a_simulated_psm_over_loopback_dds() {
     if run_in_loopback_namespace("dvrk_arm_drives_a_simulated_psm_over_loopback_dds").is_some() {
         return;
     }
-    // Inside: nothing but loopback, so no DDS traffic can leave this machine.
-    // (/proc/net/dev belongs to the namespace; /sys/class/net still shows the host's.)
-    let dev = std::fs::read_to_string("/proc/net/dev").expect("/proc/net/dev");
-    let interfaces: Vec<String> = dev
-        .lines()
-        .skip(2)
-        .filter_map(|line| line.split(':').next())
-        .map(|name| name.trim().to_string())
-        .collect();
-    assert_eq!(
-        interfaces,
-        vec!["lo".to_string()],
-        "the namespace must hold only loopback"
-    );
+    assert_only_loopback();
 
     let initial_q = vec![0.3, -0.2, 0.05, 0.1, 0.0, 0.0];
     let stop = Arc::new(AtomicBool::new(false));
     let paused = Arc::new(AtomicBool::new(false));
-    let server = serve(stop.clone(), paused.clone(), initial_q.clone());
+    let invalid = Arc::new(AtomicBool::new(false));
+    let server = serve(stop.clone(), paused.clone(), invalid.clone(), initial_q.clone());
 
     let mut arm = DvrkArm::new(DvrkArmConfig {
         domain_id: DOMAIN_ID,
         // Generous for a loaded CI machine; the staleness check below pauses for longer.
-        max_state_age_s: 0.5,
+        state_timeout_s: 0.5,
         ..DvrkArmConfig::psm("PSM1")
     })
     .expect("client");
@@ -189,7 +132,56 @@ fn dvrk_arm_drives_a_simulated_psm_over_loopback_dds() {
         arm.measured_js().ok().filter(|js| close(&js.position, &goal, 1e-3))
     });
 
-    // A jump the arm cannot track faults it; FAULT blocks motion until enabled again.
+    // The dead-man: the publisher stops, and within the timeout reads fail naming the topic
+    // and the age, and servo goals are no longer sent.
+    paused.store(true, Ordering::Relaxed);
+    let err = wait_for("stale measured_js", 10.0, || arm.measured_js().err());
+    println!("publisher paused: {err}");
+    let text = err.to_string();
+    assert!(
+        text.contains("/PSM1/measured_js: stale: no valid sample for") && text.contains("state_timeout_s 0.500"),
+        "{text}"
+    );
+    let refused = arm.servo_jp(&goal).expect_err("no servo_jp without a heartbeat");
+    assert!(refused.to_string().contains("servo_jp refused (dead-man)"), "{refused}");
+    assert!(arm.move_jp(&goal).is_err());
+    paused.store(false, Ordering::Relaxed);
+    wait_for("fresh measured_js again", 10.0, || arm.measured_js().ok());
+    arm.servo_jp(&goal).expect("servo_jp with the heartbeat back");
+
+    // Zero header stamps (dVRK's "invalid") keep arriving: never a reading, never a heartbeat.
+    invalid.store(true, Ordering::Relaxed);
+    let err = wait_for("the zero-stamped samples refused", 10.0, || {
+        arm.measured_js()
+            .err()
+            .filter(|e| e.to_string().contains("zero header stamp"))
+    });
+    println!("zero stamps: {err}");
+    let refused = arm.servo_jp(&goal).expect_err("no servo_jp on invalid state");
+    assert!(refused.to_string().contains("dead-man"), "{refused}");
+    invalid.store(false, Ordering::Relaxed);
+    wait_for("valid measured_js again", 10.0, || arm.measured_js().ok());
+
+    // A zero-stamped sample from another writer hides the valid ones too.
+    let other = Participant::new("other", DOMAIN_ID).expect("participant");
+    let writer = other.writer::<msg::JointState>("/PSM1/measured_js", 1).expect("writer");
+    paused.store(true, Ordering::Relaxed);
+    wait_for("the other writer's zero-stamped sample refused", 10.0, || {
+        let invalid = msg::JointState {
+            position: vec![0.0; 6],
+            ..Default::default()
+        };
+        writer.write(invalid, None).expect("write");
+        arm.measured_js()
+            .err()
+            .filter(|e| e.to_string().contains("zero header stamp"))
+    });
+    drop(writer);
+    paused.store(false, Ordering::Relaxed);
+    wait_for("valid measured_js again", 10.0, || arm.measured_js().ok());
+
+    // A jump the arm cannot track faults it. FAULT is terminal for the connection: motion
+    // stays refused even after the arm is enabled again.
     arm.servo_jp(&[0.9, -0.02, 0.01, 0.05, 0.02, -0.02])
         .expect("servo_jp jump");
     wait_for("FAULT", 10.0, || {
@@ -200,33 +192,31 @@ fn dvrk_arm_drives_a_simulated_psm_over_loopback_dds() {
     wait_for("ENABLED after the fault", 10.0, || {
         arm.operating_state().ok().filter(|s| s.state == CrtkState::Enabled)
     });
-    let now = arm.measured_js().expect("measured_js").position;
-    arm.servo_jp(&now).expect("motion accepted again after enable");
+    let now = wait_for("measured_js", 10.0, || arm.measured_js().ok()).position;
+    let refused = arm.servo_jp(&now).expect_err("FAULT is terminal for this connection");
+    assert!(
+        matches!(&refused, DeviceError::Fault { reason, .. } if reason.contains("reconnect")),
+        "{refused}"
+    );
+    assert!(arm.move_jp(&now).is_err());
+    assert!(arm.fault_latched_s().is_some());
+    println!("after FAULT and enable: {refused}");
+    assert_eq!(arm.decode_errors().0, 0);
+    drop(arm);
 
-    // The publisher stops: old state is an error, never an old value.
-    paused.store(true, Ordering::Relaxed);
-    std::thread::sleep(Duration::from_millis(800));
-    let err = arm.measured_js().expect_err("stale measured_js must fail");
-    assert!(err.to_string().contains("stale"), "{err}");
-
-    // A zero header stamp is dVRK's "invalid": never used as a reading.
-    let other = Participant::new("other", DOMAIN_ID).expect("participant");
-    let writer = other.writer::<msg::JointState>("/PSM1/measured_js", 1).expect("writer");
-    let err = wait_for("the zero-stamped sample refused", 10.0, || {
-        let invalid = msg::JointState {
-            position: vec![0.0; 6],
-            ..Default::default()
-        };
-        writer.write(invalid, None).expect("write");
-        arm.measured_js()
-            .err()
-            .filter(|e| e.to_string().contains("zero header stamp"))
+    // A reconnect (a new client) may move the re-enabled arm again.
+    let mut arm = DvrkArm::new(DvrkArmConfig {
+        domain_id: DOMAIN_ID,
+        state_timeout_s: 0.5,
+        ..DvrkArmConfig::psm("PSM1")
+    })
+    .expect("client");
+    wait_for("ENABLED on reconnecting", 30.0, || {
+        arm.operating_state().ok().filter(|s| s.state == CrtkState::Enabled)
     });
-    println!("{err}");
-    drop(writer);
-
-    paused.store(false, Ordering::Relaxed);
-    wait_for("fresh measured_js again", 10.0, || arm.measured_js().ok());
+    let now = wait_for("measured_js", 10.0, || arm.measured_js().ok()).position;
+    arm.servo_jp(&now).expect("motion accepted after the reconnect");
+    assert_eq!(arm.fault_latched_s(), None);
 
     assert_eq!(arm.decode_errors().0, 0);
     stop.store(true, Ordering::Relaxed);
