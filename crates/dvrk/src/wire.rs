@@ -86,6 +86,16 @@ pub fn dvrk_qos(depth: i32) -> QosPolicies {
         .build()
 }
 
+/// ROS 2's sensor-data QoS for readers: best effort, volatile, keep-last `depth`. A best-effort
+/// reader matches both best-effort writers (most camera drivers) and reliable ones.
+pub fn sensor_reader_qos(depth: i32) -> QosPolicies {
+    QosPolicyBuilder::new()
+        .reliability(Reliability::BestEffort)
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth })
+        .build()
+}
+
 /// The DDS topic name of a ROS 2 topic: `/PSM1/measured_js` -> `rt/PSM1/measured_js`.
 pub fn dds_topic_name(ros_topic: &str) -> String {
     format!("rt/{}", ros_topic.trim_start_matches('/'))
@@ -150,9 +160,25 @@ impl Participant {
             .map_err(|e| self.link(ros_topic, &e))
     }
 
+    /// A reader of `ros_topic` with the given QoS (e.g. [`sensor_reader_qos`]).
+    pub fn reader_with_qos<M: RosMessage + 'static>(
+        &self,
+        ros_topic: &str,
+        qos: QosPolicies,
+    ) -> Result<Reader<M>, DvrkError> {
+        let topic = self.topic::<M>(ros_topic, &qos)?;
+        self.subscriber
+            .create_datareader_no_key::<M, CdrAdapter<M>>(&topic, Some(qos))
+            .map_err(|e| self.link(ros_topic, &e))
+    }
+
     /// A writer of `ros_topic` keeping the last `depth` samples.
     pub fn writer<M: RosMessage>(&self, ros_topic: &str, depth: i32) -> Result<Writer<M>, DvrkError> {
-        let qos = dvrk_qos(depth);
+        self.writer_with_qos(ros_topic, dvrk_qos(depth))
+    }
+
+    /// A writer of `ros_topic` with the given QoS (e.g. a best-effort camera driver's).
+    pub fn writer_with_qos<M: RosMessage>(&self, ros_topic: &str, qos: QosPolicies) -> Result<Writer<M>, DvrkError> {
         let topic = self.topic::<M>(ros_topic, &qos)?;
         self.publisher
             .create_datawriter_no_key::<M, CdrAdapter<M>>(&topic, Some(qos))
