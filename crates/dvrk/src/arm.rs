@@ -113,7 +113,7 @@ impl DvrkArmConfig {
 /// One joint-state topic as our heartbeat sees it: the newest valid sample (non-zero header
 /// stamp) with its local arrival time, and whether a zero-stamped sample came after it.
 #[derive(Clone, Debug, Default)]
-struct Tracked {
+pub(crate) struct Tracked {
     valid: Option<(msg::JointState, Instant)>,
     /// The newest sample had a zero header stamp (dVRK's "invalid").
     newest_invalid: bool,
@@ -122,7 +122,7 @@ struct Tracked {
 }
 
 impl Tracked {
-    fn observe(&mut self, m: msg::JointState, at: Instant) {
+    pub(crate) fn observe(&mut self, m: msg::JointState, at: Instant) {
         if m.header.stamp.is_zero() {
             self.newest_invalid = true;
             self.invalid_count += 1;
@@ -162,13 +162,13 @@ impl Tracked {
 /// client latches for good. A FAULT already there when the client connects does not latch
 /// (the arm can be enabled from it), but it refuses motion like any FAULT.
 #[derive(Clone, Copy, Debug, Default)]
-struct FaultLatch {
+pub(crate) struct FaultLatch {
     seen_other_state: bool,
     latched_at: Option<Instant>,
 }
 
 impl FaultLatch {
-    fn observe(&mut self, state: &str, at: Instant) {
+    pub(crate) fn observe(&mut self, state: &str, at: Instant) {
         if state != "FAULT" {
             self.seen_other_state = true;
         } else if self.seen_other_state && self.latched_at.is_none() {
@@ -179,7 +179,7 @@ impl FaultLatch {
 
 /// Newest samples of the state topics, with their local arrival times.
 #[derive(Default)]
-struct Latest {
+pub(crate) struct Latest {
     measured_js: Tracked,
     setpoint_js: Tracked,
     operating_state: Option<(msg::OperatingState, Instant)>,
@@ -189,6 +189,91 @@ struct Latest {
     /// Samples that could not be decoded (the newest reason).
     decode_errors: u64,
     last_decode_error: Option<String>,
+}
+
+impl Latest {
+    /// Takes in what arrived at `now` (from DDS or the UDP streamer).
+    pub(crate) fn update(
+        &mut self,
+        now: Instant,
+        measured: Vec<msg::JointState>,
+        setpoint: Vec<msg::JointState>,
+        states: Vec<msg::OperatingState>,
+        errors: Vec<String>,
+    ) {
+        for m in measured {
+            self.measured_js.observe(m, now);
+        }
+        for m in setpoint {
+            self.setpoint_js.observe(m, now);
+        }
+        for s in states {
+            if s.is_busy {
+                self.busy_at = Some(now);
+            }
+            self.fault.observe(&s.state, now);
+            self.operating_state = Some((s, now));
+        }
+        for e in errors {
+            self.decode_errors += 1;
+            self.last_decode_error = Some(e);
+        }
+    }
+}
+
+/// A command to the arm, as the link sends it.
+pub(crate) enum Command<'a> {
+    /// `servo_jp` or `move_jp`.
+    Goal {
+        verb: &'a str,
+        goal: msg::JointState,
+    },
+    /// `state_command`: enable, disable, home.
+    State(&'a str),
+    Hold,
+}
+
+/// Where commands go: DDS writers or the UDP streamer. Errors are complete messages.
+pub(crate) trait Commands: Send {
+    fn send(&mut self, command: Command<'_>) -> Result<(), String>;
+}
+
+/// dVRK's CRTK command topics.
+struct DdsCommands {
+    config: DvrkArmConfig,
+    servo_jp: Writer<msg::JointState>,
+    move_jp: Writer<msg::JointState>,
+    state_command: Writer<StringStamped>,
+    hold: Writer<Empty>,
+    /// Kept alive as long as the readers and writers.
+    _participant: Participant,
+}
+
+impl Commands for DdsCommands {
+    fn send(&mut self, command: Command<'_>) -> Result<(), String> {
+        let (topic, result) = match command {
+            Command::Goal { verb, goal } => {
+                let writer = if verb == "servo_jp" {
+                    &self.servo_jp
+                } else {
+                    &self.move_jp
+                };
+                (verb, writer.write(goal, None).map_err(|e| e.to_string()))
+            }
+            Command::State(verb) => {
+                let message = StringStamped {
+                    header: Header::now(""),
+                    string: verb.to_string(),
+                };
+                (
+                    "state_command",
+                    self.state_command.write(message, None).map_err(|e| e.to_string()),
+                )
+            }
+            Command::Hold => ("hold", self.hold.write(Empty, None).map_err(|e| e.to_string())),
+        };
+        result.map_err(|e| format!("{}: cannot send: {e}", self.config.topic(topic)))
+    }
 }
 
 struct StateReaders {
@@ -213,23 +298,13 @@ impl StateReaders {
         }
         let now = Instant::now();
         let mut latest = latest.lock().unwrap_or_else(|p| p.into_inner());
-        for m in measured {
-            latest.measured_js.observe(m, now);
-        }
-        for m in setpoint {
-            latest.setpoint_js.observe(m, now);
-        }
-        for s in states {
-            if s.is_busy {
-                latest.busy_at = Some(now);
-            }
-            latest.fault.observe(&s.state, now);
-            latest.operating_state = Some((s, now));
-        }
-        for e in e1.into_iter().chain(e2).chain(e3) {
-            latest.decode_errors += 1;
-            latest.last_decode_error = Some(e);
-        }
+        latest.update(
+            now,
+            measured,
+            setpoint,
+            states,
+            e1.into_iter().chain(e2).chain(e3).collect(),
+        );
     }
 }
 
@@ -242,21 +317,19 @@ impl StateReaders {
 ///   [`DvrkArmConfig::state_timeout_s`], reads fail naming the topic and the age, and
 ///   `servo_jp` / `move_jp` refuse to send, so a lost link cannot keep a goal stream going;
 /// - FAULT is terminal: after a FAULT during this connection, motion stays refused even if
-///   the arm is enabled again; a new [`DvrkArm`] (a reconnect) is needed;
+///   the arm is enabled again; a new [`DvrkArm`] (a reconnect) is needed. A FAULT already
+///   there when connecting refuses motion too, but can be enabled away;
 /// - motion is refused unless the arm says ENABLED and homed.
 pub struct DvrkArm {
     config: DvrkArmConfig,
     latest: Arc<Mutex<Latest>>,
     stop: Arc<AtomicBool>,
     poller: Option<JoinHandle<()>>,
-    servo_jp: Writer<msg::JointState>,
-    move_jp: Writer<msg::JointState>,
-    state_command: Writer<StringStamped>,
-    hold: Writer<Empty>,
+    commands: Box<dyn Commands>,
+    /// The UDP streamer's address when not on DDS (names errors).
+    udp_peer: Option<std::net::SocketAddr>,
     /// When `home` or `move_jp` was last sent, until the arm reports busy or the grace ends.
     motion_sent_at: Option<Instant>,
-    /// Kept alive as long as the readers and writers.
-    _participant: Participant,
 }
 
 impl DvrkArm {
@@ -273,10 +346,14 @@ impl DvrkArm {
             setpoint_js: participant.reader(&config.topic("setpoint_js"), 1)?,
             operating_state: participant.reader(&config.topic("operating_state"), 1)?,
         };
-        let servo_jp = participant.writer(&config.topic("servo_jp"), 1)?;
-        let move_jp = participant.writer(&config.topic("move_jp"), 1)?;
-        let state_command = participant.writer(&config.topic("state_command"), 1)?;
-        let hold = participant.writer(&config.topic("hold"), 1)?;
+        let commands = DdsCommands {
+            config: config.clone(),
+            servo_jp: participant.writer(&config.topic("servo_jp"), 1)?,
+            move_jp: participant.writer(&config.topic("move_jp"), 1)?,
+            state_command: participant.writer(&config.topic("state_command"), 1)?,
+            hold: participant.writer(&config.topic("hold"), 1)?,
+            _participant: participant,
+        };
         let latest = Arc::new(Mutex::new(Latest::default()));
         let stop = Arc::new(AtomicBool::new(false));
         let poller = {
@@ -295,18 +372,36 @@ impl DvrkArm {
                     message: format!("cannot start the state thread: {e}"),
                 })?
         };
-        Ok(Self {
+        Ok(Self::from_parts(config, latest, stop, poller, Box::new(commands), None))
+    }
+
+    /// An arm whose state thread (`poller`, filling `latest` until `stop`) and command link
+    /// are already set up: the DDS and UDP backends share every safety rule.
+    pub(crate) fn from_parts(
+        config: DvrkArmConfig,
+        latest: Arc<Mutex<Latest>>,
+        stop: Arc<AtomicBool>,
+        poller: JoinHandle<()>,
+        commands: Box<dyn Commands>,
+        udp_peer: Option<std::net::SocketAddr>,
+    ) -> Self {
+        Self {
             config,
             latest,
             stop,
             poller: Some(poller),
-            servo_jp,
-            move_jp,
-            state_command,
-            hold,
+            commands,
+            udp_peer,
             motion_sent_at: None,
-            _participant: participant,
-        })
+        }
+    }
+
+    /// Where state `name` comes from, for errors: its ROS topic, or the streamer and command.
+    fn source(&self, name: &str) -> String {
+        match self.udp_peer {
+            None => self.config.topic(name),
+            Some(peer) => format!("udp {peer} {}/{name}", self.config.arm),
+        }
     }
 
     pub fn config(&self) -> &DvrkArmConfig {
@@ -337,7 +432,7 @@ impl DvrkArm {
     }
 
     fn joint_state(&self, which: &str) -> Result<JointState, DeviceError> {
-        let topic = self.config.topic(which);
+        let topic = self.source(which);
         let m = {
             let latest = self.lock();
             let tracked = if which == "measured_js" {
@@ -366,16 +461,7 @@ impl DvrkArm {
     }
 
     fn command(&mut self, verb: &str) -> Result<(), DeviceError> {
-        let message = StringStamped {
-            header: Header::now(""),
-            string: verb.to_string(),
-        };
-        self.state_command.write(message, None).map_err(|e| {
-            self.link(format!(
-                "{}: cannot send {verb:?}: {e}",
-                self.config.topic("state_command")
-            ))
-        })
+        self.commands.send(Command::State(verb)).map_err(|e| self.link(e))
     }
 
     /// Refuses motion after a FAULT on this connection, without a fresh valid `measured_js`
@@ -389,11 +475,11 @@ impl DvrkArm {
                 reason: format!(
                     "{} reported FAULT {ago_s:.1} s ago; FAULT is terminal for this connection: \
                      find the cause, then reconnect (a new DvrkArm) and enable; {verb} refused",
-                    self.config.topic("operating_state")
+                    self.source("operating_state")
                 ),
             });
         }
-        let topic = self.config.topic("measured_js");
+        let topic = self.source("measured_js");
         self.lock()
             .measured_js
             .fresh(&topic, Instant::now(), self.config.state_timeout_s)
@@ -428,14 +514,9 @@ impl DvrkArm {
             velocity: vec![],
             effort: vec![],
         };
-        let writer = if verb == "servo_jp" {
-            &self.servo_jp
-        } else {
-            &self.move_jp
-        };
-        writer
-            .write(message, None)
-            .map_err(|e| self.link(format!("{}: cannot send: {e}", self.config.topic(verb))))
+        self.commands
+            .send(Command::Goal { verb, goal: message })
+            .map_err(|e| self.link(e))
     }
 }
 
@@ -504,7 +585,7 @@ impl Arm for DvrkArm {
             let latest = self.lock();
             (latest.operating_state.clone(), latest.busy_at)
         };
-        let topic = self.config.topic("operating_state");
+        let topic = self.source("operating_state");
         let (m, _arrived) = sample.ok_or_else(|| self.link(format!("nothing received on {topic} yet")))?;
         let state =
             parse_crtk_state(&m.state).ok_or_else(|| self.link(format!("{topic}: unknown state {:?}", m.state)))?;
@@ -543,9 +624,7 @@ impl Arm for DvrkArm {
 
     fn hold(&mut self) -> Result<(), DeviceError> {
         self.motion_sent_at = None;
-        self.hold
-            .write(Empty, None)
-            .map_err(|e| self.link(format!("{}: cannot send: {e}", self.config.topic("hold"))))
+        self.commands.send(Command::Hold).map_err(|e| self.link(e))
     }
 }
 
