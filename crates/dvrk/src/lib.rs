@@ -11,6 +11,8 @@
 //! - [`DvrkStereoCamera`]: a [`devices::StereoCamera`] from left/right `sensor_msgs/Image`
 //!   topics (+ `camera_info`), paired by header stamp within [`DvrkStereoConfig::max_skew_s`];
 //!   `rgb8`, `bgr8` and `mono8` converted to RGB ([`image_to_rgb`], [`pair_by_stamp`]).
+//! - [`udp`]: the same [`DvrkArm`] without ROS 2, through sawSocketStreamer's UDP JSON
+//!   ([`DvrkArm::udp`]); its `operating_state` and `state_command` formats are unverified.
 //! - [`fake::FakeArmNode`]: any [`devices::Arm`] served on the same topics, for loopback tests
 //!   and the simulator's ROS 2 graph.
 //! - [`wire`]: our CDR under RustDDS, ROS 2 topic and type names.
@@ -68,6 +70,7 @@ mod error;
 pub mod fake;
 pub mod msg;
 mod stereo;
+pub mod udp;
 pub mod wire;
 
 pub use arm::{crtk_state_name, parse_crtk_state, DvrkArm, DvrkArmConfig, ECM_JOINTS, PSM_JOINTS};
