@@ -79,7 +79,23 @@ pub struct ChessboardOptions {
     pub subpixel_max_iterations: usize,
     /// Refinement stops once a corner moves less than this (px, default 0.001).
     pub subpixel_epsilon_px: f64,
+    /// Images whose estimated sensor noise (grey levels, [`noise_sigma`]) exceeds this are
+    /// refined on a copy smoothed by [`NOISY_SMOOTHING_PX`] with a window of at least
+    /// [`NOISY_HALF_WINDOW`]: on dim, noisy views the plain refinement averages too few
+    /// gradients and lands further from the corner than the detector's own estimate
+    /// (default 2.0; `f64::INFINITY` never smooths).
+    #[serde(default = "default_noisy_above_sigma")]
+    pub noisy_above_sigma: f64,
 }
+
+fn default_noisy_above_sigma() -> f64 {
+    2.0
+}
+
+/// Smoothing (Gaussian sigma, px) of the refinement image on noisy views.
+pub const NOISY_SMOOTHING_PX: f32 = 1.0;
+/// Least refinement half window (px) on noisy views.
+pub const NOISY_HALF_WINDOW: usize = 7;
 
 impl Default for ChessboardOptions {
     fn default() -> Self {
@@ -88,6 +104,7 @@ impl Default for ChessboardOptions {
             subpixel_half_window: 5,
             subpixel_max_iterations: 40,
             subpixel_epsilon_px: 0.001,
+            noisy_above_sigma: default_noisy_above_sigma(),
         }
     }
 }
@@ -120,55 +137,49 @@ pub fn find_chessboard(
     }
     let sweep = ChessboardParams::sweep_default();
     let cfg = detect::default_chess_config();
-    let mut last = String::from("no corners");
     let raw = to_image_crate(img);
-    let mut try_image = |candidate: &image::GrayImage, max_missing: usize| -> Option<(Vec<Vector2<f64>>, f64)> {
-        match detect::detect_chessboard_best(candidate, &cfg, &sweep) {
-            Ok(det) => {
-                let labelled: Vec<(i32, i32, Vector2<f64>)> = det
-                    .corners
-                    .iter()
-                    .map(|c| {
-                        (
-                            c.grid.u,
-                            c.grid.v,
-                            Vector2::new(c.position.x as f64, c.position.y as f64),
-                        )
-                    })
-                    .collect();
-                let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
-                match order_grid(&labelled, board, max_missing).and_then(|slots| fill_missing(img, slots, board, cell))
-                {
-                    Ok(mut pts) => {
-                        start_top_left(&mut pts);
-                        Some((pts, cell))
-                    }
-                    Err(m) => {
-                        last = m;
-                        None
-                    }
-                }
-            }
-            Err(e) => {
-                last = e.to_string();
-                None
-            }
-        }
+    // The labelled grid of each candidate image (raw, then clean-ups), each detected once.
+    let detect_labelled = |candidate: &image::GrayImage| -> Result<Labelled, String> {
+        let det = detect::detect_chessboard_best(candidate, &cfg, &sweep).map_err(|e| e.to_string())?;
+        let labelled = det
+            .corners
+            .iter()
+            .map(|c| {
+                (
+                    c.grid.u,
+                    c.grid.v,
+                    Vector2::new(c.position.x as f64, c.position.y as f64),
+                )
+            })
+            .collect();
+        Ok((labelled, det.cell_size.map(f64::from).unwrap_or(20.0)))
     };
+    let candidate = |k: usize| match k {
+        0 => detect_labelled(&raw),
+        1 => detect_labelled(&detect::preprocess(&raw, 1.0)),
+        2 => detect_labelled(&flatten_illumination(&raw)),
+        _ => detect_labelled(&detect::preprocess(&flatten_illumination(&raw), 1.5)),
+    };
+    let mut detections: Vec<Option<Result<Labelled, String>>> = vec![None; 4];
+    let mut last = String::from("no corners");
     // Complete boards first, from the raw image and from each clean-up; then boards with a few
     // corners hidden (glare) or missed, predicted from their neighbours and checked.
     let mut found = None;
     'outer: for max_missing in [0, MAX_MISSING] {
-        for k in 0..4 {
-            let r = match k {
-                0 => try_image(&raw, max_missing),
-                1 => try_image(&detect::preprocess(&raw, 1.0), max_missing),
-                2 => try_image(&flatten_illumination(&raw), max_missing),
-                _ => try_image(&detect::preprocess(&flatten_illumination(&raw), 1.5), max_missing),
-            };
-            if r.is_some() {
-                found = r;
-                break 'outer;
+        for (k, slot) in detections.iter_mut().enumerate() {
+            let det = slot.get_or_insert_with(|| candidate(k));
+            match det {
+                Ok((labelled, cell)) => {
+                    match order_grid(labelled, board, max_missing).and_then(|s| fill_missing(img, s, board, *cell)) {
+                        Ok(mut pts) => {
+                            start_top_left(&mut pts);
+                            found = Some((pts, *cell));
+                            break 'outer;
+                        }
+                        Err(m) => last = m,
+                    }
+                }
+                Err(m) => last = m.clone(),
             }
         }
     }
@@ -182,17 +193,23 @@ pub fn find_chessboard(
     };
     if options.subpixel {
         let limit = ((cell * 0.35).floor() as usize).max(2);
-        let half = options.subpixel_half_window.min(limit).max(1);
-        refine_corners(
-            img,
-            &mut pts,
-            half,
-            options.subpixel_max_iterations,
-            options.subpixel_epsilon_px,
-        );
+        let (iters, eps) = (options.subpixel_max_iterations, options.subpixel_epsilon_px);
+        if noise_sigma(img) > options.noisy_above_sigma {
+            let smooth = image::imageops::blur(&raw, NOISY_SMOOTHING_PX);
+            let smooth = GrayImage::new(img.width(), img.height(), smooth.into_raw())
+                .map_err(|e| CameraError::bad(&format!("{view}.size"), "?", e.to_string()))?;
+            let half = options.subpixel_half_window.max(NOISY_HALF_WINDOW).min(limit).max(1);
+            refine_corners(&smooth, &mut pts, half, iters, eps);
+        } else {
+            let half = options.subpixel_half_window.min(limit).max(1);
+            refine_corners(img, &mut pts, half, iters, eps);
+        }
     }
     Ok(pts)
 }
+
+/// Grid corners `(u, v, position)` of one detection and its cell size (px).
+type Labelled = (Vec<(i32, i32, Vector2<f64>)>, f64);
 
 /// Puts labelled grid corners `(u right, v down, position)` into row-major board order. A grid
 /// that is `rows` wide and `cols` tall (board turned by about 90 degrees) is rotated, never
@@ -361,6 +378,38 @@ fn flatten_illumination(img: &image::GrayImage) -> image::GrayImage {
         .map(|r| (((r - lo) / (hi - lo)) * 255.0).clamp(0.0, 255.0) as u8)
         .collect();
     image::GrayImage::from_raw(img.width(), img.height(), data).unwrap_or_else(|| img.clone())
+}
+
+/// Sensor noise sigma (grey levels) by Immerkaer's method: the mean absolute response to a
+/// Laplacian-difference mask that cancels smooth image content, on every second row.
+pub fn noise_sigma(img: &GrayImage) -> f64 {
+    let (w, h) = img.size();
+    if w < 3 || h < 3 {
+        return 0.0;
+    }
+    let d = img.data();
+    let mut sum = 0.0f64;
+    let mut n = 0usize;
+    for y in (1..h - 1).step_by(2) {
+        let (a, b, c) = (
+            &d[(y - 1) * w..y * w],
+            &d[y * w..(y + 1) * w],
+            &d[(y + 1) * w..(y + 2) * w],
+        );
+        let mut row = 0i64;
+        for x in 1..w - 1 {
+            let v = i64::from(a[x - 1]) - 2 * i64::from(a[x]) + i64::from(a[x + 1]) - 2 * i64::from(b[x - 1])
+                + 4 * i64::from(b[x])
+                - 2 * i64::from(b[x + 1])
+                + i64::from(c[x - 1])
+                - 2 * i64::from(c[x])
+                + i64::from(c[x + 1]);
+            row += v.abs();
+        }
+        sum += row as f64;
+        n += w - 2;
+    }
+    sum * (std::f64::consts::PI / 2.0).sqrt() / (6.0 * n as f64)
 }
 
 /// Bilinear grey value at `(x, y)`, the position clamped into the image.

@@ -52,7 +52,7 @@ pub mod model;
 pub mod stereo;
 pub mod zhang;
 
-pub use chessboard::{find_chessboard, refine_corners, BoardSize, ChessboardOptions};
+pub use chessboard::{find_chessboard, noise_sigma, refine_corners, BoardSize, ChessboardOptions};
 pub use error::CameraError;
 pub use io::{parse_camera_yaml, read_camera_yaml, read_opencv_yaml, CameraFile, OpencvCamera};
 pub use model::CameraModel;
