@@ -5,6 +5,7 @@
 
 use calib_targets::chessboard::ChessboardParams;
 use calib_targets::detect;
+use chess_corners::{DetectorConfig, MultiscaleConfig};
 use imaging::GrayImage;
 use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -119,9 +120,11 @@ pub(crate) fn to_image_crate(img: &GrayImage) -> image::GrayImage {
 /// Finds the chessboard's `board.count()` inner corners in `img`, ordered row-major (see the
 /// module doc). `view` names the image in errors.
 ///
-/// Tries the raw image with calib-targets' three-configuration sweep, then a lightly blurred
-/// copy and a copy with the illumination flattened (for blur, glare and uneven light), and
-/// keeps the first complete detection.
+/// Tries the raw image with calib-targets' three-configuration sweep, coarse-to-fine first
+/// (fast) and then at full resolution, then a lightly blurred copy and a copy with the
+/// illumination flattened (for blur, glare and uneven light), and keeps the first complete
+/// detection. Views with sensor noise above `options.noisy_above_sigma` are refined on a
+/// smoothed copy with a larger window.
 pub fn find_chessboard(
     img: &GrayImage,
     board: BoardSize,
@@ -136,11 +139,16 @@ pub fn find_chessboard(
         ));
     }
     let sweep = ChessboardParams::sweep_default();
-    let cfg = detect::default_chess_config();
+    let single = detect::default_chess_config();
+    // Coarse-to-fine: corners found on a 2x (3x on large images: 4x) downsampled copy and
+    // relocated in the full image, at a third of the full-image pass's cost; boards with
+    // squares too small for the coarse level fall through to the full-resolution passes.
+    let levels = if img.width().min(img.height()) >= 960 { 3 } else { 2 };
+    let pyramid = single.with_multiscale(MultiscaleConfig::pyramid(levels, 128, 3));
     let raw = to_image_crate(img);
     // The labelled grid of each candidate image (raw, then clean-ups), each detected once.
-    let detect_labelled = |candidate: &image::GrayImage| -> Result<Labelled, String> {
-        let det = detect::detect_chessboard_best(candidate, &cfg, &sweep).map_err(|e| e.to_string())?;
+    let detect_labelled = |candidate: &image::GrayImage, cfg: &DetectorConfig| -> Result<Labelled, String> {
+        let det = detect::detect_chessboard_best(candidate, cfg, &sweep).map_err(|e| e.to_string())?;
         let labelled = det
             .corners
             .iter()
@@ -155,12 +163,13 @@ pub fn find_chessboard(
         Ok((labelled, det.cell_size.map(f64::from).unwrap_or(20.0)))
     };
     let candidate = |k: usize| match k {
-        0 => detect_labelled(&raw),
-        1 => detect_labelled(&detect::preprocess(&raw, 1.0)),
-        2 => detect_labelled(&flatten_illumination(&raw)),
-        _ => detect_labelled(&detect::preprocess(&flatten_illumination(&raw), 1.5)),
+        0 => detect_labelled(&raw, &pyramid),
+        1 => detect_labelled(&raw, &single),
+        2 => detect_labelled(&detect::preprocess(&raw, 1.0), &single),
+        3 => detect_labelled(&flatten_illumination(&raw), &single),
+        _ => detect_labelled(&detect::preprocess(&flatten_illumination(&raw), 1.5), &single),
     };
-    let mut detections: Vec<Option<Result<Labelled, String>>> = vec![None; 4];
+    let mut detections: Vec<Option<Result<Labelled, String>>> = vec![None; 5];
     let mut last = String::from("no corners");
     // Complete boards first, from the raw image and from each clean-up; then boards with a few
     // corners hidden (glare) or missed, predicted from their neighbours and checked.

@@ -40,32 +40,64 @@ const SQUARES_X: f64 = 8.0;
 const SQUARES_Y: f64 = 7.0;
 const MARGIN: f64 = 0.8;
 
+/// Ranges the views are drawn from (grey levels of 255, px, degrees).
+#[derive(Clone, Debug)]
+pub struct DimParams {
+    pub black: (f64, f64),
+    pub white: (f64, f64),
+    pub background: (f64, f64),
+    pub blur_sigma_px: (f64, f64),
+    pub noise_sigma: (f64, f64),
+    pub tilt_deg: f64,
+    pub span_px: (f64, f64),
+}
+
+impl Default for DimParams {
+    fn default() -> Self {
+        DimParams {
+            black: (40.0, 60.0),
+            white: (90.0, 120.0),
+            background: (10.0, 30.0),
+            blur_sigma_px: (1.5, 2.5),
+            noise_sigma: (3.0, 6.0),
+            tilt_deg: 40.0,
+            span_px: (150.0, 350.0),
+        }
+    }
+}
+
 /// A view of the board from `seed`: tilt up to 40 degrees about a random axis in the board
 /// plane, in-plane turn up to 35 degrees, board spanning 150-350 px, black squares at grey
 /// 40-60 on paper at 90-120, background 10-30, blur sigma 1.5-2.5 px, vignetting, noise sigma
 /// 3-6 grey levels.
 pub fn render(seed: u64) -> DimView {
-    render_impl(seed, true)
+    render_impl(seed, true, &DimParams::default())
+}
+
+/// A view drawn from other ranges (harder or easier than [`render`]'s).
+pub fn render_with(seed: u64, params: &DimParams) -> DimView {
+    render_impl(seed, true, params)
 }
 
 /// The same kind of view (background, paper, blur, vignetting, noise) with a blank sheet of
 /// paper where the board would be: a detector must find nothing.
 pub fn render_blank(seed: u64) -> DimView {
-    render_impl(seed, false)
+    render_impl(seed, false, &DimParams::default())
 }
 
-fn render_impl(seed: u64, with_board: bool) -> DimView {
+fn render_impl(seed: u64, with_board: bool, p: &DimParams) -> DimView {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd1b5_4a32_d192_ed03);
-    let black = rng.random_range(40.0..60.0);
-    let white = rng.random_range(90.0..120.0);
-    let background = rng.random_range(10.0..30.0);
-    let blur_sigma_px = rng.random_range(1.5..2.5);
-    let noise_sigma = rng.random_range(3.0..6.0);
-    let tilt_deg: f64 = rng.random_range(0.0..40.0);
-    let axis_angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-    let turn_deg: f64 = rng.random_range(-35.0..35.0);
-    let target_span: f64 = rng.random_range(150.0..350.0);
-    let vignetting = rng.random_range(0.3..0.5);
+    let mut draw = |r: (f64, f64)| if r.1 > r.0 { rng.random_range(r.0..r.1) } else { r.0 };
+    let black = draw(p.black);
+    let white = draw(p.white);
+    let background = draw(p.background);
+    let blur_sigma_px = draw(p.blur_sigma_px);
+    let noise_sigma = draw(p.noise_sigma);
+    let tilt_deg: f64 = draw((0.0, p.tilt_deg));
+    let axis_angle: f64 = draw((0.0, std::f64::consts::TAU));
+    let turn_deg: f64 = draw((-35.0, 35.0));
+    let target_span: f64 = draw(p.span_px);
+    let vignetting = draw((0.3, 0.5));
 
     // Pose: the board (units of squares, centred) turned in plane, tilted, then placed in
     // front of a 700 px pinhole camera; the distance is then set for the span wanted.
