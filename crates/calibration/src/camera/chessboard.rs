@@ -390,7 +390,7 @@ fn flatten_illumination(img: &image::GrayImage) -> image::GrayImage {
 }
 
 /// Sensor noise sigma (grey levels) by Immerkaer's method: the mean absolute response to a
-/// Laplacian-difference mask that cancels smooth image content, on every second row.
+/// Laplacian-difference mask that cancels smooth image content, on every fourth row.
 pub fn noise_sigma(img: &GrayImage) -> f64 {
     let (w, h) = img.size();
     if w < 3 || h < 3 {
@@ -399,7 +399,7 @@ pub fn noise_sigma(img: &GrayImage) -> f64 {
     let d = img.data();
     let mut sum = 0.0f64;
     let mut n = 0usize;
-    for y in (1..h - 1).step_by(2) {
+    for y in (1..h - 1).step_by(4) {
         let (a, b, c) = (
             &d[(y - 1) * w..y * w],
             &d[y * w..(y + 1) * w],
@@ -442,15 +442,46 @@ pub fn refine_corners(
     let sigma = hw as f64;
     let n = (2 * hw + 3) as usize; // samples incl. one ring for gradients
     let mut patch = vec![0.0; n * n];
+    // Gaussian weights of the window, the same for every corner and iteration.
+    let mut weight = vec![0.0; n * n];
+    for j in 1..n - 1 {
+        for i in 1..n - 1 {
+            let dx = i as f64 - (hw + 1) as f64;
+            let dy = j as f64 - (hw + 1) as f64;
+            weight[j * n + i] = (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp();
+        }
+    }
+    let (w, h) = img.size();
+    let data = img.data();
     for q in corners.iter_mut() {
         let start = *q;
         let mut cur = start;
         for _ in 0..max_iterations.max(1) {
-            for j in 0..n {
-                for i in 0..n {
-                    let dx = i as f64 - (hw + 1) as f64;
-                    let dy = j as f64 - (hw + 1) as f64;
-                    patch[j * n + i] = sample(img, cur.x + dx, cur.y + dy);
+            // Every sample shares the fractional offset: inside the image, bilinear
+            // interpolation with fixed weights; near the border, clamped sampling.
+            let (bx, by) = (cur.x - (hw + 1) as f64, cur.y - (hw + 1) as f64);
+            let (x0, y0) = (bx.floor(), by.floor());
+            if x0 >= 0.0 && y0 >= 0.0 && x0 + (n as f64) < w as f64 && y0 + (n as f64) < h as f64 {
+                let (fx, fy) = (bx - x0, by - y0);
+                let (x0, y0) = (x0 as usize, y0 as usize);
+                for j in 0..n {
+                    let r0 = &data[(y0 + j) * w + x0..(y0 + j) * w + x0 + n + 1];
+                    let r1 = &data[(y0 + j + 1) * w + x0..(y0 + j + 1) * w + x0 + n + 1];
+                    for i in 0..n {
+                        let (a, b) = (f64::from(r0[i]), f64::from(r0[i + 1]));
+                        let (c, d) = (f64::from(r1[i]), f64::from(r1[i + 1]));
+                        let top = a + (b - a) * fx;
+                        let bottom = c + (d - c) * fx;
+                        patch[j * n + i] = top + (bottom - top) * fy;
+                    }
+                }
+            } else {
+                for j in 0..n {
+                    for i in 0..n {
+                        let dx = i as f64 - (hw + 1) as f64;
+                        let dy = j as f64 - (hw + 1) as f64;
+                        patch[j * n + i] = sample(img, cur.x + dx, cur.y + dy);
+                    }
                 }
             }
             let mut a = Matrix2::zeros();
@@ -462,7 +493,7 @@ pub fn refine_corners(
                     if dx == 0.0 && dy == 0.0 {
                         continue;
                     }
-                    let w = (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp();
+                    let w = weight[j * n + i];
                     let gx = 0.5 * (patch[j * n + i + 1] - patch[j * n + i - 1]);
                     let gy = 0.5 * (patch[(j + 1) * n + i] - patch[(j - 1) * n + i]);
                     let (gxx, gxy, gyy) = (w * gx * gx, w * gx * gy, w * gy * gy);
