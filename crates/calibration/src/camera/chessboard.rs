@@ -3,7 +3,7 @@
 //! inner corners, row-major, `cols` corners a row, starting at the corner nearest the image's
 //! top-left.
 
-use calib_targets::chessboard::ChessboardParams;
+use calib_targets::chessboard::{ChessboardDetector, ChessboardParams};
 use calib_targets::detect;
 use chess_corners::{DetectorConfig, MultiscaleConfig};
 use imaging::GrayImage;
@@ -146,21 +146,40 @@ pub fn find_chessboard(
     let levels = if img.width().min(img.height()) >= 960 { 3 } else { 2 };
     let pyramid = single.with_multiscale(MultiscaleConfig::pyramid(levels, 128, 3));
     let raw = to_image_crate(img);
-    // The labelled grid of each candidate image (raw, then clean-ups), each detected once.
+    // The labelled grid of each candidate image (raw, then clean-ups), each detected once:
+    // the ChESS corners once, then the sweep's grid configurations in turn until one gives a
+    // complete board (else the one labelling the most corners).
     let detect_labelled = |candidate: &image::GrayImage, cfg: &DetectorConfig| -> Result<Labelled, String> {
-        let det = detect::detect_chessboard_best(candidate, cfg, &sweep).map_err(|e| e.to_string())?;
-        let labelled = det
-            .corners
-            .iter()
-            .map(|c| {
-                (
-                    c.grid.u,
-                    c.grid.v,
-                    Vector2::new(c.position.x as f64, c.position.y as f64),
-                )
-            })
-            .collect();
-        Ok((labelled, det.cell_size.map(f64::from).unwrap_or(20.0)))
+        let corners = detect::detect_corners(candidate, cfg);
+        let mut best: Option<Labelled> = None;
+        for params in &sweep {
+            let Some(det) = ChessboardDetector::new(params.clone())
+                .ok()
+                .and_then(|d| d.detect(&corners))
+            else {
+                continue;
+            };
+            let labelled: Vec<(i32, i32, Vector2<f64>)> = det
+                .corners
+                .iter()
+                .map(|c| {
+                    (
+                        c.grid.u,
+                        c.grid.v,
+                        Vector2::new(c.position.x as f64, c.position.y as f64),
+                    )
+                })
+                .collect();
+            let complete = order_grid(&labelled, board, 0).is_ok();
+            let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
+            if complete || best.as_ref().is_none_or(|b| labelled.len() >= b.0.len()) {
+                best = Some((labelled, cell));
+            }
+            if complete {
+                break;
+            }
+        }
+        best.ok_or_else(|| "no chessboard was detected in the image".to_string())
     };
     let candidate = |k: usize| match k {
         0 => detect_labelled(&raw, &pyramid),
