@@ -3,8 +3,9 @@
 //! inner corners, row-major, `cols` corners a row, starting at the corner nearest the image's
 //! top-left.
 
-use calib_targets::chessboard::ChessboardParams;
+use calib_targets::chessboard::{ChessboardDetector, ChessboardParams};
 use calib_targets::detect;
+use chess_corners::{DetectorConfig, MultiscaleConfig};
 use imaging::GrayImage;
 use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -79,7 +80,23 @@ pub struct ChessboardOptions {
     pub subpixel_max_iterations: usize,
     /// Refinement stops once a corner moves less than this (px, default 0.001).
     pub subpixel_epsilon_px: f64,
+    /// Images whose estimated sensor noise (grey levels, [`noise_sigma`]) exceeds this are
+    /// refined on a copy smoothed by [`NOISY_SMOOTHING_PX`] with a window of at least
+    /// [`NOISY_HALF_WINDOW`]: on dim, noisy views the plain refinement averages too few
+    /// gradients and lands further from the corner than the detector's own estimate
+    /// (default 2.0; `f64::INFINITY` never smooths).
+    #[serde(default = "default_noisy_above_sigma")]
+    pub noisy_above_sigma: f64,
 }
+
+fn default_noisy_above_sigma() -> f64 {
+    2.0
+}
+
+/// Smoothing (Gaussian sigma, px) of the refinement image on noisy views.
+pub const NOISY_SMOOTHING_PX: f32 = 1.0;
+/// Least refinement half window (px) on noisy views.
+pub const NOISY_HALF_WINDOW: usize = 7;
 
 impl Default for ChessboardOptions {
     fn default() -> Self {
@@ -88,6 +105,7 @@ impl Default for ChessboardOptions {
             subpixel_half_window: 5,
             subpixel_max_iterations: 40,
             subpixel_epsilon_px: 0.001,
+            noisy_above_sigma: default_noisy_above_sigma(),
         }
     }
 }
@@ -102,9 +120,11 @@ pub(crate) fn to_image_crate(img: &GrayImage) -> image::GrayImage {
 /// Finds the chessboard's `board.count()` inner corners in `img`, ordered row-major (see the
 /// module doc). `view` names the image in errors.
 ///
-/// Tries the raw image with calib-targets' three-configuration sweep, then a lightly blurred
-/// copy and a copy with the illumination flattened (for blur, glare and uneven light), and
-/// keeps the first complete detection.
+/// Tries the raw image with calib-targets' three-configuration sweep, coarse-to-fine first
+/// (fast) and then at full resolution, then a lightly blurred copy and a copy with the
+/// illumination flattened (for blur, glare and uneven light), and keeps the first complete
+/// detection. Views with sensor noise above `options.noisy_above_sigma` are refined on a
+/// smoothed copy with a larger window.
 pub fn find_chessboard(
     img: &GrayImage,
     board: BoardSize,
@@ -119,56 +139,75 @@ pub fn find_chessboard(
         ));
     }
     let sweep = ChessboardParams::sweep_default();
-    let cfg = detect::default_chess_config();
-    let mut last = String::from("no corners");
+    let single = detect::default_chess_config();
+    // Coarse-to-fine: corners found on a 2x (3x on large images: 4x) downsampled copy and
+    // relocated in the full image, at a third of the full-image pass's cost; boards with
+    // squares too small for the coarse level fall through to the full-resolution passes.
+    let levels = if img.width().min(img.height()) >= 960 { 3 } else { 2 };
+    let pyramid = single.with_multiscale(MultiscaleConfig::pyramid(levels, 128, 3));
     let raw = to_image_crate(img);
-    let mut try_image = |candidate: &image::GrayImage, max_missing: usize| -> Option<(Vec<Vector2<f64>>, f64)> {
-        match detect::detect_chessboard_best(candidate, &cfg, &sweep) {
-            Ok(det) => {
-                let labelled: Vec<(i32, i32, Vector2<f64>)> = det
-                    .corners
-                    .iter()
-                    .map(|c| {
-                        (
-                            c.grid.u,
-                            c.grid.v,
-                            Vector2::new(c.position.x as f64, c.position.y as f64),
-                        )
-                    })
-                    .collect();
-                let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
-                match order_grid(&labelled, board, max_missing).and_then(|slots| fill_missing(img, slots, board, cell))
-                {
-                    Ok(mut pts) => {
-                        start_top_left(&mut pts);
-                        Some((pts, cell))
-                    }
-                    Err(m) => {
-                        last = m;
-                        None
-                    }
-                }
+    // The labelled grid of each candidate image (raw, then clean-ups), each detected once:
+    // the ChESS corners once, then the sweep's grid configurations in turn until one gives a
+    // complete board (else the one labelling the most corners).
+    let detect_labelled = |candidate: &image::GrayImage, cfg: &DetectorConfig| -> Result<Labelled, String> {
+        let corners = detect::detect_corners(candidate, cfg);
+        let mut best: Option<Labelled> = None;
+        for params in &sweep {
+            let Some(det) = ChessboardDetector::new(params.clone())
+                .ok()
+                .and_then(|d| d.detect(&corners))
+            else {
+                continue;
+            };
+            let labelled: Vec<(i32, i32, Vector2<f64>)> = det
+                .corners
+                .iter()
+                .map(|c| {
+                    (
+                        c.grid.u,
+                        c.grid.v,
+                        Vector2::new(c.position.x as f64, c.position.y as f64),
+                    )
+                })
+                .collect();
+            let complete = order_grid(&labelled, board, 0).is_ok();
+            let cell = det.cell_size.map(f64::from).unwrap_or(20.0);
+            if complete || best.as_ref().is_none_or(|b| labelled.len() >= b.0.len()) {
+                best = Some((labelled, cell));
             }
-            Err(e) => {
-                last = e.to_string();
-                None
+            if complete {
+                break;
             }
         }
+        best.ok_or_else(|| "no chessboard was detected in the image".to_string())
     };
+    let candidate = |k: usize| match k {
+        0 => detect_labelled(&raw, &pyramid),
+        1 => detect_labelled(&raw, &single),
+        2 => detect_labelled(&detect::preprocess(&raw, 1.0), &single),
+        3 => detect_labelled(&flatten_illumination(&raw), &single),
+        _ => detect_labelled(&detect::preprocess(&flatten_illumination(&raw), 1.5), &single),
+    };
+    let mut detections: Vec<Option<Result<Labelled, String>>> = vec![None; 5];
+    let mut last = String::from("no corners");
     // Complete boards first, from the raw image and from each clean-up; then boards with a few
     // corners hidden (glare) or missed, predicted from their neighbours and checked.
     let mut found = None;
     'outer: for max_missing in [0, MAX_MISSING] {
-        for k in 0..4 {
-            let r = match k {
-                0 => try_image(&raw, max_missing),
-                1 => try_image(&detect::preprocess(&raw, 1.0), max_missing),
-                2 => try_image(&flatten_illumination(&raw), max_missing),
-                _ => try_image(&detect::preprocess(&flatten_illumination(&raw), 1.5), max_missing),
-            };
-            if r.is_some() {
-                found = r;
-                break 'outer;
+        for (k, slot) in detections.iter_mut().enumerate() {
+            let det = slot.get_or_insert_with(|| candidate(k));
+            match det {
+                Ok((labelled, cell)) => {
+                    match order_grid(labelled, board, max_missing).and_then(|s| fill_missing(img, s, board, *cell)) {
+                        Ok(mut pts) => {
+                            start_top_left(&mut pts);
+                            found = Some((pts, *cell));
+                            break 'outer;
+                        }
+                        Err(m) => last = m,
+                    }
+                }
+                Err(m) => last = m.clone(),
             }
         }
     }
@@ -182,17 +221,23 @@ pub fn find_chessboard(
     };
     if options.subpixel {
         let limit = ((cell * 0.35).floor() as usize).max(2);
-        let half = options.subpixel_half_window.min(limit).max(1);
-        refine_corners(
-            img,
-            &mut pts,
-            half,
-            options.subpixel_max_iterations,
-            options.subpixel_epsilon_px,
-        );
+        let (iters, eps) = (options.subpixel_max_iterations, options.subpixel_epsilon_px);
+        if noise_sigma(img) > options.noisy_above_sigma {
+            let smooth = image::imageops::blur(&raw, NOISY_SMOOTHING_PX);
+            let smooth = GrayImage::new(img.width(), img.height(), smooth.into_raw())
+                .map_err(|e| CameraError::bad(&format!("{view}.size"), "?", e.to_string()))?;
+            let half = options.subpixel_half_window.max(NOISY_HALF_WINDOW).min(limit).max(1);
+            refine_corners(&smooth, &mut pts, half, iters, eps);
+        } else {
+            let half = options.subpixel_half_window.min(limit).max(1);
+            refine_corners(img, &mut pts, half, iters, eps);
+        }
     }
     Ok(pts)
 }
+
+/// Grid corners `(u, v, position)` of one detection and its cell size (px).
+type Labelled = (Vec<(i32, i32, Vector2<f64>)>, f64);
 
 /// Puts labelled grid corners `(u right, v down, position)` into row-major board order. A grid
 /// that is `rows` wide and `cols` tall (board turned by about 90 degrees) is rotated, never
@@ -363,6 +408,38 @@ fn flatten_illumination(img: &image::GrayImage) -> image::GrayImage {
     image::GrayImage::from_raw(img.width(), img.height(), data).unwrap_or_else(|| img.clone())
 }
 
+/// Sensor noise sigma (grey levels) by Immerkaer's method: the mean absolute response to a
+/// Laplacian-difference mask that cancels smooth image content, on every fourth row.
+pub fn noise_sigma(img: &GrayImage) -> f64 {
+    let (w, h) = img.size();
+    if w < 3 || h < 3 {
+        return 0.0;
+    }
+    let d = img.data();
+    let mut sum = 0.0f64;
+    let mut n = 0usize;
+    for y in (1..h - 1).step_by(4) {
+        let (a, b, c) = (
+            &d[(y - 1) * w..y * w],
+            &d[y * w..(y + 1) * w],
+            &d[(y + 1) * w..(y + 2) * w],
+        );
+        let mut row = 0i64;
+        for x in 1..w - 1 {
+            let v = i64::from(a[x - 1]) - 2 * i64::from(a[x]) + i64::from(a[x + 1]) - 2 * i64::from(b[x - 1])
+                + 4 * i64::from(b[x])
+                - 2 * i64::from(b[x + 1])
+                + i64::from(c[x - 1])
+                - 2 * i64::from(c[x])
+                + i64::from(c[x + 1]);
+            row += v.abs();
+        }
+        sum += row as f64;
+        n += w - 2;
+    }
+    sum * (std::f64::consts::PI / 2.0).sqrt() / (6.0 * n as f64)
+}
+
 /// Bilinear grey value at `(x, y)`, the position clamped into the image.
 fn sample(img: &GrayImage, x: f64, y: f64) -> f64 {
     img.view().bilinear_clamped(x, y).map_or(0.0, |[v]| v)
@@ -384,15 +461,46 @@ pub fn refine_corners(
     let sigma = hw as f64;
     let n = (2 * hw + 3) as usize; // samples incl. one ring for gradients
     let mut patch = vec![0.0; n * n];
+    // Gaussian weights of the window, the same for every corner and iteration.
+    let mut weight = vec![0.0; n * n];
+    for j in 1..n - 1 {
+        for i in 1..n - 1 {
+            let dx = i as f64 - (hw + 1) as f64;
+            let dy = j as f64 - (hw + 1) as f64;
+            weight[j * n + i] = (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp();
+        }
+    }
+    let (w, h) = img.size();
+    let data = img.data();
     for q in corners.iter_mut() {
         let start = *q;
         let mut cur = start;
         for _ in 0..max_iterations.max(1) {
-            for j in 0..n {
-                for i in 0..n {
-                    let dx = i as f64 - (hw + 1) as f64;
-                    let dy = j as f64 - (hw + 1) as f64;
-                    patch[j * n + i] = sample(img, cur.x + dx, cur.y + dy);
+            // Every sample shares the fractional offset: inside the image, bilinear
+            // interpolation with fixed weights; near the border, clamped sampling.
+            let (bx, by) = (cur.x - (hw + 1) as f64, cur.y - (hw + 1) as f64);
+            let (x0, y0) = (bx.floor(), by.floor());
+            if x0 >= 0.0 && y0 >= 0.0 && x0 + (n as f64) < w as f64 && y0 + (n as f64) < h as f64 {
+                let (fx, fy) = (bx - x0, by - y0);
+                let (x0, y0) = (x0 as usize, y0 as usize);
+                for j in 0..n {
+                    let r0 = &data[(y0 + j) * w + x0..(y0 + j) * w + x0 + n + 1];
+                    let r1 = &data[(y0 + j + 1) * w + x0..(y0 + j + 1) * w + x0 + n + 1];
+                    for i in 0..n {
+                        let (a, b) = (f64::from(r0[i]), f64::from(r0[i + 1]));
+                        let (c, d) = (f64::from(r1[i]), f64::from(r1[i + 1]));
+                        let top = a + (b - a) * fx;
+                        let bottom = c + (d - c) * fx;
+                        patch[j * n + i] = top + (bottom - top) * fy;
+                    }
+                }
+            } else {
+                for j in 0..n {
+                    for i in 0..n {
+                        let dx = i as f64 - (hw + 1) as f64;
+                        let dy = j as f64 - (hw + 1) as f64;
+                        patch[j * n + i] = sample(img, cur.x + dx, cur.y + dy);
+                    }
                 }
             }
             let mut a = Matrix2::zeros();
@@ -404,7 +512,7 @@ pub fn refine_corners(
                     if dx == 0.0 && dy == 0.0 {
                         continue;
                     }
-                    let w = (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp();
+                    let w = weight[j * n + i];
                     let gx = 0.5 * (patch[j * n + i + 1] - patch[j * n + i - 1]);
                     let gy = 0.5 * (patch[(j + 1) * n + i] - patch[(j - 1) * n + i]);
                     let (gxx, gxy, gyy) = (w * gx * gx, w * gx * gy, w * gy * gy);
