@@ -404,6 +404,67 @@ pub struct RemapTable {
     pub height: u32,
     pub map_x: Vec<f32>,
     pub map_y: Vec<f32>,
+    /// The maps as integer bilinear taps, built once: remapping a frame is then integer
+    /// arithmetic (the loop rectifies every frame).
+    taps: Vec<Tap>,
+}
+
+/// One rectified pixel's source: the top-left source pixel, the steps to its right and lower
+/// neighbours (0 on the image's last column or row, where the sampler clamps) and the
+/// fractions in 1/1024 px (OpenCV's fixed-point remap uses 1/32).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Tap {
+    /// Index of the source pixel; `u32::MAX`: no source (black).
+    base: u32,
+    step_x: u8,
+    has_row_below: bool,
+    wx: u16,
+    wy: u16,
+}
+
+const TAP_ONE: u32 = 1024;
+
+impl Tap {
+    const NONE: Tap = Tap {
+        base: u32::MAX,
+        step_x: 0,
+        has_row_below: false,
+        wx: 0,
+        wy: 0,
+    };
+
+    /// The tap of source position (sx, sy) in a `w` x `h` image, as
+    /// [`imaging::ImageView::bilinear_clamped`] samples it.
+    fn new(sx: f32, sy: f32, w: u32, h: u32) -> Tap {
+        if !(sx.is_finite() && sy.is_finite()) || w == 0 || h == 0 {
+            return Tap::NONE;
+        }
+        let x = (sx as f64).clamp(0.0, (w - 1) as f64);
+        let y = (sy as f64).clamp(0.0, (h - 1) as f64);
+        let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+        let (mut fx, mut fy) = (
+            ((x - x0 as f64) * TAP_ONE as f64).round() as u32,
+            ((y - y0 as f64) * TAP_ONE as f64).round() as u32,
+        );
+        let (mut x0, mut y0) = (x0, y0);
+        // A fraction that rounds up to a whole pixel moves to the next one.
+        if fx == TAP_ONE {
+            x0 += 1;
+            fx = 0;
+        }
+        if fy == TAP_ONE {
+            y0 += 1;
+            fy = 0;
+        }
+        let (x0, y0) = (x0.min(w - 1), y0.min(h - 1));
+        Tap {
+            base: y0 * w + x0,
+            step_x: u8::from(x0 + 1 < w),
+            has_row_below: y0 + 1 < h,
+            wx: fx as u16,
+            wy: fy as u16,
+        }
+    }
 }
 
 impl RemapTable {
@@ -440,11 +501,13 @@ impl RemapTable {
                     my[u] = if inside { sy.clamp(0.0, ym) as f32 } else { f32::NAN };
                 }
             });
+        let taps = map_x.iter().zip(&map_y).map(|(x, y)| Tap::new(*x, *y, w, h)).collect();
         Ok(RemapTable {
             width: w,
             height: h,
             map_x,
             map_y,
+            taps,
         })
     }
 
@@ -461,24 +524,34 @@ impl RemapTable {
         Ok(())
     }
 
-    /// Bilinear remap ([`imaging::ImageView::bilinear_clamped`]) of an 8-bit image of the
-    /// table's size, grey or RGB; pixels without a source are black.
+    /// Bilinear remap (as [`imaging::ImageView::bilinear_clamped`], positions to 1/1024 px) of an
+    /// 8-bit image of the table's size, grey or RGB; pixels without a source are black.
     pub fn remap<const C: usize>(&self, src: &Image<u8, C>) -> Result<Image<u8, C>> {
         self.check(src.size())?;
         let w = self.width as usize;
-        let view = src.view();
+        let data = src.data();
+        let row_step = w * C;
         let mut out = vec![0u8; w * self.height as usize * C];
-        out.par_chunks_mut(w * C).enumerate().for_each(|(v, row)| {
-            for u in 0..w {
-                let (sx, sy) = (self.map_x[v * w + u], self.map_y[v * w + u]);
-                // NaN (no source) is not finite: those pixels stay black.
-                if let Some(val) = view.bilinear_clamped(sx as f64, sy as f64) {
-                    for (o, x) in row[u * C..(u + 1) * C].iter_mut().zip(val) {
-                        *o = x.round().clamp(0.0, 255.0) as u8;
+        out.par_chunks_mut(w * C)
+            .zip(self.taps.par_chunks(w))
+            .for_each(|(row, taps)| {
+                for (o, tap) in row.chunks_exact_mut(C).zip(taps) {
+                    if tap.base == u32::MAX {
+                        continue;
+                    }
+                    let i00 = tap.base as usize * C;
+                    let i01 = i00 + tap.step_x as usize * C;
+                    let down = if tap.has_row_below { row_step } else { 0 };
+                    let (i10, i11) = (i00 + down, i01 + down);
+                    let (wx, wy) = (tap.wx as u32, tap.wy as u32);
+                    for (c, o) in o.iter_mut().enumerate() {
+                        let top = data[i00 + c] as u32 * (TAP_ONE - wx) + data[i01 + c] as u32 * wx;
+                        let bottom = data[i10 + c] as u32 * (TAP_ONE - wx) + data[i11 + c] as u32 * wx;
+                        let v = top * (TAP_ONE - wy) + bottom * wy;
+                        *o = ((v + TAP_ONE * TAP_ONE / 2) / (TAP_ONE * TAP_ONE)) as u8;
                     }
                 }
-            }
-        });
+            });
         Ok(Image::new(w, self.height as usize, out)?)
     }
 }
@@ -539,6 +612,40 @@ pub fn rectify_pair(rect: &Rectification, left: &RgbImage, right: &RgbImage) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_integer_remap_matches_the_bilinear_sampler() {
+        // A distorted camera's table (sub-pixel positions everywhere, clamped borders, pixels
+        // without a source) on a textured image: within one grey level of the f64 sampler.
+        let mut cam = CameraModel::pinhole(64, 48, 60.0, 61.0, 31.0, 23.0);
+        cam.distortion = [-0.3, 0.1, 0.002, -0.001, 0.0];
+        let r = geometry::so3_exp(&Vector3::new(0.02, -0.03, 0.01));
+        let p = Matrix3x4::new(35.0, 0.0, 33.0, 0.0, 0.0, 35.0, 24.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+        let table = RemapTable::new(&cam, &r, &p).unwrap();
+        let pixels: Vec<u8> = (0..64 * 48 * 3).map(|i| ((i * 37 + i / 7) % 256) as u8).collect();
+        let src = imaging::RgbImage::new(64, 48, pixels).unwrap();
+        let out = table.remap(&src).unwrap();
+        let (mut none, mut worst) = (0, 0.0f64);
+        for k in 0..64 * 48 {
+            let got = &out.data()[k * 3..k * 3 + 3];
+            match src
+                .view()
+                .bilinear_clamped(table.map_x[k] as f64, table.map_y[k] as f64)
+            {
+                Some(want) => {
+                    for c in 0..3 {
+                        worst = worst.max((got[c] as f64 - want[c]).abs());
+                    }
+                }
+                None => {
+                    none += 1;
+                    assert_eq!(got, [0, 0, 0]);
+                }
+            }
+        }
+        assert!(none > 0, "some pixels have no source");
+        assert!(worst <= 1.0, "{worst}");
+    }
 
     fn check(t: Vector3<f64>, w: Vector3<f64>, along_rows: bool) {
         let mut left = CameraModel::pinhole(640, 480, 500.0, 502.0, 318.0, 243.0);

@@ -265,9 +265,10 @@ fn identity_rig_gives_an_identity_remap() {
     assert!((camera.baseline_m - 0.004).abs() < 1e-15);
 }
 
-/// The remap samples through imaging's `bilinear_clamped` (f64) where it had its own f32
-/// sampler: on the calibration the two agree to one grey level, differing only where
-/// the value lies within f32 rounding of a half.
+/// The remap (integer taps, positions to 1/1024 px) against the f32 sampler it once had: on
+/// the calibration the two agree to one grey level. On this white-noise image (a worst
+/// case: neighbours up to 255 apart) a position rounded by up to 1/2048 px moves a value by up
+/// to 0.12 grey levels, which flips the rounding of 2.6% of the pixels.
 #[test]
 fn remap_matches_the_former_f32_sampler() {
     let rect = rectify();
@@ -305,5 +306,5 @@ fn remap_matches_the_former_f32_sampler() {
         "remap against the f32 sampler: {differ} of {} pixels differ, by at most {worst}",
         w * h
     );
-    assert!(worst <= 1 && differ < w * h / 1000, "{differ} differ, worst {worst}");
+    assert!(worst <= 1 && differ < w * h / 25, "{differ} differ, worst {worst}");
 }
