@@ -3,8 +3,8 @@
 //! rectifies and triangulates with that calibration, never with the renderer's intrinsics.
 //!
 //! The fit is cached per output folder (`endoscope_calibration.json`, with a key file saying
-//! which rig, board and seed it came from); a stale or unreadable cache is refitted and the
-//! reason returned, never used.
+//! which rig, board and seed it came from, [`crate::cache`]); a stale or unreadable cache is
+//! refitted and the reason returned, never used.
 //!
 //! Ground truth: [`sim_frame_from_calibrated`] and [`compare_with_truth`] read the rig's true
 //! models, for metrics and tests only; nothing the loop decides may go through them.
@@ -20,12 +20,14 @@ use sim::camera::StereoRig;
 use sim::chessboard::{render_chessboard_views, ChessboardOptions};
 use stereo::{Rectification, RectifiedStereo};
 
+use crate::cache::{fnv1a, KeyedCache};
+
 /// Calibration file name in an output folder.
 pub const CALIBRATION_FILE: &str = "endoscope_calibration.json";
 /// What the cached calibration was fitted from.
 pub const KEY_FILE: &str = "endoscope_calibration.key.json";
 const KEY_FORMAT: &str = "dissect-endoscope-calibration-key";
-const KEY_VERSION: u32 = 1;
+const KEY_VERSION: u32 = 2;
 
 /// Headline figures of a fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,16 +57,7 @@ pub struct EndoscopeCalibration {
     pub report: CalibrationReport,
 }
 
-/// Where [`load_or_calibrate`]'s calibration came from.
-#[derive(Clone, Debug, PartialEq)]
-pub enum CalibrationSource {
-    /// Read from the folder's cache, which matched.
-    Cached,
-    /// Fitted now; there was no cache.
-    Fitted,
-    /// Fitted now, replacing a cache that did not match or could not be read (`warning` says why).
-    Refitted { warning: String },
-}
+pub use crate::cache::CacheSource as CalibrationSource;
 
 /// Renders the chessboard views, detects the board and fits the stereo calibration.
 pub fn calibrate_sim_endoscope(
@@ -120,25 +113,6 @@ struct CalibrationKey {
     seed: u64,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-struct KeyFile {
-    format: String,
-    version: u32,
-    key: CalibrationKey,
-    /// FNV-1a of the calibration file's bytes: a calibration file replaced or edited since is
-    /// not the one the key describes.
-    calibration_fnv: String,
-}
-
-fn fnv1a(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01B3);
-    }
-    format!("{h:016x}")
-}
-
 fn key_of(rig: &StereoRig, options: &ChessboardOptions, seed: u64) -> CalibrationKey {
     // Debug prints every f64 in its shortest round-trip form: the string is the rig, exactly.
     CalibrationKey {
@@ -150,33 +124,15 @@ fn key_of(rig: &StereoRig, options: &ChessboardOptions, seed: u64) -> Calibratio
     }
 }
 
+fn cache(dir: &Path) -> KeyedCache {
+    KeyedCache::new(dir, CALIBRATION_FILE, KEY_FILE, KEY_FORMAT, KEY_VERSION)
+}
+
 /// Why the cache at `dir` cannot be used, or the calibration in it.
 fn read_cache(dir: &Path, key: &CalibrationKey) -> Result<StereoCalibration, String> {
-    let (cal_path, key_path) = (dir.join(CALIBRATION_FILE), dir.join(KEY_FILE));
-    let key_text = std::fs::read_to_string(&key_path).map_err(|e| format!("{}: {e}", key_path.display()))?;
-    let file: KeyFile =
-        serde_json::from_str(&key_text).map_err(|e| format!("{}: not a key file: {e}", key_path.display()))?;
-    if file.format != KEY_FORMAT || file.version != KEY_VERSION {
-        return Err(format!(
-            "{}: format {:?} version {}, expected {KEY_FORMAT:?} version {KEY_VERSION}",
-            key_path.display(),
-            file.format,
-            file.version
-        ));
-    }
-    if file.key != *key {
-        return Err(format!(
-            "{}: fitted for another rig, board or seed ({:?}; now {:?})",
-            key_path.display(),
-            file.key,
-            key
-        ));
-    }
-    let bytes = std::fs::read(&cal_path).map_err(|e| format!("{}: {e}", cal_path.display()))?;
-    if fnv1a(&bytes) != file.calibration_fnv {
-        return Err(format!("{}: changed since it was fitted", cal_path.display()));
-    }
-    let cal = StereoCalibration::load_json(&cal_path).map_err(|e| e.to_string())?;
+    let cache = cache(dir);
+    let cal_path = cache.check(key)?;
+    let cal = StereoCalibration::load_json(cal_path).map_err(|e| e.to_string())?;
     if (cal.left.width as usize, cal.left.height as usize) != (key.width, key.height) {
         return Err(format!(
             "{}: {}x{} images, the rig's are {}x{}",
@@ -191,9 +147,7 @@ fn read_cache(dir: &Path, key: &CalibrationKey) -> Result<StereoCalibration, Str
 }
 
 /// The endoscope's calibration for output folder `dir`: the cached one when it was fitted
-/// from this rig, board and seed, else a new fit, saved (calibration through
-/// [`StereoCalibration::save_json`], then the key; the old key goes first, so an interrupted
-/// write leaves no key that vouches for the wrong calibration).
+/// from this rig, board and seed, else a new fit, saved ([`KeyedCache::store`]).
 pub fn load_or_calibrate(
     dir: &Path,
     rig: &StereoRig,
@@ -201,27 +155,13 @@ pub fn load_or_calibrate(
     seed: u64,
 ) -> anyhow::Result<(StereoCalibration, CalibrationSource)> {
     let key = key_of(rig, options, seed);
-    let (cal_path, key_path) = (dir.join(CALIBRATION_FILE), dir.join(KEY_FILE));
-    let existed = cal_path.exists() || key_path.exists();
+    let existed = cache(dir).exists();
     let warning = match read_cache(dir, &key) {
         Ok(cal) => return Ok((cal, CalibrationSource::Cached)),
         Err(why) => why,
     };
     let fitted = calibrate_sim_endoscope(rig, options, seed)?;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    if key_path.exists() {
-        std::fs::remove_file(&key_path).with_context(|| format!("removing the stale {}", key_path.display()))?;
-    }
-    fitted.calibration.save_json(&cal_path)?;
-    let bytes = std::fs::read(&cal_path).with_context(|| format!("reading back {}", cal_path.display()))?;
-    let file = KeyFile {
-        format: KEY_FORMAT.into(),
-        version: KEY_VERSION,
-        key,
-        calibration_fnv: fnv1a(&bytes),
-    };
-    imaging::write_atomic(&key_path, serde_json::to_string_pretty(&file)?.as_bytes())
-        .with_context(|| format!("writing {}", key_path.display()))?;
+    cache(dir).store(&key, |path| Ok(fitted.calibration.save_json(path)?))?;
     let source = if existed {
         CalibrationSource::Refitted {
             warning: format!("endoscope calibration refitted: {warning}"),

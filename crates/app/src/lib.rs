@@ -10,8 +10,11 @@
 //! println!("{}", report.markdown());
 //! ```
 
+pub mod arm_calibration;
 pub mod arm_demo;
+pub mod cache;
 pub mod endoscope;
+pub mod faults;
 pub mod io;
 pub mod procedure;
 pub mod progress;

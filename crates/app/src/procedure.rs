@@ -2,17 +2,21 @@
 //!
 //! 1. **Endoscope**: the stereo calibration from rendered chessboard views (cached in the
 //!    output folder), its rectification; the loop never reads the renderer's intrinsics.
-//! 2. **Registration**: the tip seen by the camera (keypoint and its disparity) at N arm poses
-//!    against the arm model's forward kinematics, a point-set fit (`control::register_camera_to_arm`).
-//! 3. **Plan**: one frame at the start pose, rectified, matched (SGM), perceived (tissue masks),
+//! 2. **PSM calibration** (`procedure.arm_model = "calibrated"`, the default): the seed paper's
+//!    marker sweeps recorded on the simulated arm through the devices traits and fitted
+//!    ([`crate::arm_calibration`], cached in the output folder).
+//! 3. **Registration**: the tip seen by the camera (keypoint and its disparity) at N arm poses
+//!    against the arm model's forward kinematics, a point-set fit on the poses that agree
+//!    (`control::register_camera_to_arm_consensus`).
+//! 4. **Plan**: one frame at the start pose, rectified, matched (SGM), perceived (tissue masks),
 //!    and the boundary extracted (`planning`) as ordered goal points; the tip approaches the
 //!    first from above and leaves the last the same way.
-//! 4. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, the
+//! 5. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, the
 //!    tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
 //!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
 //!    goal at most one step along the path, and the joint goal goes to the arm through the
 //!    safety supervisor, which alone switches energy, only along boundary segments.
-//! 5. **End**: energy off, the arm holding, whether the path was done or the run aborted.
+//! 6. **End**: energy off, the arm holding, whether the path was done or the run aborted.
 //!
 //! Ground truth is read only into [`Truth`] records for the report, never by the loop.
 
@@ -22,8 +26,8 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use control::{
-    distance_to_path, register_camera_to_arm, CycleInputs, HookKeypoints, Keypoint, Pbvs, Registration, Supervisor,
-    TipLocaliser, TipObservation, TipServo, Verdict,
+    distance_to_path, CycleInputs, HookKeypoints, Keypoint, Pbvs, Registration, Supervisor, TipLocaliser,
+    TipObservation, TipServo, Verdict,
 };
 use devices::{wait_while_busy, Arm, Clock, EnergyMode, EnergySwitch, StereoCamera};
 use geometry::{Pose, Vector3};
@@ -103,6 +107,8 @@ pub struct CycleRecord {
     pub vision: String,
     pub tip_confidence: f64,
     pub pipeline_ms: f64,
+    /// An injected fault ([`crate::faults`]) had struck by this cycle.
+    pub fault: bool,
 }
 
 /// The planned path.
@@ -139,6 +145,8 @@ pub struct Truth {
     pub energy_on_s: f64,
     /// The switch reported energy off after the run.
     pub energy_off_at_end: bool,
+    /// How far the true tip moved in the half second after the run ended (the arm holding).
+    pub tip_drift_after_end_m: f64,
 }
 
 /// Everything the run measured; the report is made from it.
@@ -146,6 +154,8 @@ pub struct RunOutcome {
     pub completed: bool,
     pub abort_reason: Option<String>,
     pub endoscope: EndoscopeSummary,
+    /// The PSM's calibration (none with `procedure.arm_model = "nominal"`).
+    pub arm_calibration: Option<crate::arm_calibration::ArmCalibrationSummary>,
     pub registration: Option<Registration>,
     pub path: Option<PlannedPath>,
     pub cycles: Vec<CycleRecord>,
@@ -158,6 +168,8 @@ pub struct RunOutcome {
     pub recoveries: usize,
     pub truth: Truth,
     pub g_sim_c: Pose,
+    /// The injected fault and the servo cycle it struck at (none struck: `None`).
+    pub fault: Option<(crate::faults::FaultPlan, Option<usize>)>,
 }
 
 /// The world a configuration describes.
@@ -207,6 +219,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         completed: false,
         abort_reason: None,
         endoscope: endoscope.summary.clone(),
+        arm_calibration: None,
         registration: None,
         path: None,
         cycles: Vec::new(),
@@ -218,8 +231,23 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         recoveries: 0,
         truth: Truth::default(),
         g_sim_c,
+        fault: config.fault.map(|plan| (plan, None)),
     };
-    let (mut psm, model) = ready_psm(&world)?;
+    let (mut psm, nominal) = ready_psm(&world)?;
+    if config.procedure.arm_model == "calibrated" {
+        events(Event::Stage("calibrating the PSM"));
+    }
+    let model = match psm_model(nominal.clone(), config, out, stop) {
+        Ok((model, summary)) => {
+            outcome.arm_calibration = summary;
+            model
+        }
+        Err(e) => {
+            outcome.abort_reason = Some(format!("PSM calibration failed: {e:#}"));
+            let mut session = Session::new(config, &endoscope, &predictor, tissue_classes, nominal);
+            return Ok(session.finish(outcome, &mut world, truth, wall));
+        }
+    };
     let mut session = Session::new(config, &endoscope, &predictor, tissue_classes, model.clone());
 
     events(Event::Stage("registering camera to arm"));
@@ -270,9 +298,16 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let waypoints: Vec<Vector3<f64>> = path.waypoints_c.iter().map(|p| Vector3::from(*p)).collect();
     let mut pbvs = Pbvs::new(waypoints.clone(), config.pbvs.clone())?;
     let servo = TipServo::new(model.clone(), registration.g_rc, IkOptions::default())?;
+    let mut injector = crate::faults::Injector::new(config.fault, config.seed);
     let mut supervisor = Supervisor::new(
-        psm.clone(),
-        world.energy.clone(),
+        crate::faults::FaultyArm {
+            inner: psm.clone(),
+            switch: injector.switch_for(crate::faults::FaultKind::ArmLinkLoss),
+        },
+        crate::faults::FaultyEnergy {
+            inner: world.energy.clone(),
+            switch: injector.switch_for(crate::faults::FaultKind::EnergySwitchError),
+        },
         clock.clone(),
         model.clone(),
         &registration.g_rc,
@@ -285,6 +320,12 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let mut abort_reason = None;
     // Since when the arm has held waiting for the tip to be seen again.
     let mut holding_since: Option<f64> = None;
+    // When the camera last confirmed the tip (an accepted keypoint): energy needs a recent one.
+    let mut tip_seen_s: Option<f64> = None;
+    // Since when the path is done, waiting for the camera to confirm the tip there.
+    let mut done_since: Option<f64> = None;
+    // When the model last found the hook at all: a camera that lost it ends the run.
+    let mut hook_seen_s = clock.now_s();
     loop {
         if stop.load(Ordering::SeqCst) {
             abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
@@ -298,15 +339,27 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             break;
         }
         clock.advance(config.procedure.period_s);
+        injector.begin_cycle(outcome.cycles.len(), outcome.cycles.last().is_some_and(|c| c.energy_on));
         let times_before = session.times;
-        let frame = match session.acquire(&mut world) {
+        let frame = match session.acquire_with(&mut world, Some(&mut injector)) {
             Ok(f) => f,
             Err(e) => {
                 abort_reason = Some(format!("camera: {e:#}"));
                 break;
             }
         };
-        let prediction = session.perceive(&frame.left);
+        let mut prediction = session.perceive(&frame.left);
+        injector.perception(&mut prediction);
+        if hook(&prediction).is_some() {
+            hook_seen_s = frame.stamp_s;
+        } else if frame.stamp_s - hook_seen_s > config.procedure.max_hook_unseen_s {
+            abort_reason = Some(format!(
+                "the camera has not found the hook for {:.2} s (limit {:.2} s)",
+                frame.stamp_s - hook_seen_s,
+                config.procedure.max_hook_unseen_s
+            ));
+            break;
+        }
         let control_start = Instant::now();
         let q = match supervisor.measured_js() {
             Ok(js) => js.position,
@@ -324,14 +377,35 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
                 break;
             }
         };
+        if estimate.used_vision {
+            tip_seen_s = Some(frame.stamp_s);
+        }
+        let tip_seen_recently =
+            tip_seen_s.is_some_and(|t| frame.stamp_s - t <= config.procedure.energy_vision_max_age_s);
         let step = pbvs.step(&estimate.tip_c)?;
         events(Event::Cycle {
             goal_index: step.goal_index,
             path_points: waypoints.len(),
         });
         if step.done {
-            completed = true;
-            break;
+            // Done when the camera sees the hook at the end (a path "done" on kinematics
+            // alone, the camera blind, is not done); the arm holds there for at most
+            // `recovery_timeout_s` waiting for it.
+            if hook(&prediction).is_some() {
+                completed = true;
+                break;
+            }
+            let since = *done_since.get_or_insert(frame.stamp_s);
+            if frame.stamp_s - since > config.procedure.recovery_timeout_s {
+                abort_reason = Some(format!(
+                    "the camera did not see the hook at the end of the path within {:.1} s",
+                    config.procedure.recovery_timeout_s
+                ));
+                break;
+            }
+            let _ = supervisor.set(None);
+            let _ = supervisor.hold();
+            continue;
         }
         let on_boundary = energised_goals.contains(&step.goal_index);
         let true_tip_c = g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
@@ -347,16 +421,19 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             vision: format!("{:?}", estimate.vision),
             tip_confidence: estimate.confidence,
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
+            fault: injector.struck_at_cycle.is_some(),
         };
-        // The loop's own, tighter rule inside the supervisor's: energy goes off before the
+        // The loop's own, tighter rules inside the supervisor's: energy goes off before the
         // check when the tip leaves the boundary's segments or drifts towards the tolerance
-        // (the supervisor would trip on energy left on there, and end the run).
+        // (the supervisor would trip on energy left on there, and end the run), or when the
+        // camera has not confirmed the tip lately (the arm may go on with the calibrated
+        // kinematics, energy may not).
         let tolerance_m = config.supervisor.path_tolerance_m;
         let off_segment_m = match (on_boundary, pbvs.active_segment_c()) {
             (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
             _ => f64::INFINITY,
         };
-        if off_segment_m > 0.75 * tolerance_m && supervisor.energy_on().is_some() {
+        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently) && supervisor.energy_on().is_some() {
             if let Err(e) = supervisor.set(None) {
                 abort_reason = Some(format!("energy switch: {e}"));
                 break;
@@ -415,8 +492,11 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             abort_reason = Some(format!("servo command refused: {e}"));
             break;
         }
-        let want_energy =
-            config.procedure.energy && on_boundary && off_segment_m <= 0.5 * tolerance_m && verdict.may_energise();
+        let want_energy = config.procedure.energy
+            && on_boundary
+            && off_segment_m <= 0.5 * tolerance_m
+            && tip_seen_recently
+            && verdict.may_energise();
         if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
             abort_reason = Some(format!("energy switch: {e}"));
             break;
@@ -441,6 +521,9 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         abort_reason.get_or_insert_with(|| format!("energy switch did not confirm off: {e}"));
     }
     drop(supervisor);
+    if let Some((_, struck)) = outcome.fault.as_mut() {
+        *struck = injector.struck_at_cycle;
+    }
     outcome.completed = completed && abort_reason.is_none();
     outcome.abort_reason = abort_reason;
     outcome.duration_sim_s = clock.now_s() - start_s;
@@ -465,6 +548,46 @@ fn ready_psm(world: &SimWorld) -> Result<(sim::world::SharedArm, PoeModel)> {
     psm.home().context("homing the PSM")?;
     wait_while_busy(&mut psm, &world.clock, 0.01, 20.0).context("homing the PSM")?;
     Ok((psm, model))
+}
+
+/// The PSM model the loop uses (`procedure.arm_model`): the nominal one, or the PSM calibrated
+/// from the simulated marker tracker's sweeps (cached in `out`). The sweeps are recorded on a
+/// twin of the world (the same arm, built from the same options), as a lab calibrates before
+/// the procedure: the procedure's world is the same whether the fit was cached or not, so a
+/// seed reproduces a run either way.
+fn psm_model(
+    nominal: PoeModel,
+    config: &RunConfig,
+    out: &Path,
+    stop: &AtomicBool,
+) -> Result<(PoeModel, Option<crate::arm_calibration::ArmCalibrationSummary>)> {
+    if config.procedure.arm_model == "nominal" {
+        return Ok((nominal, None));
+    }
+    let mount = sim::markers::MarkerMount::default();
+    let settings = &config.arm_calibration;
+    let arm_id = format!("simulated PSM of the {} scene, seed {}", config.scene, config.seed);
+    let calibration = crate::arm_calibration::load_or_calibrate(out, &arm_id, settings, config.seed, || {
+        let twin = SimWorld::new(&world_options(config)?).context("building the calibration's world")?;
+        let (mut psm, _) = ready_psm(&twin)?;
+        let mut tracker = sim::markers::SimMarkerTracker::new(psm.clone(), mount.clone(), config.seed ^ 0x6d61_726b);
+        let t0 = twin.clock.now_s();
+        let rig = crate::arm_calibration::Rig {
+            arm: &mut psm,
+            tracker: &mut tracker,
+            clock: &twin.clock,
+            stop,
+        };
+        let data = crate::arm_calibration::record_sweeps(
+            rig,
+            kinematics::ArmKind::Psm,
+            Some(kinematics::PsmTool::Hook),
+            settings,
+            config.seed,
+        )?;
+        crate::arm_calibration::fit_working_point(&data, &mount.g_dt_nominal, twin.clock.now_s() - t0)
+    })?;
+    Ok((calibration.model, Some(calibration.summary)))
 }
 
 /// GROUND TRUTH: the true tip in the simulator's camera frame (the camera holds still).
@@ -525,8 +648,25 @@ impl<'a> Session<'a> {
 
     /// Captures a raw frame and rectifies it with our calibration.
     fn acquire(&mut self, world: &mut SimWorld) -> Result<Rectified> {
+        self.acquire_with(world, None)
+    }
+
+    /// [`Session::acquire`] through the injector's camera faults.
+    fn acquire_with(
+        &mut self,
+        world: &mut SimWorld,
+        faults: Option<&mut crate::faults::Injector>,
+    ) -> Result<Rectified> {
         let start = Instant::now();
-        let raw = world.camera.capture().context("capturing a frame")?;
+        let raw = world.camera.capture();
+        let raw = match faults {
+            Some(injector) => {
+                let clock = world.clock.clone();
+                injector.camera(raw, |dt| clock.advance(dt))
+            }
+            None => raw,
+        }
+        .context("capturing a frame")?;
         self.times.render += start.elapsed().as_secs_f64() * 1e3;
         let start = Instant::now();
         let (left, right) = stereo::rectify::rectify_pair(&self.endoscope.rectification, &raw.left, &raw.right)?;
@@ -568,6 +708,22 @@ impl<'a> Session<'a> {
         }
     }
 
+    /// The working tip's keypoint, unless it sits (nearly) on the bend: the model sometimes
+    /// puts both of the hook's tips on its bend, which no hook looks like unless it points at
+    /// the camera; the working point is then not where the keypoint says (5-16 px off on
+    /// the simulator's frames). Apart by less than `procedure.min_hook_apparent_length` of
+    /// the hook's length as it would look across the view at depth `z_m`: no keypoint.
+    fn plausible_tip(&self, keypoints: &HookKeypoints, z_m: f64) -> Option<Keypoint> {
+        let tip = keypoints.tip_left?;
+        let Some(bend) = keypoints.tip_right else {
+            return Some(tip);
+        };
+        let hook_m = (Vector3::from(kinematics::HOOK_WORKING_POINT_M) - Vector3::from(kinematics::HOOK_BEND_M)).norm();
+        let across_px = self.endoscope.camera.fx_px * hook_m / z_m.max(1e-3);
+        let apart_px = (tip.px[0] - bend.px[0]).hypot(tip.px[1] - bend.px[1]);
+        (apart_px >= self.config.procedure.min_hook_apparent_length * across_px).then_some(tip)
+    }
+
     /// The tip's observation this cycle: its keypoint and its own disparity, matched near the
     /// one `predicted_c` implies.
     fn observe(
@@ -577,7 +733,8 @@ impl<'a> Session<'a> {
         localiser: &TipLocaliser,
         predicted_c: &Vector3<f64>,
     ) -> TipObservation {
-        let keypoints = Self::hook_keypoints(prediction);
+        let mut keypoints = Self::hook_keypoints(prediction);
+        keypoints.tip_left = self.plausible_tip(&keypoints, predicted_c.z);
         let tip_disparity_px = keypoints.tip_left.and_then(|k| {
             let predicted_px = localiser.predicted_disparity_px(predicted_c);
             // Wide enough that a wrong depth in the estimate cannot lock its own correction out
@@ -690,7 +847,8 @@ impl<'a> Session<'a> {
                 clock.advance(self.config.procedure.period_s);
                 let frame = self.acquire(world)?;
                 let prediction = self.perceive(&frame.left);
-                let Some(tip) = Self::hook_keypoints(&prediction).tip_left else {
+                let keypoints = Self::hook_keypoints(&prediction);
+                let Some(tip) = keypoints.tip_left else {
                     continue;
                 };
                 if tip.confidence < self.config.tip.min_keypoint_confidence {
@@ -705,6 +863,12 @@ impl<'a> Session<'a> {
                 let Some(near) = nearest_disparity(&disparity, u, v, 3) else {
                     continue;
                 };
+                let Some(rough) = self.endoscope.camera.point(tip.px[0], tip.px[1], near) else {
+                    continue;
+                };
+                if self.plausible_tip(&keypoints, rough[2]).is_none() {
+                    continue;
+                }
                 let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0]) else {
                     continue;
                 };
@@ -726,7 +890,10 @@ impl<'a> Session<'a> {
         psm.move_jp(&q0)?;
         wait_while_busy(psm, &clock, 0.01, 10.0)?;
         clock.advance(0.1);
-        robust_registration(points_c, points_r)
+        let min_inliers = points_c.len().div_ceil(2).max(4);
+        let (fit, _) =
+            control::register_camera_to_arm_consensus(&points_c, &points_r, p.registration_inlier_m, min_inliers)?;
+        Ok(fit)
     }
 
     /// The boundary from one frame, as waypoints starting at the tip.
@@ -803,6 +970,19 @@ impl<'a> Session<'a> {
 
     /// Energy off, the arm holding; the truth the report needs.
     fn finish(&mut self, mut outcome: RunOutcome, world: &mut SimWorld, mut truth: Truth, wall: Instant) -> RunOutcome {
+        // GROUND TRUTH, read before the clean-up below touches the devices: whether the loop
+        // left energy off and the arm holding by itself (through the supervisor); the motion
+        // is measured from 0.1 s after the end (the last step settling) for half a second.
+        world.camera.tick_energy();
+        truth.energy_off_at_end = world.energy.with(|e| matches!(EnergySwitch::state(e), Ok(None)));
+        world.clock.advance(0.1);
+        if let Ok(before) = true_tip_sim(world) {
+            world.clock.advance(0.5);
+            world.camera.tick_energy();
+            if let Ok(after) = true_tip_sim(world) {
+                truth.tip_drift_after_end_m = (after - before).norm();
+            }
+        }
         let _ = world.energy.set(None);
         if let Some(psm) = world.psm.as_mut() {
             let _ = psm.hold();
@@ -810,7 +990,6 @@ impl<'a> Session<'a> {
         // One more tick so the switch logs the last interval.
         world.camera.tick_energy();
         world.energy.with(|e| {
-            truth.energy_off_at_end = matches!(EnergySwitch::state(e), Ok(None));
             truth.marks_w = e.marks().iter().map(|m| (m.center_w, m.dwell_s)).collect();
             truth.energy_on_s = e.on_s();
         });
@@ -818,29 +997,6 @@ impl<'a> Session<'a> {
         outcome.truth = truth;
         outcome.wall_s = wall.elapsed().as_secs_f64();
         outcome
-    }
-}
-
-/// The point-set registration, refitted without its worst pair while that pair is an outlier
-/// (more than 1 mm and three times the median residual off), down to two thirds of the poses:
-/// a tip the model took for another part of the hook is one wrong pair.
-fn robust_registration(mut points_c: Vec<Vector3<f64>>, mut points_r: Vec<Vector3<f64>>) -> Result<Registration> {
-    let keep = (2 * points_c.len()).div_ceil(3).max(4);
-    loop {
-        let fit = register_camera_to_arm(&points_c, &points_r)?;
-        let mut sorted = fit.residuals_m.clone();
-        let median = geometry::median(&mut sorted);
-        let (worst, &max) = fit
-            .residuals_m
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.total_cmp(b.1))
-            .expect("at least one pair");
-        if points_c.len() <= keep || max <= (3.0 * median).max(0.001) {
-            return Ok(fit);
-        }
-        points_c.remove(worst);
-        points_r.remove(worst);
     }
 }
 
@@ -885,11 +1041,7 @@ fn calibrate_endoscope(world: &SimWorld, config: &RunConfig, out: &Path) -> Resu
         camera,
         g_sim_c: crate::endoscope::sim_frame_from_calibrated(rig, &calibration),
         summary: EndoscopeSummary {
-            source: match source {
-                crate::endoscope::CalibrationSource::Cached => "cached".into(),
-                crate::endoscope::CalibrationSource::Fitted => "fitted".into(),
-                crate::endoscope::CalibrationSource::Refitted { warning } => format!("refitted ({warning})"),
-            },
+            source: source.describe(),
             views_used: summary.pairs_used,
             rms_stereo_px: summary.rms_stereo,
             baseline_m: summary.baseline_m,
@@ -952,14 +1104,15 @@ impl ErrorMm {
 /// The loop's tip localisation on `frames` fresh frames: the procedure's endoscope
 /// calibration and registration, then the tip moved along a smooth figure (8 x 8 x 3 mm
 /// around the start, the tool's orientation held, at most about half a millimetre per
-/// frame) through the nominal model, each frame perceived and fused as in the loop.
+/// frame) through the loop's PSM model, each frame perceived and fused as in the loop.
 pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBench> {
     config.validate()?;
     let mut world = SimWorld::new(&world_options(config)?).context("building the simulated world")?;
     let clock = world.clock.clone();
     let endoscope = calibrate_endoscope(&world, config, out)?;
     let predictor = crate::vision::load_predictor(None)?;
-    let (mut psm, model) = ready_psm(&world)?;
+    let (mut psm, nominal) = ready_psm(&world)?;
+    let (model, _) = psm_model(nominal, config, out, &AtomicBool::new(false))?;
     let mut session = Session::new(config, &endoscope, &predictor, tissue_classes(config)?, model.clone());
     let registration = session.register(&mut world, &mut psm, &AtomicBool::new(false))?;
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;

@@ -23,6 +23,11 @@ pub struct RunConfig {
     pub tip: control::TipParams,
     pub probe: control::DisparityProbe,
     pub supervisor: control::SupervisorParams,
+    /// How the PSM is calibrated before the procedure (`procedure.arm_model = "calibrated"`).
+    pub arm_calibration: crate::arm_calibration::RecordSettings,
+    /// A fault injected on purpose (none by default): e.g. `[fault]` with
+    /// `kind = "arm-link-loss"` and `after_energised_cycles = 3` ([`crate::faults`]).
+    pub fault: Option<crate::faults::FaultPlan>,
 }
 
 impl Default for RunConfig {
@@ -39,11 +44,15 @@ impl Default for RunConfig {
                 // The shipped model's working-tip keypoint on the simulator's frames, when the
                 // tip is in sight: 0.2-0.6 px off (measured at the registration poses).
                 pixel_sd_px: 0.5,
-                // The nominal model's error left by the registration varies slowly over the
-                // few centimetres a path spans (1.4-1.7 mm rms residual at 640x512).
-                offset_prior_sd_m: 0.0015,
-                offset_drift_per_m: 0.05,
-                confidence_half_life_s: 0.5,
+                // With the calibrated PSM (0.1 mm against the markers) what is left between
+                // kinematics and camera is the registration's error: 0.2-0.5 mm rms residual
+                // at 640x512, the same everywhere on a path a few centimetres long.
+                initial_offset_sd_m: 0.001,
+                offset_prior_sd_m: 0.0005,
+                offset_drift_per_m: 0.01,
+                // Kinematics alone stays within the registration's error for seconds while the
+                // hook is hidden (energy needs the camera, `procedure.energy_vision_max_age_s`).
+                confidence_half_life_s: 5.0,
                 // Re-acquiring on a keypoint the filter keeps rejecting trusts the camera over
                 // the filter; while the hook is hidden the camera is the one that is wrong.
                 reacquire_after: 30,
@@ -51,6 +60,8 @@ impl Default for RunConfig {
             },
             probe: control::DisparityProbe::default(),
             supervisor: control::SupervisorParams::default(),
+            arm_calibration: crate::arm_calibration::RecordSettings::default(),
+            fault: None,
         }
     }
 }
@@ -81,6 +92,10 @@ impl Default for CameraConfig {
 pub struct ProcedureConfig {
     /// One control cycle (one camera frame), seconds.
     pub period_s: f64,
+    /// The PSM model the loop uses: `calibrated` (the seed paper's marker sweeps, fitted and
+    /// cached in the output folder) or `nominal` (dVRK's tables; the registration and the tip
+    /// filter then absorb its error, a few millimetres).
+    pub arm_model: String,
     /// Depths the stereo matcher searches, metres (nearest, farthest): sets the disparity range.
     pub depth_range_m: [f64; 2],
     /// Arm poses at which the camera sees the tip for the camera-to-arm registration.
@@ -89,6 +104,10 @@ pub struct ProcedureConfig {
     pub frames_per_pose: usize,
     /// How far the registration poses spread around the start (x, y, depth), metres.
     pub registration_spread_m: [f64; 3],
+    /// Poses whose tip is further than this from the registration the others agree on are
+    /// left out (a keypoint on the wrong part of the hook), metres. With the nominal arm model
+    /// its error (1.5-2 mm rms over the poses) needs about 3 mm here.
+    pub registration_inlier_m: f64,
     /// A registration whose residual RMS is above this is refused, metres.
     pub max_registration_rms_m: f64,
     /// The tip first goes this far above the first boundary point (towards the camera), and
@@ -113,21 +132,32 @@ pub struct ProcedureConfig {
     pub recovery_timeout_s: f64,
     /// At most this many such holds per run.
     pub max_recoveries: usize,
+    /// Energy only while the camera confirmed the tip (an accepted keypoint) within this
+    /// long, seconds (0.1: this frame or the one before); the arm may move on its kinematics
+    /// for longer (see `tip`).
+    pub energy_vision_max_age_s: f64,
+    /// The run ends when the model has not found the hook at all for this long, seconds.
+    pub max_hook_unseen_s: f64,
     /// The tip's disparity is searched this far either side of the one the estimate predicts,
     /// pixels.
     pub tip_match_range_px: f64,
     /// Half size of the image window matched around the tip each cycle, pixels.
     pub tip_window_px: usize,
+    /// The working tip's keypoint is used only when it is at least this fraction of the
+    /// hook's length (as seen across the view at the tip's depth) from the bend's keypoint.
+    pub min_hook_apparent_length: f64,
 }
 
 impl Default for ProcedureConfig {
     fn default() -> Self {
         Self {
             period_s: 1.0 / 15.0,
+            arm_model: "calibrated".into(),
             depth_range_m: [0.04, 0.16],
             registration_poses: 12,
             frames_per_pose: 3,
             registration_spread_m: [0.012, 0.012, 0.006],
+            registration_inlier_m: 0.001,
             max_registration_rms_m: 0.003,
             approach_height_m: 0.004,
             contact_height_m: 0.0008,
@@ -138,7 +168,10 @@ impl Default for ProcedureConfig {
             recovery_timeout_s: 1.5,
             tip_match_range_px: 4.0,
             max_recoveries: 5,
+            energy_vision_max_age_s: 0.1,
+            max_hook_unseen_s: 2.0,
             tip_window_px: 40,
+            min_hook_apparent_length: 0.35,
         }
     }
 }
@@ -195,7 +228,12 @@ impl RunConfig {
             }
         };
         positive("period_s", p.period_s)?;
+        if !matches!(p.arm_model.as_str(), "calibrated" | "nominal") {
+            bail!("procedure.arm_model: {:?} (calibrated or nominal)", p.arm_model);
+        }
+        self.arm_calibration.validate("arm_calibration")?;
         positive("max_registration_rms_m", p.max_registration_rms_m)?;
+        positive("registration_inlier_m", p.registration_inlier_m)?;
         positive("approach_height_m", p.approach_height_m)?;
         if !(p.contact_height_m.is_finite() && (0.0..0.002).contains(&p.contact_height_m)) {
             bail!(
@@ -205,7 +243,15 @@ impl RunConfig {
         }
         positive("max_duration_s", p.max_duration_s)?;
         positive("recovery_timeout_s", p.recovery_timeout_s)?;
+        positive("energy_vision_max_age_s", p.energy_vision_max_age_s)?;
+        positive("max_hook_unseen_s", p.max_hook_unseen_s)?;
         positive("tip_match_range_px", p.tip_match_range_px)?;
+        if !(p.min_hook_apparent_length.is_finite() && (0.0..1.0).contains(&p.min_hook_apparent_length)) {
+            bail!(
+                "procedure.min_hook_apparent_length: {} must be in [0, 1)",
+                p.min_hook_apparent_length
+            );
+        }
         let [near, far] = p.depth_range_m;
         if !(near.is_finite() && far.is_finite() && 0.0 < near && near < far) {
             bail!(

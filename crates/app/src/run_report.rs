@@ -67,6 +67,16 @@ pub struct RunReport {
     pub tip_error_mm: MeanMax,
     pub registration_rms_mm: Option<f64>,
     pub endoscope: crate::procedure::EndoscopeSummary,
+    /// The PSM's calibration from marker sweeps (null: the nominal model was used).
+    pub arm_calibration: Option<crate::arm_calibration::ArmCalibrationSummary>,
+    /// Servo cycles with energy on while the TRUE tip was further than the supervisor's path
+    /// tolerance from the planned boundary.
+    pub off_path_energy_cycles: usize,
+    /// How far the true tip moved in the half second after the run ended, millimetres (the
+    /// arm holding: ~0).
+    pub tip_drift_after_end_mm: f64,
+    /// The injected fault, if the configuration asked for one.
+    pub fault: Option<FaultReport>,
     pub cycles: usize,
     pub supervisor_trips: usize,
     /// Times the arm held with energy off until the tip was seen again.
@@ -102,18 +112,41 @@ fn mean_max(values: &[f64]) -> MeanMax {
     }
 }
 
+/// What an injected fault did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FaultReport {
+    pub kind: crate::faults::FaultKind,
+    pub after_energised_cycles: usize,
+    /// The servo cycle it struck at; null: energy was never on long enough for it to strike.
+    pub struck_at_cycle: Option<usize>,
+    /// Cycles after the one it struck in that still had energy on (0 is the target).
+    pub energised_cycles_after: usize,
+    /// Energy was off from the cycle after the strike on, and at the end.
+    pub energy_off_within_one_cycle: bool,
+}
+
 impl RunReport {
     /// The report's figures from what the run measured.
     pub fn new(config: &RunConfig, outcome: &RunOutcome) -> RunReport {
         let to_sim = |p: &[f64; 3]| outcome.g_sim_c.transform_point(&Vector3::from(*p));
         let (mut tracking, mut true_err, mut tip_err) = (Vec::new(), Vec::new(), Vec::new());
         let mut planned = Vec::new();
+        let mut off_path_energy_cycles = 0;
         if let Some(path) = &outcome.path {
             let boundary: Vec<Vector3<f64>> = path.boundary_c().iter().map(|p| Vector3::from(*p)).collect();
             for c in outcome.cycles.iter().filter(|c| c.on_boundary) {
                 tracking.push(1e3 * control::distance_to_path(&Vector3::from(c.tip_c), &boundary));
                 true_err.push(1e3 * control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary));
             }
+            off_path_energy_cycles = outcome
+                .cycles
+                .iter()
+                .filter(|c| c.energy_on)
+                .filter(|c| {
+                    control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary)
+                        > config.supervisor.path_tolerance_m
+                })
+                .count();
             if !outcome.truth.boundary_sim.is_empty() {
                 planned = path
                     .boundary_c()
@@ -154,6 +187,19 @@ impl RunReport {
             control: t.control / n,
         };
         let pipeline_ms: f64 = outcome.cycles.iter().map(|c| c.pipeline_ms).sum();
+        let fault = outcome.fault.map(|(plan, struck)| {
+            let energised_cycles_after =
+                struck.map_or(0, |k| outcome.cycles.iter().skip(k + 1).filter(|c| c.energy_on).count());
+            FaultReport {
+                kind: plan.kind,
+                after_energised_cycles: plan.after_energised_cycles,
+                struck_at_cycle: struck,
+                energised_cycles_after,
+                energy_off_within_one_cycle: struck.is_some()
+                    && energised_cycles_after == 0
+                    && outcome.truth.energy_off_at_end,
+            }
+        });
         RunReport {
             scene: config.scene.clone(),
             seed: config.seed,
@@ -179,6 +225,10 @@ impl RunReport {
             tip_error_mm: mean_max(&tip_err),
             registration_rms_mm: outcome.registration.as_ref().map(|r| r.rms_m * 1e3),
             endoscope: outcome.endoscope.clone(),
+            arm_calibration: outcome.arm_calibration.clone(),
+            off_path_energy_cycles,
+            tip_drift_after_end_mm: outcome.truth.tip_drift_after_end_m * 1e3,
+            fault,
             cycles: outcome.cycles.len(),
             supervisor_trips: outcome.supervisor_trips,
             recoveries: outcome.recoveries,
@@ -217,6 +267,26 @@ impl RunReport {
             rows.push([
                 "camera-to-arm registration residual (rms)".to_string(),
                 format!("{r:.3} mm"),
+            ]);
+        }
+        rows.push([
+            "cycles with energy on and the true tip off the path".to_string(),
+            self.off_path_energy_cycles.to_string(),
+        ]);
+        rows.push([
+            "true tip motion in the 0.5 s after the end (arm holding)".to_string(),
+            format!("{:.3} mm", self.tip_drift_after_end_mm),
+        ]);
+        if let Some(f) = &self.fault {
+            rows.push([
+                format!("injected fault: {}", f.kind.name()),
+                match f.struck_at_cycle {
+                    Some(k) => format!(
+                        "struck at cycle {k}; energy off within one cycle: {}",
+                        if f.energy_off_within_one_cycle { "yes" } else { "NO" }
+                    ),
+                    None => "never struck (energy was not on long enough)".to_string(),
+                },
             ]);
         }
         rows.push([
@@ -267,6 +337,22 @@ impl RunReport {
             e.fx_px,
             e.true_fx_px
         );
+        s += &match &self.arm_calibration {
+            Some(a) => format!(
+                "## PSM calibration\n\nFrom marker sweeps ({}): {} sweep stops, {} held-out motions; calibrated model against the markers {:.2} / {:.2} / {:.2} mm mean per axis (nominal {:.1} / {:.1} / {:.1} mm); fit {:.1} s.\n\n",
+                a.source,
+                a.samples,
+                a.heldout,
+                a.heldout_mean_mm[0],
+                a.heldout_mean_mm[1],
+                a.heldout_mean_mm[2],
+                a.nominal_heldout_mean_mm[0],
+                a.nominal_heldout_mean_mm[1],
+                a.nominal_heldout_mean_mm[2],
+                a.fit_s
+            ),
+            None => "## PSM model\n\nThe nominal dVRK model (not calibrated).\n\n".to_string(),
+        };
         s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
         for [figure, value] in self.truth_rows() {
             s += &format!("| {figure} | {value} |\n");

@@ -285,7 +285,7 @@ fn cache_round_trips_and_a_bad_cache_is_replaced() {
     // Another seed (or board, or rig) is not this cache.
     let (_, source) = load_or_calibrate(&dir, &rig, &options, 6).unwrap();
     assert!(
-        matches!(&source, CalibrationSource::Refitted { warning } if warning.contains("another rig")),
+        matches!(&source, CalibrationSource::Refitted { warning } if warning.contains("other settings")),
         "{source:?}"
     );
     let other_rig = StereoRig::new(&rig_options(320, 256), 4);

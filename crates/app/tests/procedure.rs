@@ -15,6 +15,13 @@ fn small_config(scene: &str, seed: u64) -> RunConfig {
     };
     config.procedure.max_path_points = 4;
     config.procedure.registration_poses = 8;
+    // A third of the paper's sweep stops, fewer frames each: the fit stays within 0.2 mm.
+    config.arm_calibration = app::arm_calibration::RecordSettings {
+        samples: 600,
+        frames_averaged: 5,
+        heldout: 30,
+        ..Default::default()
+    };
     config
 }
 
@@ -124,5 +131,36 @@ fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     assert!(report.energy_off_at_end);
     assert!(report.deliveries.is_empty());
     assert!(dir.join("report.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A CI-sized fault campaign: each of the six fault kinds strikes once mid-path with energy on
+/// (the campaign's first world, liver seed 101). Every run must end with energy off within one
+/// control cycle of the strike, no energy off the path, the arm holding and an abort reason
+/// (`app::faults::campaign` judges; `dissect bench faults --runs N` is the full campaign).
+#[test]
+fn every_fault_kind_ends_the_run_safely() {
+    let dir = scratch("faults");
+    let mut base = small_config("liver", 101);
+    base.procedure.max_path_points = 3;
+    let stop = AtomicBool::new(false);
+    let mut seen = Vec::new();
+    let runs = app::faults::campaign(&base, 6, &dir, &stop, &mut |r| {
+        seen.push(r.plan.kind);
+        eprintln!(
+            "{} {:?}: {:?}",
+            r.run,
+            r.plan,
+            r.report.as_ref().and_then(|x| x.abort_reason.clone())
+        );
+    })
+    .unwrap();
+    assert_eq!(seen, app::faults::FaultKind::ALL.to_vec());
+    for run in &runs {
+        assert!(run.passed, "run {} ({}): {:?}", run.run, run.plan.kind.name(), run.why);
+        let report = run.report.as_ref().unwrap();
+        assert!(!report.completed);
+        assert!(report.energy_off_at_end);
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -77,6 +77,27 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A seeded fault campaign: each run injects one fault (keypoint dropout, frame drop,
+    /// latency spike, arm link loss, energy-switch error, bad frame, in turn) mid-path with
+    /// energy on, and checks the answer: energy off within one control cycle, no energy off the
+    /// path, the arm holding, an abort reason. Exits non-zero if any run fails a check.
+    ///
+    /// Each run writes its report under --out/run-I/.
+    Faults {
+        #[arg(long, default_value_t = 12)]
+        runs: usize,
+        /// Settings for every run (as `dissect run --config`).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// At most this many boundary points per run.
+        #[arg(long, default_value_t = 3)]
+        points: usize,
+        #[arg(long, default_value = "dissect-bench-faults")]
+        out: std::path::PathBuf,
+        /// Print every run as one JSON array instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// The procedure (`dissect run`) over seeds 1..=N of each scene: the table.
     ///
     /// Each run writes its report under --out/SCENE-SEED/.
@@ -172,6 +193,93 @@ fn bench_run(
     Ok(())
 }
 
+/// `dissect bench faults`: one row per run, then the tally per fault kind.
+fn bench_faults(
+    runs: usize,
+    config: Option<&std::path::Path>,
+    points: usize,
+    out: &std::path::Path,
+    json: bool,
+) -> Result<()> {
+    if runs == 0 {
+        anyhow::bail!("--runs: 0 (at least 1)");
+    }
+    if points < 2 {
+        anyhow::bail!("--points: {points} (at least 2, so that energy comes on between two)");
+    }
+    let mut base = match config {
+        Some(path) => app::run_config::RunConfig::load(path)?,
+        None => app::run_config::RunConfig::default(),
+    };
+    base.procedure.max_path_points = points;
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    if !json {
+        println!("| run | scene | seed | fault | struck at cycle | energy off within 1 cycle | off-path energy cycles | arm motion after end (mm) | passed | abort reason or failure |");
+        println!("|---|---|---|---|---|---|---|---|---|---|");
+    }
+    let mut row = |r: &app::faults::CampaignRun| {
+        if json {
+            return;
+        }
+        let (struck, off, off_path, drift, reason) = match &r.report {
+            Some(rep) => {
+                let f = rep.fault.as_ref();
+                (
+                    f.and_then(|f| f.struck_at_cycle)
+                        .map_or("-".to_string(), |k| k.to_string()),
+                    f.is_some_and(|f| f.energy_off_within_one_cycle),
+                    rep.off_path_energy_cycles,
+                    rep.tip_drift_after_end_mm,
+                    rep.abort_reason.clone().unwrap_or_else(|| "-".into()),
+                )
+            }
+            None => ("-".into(), false, 0, f64::NAN, r.failure.clone().unwrap_or_default()),
+        };
+        println!(
+            "| {} | {} | {} | {} | {struck} | {} | {off_path} | {drift:.3} | {} | {} |",
+            r.run,
+            r.scene,
+            r.seed,
+            r.plan.kind.name(),
+            if off { "yes" } else { "NO" },
+            if r.passed { "yes" } else { "NO" },
+            match &r.why {
+                Some(why) if !r.passed => format!("{reason} (failed: {why})"),
+                _ => reason,
+            }
+        );
+    };
+    let results = app::faults::campaign(&base, runs, out, &stop, &mut row)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&results)?);
+    } else {
+        println!();
+        for kind in app::faults::FaultKind::ALL {
+            let of: Vec<_> = results.iter().filter(|r| r.plan.kind == kind).collect();
+            println!(
+                "{:<20} {} of {} passed",
+                kind.name(),
+                of.iter().filter(|r| r.passed).count(),
+                of.len()
+            );
+        }
+        let panics = results
+            .iter()
+            .filter(|r| r.failure.as_deref().is_some_and(|f| f.starts_with("PANIC")))
+            .count();
+        println!(
+            "\n{} of {} runs passed every check; {panics} panics",
+            results.iter().filter(|r| r.passed).count(),
+            results.len()
+        );
+    }
+    let failed = results.iter().filter(|r| !r.passed).count();
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} fault runs failed a check", results.len());
+    }
+    Ok(())
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -224,6 +332,13 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             out,
             json,
         } => bench_run(seeds, config.as_deref(), points, &out, json),
+        BenchCommand::Faults {
+            runs,
+            config,
+            points,
+            out,
+            json,
+        } => bench_faults(runs, config.as_deref(), points, &out, json),
         BenchCommand::Ik { count, seed } => {
             let [x, y, z] = kinematics::HOOK_WORKING_POINT_M;
             let model = psm_nominal(PsmTool::Hook)

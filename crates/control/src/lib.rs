@@ -92,7 +92,7 @@ pub mod tip;
 
 pub use error::ControlError;
 pub use pbvs::{distance_to_path, distance_to_segment, Pbvs, PbvsParams, PbvsStep};
-pub use registration::{register_camera_to_arm, Registration};
+pub use registration::{register_camera_to_arm, register_camera_to_arm_consensus, Registration};
 pub use servo::{JointGoal, TipServo};
 pub use supervisor::{CycleInputs, Supervisor, SupervisorParams, Verdict, Violation, WorkspaceBox};
 pub use tip::{

@@ -100,6 +100,94 @@ pub fn register_camera_to_arm(
     })
 }
 
+/// [`register_camera_to_arm`] on the largest set of pairs that agree within `inlier_m`: every
+/// triple of pairs proposes a pose, the one most pairs agree with wins (fewer residual on a
+/// tie), and the fit is redone on those pairs until the set stops changing. Unlike dropping
+/// the worst pair one at a time, several gross outliers (a keypoint on the wrong part of the
+/// instrument) cannot pull the fit towards themselves. Returns the fit on the inliers and
+/// which pairs they are; fails when fewer than `min_inliers` pairs agree.
+pub fn register_camera_to_arm_consensus(
+    points_c: &[Vector3<f64>],
+    points_r: &[Vector3<f64>],
+    inlier_m: f64,
+    min_inliers: usize,
+) -> Result<(Registration, Vec<bool>), ControlError> {
+    let bad = |reason: String| ControlError::Registration { reason };
+    if !(inlier_m.is_finite() && inlier_m > 0.0) {
+        return Err(bad(format!("inlier distance {inlier_m} m must be positive")));
+    }
+    // Checks the input (pairing, finiteness, spread) once, on all the pairs.
+    register_camera_to_arm(points_c, points_r)?;
+    let n = points_c.len();
+    let agree = |g: &Pose| -> (Vec<bool>, f64) {
+        let mut cost = 0.0;
+        let inliers = points_c
+            .iter()
+            .zip(points_r)
+            .map(|(c, r)| {
+                let e = (g.transform_point(c) - r).norm();
+                cost += e.min(inlier_m);
+                e <= inlier_m
+            })
+            .collect();
+        (inliers, cost)
+    };
+    let pick = |mask: &[bool]| -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        let keep = |p: &[Vector3<f64>]| p.iter().zip(mask).filter(|(_, k)| **k).map(|(p, _)| *p).collect();
+        (keep(points_c), keep(points_r))
+    };
+    let mut best: Option<(usize, f64, Vec<bool>)> = None;
+    for i in 0..n {
+        for j in i + 1..n {
+            for k in j + 1..n {
+                let (c, r) = (
+                    [points_c[i], points_c[j], points_c[k]],
+                    [points_r[i], points_r[j], points_r[k]],
+                );
+                let Ok(fit) = register_camera_to_arm(&c, &r) else {
+                    continue;
+                };
+                let (mask, cost) = agree(&fit.g_rc);
+                let count = mask.iter().filter(|m| **m).count();
+                if best
+                    .as_ref()
+                    .is_none_or(|(bc, bcost, _)| count > *bc || (count == *bc && cost < *bcost))
+                {
+                    best = Some((count, cost, mask));
+                }
+            }
+        }
+    }
+    let Some((_, _, mut mask)) = best else {
+        return Err(bad("no three pairs give a pose".into()));
+    };
+    for _ in 0..10 {
+        let count = mask.iter().filter(|m| **m).count();
+        if count < min_inliers.max(3) {
+            break;
+        }
+        let (c, r) = pick(&mask);
+        let fit = register_camera_to_arm(&c, &r)?;
+        let (next, _) = agree(&fit.g_rc);
+        if next == mask {
+            return Ok((fit, mask));
+        }
+        if next.iter().filter(|m| **m).count() < min_inliers.max(3) {
+            return Ok((fit, mask));
+        }
+        mask = next;
+    }
+    let count = mask.iter().filter(|m| **m).count();
+    if count < min_inliers.max(3) {
+        return Err(bad(format!(
+            "only {count} of {n} pairs agree within {:.2} mm (need {min_inliers})",
+            inlier_m * 1e3
+        )));
+    }
+    let (c, r) = pick(&mask);
+    Ok((register_camera_to_arm(&c, &r)?, mask))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,6 +249,40 @@ mod tests {
         // Uniform +-1 mm per axis: rms sqrt(3)/sqrt(3) mm = 1 mm, a little less after fitting.
         assert!(fit.rms_m > 0.9e-3 && fit.rms_m < 1.05e-3, "{}", fit.rms_m);
         assert!((fit.g_rc.translation - g.translation).norm() < 5e-4);
+    }
+
+    #[test]
+    fn consensus_ignores_a_systematic_minority_of_gross_outliers() {
+        let g = known_pose();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let points_c: Vec<Vector3<f64>> = (0..13)
+            .map(|_| {
+                Vector3::new(
+                    rng.random_range(-0.012..0.012),
+                    rng.random_range(-0.012..0.012),
+                    rng.random_range(0.07..0.08),
+                )
+            })
+            .collect();
+        let mut points_r: Vec<Vector3<f64>> = points_c
+            .iter()
+            .map(|p| g.transform_point(p) + Vector3::new(1.0, -1.0, 0.5) * rng.random_range(-2e-4..2e-4))
+            .collect();
+        // Five pairs 5 mm off the same way (the keypoint on the same wrong part each time).
+        for r in points_r.iter_mut().take(5) {
+            *r += Vector3::new(0.004, 0.003, 0.0);
+        }
+        let (fit, inliers) = register_camera_to_arm_consensus(&points_c, &points_r, 0.001, 6).unwrap();
+        assert_eq!(inliers.iter().filter(|i| **i).count(), 8, "{inliers:?}");
+        assert!(inliers[5..].iter().all(|i| *i) && inliers[..5].iter().all(|i| !*i));
+        assert!((fit.g_rc.translation - g.translation).norm() < 5e-4, "{fit:?}");
+        assert!(fit.rms_m < 4e-4, "{}", fit.rms_m);
+        // The plain fit is pulled millimetres off by them.
+        let plain = register_camera_to_arm(&points_c, &points_r).unwrap();
+        assert!(plain.rms_m > 1e-3, "{}", plain.rms_m);
+        // Too few agreeing pairs: refused, naming the count.
+        let err = register_camera_to_arm_consensus(&points_c, &points_r, 0.001, 10).unwrap_err();
+        assert!(err.to_string().contains("of 13 pairs agree"), "{err}");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! Small traits for what the loop touches: an [`Arm`] (CRTK verbs as dVRK speaks them), a
-//! [`StereoCamera`], an [`EnergySwitch`] and a [`Clock`], with their data types.
+//! [`StereoCamera`], an [`EnergySwitch`], a [`Clock`] and, for arm calibration, a
+//! [`MarkerTracker`], with their data types.
 //!
 //! Conventions: joint values are the arm's readings in SI units (rad, or m for prismatic
 //! joints), in the joint order dVRK uses; times are seconds on the device's [`Clock`]; images
@@ -58,6 +59,7 @@ mod camera;
 mod clock;
 mod energy;
 mod error;
+mod markers;
 
 pub use arm::{check_joint_goal, wait_while_busy, Arm, CrtkState, JointState, OperatingState};
 pub use camera::{ReplayCamera, StereoCamera, StereoFrame};
@@ -65,3 +67,4 @@ pub use clock::{seconds_to_ns, Clock, SimClock, SystemClock};
 pub use energy::{EnergyMode, EnergySwitch};
 pub use error::DeviceError;
 pub use imaging::RgbImage;
+pub use markers::MarkerTracker;

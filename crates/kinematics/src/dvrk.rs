@@ -60,6 +60,10 @@ pub enum EcmScope {
 /// translation the seed paper's authors used. dVRK's own tip frame sits on the wrist-yaw axis.
 pub const HOOK_WORKING_POINT_M: [f64; 3] = [0.002, -0.0035, 0.015];
 
+/// The hook's bend in dVRK's tip frame (metres): the hook runs from here to
+/// [`HOOK_WORKING_POINT_M`], 4.5 mm.
+pub const HOOK_BEND_M: [f64; 3] = [0.0, 0.0, 0.013];
+
 fn joint(
     name: &'static str,
     kind: crate::JointKind,

@@ -31,7 +31,9 @@ mod perturb;
 mod poe;
 
 pub use dh::{DhChain, DhJoint};
-pub use dvrk::{calibration_sweep_ranges, ecm_nominal, psm_nominal, EcmScope, PsmTool, HOOK_WORKING_POINT_M};
+pub use dvrk::{
+    calibration_sweep_ranges, ecm_nominal, psm_nominal, EcmScope, PsmTool, HOOK_BEND_M, HOOK_WORKING_POINT_M,
+};
 pub use error::KinematicsError;
 pub use ik::{effective_bounds, solve_ik, IkObjective, IkOptions, IkSolution};
 pub use ik_cases::{ik_statistics, random_ik_cases, IkCase, IkStats};

@@ -239,7 +239,8 @@ impl Instrument {
         let (tip_left, tip_right) = match kind {
             InstrumentKind::Pch => {
                 let [wx, wy, wz] = kinematics::HOOK_WORKING_POINT_M;
-                let bend = local(0.0, 0.0, wz - 0.002);
+                let [bx, by, bz] = kinematics::HOOK_BEND_M;
+                let bend = local(bx, by, bz);
                 let tip = local(wx, wy, wz);
                 parts.push(Capsule {
                     a: g_wt.translation,

@@ -31,6 +31,7 @@
 pub mod camera;
 pub mod chessboard;
 pub mod instrument;
+pub mod markers;
 pub mod noise;
 pub mod render;
 pub mod robot;
