@@ -259,6 +259,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         }
     };
     outcome.registration = Some(registration.clone());
+    session.g_rc = Some(registration.g_rc);
     if registration.rms_m > config.procedure.max_registration_rms_m {
         outcome.abort_reason = Some(format!(
             "registration residual {:.2} mm rms is above the limit {:.2} mm",
@@ -280,7 +281,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     // Settle the tip filter at the start pose before the path starts from where the tip is.
     let mut tip_c = localiser.predict(&q)?;
     for _ in 0..10 {
-        let obs = session.observe(&frame, &prediction, &localiser, &tip_c);
+        let obs = session.observe(&frame, &prediction, &localiser, &tip_c, &q);
         tip_c = localiser.update(frame.stamp_s, &q, &obs)?.tip_c;
     }
     let path = match session.plan(&frame, &prediction, &tip_c) {
@@ -369,7 +370,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             }
         };
         let predicted = localiser.predict(&q)?;
-        let obs = session.observe(&frame, &prediction, &localiser, &predicted);
+        let obs = session.observe(&frame, &prediction, &localiser, &predicted, &q);
         let estimate = match localiser.update(frame.stamp_s, &q, &obs) {
             Ok(e) => e,
             Err(e) => {
@@ -625,6 +626,8 @@ struct Session<'a> {
     model: PoeModel,
     tip_match: crate::tip_match::TipMatch,
     times: StageMs,
+    /// The camera-to-arm registration, once fitted.
+    g_rc: Option<Pose>,
 }
 
 impl<'a> Session<'a> {
@@ -643,6 +646,7 @@ impl<'a> Session<'a> {
             model,
             tip_match: crate::tip_match::TipMatch::default(),
             times: StageMs::default(),
+            g_rc: None,
         }
     }
 
@@ -725,26 +729,59 @@ impl<'a> Session<'a> {
     }
 
     /// The tip's observation this cycle: its keypoint and its own disparity, matched near the
-    /// one `predicted_c` implies.
+    /// one `predicted_c` implies. When the model put the working tip on the bend
+    /// ([`Session::plausible_tip`]) but found the bend, the tip is observed through the bend:
+    /// the bend's keypoint and disparity moved by where the hook's drawing (the bend to the
+    /// working point, 4.5 mm) puts the tip relative to the bend at the arm's pose `q`.
     fn observe(
         &mut self,
         frame: &Rectified,
         prediction: &Prediction,
         localiser: &TipLocaliser,
         predicted_c: &Vector3<f64>,
+        q: &[f64],
     ) -> TipObservation {
         let mut keypoints = Self::hook_keypoints(prediction);
-        keypoints.tip_left = self.plausible_tip(&keypoints, predicted_c.z);
-        let tip_disparity_px = keypoints.tip_left.and_then(|k| {
-            let predicted_px = localiser.predicted_disparity_px(predicted_c);
-            // Wide enough that a wrong depth in the estimate cannot lock its own correction out
-            // (the filter gates the result against its uncertainty).
-            let range = self.config.procedure.tip_match_range_px;
-            self.match_tip(frame, prediction, k.px, [predicted_px - range, predicted_px + range])
+        let plausible = self.plausible_tip(&keypoints, predicted_c.z);
+        let range = self.config.procedure.tip_match_range_px;
+        let predicted_d = localiser.predicted_disparity_px(predicted_c);
+        if plausible.is_some() || keypoints.tip_left.is_none() {
+            keypoints.tip_left = plausible;
+            let tip_disparity_px = keypoints.tip_left.and_then(|k| {
+                // Wide enough that a wrong depth in the estimate cannot lock its own correction
+                // out (the filter gates the result against its uncertainty).
+                self.match_tip(frame, prediction, k.px, [predicted_d - range, predicted_d + range])
+            });
+            return TipObservation {
+                keypoints,
+                tip_disparity_px,
+            };
+        }
+        keypoints.tip_left = None;
+        let (Some(bend), Some(g_rc)) = (keypoints.tip_right, self.g_rc) else {
+            return TipObservation {
+                keypoints,
+                tip_disparity_px: None,
+            };
+        };
+        // The bend where the estimate puts it: the tip plus the hook's drawing, rotated by the
+        // model's tool orientation into the camera frame.
+        let wp_to_bend = Vector3::from(kinematics::HOOK_BEND_M) - Vector3::from(kinematics::HOOK_WORKING_POINT_M);
+        let r_c = g_rc.rotation.transpose() * self.model.fk(q).rotation;
+        let bend_c = predicted_c + r_c * wp_to_bend;
+        let cam = &self.endoscope.camera;
+        let pixel = |p: &Vector3<f64>| [cam.fx_px * p.x / p.z + cam.cx_px, cam.fy_px * p.y / p.z + cam.cy_px];
+        let (tip_px, bend_px) = (pixel(predicted_c), pixel(&bend_c));
+        let shift = [tip_px[0] - bend_px[0], tip_px[1] - bend_px[1]];
+        let bend_d = localiser.predicted_disparity_px(&bend_c);
+        let bend_disparity = self.match_tip(frame, prediction, bend.px, [bend_d - range, bend_d + range]);
+        keypoints.tip_left = Some(Keypoint {
+            px: [bend.px[0] + shift[0], bend.px[1] + shift[1]],
+            confidence: bend.confidence,
         });
         TipObservation {
             keypoints,
-            tip_disparity_px,
+            tip_disparity_px: bend_disparity.map(|d| d + predicted_d - bend_d),
         }
     }
 
@@ -1115,6 +1152,7 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
     let (model, _) = psm_model(nominal, config, out, &AtomicBool::new(false))?;
     let mut session = Session::new(config, &endoscope, &predictor, tissue_classes(config)?, model.clone());
     let registration = session.register(&mut world, &mut psm, &AtomicBool::new(false))?;
+    session.g_rc = Some(registration.g_rc);
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let q0 = psm.measured_js()?.position;
     let g0 = model.fk(&q0);
@@ -1141,7 +1179,7 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         let prediction = session.perceive(&rectified.left);
         let q = psm.measured_js()?.position;
         let predicted = localiser.predict(&q)?;
-        let obs = session.observe(&rectified, &prediction, &localiser, &predicted);
+        let obs = session.observe(&rectified, &prediction, &localiser, &predicted, &q);
         let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
         if frame < warmup {
             continue;

@@ -44,6 +44,12 @@ impl Default for RunConfig {
                 // The shipped model's working-tip keypoint on the simulator's frames, when the
                 // tip is in sight: 0.2-0.6 px off (measured at the registration poses).
                 pixel_sd_px: 0.5,
+                // The hook's disparity matched on its own pixels comes out high (+0.11 to +0.23
+                // px on validation seeds 101-102 of both scenes, 0.3-0.5 mm too near), but
+                // the planned surface is nearer too: correcting the tip alone (0.18 px) made the
+                // tip estimate better (0.18-0.35 mm) and the deliveries worse (0.50-1.17 mm
+                // from the boundary, against 0.20-0.75), so it is left uncorrected.
+                disparity_bias_px: 0.0,
                 // With the calibrated PSM (0.1 mm against the markers) what is left between
                 // kinematics and camera is the registration's error: 0.2-0.5 mm rms residual
                 // at 640x512, the same everywhere on a path a few centimetres long.
