@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 use app::run_config::RunConfig;
 
 /// A short run: four boundary points at the default 640x512 (at 320x256 one pixel of
-/// disparity is 5 mm of depth, and the loop does not hold the tip well enough yet).
+/// disparity is 5 mm of depth), eight registration poses, a third of the calibration sweeps.
 fn small_config(scene: &str, seed: u64) -> RunConfig {
     let mut config = RunConfig {
         scene: scene.into(),
@@ -35,11 +35,11 @@ fn scratch(name: &str) -> std::path::PathBuf {
     dir
 }
 
-/// Liver seed 1 (measured: completes, 12 delivery spots 0.53 mm from the true boundary on
-/// average, 0.72 mm at worst): it ends with energy off and its report, plans the boundary
-/// within 1 mm of the true one, delivers near it, and energy was on only on the boundary's
-/// segments with the measured tip within the supervisor's tolerance of them. Issue 25 tracks
-/// the loop's targets over many seeds; other seeds still abort (the tip lost).
+/// Liver seed 1 with the calibrated PSM: it completes, ends with energy off and its report,
+/// plans the boundary within 1 mm of the true one, delivers near it, and energy was on only on
+/// the boundary's segments with the measured tip within the supervisor's tolerance of them.
+/// Issue 25 tracks the loop's targets over many seeds (`dissect bench run`); some seeds still
+/// abort (the model loses the hook).
 #[test]
 fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     let dir = scratch("short");
