@@ -10,7 +10,7 @@
 use std::time::{Duration, Instant};
 
 use devices::SimClock;
-use dvrk::fake::FakeArmNode;
+use dvrk::serve::ArmServer;
 use dvrk::DvrkArmConfig;
 use sim::robot::{SimArm, SimArmConfig};
 
@@ -22,7 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut config = SimArmConfig::psm("PSM1", 7);
     config.initial_q = vec![0.3, -0.2, 0.05, 0.1, 0.0, 0.0];
     let arm = SimArm::new(config, clock.clone())?;
-    let mut node = FakeArmNode::new(
+    let mut node = ArmServer::new(
         arm,
         DvrkArmConfig {
             domain_id,

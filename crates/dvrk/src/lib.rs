@@ -13,8 +13,10 @@
 //!   `rgb8`, `bgr8` and `mono8` converted to RGB ([`image_to_rgb`], [`pair_by_stamp`]).
 //! - [`udp`]: the same [`DvrkArm`] without ROS 2, through sawSocketStreamer's UDP JSON
 //!   ([`DvrkArm::udp`]); its `operating_state` and `state_command` formats are unverified.
-//! - [`fake::FakeArmNode`]: any [`devices::Arm`] served on the same topics, for loopback tests
-//!   and the simulator's ROS 2 graph.
+//! - [`serve`]: the other side, dVRK-compatible servers: [`serve::ArmServer`] (any
+//!   [`devices::Arm`] on the same topics, types and QoS), [`serve::StereoServer`] (any
+//!   [`devices::StereoCamera`] as `rgb8` images + `camera_info`, best effort) and
+//!   [`serve::SimServer`], a simulated robot's graph in real time (`dissect sim serve --ros2`).
 //! - [`wire`]: our CDR under RustDDS, ROS 2 topic and type names.
 //!
 //! ## ROS 2 distributions
@@ -67,8 +69,8 @@
 mod arm;
 pub mod cdr;
 mod error;
-pub mod fake;
 pub mod msg;
+pub mod serve;
 mod stereo;
 pub mod udp;
 pub mod wire;

@@ -333,6 +333,40 @@ pub struct CameraInfo {
     pub roi: RegionOfInterest,
 }
 
+impl CameraInfo {
+    /// One side of a calibrated stereo pair as ROS's `camera_calibration` writes it:
+    /// `plumb_bob` distortion `d` = [k1, k2, p1, p2, k3] of the raw image with intrinsics
+    /// `raw` = [fx, fy, cx, cy] (pixels); `r` (row-major) rotates raw camera coordinates into
+    /// the rectified frame; `p` projects with the `rectified` [fx, fy, cx, cy] from the left
+    /// rectified frame, this camera `x_m` to its right (0 left, the baseline right: `p[3]` =
+    /// -fx * x_m). Header empty (a server stamps it).
+    pub fn plumb_bob(
+        width: u32,
+        height: u32,
+        raw: [f64; 4],
+        d: [f64; 5],
+        r: [f64; 9],
+        rectified: [f64; 4],
+        x_m: f64,
+    ) -> Self {
+        let [fx, fy, cx, cy] = raw;
+        let [rfx, rfy, rcx, rcy] = rectified;
+        Self {
+            header: Header::default(),
+            height,
+            width,
+            distortion_model: "plumb_bob".into(),
+            d: d.to_vec(),
+            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            r,
+            p: [rfx, 0.0, rcx, -rfx * x_m, 0.0, rfy, rcy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            binning_x: 0,
+            binning_y: 0,
+            roi: RegionOfInterest::default(),
+        }
+    }
+}
+
 impl RosMessage for CameraInfo {
     ros_type!("sensor_msgs", "CameraInfo");
     fn write_body(&self, w: &mut CdrWriter) {

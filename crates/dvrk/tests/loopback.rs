@@ -1,4 +1,4 @@
-//! `DvrkArm` driving the simulator's arm, served by `dvrk::fake::FakeArmNode`, over real DDS.
+//! `DvrkArm` driving the simulator's arm, served by `dvrk::serve::ArmServer`, over real DDS.
 //!
 //! DDS discovery multicasts on every interface, so the test re-executes itself inside a new
 //! network namespace that has only loopback (`unshare --net`, needs root); where that is not
@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use devices::{wait_while_busy, Arm, CrtkState, DeviceError, SimClock, SystemClock};
-use dvrk::fake::FakeArmNode;
 use dvrk::msg;
+use dvrk::serve::ArmServer;
 use dvrk::wire::Participant;
 use dvrk::{DvrkArm, DvrkArmConfig};
 use sim::robot::{SimArm, SimArmConfig};
@@ -40,7 +40,7 @@ fn serve(
             domain_id: DOMAIN_ID,
             ..DvrkArmConfig::psm("PSM1")
         };
-        let mut node = FakeArmNode::new(arm, node_config).expect("fake dVRK node");
+        let mut node = ArmServer::new(arm, node_config).expect("fake dVRK node");
         while !stop.load(Ordering::Relaxed) {
             if !paused.load(Ordering::Relaxed) {
                 node.set_stamps_invalid(invalid.load(Ordering::Relaxed));
