@@ -1,4 +1,4 @@
-# Manual check (see README.md): an independent DDS against dvrk::fake::FakeArmNode.
+# Manual check (see README.md): an independent DDS against dvrk::serve::ArmServer.
 # Independent DDS (Cyclone) against our fake PSM1: read measured_js / operating_state, send "enable".
 import time
 from dataclasses import dataclass
