@@ -1,4 +1,4 @@
-//! `dissect sim render|dataset`.
+//! `dissect sim render|dataset|serve`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -49,6 +49,142 @@ pub enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Serve the simulator as a dVRK-compatible ROS 2 graph until Ctrl-C.
+    ///
+    /// PSM1 and ECM on dVRK's CRTK topics (the same names, types, QoS and state machine:
+    /// measured_js, setpoint_js, operating_state, measured_cp, servo_jp, move_jp,
+    /// state_command, hold) at 100 Hz, and the stereo endoscope's raw views on
+    /// /ecm/left|right/image_raw (rgb8, best effort) with camera_info. The simulated clock runs
+    /// in real time; stamps are wall-clock time. Point `dissect run --config dvrk.toml` or any
+    /// ROS 2 tool (same ROS_DOMAIN_ID) at it.
+    Serve {
+        /// Serve over ROS 2 (DDS); the only transport there is, so it must be given.
+        #[arg(long)]
+        ros2: bool,
+        /// liver or chicken.
+        #[arg(long, default_value = "liver")]
+        scene: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// ROS_DOMAIN_ID (0 to 232).
+        #[arg(long, default_value_t = 0)]
+        domain_id: u16,
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 512)]
+        height: usize,
+        /// Stereo pairs per second (at most; a slow render lowers it).
+        #[arg(long, default_value_t = 15.0)]
+        rate_hz: f64,
+        /// pch, lnd, fbf or none (none: no PSM1).
+        #[arg(long, default_value = "pch")]
+        instrument: String,
+    },
+}
+
+/// What `sim serve` takes, parsed.
+struct ServeRequest {
+    ros2: bool,
+    render: app::sim_render::RenderRequest,
+    domain_id: u16,
+    rate_hz: f64,
+}
+
+fn to_ros_pose(pose: &geometry::Pose) -> dvrk::msg::Pose {
+    let q = geometry::quaternion_from_rotation(&pose.rotation);
+    let t = pose.translation;
+    dvrk::msg::Pose {
+        position: dvrk::msg::Point { x: t.x, y: t.y, z: t.z },
+        orientation: dvrk::msg::Quaternion {
+            x: q.i,
+            y: q.j,
+            z: q.k,
+            w: q.w,
+        },
+    }
+}
+
+/// Left and right camera_info of the simulated rig: raw intrinsics and plumb_bob distortion,
+/// the rotation into the rectified frame, the rectified projection (right: Tx = -fx * baseline).
+fn camera_infos(rig: &sim::camera::StereoRig) -> (dvrk::msg::CameraInfo, dvrk::msg::CameraInfo) {
+    let rectified = [rig.rectified.fx, rig.rectified.fy, rig.rectified.cx, rig.rectified.cy];
+    let side = |raw: &sim::camera::RawCamera, x_m: f64, frame: &str| {
+        let (k, r) = (raw.intrinsics, raw.r_rect_raw);
+        let mut info = dvrk::msg::CameraInfo::plumb_bob(
+            rig.width as u32,
+            rig.height as u32,
+            [k.fx, k.fy, k.cx, k.cy],
+            raw.distortion.coefficients(),
+            std::array::from_fn(|i| r[(i / 3, i % 3)]),
+            rectified,
+            x_m,
+        );
+        info.header.frame_id = frame.into();
+        info
+    };
+    (
+        side(&rig.left, 0.0, "ecm_left"),
+        side(&rig.right, rig.baseline_m, "ecm_right"),
+    )
+}
+
+fn serve(request: ServeRequest) -> Result<()> {
+    use dvrk::serve::{ArmServer, ServeRates, SimServer, StereoServer};
+    use dvrk::{DvrkArmConfig, DvrkStereoConfig};
+    if !request.ros2 {
+        anyhow::bail!("--ros2: ROS 2 is the only transport `sim serve` has; run `dissect sim serve --ros2`");
+    }
+    let domain_id = request.domain_id;
+    if domain_id > 232 {
+        anyhow::bail!("--domain-id: {domain_id} is not a ROS_DOMAIN_ID (0 to 232)");
+    }
+    let rates = ServeRates {
+        camera_hz: request.rate_hz,
+        ..ServeRates::default()
+    };
+    rates.validate().context("--rate-hz")?;
+    let world = sim::world::SimWorld::new(&request.render.world_options()?)?;
+    let rig = world.camera.rig().clone();
+    let mut server = SimServer::new(world.clock.clone(), rates)?;
+    let arms = [
+        world.psm.clone().map(|arm| (arm, DvrkArmConfig::psm("PSM1"))),
+        Some((world.ecm.clone(), DvrkArmConfig::ecm("ECM"))),
+    ];
+    for (arm, config) in arms.into_iter().flatten() {
+        let model = arm.with(|a| a.config().nominal_model());
+        let base = format!("{}_base", config.arm);
+        let config = DvrkArmConfig { domain_id, ..config };
+        let served = ArmServer::new(arm, config)?.with_measured_cp(base, move |q| Some(to_ros_pose(&model.fk(q))))?;
+        server.add_arm(served);
+    }
+    let (left, right) = camera_infos(&rig);
+    let stereo = DvrkStereoConfig {
+        domain_id,
+        ..DvrkStereoConfig::rig("/ecm")
+    };
+    server.set_stereo(StereoServer::new(world.camera, stereo, left, right)?);
+
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    let scene = &request.render;
+    println!(
+        "Serving the simulated {:?} scene (seed {}, {}x{} at {} Hz) on ROS_DOMAIN_ID {domain_id}, until Ctrl-C:",
+        scene.scene, scene.seed, scene.width, scene.height, request.rate_hz
+    );
+    for topic in server.topics() {
+        println!("  {topic}");
+    }
+    let summary = server.run(&stop, |line| eprintln!("refused: {line}"))?;
+    eprintln!(
+        "stopped: served {:.1} s, {} arm cycles, {} stereo pairs, {} commands refused",
+        summary.served_s,
+        summary.arm_cycles,
+        summary.frames,
+        summary.refused.len()
+    );
+    Ok(())
 }
 
 fn scene_choice(name: &str) -> Result<app::sim_dataset::SceneChoice> {
@@ -71,6 +207,27 @@ pub fn instrument(name: &str) -> Result<Option<InstrumentKind>> {
 
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
+        SimCommand::Serve {
+            ros2,
+            scene,
+            seed,
+            domain_id,
+            width,
+            height,
+            rate_hz,
+            instrument: inst,
+        } => serve(ServeRequest {
+            ros2,
+            render: app::sim_render::RenderRequest {
+                scene: scene_kind(&scene)?,
+                seed,
+                width,
+                height,
+                instrument: instrument(&inst)?,
+            },
+            domain_id,
+            rate_hz,
+        }),
         SimCommand::Dataset {
             scene,
             count,
