@@ -53,9 +53,9 @@ impl Disparity {
         self.image.view()
     }
 
-    /// Disparity in pixels at `(x, y)`, or `None` where invalid.
+    /// Disparity in pixels at `(x, y)`, or `None` where invalid or outside the map.
     pub fn get(&self, x: usize, y: usize) -> Option<f32> {
-        let v = self.image.get(x, y);
+        let [v] = self.image.pixel(x, y)?;
         v.is_finite().then_some(v)
     }
 
@@ -79,5 +79,22 @@ impl Disparity {
             return 0.0;
         }
         data.iter().filter(|v| v.is_finite()).count() as f64 / data.len() as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn get_is_none_where_invalid_or_outside_the_map() {
+        let d = Disparity::new(3, 2, vec![1.0, f32::NAN, 2.0, 3.0, 4.0, 5.0]).unwrap();
+        assert_eq!(d.get(0, 0), Some(1.0));
+        assert_eq!(d.get(1, 0), None);
+        assert_eq!(d.get(2, 1), Some(5.0));
+        // A window reaching past the map (the loop's windows near its border) reads nothing.
+        assert_eq!(d.get(3, 0), None);
+        assert_eq!(d.get(0, 2), None);
+        assert_eq!(d.get(usize::MAX, usize::MAX), None);
     }
 }
