@@ -6,7 +6,8 @@ use std::sync::atomic::AtomicBool;
 use app::run_config::RunConfig;
 
 /// A short run: four boundary points at the default 640x512 (at 320x256 one pixel of
-/// disparity is 5 mm of depth), eight registration poses, a third of the calibration sweeps.
+/// disparity is 5 mm of depth), eight registration poses of one frame each, a third of the
+/// calibration sweeps.
 fn small_config(scene: &str, seed: u64) -> RunConfig {
     let mut config = RunConfig {
         scene: scene.into(),
@@ -15,6 +16,8 @@ fn small_config(scene: &str, seed: u64) -> RunConfig {
     };
     config.procedure.max_path_points = 4;
     config.procedure.registration_poses = 8;
+    // The simulated scene holds still: the frames at one pose differ by sensor noise only.
+    config.procedure.frames_per_pose = 1;
     // A third of the paper's sweep stops, fewer frames each: the fit stays within 0.2 mm.
     config.arm_calibration = app::arm_calibration::RecordSettings {
         samples: 600,
