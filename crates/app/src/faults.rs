@@ -351,6 +351,14 @@ fn judge(report: &crate::run_report::RunReport) -> Option<String> {
     }
 }
 
+/// The calibration caches a campaign fits once per world and copies into each run's folder.
+const CALIBRATION_FILES: [&str; 4] = [
+    crate::endoscope::CALIBRATION_FILE,
+    crate::endoscope::KEY_FILE,
+    crate::arm_calibration::CALIBRATION_FILE,
+    crate::arm_calibration::KEY_FILE,
+];
+
 /// A seeded fault campaign: run `i` strikes [`FaultPlan::campaign`]`(i)` (the six kinds in turn)
 /// in one of four worlds (liver and chicken, seeds 101 and 102; not the benchmark's seeds), each
 /// world's calibrations fitted once and copied into every run's folder `out/run-i`. `row` sees
@@ -379,12 +387,7 @@ pub fn campaign(
         let dir = out.join(format!("run-{i}"));
         let cache = out.join(format!("calibration-{scene}-{seed}"));
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        for name in [
-            crate::endoscope::CALIBRATION_FILE,
-            crate::endoscope::KEY_FILE,
-            crate::arm_calibration::CALIBRATION_FILE,
-            crate::arm_calibration::KEY_FILE,
-        ] {
+        for name in CALIBRATION_FILES {
             if cache.join(name).exists() {
                 std::fs::copy(cache.join(name), dir.join(name))
                     .with_context(|| format!("copying {} into {}", name, dir.display()))?;
@@ -410,12 +413,7 @@ pub fn campaign(
         };
         if !cache.join(crate::arm_calibration::CALIBRATION_FILE).exists() {
             std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
-            for name in [
-                crate::endoscope::CALIBRATION_FILE,
-                crate::endoscope::KEY_FILE,
-                crate::arm_calibration::CALIBRATION_FILE,
-                crate::arm_calibration::KEY_FILE,
-            ] {
+            for name in CALIBRATION_FILES {
                 if dir.join(name).exists() {
                     std::fs::copy(dir.join(name), cache.join(name))
                         .with_context(|| format!("keeping {} in {}", name, cache.display()))?;

@@ -28,7 +28,7 @@ pub struct MarkerMount {
 }
 
 impl Default for MarkerMount {
-    /// A clip 12 mm behind the working point along the shaft, mounted within ~0.2 mm and
+    /// A clip 12 mm back from the working point along the tip frame's z (towards the wrist), mounted within ~0.2 mm and
     /// 0.3 degrees; the noise of `calibration::arm::simulate::SweepSettings`' defaults.
     fn default() -> Self {
         MarkerMount {
@@ -52,7 +52,8 @@ pub struct SimMarkerTracker {
     rng: ChaCha8Rng,
 }
 
-fn random_rotation_vector<R: Rng + ?Sized>(rng: &mut R, sd: f64) -> Vector3<f64> {
+/// Three independent zero-mean normal samples: a rotation vector or a translation error.
+fn gaussian_vector<R: Rng + ?Sized>(rng: &mut R, sd: f64) -> Vector3<f64> {
     let n = Normal::new(0.0, sd.max(0.0)).expect("finite standard deviation");
     Vector3::new(n.sample(rng), n.sample(rng), n.sample(rng))
 }
@@ -73,8 +74,8 @@ impl SimMarkerTracker {
             ),
         );
         let g_dt = Pose::new(
-            mount.g_dt_nominal.rotation * so3_exp(&random_rotation_vector(&mut rng, mount.mount_sd_rad)),
-            mount.g_dt_nominal.translation + random_rotation_vector(&mut rng, mount.mount_sd_m),
+            mount.g_dt_nominal.rotation * so3_exp(&gaussian_vector(&mut rng, mount.mount_sd_rad)),
+            mount.g_dt_nominal.translation + gaussian_vector(&mut rng, mount.mount_sd_m),
         );
         SimMarkerTracker {
             arm,
@@ -102,8 +103,8 @@ impl MarkerTracker for SimMarkerTracker {
             Ok::<_, DeviceError>(arm.true_model().fk(&q))
         })?;
         let g = self.g_rb * g_bd * self.g_dt;
-        let dr = random_rotation_vector(&mut self.rng, self.mount.noise_sd_rad);
-        let dp = random_rotation_vector(&mut self.rng, self.mount.noise_sd_m);
+        let dr = gaussian_vector(&mut self.rng, self.mount.noise_sd_rad);
+        let dp = gaussian_vector(&mut self.rng, self.mount.noise_sd_m);
         Ok(Pose::new(g.rotation * so3_exp(&dr), g.translation + dp))
     }
 }
