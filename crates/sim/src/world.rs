@@ -522,17 +522,13 @@ impl SimCamera {
             let dy =
                 (self.scene.shape.height(tip.x, tip.y + e) - self.scene.shape.height(tip.x, tip.y - e)) / (2.0 * e);
             let distance = (tip.z - h) / (1.0 + dx * dx + dy * dy).sqrt();
-            let g_w_tissue = self.g_w_tissue();
-            let tip_w = g_w_tissue.transform_point(&tip);
-            self.energy.with(|e| e.tick(now, tip_w, distance));
+            self.energy.with(|e| e.tick(now, tip, distance));
             let marks = self.energy.with(|e| e.marks().to_vec());
             for (k, mark) in marks.iter().enumerate() {
                 let applied = self.applied_marks.get(k).copied().unwrap_or(0.0);
                 if mark.radius_m > applied + 1e-4 {
-                    let c = g_w_tissue
-                        .inv_mul(&Pose::from_translation(Vector3::from(mark.center_w)))
-                        .translation;
-                    self.scene.cauterise(c.x, c.y, mark.radius_m);
+                    let [x, y, _] = mark.center_tissue;
+                    self.scene.cauterise(x, y, mark.radius_m);
                     if k < self.applied_marks.len() {
                         self.applied_marks[k] = mark.radius_m;
                     } else {

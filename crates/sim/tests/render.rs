@@ -256,7 +256,10 @@ fn energy_marks_the_tissue_only_where_the_tip_touched_with_energy_on() {
     assert_eq!(deliveries.len(), 1, "{deliveries:?}");
     let tip = world.camera.tip_in_tissue().unwrap();
     let d = &deliveries[0];
-    assert!((Vector3::from(d.position_w) - tip).norm() < 0.002, "{d:?} vs {tip:?}");
+    assert!(
+        (Vector3::from(d.position_tissue) - tip).norm() < 0.002,
+        "{d:?} vs {tip:?}"
+    );
     assert!(d.duration_s > 0.05, "{d:?}");
     // The tissue is darker there from then on, and unchanged far away.
     let after = world.camera.render_now();

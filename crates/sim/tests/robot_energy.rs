@@ -64,7 +64,7 @@ fn deliveries_are_merged_per_contact_with_true_position_and_duration() {
     assert!((d[0].start_s - 0.1).abs() < 1e-9 && (d[0].duration_s - 0.2).abs() < 1e-9);
     assert!((d[1].start_s - 0.4).abs() < 1e-9 && (d[1].duration_s - 0.05).abs() < 1e-9);
     for delivery in d {
-        assert!((Vector3::from(delivery.position_w) - at).norm() < 1e-12);
+        assert!((Vector3::from(delivery.position_tissue) - at).norm() < 1e-12);
         assert_eq!(delivery.mode, EnergyMode::Monopolar);
         assert_eq!(delivery.path_length_m, 0.0);
     }
@@ -107,16 +107,16 @@ fn a_moving_stroke_is_one_delivery_with_a_trail_of_marks() {
     assert_eq!(d.len(), 1);
     assert!((d[0].path_length_m - 0.005).abs() < 1e-9, "{}", d[0].path_length_m);
     assert!(
-        (d[0].position_w[0] - 0.0025).abs() < 1e-9,
+        (d[0].position_tissue[0] - 0.0025).abs() < 1e-9,
         "mean position {:?}",
-        d[0].position_w
+        d[0].position_tissue
     );
     assert!((d[0].duration_s - 0.501).abs() < 1e-9);
     let marks = energy.marks();
     let spacing = 0.5 * energy.config().mark_radius_m;
     assert!(marks.len() >= 9 && marks.len() <= 11, "{} marks", marks.len());
     for pair in marks.windows(2) {
-        let gap = (Vector3::from(pair[1].center_w) - Vector3::from(pair[0].center_w)).norm();
+        let gap = (Vector3::from(pair[1].center_tissue) - Vector3::from(pair[0].center_tissue)).norm();
         assert!(gap <= spacing + 1e-4, "{gap}");
     }
     let dwell: f64 = marks.iter().map(|m| m.dwell_s).sum();
@@ -171,20 +171,20 @@ fn the_arm_touching_a_plane_delivers_at_its_true_tip() {
     let mut first_contact_s = None;
     for _ in 0..1500 {
         clock.advance(DT_S);
-        let tip_w = arm.true_tip_pose().translation;
-        let distance = tip_w.z - plane_z;
+        let tip_tissue = arm.true_tip_pose().translation;
+        let distance = tip_tissue.z - plane_z;
         if distance <= 0.001 && first_contact_s.is_none() {
             first_contact_s = Some(clock.now_s());
         }
-        energy.tick(clock.now_s(), tip_w, distance);
+        energy.tick(clock.now_s(), tip_tissue, distance);
     }
     let d = energy.deliveries();
     assert_eq!(d.len(), 1, "{d:?}");
     assert_eq!(Some(d[0].start_s), first_contact_s);
-    assert!(d[0].position_w[2] < plane_z + 0.001);
+    assert!(d[0].position_tissue[2] < plane_z + 0.001);
     let q = arm.measured_js().unwrap().position;
     let nominal_tip = nominal.fk(&q).translation;
-    let last_mark = energy.marks().last().unwrap().center_w;
+    let last_mark = energy.marks().last().unwrap().center_tissue;
     let true_tip = arm.true_tip_pose().translation;
     assert!((Vector3::from(last_mark) - true_tip).norm() < 0.0006);
     assert!((nominal_tip - true_tip).norm() > 0.002);

@@ -3,8 +3,9 @@
 //! position and duration, and leaves cautery marks the renderer draws darker.
 //!
 //! The switch knows nothing about the scene: whoever owns the world calls
-//! [`SimEnergySwitch::tick`] with the time, the true tip position in the world frame and the
-//! tip's distance to the tissue surface. Ticks are samples: the state seen at one tick holds
+//! [`SimEnergySwitch::tick`] with the time, the true tip position in the tissue's frame (the
+//! world's when the tissue is still: a mark stays where it was burnt on tissue that moves)
+//! and the tip's distance to the tissue surface. Ticks are samples: the state seen at one tick holds
 //! until the next.
 
 use devices::{DeviceError, EnergyMode, EnergySwitch};
@@ -44,18 +45,18 @@ impl Default for SimEnergyConfig {
 pub struct Delivery {
     pub start_s: f64,
     pub duration_s: f64,
-    /// Mean true tip position over the delivery's ticks, world frame.
-    pub position_w: [f64; 3],
+    /// Mean true tip position over the delivery's ticks, tissue frame.
+    pub position_tissue: [f64; 3],
     /// Distance the tip travelled while delivering, metres.
     pub path_length_m: f64,
     pub mode: EnergyMode,
 }
 
-/// A cauterised spot: tissue within `radius_m` of `center_w` renders darker from then on.
+/// A cauterised spot: tissue within `radius_m` of `center_tissue` renders darker from then on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CauteryMark {
-    /// True tip position where the mark was made, world frame.
-    pub center_w: [f64; 3],
+    /// True tip position where the mark was made, tissue frame.
+    pub center_tissue: [f64; 3],
     /// Includes the tip's distance to the surface, so the mark reaches the surface.
     pub radius_m: f64,
     /// Time energy dwelt on this mark, seconds.
@@ -67,7 +68,7 @@ pub struct CauteryMark {
 #[derive(Clone, Debug, PartialEq)]
 struct Sample {
     t_s: f64,
-    tip_w: Vector3<f64>,
+    tip_tissue: Vector3<f64>,
     active: Option<EnergyMode>,
     delivering: bool,
 }
@@ -75,7 +76,7 @@ struct Sample {
 /// The delivery in progress: running sums behind its mean position.
 #[derive(Clone, Debug, PartialEq)]
 struct Open {
-    sum_w: Vector3<f64>,
+    sum_tissue: Vector3<f64>,
     ticks: usize,
     /// Distance to the surface at the current mark's closest approach.
     mark_distance_m: f64,
@@ -139,10 +140,10 @@ impl SimEnergySwitch {
         self.fault = None;
     }
 
-    /// Samples the world at `now_s`: the true tip position `tip_w` (world frame) and its
+    /// Samples the world at `now_s`: the true tip position `tip_tissue` (tissue frame) and its
     /// distance to the tissue surface (negative inside the tissue; NaN for "no surface").
     /// Call it every physics or camera tick, with non-decreasing times.
-    pub fn tick(&mut self, now_s: f64, tip_w: Vector3<f64>, surface_distance_m: f64) {
+    pub fn tick(&mut self, now_s: f64, tip_tissue: Vector3<f64>, surface_distance_m: f64) {
         // The interval since the last tick is attributed to the last tick's sample.
         if let Some(last) = &self.last {
             let dt = (now_s - last.t_s).max(0.0);
@@ -164,59 +165,59 @@ impl SimEnergySwitch {
             && surface_distance_m.is_finite()
             && surface_distance_m <= self.config.contact_distance_m;
         match (delivering, self.active) {
-            (true, Some(mode)) => self.deliver(now_s, tip_w, surface_distance_m.max(0.0), mode),
+            (true, Some(mode)) => self.deliver(now_s, tip_tissue, surface_distance_m.max(0.0), mode),
             _ => self.open = None,
         }
         self.refresh_mark_radius();
         self.last = Some(Sample {
             t_s: now_s,
-            tip_w,
+            tip_tissue,
             active: self.active,
             delivering,
         });
     }
 
-    fn deliver(&mut self, now_s: f64, tip_w: Vector3<f64>, distance_m: f64, mode: EnergyMode) {
+    fn deliver(&mut self, now_s: f64, tip_tissue: Vector3<f64>, distance_m: f64, mode: EnergyMode) {
         let continues = self.open.is_some() && self.deliveries.last().is_some_and(|d| d.mode == mode);
         if !continues {
             self.deliveries.push(Delivery {
                 start_s: now_s,
                 duration_s: 0.0,
-                position_w: tip_w.into(),
+                position_tissue: tip_tissue.into(),
                 path_length_m: 0.0,
                 mode,
             });
             self.open = Some(Open {
-                sum_w: Vector3::zeros(),
+                sum_tissue: Vector3::zeros(),
                 ticks: 0,
                 mark_distance_m: distance_m,
             });
-            self.push_mark(tip_w, mode);
+            self.push_mark(tip_tissue, mode);
         } else if let (Some(last), Some(d)) = (&self.last, self.deliveries.last_mut()) {
-            d.path_length_m += (tip_w - last.tip_w).norm();
+            d.path_length_m += (tip_tissue - last.tip_tissue).norm();
         }
         let spacing_m = 0.5 * self.config.mark_radius_m;
         let moved_off = self
             .marks
             .last()
-            .is_none_or(|m| (Vector3::from(m.center_w) - tip_w).norm() > spacing_m);
+            .is_none_or(|m| (Vector3::from(m.center_tissue) - tip_tissue).norm() > spacing_m);
         if continues && moved_off {
-            self.push_mark(tip_w, mode);
+            self.push_mark(tip_tissue, mode);
             if let Some(open) = &mut self.open {
                 open.mark_distance_m = distance_m;
             }
         }
         if let (Some(open), Some(d)) = (&mut self.open, self.deliveries.last_mut()) {
-            open.sum_w += tip_w;
+            open.sum_tissue += tip_tissue;
             open.ticks += 1;
             open.mark_distance_m = open.mark_distance_m.min(distance_m);
-            d.position_w = (open.sum_w / open.ticks as f64).into();
+            d.position_tissue = (open.sum_tissue / open.ticks as f64).into();
         }
     }
 
-    fn push_mark(&mut self, tip_w: Vector3<f64>, mode: EnergyMode) {
+    fn push_mark(&mut self, tip_tissue: Vector3<f64>, mode: EnergyMode) {
         self.marks.push(CauteryMark {
-            center_w: tip_w.into(),
+            center_tissue: tip_tissue.into(),
             radius_m: self.config.mark_radius_m,
             dwell_s: 0.0,
             mode,

@@ -28,8 +28,8 @@
 //! energy.set(Some(EnergyMode::Monopolar))?;
 //! for _ in 0..1000 {
 //!     clock.sleep_s(0.002); // the loop waits; simulated time moves on at once
-//!     let tip_w = g_wr.transform_point(&psm.true_tip_pose().translation);
-//!     energy.tick(clock.now_s(), tip_w, tip_w.z - surface_z_w);
+//!     let tip_tissue = g_wr.transform_point(&psm.true_tip_pose().translation);
+//!     energy.tick(clock.now_s(), tip_tissue, tip_tissue.z - surface_z_w);
 //! }
 //! energy.set(None)?;
 //! assert_eq!(energy.deliveries().len(), 1);
