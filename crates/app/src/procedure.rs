@@ -77,13 +77,15 @@ pub struct StageMs {
     pub rectify: f64,
     pub perception: f64,
     pub stereo: f64,
+    /// Re-planning each frame around the boundary (`procedure.track_boundary`), SGM excluded.
+    pub planning: f64,
     pub control: f64,
 }
 
 impl StageMs {
     /// The pipeline's share: everything but the renderer (which stands in for a camera).
     pub fn pipeline(&self) -> f64 {
-        self.rectify + self.perception + self.stereo + self.control
+        self.rectify + self.perception + self.stereo + self.planning + self.control
     }
 }
 
@@ -109,6 +111,11 @@ pub struct CycleRecord {
     pub pipeline_ms: f64,
     /// An injected fault ([`crate::faults`]) had struck by this cycle.
     pub fault: bool,
+    /// How far the loop has moved the path since the plan (re-planned from this frame or an
+    /// earlier one; zero when not tracking), C, metres.
+    pub path_offset_c: [f64; 3],
+    /// GROUND TRUTH: how far the tissue has moved since the plan's frame, C, metres.
+    pub true_tissue_shift_c: [f64; 3],
 }
 
 /// The planned path.
@@ -122,6 +129,9 @@ pub struct PlannedPath {
     pub goal_pixels: Vec<[f64; 2]>,
     pub boundary_pixels: Vec<[f64; 2]>,
     pub confidence: Vec<f64>,
+    /// The whole boundary as extracted (before `procedure.max_path_points` shortened the path):
+    /// what later frames are registered to when the loop re-plans, C, metres.
+    pub tracked_c: Vec<[f64; 3]>,
     pub plan_ms: f64,
 }
 
@@ -134,14 +144,18 @@ impl PlannedPath {
 /// GROUND TRUTH kept for the report (the loop never reads it).
 #[derive(Clone, Debug, Default)]
 pub struct Truth {
-    /// The left rectified camera of the simulator in the world at the start.
-    pub g_w_sim: Pose,
-    /// The true boundary line in the simulator's camera frame at the start.
+    /// The left rectified camera of the simulator in the tissue's frame, the tissue at rest
+    /// (the world's frame when it is still).
+    pub g_tissue_sim: Pose,
+    /// The true boundary line in the simulator's camera frame, the tissue at rest.
     pub boundary_sim: Vec<[f64; 3]>,
+    /// How far the tissue had moved from rest at the plan's frame, our camera frame C, metres
+    /// (zero when it is still).
+    pub plan_shift_c: [f64; 3],
     /// The planning frame's left rectified image, for the report's picture.
     pub first_left: Option<RgbImage>,
-    /// Energy marks (true positions of delivery, world frame) and their dwell.
-    pub marks_w: Vec<([f64; 3], f64)>,
+    /// Energy marks (true positions of delivery, tissue frame) and their dwell.
+    pub marks_tissue: Vec<([f64; 3], f64)>,
     pub energy_on_s: f64,
     /// The switch reported energy off after the run.
     pub energy_off_at_end: bool,
@@ -178,6 +192,7 @@ pub fn world_options(config: &RunConfig) -> Result<WorldOptions> {
     options.rig.width = config.camera.width;
     options.rig.height = config.camera.height;
     options.instrument = Some(sim::instrument::InstrumentKind::Pch);
+    options.motion = config.motion.to_sim();
     Ok(options)
 }
 
@@ -205,7 +220,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let mut world = SimWorld::new(&options).context("building the simulated world")?;
     let clock = world.clock.clone();
     let mut truth = Truth {
-        g_w_sim: world.camera.g_tissue_c(),
+        g_tissue_sim: world.camera.g_tissue_c(),
         ..Truth::default()
     };
 
@@ -272,8 +287,17 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     events(Event::Stage("planning the boundary"));
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let frame = session.acquire(&mut world)?;
+    // GROUND TRUTH for the report: the boundary at rest, and where the tissue was.
+    let plan_shift_c = true_tissue_shift_c(&mut world, &g_sim_c, &truth.g_tissue_sim);
+    truth.plan_shift_c = plan_shift_c.into();
     if let Some(t) = world.camera.truth() {
-        truth.boundary_sim = t.boundary.xyz_c.clone();
+        let shift_sim = g_sim_c.rotation * plan_shift_c;
+        truth.boundary_sim = t
+            .boundary
+            .xyz_c
+            .iter()
+            .map(|p| (Vector3::from(*p) - shift_sim).into())
+            .collect();
     }
     truth.first_left = Some(frame.left.clone());
     let q = psm.measured_js()?.position;
@@ -297,6 +321,20 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
 
     events(Event::Stage("servoing along the boundary"));
     let waypoints: Vec<Vector3<f64>> = path.waypoints_c.iter().map(|p| Vector3::from(*p)).collect();
+    // Re-planned from every frame: how far the boundary has moved since the plan, and when a
+    // frame last placed it.
+    let mut path_offset_c = Vector3::zeros();
+    let mut shift_filter = planning::ShiftFilter::new(&config.track)?;
+    shift_filter.update(frame.stamp_s, &[]);
+    let cam = endoscope.camera;
+    let pixel_of = |p: &[f64; 3]| [cam.fx_px * p[0] / p[2] + cam.cx_px, cam.fy_px * p[1] / p[2] + cam.cy_px];
+    let patches = if config.procedure.track_boundary && config.track.texture_half_px > 0 {
+        let points: Vec<([f64; 2], [f64; 3])> = path.tracked_c.iter().map(|p| (pixel_of(p), *p)).collect();
+        planning::track::texture_patches(&frame.left_grey, &points, config.track.texture_half_px)
+    } else {
+        Vec::new()
+    };
+    let mut boundary_seen_s = frame.stamp_s;
     let mut pbvs = Pbvs::new(waypoints.clone(), config.pbvs.clone())?;
     let servo = TipServo::new(model.clone(), registration.g_rc, IkOptions::default())?;
     let mut injector = crate::faults::Injector::new(config.fault, config.seed);
@@ -361,6 +399,38 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             ));
             break;
         }
+        if config.procedure.track_boundary {
+            let guess = Vector3::from(shift_filter.predict(frame.stamp_s));
+            let shift = session.track(&frame, &prediction, &path, &guess);
+            if shift.is_some() {
+                boundary_seen_s = frame.stamp_s;
+            }
+            // The texture only with the boundary: alone it could follow the hook's shadow.
+            let texture = shift
+                .as_ref()
+                .and_then(|s| session.track_texture(&frame, &prediction, &patches, &Vector3::from(s.offset_c)));
+            let seen: Vec<planning::BoundaryShift> = shift.into_iter().chain(texture).collect();
+            path_offset_c = Vector3::from(shift_filter.update(frame.stamp_s, &seen));
+            // Where the boundary will be when this cycle's command has been carried out. The
+            // start stays where the tip was; the rest moves with the tissue.
+            let ahead = Vector3::from(shift_filter.predict(frame.stamp_s + config.procedure.period_s));
+            let moved = waypoints
+                .iter()
+                .enumerate()
+                .map(|(i, p)| if i == 0 { *p } else { p + ahead })
+                .collect();
+            pbvs.set_path(moved, pbvs.goal_index())?;
+            if seen.is_empty() && frame.stamp_s - boundary_seen_s > config.procedure.max_boundary_unseen_s {
+                abort_reason = Some(format!(
+                    "no frame has placed the boundary for {:.2} s (limit {:.2} s)",
+                    frame.stamp_s - boundary_seen_s,
+                    config.procedure.max_boundary_unseen_s
+                ));
+                break;
+            }
+        }
+        let plan_fresh = !config.procedure.track_boundary
+            || frame.stamp_s - boundary_seen_s <= config.procedure.energy_plan_max_age_s;
         let control_start = Instant::now();
         let q = match supervisor.measured_js() {
             Ok(js) => js.position,
@@ -410,6 +480,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         }
         let on_boundary = energised_goals.contains(&step.goal_index);
         let true_tip_c = g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
+        let true_shift_c = true_tissue_shift_c(&mut world, &g_sim_c, &truth.g_tissue_sim) - plan_shift_c;
         let cycle_record = CycleRecord {
             t_s: clock.now_s() - start_s,
             tip_c: estimate.tip_c.into(),
@@ -423,18 +494,21 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             tip_confidence: estimate.confidence,
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
             fault: injector.struck_at_cycle.is_some(),
+            path_offset_c: path_offset_c.into(),
+            true_tissue_shift_c: true_shift_c.into(),
         };
         // The loop's own, tighter rules inside the supervisor's: energy goes off before the
         // check when the tip leaves the boundary's segments or drifts towards the tolerance
         // (the supervisor would trip on energy left on there, and end the run), or when the
         // camera has not confirmed the tip lately (the arm may go on with the calibrated
-        // kinematics, energy may not).
+        // kinematics, energy may not), or no recent frame placed the boundary.
         let tolerance_m = config.supervisor.path_tolerance_m;
         let off_segment_m = match (on_boundary, pbvs.active_segment_c()) {
             (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
             _ => f64::INFINITY,
         };
-        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently) && supervisor.energy_on().is_some() {
+        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently || !plan_fresh) && supervisor.energy_on().is_some()
+        {
             if let Err(e) = supervisor.set(None) {
                 abort_reason = Some(format!("energy switch: {e}"));
                 break;
@@ -497,6 +571,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             && on_boundary
             && off_segment_m <= 0.5 * tolerance_m
             && tip_seen_recently
+            && plan_fresh
             && verdict.may_energise();
         if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
             abort_reason = Some(format!("energy switch: {e}"));
@@ -595,6 +670,15 @@ fn psm_model(
 fn true_tip_sim(world: &mut SimWorld) -> Result<Vector3<f64>> {
     let tip = world.camera.tip_in_tissue().context("no tip")?;
     Ok(world.camera.g_tissue_c().inverse().transform_point(&tip))
+}
+
+/// GROUND TRUTH: how far the tissue has moved from rest (`g_tissue_sim_rest`: the
+/// simulator's camera in the tissue frame at rest), in our camera frame C. The motion is a
+/// translation, the same for every point of the tissue.
+fn true_tissue_shift_c(world: &mut SimWorld, g_sim_c: &Pose, g_tissue_sim_rest: &Pose) -> Vector3<f64> {
+    let origin_sim = |g_tissue_sim: &Pose| g_tissue_sim.inverse().translation;
+    let shift_sim = origin_sim(&world.camera.g_tissue_c()) - origin_sim(g_tissue_sim_rest);
+    g_sim_c.rotation.transpose() * shift_sim
 }
 
 /// The mean score of the two tissues the boundary runs between (0 when one is missing).
@@ -942,21 +1026,8 @@ impl<'a> Session<'a> {
             &self.config.stereo,
         );
         let disparity = SgmMatcher::new(params)?.compute(&frame.left_grey, &frame.right_grey)?;
-        let [a, b] = self.tissue_classes;
-        let labels = GrayImage::new(
-            frame.left.width(),
-            frame.left.height(),
-            prediction
-                .masks
-                .classes
-                .iter()
-                .map(|&c| match c as usize {
-                    c if c == a => 1,
-                    c if c == b => 2,
-                    _ => 0,
-                })
-                .collect(),
-        )?;
+        let (w, h) = (frame.left.width(), frame.left.height());
+        let labels = self.tissue_labels(prediction, [0, 0, w, h], 0)?;
         let boundary = planning::extract_boundary_refined(
             &labels,
             [1, 2],
@@ -971,6 +1042,7 @@ impl<'a> Session<'a> {
         let plan_ms = start.elapsed().as_secs_f64() * 1e3;
         let p = &self.config.procedure;
         let mut goals = boundary.points.clone();
+        let tracked_c = goals.iter().map(|g| g.xyz_c).collect();
         if goals.len() < p.min_path_points {
             bail!(
                 "{} goal points on the boundary (need {}); {} edge points found",
@@ -1001,8 +1073,163 @@ impl<'a> Session<'a> {
             goal_pixels: goals.iter().map(|g| g.pixel).collect(),
             boundary_pixels: boundary.boundary_pixels,
             confidence: goals.iter().map(|g| g.confidence).collect(),
+            tracked_c,
             plan_ms,
         })
+    }
+
+    /// The two tissues as the planner wants them (1 and 2, everything else 0) over the
+    /// window `[x, y, width, height]` of the prediction, its first `blind_columns` left out.
+    fn tissue_labels(&self, prediction: &Prediction, window: [usize; 4], blind_columns: usize) -> Result<GrayImage> {
+        let [a, b] = self.tissue_classes;
+        let [x0, y0, w, h] = window;
+        let full_w = prediction.masks.width;
+        let mut labels = Vec::with_capacity(w * h);
+        for y in y0..y0 + h {
+            for x in x0..x0 + w {
+                labels.push(match prediction.masks.classes[y * full_w + x] as usize {
+                    _ if x - x0 < blind_columns => 0,
+                    c if c == a => 1,
+                    c if c == b => 2,
+                    _ => 0,
+                });
+            }
+        }
+        Ok(GrayImage::new(w, h, labels)?)
+    }
+
+    /// How far the tissue slid across the view since the plan, from its texture around the
+    /// boundary ([`planning::track::match_patch`] on the patches the plan's frame gave), at
+    /// the depth `offset_c` says (this frame's boundary shift): x and y of a shift in C,
+    /// along the boundary too. Patches the hook covers are left out; `None` with fewer than
+    /// two matched.
+    fn track_texture(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        patches: &[planning::track::TexturePatch],
+        offset_c: &Vector3<f64>,
+    ) -> Option<planning::BoundaryShift> {
+        let start = Instant::now();
+        let cam = self.endoscope.camera;
+        let masks = &prediction.masks;
+        let covered = |u: f64, v: f64, half: f64| {
+            let (x0, x1) = ((u - half).max(0.0) as usize, ((u + half) as usize).min(masks.width - 1));
+            let (y0, y1) = (
+                (v - half).max(0.0) as usize,
+                ((v + half) as usize).min(masks.height - 1),
+            );
+            (y0..=y1).any(|y| {
+                (x0..=x1)
+                    .any(|x| masks.classes[y * masks.width + x] as usize >= perception::model::FIRST_INSTRUMENT_CLASS)
+            })
+        };
+        let half = self.config.track.texture_half_px as f64;
+        let (mut dx, mut dy) = (Vec::new(), Vec::new());
+        for patch in patches {
+            let p = Vector3::from(patch.xyz_c);
+            let moved = p + offset_c;
+            let predicted = [
+                cam.fx_px * moved.x / moved.z + cam.cx_px - patch.center_px[0],
+                cam.fy_px * moved.y / moved.z + cam.cy_px - patch.center_px[1],
+            ];
+            let (u, v) = (patch.center_px[0] + predicted[0], patch.center_px[1] + predicted[1]);
+            if covered(u, v, half + 4.0) {
+                continue;
+            }
+            let Some((shift_px, _)) = planning::track::match_patch(&frame.left_grey, patch, predicted, 3) else {
+                continue;
+            };
+            // The point now: where its patch went, at the depth the boundary says.
+            let (u, v) = (patch.center_px[0] + shift_px[0], patch.center_px[1] + shift_px[1]);
+            dx.push((u - cam.cx_px) * moved.z / cam.fx_px - p.x);
+            dy.push((v - cam.cy_px) * moved.z / cam.fy_px - p.y);
+        }
+        self.times.planning += start.elapsed().as_secs_f64() * 1e3;
+        if dx.len() < 2 {
+            return None;
+        }
+        let n = dx.len();
+        Some(planning::BoundaryShift {
+            offset_c: [geometry::median(&mut dx), geometry::median(&mut dy), offset_c.z],
+            inliers: n,
+            rms_m: 0.0,
+            sd_m: self.config.track.texture_sd_m,
+            seen_c: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]],
+        })
+    }
+
+    /// This frame's boundary registered to the plan's ([`planning::boundary_shift`]), from
+    /// `guess_c` (the last frame's offset): SGM and the boundary's extraction only in a window
+    /// around the plan's boundary pixels (`boundary_pixels`) moved by the guess (what the loop must compute every
+    /// frame is where the boundary is, not the whole view). `None` when this frame does not
+    /// place it (hidden by the hook, too few points agreeing).
+    fn track(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        plan: &PlannedPath,
+        guess_c: &Vector3<f64>,
+    ) -> Option<planning::BoundaryShift> {
+        let start = Instant::now();
+        let cam = self.endoscope.camera;
+        let params = sgm_params_for(&cam, self.config.procedure.depth_range_m, &self.config.stereo);
+        let n = plan.tracked_c.len().max(1) as f64;
+        let z_m = plan.tracked_c.iter().map(|p| p[2]).sum::<f64>() / n;
+        let (du, dv) = (cam.fx_px * guess_c.x / z_m, cam.fy_px * guess_c.y / z_m);
+        let (w, h) = (frame.left_grey.width() as f64, frame.left_grey.height() as f64);
+        let margin = self.config.procedure.track_margin_px as f64;
+        let reach = (params.min_disp.max(0) as u32 + params.num_disp) as f64;
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in &plan.boundary_pixels {
+            let q = [p[0] + du, p[1] + dv];
+            for k in 0..2 {
+                lo[k] = lo[k].min(q[k]);
+                hi[k] = hi[k].max(q[k]);
+            }
+        }
+        let x0 = (lo[0] - margin - reach).clamp(0.0, w) as usize;
+        let x1 = (hi[0] + margin + 1.0).clamp(0.0, w) as usize;
+        let y0 = (lo[1] - margin).clamp(0.0, h) as usize;
+        let y1 = (hi[1] + margin + 1.0).clamp(0.0, h) as usize;
+        if x1 <= x0 + reach as usize + 16 || y1 <= y0 + 16 {
+            return None;
+        }
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        let left = frame.left_grey.crop(x0, y0, cw, ch);
+        let right = frame.right_grey.crop(x0, y0, cw, ch);
+        let disparity = SgmMatcher::new(params).and_then(|mut m| m.compute(&left, &right));
+        let sgm_done = Instant::now();
+        self.times.stereo += (sgm_done - start).as_secs_f64() * 1e3;
+        // The columns left of the boundary's own window are there for their matches only.
+        let blind = ((lo[0] - margin).max(0.0) as usize).saturating_sub(x0);
+        let shift = (|| {
+            let disparity = disparity.ok()?;
+            let labels = self.tissue_labels(prediction, [x0, y0, cw, ch], blind).ok()?;
+            let window_cam = RectifiedStereo {
+                cx_px: cam.cx_px - x0 as f64,
+                cy_px: cam.cy_px - y0 as f64,
+                ..cam
+            };
+            let boundary = planning::extract_boundary_refined(
+                &labels,
+                [1, 2],
+                &disparity,
+                &window_cam,
+                Some(planning::RectifiedPair {
+                    left: &left,
+                    right: &right,
+                }),
+                &self.config.planning,
+            )
+            .ok()?;
+            let observed: Vec<[f64; 3]> = boundary.points.iter().map(|g| g.xyz_c).collect();
+            planning::boundary_shift(&plan.tracked_c, &observed, (*guess_c).into(), &self.config.track)
+                .ok()
+                .flatten()
+        })();
+        self.times.planning += sgm_done.elapsed().as_secs_f64() * 1e3;
+        shift
     }
 
     /// Energy off, the arm holding; the truth the report needs.
@@ -1027,7 +1254,7 @@ impl<'a> Session<'a> {
         // One more tick so the switch logs the last interval.
         world.camera.tick_energy();
         world.energy.with(|e| {
-            truth.marks_w = e.marks().iter().map(|m| (m.center_w, m.dwell_s)).collect();
+            truth.marks_tissue = e.marks().iter().map(|m| (m.center_tissue, m.dwell_s)).collect();
             truth.energy_on_s = e.on_s();
         });
         outcome.times = self.times;

@@ -16,9 +16,13 @@ pub struct RunConfig {
     /// Seed of the simulated world; the same seed reproduces the run exactly.
     pub seed: u64,
     pub camera: CameraConfig,
+    /// The simulator's tissue motion (breathing-like; still by default).
+    pub motion: MotionConfig,
     pub procedure: ProcedureConfig,
     pub stereo: stereo::SgmParams,
     pub planning: planning::BoundaryParams,
+    /// How each frame's boundary is registered to the plan's (`procedure.track_boundary`).
+    pub track: planning::ShiftParams,
     pub pbvs: control::PbvsParams,
     pub tip: control::TipParams,
     pub probe: control::DisparityProbe,
@@ -36,9 +40,11 @@ impl Default for RunConfig {
             scene: "liver".into(),
             seed: 1,
             camera: CameraConfig::default(),
+            motion: MotionConfig::default(),
             procedure: ProcedureConfig::default(),
             stereo: stereo::SgmParams::default(),
             planning: planning::BoundaryParams::default(),
+            track: planning::ShiftParams::default(),
             pbvs: control::PbvsParams::default(),
             tip: control::TipParams {
                 // The shipped model's working-tip keypoint on the simulator's frames, when the
@@ -89,6 +95,50 @@ impl Default for CameraConfig {
             height: 512,
             calibration_views: 16,
         }
+    }
+}
+
+/// The simulated tissue's motion: a sinusoidal displacement of the whole tissue, as
+/// breathing moves the liver under the endoscope. Zero amplitude: still.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MotionConfig {
+    /// Peak displacement along the world's x, y and z (z up), metres.
+    pub amplitude_m: [f64; 3],
+    /// One breath, seconds.
+    pub period_s: f64,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        Self {
+            amplitude_m: [0.0; 3],
+            period_s: 4.0,
+        }
+    }
+}
+
+impl MotionConfig {
+    /// Breathing as `--motion` turns it on: 2 mm up and down, 1 mm and 0.5 mm across (4.6 mm
+    /// peak to peak), 15 breaths a minute.
+    pub fn breathing() -> Self {
+        Self {
+            amplitude_m: [0.0005, 0.001, 0.002],
+            period_s: 4.0,
+        }
+    }
+
+    /// Whether the tissue moves at all.
+    pub fn is_on(&self) -> bool {
+        self.amplitude_m.iter().any(|a| *a != 0.0)
+    }
+
+    /// The simulator's motion, `None` when still.
+    pub fn to_sim(&self) -> Option<sim::world::TissueMotion> {
+        self.is_on().then_some(sim::world::TissueMotion {
+            amplitude_m: self.amplitude_m,
+            period_s: self.period_s,
+        })
     }
 }
 
@@ -152,6 +202,15 @@ pub struct ProcedureConfig {
     /// The working tip's keypoint is used only when it is at least this fraction of the
     /// hook's length (as seen across the view at the tip's depth) from the bend's keypoint.
     pub min_hook_apparent_length: f64,
+    /// Re-plan from every frame: the boundary extracted again around where it was, and the
+    /// path moved by how far it moved (`track`), so that the cut follows moving tissue.
+    pub track_boundary: bool,
+    /// The re-planning's window reaches this far around the boundary's pixels, pixels.
+    pub track_margin_px: usize,
+    /// Energy only while a frame within this long placed the boundary, seconds.
+    pub energy_plan_max_age_s: f64,
+    /// The run ends when no frame has placed the boundary for this long, seconds.
+    pub max_boundary_unseen_s: f64,
 }
 
 impl Default for ProcedureConfig {
@@ -178,6 +237,10 @@ impl Default for ProcedureConfig {
             max_hook_unseen_s: 2.0,
             tip_window_px: 40,
             min_hook_apparent_length: 0.35,
+            track_boundary: true,
+            track_margin_px: 12,
+            energy_plan_max_age_s: 0.2,
+            max_boundary_unseen_s: 2.0,
         }
     }
 }
@@ -222,6 +285,16 @@ impl RunConfig {
                 c.height
             );
         }
+        let m = &self.motion;
+        if m.amplitude_m.iter().any(|a| !(a.is_finite() && a.abs() <= 0.02)) {
+            bail!(
+                "motion.amplitude_m: {:?} must be finite and at most 20 mm",
+                m.amplitude_m
+            );
+        }
+        if !(m.period_s.is_finite() && m.period_s >= 0.5) {
+            bail!("motion.period_s: {} must be at least 0.5 s", m.period_s);
+        }
         if c.calibration_views < 4 {
             bail!("camera.calibration_views: {} (at least 4)", c.calibration_views);
         }
@@ -252,6 +325,8 @@ impl RunConfig {
         positive("energy_vision_max_age_s", p.energy_vision_max_age_s)?;
         positive("max_hook_unseen_s", p.max_hook_unseen_s)?;
         positive("tip_match_range_px", p.tip_match_range_px)?;
+        positive("energy_plan_max_age_s", p.energy_plan_max_age_s)?;
+        positive("max_boundary_unseen_s", p.max_boundary_unseen_s)?;
         if !(p.min_hook_apparent_length.is_finite() && (0.0..1.0).contains(&p.min_hook_apparent_length)) {
             bail!(
                 "procedure.min_hook_apparent_length: {} must be in [0, 1)",
@@ -285,6 +360,7 @@ impl RunConfig {
         }
         stereo::SgmMatcher::new(self.stereo.clone()).context("stereo")?;
         self.planning.validate().context("planning")?;
+        self.track.validate().context("track")?;
         self.pbvs.validate().context("pbvs")?;
         self.tip.validate().context("tip")?;
         self.supervisor.validate(6).context("supervisor")?;

@@ -8,7 +8,7 @@ use anyhow::Result;
 use geometry::Vector3;
 use serde::Serialize;
 
-use crate::procedure::{distance_to_polyline, RunOutcome};
+use crate::procedure::{distance_to_polyline, CycleRecord, RunOutcome};
 use crate::run_config::RunConfig;
 
 /// Mean and standard deviation, millimetres.
@@ -65,6 +65,13 @@ pub struct RunReport {
     pub planned_to_true_boundary_mm: MeanMax,
     /// Fused tip estimate against the true tip over the servo cycles, millimetres.
     pub tip_error_mm: MeanMax,
+    /// How far the path as the loop moved it (re-planned from each frame) was from where the
+    /// tissue's true motion put the boundary, across the boundary (the mean over the plan's
+    /// boundary points each cycle), over the servo cycles, mm (null: neither moving tissue
+    /// nor re-planning).
+    pub boundary_tracking_mm: Option<MeanMax>,
+    /// The tissue's largest displacement from rest during the servo cycles, mm (0: still).
+    pub tissue_motion_mm: f64,
     pub registration_rms_mm: Option<f64>,
     pub endoscope: crate::procedure::EndoscopeSummary,
     /// The PSM's calibration from marker sweeps (null: the nominal model was used).
@@ -129,42 +136,52 @@ impl RunReport {
     /// The report's figures from what the run measured.
     pub fn new(config: &RunConfig, outcome: &RunOutcome) -> RunReport {
         let to_sim = |p: &[f64; 3]| outcome.g_sim_c.transform_point(&Vector3::from(*p));
+        // With tissue motion everything is compared where the plan saw the tissue: the
+        // measured tip less the loop's own estimate of the motion (what the loop steers by),
+        // the true tip less the true motion (where on the tissue it was).
+        let measured = |c: &CycleRecord| Vector3::from(c.tip_c) - Vector3::from(c.path_offset_c);
+        let true_on_tissue = |c: &CycleRecord| Vector3::from(c.true_tip_c) - Vector3::from(c.true_tissue_shift_c);
+        let plan_shift_c = Vector3::from(outcome.truth.plan_shift_c);
         let (mut tracking, mut true_err, mut tip_err) = (Vec::new(), Vec::new(), Vec::new());
         let mut planned = Vec::new();
         let mut off_path_energy_cycles = 0;
         if let Some(path) = &outcome.path {
             let boundary: Vec<Vector3<f64>> = path.boundary_c().iter().map(|p| Vector3::from(*p)).collect();
             for c in outcome.cycles.iter().filter(|c| c.on_boundary) {
-                tracking.push(1e3 * control::distance_to_path(&Vector3::from(c.tip_c), &boundary));
-                true_err.push(1e3 * control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary));
+                tracking.push(1e3 * control::distance_to_path(&measured(c), &boundary));
+                true_err.push(1e3 * control::distance_to_path(&true_on_tissue(c), &boundary));
             }
             off_path_energy_cycles = outcome
                 .cycles
                 .iter()
                 .filter(|c| c.energy_on)
                 .filter(|c| {
-                    control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary)
-                        > config.supervisor.path_tolerance_m
+                    control::distance_to_path(&true_on_tissue(c), &boundary) > config.supervisor.path_tolerance_m
                 })
                 .count();
             if !outcome.truth.boundary_sim.is_empty() {
                 planned = path
                     .boundary_c()
                     .iter()
-                    .map(|p| 1e3 * distance_to_polyline(&to_sim(p), &outcome.truth.boundary_sim))
+                    .map(|p| {
+                        1e3 * distance_to_polyline(
+                            &to_sim(&(Vector3::from(*p) - plan_shift_c).into()),
+                            &outcome.truth.boundary_sim,
+                        )
+                    })
                     .collect();
             }
         }
         for c in &outcome.cycles {
             tip_err.push(1e3 * (Vector3::from(c.tip_c) - Vector3::from(c.true_tip_c)).norm());
         }
-        let g_sim_w = outcome.truth.g_w_sim.inverse();
+        let g_sim_tissue = outcome.truth.g_tissue_sim.inverse();
         let deliveries: Vec<DeliveryRecord> = outcome
             .truth
-            .marks_w
+            .marks_tissue
             .iter()
-            .map(|(p_w, dwell_s)| {
-                let p = g_sim_w.transform_point(&Vector3::from(*p_w));
+            .map(|(p_tissue, dwell_s)| {
+                let p = g_sim_tissue.transform_point(&Vector3::from(*p_tissue));
                 DeliveryRecord {
                     xyz_c: p.into(),
                     duration_s: *dwell_s,
@@ -177,6 +194,33 @@ impl RunReport {
             })
             .collect();
         let to_boundary: Vec<f64> = deliveries.iter().map(|d| d.to_boundary_mm).collect();
+        let moving = config.motion.is_on() || config.procedure.track_boundary;
+        // Across the boundary: how far the plan's boundary moved by the loop's estimate lies
+        // from it moved by the truth (a slide along the boundary, which no re-planning can
+        // see on a straight stretch, leaves the cut on the boundary and does not count).
+        let tracked: &[[f64; 3]] = outcome.path.as_ref().map_or(&[], |p| &p.tracked_c);
+        let motion_error: Vec<f64> = if tracked.len() < 2 {
+            Vec::new()
+        } else {
+            outcome
+                .cycles
+                .iter()
+                .map(|c| {
+                    let (est, truth) = (Vector3::from(c.path_offset_c), Vector3::from(c.true_tissue_shift_c));
+                    let moved: Vec<[f64; 3]> = tracked.iter().map(|p| (Vector3::from(*p) + truth).into()).collect();
+                    let sum: f64 = tracked
+                        .iter()
+                        .map(|p| distance_to_polyline(&(Vector3::from(*p) + est), &moved))
+                        .sum();
+                    1e3 * sum / tracked.len() as f64
+                })
+                .collect()
+        };
+        let tissue_motion_mm = outcome
+            .cycles
+            .iter()
+            .map(|c| 1e3 * (Vector3::from(c.true_tissue_shift_c) + plan_shift_c).norm())
+            .fold(0.0, f64::max);
         let n = outcome.cycles.len().max(1) as f64;
         let t = &outcome.times;
         let per_cycle = crate::procedure::StageMs {
@@ -184,6 +228,7 @@ impl RunReport {
             rectify: t.rectify / n,
             perception: t.perception / n,
             stereo: t.stereo / n,
+            planning: t.planning / n,
             control: t.control / n,
         };
         let pipeline_ms: f64 = outcome.cycles.iter().map(|c| c.pipeline_ms).sum();
@@ -223,6 +268,8 @@ impl RunReport {
             deliveries,
             planned_to_true_boundary_mm: mean_max(&planned),
             tip_error_mm: mean_max(&tip_err),
+            boundary_tracking_mm: moving.then(|| mean_max(&motion_error)),
+            tissue_motion_mm,
             registration_rms_mm: outcome.registration.as_ref().map(|r| r.rms_m * 1e3),
             endoscope: outcome.endoscope.clone(),
             arm_calibration: outcome.arm_calibration.clone(),
@@ -263,6 +310,15 @@ impl RunReport {
                 mean_max(&self.tip_error_mm),
             ],
         ];
+        if let Some(m) = &self.boundary_tracking_mm {
+            rows.push([
+                format!(
+                    "re-planned boundary to where the true motion put it (tissue moved up to {:.2} mm), mean / max",
+                    self.tissue_motion_mm
+                ),
+                mean_max(m),
+            ]);
+        }
         if let Some(r) = self.registration_rms_mm {
             rows.push([
                 "camera-to-arm registration residual (rms)".to_string(),
@@ -360,11 +416,12 @@ impl RunReport {
         s += "\n";
         let m = &self.stage_ms;
         s += &format!(
-            "## Speed\n\nPipeline {:.1} Hz per cycle: rectify {:.1} ms, perception {:.1} ms, stereo {:.1} ms, control {:.1} ms (the renderer, standing in for the camera: {:.1} ms).{}\n",
+            "## Speed\n\nPipeline {:.1} Hz per cycle: rectify {:.1} ms, perception {:.1} ms, stereo {:.1} ms, re-planning {:.1} ms, control {:.1} ms (the renderer, standing in for the camera: {:.1} ms).{}\n",
             self.loop_hz,
             m.rectify,
             m.perception,
             m.stereo,
+            m.planning,
             m.control,
             self.sim_render_ms,
             self.plan_ms.map_or(String::new(), |p| format!(" Planning from the first frame: {p:.0} ms."))
@@ -381,10 +438,13 @@ impl RunReport {
     }
 }
 
-/// The pictures' data in our camera frame C from what the run measured.
+/// The pictures' data in our camera frame C from what the run measured, where the plan saw
+/// the tissue (with tissue motion: the measured tip less the loop's estimate of the motion,
+/// the true tip and the deliveries less the true motion).
 fn trace(outcome: &RunOutcome, report: &RunReport) -> crate::report_plots::RunTrace {
     let g_c_sim = outcome.g_sim_c.inverse();
-    let to_c = |p: &[f64; 3]| -> [f64; 3] { g_c_sim.transform_point(&Vector3::from(*p)).into() };
+    let plan_shift_c = Vector3::from(outcome.truth.plan_shift_c);
+    let to_c = |p: &[f64; 3]| -> [f64; 3] { (g_c_sim.transform_point(&Vector3::from(*p)) + plan_shift_c).into() };
     let boundary: Vec<Vector3<f64>> = outcome
         .path
         .as_ref()
@@ -395,14 +455,18 @@ fn trace(outcome: &RunOutcome, report: &RunReport) -> crate::report_plots::RunTr
         samples: outcome
             .cycles
             .iter()
-            .map(|c| crate::report_plots::TraceSample {
-                t_s: c.t_s,
-                tip_c: c.tip_c,
-                true_tip_c: Some(c.true_tip_c),
-                energy_on: c.energy_on,
-                tracking_error_m: control::distance_to_path(&Vector3::from(c.tip_c), &boundary),
-                true_error_m: Some(control::distance_to_path(&Vector3::from(c.true_tip_c), &boundary)),
-                goal_index: c.goal_index,
+            .map(|c| {
+                let tip_c = Vector3::from(c.tip_c) - Vector3::from(c.path_offset_c);
+                let true_tip_c = Vector3::from(c.true_tip_c) - Vector3::from(c.true_tissue_shift_c);
+                crate::report_plots::TraceSample {
+                    t_s: c.t_s,
+                    tip_c: tip_c.into(),
+                    true_tip_c: Some(true_tip_c.into()),
+                    energy_on: c.energy_on,
+                    tracking_error_m: control::distance_to_path(&tip_c, &boundary),
+                    true_error_m: Some(control::distance_to_path(&true_tip_c, &boundary)),
+                    goal_index: c.goal_index,
+                }
             })
             .collect(),
         true_boundary_c: outcome.truth.boundary_sim.iter().map(to_c).collect(),

@@ -113,9 +113,41 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     assert!(!energised.is_empty(), "energy was on at some point");
     for c in energised {
         assert_eq!(c["on_boundary"], true);
-        let d = control::distance_to_path(&vector(&c["tip_c"]), &boundary);
+        // The path as the loop had it that cycle: re-planned from the frame, moved.
+        let d = control::distance_to_path(&(vector(&c["tip_c"]) - vector(&c["path_offset_c"])), &boundary);
         assert!(d <= config.supervisor.path_tolerance_m, "energy on {d} m off the path");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Breathing moves the tissue (4.6 mm peak to peak, a 4 s breath) while the loop servos: it
+/// re-plans from every frame, its path follows the tissue's true motion across the boundary,
+/// and it delivers near the boundary where it is on the tissue. Issue 25 tracks the 1 mm
+/// delivery target on moving tissue over many seeds (`dissect bench run --motion`).
+#[test]
+fn on_breathing_tissue_the_path_follows_the_boundary() {
+    let dir = scratch("motion");
+    let mut config = small_config("liver", 101);
+    config.motion = app::run_config::MotionConfig::breathing();
+    let stop = AtomicBool::new(false);
+    let report = app::run_sim_and_report(&config, &dir, &stop).unwrap();
+    println!("{}", report.markdown());
+    assert!(report.completed, "{:?}", report.abort_reason);
+    assert!(report.energy_off_at_end);
+    assert!(
+        report.tissue_motion_mm > 1.0,
+        "the tissue moved: {} mm",
+        report.tissue_motion_mm
+    );
+    let tracking = report.boundary_tracking_mm.as_ref().unwrap();
+    assert!(tracking.mean < 0.5 && tracking.max < 1.5, "{tracking:?}");
+    assert!(!report.deliveries.is_empty());
+    assert!(
+        report.delivery_to_true_boundary_mm.mean < 1.5,
+        "{:?}",
+        report.delivery_to_true_boundary_mm
+    );
+    assert_eq!(report.off_path_energy_cycles, 0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

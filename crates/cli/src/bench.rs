@@ -110,6 +110,9 @@ pub enum BenchCommand {
         /// At most this many boundary points per run (0: the whole boundary).
         #[arg(long, default_value_t = 0)]
         points: usize,
+        /// Breathing-like tissue motion in every run (as `dissect run --motion`).
+        #[arg(long)]
+        motion: bool,
         #[arg(long, default_value = "dissect-bench-run")]
         out: std::path::PathBuf,
         /// Print every run's report.json as one JSON array instead of the table.
@@ -123,21 +126,25 @@ fn bench_run(
     seeds: u64,
     config: Option<&std::path::Path>,
     points: usize,
+    motion: bool,
     out: &std::path::Path,
     json: bool,
 ) -> Result<()> {
     if seeds == 0 {
         anyhow::bail!("--seeds: 0 (at least 1)");
     }
-    let base = match config {
+    let mut base = match config {
         Some(path) => app::run_config::RunConfig::load(path)?,
         None => app::run_config::RunConfig::default(),
     };
+    if motion {
+        base.motion = app::run_config::MotionConfig::breathing();
+    }
     let stop = std::sync::atomic::AtomicBool::new(false);
     let mut reports = Vec::new();
     if !json {
-        println!("| scene | seed | completed | boundary points | tracking mean / std (mm) | true tip to path (mm) | deliveries to true boundary mean / max (mm) | > 1 mm off | energy on (s) | duration (s) | pipeline (Hz) | abort reason |");
-        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("| scene | seed | completed | boundary points | tracking mean / std (mm) | true tip to path (mm) | deliveries to true boundary mean / max (mm) | > 1 mm off | energy on (s) | tissue motion (mm) | path motion error mean / max (mm) | duration (s) | pipeline (Hz) | abort reason |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     }
     for scene in ["liver", "chicken"] {
         for seed in 1..=seeds {
@@ -150,7 +157,7 @@ fn bench_run(
             let report = app::run_sim_and_report(&config, &out.join(format!("{scene}-{seed}")), &stop)?;
             if !json {
                 println!(
-                    "| {scene} | {seed} | {} | {} | {:.3} / {:.3} | {:.3} | {:.3} / {:.3} | {} of {} | {:.2} | {:.1} | {:.1} | {} |",
+                    "| {scene} | {seed} | {} | {} | {:.3} / {:.3} | {:.3} | {:.3} / {:.3} | {} of {} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {} |",
                     if report.completed { "yes" } else { "no" },
                     report.path_points,
                     report.tracking_mm.mean,
@@ -161,6 +168,11 @@ fn bench_run(
                     report.deliveries_off_boundary_1mm,
                     report.deliveries.len(),
                     report.energy_on_s,
+                    report.tissue_motion_mm,
+                    report
+                        .boundary_tracking_mm
+                        .as_ref()
+                        .map_or("-".to_string(), |m| format!("{:.3} / {:.3}", m.mean, m.max)),
                     report.duration_sim_s,
                     report.loop_hz,
                     report.abort_reason.as_deref().unwrap_or("-")
@@ -329,9 +341,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             seeds,
             config,
             points,
+            motion,
             out,
             json,
-        } => bench_run(seeds, config.as_deref(), points, &out, json),
+        } => bench_run(seeds, config.as_deref(), points, motion, &out, json),
         BenchCommand::Faults {
             runs,
             config,

@@ -84,6 +84,10 @@ struct RunArgs {
     /// Print the whole configuration (defaults filled in) as TOML and exit.
     #[arg(long)]
     print_config: bool,
+    /// Breathing-like tissue motion in the simulator (`[motion]` in the configuration:
+    /// 2 mm up and down, 15 breaths a minute).
+    #[arg(long)]
+    motion: bool,
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -96,6 +100,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(seed) = args.seed {
         config.seed = seed;
+    }
+    if args.motion {
+        config.motion = app::run_config::MotionConfig::breathing();
     }
     config.validate()?;
     if args.print_config {

@@ -38,7 +38,12 @@ fn print_config_writes_every_default_and_reads_back() {
         .unwrap();
     assert_eq!(String::from_utf8(again.stdout).unwrap(), text);
     // A bad value is named, with the file.
-    std::fs::write(&path, text.replace("\nperiod_s = ", "\nperiod_s = -")).unwrap();
+    assert!(text.contains("[procedure]\nperiod_s = "), "{text}");
+    std::fs::write(
+        &path,
+        text.replace("[procedure]\nperiod_s = ", "[procedure]\nperiod_s = -"),
+    )
+    .unwrap();
     let bad = Command::new(env!("CARGO_BIN_EXE_dissect"))
         .args(["run", "--config", path.to_str().unwrap()])
         .output()
