@@ -13,6 +13,7 @@
 pub mod arm_calibration;
 pub mod arm_demo;
 pub mod cache;
+pub mod calib_record;
 pub mod endoscope;
 pub mod faults;
 pub mod io;

@@ -1,5 +1,6 @@
 //! A simulated marker tracker: the seed paper's external camera watching an ArUco marker on
-//! the PSM's base and one on a clip near the instrument tip.
+//! the arm's base and one on a clip near the instrument tip (a PSM) or the endoscope's tip
+//! (the ECM: any [`SharedArm`], its true forward kinematics is what the camera sees).
 //!
 //! It sees the arm's TRUE pose (that is what a camera sees), so arm calibration fitted to its
 //! observations recovers the true kinematics up to the marker noise. The clip's pose on the
@@ -89,6 +90,12 @@ impl SimMarkerTracker {
     /// GROUND TRUTH: the clip as mounted, for tests.
     pub fn true_g_dt(&self) -> Pose {
         self.g_dt
+    }
+
+    /// GROUND TRUTH: the arm's base in the base marker's frame, for tests and for a
+    /// simulated dataset's truth.
+    pub fn true_g_rb(&self) -> Pose {
+        self.g_rb
     }
 }
 
