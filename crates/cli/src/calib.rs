@@ -1,8 +1,12 @@
-//! `dissect calib arm-sim|arm`.
+//! `dissect calib arm-sim|arm|record|demo`.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
+use app::arm_calibration::Rig;
+use app::calib_record::{ArucoMarkerTracker, CalibRecordConfig, RecordArm, RobotBackend};
 use calibration::arm::dataset::DatasetFile;
 use calibration::arm::evaluate::{evaluate, AxisErrors};
 use calibration::arm::fit::{fit_arm, FitOptions};
@@ -40,6 +44,26 @@ pub enum CalibCommand {
         heldout: usize,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Record the paper's calibration sweeps of an arm (simulator by default, or a dVRK with
+    /// an ArUco camera) and write DATA.json for `calib arm --data`.
+    ///
+    /// Each joint is swept over the paper's range with the others at zero, stopping at each
+    /// sample (velocity-limited `move_jp`) and averaging the marker poses of several frames.
+    /// A real arm must be enabled and homed first (the command never powers one); any fault,
+    /// timeout, unseen marker or Ctrl-C aborts with the arm holding and no file written.
+    Record {
+        /// Settings in TOML (every field optional; `--print-config` writes them all).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// psm1, psm2 or ecm.
+        #[arg(long, required_unless_present = "print_config")]
+        arm: Option<String>,
+        #[arg(long, required_unless_present = "print_config")]
+        out: Option<PathBuf>,
+        /// Print the whole configuration (defaults filled in) as TOML and exit.
+        #[arg(long)]
+        print_config: bool,
     },
     /// Fit a calibrated arm model to DATA.json and print the evaluation table.
     ///
@@ -81,8 +105,109 @@ fn row(name: &str, e: &AxisErrors) {
     );
 }
 
+/// Prints a progress line about every 5 % of the stops.
+fn progress_printer(arm: RecordArm) -> impl FnMut(usize, usize) {
+    move |done, all| {
+        let step = (all / 20).max(1);
+        if done % step == 0 || done == all {
+            eprintln!("calib record {}: {done}/{all} stops", arm.dvrk_name());
+        }
+    }
+}
+
+fn record(config: Option<PathBuf>, arm: Option<String>, out: Option<PathBuf>, print_config: bool) -> Result<()> {
+    let config = match &config {
+        Some(path) => CalibRecordConfig::load(path)?,
+        None => CalibRecordConfig::default(),
+    };
+    if print_config {
+        print!("{}", config.to_toml()?);
+        return Ok(());
+    }
+    let (Some(arm), Some(out)) = (arm, out) else {
+        bail!("--arm and --out are needed (or --print-config)");
+    };
+    let arm = RecordArm::parse(&arm)?;
+    // Ctrl-C only raises a flag; the recording sees it at the next stop and ends without a file.
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    let started = std::time::Instant::now();
+    let data = match config.robot.backend {
+        RobotBackend::Sim => app::calib_record::record_sim(&config, arm, &stop, &mut progress_printer(arm))?,
+        RobotBackend::Dvrk => record_dvrk(&config, arm, &stop)?,
+    };
+    imaging::write_atomic(&out, data.to_file().to_json().as_bytes())?;
+    eprintln!(
+        "{} sweep samples and {} held-out motions of {} written to {} in {:.1} s",
+        data.samples.len(),
+        data.heldout.len(),
+        arm.dvrk_name(),
+        out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// A recording on a dVRK over ROS 2 with an ArUco camera.
+fn record_dvrk(
+    config: &CalibRecordConfig,
+    arm: RecordArm,
+    stop: &AtomicBool,
+) -> Result<calibration::arm::dataset::Dataset> {
+    let d = &config.robot.dvrk;
+    let mut arm_config = match arm.kind() {
+        kinematics::ArmKind::Psm => dvrk::DvrkArmConfig::psm(arm.dvrk_name()),
+        kinematics::ArmKind::Ecm => dvrk::DvrkArmConfig::ecm(arm.dvrk_name()),
+    };
+    arm_config.namespace = d.namespace.clone();
+    arm_config.domain_id = d.domain_id;
+    arm_config.state_timeout_s = d.state_timeout_s;
+    arm_config.busy_grace_s = d.busy_grace_s;
+    arm_config.validate().context("[robot.dvrk]")?;
+    let a = &config.markers.aruco;
+    let camera_config = dvrk::DvrkStereoConfig {
+        name: "marker camera".into(),
+        left_image: a.left_image.clone(),
+        right_image: a.right_image.clone(),
+        left_info: None,
+        right_info: None,
+        domain_id: d.domain_id,
+        max_skew_s: a.max_skew_s,
+        timeout_s: a.timeout_s,
+    };
+    camera_config.validate().context("[markers.aruco]")?;
+    let mut device = dvrk::DvrkArm::new(arm_config).context("connecting to the arm")?;
+    let camera = dvrk::DvrkStereoCamera::new(camera_config).context("connecting to the marker camera")?;
+    let mut tracker = ArucoMarkerTracker::from_config(camera, a)?;
+    let clock = devices::SystemClock::new();
+    // The first state arrives after discovery.
+    let waited = std::time::Instant::now();
+    while devices::Arm::operating_state(&mut device).is_err() && waited.elapsed().as_secs_f64() < 5.0 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    app::calib_record::record_arm(
+        Rig {
+            arm: &mut device,
+            tracker: &mut tracker,
+            clock: &clock,
+            stop,
+        },
+        arm,
+        config,
+        &mut progress_printer(arm),
+    )
+}
+
 pub fn run(cmd: CalibCommand) -> Result<()> {
     match cmd {
+        CalibCommand::Record {
+            config,
+            arm,
+            out,
+            print_config,
+        } => record(config, arm, out, print_config),
         CalibCommand::Demo {
             seed,
             out,
