@@ -2,19 +2,11 @@
 //! arm through `dissect calib arm`, bad configuration fields are named, and a disabled arm
 //! ends the command with an error and no file.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn dissect(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dissect"))
-        .args(args)
-        .output()
-        .expect("dissect runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use common::{dissect, stderr};
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("dissect-calib-record-{name}-{}", std::process::id()));

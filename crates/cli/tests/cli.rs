@@ -1,22 +1,10 @@
 //! The command contract: outputs scripts depend on, and clear errors with a non-zero exit.
 
+mod common;
+
 use std::path::PathBuf;
-use std::process::{Command, Output};
 
-fn dissect(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dissect"))
-        .args(args)
-        .output()
-        .expect("dissect runs")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use common::{dissect, stderr, stdout};
 
 /// A simulated liver frame (seed 2) of the given size rendered into `dir`.
 fn render_liver(dir: &std::path::Path, width: u32, height: u32) {
