@@ -923,29 +923,24 @@ mod tests {
                 pose([-0.5, -0.2, 0.0], [0.08, -0.02, 0.36]),
             ),
         ];
+        // One marker at its pose in the camera, as the renderer draws it.
+        let draw = |img: &mut imaging::GrayImage, marker: &MarkerSpec, g_cm: &Pose| {
+            draw_marker(
+                img,
+                &dict,
+                marker.id,
+                &image_from_marker(&k, g_cm, marker.side_m),
+                4,
+                20,
+                235,
+            )
+            .unwrap();
+        };
         let (mut worst_mm, mut worst_deg) = (0.0f64, 0.0f64);
         for (g_cr, g_ct) in &scenes {
             let mut img = imaging::GrayImage::filled(640, 480, 200);
-            draw_marker(
-                &mut img,
-                &dict,
-                base.id,
-                &image_from_marker(&k, g_cr, base.side_m),
-                4,
-                20,
-                235,
-            )
-            .unwrap();
-            draw_marker(
-                &mut img,
-                &dict,
-                tip.id,
-                &image_from_marker(&k, g_ct, tip.side_m),
-                4,
-                20,
-                235,
-            )
-            .unwrap();
+            draw(&mut img, &base, g_cr);
+            draw(&mut img, &tip, g_ct);
             let camera = StillCamera(img.to_rgb());
             let intrinsics = MarkerCamera::pinhole(fx, fx, cx, cy);
             let mut tracker =
@@ -963,16 +958,7 @@ mod tests {
         // A frame without the tip marker names it.
         let (g_cr, _) = &scenes[0];
         let mut img = imaging::GrayImage::filled(640, 480, 200);
-        draw_marker(
-            &mut img,
-            &dict,
-            base.id,
-            &image_from_marker(&k, g_cr, base.side_m),
-            4,
-            20,
-            235,
-        )
-        .unwrap();
+        draw(&mut img, &base, g_cr);
         let mut tracker = ArucoMarkerTracker::new(
             StillCamera(img.to_rgb()),
             StereoView::Right,

@@ -132,6 +132,8 @@ pub struct PlannedPath {
     /// The whole boundary as extracted (before `procedure.max_path_points` shortened the path):
     /// what later frames are registered to when the loop re-plans, C, metres.
     pub tracked_c: Vec<[f64; 3]>,
+    /// Their pixels in the plan's frame (where the texture patches are cut).
+    pub tracked_px: Vec<[f64; 2]>,
     pub plan_ms: f64,
 }
 
@@ -326,10 +328,13 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let mut path_offset_c = Vector3::zeros();
     let mut shift_filter = planning::ShiftFilter::new(&config.track)?;
     shift_filter.update(frame.stamp_s, &[]);
-    let cam = endoscope.camera;
-    let pixel_of = |p: &[f64; 3]| [cam.fx_px * p[0] / p[2] + cam.cx_px, cam.fy_px * p[1] / p[2] + cam.cy_px];
     let patches = if config.procedure.track_boundary && config.track.texture_half_px > 0 {
-        let points: Vec<([f64; 2], [f64; 3])> = path.tracked_c.iter().map(|p| (pixel_of(p), *p)).collect();
+        let points: Vec<([f64; 2], [f64; 3])> = path
+            .tracked_px
+            .iter()
+            .copied()
+            .zip(path.tracked_c.iter().copied())
+            .collect();
         planning::track::texture_patches(&frame.left_grey, &points, config.track.texture_half_px)
     } else {
         Vec::new()
@@ -1043,6 +1048,7 @@ impl<'a> Session<'a> {
         let p = &self.config.procedure;
         let mut goals = boundary.points.clone();
         let tracked_c = goals.iter().map(|g| g.xyz_c).collect();
+        let tracked_px = goals.iter().map(|g| g.pixel).collect();
         if goals.len() < p.min_path_points {
             bail!(
                 "{} goal points on the boundary (need {}); {} edge points found",
@@ -1074,6 +1080,7 @@ impl<'a> Session<'a> {
             boundary_pixels: boundary.boundary_pixels,
             confidence: goals.iter().map(|g| g.confidence).collect(),
             tracked_c,
+            tracked_px,
             plan_ms,
         })
     }
