@@ -23,6 +23,7 @@ pub mod report_plots;
 pub mod run_config;
 pub mod run_report;
 pub mod sim_dataset;
+pub mod sim_devices;
 pub mod sim_render;
 pub mod stereo_demo;
 pub mod stereo_files;

@@ -97,8 +97,8 @@ pub struct CycleRecord {
     pub tip_c: [f64; 3],
     /// Vision-only tip (keypoint and disparity), when there was one.
     pub vision_tip_c: Option<[f64; 3]>,
-    /// GROUND TRUTH: the true tip in our camera frame.
-    pub true_tip_c: [f64; 3],
+    /// GROUND TRUTH: the true tip in our camera frame (none without a simulator).
+    pub true_tip_c: Option<[f64; 3]>,
     pub goal_index: usize,
     pub energy_on: bool,
     /// The cycle is on the boundary part of the path (energy allowed there).
@@ -115,7 +115,15 @@ pub struct CycleRecord {
     /// earlier one; zero when not tracking), C, metres.
     pub path_offset_c: [f64; 3],
     /// GROUND TRUTH: how far the tissue has moved since the plan's frame, C, metres.
-    pub true_tissue_shift_c: [f64; 3],
+    pub true_tissue_shift_c: Option<[f64; 3]>,
+}
+
+impl CycleRecord {
+    /// GROUND TRUTH: where on the tissue the true tip was, as the plan saw the tissue (the
+    /// true tip less the true motion since the plan), C, metres.
+    pub fn true_tip_on_tissue_c(&self) -> Option<Vector3<f64>> {
+        Some(Vector3::from(self.true_tip_c?) - Vector3::from(self.true_tissue_shift_c?))
+    }
 }
 
 /// The planned path.
@@ -146,6 +154,9 @@ impl PlannedPath {
 /// GROUND TRUTH kept for the report (the loop never reads it).
 #[derive(Clone, Debug, Default)]
 pub struct Truth {
+    /// A simulator gave the truth (on a robot only the energy figures are filled, from the
+    /// switch's own reports).
+    pub available: bool,
     /// The left rectified camera of the simulator in the tissue's frame, the tissue at rest
     /// (the world's frame when it is still).
     pub g_tissue_sim: Pose,
@@ -218,16 +229,68 @@ pub fn sgm_params_for(camera: &RectifiedStereo, depth_range_m: [f64; 2], base: &
 pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut dyn FnMut(Event)) -> Result<RunOutcome> {
     config.validate()?;
     let wall = Instant::now();
-    let options = world_options(config)?;
-    let mut world = SimWorld::new(&options).context("building the simulated world")?;
-    let clock = world.clock.clone();
-    let mut truth = Truth {
-        g_tissue_sim: world.camera.g_tissue_c(),
-        ..Truth::default()
-    };
-
+    let world = SimWorld::new(&world_options(config)?).context("building the simulated world")?;
     events(Event::Stage("calibrating the endoscope"));
     let endoscope = calibrate_endoscope(&world, config, out)?;
+    let (psm, nominal) = ready_psm(&world)?;
+    if config.procedure.arm_model == "calibrated" {
+        events(Event::Stage("calibrating the PSM"));
+    }
+    let model = psm_model(nominal, config, out, stop);
+    let mut sim = crate::sim_devices::SimDevices::new(world, psm);
+    let (mut devices, truth) = sim.split();
+    run(config, &mut devices, Some(truth), &endoscope, model, stop, events, wall)
+}
+
+/// The devices one run drives and the clock they share: the simulator's ([`run_sim`]) or a
+/// robot's. The procedure reads and commands them only through the devices traits.
+pub struct Devices<'a> {
+    pub camera: &'a mut dyn StereoCamera,
+    pub psm: &'a mut dyn Arm,
+    pub energy: &'a mut dyn EnergySwitch,
+    pub clock: &'a dyn Clock,
+}
+
+/// GROUND TRUTH: what only a simulator knows, read for the report and never by the loop; a
+/// robot has none (the report's ground-truth figures are then empty).
+pub trait GroundTruth {
+    /// The true tip in the simulator's left rectified camera frame, metres.
+    fn tip_sim(&mut self) -> Option<Vector3<f64>>;
+    /// The simulator's left rectified camera in the tissue's frame now (the tissue may move).
+    fn g_tissue_sim(&mut self) -> Pose;
+    /// The true boundary line of the last captured frame, the simulator's camera frame.
+    fn boundary_sim(&self) -> Vec<[f64; 3]>;
+    /// Lets `dt_s` of simulated time pass with nothing commanded.
+    fn let_time_pass(&mut self, dt_s: f64);
+    /// The switch's true output is off.
+    fn energy_off(&mut self) -> bool;
+    /// The energy marks on the tissue (tissue frame, metres) with their dwell, seconds, and
+    /// the total time energy was on.
+    fn energy_marks(&mut self) -> (Vec<([f64; 3], f64)>, f64);
+}
+
+/// Runs the procedure on `devices`: the PSM enabled and homed, the endoscope's calibration
+/// and the PSM's model (or why there is none) already made. `truth` is the simulator's
+/// ground truth, for the report only.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    config: &RunConfig,
+    devices: &mut Devices<'_>,
+    mut truth_source: Option<&mut dyn GroundTruth>,
+    endoscope: &Endoscope,
+    model: Result<(PoeModel, Option<crate::arm_calibration::ArmCalibrationSummary>)>,
+    stop: &AtomicBool,
+    events: &mut dyn FnMut(Event),
+    wall: Instant,
+) -> Result<RunOutcome> {
+    let clock = devices.clock;
+    let mut truth = Truth {
+        available: truth_source.is_some(),
+        g_tissue_sim: truth_source
+            .as_deref_mut()
+            .map_or(Pose::identity(), |t| t.g_tissue_sim()),
+        ..Truth::default()
+    };
     let g_sim_c = endoscope.g_sim_c;
     let predictor = crate::vision::load_predictor(None)?;
     let tissue_classes = tissue_classes(config)?;
@@ -250,29 +313,24 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         g_sim_c,
         fault: config.fault.map(|plan| (plan, None)),
     };
-    let (mut psm, nominal) = ready_psm(&world)?;
-    if config.procedure.arm_model == "calibrated" {
-        events(Event::Stage("calibrating the PSM"));
-    }
-    let model = match psm_model(nominal.clone(), config, out, stop) {
+    let model = match model {
         Ok((model, summary)) => {
             outcome.arm_calibration = summary;
             model
         }
         Err(e) => {
             outcome.abort_reason = Some(format!("PSM calibration failed: {e:#}"));
-            let mut session = Session::new(config, &endoscope, &predictor, tissue_classes, nominal);
-            return Ok(session.finish(outcome, &mut world, truth, wall));
+            return Ok(finish(outcome, devices, truth_source, truth, StageMs::default(), wall));
         }
     };
-    let mut session = Session::new(config, &endoscope, &predictor, tissue_classes, model.clone());
+    let mut session = Session::new(config, endoscope, &predictor, tissue_classes, model.clone());
 
     events(Event::Stage("registering camera to arm"));
-    let registration = match session.register(&mut world, &mut psm, stop) {
+    let registration = match session.register(devices, stop) {
         Ok(r) => r,
         Err(e) => {
             outcome.abort_reason = Some(format!("registration failed: {e:#}"));
-            return Ok(session.finish(outcome, &mut world, truth, wall));
+            return Ok(finish(outcome, devices, truth_source, truth, session.times, wall));
         }
     };
     outcome.registration = Some(registration.clone());
@@ -283,26 +341,27 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             registration.rms_m * 1e3,
             config.procedure.max_registration_rms_m * 1e3
         ));
-        return Ok(session.finish(outcome, &mut world, truth, wall));
+        return Ok(finish(outcome, devices, truth_source, truth, session.times, wall));
     }
 
     events(Event::Stage("planning the boundary"));
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
-    let frame = session.acquire(&mut world)?;
+    let frame = session.acquire(devices.camera, clock, None)?;
     // GROUND TRUTH for the report: the boundary at rest, and where the tissue was.
-    let plan_shift_c = true_tissue_shift_c(&mut world, &g_sim_c, &truth.g_tissue_sim);
+    let plan_shift_c = truth_source.as_deref_mut().map_or(Vector3::zeros(), |t| {
+        true_tissue_shift_c(t, &g_sim_c, &truth.g_tissue_sim)
+    });
     truth.plan_shift_c = plan_shift_c.into();
-    if let Some(t) = world.camera.truth() {
+    if let Some(t) = truth_source.as_deref_mut() {
         let shift_sim = g_sim_c.rotation * plan_shift_c;
         truth.boundary_sim = t
-            .boundary
-            .xyz_c
+            .boundary_sim()
             .iter()
             .map(|p| (Vector3::from(*p) - shift_sim).into())
             .collect();
     }
     truth.first_left = Some(frame.left.clone());
-    let q = psm.measured_js()?.position;
+    let q = devices.psm.measured_js()?.position;
     let prediction = session.perceive(&frame.left);
     // Settle the tip filter at the start pose before the path starts from where the tip is.
     let mut tip_c = localiser.predict(&q)?;
@@ -315,7 +374,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
         Err(e) => {
             outcome.first_prediction = Some(prediction);
             outcome.abort_reason = Some(format!("planning failed: {e:#}"));
-            return Ok(session.finish(outcome, &mut world, truth, wall));
+            return Ok(finish(outcome, devices, truth_source, truth, session.times, wall));
         }
     };
     outcome.first_prediction = Some(prediction);
@@ -345,19 +404,20 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     let mut injector = crate::faults::Injector::new(config.fault, config.seed);
     let mut supervisor = Supervisor::new(
         crate::faults::FaultyArm {
-            inner: psm.clone(),
+            inner: &mut *devices.psm,
             switch: injector.switch_for(crate::faults::FaultKind::ArmLinkLoss),
         },
         crate::faults::FaultyEnergy {
-            inner: world.energy.clone(),
+            inner: &mut *devices.energy,
             switch: injector.switch_for(crate::faults::FaultKind::EnergySwitchError),
         },
-        clock.clone(),
+        clock,
         model.clone(),
         &registration.g_rc,
         config.supervisor.clone(),
     )?;
     let start_s = clock.now_s();
+    let mut cycle_start_s = start_s;
     // Energy only on segments between two boundary points: goal indices in this range.
     let energised_goals = path.boundary.0 + 1..=path.boundary.1;
     let mut completed = false;
@@ -382,10 +442,12 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             ));
             break;
         }
-        clock.advance(config.procedure.period_s);
+        // Cycles on a fixed beat: what is left of the period (a cycle that overran, none).
+        clock.sleep_s(config.procedure.period_s - (clock.now_s() - cycle_start_s));
+        cycle_start_s = clock.now_s();
         injector.begin_cycle(outcome.cycles.len(), outcome.cycles.last().is_some_and(|c| c.energy_on));
         let times_before = session.times;
-        let frame = match session.acquire_with(&mut world, Some(&mut injector)) {
+        let frame = match session.acquire(devices.camera, clock, Some(&mut injector)) {
             Ok(f) => f,
             Err(e) => {
                 abort_reason = Some(format!("camera: {e:#}"));
@@ -484,13 +546,18 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             continue;
         }
         let on_boundary = energised_goals.contains(&step.goal_index);
-        let true_tip_c = g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
-        let true_shift_c = true_tissue_shift_c(&mut world, &g_sim_c, &truth.g_tissue_sim) - plan_shift_c;
+        let (true_tip_c, true_shift_c) = match truth_source.as_deref_mut() {
+            Some(t) => (
+                t.tip_sim().map(|tip| g_sim_c.inverse().transform_point(&tip).into()),
+                Some((true_tissue_shift_c(t, &g_sim_c, &truth.g_tissue_sim) - plan_shift_c).into()),
+            ),
+            None => (None, None),
+        };
         let cycle_record = CycleRecord {
             t_s: clock.now_s() - start_s,
             tip_c: estimate.tip_c.into(),
             vision_tip_c: estimate.vision_c.map(Into::into),
-            true_tip_c: true_tip_c.into(),
+            true_tip_c,
             goal_index: step.goal_index,
             energy_on: false,
             on_boundary,
@@ -500,7 +567,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
             fault: injector.struck_at_cycle.is_some(),
             path_offset_c: path_offset_c.into(),
-            true_tissue_shift_c: true_shift_c.into(),
+            true_tissue_shift_c: true_shift_c,
         };
         // The loop's own, tighter rules inside the supervisor's: energy goes off before the
         // check when the tip leaves the boundary's segments or drifts towards the tolerance
@@ -608,7 +675,7 @@ pub fn run_sim(config: &RunConfig, out: &Path, stop: &AtomicBool, events: &mut d
     outcome.completed = completed && abort_reason.is_none();
     outcome.abort_reason = abort_reason;
     outcome.duration_sim_s = clock.now_s() - start_s;
-    Ok(session.finish(outcome, &mut world, truth, wall))
+    Ok(finish(outcome, devices, truth_source, truth, session.times, wall))
 }
 
 /// The model's class ids of the scene's two tissues.
@@ -671,18 +738,12 @@ fn psm_model(
     Ok((calibration.model, Some(calibration.summary)))
 }
 
-/// GROUND TRUTH: the true tip in the simulator's camera frame (the camera holds still).
-fn true_tip_sim(world: &mut SimWorld) -> Result<Vector3<f64>> {
-    let tip = world.camera.tip_in_tissue().context("no tip")?;
-    Ok(world.camera.g_tissue_c().inverse().transform_point(&tip))
-}
-
 /// GROUND TRUTH: how far the tissue has moved from rest (`g_tissue_sim_rest`: the
 /// simulator's camera in the tissue frame at rest), in our camera frame C. The motion is a
 /// translation, the same for every point of the tissue.
-fn true_tissue_shift_c(world: &mut SimWorld, g_sim_c: &Pose, g_tissue_sim_rest: &Pose) -> Vector3<f64> {
+fn true_tissue_shift_c(truth: &mut dyn GroundTruth, g_sim_c: &Pose, g_tissue_sim_rest: &Pose) -> Vector3<f64> {
     let origin_sim = |g_tissue_sim: &Pose| g_tissue_sim.inverse().translation;
-    let shift_sim = origin_sim(&world.camera.g_tissue_c()) - origin_sim(g_tissue_sim_rest);
+    let shift_sim = origin_sim(&truth.g_tissue_sim()) - origin_sim(g_tissue_sim_rest);
     g_sim_c.rotation.transpose() * shift_sim
 }
 
@@ -739,24 +800,18 @@ impl<'a> Session<'a> {
         }
     }
 
-    /// Captures a raw frame and rectifies it with our calibration.
-    fn acquire(&mut self, world: &mut SimWorld) -> Result<Rectified> {
-        self.acquire_with(world, None)
-    }
-
-    /// [`Session::acquire`] through the injector's camera faults.
-    fn acquire_with(
+    /// Captures a raw frame (through the injector's camera faults, when given) and rectifies
+    /// it with our calibration.
+    fn acquire(
         &mut self,
-        world: &mut SimWorld,
+        camera: &mut dyn StereoCamera,
+        clock: &dyn Clock,
         faults: Option<&mut crate::faults::Injector>,
     ) -> Result<Rectified> {
         let start = Instant::now();
-        let raw = world.camera.capture();
+        let raw = camera.capture();
         let raw = match faults {
-            Some(injector) => {
-                let clock = world.clock.clone();
-                injector.camera(raw, |dt| clock.advance(dt))
-            }
+            Some(injector) => injector.camera(raw, |dt| clock.sleep_s(dt)),
             None => raw,
         }
         .context("capturing a frame")?;
@@ -917,14 +972,9 @@ impl<'a> Session<'a> {
     }
 
     /// The tip seen by the camera at N arm poses against the model's forward kinematics.
-    fn register(
-        &mut self,
-        world: &mut SimWorld,
-        psm: &mut sim::world::SharedArm,
-        stop: &AtomicBool,
-    ) -> Result<Registration> {
+    fn register(&mut self, devices: &mut Devices<'_>, stop: &AtomicBool) -> Result<Registration> {
         let p = &self.config.procedure;
-        let clock = world.clock.clone();
+        let (clock, psm) = (devices.clock, &mut *devices.psm);
         let q0 = psm.measured_js()?.position;
         let g0 = self.model.fk(&q0);
         // Towards the tip along the shaft (from the remote centre of motion).
@@ -966,12 +1016,12 @@ impl<'a> Session<'a> {
                 }
             };
             psm.move_jp(&q)?;
-            wait_while_busy(psm, &clock, 0.01, 10.0)?;
-            clock.advance(0.1);
+            wait_while_busy(psm, clock, 0.01, 10.0)?;
+            clock.sleep_s(0.1);
             let mut xs = [Vec::new(), Vec::new(), Vec::new()];
             for _ in 0..p.frames_per_pose {
-                clock.advance(self.config.procedure.period_s);
-                let frame = self.acquire(world)?;
+                clock.sleep_s(self.config.procedure.period_s);
+                let frame = self.acquire(devices.camera, clock, None)?;
                 let prediction = self.perceive(&frame.left);
                 let keypoints = Self::hook_keypoints(&prediction);
                 let Some(tip) = keypoints.tip_left else {
@@ -1014,8 +1064,8 @@ impl<'a> Session<'a> {
             points_r.push(self.model.fk(&q_read).translation);
         }
         psm.move_jp(&q0)?;
-        wait_while_busy(psm, &clock, 0.01, 10.0)?;
-        clock.advance(0.1);
+        wait_while_busy(psm, clock, 0.01, 10.0)?;
+        clock.sleep_s(0.1);
         let min_inliers = points_c.len().div_ceil(2).max(4);
         let (fit, _) =
             control::register_camera_to_arm_consensus(&points_c, &points_r, p.registration_inlier_m, min_inliers)?;
@@ -1238,37 +1288,53 @@ impl<'a> Session<'a> {
         self.times.planning += sgm_done.elapsed().as_secs_f64() * 1e3;
         shift
     }
+}
 
-    /// Energy off, the arm holding; the truth the report needs.
-    fn finish(&mut self, mut outcome: RunOutcome, world: &mut SimWorld, mut truth: Truth, wall: Instant) -> RunOutcome {
-        // GROUND TRUTH, read before the clean-up below touches the devices: whether the loop
-        // left energy off and the arm holding by itself (through the supervisor); the motion
-        // is measured from 0.1 s after the end (the last step settling) for half a second.
-        world.camera.tick_energy();
-        truth.energy_off_at_end = world.energy.with(|e| matches!(EnergySwitch::state(e), Ok(None)));
-        world.clock.advance(0.1);
-        if let Ok(before) = true_tip_sim(world) {
-            world.clock.advance(0.5);
-            world.camera.tick_energy();
-            if let Ok(after) = true_tip_sim(world) {
-                truth.tip_drift_after_end_m = (after - before).norm();
+/// Energy off, the arm holding; the truth the report needs.
+fn finish(
+    mut outcome: RunOutcome,
+    devices: &mut Devices<'_>,
+    truth_source: Option<&mut dyn GroundTruth>,
+    mut truth: Truth,
+    times: StageMs,
+    wall: Instant,
+) -> RunOutcome {
+    match truth_source {
+        Some(t) => {
+            // GROUND TRUTH, read before the clean-up below touches the devices: whether the
+            // loop left energy off and the arm holding by itself (through the supervisor); the
+            // motion is measured from 0.1 s after the end (the last step settling) for half a
+            // second.
+            truth.energy_off_at_end = t.energy_off();
+            t.let_time_pass(0.1);
+            if let Some(before) = t.tip_sim() {
+                t.let_time_pass(0.5);
+                if let Some(after) = t.tip_sim() {
+                    truth.tip_drift_after_end_m = (after - before).norm();
+                }
             }
+            let _ = devices.energy.set(None);
+            let _ = devices.psm.hold();
+            (truth.marks_tissue, truth.energy_on_s) = t.energy_marks();
         }
-        let _ = world.energy.set(None);
-        if let Some(psm) = world.psm.as_mut() {
-            let _ = psm.hold();
+        None => {
+            // No truth on a robot: what the switch itself reports, and its on-time from the
+            // cycles that had it on.
+            truth.energy_off_at_end = matches!(devices.energy.state(), Ok(None));
+            let _ = devices.energy.set(None);
+            let _ = devices.psm.hold();
+            truth.energy_on_s = outcome
+                .cycles
+                .windows(2)
+                .filter(|w| w[0].energy_on)
+                .map(|w| w[1].t_s - w[0].t_s)
+                .sum();
         }
-        // One more tick so the switch logs the last interval.
-        world.camera.tick_energy();
-        world.energy.with(|e| {
-            truth.marks_tissue = e.marks().iter().map(|m| (m.center_tissue, m.dwell_s)).collect();
-            truth.energy_on_s = e.on_s();
-        });
-        outcome.times = self.times;
-        outcome.truth = truth;
-        outcome.wall_s = wall.elapsed().as_secs_f64();
-        outcome
     }
+    outcome.times = times;
+    outcome.truth = truth;
+    outcome.wall_s = wall.elapsed().as_secs_f64();
+    outcome
 }
 
 /// The largest disparity with at least two others within 0.5 px of it, in a window of
@@ -1378,17 +1444,19 @@ impl ErrorMm {
 /// frame) through the loop's PSM model, each frame perceived and fused as in the loop.
 pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBench> {
     config.validate()?;
-    let mut world = SimWorld::new(&world_options(config)?).context("building the simulated world")?;
-    let clock = world.clock.clone();
+    let world = SimWorld::new(&world_options(config)?).context("building the simulated world")?;
     let endoscope = calibrate_endoscope(&world, config, out)?;
     let predictor = crate::vision::load_predictor(None)?;
-    let (mut psm, nominal) = ready_psm(&world)?;
+    let (psm, nominal) = ready_psm(&world)?;
     let (model, _) = psm_model(nominal, config, out, &AtomicBool::new(false))?;
+    let mut sim = crate::sim_devices::SimDevices::new(world, psm);
+    let (mut devices, truth) = sim.split();
+    let clock = devices.clock;
     let mut session = Session::new(config, &endoscope, &predictor, tissue_classes(config)?, model.clone());
-    let registration = session.register(&mut world, &mut psm, &AtomicBool::new(false))?;
+    let registration = session.register(&mut devices, &AtomicBool::new(false))?;
     session.g_rc = Some(registration.g_rc);
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
-    let q0 = psm.measured_js()?.position;
+    let q0 = devices.psm.measured_js()?.position;
     let g0 = model.fk(&q0);
     // Upwards along the shaft only (never into the tissue), across it freely.
     let shaft = (g0.translation - model.rcm_point().context("no remote centre of motion")?).normalize();
@@ -1407,11 +1475,11 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         if let Ok(s) = kinematics::solve_ik(&model, &target(k), &q_goal, &IkOptions::default()) {
             q_goal = s.q;
         }
-        psm.servo_jp(&q_goal)?;
-        clock.advance(config.procedure.period_s);
-        let rectified = session.acquire(&mut world)?;
+        devices.psm.servo_jp(&q_goal)?;
+        clock.sleep_s(config.procedure.period_s);
+        let rectified = session.acquire(devices.camera, clock, None)?;
         let prediction = session.perceive(&rectified.left);
-        let q = psm.measured_js()?.position;
+        let q = devices.psm.measured_js()?.position;
         let predicted = localiser.predict(&q)?;
         let obs = session.observe(&rectified, &prediction, &localiser, &predicted, &q);
         let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
@@ -1419,7 +1487,10 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
             continue;
         }
         // GROUND TRUTH, for the errors only.
-        let truth = endoscope.g_sim_c.inverse().transform_point(&true_tip_sim(&mut world)?);
+        let truth = endoscope
+            .g_sim_c
+            .inverse()
+            .transform_point(&truth.tip_sim().context("the simulator has no tip")?);
         fused.push((estimate.tip_c - truth).norm());
         kinematic.push((estimate.kinematic_c - truth).norm());
         if let Some(v) = estimate.vision_c {

@@ -140,7 +140,6 @@ impl RunReport {
         // measured tip less the loop's own estimate of the motion (what the loop steers by),
         // the true tip less the true motion (where on the tissue it was).
         let measured = |c: &CycleRecord| Vector3::from(c.tip_c) - Vector3::from(c.path_offset_c);
-        let true_on_tissue = |c: &CycleRecord| Vector3::from(c.true_tip_c) - Vector3::from(c.true_tissue_shift_c);
         let plan_shift_c = Vector3::from(outcome.truth.plan_shift_c);
         let (mut tracking, mut true_err, mut tip_err) = (Vec::new(), Vec::new(), Vec::new());
         let mut planned = Vec::new();
@@ -149,15 +148,16 @@ impl RunReport {
             let boundary: Vec<Vector3<f64>> = path.boundary_c().iter().map(|p| Vector3::from(*p)).collect();
             for c in outcome.cycles.iter().filter(|c| c.on_boundary) {
                 tracking.push(1e3 * control::distance_to_path(&measured(c), &boundary));
-                true_err.push(1e3 * control::distance_to_path(&true_on_tissue(c), &boundary));
+                if let Some(p) = c.true_tip_on_tissue_c() {
+                    true_err.push(1e3 * control::distance_to_path(&p, &boundary));
+                }
             }
             off_path_energy_cycles = outcome
                 .cycles
                 .iter()
                 .filter(|c| c.energy_on)
-                .filter(|c| {
-                    control::distance_to_path(&true_on_tissue(c), &boundary) > config.supervisor.path_tolerance_m
-                })
+                .filter_map(CycleRecord::true_tip_on_tissue_c)
+                .filter(|p| control::distance_to_path(p, &boundary) > config.supervisor.path_tolerance_m)
                 .count();
             if !outcome.truth.boundary_sim.is_empty() {
                 planned = path
@@ -173,7 +173,9 @@ impl RunReport {
             }
         }
         for c in &outcome.cycles {
-            tip_err.push(1e3 * (Vector3::from(c.tip_c) - Vector3::from(c.true_tip_c)).norm());
+            if let Some(true_tip_c) = c.true_tip_c {
+                tip_err.push(1e3 * (Vector3::from(c.tip_c) - Vector3::from(true_tip_c)).norm());
+            }
         }
         let g_sim_tissue = outcome.truth.g_tissue_sim.inverse();
         let deliveries: Vec<DeliveryRecord> = outcome
@@ -205,8 +207,9 @@ impl RunReport {
             outcome
                 .cycles
                 .iter()
-                .map(|c| {
-                    let (est, truth) = (Vector3::from(c.path_offset_c), Vector3::from(c.true_tissue_shift_c));
+                .filter_map(|c| Some((c, c.true_tissue_shift_c?)))
+                .map(|(c, truth)| {
+                    let (est, truth) = (Vector3::from(c.path_offset_c), Vector3::from(truth));
                     let moved: Vec<[f64; 3]> = tracked.iter().map(|p| (Vector3::from(*p) + truth).into()).collect();
                     let sum: f64 = tracked
                         .iter()
@@ -219,7 +222,8 @@ impl RunReport {
         let tissue_motion_mm = outcome
             .cycles
             .iter()
-            .map(|c| 1e3 * (Vector3::from(c.true_tissue_shift_c) + plan_shift_c).norm())
+            .filter_map(|c| c.true_tissue_shift_c)
+            .map(|shift| 1e3 * (Vector3::from(shift) + plan_shift_c).norm())
             .fold(0.0, f64::max);
         let n = outcome.cycles.len().max(1) as f64;
         let t = &outcome.times;
@@ -457,14 +461,14 @@ fn trace(outcome: &RunOutcome, report: &RunReport) -> crate::report_plots::RunTr
             .iter()
             .map(|c| {
                 let tip_c = Vector3::from(c.tip_c) - Vector3::from(c.path_offset_c);
-                let true_tip_c = Vector3::from(c.true_tip_c) - Vector3::from(c.true_tissue_shift_c);
+                let true_tip_c = c.true_tip_on_tissue_c();
                 crate::report_plots::TraceSample {
                     t_s: c.t_s,
                     tip_c: tip_c.into(),
-                    true_tip_c: Some(true_tip_c.into()),
+                    true_tip_c: true_tip_c.map(Into::into),
                     energy_on: c.energy_on,
                     tracking_error_m: control::distance_to_path(&tip_c, &boundary),
-                    true_error_m: Some(control::distance_to_path(&true_tip_c, &boundary)),
+                    true_error_m: true_tip_c.map(|p| control::distance_to_path(&p, &boundary)),
                     goal_index: c.goal_index,
                 }
             })

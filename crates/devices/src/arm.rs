@@ -79,41 +79,48 @@ pub trait Arm {
     fn hold(&mut self) -> Result<(), DeviceError>;
 }
 
-impl<A: Arm + ?Sized> Arm for Box<A> {
-    fn name(&self) -> &str {
-        (**self).name()
-    }
-    fn dof(&self) -> usize {
-        (**self).dof()
-    }
-    fn measured_js(&mut self) -> Result<JointState, DeviceError> {
-        (**self).measured_js()
-    }
-    fn setpoint_js(&mut self) -> Result<JointState, DeviceError> {
-        (**self).setpoint_js()
-    }
-    fn servo_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
-        (**self).servo_jp(goal)
-    }
-    fn move_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
-        (**self).move_jp(goal)
-    }
-    fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
-        (**self).operating_state()
-    }
-    fn enable(&mut self) -> Result<(), DeviceError> {
-        (**self).enable()
-    }
-    fn disable(&mut self) -> Result<(), DeviceError> {
-        (**self).disable()
-    }
-    fn home(&mut self) -> Result<(), DeviceError> {
-        (**self).home()
-    }
-    fn hold(&mut self) -> Result<(), DeviceError> {
-        (**self).hold()
-    }
+/// Forwards every method of [`Arm`] through a pointer type: a boxed arm and a borrowed one
+/// (the supervisor and the fault wrappers borrow the procedure's arm) are arms too.
+macro_rules! forward_arm {
+    ($($ptr:ty),*) => {$(
+        impl<A: Arm + ?Sized> Arm for $ptr {
+            fn name(&self) -> &str {
+                (**self).name()
+            }
+            fn dof(&self) -> usize {
+                (**self).dof()
+            }
+            fn measured_js(&mut self) -> Result<JointState, DeviceError> {
+                (**self).measured_js()
+            }
+            fn setpoint_js(&mut self) -> Result<JointState, DeviceError> {
+                (**self).setpoint_js()
+            }
+            fn servo_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
+                (**self).servo_jp(goal)
+            }
+            fn move_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
+                (**self).move_jp(goal)
+            }
+            fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
+                (**self).operating_state()
+            }
+            fn enable(&mut self) -> Result<(), DeviceError> {
+                (**self).enable()
+            }
+            fn disable(&mut self) -> Result<(), DeviceError> {
+                (**self).disable()
+            }
+            fn home(&mut self) -> Result<(), DeviceError> {
+                (**self).home()
+            }
+            fn hold(&mut self) -> Result<(), DeviceError> {
+                (**self).hold()
+            }
+        }
+    )*};
 }
+forward_arm!(Box<A>, &mut A);
 
 /// Checks a joint goal's length and finiteness before it is sent, naming the bad joint.
 /// `joint_names` may be shorter than the goal (missing names read as `"?"`).

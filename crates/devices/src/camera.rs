@@ -20,14 +20,20 @@ pub trait StereoCamera {
     fn capture(&mut self) -> Result<StereoFrame, DeviceError>;
 }
 
-impl<C: StereoCamera + ?Sized> StereoCamera for Box<C> {
-    fn name(&self) -> &str {
-        (**self).name()
-    }
-    fn capture(&mut self) -> Result<StereoFrame, DeviceError> {
-        (**self).capture()
-    }
+/// A boxed camera and a borrowed one are cameras too.
+macro_rules! forward_camera {
+    ($($ptr:ty),*) => {$(
+        impl<C: StereoCamera + ?Sized> StereoCamera for $ptr {
+            fn name(&self) -> &str {
+                (**self).name()
+            }
+            fn capture(&mut self) -> Result<StereoFrame, DeviceError> {
+                (**self).capture()
+            }
+        }
+    )*};
 }
+forward_camera!(Box<C>, &mut C);
 
 /// Plays back recorded frames in order, then fails with [`DeviceError::Link`] ("end of
 /// recording"): recorded data drives the loop like a live camera.

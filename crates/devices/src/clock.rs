@@ -29,6 +29,9 @@ impl<C: Clock + ?Sized> Clock for &C {
     fn sleep_until(&self, t_s: f64) {
         (**self).sleep_until(t_s)
     }
+    fn sleep_s(&self, dt_s: f64) {
+        (**self).sleep_s(dt_s)
+    }
 }
 
 /// Wall-clock time from a monotonic [`Instant`] taken at construction.
@@ -110,6 +113,12 @@ impl Clock for SimClock {
 
     fn sleep_until(&self, t_s: f64) {
         self.advance_to_ns(seconds_to_ns(t_s));
+    }
+
+    /// Exactly [`SimClock::advance`]: steps of `dt_s` add up in whole nanoseconds, not
+    /// through a round trip of the time in seconds.
+    fn sleep_s(&self, dt_s: f64) {
+        self.advance(dt_s);
     }
 }
 

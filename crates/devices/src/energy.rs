@@ -25,17 +25,23 @@ pub trait EnergySwitch {
     fn fault(&mut self) -> Option<String>;
 }
 
-impl<E: EnergySwitch + ?Sized> EnergySwitch for Box<E> {
-    fn name(&self) -> &str {
-        (**self).name()
-    }
-    fn set(&mut self, mode: Option<EnergyMode>) -> Result<(), DeviceError> {
-        (**self).set(mode)
-    }
-    fn state(&mut self) -> Result<Option<EnergyMode>, DeviceError> {
-        (**self).state()
-    }
-    fn fault(&mut self) -> Option<String> {
-        (**self).fault()
-    }
+/// A boxed switch and a borrowed one are switches too.
+macro_rules! forward_energy {
+    ($($ptr:ty),*) => {$(
+        impl<E: EnergySwitch + ?Sized> EnergySwitch for $ptr {
+            fn name(&self) -> &str {
+                (**self).name()
+            }
+            fn set(&mut self, mode: Option<EnergyMode>) -> Result<(), DeviceError> {
+                (**self).set(mode)
+            }
+            fn state(&mut self) -> Result<Option<EnergyMode>, DeviceError> {
+                (**self).state()
+            }
+            fn fault(&mut self) -> Option<String> {
+                (**self).fault()
+            }
+        }
+    )*};
 }
+forward_energy!(Box<E>, &mut E);
