@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RunConfig {
-    /// `liver` or `chicken`.
+    /// `liver` or `chicken`: the simulated scene, and on a robot which two tissues the
+    /// boundary runs between (pig liver and gallbladder, or chicken skin and muscle).
     pub scene: String,
     /// Seed of the simulated world; the same seed reproduces the run exactly.
     pub seed: u64,
@@ -32,6 +33,8 @@ pub struct RunConfig {
     /// A fault injected on purpose (none by default): e.g. `[fault]` with
     /// `kind = "arm-link-loss"` and `after_energised_cycles = 3` ([`crate::faults`]).
     pub fault: Option<crate::faults::FaultPlan>,
+    /// Where the devices are: the built-in simulator (default) or a dVRK ([`crate::robot`]).
+    pub robot: crate::robot::RobotConfig,
 }
 
 impl Default for RunConfig {
@@ -74,6 +77,7 @@ impl Default for RunConfig {
             supervisor: control::SupervisorParams::default(),
             arm_calibration: crate::arm_calibration::RecordSettings::default(),
             fault: None,
+            robot: crate::robot::RobotConfig::default(),
         }
     }
 }
@@ -364,6 +368,10 @@ impl RunConfig {
         self.pbvs.validate().context("pbvs")?;
         self.tip.validate().context("tip")?;
         self.supervisor.validate(6).context("supervisor")?;
+        self.robot.validate(p.energy, &p.arm_model)?;
+        if self.robot.backend != crate::robot::Backend::Sim && self.fault.is_some() {
+            bail!("fault: faults are injected on the simulator only (robot.backend = \"sim\")");
+        }
         Ok(())
     }
 }

@@ -41,6 +41,11 @@ pub struct DeliveryRecord {
 pub struct RunReport {
     pub scene: String,
     pub seed: u64,
+    /// `sim` or `dvrk` (`robot.backend`): only the simulator gives the ground-truth figures
+    /// (on a robot they are null).
+    pub backend: crate::robot::Backend,
+    /// The run had the simulator's ground truth (the figures named true are filled).
+    pub ground_truth: bool,
     pub completed: bool,
     pub abort_reason: Option<String>,
     /// The paper's metric: the measured tip against the planned path (piecewise linear), on
@@ -252,6 +257,8 @@ impl RunReport {
         RunReport {
             scene: config.scene.clone(),
             seed: config.seed,
+            backend: config.robot.backend,
+            ground_truth: outcome.truth.available,
             completed: outcome.completed,
             abort_reason: outcome.abort_reason.clone(),
             tracking_mm: mean_std(&tracking),
@@ -413,11 +420,15 @@ impl RunReport {
             ),
             None => "## PSM model\n\nThe nominal dVRK model (not calibrated).\n\n".to_string(),
         };
-        s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
-        for [figure, value] in self.truth_rows() {
-            s += &format!("| {figure} | {value} |\n");
+        if self.ground_truth {
+            s += "## Against ground truth\n\n| figure | value |\n|---|---|\n";
+            for [figure, value] in self.truth_rows() {
+                s += &format!("| {figure} | {value} |\n");
+            }
+            s += "\n";
+        } else {
+            s += "## Against ground truth\n\nNone: a robot's run (only the simulator knows the truth).\n\n";
         }
-        s += "\n";
         let m = &self.stage_ms;
         s += &format!(
             "## Speed\n\nPipeline {:.1} Hz per cycle: rectify {:.1} ms, perception {:.1} ms, stereo {:.1} ms, re-planning {:.1} ms, control {:.1} ms (the renderer, standing in for the camera: {:.1} ms).{}\n",
@@ -500,10 +511,15 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
         }),
         figures: vec![],
     }];
+    let has_truth = report.ground_truth;
     sections.push(HtmlSection {
         heading: "Against ground truth".into(),
-        paragraphs: vec![],
-        table: Some(HtmlTable {
+        paragraphs: if has_truth {
+            vec![]
+        } else {
+            vec!["None: a robot's run (only the simulator knows the truth).".into()]
+        },
+        table: has_truth.then(|| HtmlTable {
             header: vec!["figure".into(), "value".into()],
             rows: report.truth_rows().into_iter().map(Vec::from).collect(),
         }),

@@ -115,7 +115,8 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let flag = stop.clone();
     ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
         .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
-    let report = app::run_sim_and_report(&config, &args.out, &stop)?;
+    let base = app::robot::config_base(args.config.as_deref());
+    let report = app::run_and_report(&config, &base, &args.out, &stop)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -79,6 +79,10 @@ pub enum SimCommand {
         /// pch, lnd, fbf or none (none: no PSM1).
         #[arg(long, default_value = "pch")]
         instrument: String,
+        /// Enable and home the arms before serving, as an operator does at the dVRK console
+        /// (without it they start disabled, as a powered-up dVRK does).
+        #[arg(long)]
+        ready: bool,
     },
 }
 
@@ -88,6 +92,7 @@ struct ServeRequest {
     render: app::sim_render::RenderRequest,
     domain_id: u16,
     rate_hz: f64,
+    ready: bool,
 }
 
 fn to_ros_pose(pose: &geometry::Pose) -> dvrk::msg::Pose {
@@ -150,7 +155,15 @@ fn serve(request: ServeRequest) -> Result<()> {
         world.psm.clone().map(|arm| (arm, DvrkArmConfig::psm("PSM1"))),
         Some((world.ecm.clone(), DvrkArmConfig::ecm("ECM"))),
     ];
-    for (arm, config) in arms.into_iter().flatten() {
+    for (mut arm, config) in arms.into_iter().flatten() {
+        if request.ready {
+            use devices::Arm;
+            arm.enable()
+                .with_context(|| format!("--ready: enabling {}", config.arm))?;
+            arm.home().with_context(|| format!("--ready: homing {}", config.arm))?;
+            devices::wait_while_busy(&mut arm, &world.clock, 0.01, 20.0)
+                .with_context(|| format!("--ready: homing {}", config.arm))?;
+        }
         let model = arm.with(|a| a.config().nominal_model());
         let base = format!("{}_base", config.arm);
         let config = DvrkArmConfig { domain_id, ..config };
@@ -216,6 +229,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             height,
             rate_hz,
             instrument: inst,
+            ready,
         } => serve(ServeRequest {
             ros2,
             render: app::sim_render::RenderRequest {
@@ -227,6 +241,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             },
             domain_id,
             rate_hz,
+            ready,
         }),
         SimCommand::Dataset {
             scene,

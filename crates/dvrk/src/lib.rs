@@ -68,6 +68,7 @@
 
 mod arm;
 pub mod cdr;
+mod clock;
 mod error;
 pub mod msg;
 pub mod serve;
@@ -76,5 +77,6 @@ pub mod udp;
 pub mod wire;
 
 pub use arm::{crtk_state_name, parse_crtk_state, DvrkArm, DvrkArmConfig, ECM_JOINTS, PSM_JOINTS};
+pub use clock::RosClock;
 pub use error::DvrkError;
 pub use stereo::{image_to_rgb, nearest_skew, pair_by_stamp, DvrkStereoCamera, DvrkStereoConfig};

@@ -1,0 +1,386 @@
+//! `dissect run` on a robot: the devices of `[robot]` in the run's configuration. The built-in
+//! simulator is the default (`backend = "sim"`); `backend = "dvrk"` drives a dVRK over ROS 2
+//! (`[robot.dvrk]`: the PSM's CRTK topics, the endoscope's image topics, the lab's endoscope
+//! calibration and PSM model files) with the energy switch of `[robot.energy]`. The procedure
+//! is the same function either way ([`crate::procedure::run`]); only the simulator gives
+//! ground truth, so a robot's report has the paper's figures and not the truth's.
+//!
+//! The same configuration runs against our simulator served as a dVRK graph
+//! (`dissect sim serve --ros2`), so a lab tests its `dvrk.toml` before the robot moves.
+//!
+//! Safe by construction: the run never powers or homes a real arm (the operator does, from the
+//! dVRK console) and refuses to start unless the arm reports enabled and homed; without a
+//! switch (`[robot.energy] backend = "none"`) the run must be a dry run
+//! (`procedure.energy = false`), and the stand-in switch refuses to turn anything on.
+//!
+//! ```
+//! use app::run_config::RunConfig;
+//! let config = RunConfig::from_toml(
+//!     "[robot]\nbackend = \"dvrk\"\n[robot.dvrk]\nendoscope_calibration = \"calib.json\"\n\
+//!      arm_model = \"psm1.json\"\n",
+//! )
+//! .unwrap();
+//! // No switch configured and energy left on: refused before anything connects.
+//! let err = config.validate().unwrap_err();
+//! assert!(format!("{err:#}").contains("procedure.energy"));
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use devices::{Arm, CrtkState, DeviceError, EnergyMode, EnergySwitch};
+use serde::{Deserialize, Serialize};
+
+use crate::procedure::{Devices, Endoscope, EndoscopeSummary, Event, RunOutcome};
+use crate::run_config::RunConfig;
+
+/// Where the devices are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The built-in simulator (`scene`, `seed`, `[camera]`, `[motion]`).
+    Sim,
+    /// A dVRK over ROS 2 (`[robot.dvrk]`, `[robot.energy]`).
+    Dvrk,
+}
+
+/// `[robot]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotConfig {
+    pub backend: Backend,
+    pub dvrk: DvrkConfig,
+    pub energy: EnergyConfig,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            backend: Backend::Sim,
+            dvrk: DvrkConfig::default(),
+            energy: EnergyConfig::default(),
+        }
+    }
+}
+
+/// `[robot.dvrk]`: the PSM and the endoscope on ROS 2, and the lab's calibrations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DvrkConfig {
+    /// The PSM holding the hook (`PSM1`, `PSM2`, `PSM3`).
+    pub arm: String,
+    /// A namespace in front of the arm's topics, e.g. `"/lab2"`; `""` for dVRK's default.
+    pub namespace: String,
+    /// ROS_DOMAIN_ID of the arm and the endoscope.
+    pub domain_id: u16,
+    /// No valid `measured_js` within this long: the arm counts as lost, seconds.
+    pub state_timeout_s: f64,
+    /// After `move_jp`, how long the arm counts as busy before its state says so, seconds.
+    pub busy_grace_s: f64,
+    /// The endoscope's raw image topics (the calibration below rectifies them).
+    pub left_image: String,
+    pub right_image: String,
+    /// Largest left/right stamp difference of a pair, seconds.
+    pub max_skew_s: f64,
+    /// `capture` waits this long for a new pair before failing, seconds.
+    pub camera_timeout_s: f64,
+    /// The endoscope's stereo calibration (`dissect stereo calibrate --out`), in metres.
+    pub endoscope_calibration: String,
+    /// The PSM's model of the hook's working point: a model file (`dissect kin fk --model`
+    /// reads the same) or a `psm_calibration.json` the procedure cached; `""` with
+    /// `procedure.arm_model = "nominal"`. (`dissect calib arm` fits the tip marker's frame:
+    /// the clip's mount from the marker to the working point must be applied to it first.)
+    pub arm_model: String,
+    /// How long to wait for the arm's first state (DDS discovery), seconds.
+    pub connect_timeout_s: f64,
+}
+
+impl Default for DvrkConfig {
+    fn default() -> Self {
+        Self {
+            arm: "PSM1".into(),
+            namespace: String::new(),
+            domain_id: 0,
+            state_timeout_s: 0.1,
+            busy_grace_s: 0.5,
+            left_image: "/ecm/left/image_raw".into(),
+            right_image: "/ecm/right/image_raw".into(),
+            max_skew_s: 0.005,
+            camera_timeout_s: 1.0,
+            endoscope_calibration: String::new(),
+            arm_model: String::new(),
+            connect_timeout_s: 10.0,
+        }
+    }
+}
+
+/// Which energy switch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EnergyBackend {
+    /// No switch: a dry run (`procedure.energy = false`); turning energy on is refused.
+    None,
+    /// Our serial switch and firmware (`energy` crate).
+    Serial,
+}
+
+/// `[robot.energy]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnergyConfig {
+    pub backend: EnergyBackend,
+    /// Serial port, e.g. `/dev/ttyACM0` (a `/dev/serial/by-id/...` link survives replugging).
+    pub port: String,
+    /// `safe` (framed, checksummed, with the firmware's watchdog) or `sitl` (the seed
+    /// authors' single bytes, no watchdog).
+    pub protocol: String,
+    /// The firmware's watchdog: energy off when no refresh arrives within this long, seconds.
+    pub watchdog_s: f64,
+}
+
+impl Default for EnergyConfig {
+    fn default() -> Self {
+        Self {
+            backend: EnergyBackend::None,
+            port: String::new(),
+            protocol: "safe".into(),
+            watchdog_s: 0.1,
+        }
+    }
+}
+
+impl RobotConfig {
+    /// Checks what can be checked without connecting: names the field at fault.
+    pub fn validate(&self, procedure_energy: bool, arm_model: &str) -> Result<()> {
+        if self.backend == Backend::Sim {
+            return Ok(());
+        }
+        let d = &self.dvrk;
+        self.dvrk_arm_config().validate().context("[robot.dvrk]")?;
+        self.stereo_config().validate().context("[robot.dvrk]")?;
+        if d.endoscope_calibration.is_empty() {
+            bail!("robot.dvrk.endoscope_calibration: empty; give the endoscope's `dissect stereo calibrate` file");
+        }
+        if arm_model == "calibrated" && d.arm_model.is_empty() {
+            bail!(
+                "robot.dvrk.arm_model: empty with procedure.arm_model = \"calibrated\"; give the PSM's \
+                 `dissect calib arm` model file, or set procedure.arm_model = \"nominal\""
+            );
+        }
+        if !(d.connect_timeout_s.is_finite() && d.connect_timeout_s > 0.0) {
+            bail!("robot.dvrk.connect_timeout_s: {} must be positive", d.connect_timeout_s);
+        }
+        let e = &self.energy;
+        match e.backend {
+            EnergyBackend::None if procedure_energy => bail!(
+                "procedure.energy: true with [robot.energy] backend = \"none\"; configure the switch \
+                 (backend = \"serial\") or make it a dry run (procedure.energy = false)"
+            ),
+            EnergyBackend::None => {}
+            EnergyBackend::Serial => {
+                if e.port.is_empty() {
+                    bail!("robot.energy.port: empty; give the switch's serial port, e.g. /dev/ttyACM0");
+                }
+                e.protocol
+                    .parse::<energy::Protocol>()
+                    .map_err(|m| anyhow::anyhow!("robot.energy.protocol: {m}"))?;
+                if !(0.01..=1.0).contains(&e.watchdog_s) {
+                    bail!("robot.energy.watchdog_s: {} must be 0.01 to 1 s", e.watchdog_s);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn dvrk_arm_config(&self) -> dvrk::DvrkArmConfig {
+        let d = &self.dvrk;
+        dvrk::DvrkArmConfig {
+            namespace: d.namespace.clone(),
+            domain_id: d.domain_id,
+            state_timeout_s: d.state_timeout_s,
+            busy_grace_s: d.busy_grace_s,
+            ..dvrk::DvrkArmConfig::psm(d.arm.clone())
+        }
+    }
+
+    fn stereo_config(&self) -> dvrk::DvrkStereoConfig {
+        let d = &self.dvrk;
+        dvrk::DvrkStereoConfig {
+            name: "endoscope".into(),
+            left_image: d.left_image.clone(),
+            right_image: d.right_image.clone(),
+            left_info: None,
+            right_info: None,
+            domain_id: d.domain_id,
+            max_skew_s: d.max_skew_s,
+            timeout_s: d.camera_timeout_s,
+        }
+    }
+}
+
+/// The stand-in switch of a dry run: always off, and it says so; turning anything on is
+/// refused (the configuration promised it would never be asked).
+struct NoSwitch;
+
+impl EnergySwitch for NoSwitch {
+    fn name(&self) -> &str {
+        "no energy switch (dry run)"
+    }
+    fn set(&mut self, mode: Option<EnergyMode>) -> Result<(), DeviceError> {
+        match mode {
+            None => Ok(()),
+            Some(m) => Err(DeviceError::Config {
+                device: self.name().into(),
+                field: "robot.energy.backend".into(),
+                message: format!("{m:?} on refused: there is no switch (\"none\")"),
+            }),
+        }
+    }
+    fn state(&mut self) -> Result<Option<EnergyMode>, DeviceError> {
+        Ok(None)
+    }
+    fn fault(&mut self) -> Option<String> {
+        None
+    }
+}
+
+/// The endoscope from the lab's calibration file.
+fn load_endoscope(path: &Path) -> Result<Endoscope> {
+    let calibration = calibration::camera::StereoCalibration::load_json(path)
+        .with_context(|| format!("robot.dvrk.endoscope_calibration: reading {}", path.display()))?;
+    let (rectification, camera) = calibration
+        .rectified()
+        .with_context(|| format!("robot.dvrk.endoscope_calibration: rectifying {}", path.display()))?;
+    let summary = calibration.summary();
+    Ok(Endoscope {
+        rectification,
+        camera,
+        g_sim_c: geometry::Pose::identity(),
+        summary: EndoscopeSummary {
+            source: format!("file {}", path.display()),
+            views_used: summary.pairs_used,
+            rms_stereo_px: summary.rms_stereo,
+            baseline_m: summary.baseline_m,
+            true_baseline_m: f64::NAN,
+            fx_px: camera.fx_px,
+            true_fx_px: f64::NAN,
+        },
+    })
+}
+
+/// The PSM model: the lab's file, or dVRK's nominal tables for the hook.
+fn load_arm_model(config: &RunConfig, base: &Path) -> Result<kinematics::PoeModel> {
+    if config.procedure.arm_model == "nominal" {
+        // dVRK's tables with the hook's working point, as the simulator's nominal PSM.
+        let working_point = geometry::Vector3::from(kinematics::HOOK_WORKING_POINT_M);
+        return Ok(kinematics::psm_nominal(kinematics::PsmTool::Hook)
+            .to_poe()
+            .with_tip_offset(geometry::Pose::from_translation(working_point)));
+    }
+    let path = base.join(&config.robot.dvrk.arm_model);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("robot.dvrk.arm_model: reading {}", path.display()))?;
+    // A model file, or the procedure's own calibration cache (`psm_calibration.json`: the
+    // model under "model").
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("robot.dvrk.arm_model: {} is not JSON", path.display()))?;
+    let text = match value.get("model") {
+        Some(model) => model.to_string(),
+        None => text,
+    };
+    let file =
+        kinematics::ModelFile::from_json(&text).with_context(|| format!("robot.dvrk.arm_model: {}", path.display()))?;
+    let (kind, _, model) = file
+        .to_model()
+        .with_context(|| format!("robot.dvrk.arm_model: {}", path.display()))?;
+    if kind != kinematics::ArmKind::Psm {
+        bail!(
+            "robot.dvrk.arm_model: {} is a model of {kind:?}, not of a PSM",
+            path.display()
+        );
+    }
+    Ok(model)
+}
+
+/// Runs the procedure on a dVRK as `config.robot` says; relative file names are taken from
+/// `base` (the configuration file's folder). Fails before anything moves when a file is
+/// unreadable, the robot does not answer or the arm is not enabled and homed.
+pub fn run_dvrk(
+    config: &RunConfig,
+    base: &Path,
+    stop: &AtomicBool,
+    events: &mut dyn FnMut(Event),
+) -> Result<RunOutcome> {
+    config.validate()?;
+    let wall = Instant::now();
+    let r = &config.robot;
+    let endoscope = load_endoscope(&base.join(&r.dvrk.endoscope_calibration))?;
+    let model = load_arm_model(config, base)?;
+    let mut energy: Box<dyn EnergySwitch> = match r.energy.backend {
+        EnergyBackend::None => Box::new(NoSwitch),
+        EnergyBackend::Serial => {
+            let protocol = r
+                .energy
+                .protocol
+                .parse::<energy::Protocol>()
+                .map_err(anyhow::Error::msg)?;
+            let mut options = energy::SerialOptions::new(r.energy.port.clone(), protocol);
+            options.watchdog = std::time::Duration::from_secs_f64(r.energy.watchdog_s);
+            Box::new(energy::SerialEnergySwitch::open(options).context("robot.energy: opening the switch")?)
+        }
+    };
+    events(Event::Stage("connecting to the dVRK"));
+    let mut arm = dvrk::DvrkArm::new(r.dvrk_arm_config()).context("robot.dvrk: connecting to the arm")?;
+    let mut camera =
+        dvrk::DvrkStereoCamera::new(r.stereo_config()).context("robot.dvrk: connecting to the endoscope")?;
+    let waited = Instant::now();
+    let state = loop {
+        match arm.operating_state() {
+            Ok(s) => break s,
+            Err(e) if waited.elapsed().as_secs_f64() > r.dvrk.connect_timeout_s => {
+                bail!(
+                    "robot.dvrk: no state from {} within {:.1} s (connect_timeout_s): {e}",
+                    r.dvrk.arm,
+                    r.dvrk.connect_timeout_s
+                )
+            }
+            Err(_) => std::thread::sleep(std::time::Duration::from_millis(50)),
+        }
+    };
+    if state.state != CrtkState::Enabled || !state.is_homed {
+        bail!(
+            "{} is {:?}{}: enable and home it from the dVRK console first (dissect never powers a real arm)",
+            r.dvrk.arm,
+            state.state,
+            if state.is_homed { "" } else { ", not homed" }
+        );
+    }
+    // The devices' stamps are ROS time: the loop's clock must be too.
+    let clock = dvrk::RosClock;
+    let mut devices = Devices {
+        camera: &mut camera,
+        psm: &mut arm,
+        energy: &mut *energy,
+        clock: &clock,
+    };
+    crate::procedure::run(
+        config,
+        &mut devices,
+        None,
+        &endoscope,
+        Ok((model, None)),
+        stop,
+        events,
+        wall,
+    )
+}
+
+/// The folder relative paths of a configuration file are taken from.
+pub fn config_base(config_path: Option<&Path>) -> PathBuf {
+    config_path
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."))
+}
