@@ -1,12 +1,13 @@
-//! The dissect run and the file plumbing around it.
-//!
-//! Until the closed loop exists (perception, planning, control), the main job runs the stages
-//! that exist on the simulator and measures them against its ground truth: arm calibration on
-//! simulated marker sweeps, and stereo reconstruction (SGM, 3D points, window sampling at the
-//! tissue boundary) on rendered endoscope frames.
+//! The dissect run and the file plumbing around it: the procedure ([`procedure`], generic over
+//! the devices traits) on the simulator ([`sim_devices`]) or a dVRK ([`robot`]), its settings
+//! ([`run_config`]), report ([`run_report`], [`report_plots`]) and calibrations
+//! ([`endoscope`], [`arm_calibration`], [`calib_record`]), fault injection ([`faults`]), and the
+//! stage-by-stage demos behind `dissect calib demo`.
 //!
 //! ```no_run
-//! let report = app::arm_demo::run_arm_demo(&app::arm_demo::DemoSettings::default()).unwrap();
+//! use std::sync::atomic::AtomicBool;
+//! let config = app::run_config::RunConfig::default(); // the built-in simulator, liver, seed 1
+//! let report = app::run_sim_and_report(&config, std::path::Path::new("report"), &AtomicBool::new(false)).unwrap();
 //! println!("{}", report.markdown());
 //! ```
 
