@@ -8,8 +8,10 @@
 //! - tissues: groups of cells much smaller than their tissue's largest group (or than the
 //!   smallest instance) take their second class, then one instance per tissue class with
 //!   enough pixels, scored by its mean probability;
-//! - instruments: connected groups of instrument cells, classed by their summed probabilities,
-//!   boxed at full resolution; around a group, every cell the network calls near a keypoint
+//! - instruments: connected groups of instrument cells, at most
+//!   [`InferOptions::max_instruments`] of them, the largest ([`instrument_candidates`]: what
+//!   bounds the time of an image that shows many instrument-coloured patches), classed by
+//!   their summed probabilities, boxed at full resolution; around a group, every cell the network calls near a keypoint
 //!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
 //!   close to their median (short offsets count more: they are the precise ones). Hidden
 //!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
@@ -73,6 +75,11 @@ pub struct InferOptions {
     /// more per instrument, each run beside its unmirrored one on the other core (about 1 ms
     /// more per frame in `dissect bench vision`, 4 ms one after the other).
     pub mirrored_looks: bool,
+    /// Most instruments decoding keeps per image, the largest
+    /// ([`instrument_candidates`]): each is read by the instrument stage, so this bounds the
+    /// time one image can take whatever it shows. The simulator's frames hold one or two
+    /// instruments and the dVRK has at most three arms in view.
+    pub max_instruments: usize,
 }
 
 impl Default for InferOptions {
@@ -85,6 +92,7 @@ impl Default for InferOptions {
             stage_masks: true,
             name_jaws_by_side: true,
             mirrored_looks: true,
+            max_instruments: 4,
         }
     }
 }
@@ -684,13 +692,27 @@ fn decode_with(
             pixel_group[v * width + u] = g;
         }
     }
-    for g in 1..=group_count as u32 {
-        let (area, bbox) = area_and_box(&pixel_group, width, |p| p == g);
-        if area < options.min_instrument_area {
-            continue;
+    // Every group's area and box in one pass, then per-group work only for the candidates
+    // (each group scanning the whole image made decoding grow with the number of groups: 110
+    // ms on a real endoscope frame full of grey-looking patches).
+    let group_boxes = group_areas_and_boxes(&pixel_group, width, group_count);
+    let areas: Vec<usize> = group_boxes.iter().map(|b| b.0).collect();
+    let candidates = instrument_candidates(&areas, options.min_instrument_area, options.max_instruments);
+    let mut group_members: Vec<Vec<usize>> = vec![Vec::new(); group_count + 1];
+    let mut wanted = vec![false; group_count + 1];
+    for &g in &candidates {
+        wanted[g] = true;
+    }
+    for (c, &g) in groups.iter().enumerate() {
+        if wanted[g as usize] {
+            group_members[g as usize].push(c);
         }
+    }
+    for g in candidates {
+        let (area, bbox) = group_boxes[g];
         // Class by summed probability over the group's cells.
-        let members: Vec<usize> = (0..cells).filter(|&c| groups[c] == g).collect();
+        let members = std::mem::take(&mut group_members[g]);
+        let g = g as u32;
         let mut sums = [0f64; CLASS_COUNT];
         for &c in &members {
             for (k, s) in sums.iter_mut().enumerate().skip(FIRST_INSTRUMENT_CLASS) {
@@ -880,20 +902,46 @@ fn class_areas_and_boxes(classes: &[u8], width: usize) -> [(usize, [f64; 4]); CL
     })
 }
 
-/// Area and COCO box `[x, y, w, h]` of the pixels where `keep` holds.
-fn area_and_box<T: Copy>(values: &[T], width: usize, keep: impl Fn(T) -> bool) -> (usize, [f64; 4]) {
-    let (mut x0, mut y0, mut x1, mut y1, mut n) = (usize::MAX, usize::MAX, 0, 0, 0);
-    for (k, &p) in values.iter().enumerate() {
-        if keep(p) {
-            let (x, y) = (k % width, k / width);
-            (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
-            n += 1;
+/// Area and COCO box `[x, y, w, h]` of every group `1..=count` of a group image (index 0,
+/// no group, is left empty), in one pass.
+fn group_areas_and_boxes(groups: &[u32], width: usize, count: usize) -> Vec<(usize, [f64; 4])> {
+    let mut n = vec![0usize; count + 1];
+    let mut lo = vec![[usize::MAX; 2]; count + 1];
+    let mut hi = vec![[0usize; 2]; count + 1];
+    for (y, row) in groups.chunks_exact(width).enumerate() {
+        for (x, &g) in row.iter().enumerate().filter(|(_, &g)| g != 0) {
+            let g = g as usize;
+            n[g] += 1;
+            lo[g] = [lo[g][0].min(x), lo[g][1].min(y)];
+            hi[g] = [hi[g][0].max(x), hi[g][1].max(y)];
         }
     }
-    if n == 0 {
-        return (0, [0.0; 4]);
+    (0..=count)
+        .map(|g| {
+            if g == 0 || n[g] == 0 {
+                return (0, [0.0; 4]);
+            }
+            let ([x0, y0], [x1, y1]) = (lo[g], hi[g]);
+            (n[g], [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
+        })
+        .collect()
+}
+
+/// The instrument groups decoding examines further and hands to the instrument stage, in
+/// group order: of the groups `1..areas.len()` (`areas[g]`, full-resolution pixels; index 0
+/// is no group) with at least `min_area` pixels, the `max_count` largest (of equal areas, the
+/// first). Why: every candidate costs the stage five looks (about 8 ms on 2 cores), so an
+/// image the network sees many instrument-coloured patches in (a real endoscope frame to a
+/// model trained on the simulator) would otherwise take as long as it has patches.
+pub fn instrument_candidates(areas: &[usize], min_area: usize, max_count: usize) -> Vec<usize> {
+    let mut kept: Vec<usize> = (1..areas.len()).filter(|&g| areas[g] >= min_area).collect();
+    if kept.len() > max_count {
+        // Stable: equal areas keep their group order.
+        kept.sort_by(|&a, &b| areas[b].cmp(&areas[a]));
+        kept.truncate(max_count);
+        kept.sort_unstable();
     }
-    (n, [x0 as f64, y0 as f64, (x1 + 1 - x0) as f64, (y1 + 1 - y0) as f64])
+    kept
 }
 
 /// 8-connected groups of the cells where `keep` holds, numbered from 1 in scan order.
