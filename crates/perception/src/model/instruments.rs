@@ -802,14 +802,19 @@ pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Opt
         .enumerate()
         .map(|(r, row)| {
             let v = rows.0 + r;
-            // Coarsest first, so that each finer look overwrites the pixels it holds.
+            // Finest first, each pixel decided by the first look that holds it: a coarser look
+            // is asked only about the pixels no finer one holds (the looks of a candidate the
+            // stage reads nothing in can each cover the whole image).
+            let mut decided = vec![false; width];
             let (mut lo, mut hi) = (usize::MAX, 0);
-            for walk in &walks {
+            for walk in walks.iter().rev() {
                 let (u0, u1) = walk.row_span(v);
                 (lo, hi) = (lo.min(u0), hi.max(u1));
-                for (u, pixel) in row.iter_mut().enumerate().take(u1).skip(u0) {
-                    if let Some(positive) = walk.mask.positive_at_crop(walk.at(u, v)) {
+                let pixels = row[u0..u1].iter_mut().zip(&mut decided[u0..u1]);
+                for (k, (pixel, done)) in pixels.enumerate().filter(|(_, (_, done))| !**done) {
+                    if let Some(positive) = walk.mask.positive_at_crop(walk.at(u0 + k, v)) {
                         *pixel = positive;
+                        *done = true;
                     }
                 }
             }
