@@ -78,7 +78,10 @@ pub struct InferOptions {
     /// Most instruments decoding keeps per image, the largest
     /// ([`instrument_candidates`]): each is read by the instrument stage, so this bounds the
     /// time one image can take whatever it shows. The simulator's frames hold one or two
-    /// instruments and the dVRK has at most three arms in view.
+    /// instruments and the dVRK has at most three arms in view; on the 200 test frames decoding
+    /// found at most 3 candidates, and the bound changes none of their predictions. On 120 grey
+    /// disks on liver at 640x512 (`examples/worst_case_time.rs`, 2 loaded cores, 2026-12-21) it
+    /// took the candidates from 16 to 4 and the instrument stage from 406 to 134 ms.
     pub max_instruments: usize,
 }
 
