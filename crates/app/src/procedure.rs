@@ -29,7 +29,7 @@ use control::{
     distance_to_path, CycleInputs, HookKeypoints, Keypoint, Pbvs, Registration, Supervisor, TipLocaliser,
     TipObservation, TipServo, Verdict,
 };
-use devices::{wait_while_busy, Arm, Clock, EnergyMode, EnergySwitch, StereoCamera};
+use devices::{wait_while_busy, Arm, Clock, EnergyMode, EnergySwitch, StereoCamera, StereoFrame};
 use geometry::{Pose, Vector3};
 use imaging::{GrayImage, RgbImage};
 use kinematics::{IkOptions, PoeModel};
@@ -678,6 +678,27 @@ pub fn run(
     Ok(finish(outcome, devices, truth_source, truth, session.times, wall))
 }
 
+/// One frame's plan, as the procedure makes it, from a raw stereo frame and no devices (what a
+/// replay of a recording does with each frame): rectified with `endoscope`, matched, perceived
+/// by `predictor` and the boundary extracted; the path starts at the boundary's end nearer
+/// `tip_c` (our camera frame C; any point when the tip is unknown). Returns the plan, the
+/// model's prediction (tissue masks, instruments) and the rectified left image.
+pub fn plan_frame(
+    config: &RunConfig,
+    endoscope: &Endoscope,
+    predictor: &Predictor,
+    raw: &StereoFrame,
+    tip_c: &Vector3<f64>,
+) -> Result<(PlannedPath, Prediction, RgbImage)> {
+    // The arm model is not used by planning.
+    let model = kinematics::psm_nominal(kinematics::PsmTool::Hook).to_poe();
+    let mut session = Session::new(config, endoscope, predictor, tissue_classes(config)?, model);
+    let frame = session.rectify(raw)?;
+    let prediction = session.perceive(&frame.left);
+    let path = session.plan(&frame, &prediction, tip_c)?;
+    Ok((path, prediction, frame.left))
+}
+
 /// The model's class ids of the scene's two tissues.
 fn tissue_classes(config: &RunConfig) -> Result<[usize; 2]> {
     Ok(config
@@ -816,6 +837,11 @@ impl<'a> Session<'a> {
         }
         .context("capturing a frame")?;
         self.times.render += start.elapsed().as_secs_f64() * 1e3;
+        self.rectify(&raw)
+    }
+
+    /// A raw frame rectified with our calibration.
+    fn rectify(&mut self, raw: &StereoFrame) -> Result<Rectified> {
         let start = Instant::now();
         let (left, right) = stereo::rectify::rectify_pair(&self.endoscope.rectification, &raw.left, &raw.right)?;
         let frame = Rectified {

@@ -246,8 +246,9 @@ impl EnergySwitch for NoSwitch {
     }
 }
 
-/// The endoscope from the lab's calibration file.
-fn load_endoscope(path: &Path) -> Result<Endoscope> {
+/// The endoscope from a stereo calibration file (`dissect stereo calibrate --out`, or the
+/// `endoscope_calibration.json` a simulated run caches).
+pub fn load_endoscope(path: &Path) -> Result<Endoscope> {
     let calibration = calibration::camera::StereoCalibration::load_json(path)
         .with_context(|| format!("robot.dvrk.endoscope_calibration: reading {}", path.display()))?;
     let (rectification, camera) = calibration
