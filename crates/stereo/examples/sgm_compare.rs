@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run -p dissect-stereo --example sgm_compare -- [--size 640x480|half] [--runs N]
-//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--num-disp N] [--min-disp N] [--uniq N] [--lr N|none] [--speckle N] [--speckle-range PX] [--no-median]
+//!     [--dump DIR] [--p1 N] [--p2 N] [--gamma G|none] [--num-disp N] [--min-disp N] [--uniq N] [--lr N|none] [--speckle N] [--speckle-range PX] [--no-median] [--no-smoothing]
 //!     [--prefilter | --bilateral R,SIGMA_SPACE,SIGMA_RANGE] [--fill | --fill-too] [--kernel auto|avx2|portable] [--only 8|4]
 //! ```
 //! Prints, per path mode, the median wall time per frame over `--runs` runs, the stage times of
@@ -75,6 +75,7 @@ fn parse() -> Result<Args, String> {
             "--speckle" => a.params.speckle_window_px = num(val()?)? as usize,
             "--speckle-range" => a.params.speckle_range_px = num(val()?)? as f32,
             "--no-median" => a.params.median = false,
+            "--no-smoothing" => a.params.census_smoothing = false,
             "--prefilter" => a.params.prefilter = Some(BilateralParams::default()),
             "--bilateral" => {
                 // radius,sigma_space,sigma_range

@@ -31,6 +31,21 @@ pub fn census_transform_with(img: &GrayImage, kernel: Kernel) -> Vec<u64> {
 /// [`census_transform_with`] into caller-owned buffers (`out` gets `w * h` codes, `padded` is
 /// scratch), so a video stream does not allocate per frame.
 pub(crate) fn census_transform_into(img: &GrayImage, kernel: Kernel, out: &mut Vec<u64>, padded: &mut Vec<u8>) {
+    census_transform_smoothed_into(img, kernel, false, out, padded, &mut Vec::new());
+}
+
+/// [`census_transform_into`], optionally on the image smoothed first ([`smooth_within_range`]):
+/// on flat, noisy tissue a single pixel's sensor noise flips many of its census bits, and a 3x3
+/// binomial cuts the noise to 0.375 of its standard deviation (see
+/// [`crate::SgmParams::census_smoothing`]). `scratch` holds a copy of the padded image.
+pub(crate) fn census_transform_smoothed_into(
+    img: &GrayImage,
+    kernel: Kernel,
+    smooth: bool,
+    out: &mut Vec<u64>,
+    padded: &mut Vec<u8>,
+    scratch: &mut Vec<u8>,
+) {
     let (w, h) = img.size();
     // Every code is fully overwritten below, so no zeroing is needed beyond first growth.
     out.resize(w * h, 0);
@@ -50,6 +65,9 @@ pub(crate) fn census_transform_into(img: &GrayImage, kernel: Kernel, out: &mut V
         dst[rx..rx + w].copy_from_slice(src);
         dst[rx + w..].fill(src[w - 1]);
     }
+    if smooth {
+        smooth_within_range(padded, pw, ph, scratch);
+    }
     // Vectorises over x: one pass over the row per neighbour offset, building the code in
     // 16-bit pieces (16 lanes per AVX2 register instead of 4 for u64).
     let offsets: Vec<(usize, usize)> = (0..CENSUS_HEIGHT)
@@ -64,6 +82,55 @@ pub(crate) fn census_transform_into(img: &GrayImage, kernel: Kernel, out: &mut V
             || census_row(padded, pw, &offsets, y, row),
         )
     });
+}
+
+/// Neighbours differing from the centre by more than this many grey levels are left out of
+/// the smoothing (a sigma filter): sensor noise on tissue is a few levels, a texture or depth
+/// edge tens. Measured on Aloe (half size): 17.6 % missing or bad with 16, 18.3 % with no
+/// limit (plain binomial); on noisy liver (noise 8) density 0.68 and 0.72.
+const SMOOTHING_RANGE: i16 = 16;
+
+/// In-place 3x3 binomial smoothing (`[1 2 1]` both ways) of a `pw x ph` image over the
+/// neighbours within [`SMOOTHING_RANGE`] of the centre, rounded; the outermost rows and columns
+/// (replicated padding) keep their values. `copy` is scratch for the input.
+fn smooth_within_range(img: &mut [u8], pw: usize, ph: usize, copy: &mut Vec<u8>) {
+    if pw < 3 || ph < 3 {
+        return;
+    }
+    copy.clear();
+    copy.extend_from_slice(&img[..pw * ph]);
+    let src = &copy[..];
+    const TAPS: [(usize, usize, i16); 8] = [
+        (0, 0, 1),
+        (1, 0, 2),
+        (2, 0, 1),
+        (0, 1, 2),
+        (2, 1, 2),
+        (0, 2, 1),
+        (1, 2, 2),
+        (2, 2, 1),
+    ];
+    img.par_chunks_mut(pw)
+        .enumerate()
+        .skip(1)
+        .take(ph - 2)
+        .for_each(|(y, row)| {
+            let centre = &src[y * pw + 1..y * pw + pw - 1];
+            // Weighted sum and weight per pixel, one pass over the row per tap (vectorises).
+            let mut sum: Vec<i16> = centre.iter().map(|&c| 4 * i16::from(c)).collect();
+            let mut weight = vec![4i16; pw - 2];
+            for &(dx, dy, tap) in &TAPS {
+                let line = &src[(y + dy - 1) * pw + dx..(y + dy - 1) * pw + dx + pw - 2];
+                for (((s, n), &v), &c) in sum.iter_mut().zip(weight.iter_mut()).zip(line).zip(centre) {
+                    let near = i16::from((i16::from(v) - i16::from(c)).abs() <= SMOOTHING_RANGE);
+                    *s += near * tap * i16::from(v);
+                    *n += near * tap;
+                }
+            }
+            for ((o, &s), &n) in row[1..pw - 1].iter_mut().zip(&sum).zip(&weight) {
+                *o = (f32::from(s) / f32::from(n) + 0.5) as u8;
+            }
+        });
 }
 
 /// Codes of image row `y` from the padded image (`pw` wide).

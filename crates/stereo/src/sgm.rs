@@ -1,6 +1,6 @@
 //! Semi-Global Matching (Hirschmüller 2008) on census costs.
 //!
-//! Pipeline: optional bilateral prefilter -> 9x7 census -> Hamming costs (`u8`, per row) ->
+//! Pipeline: optional bilateral prefilter -> 3x3 binomial smoothing (default on) -> 9x7 census -> Hamming costs (`u8`, per row) ->
 //! path aggregation with P1/P2 smoothness (P2 adapted to the image gradient along each path)
 //! over 8 or 4 directions -> winner-take-all with uniqueness ratio and parabola subpixel ->
 //! left-right consistency -> 3x3 median -> speckle filter -> optional background fill.
@@ -25,7 +25,7 @@
 //! aggregation + winner-take-all 30 ms, median + speckle 4 ms; 8-path: aggregation 40 ms.
 
 use crate::bilateral::{bilateral_filter, BilateralParams};
-use crate::census::{census_transform_into, MAX_CENSUS_COST};
+use crate::census::{census_transform_smoothed_into, MAX_CENSUS_COST};
 use crate::disparity::Disparity;
 use crate::error::{invalid, Result, StereoError};
 use crate::simd::dispatch;
@@ -52,6 +52,14 @@ pub struct SgmParams {
     /// Number of disparities searched; a positive multiple of 16.
     pub num_disp: u32,
     pub paths: PathMode,
+    /// Census on the views smoothed first (3x3 binomial over the neighbours within 16 grey
+    /// levels of the centre), so that sensor noise on flat tissue does not flip census bits.
+    /// Measured (`sim` example `sgm_density`, 640x512, noise 5 grey levels;
+    /// `bench/compare_sgm_density.sh`): with it and p1/p2 30/400 the liver scene is 0.90 dense
+    /// at 1.5 % off by > 2 px where the old default (off, 10/120) was 0.37 (OpenCV StereoSGBM:
+    /// 0.88 at 4.1 %); on Middlebury Aloe, well textured, the pair costs 0.6 points (see
+    /// `tests/aloe.rs`).
+    pub census_smoothing: bool,
     /// Penalty for a one-pixel disparity change between path neighbours (census cost units).
     pub p1: u16,
     /// Penalty for a larger disparity jump; must exceed `p1`, at most 1000.
@@ -76,7 +84,8 @@ pub struct SgmParams {
     /// Fill invalid pixels along each row with the smaller (farther) of the nearest valid
     /// disparities on either side: occlusions take the background's depth. Off by default
     /// because downstream 3D sampling prefers "unknown" over "guessed". Measured on Aloe (half
-    /// size, 128 disparities): 17.1 % missing-or-bad off, 4.45 % on. Off cannot reach the 15 %
+    /// size, 128 disparities): 17.6 % missing-or-bad off, 7.1 % on (the default before issue
+    /// 24, no `census_smoothing` and p1/p2 10/120: 17.1 % and 4.45 %). Off cannot reach the 15 %
     /// target: 14.1 % of the ground-truth pixels are not visible in the right view
     /// ([`crate::occlusion_mask`]) and the default rightly leaves 87.6 % of them invalid; see
     /// `tests/aloe.rs`.
@@ -91,8 +100,9 @@ impl Default for SgmParams {
             min_disp: 0,
             num_disp: 128,
             paths: PathMode::Eight,
-            p1: 10,
-            p2: 120,
+            census_smoothing: true,
+            p1: 30,
+            p2: 400,
             p2_intensity_scale: Some(8.0),
             uniqueness_ratio: 5,
             lr_max_diff_px: Some(1),
@@ -186,6 +196,8 @@ pub struct SgmMatcher {
     census: CensusPair,
     padded_left: Vec<u8>,
     padded_right: Vec<u8>,
+    smooth_left: Vec<u8>,
+    smooth_right: Vec<u8>,
     /// Winner-take-all output before the post filters.
     raw_disp: Vec<f32>,
 }
@@ -233,6 +245,8 @@ impl SgmMatcher {
             census: CensusPair::default(),
             padded_left: Vec::new(),
             padded_right: Vec::new(),
+            smooth_left: Vec::new(),
+            smooth_right: Vec::new(),
             raw_disp: Vec::new(),
         })
     }
@@ -294,9 +308,11 @@ impl SgmMatcher {
                 ..
             } = &mut census;
             let (pl, pr) = (&mut self.padded_left, &mut self.padded_right);
+            let (sl, sr) = (&mut self.smooth_left, &mut self.smooth_right);
+            let smooth = self.params.census_smoothing;
             rayon::join(
-                || census_transform_into(left, kernel, cl, pl),
-                || census_transform_into(right, kernel, cr, pr),
+                || census_transform_smoothed_into(left, kernel, smooth, cl, pl, sl),
+                || census_transform_smoothed_into(right, kernel, smooth, cr, pr, sr),
             );
             cr.par_chunks_mut(w).for_each(|row| row.reverse());
         }

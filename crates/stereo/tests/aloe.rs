@@ -17,6 +17,14 @@
 //! `--fill`) is the configuration that meets the target: 4.45 %, 100 % dense.
 //! `cargo run --release -p dissect-stereo --example sgm_compare -- --size half --only 8 [flags]`
 //! prints these splits for any setting.
+//!
+//! The figures above are those of the default before issue 24 (census on the raw views, p1/p2
+//! 10/120; [`previous_default`], still asserted here). The default now smooths the views
+//! before the census and has p1/p2 30/400, which makes noisy, flat tissue 0.90 dense instead of
+//! 0.37 (see `tests/noisy_tissue.rs` and the `sim` example `sgm_density`) and costs Aloe, well
+//! textured and clean, some accuracy at its many depth edges: 17.6 % missing-or-bad at 84.3 %
+//! density (2.2 % bad among matched), 7.1 % with fill. Of that, the larger p1 accounts for most
+//! (smoothing alone: 17.2 %, 4.6 % with fill).
 
 use std::path::PathBuf;
 use stereo::{evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams};
@@ -34,6 +42,16 @@ fn half_size_pair() -> (GrayImage, GrayImage, stereo::Disparity) {
     assert_eq!((w, h), (641, 555));
     let gt = load_middlebury_gt(data("aloeGT.png"), w, h).expect("ground truth");
     (l.resize_area(w, h).unwrap(), r.resize_area(w, h).unwrap(), gt)
+}
+
+/// The default before issue 24 (`sgm_compare -- --no-smoothing --p1 10 --p2 120`).
+fn previous_default() -> SgmParams {
+    SgmParams {
+        census_smoothing: false,
+        p1: 10,
+        p2: 120,
+        ..SgmParams::default()
+    }
 }
 
 fn run(params: SgmParams) -> Accuracy {
@@ -59,21 +77,37 @@ fn eight_paths_with_fill_beats_target() {
     // Measured 4.45 % bad, 100 % dense.
     let acc = run(SgmParams {
         fill_invalid: true,
-        ..SgmParams::default()
+        ..previous_default()
     });
     assert!(acc.bad_fraction <= 0.15, "target 15 %: {acc:?}");
     assert!(acc.bad_fraction <= 0.050, "measured 4.45 %: {acc:?}");
     assert!(acc.density > 0.999);
+    // The default: measured 7.06 %.
+    let acc = run(SgmParams {
+        fill_invalid: true,
+        ..SgmParams::default()
+    });
+    assert!(acc.bad_fraction <= 0.075, "measured 7.06 %: {acc:?}");
+    assert!(acc.density > 0.999);
+}
+
+#[test]
+fn default_without_fill() {
+    // Measured 17.58 % missing-or-bad at 84.3 % density, 2.21 % bad among filled.
+    let acc = run(SgmParams::default());
+    assert!(acc.bad_fraction <= 0.18, "measured 17.58 %: {acc:?}");
+    assert!(acc.density >= 0.835, "{acc:?}");
+    assert!(acc.bad_fraction_of_filled <= 0.025, "{acc:?}");
 }
 
 #[test]
 fn eight_paths_without_fill_marks_unreliable_pixels_invalid() {
-    // The default. Measured 17.10 % missing-or-bad at 84.1 % density; 1.43 % bad among
+    // The previous default. Measured 17.10 % missing-or-bad at 84.1 % density; 1.43 % bad among
     // filled pixels. Of the 14.1 % of ground-truth pixels the right view cannot see, 87.6 %
     // are left invalid; the visible ones score 4.88 % missing-or-bad at 95.9 % density
     // (0.79 % bad among filled).
     let (l, r, gt) = half_size_pair();
-    let disp = stereo::compute_disparity(&l, &r, &SgmParams::default()).expect("sgm");
+    let disp = stereo::compute_disparity(&l, &r, &previous_default()).expect("sgm");
     let acc = evaluate(&disp, &gt, 2.0).unwrap();
     let hidden = occlusion_mask(&gt);
     let visible: Vec<bool> = hidden.iter().map(|h| !h).collect();
@@ -97,18 +131,25 @@ fn eight_paths_without_fill_marks_unreliable_pixels_invalid() {
 
 #[test]
 fn four_paths_with_fill() {
-    // Measured 4.51 %.
+    // Measured 4.51 % (previous default), 6.16 % (default).
+    let acc = run(SgmParams {
+        paths: PathMode::Four,
+        fill_invalid: true,
+        ..previous_default()
+    });
+    assert!(acc.bad_fraction <= 0.055, "{acc:?}");
     let acc = run(SgmParams {
         paths: PathMode::Four,
         fill_invalid: true,
         ..SgmParams::default()
     });
-    assert!(acc.bad_fraction <= 0.055, "{acc:?}");
+    assert!(acc.bad_fraction <= 0.065, "{acc:?}");
 }
 
 #[test]
 fn four_paths_without_fill() {
-    // Measured 17.3 % missing-or-bad at 83.9 % density; 1.4 % bad among filled pixels.
+    // Measured 17.6 % missing-or-bad at 84.0 % density; 1.95 % bad among filled pixels
+    // (previous default: 17.3 %, 83.9 %, 1.4 %).
     let acc = run(SgmParams {
         paths: PathMode::Four,
         ..SgmParams::default()
