@@ -1,6 +1,6 @@
 """Density and bad pixels of OpenCV StereoSGBM and of our saved disparities on dumped pairs.
 
-Usage: python sgbm_density.py DIR [DIR...]   (each DIR from `sgm_density --dump` or
+Run by bench/compare_sgm_density.sh. Usage: python sgbm_density.py DIR [DIR...]   (each DIR from `sgm_density --dump` or
 `sgm_compare --dump`: left.png, right.png, left_rgb.png, right_rgb.png, gt.pfm, our *.pfm,
 optional range.txt "min_disp num_disp"). A benchmark reference only, never a dependency.
 """
@@ -58,6 +58,7 @@ def sgbm(left, right, min_disp, num_disp, mode, cn):
     return d
 
 
+print(f"{'pair':<16} {'method':<18} {'density':>8} {'bad1':>7} {'bad2':>7} {'bad2_all':>8}   (OpenCV {cv2.__version__})")
 for data in sys.argv[1:]:
     name = os.path.basename(data.rstrip("/"))
     gt = read_pfm(f"{data}/gt.pfm")
@@ -71,6 +72,7 @@ for data in sys.argv[1:]:
     for f in sorted(os.listdir(data)):
         if f.endswith(".pfm") and f != "gt.pfm":
             rows.append((f"ours_{f[:-4]}", read_pfm(f"{data}/{f}")))
+    rows.sort(key=lambda r: r[0] != "ours_default")
     for label, mode in [("sgbm", cv2.STEREO_SGBM_MODE_SGBM), ("hh", cv2.STEREO_SGBM_MODE_HH)]:
         for suffix, flag, cn in [("gray", cv2.IMREAD_GRAYSCALE, 1), ("rgb", cv2.IMREAD_COLOR, 3)]:
             s = "" if suffix == "gray" else "_rgb"
@@ -79,4 +81,4 @@ for data in sys.argv[1:]:
             rows.append((f"opencv_{label}_{suffix}", sgbm(left, right, min_disp, num_disp, mode, cn)))
     for method, d in rows:
         dens, b1, b2, b2all = measure(d, gt)
-        print(f"ROW {name} {method} density {dens:.4f} bad1 {b1:.4f} bad2 {b2:.4f} bad2_all {b2all:.4f}")
+        print(f"{name:<16} {method:<18} {dens:8.3f} {b1:7.4f} {b2:7.4f} {b2all:8.4f}")
