@@ -66,7 +66,7 @@ pub(crate) fn census_transform_smoothed_into(
         dst[rx + w..].fill(src[w - 1]);
     }
     if smooth {
-        smooth_within_range(padded, pw, ph, scratch);
+        smooth_within_range(padded, pw, ph, kernel, scratch);
     }
     // Vectorises over x: one pass over the row per neighbour offset, building the code in
     // 16-bit pieces (16 lanes per AVX2 register instead of 4 for u64).
@@ -88,19 +88,35 @@ pub(crate) fn census_transform_smoothed_into(
 /// the smoothing (a sigma filter): sensor noise on tissue is a few levels, a texture or depth
 /// edge tens. Measured on Aloe (half size): 17.6 % missing or bad with 16, 18.3 % with no
 /// limit (plain binomial); on noisy liver (noise 8) density 0.68 and 0.72.
-const SMOOTHING_RANGE: i16 = 16;
+const SMOOTHING_RANGE: u8 = 16;
 
 /// In-place 3x3 binomial smoothing (`[1 2 1]` both ways) of a `pw x ph` image over the
 /// neighbours within [`SMOOTHING_RANGE`] of the centre, rounded; the outermost rows and columns
 /// (replicated padding) keep their values. `copy` is scratch for the input.
-fn smooth_within_range(img: &mut [u8], pw: usize, ph: usize, copy: &mut Vec<u8>) {
+fn smooth_within_range(img: &mut [u8], pw: usize, ph: usize, kernel: Kernel, copy: &mut Vec<u8>) {
     if pw < 3 || ph < 3 {
         return;
     }
     copy.clear();
     copy.extend_from_slice(&img[..pw * ph]);
     let src = &copy[..];
-    const TAPS: [(usize, usize, i16); 8] = [
+    img.par_chunks_mut(pw)
+        .enumerate()
+        .skip(1)
+        .take(ph - 2)
+        .for_each(|(y, row)| {
+            dispatch(
+                kernel,
+                #[inline(always)]
+                || smooth_row(src, pw, y, &mut row[1..pw - 1]),
+            )
+        });
+}
+
+/// Row `y` of [`smooth_within_range`], columns `1..pw - 1`.
+#[inline(always)]
+fn smooth_row(src: &[u8], pw: usize, y: usize, out: &mut [u8]) {
+    const TAPS: [(usize, usize, u16); 8] = [
         (0, 0, 1),
         (1, 0, 2),
         (2, 0, 1),
@@ -110,27 +126,23 @@ fn smooth_within_range(img: &mut [u8], pw: usize, ph: usize, copy: &mut Vec<u8>)
         (1, 2, 2),
         (2, 2, 1),
     ];
-    img.par_chunks_mut(pw)
-        .enumerate()
-        .skip(1)
-        .take(ph - 2)
-        .for_each(|(y, row)| {
-            let centre = &src[y * pw + 1..y * pw + pw - 1];
-            // Weighted sum and weight per pixel, one pass over the row per tap (vectorises).
-            let mut sum: Vec<i16> = centre.iter().map(|&c| 4 * i16::from(c)).collect();
-            let mut weight = vec![4i16; pw - 2];
-            for &(dx, dy, tap) in &TAPS {
-                let line = &src[(y + dy - 1) * pw + dx..(y + dy - 1) * pw + dx + pw - 2];
-                for (((s, n), &v), &c) in sum.iter_mut().zip(weight.iter_mut()).zip(line).zip(centre) {
-                    let near = i16::from((i16::from(v) - i16::from(c)).abs() <= SMOOTHING_RANGE);
-                    *s += near * tap * i16::from(v);
-                    *n += near * tap;
-                }
-            }
-            for ((o, &s), &n) in row[1..pw - 1].iter_mut().zip(&sum).zip(&weight) {
-                *o = (f32::from(s) / f32::from(n) + 0.5) as u8;
-            }
-        });
+    let n = out.len();
+    let centre = &src[y * pw + 1..y * pw + 1 + n];
+    // Weighted sum and weight per pixel, one pass over the row per tap (vectorises).
+    let mut sum: Vec<u16> = centre.iter().map(|&c| 4 * u16::from(c)).collect();
+    let mut weight = vec![4u16; n];
+    for &(dx, dy, tap) in &TAPS {
+        let line = &src[(y + dy - 1) * pw + dx..(y + dy - 1) * pw + dx + n];
+        let (sum, weight, centre) = (&mut sum[..n], &mut weight[..n], &centre[..n]);
+        for i in 0..n {
+            let near = u16::from(line[i].abs_diff(centre[i]) <= SMOOTHING_RANGE) * tap;
+            sum[i] += near * u16::from(line[i]);
+            weight[i] += near;
+        }
+    }
+    for ((o, &s), &w) in out.iter_mut().zip(&sum).zip(&weight) {
+        *o = (f32::from(s) / f32::from(w) + 0.5) as u8;
+    }
 }
 
 /// Codes of image row `y` from the padded image (`pw` wide).
@@ -160,6 +172,48 @@ fn census_row(padded: &[u8], pw: usize, offsets: &[(usize, usize)], y: usize, ro
             for (code, &p) in row.iter_mut().zip(&piece) {
                 *code = (*code << bits) | u64::from(p);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smoothing_averages_noise_and_keeps_edges() {
+        // Left half: 100 with +-3 noise in a checker pattern; right half: 200 (an edge of 100).
+        let (w, h) = (12, 6);
+        let orig: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if x < 6 {
+                    if (x + y) % 2 == 0 {
+                        103
+                    } else {
+                        97
+                    }
+                } else {
+                    200
+                }
+            })
+            .collect();
+        for kernel in [Kernel::Auto, Kernel::Portable] {
+            let mut img = orig.clone();
+            smooth_within_range(&mut img, w, h, kernel, &mut Vec::new());
+            for y in 1..h - 1 {
+                for x in 1..w - 1 {
+                    let v = img[y * w + x];
+                    if x < 6 {
+                        // The binomial over a +-3 checker: 100 + 3 * (4 - 8 + 4) / 16 = 100.
+                        assert!(v.abs_diff(100) <= 2, "({x}, {y}) {v}");
+                    } else {
+                        assert_eq!(v, 200, "({x}, {y}): the edge does not bleed");
+                    }
+                }
+            }
+            // The border (replicated padding) is left as it was.
+            assert_eq!(img[..w], orig[..w]);
         }
     }
 }
