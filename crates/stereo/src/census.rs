@@ -86,8 +86,8 @@ pub(crate) fn census_transform_smoothed_into(
 
 /// Neighbours differing from the centre by more than this many grey levels are left out of
 /// the smoothing (a sigma filter): sensor noise on tissue is a few levels, a texture or depth
-/// edge tens. Measured on Aloe (half size): 17.6 % missing or bad with 16, 18.3 % with no
-/// limit (plain binomial); on noisy liver (noise 8) density 0.68 and 0.72.
+/// edge tens. Measured with p1/p2 30/400 on Aloe (half size): 17.6 % missing or bad with 16,
+/// 18.3 % with no limit (plain binomial); on noisy liver (noise 8) density 0.68 and 0.72.
 const SMOOTHING_RANGE: u8 = 16;
 
 /// In-place 3x3 binomial smoothing (`[1 2 1]` both ways) of a `pw x ph` image over the

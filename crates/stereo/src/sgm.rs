@@ -54,11 +54,12 @@ pub struct SgmParams {
     pub paths: PathMode,
     /// Census on the views smoothed first (3x3 binomial over the neighbours within 16 grey
     /// levels of the centre), so that sensor noise on flat tissue does not flip census bits.
-    /// Measured (`sim` example `sgm_density`, 640x512, noise 5 grey levels;
-    /// `bench/compare_sgm_density.sh`): with it and p1/p2 30/400 the liver scene is 0.90 dense
-    /// at 1.5 % off by > 2 px where the old default (off, 10/120) was 0.37 (OpenCV StereoSGBM:
-    /// 0.88 at 4.1 %); on Middlebury Aloe, well textured, the pair costs 0.6 points (see
-    /// `tests/aloe.rs`).
+    /// Measured (`sim` example `sgm_density`, 640x512, liver, noise 5 grey levels;
+    /// `bench/compare_sgm_density.sh`): with it and p1/p2 20/240 the pair is 0.85 dense at 3.0 %
+    /// off by > 2 px where the previous default (off, 10/120) was 0.37 at 4.6 % (OpenCV
+    /// StereoSGBM: 0.88 at 4.1 %; with p1/p2 30/400 ours is 0.90 at 1.5 %, but depth edges
+    /// suffer: Aloe 17.6 % missing-or-bad); on Middlebury Aloe the default costs 0.1 point
+    /// (17.2 %, see `tests/aloe.rs`).
     pub census_smoothing: bool,
     /// Penalty for a one-pixel disparity change between path neighbours (census cost units).
     pub p1: u16,
@@ -84,7 +85,7 @@ pub struct SgmParams {
     /// Fill invalid pixels along each row with the smaller (farther) of the nearest valid
     /// disparities on either side: occlusions take the background's depth. Off by default
     /// because downstream 3D sampling prefers "unknown" over "guessed". Measured on Aloe (half
-    /// size, 128 disparities): 17.6 % missing-or-bad off, 7.1 % on (the default before issue
+    /// size, 128 disparities): 17.2 % missing-or-bad off, 5.6 % on (the default before issue
     /// 24, no `census_smoothing` and p1/p2 10/120: 17.1 % and 4.45 %). Off cannot reach the 15 %
     /// target: 14.1 % of the ground-truth pixels are not visible in the right view
     /// ([`crate::occlusion_mask`]) and the default rightly leaves 87.6 % of them invalid; see
@@ -101,8 +102,8 @@ impl Default for SgmParams {
             num_disp: 128,
             paths: PathMode::Eight,
             census_smoothing: true,
-            p1: 30,
-            p2: 400,
+            p1: 20,
+            p2: 240,
             p2_intensity_scale: Some(8.0),
             uniqueness_ratio: 5,
             lr_max_diff_px: Some(1),

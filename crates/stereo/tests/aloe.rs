@@ -20,11 +20,12 @@
 //!
 //! The figures above are those of the default before issue 24 (census on the raw views, p1/p2
 //! 10/120; [`previous_default`], still asserted here). The default now smooths the views
-//! before the census and has p1/p2 30/400, which makes noisy, flat tissue 0.90 dense instead of
-//! 0.37 (see `tests/noisy_tissue.rs` and the `sim` example `sgm_density`) and costs Aloe, well
-//! textured and clean, some accuracy at its many depth edges: 17.6 % missing-or-bad at 84.3 %
-//! density (2.2 % bad among matched), 7.1 % with fill. Of that, the larger p1 accounts for most
-//! (smoothing alone: 17.2 %, 4.6 % with fill).
+//! before the census and has p1/p2 20/240, which makes noisy, flat tissue (noise 5 grey levels)
+//! 0.85 dense instead of 0.37 (see `tests/noisy_tissue.rs` and the `sim` example
+//! `sgm_density`) and costs Aloe, well textured and clean, a little at its many depth edges:
+//! 17.2 % missing-or-bad at 84.2 % density (1.7 % bad among matched), 5.6 % with fill. The
+//! larger p1 accounts for most of it (smoothing alone: 17.2 % and 1.4 %, 4.6 % with fill);
+//! p1/p2 30/400 would make the noisiest tissue denser still but costs Aloe 17.6 % and 7.1 %.
 
 use std::path::PathBuf;
 use stereo::{evaluate, evaluate_where, load_middlebury_gt, occlusion_mask, Accuracy, GrayImage, PathMode, SgmParams};
@@ -82,22 +83,22 @@ fn eight_paths_with_fill_beats_target() {
     assert!(acc.bad_fraction <= 0.15, "target 15 %: {acc:?}");
     assert!(acc.bad_fraction <= 0.050, "measured 4.45 %: {acc:?}");
     assert!(acc.density > 0.999);
-    // The default: measured 7.06 %.
+    // The default: measured 5.56 %.
     let acc = run(SgmParams {
         fill_invalid: true,
         ..SgmParams::default()
     });
-    assert!(acc.bad_fraction <= 0.075, "measured 7.06 %: {acc:?}");
+    assert!(acc.bad_fraction <= 0.06, "measured 5.56 %: {acc:?}");
     assert!(acc.density > 0.999);
 }
 
 #[test]
 fn default_without_fill() {
-    // Measured 17.58 % missing-or-bad at 84.3 % density, 2.21 % bad among filled.
+    // Measured 17.22 % missing-or-bad at 84.2 % density, 1.70 % bad among filled.
     let acc = run(SgmParams::default());
-    assert!(acc.bad_fraction <= 0.18, "measured 17.58 %: {acc:?}");
+    assert!(acc.bad_fraction <= 0.175, "measured 17.22 %: {acc:?}");
     assert!(acc.density >= 0.835, "{acc:?}");
-    assert!(acc.bad_fraction_of_filled <= 0.025, "{acc:?}");
+    assert!(acc.bad_fraction_of_filled <= 0.02, "{acc:?}");
 }
 
 #[test]
@@ -131,7 +132,7 @@ fn eight_paths_without_fill_marks_unreliable_pixels_invalid() {
 
 #[test]
 fn four_paths_with_fill() {
-    // Measured 4.51 % (previous default), 6.16 % (default).
+    // Measured 4.44 % (previous default), 5.12 % (default).
     let acc = run(SgmParams {
         paths: PathMode::Four,
         fill_invalid: true,
@@ -143,12 +144,12 @@ fn four_paths_with_fill() {
         fill_invalid: true,
         ..SgmParams::default()
     });
-    assert!(acc.bad_fraction <= 0.065, "{acc:?}");
+    assert!(acc.bad_fraction <= 0.055, "{acc:?}");
 }
 
 #[test]
 fn four_paths_without_fill() {
-    // Measured 17.6 % missing-or-bad at 84.0 % density; 1.95 % bad among filled pixels
+    // Measured 17.2 % missing-or-bad at 84.1 % density; 1.6 % bad among filled pixels
     // (previous default: 17.3 %, 83.9 %, 1.4 %).
     let acc = run(SgmParams {
         paths: PathMode::Four,

@@ -94,9 +94,7 @@ fn shift_outside_range_is_not_reported_as_a_match_inside_it() {
         },
     )
     .unwrap();
-    // Measured 0.22 (0.2 before the smoother default of issue 24: p1/p2 30/400 lets a
-    // consistent wrong plane survive a little more).
-    assert!(disp.density() < 0.25, "density {}", disp.density());
+    assert!(disp.density() < 0.2, "density {}", disp.density());
 }
 
 #[test]
