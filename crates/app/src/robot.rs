@@ -385,3 +385,122 @@ pub fn config_base(config_path: Option<&Path>) -> PathBuf {
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A dvrk configuration that validates, changed by `edit`; the error it gives, if any.
+    fn dvrk_error(edit: impl FnOnce(&mut RunConfig)) -> Option<String> {
+        let mut config = RunConfig::default();
+        config.procedure.energy = false;
+        config.robot.backend = Backend::Dvrk;
+        config.robot.dvrk.endoscope_calibration = "calib.json".into();
+        config.robot.dvrk.arm_model = "psm1.json".into();
+        edit(&mut config);
+        config.validate().err().map(|e| format!("{e:#}"))
+    }
+
+    #[test]
+    fn robot_config_errors_name_the_field() {
+        assert_eq!(dvrk_error(|_| {}), None);
+        assert_eq!(RunConfig::default().validate().ok(), Some(()));
+        let cases: [(&str, Box<dyn FnOnce(&mut RunConfig)>); 8] = [
+            (
+                "robot.dvrk.endoscope_calibration",
+                Box::new(|c| c.robot.dvrk.endoscope_calibration.clear()),
+            ),
+            ("robot.dvrk.arm_model", Box::new(|c| c.robot.dvrk.arm_model.clear())),
+            ("procedure.energy", Box::new(|c| c.procedure.energy = true)),
+            (
+                "robot.energy.port",
+                Box::new(|c| c.robot.energy.backend = EnergyBackend::Serial),
+            ),
+            (
+                "robot.energy.protocol",
+                Box::new(|c| {
+                    c.robot.energy.backend = EnergyBackend::Serial;
+                    c.robot.energy.port = "/dev/ttyACM0".into();
+                    c.robot.energy.protocol = "morse".into();
+                }),
+            ),
+            (
+                "fault",
+                Box::new(|c| c.fault = Some(crate::faults::FaultPlan::campaign(1))),
+            ),
+            ("[robot.dvrk]", Box::new(|c| c.robot.dvrk.arm = "PSM 1".into())),
+            (
+                "robot.dvrk.connect_timeout_s",
+                Box::new(|c| c.robot.dvrk.connect_timeout_s = 0.0),
+            ),
+        ];
+        for (field, edit) in cases {
+            let err = dvrk_error(edit).unwrap_or_else(|| panic!("{field}: accepted"));
+            assert!(err.contains(field), "{field}: {err}");
+        }
+        // The nominal model needs no file.
+        assert_eq!(
+            dvrk_error(|c| {
+                c.robot.dvrk.arm_model.clear();
+                c.procedure.arm_model = "nominal".into();
+            }),
+            None
+        );
+        // Every field is written out and read back.
+        let mut config = RunConfig::default();
+        config.robot.backend = Backend::Dvrk;
+        config.robot.dvrk.domain_id = 7;
+        let text = config.to_toml().unwrap();
+        assert!(
+            text.contains("[robot.dvrk]") && text.contains("[robot.energy]"),
+            "{text}"
+        );
+        assert_eq!(RunConfig::from_toml(&text).unwrap(), config);
+    }
+
+    #[test]
+    fn the_dry_run_switch_refuses_energy_and_reports_off() {
+        let mut switch = NoSwitch;
+        assert!(switch.set(None).is_ok());
+        let err = switch.set(Some(EnergyMode::Monopolar)).unwrap_err().to_string();
+        assert!(err.contains("robot.energy.backend"), "{err}");
+        assert_eq!(switch.state().unwrap(), None);
+    }
+
+    #[test]
+    fn arm_models_load_from_a_model_file_or_the_procedures_cache() {
+        let dir = std::env::temp_dir().join(format!("dissect-robot-model-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let tool = kinematics::PsmTool::Hook;
+        let model = kinematics::psm_nominal(tool).to_poe();
+        let file = kinematics::ModelFile::from_model(kinematics::ArmKind::Psm, Some(tool), &model);
+        std::fs::write(dir.join("model.json"), file.to_json()).unwrap();
+        std::fs::write(
+            dir.join("cache.json"),
+            format!("{{\"model\": {}, \"summary\": {{}}}}", file.to_json()),
+        )
+        .unwrap();
+        let ecm = kinematics::ecm_nominal(kinematics::EcmScope::Straight).to_poe();
+        let ecm_file = kinematics::ModelFile::from_model(kinematics::ArmKind::Ecm, None, &ecm);
+        std::fs::write(dir.join("ecm.json"), ecm_file.to_json()).unwrap();
+        std::fs::write(dir.join("bad.json"), "{ not json").unwrap();
+        let mut config = RunConfig::default();
+        let q = [0.1, -0.2, 0.12, 0.3, 0.2, -0.1];
+        for name in ["model.json", "cache.json"] {
+            config.robot.dvrk.arm_model = name.into();
+            let loaded = load_arm_model(&config, &dir).unwrap();
+            let d = (loaded.fk(&q).translation - model.fk(&q).translation).norm();
+            assert!(d < 1e-12, "{name}: {d}");
+        }
+        for (name, says) in [
+            ("ecm.json", "not of a PSM"),
+            ("bad.json", "not JSON"),
+            ("missing.json", "reading"),
+        ] {
+            config.robot.dvrk.arm_model = name.into();
+            let err = format!("{:#}", load_arm_model(&config, &dir).unwrap_err());
+            assert!(err.contains(says) && err.contains(name), "{name}: {err}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
