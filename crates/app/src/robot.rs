@@ -405,7 +405,8 @@ mod tests {
     fn robot_config_errors_name_the_field() {
         assert_eq!(dvrk_error(|_| {}), None);
         assert_eq!(RunConfig::default().validate().ok(), Some(()));
-        let cases: [(&str, Box<dyn FnOnce(&mut RunConfig)>); 8] = [
+        type Edit = Box<dyn FnOnce(&mut RunConfig)>;
+        let cases: [(&str, Edit); 8] = [
             (
                 "robot.dvrk.endoscope_calibration",
                 Box::new(|c| c.robot.dvrk.endoscope_calibration.clear()),
