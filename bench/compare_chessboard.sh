@@ -26,14 +26,9 @@ WORK="$(mktemp -d /tmp/compare_chessboard.XXXXXX)"
 cleanup() { rm -rf "$WORK"; }
 trap cleanup EXIT
 
-if [[ -n "${CB_VENV:-}" ]]; then
-  PY="$CB_VENV/bin/python"
-else
-  echo "== creating throwaway virtualenv in $WORK/venv (opencv-python-headless, numpy)" >&2
-  python3 -m venv "$WORK/venv"
-  "$WORK/venv/bin/pip" install -q opencv-python-headless numpy >&2
-  PY="$WORK/venv/bin/python"
-fi
+# shellcheck source=bench/common.sh
+source "$ROOT/bench/common.sh"
+opencv_python "${CB_VENV:-}" "$WORK"
 
 echo "== building chessboard_bench (release profile)" >&2
 (cd "$ROOT" && nice -n 10 cargo build -q --release -p dissect-calibration --example chessboard_bench)

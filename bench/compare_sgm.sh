@@ -21,18 +21,13 @@ WORK="$(mktemp -d /tmp/compare_sgm.XXXXXX)"
 cleanup() { rm -rf "$WORK"; }
 trap cleanup EXIT
 
-if [[ -n "${SGM_VENV:-}" ]]; then
-  PY="$SGM_VENV/bin/python"
-else
-  echo "== creating throwaway virtualenv in $WORK/venv (opencv-python-headless, numpy)" >&2
-  python3 -m venv "$WORK/venv"
-  "$WORK/venv/bin/pip" install -q opencv-python-headless numpy >&2
-  PY="$WORK/venv/bin/python"
-fi
+# shellcheck source=bench/common.sh
+source "$ROOT/bench/common.sh"
+opencv_python "${SGM_VENV:-}" "$WORK"
 
 echo "== building sgm_compare (release profile)" >&2
 (cd "$ROOT" && nice -n 10 cargo build -q --release -p dissect-stereo --example sgm_compare)
-OURS="$ROOT/target/release/examples/sgm_compare"
+OURS="${CARGO_TARGET_DIR:-$ROOT/target}/release/examples/sgm_compare"
 "$OURS" --size 640x480 --runs 1 --dump "$WORK/data" > /dev/null
 
 cat > "$WORK/opencv_sgbm.py" <<'PYEOF'
@@ -42,13 +37,8 @@ import cv2
 
 data, runs = sys.argv[1], int(sys.argv[2])
 
-def read_pfm(path):
-    with open(path, "rb") as f:
-        assert f.readline().strip() == b"Pf"
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        a = np.frombuffer(f.read(), dtype="<f4" if scale < 0 else ">f4").reshape(h, w)
-    return np.flipud(a)
+sys.path.insert(0, sys.argv[3])
+from pfm import read_pfm  # noqa: E402
 
 gt = read_pfm(f"{data}/gt.pfm")
 known = np.isfinite(gt)
@@ -89,7 +79,7 @@ for round in $(seq "$ROUNDS"); do
   echo "== round $round/$ROUNDS: our SGM" >&2
   "$OURS" --size 640x480 --runs "$RUNS" --fill-too | tee -a "$WORK/results.txt"
   echo "== round $round/$ROUNDS: OpenCV StereoSGBM" >&2
-  "$PY" "$WORK/opencv_sgbm.py" "$WORK/data" "$RUNS" | tee -a "$WORK/results.txt"
+  "$PY" "$WORK/opencv_sgbm.py" "$WORK/data" "$RUNS" "$ROOT/bench" | tee -a "$WORK/results.txt"
 done
 
 echo

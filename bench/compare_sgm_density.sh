@@ -20,14 +20,9 @@ WORK="$(mktemp -d /tmp/compare_sgm_density.XXXXXX)"
 cleanup() { rm -rf "$WORK"; }
 trap cleanup EXIT
 
-if [[ -n "${SGM_VENV:-}" ]]; then
-  PY="$SGM_VENV/bin/python"
-else
-  echo "== creating throwaway virtualenv in $WORK/venv (opencv-python-headless, numpy)" >&2
-  python3 -m venv "$WORK/venv"
-  "$WORK/venv/bin/pip" install -q opencv-python-headless numpy >&2
-  PY="$WORK/venv/bin/python"
-fi
+# shellcheck source=bench/common.sh
+source "$ROOT/bench/common.sh"
+opencv_python "${SGM_VENV:-}" "$WORK"
 
 echo "== building sgm_density and sgm_compare (release profile)" >&2
 (cd "$ROOT" && nice -n 10 cargo build -q --release -p dissect-sim --example sgm_density \
