@@ -699,6 +699,11 @@ pub fn plan_frame(
     Ok((path, prediction, frame.left))
 }
 
+/// Two tip keypoints on one spot are placed at the tip or the bend by the drawing
+/// ([`Session::observe`]) only where it puts tip and bend at least this far apart in the
+/// image, pixels (a hook pointing at the camera shows them on top of each other).
+const MIN_BEND_APART_PX: f64 = 8.0;
+
 /// The model's class ids of the scene's two tissues.
 fn tissue_classes(config: &RunConfig) -> Result<[usize; 2]> {
     Ok(config
@@ -912,7 +917,22 @@ impl<'a> Session<'a> {
         q: &[f64],
     ) -> TipObservation {
         let mut keypoints = Self::hook_keypoints(prediction);
-        let plausible = self.plausible_tip(&keypoints, predicted_c.z);
+        let mut plausible = self.plausible_tip(&keypoints, predicted_c.z);
+        // Both tips on one spot: the model put them on the bend, or on the working tip (seen
+        // on chicken 103 of the validation seeds, 4.5 mm wrong when taken for the bend): which
+        // one, the hook's drawing at the estimate says (4.5 mm apart, 20-30 px across the view).
+        if let (None, Some(tip), Some(bend), Some((tip_px, bend_px, _))) = (
+            plausible,
+            keypoints.tip_left,
+            keypoints.tip_right,
+            self.drawn_tip_and_bend(predicted_c, q),
+        ) {
+            let apart = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+            let mid = [0.5 * (tip.px[0] + bend.px[0]), 0.5 * (tip.px[1] + bend.px[1])];
+            if apart(tip_px, bend_px) >= MIN_BEND_APART_PX && apart(mid, tip_px) < 0.5 * apart(mid, bend_px) {
+                plausible = Some(tip);
+            }
+        }
         let range = self.config.procedure.tip_match_range_px;
         let predicted_d = localiser.predicted_disparity_px(predicted_c);
         if plausible.is_some() || keypoints.tip_left.is_none() {
@@ -928,20 +948,14 @@ impl<'a> Session<'a> {
             };
         }
         keypoints.tip_left = None;
-        let (Some(bend), Some(g_rc)) = (keypoints.tip_right, self.g_rc) else {
+        let (Some(bend), Some((tip_px, bend_px, bend_c))) =
+            (keypoints.tip_right, self.drawn_tip_and_bend(predicted_c, q))
+        else {
             return TipObservation {
                 keypoints,
                 tip_disparity_px: None,
             };
         };
-        // The bend where the estimate puts it: the tip plus the hook's drawing, rotated by the
-        // model's tool orientation into the camera frame.
-        let wp_to_bend = Vector3::from(kinematics::HOOK_BEND_M) - Vector3::from(kinematics::HOOK_WORKING_POINT_M);
-        let r_c = g_rc.rotation.transpose() * self.model.fk(q).rotation;
-        let bend_c = predicted_c + r_c * wp_to_bend;
-        let cam = &self.endoscope.camera;
-        let pixel = |p: &Vector3<f64>| [cam.fx_px * p.x / p.z + cam.cx_px, cam.fy_px * p.y / p.z + cam.cy_px];
-        let (tip_px, bend_px) = (pixel(predicted_c), pixel(&bend_c));
         let shift = [tip_px[0] - bend_px[0], tip_px[1] - bend_px[1]];
         let bend_d = localiser.predicted_disparity_px(&bend_c);
         let bend_disparity = self.match_tip(frame, prediction, bend.px, [bend_d - range, bend_d + range]);
@@ -953,6 +967,20 @@ impl<'a> Session<'a> {
             keypoints,
             tip_disparity_px: bend_disparity.map(|d| d + predicted_d - bend_d),
         }
+    }
+
+    /// Where the hook's drawing puts the working tip and the bend in the image when the tip is
+    /// at `predicted_c` with the arm at `q`: the tip's and the bend's pixels and the bend in C
+    /// (the tip plus the drawing's bend, rotated by the model's tool orientation). `None`
+    /// before the registration.
+    fn drawn_tip_and_bend(&self, predicted_c: &Vector3<f64>, q: &[f64]) -> Option<([f64; 2], [f64; 2], Vector3<f64>)> {
+        let g_rc = self.g_rc?;
+        let wp_to_bend = Vector3::from(kinematics::HOOK_BEND_M) - Vector3::from(kinematics::HOOK_WORKING_POINT_M);
+        let r_c = g_rc.rotation.transpose() * self.model.fk(q).rotation;
+        let bend_c = predicted_c + r_c * wp_to_bend;
+        let cam = &self.endoscope.camera;
+        let pixel = |p: &Vector3<f64>| [cam.fx_px * p.x / p.z + cam.cx_px, cam.fy_px * p.y / p.z + cam.cy_px];
+        Some((pixel(predicted_c), pixel(&bend_c), bend_c))
     }
 
     /// The tip's disparity matched on the hook's own pixels ([`crate::tip_match`]).
