@@ -1,10 +1,14 @@
-//! The procedure: one autonomous energy delivery along the tissue boundary, on the simulator.
+//! The procedure: one autonomous energy delivery along the tissue boundary, on any devices
+//! ([`run`] over [`Devices`]): the simulator's ([`run_sim`], the default) or a dVRK's
+//! ([`crate::robot::run_dvrk`]).
 //!
-//! 1. **Endoscope**: the stereo calibration from rendered chessboard views (cached in the
-//!    output folder), its rectification; the loop never reads the renderer's intrinsics.
-//! 2. **PSM calibration** (`procedure.arm_model = "calibrated"`, the default): the seed paper's
-//!    marker sweeps recorded on the simulated arm through the devices traits and fitted
-//!    ([`crate::arm_calibration`], cached in the output folder).
+//! 1. **Endoscope**: on the simulator, the stereo calibration from rendered chessboard views
+//!    (cached in the output folder), its rectification; the loop never reads the renderer's
+//!    intrinsics. On a robot, the lab's calibration file.
+//! 2. **PSM calibration** (`procedure.arm_model = "calibrated"`, the default): on the
+//!    simulator, the seed paper's marker sweeps recorded on the simulated arm through the
+//!    devices traits and fitted ([`crate::arm_calibration`], cached in the output folder); on a
+//!    robot, the lab's model file.
 //! 3. **Registration**: the tip seen by the camera (keypoint and its disparity) at N arm poses
 //!    against the arm model's forward kinematics, a point-set fit on the poses that agree
 //!    (`control::register_camera_to_arm_consensus`).
@@ -18,7 +22,8 @@
 //!    safety supervisor, which alone switches energy, only along boundary segments.
 //! 6. **End**: energy off, the arm holding, whether the path was done or the run aborted.
 //!
-//! Ground truth is read only into [`Truth`] records for the report, never by the loop.
+//! Ground truth ([`GroundTruth`], the simulator's only) is read only into [`Truth`] records for
+//! the report, never by the loop.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
