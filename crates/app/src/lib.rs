@@ -1,8 +1,9 @@
 //! The dissect run and the file plumbing around it: the procedure ([`procedure`], generic over
 //! the devices traits) on the simulator ([`sim_devices`]) or a dVRK ([`robot`]), its settings
 //! ([`run_config`]), report ([`run_report`], [`report_plots`]) and calibrations
-//! ([`endoscope`], [`arm_calibration`], [`calib_record`]), fault injection ([`faults`]), and the
-//! stage-by-stage demos behind `dissect calib demo`.
+//! ([`endoscope`], [`arm_calibration`], [`calib_record`]), fault injection ([`faults`]),
+//! recordings as ROS 2 bags and their offline replay ([`recording`]), and the stage-by-stage
+//! demos behind `dissect calib demo`.
 //!
 //! ```no_run
 //! use std::sync::atomic::AtomicBool;
@@ -20,6 +21,7 @@ pub mod faults;
 pub mod io;
 pub mod procedure;
 pub mod progress;
+pub mod recording;
 pub mod report_plots;
 pub mod robot;
 pub mod run_config;

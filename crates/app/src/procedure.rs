@@ -710,7 +710,7 @@ fn tissue_classes(config: &RunConfig) -> Result<[usize; 2]> {
 /// The world's PSM enabled and homed, with the model the loop uses for it: the dVRK's nominal
 /// kinematics with the hook's working point, deliberately not the arm's true model (the
 /// registration and the tip filter absorb the difference).
-fn ready_psm(world: &SimWorld) -> Result<(sim::world::SharedArm, PoeModel)> {
+pub(crate) fn ready_psm(world: &SimWorld) -> Result<(sim::world::SharedArm, PoeModel)> {
     let mut psm = world.psm.clone().context("the simulated world has no PSM")?;
     let model = psm.with(|a| a.config().nominal_model());
     psm.enable().context("enabling the PSM")?;

@@ -194,7 +194,7 @@ impl RobotConfig {
         Ok(())
     }
 
-    fn dvrk_arm_config(&self) -> dvrk::DvrkArmConfig {
+    pub(crate) fn dvrk_arm_config(&self) -> dvrk::DvrkArmConfig {
         let d = &self.dvrk;
         dvrk::DvrkArmConfig {
             namespace: d.namespace.clone(),
@@ -205,7 +205,7 @@ impl RobotConfig {
         }
     }
 
-    fn stereo_config(&self) -> dvrk::DvrkStereoConfig {
+    pub(crate) fn stereo_config(&self) -> dvrk::DvrkStereoConfig {
         let d = &self.dvrk;
         dvrk::DvrkStereoConfig {
             name: "endoscope".into(),
@@ -305,6 +305,23 @@ fn load_arm_model(config: &RunConfig, base: &Path) -> Result<kinematics::PoeMode
     Ok(model)
 }
 
+/// The energy switch of `[robot.energy]` (the dry run's stand-in with `backend = "none"`).
+pub(crate) fn open_energy_switch(r: &RobotConfig) -> Result<Box<dyn EnergySwitch>> {
+    Ok(match r.energy.backend {
+        EnergyBackend::None => Box::new(NoSwitch),
+        EnergyBackend::Serial => {
+            let protocol = r
+                .energy
+                .protocol
+                .parse::<energy::Protocol>()
+                .map_err(anyhow::Error::msg)?;
+            let mut options = energy::SerialOptions::new(r.energy.port.clone(), protocol);
+            options.watchdog = std::time::Duration::from_secs_f64(r.energy.watchdog_s);
+            Box::new(energy::SerialEnergySwitch::open(options).context("robot.energy: opening the switch")?)
+        }
+    })
+}
+
 /// Runs the procedure on a dVRK as `config.robot` says; relative file names are taken from
 /// `base` (the configuration file's folder). Fails before anything moves when a file is
 /// unreadable, the robot does not answer or the arm is not enabled and homed.
@@ -319,19 +336,7 @@ pub fn run_dvrk(
     let r = &config.robot;
     let endoscope = load_endoscope(&base.join(&r.dvrk.endoscope_calibration))?;
     let model = load_arm_model(config, base)?;
-    let mut energy: Box<dyn EnergySwitch> = match r.energy.backend {
-        EnergyBackend::None => Box::new(NoSwitch),
-        EnergyBackend::Serial => {
-            let protocol = r
-                .energy
-                .protocol
-                .parse::<energy::Protocol>()
-                .map_err(anyhow::Error::msg)?;
-            let mut options = energy::SerialOptions::new(r.energy.port.clone(), protocol);
-            options.watchdog = std::time::Duration::from_secs_f64(r.energy.watchdog_s);
-            Box::new(energy::SerialEnergySwitch::open(options).context("robot.energy: opening the switch")?)
-        }
-    };
+    let mut energy = open_energy_switch(r)?;
     events(Event::Stage("connecting to the dVRK"));
     let mut arm = dvrk::DvrkArm::new(r.dvrk_arm_config()).context("robot.dvrk: connecting to the arm")?;
     let mut camera =
