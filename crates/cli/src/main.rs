@@ -13,6 +13,7 @@ mod energycmd;
 mod kin;
 mod markers;
 mod parse;
+mod recordcmd;
 mod simcmd;
 mod stereocmd;
 mod vision;
@@ -37,8 +38,11 @@ enum Command {
     /// Calibrates the endoscope, registers camera to arm, plans the boundary from a frame and
     /// servoes the hook along it with energy under the safety supervisor; writes report.json,
     /// report.md and report.html to --out. Ctrl-C aborts safely (energy off, arm holding,
-    /// report written). Exits 1 when the procedure did not complete.
+    /// report written). Exits 1 when the procedure did not complete. With --replay FILE.mcap,
+    /// perception and planning run offline on a recording's frames instead (no robot motion).
     Run(RunArgs),
+    /// Record camera frames, joint states and energy state to a ROS 2 bag (MCAP).
+    Record(recordcmd::RecordArgs),
     /// Kinematics: forward and inverse kinematics of dVRK arms.
     #[command(subcommand)]
     Kin(kin::KinCommand),
@@ -88,6 +92,69 @@ struct RunArgs {
     /// 2 mm up and down, 15 breaths a minute).
     #[arg(long)]
     motion: bool,
+    /// Replay a recording (`dissect record`, or a lab's ROS 2 bag in MCAP) offline instead:
+    /// perception and planning on its frames, no devices, nothing moves; writes replay.json
+    /// and overlay pictures to --out.
+    #[arg(long, value_name = "FILE.mcap")]
+    replay: Option<std::path::PathBuf>,
+    /// With --replay: the endoscope's stereo calibration (default: the configuration's
+    /// robot.dvrk.endoscope_calibration).
+    #[arg(long, requires = "replay", value_name = "FILE.json")]
+    calib: Option<std::path::PathBuf>,
+    /// With --replay: plan every Nth frame.
+    #[arg(long, requires = "replay", default_value_t = 1)]
+    every: usize,
+}
+
+/// A flag Ctrl-C raises (the handler does nothing else); loops poll it.
+fn ctrl_c_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
+        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    Ok(stop)
+}
+
+/// `dissect run --replay`.
+fn replay(args: &RunArgs, recording: &std::path::Path, config: &app::run_config::RunConfig) -> anyhow::Result<()> {
+    let base = app::robot::config_base(args.config.as_deref());
+    let calibration = match (&args.calib, config.robot.dvrk.endoscope_calibration.as_str()) {
+        (Some(path), _) => path.clone(),
+        (None, "") => anyhow::bail!(
+            "--replay needs the endoscope's calibration: give --calib FILE.json or robot.dvrk.endoscope_calibration"
+        ),
+        (None, file) => base.join(file),
+    };
+    let stop = ctrl_c_flag()?;
+    let options = app::recording::ReplayOptions {
+        every: args.every,
+        ..Default::default()
+    };
+    let report = app::recording::replay(config, recording, &calibration, &args.out, options, &stop)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: {} of {} frames planned, {} with a boundary",
+            report.recording, report.frames_planned, report.frames_in_recording, report.frames_with_boundary
+        );
+        for f in &report.frames {
+            match &f.error {
+                None => println!(
+                    "  frame {:>4} at {:.3} s: {} goal points, {} tissues, {} instruments, {:.0} ms",
+                    f.index,
+                    f.stamp_s,
+                    f.boundary_goal_points,
+                    f.tissues.len(),
+                    f.instruments.len(),
+                    f.plan_ms
+                ),
+                Some(e) => println!("  frame {:>4} at {:.3} s: no plan: {e}", f.index, f.stamp_s),
+            }
+        }
+        eprintln!("Replay written to {}/replay.json", args.out.display());
+    }
+    Ok(())
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -95,7 +162,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         Some(path) => app::run_config::RunConfig::load(path)?,
         None => app::run_config::RunConfig::default(),
     };
-    if let Some(scene) = args.scene {
+    if let Some(scene) = args.scene.clone() {
         config.scene = scene;
     }
     if let Some(seed) = args.seed {
@@ -109,12 +176,12 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         print!("{}", config.to_toml()?);
         return Ok(());
     }
+    if let Some(recording) = &args.replay {
+        return replay(&args, recording, &config);
+    }
     // Ctrl-C only raises a flag; the loop sees it within one cycle, switches energy off,
     // holds the arm and writes the report.
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let flag = stop.clone();
-    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
-        .map_err(|e| anyhow::anyhow!("installing the Ctrl-C handler: {e}"))?;
+    let stop = ctrl_c_flag()?;
     let base = app::robot::config_base(args.config.as_deref());
     let report = app::run_and_report(&config, &base, &args.out, &stop)?;
     if args.json {
@@ -180,6 +247,7 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Run(args) => run(args),
+        Command::Record(args) => recordcmd::run(args),
         Command::Kin(cmd) => kin::run(cmd),
         Command::Calib(cmd) => calib::run(cmd),
         Command::Sim(cmd) => simcmd::run(cmd),
