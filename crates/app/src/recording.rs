@@ -1055,6 +1055,59 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// The simulated camera, raising `stop` (as Ctrl-C does) on its second frame.
+    struct InterruptingCamera<'a> {
+        inner: &'a mut dyn StereoCamera,
+        stop: &'a AtomicBool,
+        frames: usize,
+    }
+
+    impl StereoCamera for InterruptingCamera<'_> {
+        fn name(&self) -> &str {
+            "interrupting"
+        }
+        fn capture(&mut self) -> Result<StereoFrame, DeviceError> {
+            self.frames += 1;
+            if self.frames == 2 {
+                self.stop.store(true, Ordering::SeqCst);
+            }
+            self.inner.capture()
+        }
+    }
+
+    #[test]
+    fn ctrl_c_ends_the_recording_with_the_file_finished() {
+        let dir = scratch("ctrl-c");
+        let path = dir.join("stopped.mcap");
+        let config = small_config();
+        let world = sim::world::SimWorld::new(&crate::procedure::world_options(&config).unwrap()).unwrap();
+        let (psm, _) = crate::procedure::ready_psm(&world).unwrap();
+        let mut sim = crate::sim_devices::SimDevices::new(world, psm);
+        let (devices, _) = sim.split();
+        let stop = AtomicBool::new(false);
+        let mut camera = InterruptingCamera {
+            inner: devices.camera,
+            stop: &stop,
+            frames: 0,
+        };
+        let mut devices = Devices {
+            camera: &mut camera,
+            ..devices
+        };
+        let recorder = Recorder::create(&path, &Topics::default(), &[]).unwrap();
+        let limits = RecordLimits {
+            frames: None,
+            duration_s: Some(1e6),
+        };
+        let summary = record_devices(&mut devices, recorder, limits, 0.1, true, &stop, "sim").unwrap();
+        assert!(summary.interrupted);
+        assert_eq!(summary.counts.frames, 2);
+        let recording = Recording::open(&path).unwrap();
+        assert_eq!((recording.frames.len(), recording.joint_states.len()), (2, 2));
+        assert!(!dir.join(".stopped.mcap.part").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn the_image_schema_nests_header_and_time_as_rosbag2_writes_them() {
         let text = schema_text(IMAGE_SCHEMA).unwrap();
