@@ -42,6 +42,12 @@ enum Command {
     /// perception and planning run offline on a recording's frames instead (no robot motion).
     Run(RunArgs),
     /// Record camera frames, joint states and energy state to a ROS 2 bag (MCAP).
+    ///
+    /// From the devices of the configuration's `[robot]`: the built-in simulator by default
+    /// (the PSM swaying gently about its start pose; give --frames or --duration), or a
+    /// dVRK's topics (read only: the arm is never commanded). One frame, joint state and
+    /// energy state every `procedure.period_s`. Ctrl-C ends the recording with the file
+    /// finished; an error leaves nothing half-written. `dissect run --replay` plans on it.
     Record(recordcmd::RecordArgs),
     /// Kinematics: forward and inverse kinematics of dVRK arms.
     #[command(subcommand)]

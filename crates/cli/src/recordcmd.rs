@@ -2,12 +2,7 @@
 
 use std::path::PathBuf;
 
-/// Record camera frames, joint states and energy state to a ROS 2 bag (MCAP).
-///
-/// From the devices of the configuration's `[robot]`: the built-in simulator by default (the
-/// PSM swaying gently about its start pose), or a dVRK's topics (read only: the arm is never
-/// commanded). One frame every `procedure.period_s`. Ctrl-C ends the recording with the
-/// file finished; nothing half-written is left on an error.
+/// `dissect record`'s arguments (the command's help is on `Command::Record`).
 #[derive(clap::Args, Debug)]
 pub struct RecordArgs {
     /// Settings in TOML (`[robot]`, `[camera]`, `scene`, `seed`; `dissect run --print-config`).
