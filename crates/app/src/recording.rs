@@ -26,6 +26,11 @@
 //! The file is written under a temporary name next to the target and renamed when finished:
 //! a run that fails or is interrupted leaves no half-written `.mcap` behind.
 //!
+//! [`Recording::open`] reads the whole file and keeps every decoded frame in memory (about
+//! 6 bytes per pixel of a frame): fine for the minutes of a debugging session, not for an
+//! hour's bag, which is best cut to the stretch of interest first (`ros2 bag convert`,
+//! `mcap filter`).
+//!
 //! ```
 //! use app::recording::{Recorder, Recording, Topics};
 //! use devices::{JointState, RgbImage, StereoFrame};
