@@ -613,31 +613,8 @@ pub fn record(config: &RunConfig, out: &Path, limits: RecordLimits, stop: &Atomi
         Backend::Dvrk => {
             r.dvrk_arm_config().validate().context("[robot.dvrk]")?;
             r.stereo_config().validate().context("[robot.dvrk]")?;
-            let mut energy = crate::robot::open_energy_switch(r)?;
-            let mut arm = dvrk::DvrkArm::new(r.dvrk_arm_config()).context("robot.dvrk: connecting to the arm")?;
-            let mut camera =
-                dvrk::DvrkStereoCamera::new(r.stereo_config()).context("robot.dvrk: connecting to the endoscope")?;
-            let waited = Instant::now();
-            while let Err(e) = devices::Arm::measured_js(&mut arm) {
-                if waited.elapsed().as_secs_f64() > r.dvrk.connect_timeout_s {
-                    bail!(
-                        "robot.dvrk: no measured_js from {} within {:.1} s (connect_timeout_s): {e}",
-                        r.dvrk.arm,
-                        r.dvrk.connect_timeout_s
-                    );
-                }
-                if stop.load(Ordering::SeqCst) {
-                    bail!("interrupted before the arm answered");
-                }
-                std::thread::sleep(std::time::Duration::from_millis(50));
-            }
-            let clock = dvrk::RosClock;
-            let mut devices = Devices {
-                camera: &mut camera,
-                psm: &mut arm,
-                energy: &mut *energy,
-                clock: &clock,
-            };
+            let mut rig = crate::robot::DvrkRig::connect(r, stop)?;
+            let mut devices = rig.devices();
             let recorder = Recorder::create(out, &Topics::for_robot(r), &joint_names)?;
             record_devices(&mut devices, recorder, limits, period_s, false, stop, "dvrk")
         }

@@ -322,6 +322,52 @@ pub(crate) fn open_energy_switch(r: &RobotConfig) -> Result<Box<dyn EnergySwitch
     })
 }
 
+/// A dVRK's devices as `[robot]` names them, connected.
+pub(crate) struct DvrkRig {
+    pub arm: dvrk::DvrkArm,
+    pub camera: dvrk::DvrkStereoCamera,
+    pub energy: Box<dyn EnergySwitch>,
+}
+
+impl DvrkRig {
+    /// Opens the switch, connects to the arm and the endoscope and waits (at most
+    /// `connect_timeout_s`, or until `stop`) for the arm's first state (DDS discovery).
+    pub(crate) fn connect(r: &RobotConfig, stop: &AtomicBool) -> Result<DvrkRig> {
+        let energy = open_energy_switch(r)?;
+        let mut arm = dvrk::DvrkArm::new(r.dvrk_arm_config()).context("robot.dvrk: connecting to the arm")?;
+        let camera =
+            dvrk::DvrkStereoCamera::new(r.stereo_config()).context("robot.dvrk: connecting to the endoscope")?;
+        let waited = Instant::now();
+        while let Err(e) = arm.operating_state() {
+            if waited.elapsed().as_secs_f64() > r.dvrk.connect_timeout_s {
+                bail!(
+                    "robot.dvrk: no state from {} within {:.1} s (connect_timeout_s): {e}",
+                    r.dvrk.arm,
+                    r.dvrk.connect_timeout_s
+                );
+            }
+            if stop.load(std::sync::atomic::Ordering::SeqCst) {
+                bail!("interrupted before {} answered", r.dvrk.arm);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        Ok(DvrkRig { arm, camera, energy })
+    }
+
+    /// The devices for the procedure, on ROS time: the devices' stamps are, and the
+    /// supervisor compares them with the loop's clock.
+    pub(crate) fn devices(&mut self) -> Devices<'_> {
+        Devices {
+            camera: &mut self.camera,
+            psm: &mut self.arm,
+            energy: &mut *self.energy,
+            clock: &ROS_CLOCK,
+        }
+    }
+}
+
+static ROS_CLOCK: dvrk::RosClock = dvrk::RosClock;
+
 /// Runs the procedure on a dVRK as `config.robot` says; relative file names are taken from
 /// `base` (the configuration file's folder). Fails before anything moves when a file is
 /// unreadable, the robot does not answer or the arm is not enabled and homed.
@@ -336,25 +382,12 @@ pub fn run_dvrk(
     let r = &config.robot;
     let endoscope = load_endoscope(&base.join(&r.dvrk.endoscope_calibration))?;
     let model = load_arm_model(config, base)?;
-    let mut energy = open_energy_switch(r)?;
     events(Event::Stage("connecting to the dVRK"));
-    let mut arm = dvrk::DvrkArm::new(r.dvrk_arm_config()).context("robot.dvrk: connecting to the arm")?;
-    let mut camera =
-        dvrk::DvrkStereoCamera::new(r.stereo_config()).context("robot.dvrk: connecting to the endoscope")?;
-    let waited = Instant::now();
-    let state = loop {
-        match arm.operating_state() {
-            Ok(s) => break s,
-            Err(e) if waited.elapsed().as_secs_f64() > r.dvrk.connect_timeout_s => {
-                bail!(
-                    "robot.dvrk: no state from {} within {:.1} s (connect_timeout_s): {e}",
-                    r.dvrk.arm,
-                    r.dvrk.connect_timeout_s
-                )
-            }
-            Err(_) => std::thread::sleep(std::time::Duration::from_millis(50)),
-        }
-    };
+    let mut rig = DvrkRig::connect(r, stop)?;
+    let state = rig
+        .arm
+        .operating_state()
+        .context("robot.dvrk: the arm's operating state")?;
     if state.state != CrtkState::Enabled || !state.is_homed {
         bail!(
             "{} is {:?}{}: enable and home it from the dVRK console first (dissect never powers a real arm)",
@@ -363,14 +396,7 @@ pub fn run_dvrk(
             if state.is_homed { "" } else { ", not homed" }
         );
     }
-    // The devices' stamps are ROS time: the loop's clock must be too.
-    let clock = dvrk::RosClock;
-    let mut devices = Devices {
-        camera: &mut camera,
-        psm: &mut arm,
-        energy: &mut *energy,
-        clock: &clock,
-    };
+    let mut devices = rig.devices();
     crate::procedure::run(
         config,
         &mut devices,
