@@ -4,16 +4,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use common::{dissect, stderr};
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("dissect-calib-record-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use common::{dissect, scratch, stderr};
 
 fn write_config(dir: &Path, text: &str) -> String {
     let path = dir.join("record.toml");
@@ -25,7 +18,7 @@ const SMALL: &str = "seed = 4\n[record]\nsamples = 240\nframes_averaged = 3\nhel
 
 #[test]
 fn a_simulated_recording_fits_back_to_the_simulated_arm() {
-    let dir = temp_dir("fit");
+    let dir = scratch("calib-record-fit");
     let config = write_config(&dir, SMALL);
     for arm in ["psm1", "ecm"] {
         let data = dir.join(format!("{arm}.json"));
@@ -76,7 +69,7 @@ fn a_simulated_recording_fits_back_to_the_simulated_arm() {
 
 #[test]
 fn bad_fields_are_named_and_a_disabled_arm_writes_nothing() {
-    let dir = temp_dir("bad");
+    let dir = scratch("calib-record-bad");
     let o = dissect(&["calib", "record", "--print-config"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let printed = String::from_utf8_lossy(&o.stdout).into_owned();

@@ -2,9 +2,7 @@
 
 mod common;
 
-use std::path::PathBuf;
-
-use common::{dissect, stderr, stdout};
+use common::{dissect, scratch, stderr, stdout};
 
 /// A simulated liver frame (seed 2) of the given size rendered into `dir`.
 fn render_liver(dir: &std::path::Path, width: u32, height: u32) {
@@ -24,12 +22,6 @@ fn render_liver(dir: &std::path::Path, width: u32, height: u32) {
         dir.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("dissect-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 #[test]
@@ -122,7 +114,7 @@ fn bad_arguments_are_named_and_fail() {
 
 #[test]
 fn calibration_round_trip_through_files() {
-    let dir = scratch("calib");
+    let dir = scratch("cli-calib");
     let data = dir.join("data.json");
     let model = dir.join("model.json");
     let o = dissect(&[
@@ -192,7 +184,7 @@ fn calibration_round_trip_through_files() {
 
 #[test]
 fn ik_lines_in_lines_out_with_typed_unreachable() {
-    let dir = scratch("ik");
+    let dir = scratch("cli-ik");
     let targets = dir.join("targets.jsonl");
     let out = dir.join("out.jsonl");
     let o = dissect(&[
@@ -262,7 +254,7 @@ fn ik_lines_in_lines_out_with_typed_unreachable() {
 
 #[test]
 fn calib_demo_writes_the_stage_report() {
-    let dir = scratch("calib-demo");
+    let dir = scratch("cli-calib-demo");
     let o = dissect(&["calib", "demo", "--out", dir.to_str().unwrap(), "--seed", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let report: serde_json::Value =
@@ -334,7 +326,7 @@ fn vision_eval_json_matches_the_pycocotools_fixtures() {
 
 #[test]
 fn sim_render_writes_every_ground_truth_file() {
-    let dir = scratch("render");
+    let dir = scratch("cli-render");
     let o = dissect(&[
         "sim",
         "render",
@@ -406,7 +398,7 @@ fn sim_render_writes_every_ground_truth_file() {
 
 #[test]
 fn stereo_match_on_a_simulated_pair() {
-    let dir = scratch("match");
+    let dir = scratch("cli-match");
     render_liver(&dir, 192, 160);
     let (l, r) = (dir.join("left_rect.png"), dir.join("right_rect.png"));
     let out = dir.join("disp.pfm");
@@ -547,7 +539,7 @@ fn markers_detect_finds_the_six_ids_on_the_real_photo() {
 #[test]
 fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
     let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../calibration/tests/data/stereo_calib");
-    let dir = scratch("stereo-calib");
+    let dir = scratch("cli-stereo-calib");
     let calib = dir.join("calib.json");
     let left = format!("{}/left*.jpg", data.display());
     let right = format!("{}/right*.jpg", data.display());
@@ -685,7 +677,7 @@ fn stereo_calibrate_rectify_and_cloud_on_the_real_chessboards() {
 
 #[test]
 fn vision_train_then_predict_through_files() {
-    let dir = scratch("vision");
+    let dir = scratch("cli-vision");
     let data = dir.join("data");
     let o = dissect(&[
         "sim",

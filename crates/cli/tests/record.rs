@@ -4,18 +4,11 @@
 
 mod common;
 
-use common::{dissect, stderr, stdout};
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("dissect-record-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use common::{dissect, scratch, stderr, stdout};
 
 #[test]
 fn record_then_replay_finds_the_boundary_on_the_recorded_frames() {
-    let dir = scratch("replay");
+    let dir = scratch("record-replay");
     let config = dir.join("small.toml");
     // Small images; the nominal PSM (no marker sweeps) and a short path: the run is here only
     // for the endoscope calibration it caches.
@@ -102,7 +95,7 @@ fn record_then_replay_finds_the_boundary_on_the_recorded_frames() {
 
 #[test]
 fn replay_of_a_truncated_or_foreign_file_names_the_file() {
-    let dir = scratch("bad");
+    let dir = scratch("record-bad");
     let config = dir.join("small.toml");
     std::fs::write(&config, "[camera]\nwidth = 160\nheight = 128\n").unwrap();
     let bag = dir.join("two.mcap");

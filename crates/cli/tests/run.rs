@@ -4,16 +4,12 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-fn scratch(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("dissect-run-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+mod common;
+use common::scratch;
 
 #[test]
 fn print_config_writes_every_default_and_reads_back() {
-    let dir = scratch("config");
+    let dir = scratch("run-config");
     let o = Command::new(env!("CARGO_BIN_EXE_dissect"))
         .args(["run", "--print-config", "--scene", "chicken", "--seed", "7"])
         .output()
@@ -56,7 +52,7 @@ fn print_config_writes_every_default_and_reads_back() {
 
 #[test]
 fn ctrl_c_mid_path_aborts_with_energy_off_and_writes_the_report() {
-    let dir = scratch("ctrl-c");
+    let dir = scratch("run-ctrl-c");
     let config = dir.join("small.toml");
     std::fs::write(
         &config,

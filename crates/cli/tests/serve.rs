@@ -12,7 +12,7 @@ use devices::{Arm, CrtkState};
 use dvrk::{DvrkArm, DvrkArmConfig};
 
 mod common;
-use common::{dissect, stderr, stdout};
+use common::{dissect, scratch, stderr, stdout};
 
 const INSIDE: &str = "DISSECT_TEST_IN_LOOPBACK_NETNS";
 
@@ -133,8 +133,7 @@ fn dissect_run_drives_the_served_dvrk_graph_to_the_end_of_the_path() {
     if !inside_loopback_namespace("dissect_run_drives_the_served_dvrk_graph_to_the_end_of_the_path") {
         return;
     }
-    let dir = std::env::temp_dir().join(format!("dissect-dvrk-run-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("dvrk-run");
     let common = "[procedure]\nregistration_poses = 6\nregistration_inlier_m = 0.003\nmax_registration_rms_m = 0.006\n\
                   max_recoveries = 100000\nrecovery_timeout_s = 1000.0\nmax_hook_unseen_s = 1000.0\nmax_path_points = 3\n\
                   energy = false\n";
