@@ -139,6 +139,9 @@ pub struct PlannedPath {
     pub waypoints_c: Vec<[f64; 3]>,
     /// `waypoints_c[boundary.0..=boundary.1]` are the boundary's goal points.
     pub boundary: (usize, usize),
+    /// The boundary's goal points themselves, on the tissue's surface (the waypoints are
+    /// `contact_height_m` above them), C, metres.
+    pub goals_c: Vec<[f64; 3]>,
     pub goal_pixels: Vec<[f64; 2]>,
     pub boundary_pixels: Vec<[f64; 2]>,
     pub confidence: Vec<f64>,
@@ -478,9 +481,13 @@ pub fn run(
                 boundary_seen_s = frame.stamp_s;
             }
             // The texture only with the boundary: alone it could follow the hook's shadow.
-            let texture = shift
-                .as_ref()
-                .and_then(|s| session.track_texture(&frame, &prediction, &patches, &Vector3::from(s.offset_c)));
+            // Searched about where the filter expects the tissue (at the depth this frame's
+            // boundary says): around the frame's own shift, a boundary that slid along itself
+            // would lead the patches to a look-alike place.
+            let texture = shift.as_ref().and_then(|s| {
+                let expected = Vector3::new(guess.x, guess.y, s.offset_c[2]);
+                session.track_texture(&frame, &prediction, &patches, &expected)
+            });
             let seen: Vec<planning::BoundaryShift> = shift.into_iter().chain(texture).collect();
             path_offset_c = Vector3::from(shift_filter.update(frame.stamp_s, &seen));
             // Where the boundary will be when this cycle's command has been carried out. The
@@ -703,6 +710,29 @@ pub fn plan_frame(
     let path = session.plan(&frame, &prediction, tip_c)?;
     Ok((path, prediction, frame.left))
 }
+
+/// How far around where the filter expects it a texture patch is searched, pixels: the
+/// filter's prediction error on breathing tissue (a few tenths of a millimetre, 1-3 px at
+/// the working distance) with room to spare, and well short of the look-alike places a
+/// tissue's texture has along the boundary (10 px and more away).
+const TEXTURE_SEARCH_PX: usize = 6;
+
+/// The longest run of consecutive `true`s (the first of equally long ones).
+fn longest_run(keep: impl Iterator<Item = bool>) -> std::ops::Range<usize> {
+    let (mut best, mut start) = (0..0, 0);
+    for (i, k) in keep.enumerate() {
+        if !k {
+            start = i + 1;
+        } else if i + 1 - start > best.len() {
+            best = start..i + 1;
+        }
+    }
+    best
+}
+
+/// A goal (and the waypoint above it) must lie this far inside the supervisor's workspace
+/// box, metres: a 0.5 mm step past the goal, and the tip estimate's noise, stay inside.
+const GOAL_ROOM_M: f64 = 0.001;
 
 /// Two tip keypoints on one spot are placed at the tip or the bend by the drawing
 /// ([`Session::observe`]) only where it puts tip and bend at least this far apart in the
@@ -1166,6 +1196,41 @@ impl<'a> Session<'a> {
                 boundary.edge_points
             );
         }
+        // "Above" is towards the camera, along the ray through the point.
+        let above = |g: &planning::GoalPoint, height_m: f64| -> [f64; 3] {
+            let x = Vector3::from(g.xyz_c);
+            (x - x.normalize() * height_m).into()
+        };
+        // Only goals the supervisor will let the tip reach (its workspace box, with a step's
+        // room to spare) and where the camera sees around them: the longest run of such goals
+        // along the boundary.
+        let margin = p.goal_margin_px;
+        let room = Vector3::repeat(GOAL_ROOM_M);
+        let inside = |x: [f64; 3]| {
+            let box_c = &self.config.supervisor.workspace_c;
+            let x = Vector3::from(x);
+            (0..3).all(|k| x[k] >= box_c.min_m[k] + room[k] && x[k] <= box_c.max_m[k] - room[k])
+        };
+        let usable = |g: &planning::GoalPoint| {
+            let [u, v] = g.pixel;
+            u >= margin
+                && v >= margin
+                && u <= w as f64 - 1.0 - margin
+                && v <= h as f64 - 1.0 - margin
+                && inside(above(g, p.contact_height_m))
+                && inside(above(g, p.approach_height_m))
+        };
+        let found = goals.len();
+        let run = longest_run(goals.iter().map(usable));
+        goals = goals[run].to_vec();
+        if goals.len() < p.min_path_points {
+            bail!(
+                "{} of the boundary's {found} goal points lie in one run inside the supervisor's workspace box and \
+                 {margin} px from the image's border (need {})",
+                goals.len(),
+                p.min_path_points
+            );
+        }
         // Start at the end nearer the tip.
         let d = |g: &planning::GoalPoint| (Vector3::from(g.xyz_c) - tip_c).norm();
         if d(&goals[goals.len() - 1]) < d(&goals[0]) {
@@ -1174,17 +1239,13 @@ impl<'a> Session<'a> {
         if p.max_path_points > 0 {
             goals.truncate(p.max_path_points.max(p.min_path_points));
         }
-        // "Above" is towards the camera, along the ray through the point.
-        let above = |g: &planning::GoalPoint, height_m: f64| -> [f64; 3] {
-            let x = Vector3::from(g.xyz_c);
-            (x - x.normalize() * height_m).into()
-        };
         let mut waypoints_c = vec![(*tip_c).into(), above(&goals[0], p.approach_height_m)];
         waypoints_c.extend(goals.iter().map(|g| above(g, p.contact_height_m)));
         waypoints_c.push(above(&goals[goals.len() - 1], p.approach_height_m));
         Ok(PlannedPath {
             boundary: (2, 1 + goals.len()),
             waypoints_c,
+            goals_c: goals.iter().map(|g| g.xyz_c).collect(),
             goal_pixels: goals.iter().map(|g| g.pixel).collect(),
             boundary_pixels: boundary.boundary_pixels,
             confidence: goals.iter().map(|g| g.confidence).collect(),
@@ -1253,7 +1314,9 @@ impl<'a> Session<'a> {
             if covered(u, v, half + 4.0) {
                 continue;
             }
-            let Some((shift_px, _)) = planning::track::match_patch(&frame.left_grey, patch, predicted, 3) else {
+            let Some((shift_px, _)) =
+                planning::track::match_patch(&frame.left_grey, patch, predicted, TEXTURE_SEARCH_PX)
+            else {
                 continue;
             };
             // The point now: where its patch went, at the depth the boundary says.
@@ -1565,4 +1628,19 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         kinematic_mm: ErrorMm::of(&kinematic).context("no frames")?,
         vision_used: used,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::longest_run;
+
+    #[test]
+    fn the_longest_run_of_usable_goals_is_kept() {
+        let run = |keep: &[u8]| longest_run(keep.iter().map(|&k| k == 1));
+        assert_eq!(run(&[0, 1, 1, 0, 1, 1, 1, 0]), 4..7);
+        assert_eq!(run(&[1, 1, 0, 1, 1]), 0..2, "the first of equal runs");
+        assert_eq!(run(&[1, 1, 1]), 0..3);
+        assert_eq!(run(&[0, 0]), 0..0);
+        assert_eq!(run(&[]), 0..0);
+    }
 }

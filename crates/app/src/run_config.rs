@@ -181,6 +181,10 @@ pub struct ProcedureConfig {
     pub min_path_points: usize,
     /// At most this many goal points are followed (0: all of them).
     pub max_path_points: usize,
+    /// Goal points nearer than this to the image's border are left out, pixels: the camera
+    /// must see the hook around its tip there (the tip's window, `tip_window_px`), and at the
+    /// left border the right camera does not see what the left one does.
+    pub goal_margin_px: f64,
     /// Energy along the boundary (off: a dry run that only follows the path).
     pub energy: bool,
     /// The run is aborted when it has not finished after this much simulated time, seconds.
@@ -232,6 +236,7 @@ impl Default for ProcedureConfig {
             contact_height_m: 0.0008,
             min_path_points: 3,
             max_path_points: 0,
+            goal_margin_px: 40.0,
             energy: true,
             max_duration_s: 120.0,
             recovery_timeout_s: 1.5,
@@ -358,6 +363,9 @@ impl RunConfig {
         }
         if p.min_path_points < 2 {
             bail!("procedure.min_path_points: {} (at least 2)", p.min_path_points);
+        }
+        if !(p.goal_margin_px.is_finite() && p.goal_margin_px >= 0.0) {
+            bail!("procedure.goal_margin_px: {} must be 0 or more", p.goal_margin_px);
         }
         if p.tip_window_px < 8 {
             bail!("procedure.tip_window_px: {} (at least 8)", p.tip_window_px);

@@ -165,8 +165,9 @@ impl RunReport {
                 .filter(|p| control::distance_to_path(p, &boundary) > config.supervisor.path_tolerance_m)
                 .count();
             if !outcome.truth.boundary_sim.is_empty() {
+                // The goal points on the surface, not the waypoints the tip follows above them.
                 planned = path
-                    .boundary_c()
+                    .goals_c
                     .iter()
                     .map(|p| {
                         1e3 * distance_to_polyline(
