@@ -90,9 +90,13 @@ pub struct DvrkConfig {
     pub endoscope_calibration: String,
     /// The PSM's model of the hook's working point: a model file (`dissect kin fk --model`
     /// reads the same) or a `psm_calibration.json` the procedure cached; `""` with
-    /// `procedure.arm_model = "nominal"`. (`dissect calib arm` fits the tip marker's frame:
-    /// the clip's mount from the marker to the working point must be applied to it first.)
+    /// `procedure.arm_model = "nominal"`. `dissect calib arm` fits the tip marker's frame:
+    /// give `working_point_m` with such a model.
     pub arm_model: String,
+    /// Where the hook's working point is in the model's tip frame, metres (the clip's mount
+    /// from the tip marker to the working point, from its drawing), applied after the model's
+    /// own tip offset; `[0, 0, 0]` (the default) for a model of the working point already.
+    pub working_point_m: [f64; 3],
     /// How long to wait for the arm's first state (DDS discovery), seconds.
     pub connect_timeout_s: f64,
 }
@@ -111,6 +115,7 @@ impl Default for DvrkConfig {
             camera_timeout_s: 1.0,
             endoscope_calibration: String::new(),
             arm_model: String::new(),
+            working_point_m: [0.0; 3],
             connect_timeout_s: 10.0,
         }
     }
@@ -167,6 +172,15 @@ impl RobotConfig {
             bail!(
                 "robot.dvrk.arm_model: empty with procedure.arm_model = \"calibrated\"; give the PSM's \
                  `dissect calib arm` model file, or set procedure.arm_model = \"nominal\""
+            );
+        }
+        if d.working_point_m
+            .iter()
+            .any(|v| !v.is_finite() || v.abs() > MAX_WORKING_POINT_M)
+        {
+            bail!(
+                "robot.dvrk.working_point_m: {:?} must be finite and within {MAX_WORKING_POINT_M} m of the model's tip",
+                d.working_point_m
             );
         }
         if !(d.connect_timeout_s.is_finite() && d.connect_timeout_s > 0.0) {
@@ -302,8 +316,13 @@ fn load_arm_model(config: &RunConfig, base: &Path) -> Result<kinematics::PoeMode
             path.display()
         );
     }
-    Ok(model)
+    let mount = geometry::Pose::from_translation(geometry::Vector3::from(config.robot.dvrk.working_point_m));
+    let tip_offset = model.tip_offset * mount;
+    Ok(model.with_tip_offset(tip_offset))
 }
+
+/// A clip's mount is centimetres; a larger `working_point_m` is a unit mistake (millimetres).
+const MAX_WORKING_POINT_M: f64 = 0.1;
 
 /// The energy switch of `[robot.energy]` (the dry run's stand-in with `backend = "none"`).
 pub(crate) fn open_energy_switch(r: &RobotConfig) -> Result<Box<dyn EnergySwitch>> {
@@ -437,7 +456,7 @@ mod tests {
         assert_eq!(dvrk_error(|_| {}), None);
         assert_eq!(RunConfig::default().validate().ok(), Some(()));
         type Edit = Box<dyn FnOnce(&mut RunConfig)>;
-        let cases: [(&str, Edit); 8] = [
+        let cases: [(&str, Edit); 9] = [
             (
                 "robot.dvrk.endoscope_calibration",
                 Box::new(|c| c.robot.dvrk.endoscope_calibration.clear()),
@@ -464,6 +483,10 @@ mod tests {
             (
                 "robot.dvrk.connect_timeout_s",
                 Box::new(|c| c.robot.dvrk.connect_timeout_s = 0.0),
+            ),
+            (
+                "robot.dvrk.working_point_m",
+                Box::new(|c| c.robot.dvrk.working_point_m = [0.0, 0.0, 12.0]),
             ),
         ];
         for (field, edit) in cases {
@@ -524,6 +547,16 @@ mod tests {
             let d = (loaded.fk(&q).translation - model.fk(&q).translation).norm();
             assert!(d < 1e-12, "{name}: {d}");
         }
+        // A model of the tip marker with the clip's mount: the working point 12 mm along the
+        // marker's z and 3 mm along its x, wherever the wrist points.
+        config.robot.dvrk.arm_model = "model.json".into();
+        config.robot.dvrk.working_point_m = [0.003, 0.0, 0.012];
+        let mounted = load_arm_model(&config, &dir).unwrap();
+        let marker = model.fk(&q);
+        let expected = marker.transform_point(&geometry::Vector3::new(0.003, 0.0, 0.012));
+        let d = (mounted.fk(&q).translation - expected).norm();
+        assert!(d < 1e-12, "the mount: {d}");
+        config.robot.dvrk.working_point_m = [0.0; 3];
         for (name, says) in [
             ("ecm.json", "not of a PSM"),
             ("bad.json", "not JSON"),
