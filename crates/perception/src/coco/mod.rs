@@ -5,7 +5,8 @@
 //! - [`dataset`]: ground truth (images, categories with keypoints and skeleton, annotations);
 //! - [`results`]: result files (detections with score, box, mask, keypoints);
 //! - [`eval`]: `evaluate` and `accumulate` of pycocotools' `COCOeval`;
-//! - [`summary`]: its `summarize` statistics and per-category AP.
+//! - [`summary`]: its `summarize` statistics and per-category AP;
+//! - [`pixel_errors`]: keypoint errors in pixels of matched instances, and the instances missed.
 //!
 //! A CLI runs, for `--gt GT.json --dt DT.json --iou-type T [--kpt-sigmas ...]`:
 //! [`CocoDataset::read`], [`read_detections`], [`EvalParams::new`] (and
@@ -15,6 +16,7 @@
 pub mod dataset;
 pub mod eval;
 pub(crate) mod json;
+pub mod pixel_errors;
 pub mod polygon;
 pub mod results;
 pub mod rle;
@@ -22,6 +24,7 @@ pub mod summary;
 
 pub use dataset::{Annotation, Category, CocoDataset, Image};
 pub use eval::{evaluate, Accumulation, AreaRange, EvalParams, Evaluation, IouType, DEFAULT_KEYPOINT_SIGMA};
+pub use pixel_errors::{keypoint_pixel_errors, CategoryPixelErrors, KeypointPixelErrors};
 pub use results::{
     detections_to_json, parse_detections, read_detections, validate_detections, write_detections, Detection,
 };
