@@ -45,7 +45,7 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
 }
 
 #[test]
-fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
+fn decoding_finds_tissues_and_the_instrument_and_leaves_its_keypoints_to_the_stage() {
     let (ow, oh) = (160, 128);
     let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
     let raw = synthetic_output(ow, oh, &peaks);
@@ -62,17 +62,8 @@ fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
     assert_eq!(x, 0.0);
     assert!((y - 240.0).abs() <= 2.0 && (h - 32.0).abs() <= 4.0, "{:?}", pch.bbox);
     assert!((w - 480.0).abs() <= 2.0, "{:?}", pch.bbox);
-    for (kp, &(cx, cy)) in pch.keypoints.iter().zip(&peaks) {
-        // Cell c covers pixels [4c, 4c + 4): its centre is 4c + 2.
-        let (ex, ey) = (4.0 * cx + 2.0, 4.0 * cy + 2.0);
-        assert!(
-            (kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05,
-            "{kp:?} vs ({ex}, {ey})"
-        );
-        // Every vote agrees; confidence = the near cells' probability, sigmoid(3).
-        let p = 1.0 / (1.0 + (-3.0f64).exp());
-        assert!((kp.v - p).abs() < 1e-6, "confidence {}", kp.v);
-    }
+    // The whole-image network's keypoint planes are not read: the stage places keypoints.
+    assert!(pch.keypoints.iter().all(|k| k.v == 0.0));
 }
 
 /// The synthetic scene decoded with hesitant cells `(i, j)`: the logits of classes `first.0`
@@ -224,8 +215,6 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     let stage_config = InstrumentConfig {
         channels: [4, 8, 8, 8],
         crop_size: 32,
-        upright_looks: true,
-        mask_head: true,
     };
     device.seed(9);
     let stage = InstrumentNet::new(&stage_config, &device);

@@ -646,9 +646,8 @@ pub struct FastInstrumentNet {
     class: Conv,
     class_global: Conv,
     /// The mask head's `project2`, `up1` and `logits`.
-    mask: Option<[Conv; 3]>,
+    mask: [Conv; 3],
     crop_size: usize,
-    upright_looks: bool,
 }
 
 /// What [`FastInstrumentNet::forward`] gives for one crop: maps at a quarter of its side and
@@ -660,7 +659,7 @@ pub struct InstrumentMaps {
     pub class: Vec<f32>,
     /// `INSTRUMENT_CLASSES` crop-wide class logits (from the deepest features' mean).
     pub class_global: Vec<f32>,
-    /// The mask logits at half the crop's side, when asked for and the stage has a mask head.
+    /// The mask logits at half the crop's side, when asked for.
     pub mask: Option<Vec<f32>>,
 }
 
@@ -679,15 +678,12 @@ impl FastInstrumentNet {
             keypoints: Conv::pointwise(&n.keypoints),
             class: Conv::pointwise(&n.class),
             class_global: Conv::pointwise(&n.class_global),
-            mask: n.mask.as_ref().map(|head| {
-                [
-                    Conv::pointwise(&head.project2),
-                    Conv::folded(&head.up1, 1),
-                    Conv::pointwise(&head.logits),
-                ]
-            }),
+            mask: [
+                Conv::pointwise(&n.mask.project2),
+                Conv::folded(&n.mask.up1, 1),
+                Conv::pointwise(&n.mask.logits),
+            ],
             crop_size: n.crop_size,
-            upright_looks: n.upright_looks,
         }
     }
 
@@ -696,19 +692,8 @@ impl FastInstrumentNet {
         self.crop_size
     }
 
-    /// Whether its second and third looks are turned upright
-    /// ([`super::instruments::InstrumentConfig::upright_looks`]).
-    pub fn upright_looks(&self) -> bool {
-        self.upright_looks
-    }
-
-    /// Whether it has a mask head.
-    pub fn has_mask_head(&self) -> bool {
-        self.mask.is_some()
-    }
-
     /// `3 x S x S` normalised crop planes to its keypoint and class maps, and its mask's
-    /// logits when `with_mask` and it has a mask head.
+    /// logits when `with_mask`.
     pub fn forward(&self, input: &[f32], with_mask: bool) -> InstrumentMaps {
         let s = self.crop_size;
         let e = &self.encoder;
@@ -720,7 +705,8 @@ impl FastInstrumentNet {
         let u3 = self.up3.apply(&upsample_add(&self.project4.apply(&f4), &f3));
         let u2 = self.up2.apply(&upsample_add(&self.project3.apply(&u3), &f2));
         let class_global = self.class_global.apply_vector(&f4.channel_means());
-        let mask = self.mask.as_ref().filter(|_| with_mask).map(|[project2, up1, logits]| {
+        let mask = with_mask.then(|| {
+            let [project2, up1, logits] = &self.mask;
             let u1 = up1.apply(&upsample_add(&project2.apply(&u2), &f1));
             logits.apply(&u1).planes()
         });

@@ -11,22 +11,16 @@
 //! - instruments: connected groups of instrument cells, at most
 //!   [`InferOptions::max_instruments`] of them, the largest ([`instrument_candidates`]: what
 //!   bounds the time of an image that shows many instrument-coloured patches), classed by
-//!   their summed probabilities, boxed at full resolution; around a group, every cell the network calls near a keypoint
-//!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
-//!   close to their median (short offsets count more: they are the precise ones). Hidden
-//!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
-//! - each instrument's mask is sharpened at full resolution: its pixels that have the colour
-//!   of the surroundings just outside it, or of one tissue's part of them, go
-//!   ([`super::sharpen`]; the first network's masks are
-//!   blobs 10-15 px wider than a thin instrument), and its box is the sharpened mask's;
-//! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
-//!   class, score and keypoints by what the stage reads from crops of the image
-//!   ([`super::instruments::read_instruments`]), with a mask head takes the instrument's mask
-//!   and box from the stage's looks ([`super::instruments::instrument_pixels`]; a blob given
-//!   no pixels is dropped, and none is sharpened), scores
-//!   it by how sure the stage is of its
-//!   keypoints too ([`InstrumentKeypoints::presence`]), and joins the pieces the first network
-//!   cut one instrument into ([`join_shaft_fragments`]);
+//!   their summed probabilities, boxed at full resolution (the whole-image network's keypoint
+//!   planes are not read: they were trained, and still are, as an aid to its features, and
+//!   the instrument stage places the keypoints);
+//! - [`Predictor::predict`] replaces each instrument's class, score and keypoints by what the
+//!   instrument stage reads from crops of the image
+//!   ([`super::instruments::read_instruments`]), takes the instrument's mask and box from the
+//!   stage's looks ([`super::instruments::instrument_pixels`]; a blob given too few pixels is
+//!   dropped), scores it by how sure the stage is of its keypoints too
+//!   ([`InstrumentKeypoints::presence`]), and joins the pieces the first network cut one
+//!   instrument into ([`join_shaft_fragments`]);
 //! - COCO results ([`to_detections`]) list an instrument under its class and under any other
 //!   class it has a fair chance of being ([`ALTERNATIVE_CLASS_PROBABILITY`]), scored lower.
 
@@ -39,10 +33,9 @@ use super::instruments::{
     instrument_pixels, keypoint_point, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS,
 };
 use super::net::{Net, NetConfig};
-use super::sharpen::{sharpen_instrument_masks_where, SharpenOptions};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
-    KEYPOINT_COUNT, NEAR_PLANE, NEAR_RADIUS_CELLS, OFFSET_PLANE, OFFSET_UNIT_CELLS,
+    KEYPOINT_COUNT,
 };
 use crate::coco::{Detection, Keypoint, Rle, Segmentation};
 use crate::Result;
@@ -54,14 +47,6 @@ pub struct InferOptions {
     pub min_tissue_area: usize,
     /// Smallest instrument instance kept, full-resolution pixels.
     pub min_instrument_area: usize,
-    /// Votes within this many output cells of their median are averaged into a keypoint.
-    pub vote_radius_cells: f64,
-    /// How instrument masks are sharpened at full resolution (`None`: the first network's
-    /// masks as they are).
-    pub sharpen: Option<SharpenOptions>,
-    /// Whether an instrument stage with a mask head gives the instruments' masks and boxes
-    /// (else they are the first network's, sharpened).
-    pub stage_masks: bool,
     /// Whether the forceps' jaw tips the instrument stage read are renamed by side as the
     /// datasets name them ([`super::jaw_tips_out_of_side_order`]), from the stage's own
     /// `TipCenter` and `Edge`. The stage places the two tips well more often than it tells
@@ -90,9 +75,6 @@ impl Default for InferOptions {
         Self {
             min_tissue_area: 400,
             min_instrument_area: 200,
-            vote_radius_cells: 2.0,
-            sharpen: Some(SharpenOptions::default()),
-            stage_masks: true,
             name_jaws_by_side: true,
             mirrored_looks: true,
             max_instruments: 4,
@@ -129,8 +111,8 @@ impl TissueMasks {
 }
 
 /// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the
-/// instrument stage's spatial probability around the keypoint, or without a stage the mean
-/// nearness probability of the votes that agree on it).
+/// instrument stage's spatial probability around the keypoint; 0 before the stage has read
+/// it).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentKeypoints {
     pub class: usize,
@@ -159,7 +141,7 @@ pub struct InstrumentKeypoints {
 pub struct StageTimes {
     pub prepare_ms: f64,
     pub network_ms: f64,
-    /// Decoding the network's output, with the sharpening of the instrument masks.
+    /// Decoding the network's output.
     pub decode_ms: f64,
     /// The instrument stage (crops, network, keypoints), when the model has one.
     pub instruments_ms: f64,
@@ -272,22 +254,13 @@ impl Predictor {
 
     /// The whole-image network's look at an image (`small`, at the network's input size, and
     /// the image itself): its output decoded into tissues and instruments, before the
-    /// instrument stage reads the instruments. It does not depend on the stage's weights, only
-    /// on whether there is a stage (without one the instruments' keypoints come from the
-    /// network's votes), so training the stage validates from looks taken once.
+    /// instrument stage reads the instruments (their keypoints at zero, confidence 0). It does
+    /// not depend on the stage, so training the stage validates from looks taken once.
     pub fn first_look(&self, small: &[u8], image: RgbView<'_>) -> FirstLook {
         let (raw, mut times) = self.raw_output_of_input(small);
         let start = Instant::now();
         let [ow, oh] = self.config.output_size();
-        let (masks, instruments) = decode_with(
-            &raw,
-            ow,
-            oh,
-            image.width(),
-            image.height(),
-            &self.options,
-            self.fast_instruments.is_none(),
-        );
+        let (masks, instruments) = decode(&raw, ow, oh, image.width(), image.height(), &self.options);
         times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
         FirstLook {
             masks,
@@ -308,7 +281,7 @@ impl Predictor {
     }
 
     /// The prediction from a [`Predictor::first_look`] at `image`: the instrument stage's
-    /// readings, the masks' sharpening and the joining of pieces.
+    /// readings and the joining of pieces.
     pub fn finish(&self, image: RgbView<'_>, first: FirstLook) -> Prediction {
         let FirstLook {
             masks,
@@ -316,10 +289,7 @@ impl Predictor {
             mut times,
         } = first;
         let stage = self.fast_instruments.as_ref();
-        // The stage reads each instrument in crops around the first network's boxes (what it
-        // was validated on: given the sharpened boxes, the stage before upright looks fell from
-        // keypoint AP 0.24 to 0.22 on the test set); the sharpened boxes are what the
-        // detections report.
+        // The stage reads each instrument in crops around the first network's boxes.
         let readings = stage.map(|stage| {
             let start = Instant::now();
             let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
@@ -327,39 +297,24 @@ impl Predictor {
             times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
             readings
         });
-        // With a mask head, an instrument is the pixels the stage gives it, and a blob to
-        // which it gives none is dropped: none of its three looks saw an instrument there (on
-        // the validation and test images, 14 such blobs, none touching an instrument; kept
-        // and sharpened, joining took one into a true instrument's box). So is one it gives
-        // fewer pixels than the smallest instrument kept (`min_instrument_area`): the stage
-        // trained on 2026-12-18 gave a single pixel to a blob moved onto bare tissue, and
-        // dropping such readings took 7 and 9 detections off the validation and test images
-        // with their APs unchanged to the third digit. Without a mask head instruments are
-        // sharpened.
+        // An instrument is the pixels the stage gives it, and a blob to which it gives none
+        // is dropped: none of its three looks saw an instrument there (on the validation and
+        // test images, 14 such blobs, none touching an instrument). So is one it gives fewer
+        // pixels than the smallest instrument kept (`min_instrument_area`): the stage trained
+        // on 2026-12-18 gave a single pixel to a blob moved onto bare tissue, and dropping
+        // such readings took 7 and 9 detections off the validation and test images with their
+        // APs unchanged to the third digit.
         let start = Instant::now();
-        let masked_by_stage = |i: usize| {
+        let mut stage_pixels: Vec<Option<InstrumentPixels>> = readings.as_ref().map_or_else(Vec::new, |readings| {
             readings
-                .as_ref()
-                .is_some_and(|r| self.options.stage_masks && !r[i].masks.is_empty())
-        };
-        // One entry per reading (`None` where the stage gives no mask), so that the readings
-        // below are taken whether or not its masks are.
-        let mut stage_pixels: Vec<Option<InstrumentPixels>> = (0..readings.as_ref().map_or(0, Vec::len))
-            .into_par_iter()
-            .map(|i| {
-                let masks = &readings.as_ref().expect("readings")[i].masks;
-                masked_by_stage(i)
-                    .then(|| instrument_pixels(masks, image.width(), image.height()))
-                    .flatten()
-            })
-            .collect();
-        if let Some(sharpen) = &self.options.sharpen {
-            let wanted = |i: usize| !masked_by_stage(i);
-            sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);
-        }
+                .par_iter()
+                .map(|r| instrument_pixels(&r.masks, image.width(), image.height()))
+                .collect()
+        });
         let min_area = self.options.min_instrument_area;
-        let seen: Vec<bool> = (0..instruments.len())
-            .map(|i| !masked_by_stage(i) || stage_pixels[i].as_ref().is_some_and(|p| p.area >= min_area))
+        let seen: Vec<bool> = stage_pixels
+            .iter()
+            .map(|p| p.as_ref().is_some_and(|p| p.area >= min_area))
             .collect();
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
         if let Some(readings) = readings {
@@ -586,7 +541,8 @@ fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {
     input
 }
 
-/// Decodes the network output (`ow x oh` cells) for an image of `width x height`.
+/// Decodes the network output (`ow x oh` cells) for an image of `width x height`; the
+/// instruments' keypoints are left at zero (the instrument stage reads them).
 pub fn decode(
     raw: &[f32],
     ow: usize,
@@ -594,20 +550,6 @@ pub fn decode(
     width: usize,
     height: usize,
     options: &InferOptions,
-) -> (TissueMasks, Vec<InstrumentKeypoints>) {
-    decode_with(raw, ow, oh, width, height, options, true)
-}
-
-/// [`decode`]; without `votes` the instruments' keypoints are left at zero (an instrument
-/// stage reads them instead, so counting the votes would be work thrown away).
-fn decode_with(
-    raw: &[f32],
-    ow: usize,
-    oh: usize,
-    width: usize,
-    height: usize,
-    options: &InferOptions,
-    votes: bool,
 ) -> (TissueMasks, Vec<InstrumentKeypoints>) {
     let cells = ow * oh;
     let logits = |c: usize, i: usize| raw[c * cells + i];
@@ -729,38 +671,7 @@ fn decode_with(
         let instrument_probability = sums.iter().sum::<f64>() / members.len().max(1) as f64;
         let total = sums.iter().sum::<f64>().max(f64::MIN_POSITIVE);
         let class_probabilities = std::array::from_fn(|c| sums[FIRST_INSTRUMENT_CLASS + c] / total);
-        // Votes come from the group's surroundings (keypoints may lie outside its cells).
-        let margin = NEAR_RADIUS_CELLS.ceil() as usize + 2;
-        let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
-        for &c in &members {
-            let (i, j) = (c % ow, c / ow);
-            (i0, i1, j0, j1) = (i0.min(i), i1.max(i), j0.min(j), j1.max(j));
-        }
-        let window = [
-            i0.saturating_sub(margin),
-            (i1 + margin).min(ow - 1),
-            j0.saturating_sub(margin),
-            (j1 + margin).min(oh - 1),
-        ];
-        let keypoints = std::array::from_fn(|k| {
-            if !votes {
-                return Keypoint { x: 0.0, y: 0.0, v: 0.0 };
-            }
-            let plane = |p: usize| &raw[p * cells..(p + 1) * cells];
-            let (cx, cy, confidence) = vote(
-                plane(NEAR_PLANE + k),
-                plane(OFFSET_PLANE + 2 * k),
-                plane(OFFSET_PLANE + 2 * k + 1),
-                ow,
-                window,
-                options.vote_radius_cells,
-            );
-            Keypoint {
-                x: (cx + 0.5) * sx,
-                y: (cy + 0.5) * sy,
-                v: confidence,
-            }
-        });
+        let keypoints = [Keypoint { x: 0.0, y: 0.0, v: 0.0 }; KEYPOINT_COUNT];
         instruments.push(InstrumentKeypoints {
             class,
             name: CLASS_NAMES[class],
@@ -950,58 +861,6 @@ pub fn instrument_candidates(areas: &[usize], min_area: usize, max_count: usize)
 /// 8-connected groups of the cells where `keep` holds, numbered from 1 in scan order.
 pub(crate) fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -> bool) -> Vec<u32> {
     imaging::label_components(w, h, imaging::Connectivity::Eight, |i| keep(cells[i]), |_, _| true).labels
-}
-
-/// One keypoint from the cells of `[i0, i1, j0, j1]` whose nearness logit is positive (or
-/// the most confident cell, if none is): `(x, y)` in cells and the mean nearness
-/// probability of the votes within `radius` cells of it.
-fn vote(near: &[f32], dx: &[f32], dy: &[f32], ow: usize, [i0, i1, j0, j1]: [usize; 4], radius: f64) -> (f64, f64, f64) {
-    let unit = OFFSET_UNIT_CELLS as f64;
-    let sigmoid = |z: f32| 1.0 / (1.0 + (-(z as f64)).exp());
-    let mut votes: Vec<[f64; 4]> = Vec::new();
-    let mut best = (f32::NEG_INFINITY, 0usize);
-    for j in j0..=j1 {
-        for i in i0..=i1 {
-            let c = j * ow + i;
-            if near[c] > best.0 {
-                best = (near[c], c);
-            }
-            if near[c] > 0.0 {
-                votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
-            }
-        }
-    }
-    if votes.is_empty() {
-        let c = best.1;
-        votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
-    }
-    let median = |axis: usize| {
-        let mut v: Vec<f64> = votes.iter().map(|p| p[axis]).collect();
-        let mid = v.len() / 2;
-        *v.select_nth_unstable_by(mid, f64::total_cmp).1
-    };
-    let (mx, my) = (median(0), median(1));
-    let (mut sx, mut sy, mut sw, mut sp, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
-    for p in &votes {
-        if (p[0] - mx).powi(2) + (p[1] - my).powi(2) <= radius * radius {
-            sx += p[0] * p[2];
-            sy += p[1] * p[2];
-            sw += p[2];
-            sp += p[3];
-            n += 1;
-        }
-    }
-    if sw == 0.0 {
-        return (mx, my, 0.0);
-    }
-    (sx / sw, sy / sw, sp / n as f64)
-}
-
-/// A vote of cell `c` with offset `(ox, oy)` cells and nearness probability `p`:
-/// `[x, y, weight, p]`; short offsets weigh more.
-fn cast(c: usize, ow: usize, ox: f64, oy: f64, p: f64) -> [f64; 4] {
-    let (i, j) = ((c % ow) as f64, (c / ow) as f64);
-    [i + ox, j + oy, p / (1.0 + (ox * ox + oy * oy).sqrt() / 4.0), p]
 }
 
 /// Least class probability at which [`to_detections`] lists an instrument under a class other

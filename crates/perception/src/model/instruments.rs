@@ -37,15 +37,14 @@
 //! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
 //! logits from the deepest features.
 //!
-//! Mask (with [`InstrumentConfig::mask_head`]): one more decoder level, at half the crop,
+//! Mask: one more decoder level, at half the crop,
 //! gives per cell the logit of its being the instrument's ([`MASK_CELL_PX`] crop pixels a
 //! cell), trained on the binary cross-entropy against the share of the cell's pixels that are
 //! the instrument's. Training masks only the first look's kind of crop (around the box: the
 //! mask head runs on the crops of that kind alone); inference masks all three looks and takes
 //! the pixels of positive logit, bilinear between cell centres, each pixel from the finest
 //! look that holds it ([`instrument_pixels`]), for the instrument's mask and box: the
-//! whole-image network's blob is at a quarter of the camera's resolution, and sharpening it by
-//! colour left tissue in and could not add the parts of a shaft the blob missed.
+//! whole-image network's blob is at a quarter of the camera's resolution.
 
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
@@ -81,23 +80,17 @@ pub const CELL_PX: usize = 4;
 /// Crop pixels per mask cell.
 pub const MASK_CELL_PX: usize = 2;
 
-/// The instrument network's shape, stored in the model file's metadata.
+/// The instrument network's shape, stored in the model file's metadata. Its second and third
+/// looks are turned upright ([`shaft_turn`]) and it has a mask head
+/// ([`InstrumentOutput::mask_logits`]); the file still says so (`"upright_looks": true,
+/// "mask_head": true`), and files of stages without either (before 2026-12) are refused.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "InstrumentConfigFile", into = "InstrumentConfigFile")]
 pub struct InstrumentConfig {
     /// Channels of the four levels (1/2 .. 1/16 of the crop).
     pub channels: [usize; 4],
     /// Crop side in pixels (a multiple of 16).
     pub crop_size: usize,
-    /// Whether the second and third looks are turned upright ([`shaft_turn`]); model files
-    /// written before there was a choice lack the field and read as `false`, the unturned
-    /// crops they were trained on.
-    #[serde(default)]
-    pub upright_looks: bool,
-    /// Whether it has a mask head: the instrument's pixels in each look's crop, at half its
-    /// resolution ([`InstrumentOutput::mask_logits`]); model files written before it lack the
-    /// field and read as `false`.
-    #[serde(default)]
-    pub mask_head: bool,
 }
 
 impl Default for InstrumentConfig {
@@ -105,6 +98,44 @@ impl Default for InstrumentConfig {
         Self {
             channels: [16, 32, 48, 64],
             crop_size: 96,
+        }
+    }
+}
+
+/// [`InstrumentConfig`] as model files write it (with the two switches older stages lacked).
+#[derive(Serialize, Deserialize)]
+struct InstrumentConfigFile {
+    channels: [usize; 4],
+    crop_size: usize,
+    #[serde(default)]
+    upright_looks: bool,
+    #[serde(default)]
+    mask_head: bool,
+}
+
+impl TryFrom<InstrumentConfigFile> for InstrumentConfig {
+    type Error = String;
+
+    fn try_from(file: InstrumentConfigFile) -> Result<Self, String> {
+        for (field, on) in [("upright_looks", file.upright_looks), ("mask_head", file.mask_head)] {
+            if !on {
+                return Err(format!(
+                    "{field}: false or missing, a stage from before upright looks and its mask head, which this build no longer reads"
+                ));
+            }
+        }
+        Ok(Self {
+            channels: file.channels,
+            crop_size: file.crop_size,
+        })
+    }
+}
+
+impl From<InstrumentConfig> for InstrumentConfigFile {
+    fn from(config: InstrumentConfig) -> Self {
+        Self {
+            channels: config.channels,
+            crop_size: config.crop_size,
             upright_looks: true,
             mask_head: true,
         }
@@ -158,12 +189,10 @@ pub struct InstrumentNet {
     /// Class logits from the mean of the deepest features over the crop, added to those read
     /// at the end effector (a direct path for the class into the shared layers).
     pub(crate) class_global: Conv2d,
-    /// The mask head (with [`InstrumentConfig::mask_head`]): a decoder level at half the crop.
-    pub(crate) mask: Option<MaskHead>,
+    /// The mask head: a decoder level at half the crop.
+    pub(crate) mask: MaskHead,
     /// Crop side in pixels (a constant of the module, not a parameter).
     pub(crate) crop_size: usize,
-    /// [`InstrumentConfig::upright_looks`] (a constant of the module).
-    pub(crate) upright_looks: bool,
 }
 
 /// The decoder's last level, at half the crop's resolution, and the mask logits read from it.
@@ -183,7 +212,7 @@ pub struct InstrumentOutput {
     pub log_probabilities: Tensor<3>,
     /// `[batch, INSTRUMENT_CLASSES]`.
     pub class_logits: Tensor<2>,
-    /// `[masked crops, cells]` with a mask head: the logit of each mask cell (row after row)
+    /// `[masked crops, cells]`, where crops were masked: the logit of each mask cell (row after row)
     /// being the instrument's.
     pub mask_logits: Option<Tensor<2>>,
 }
@@ -208,13 +237,12 @@ impl InstrumentNet {
             keypoints: pointwise(c2, KEYPOINT_COUNT, device),
             class: pointwise(c2, INSTRUMENT_CLASSES, device),
             class_global: pointwise(c4, INSTRUMENT_CLASSES, device),
-            mask: config.mask_head.then(|| MaskHead {
+            mask: MaskHead {
                 project2: pointwise(c2, c1, device),
                 up1: ConvBnRelu::new(c1, c1, 1, device),
                 logits: pointwise(c1, 1, device),
-            }),
+            },
             crop_size: config.crop_size,
-            upright_looks: config.upright_looks,
         }
     }
 
@@ -224,13 +252,11 @@ impl InstrumentNet {
         InstrumentConfig {
             channels: [out(&self.down1), out(&self.down2), out(&self.down3), out(&self.down4)],
             crop_size: self.crop_size,
-            upright_looks: self.upright_looks,
-            mask_head: self.mask.is_some(),
         }
     }
 
-    /// `[batch, 3, S, S]` normalised crops to keypoint positions, class logits and, with a
-    /// mask head, every crop's mask logits.
+    /// `[batch, 3, S, S]` normalised crops to keypoint positions, class logits and every
+    /// crop's mask logits.
     pub fn forward(&self, crops: Tensor<4>) -> InstrumentOutput {
         let b = crops.dims()[0];
         self.forward_masking(crops, b)
@@ -249,7 +275,8 @@ impl InstrumentNet {
             apply_pointwise(&self.class_global, f4.clone().mean_dim(3).mean_dim(2)).reshape([b, INSTRUMENT_CLASSES]);
         let u3 = self.up3.forward(upsample2(apply_pointwise(&self.project4, f4)) + f3);
         let u2 = self.up2.forward(upsample2(apply_pointwise(&self.project3, u3)) + f2);
-        let mask_logits = self.mask.as_ref().filter(|_| masked > 0).map(|head| {
+        let mask_logits = (masked > 0).then(|| {
+            let head = &self.mask;
             let n = masked.min(b);
             // A slice of the batch (`select` of the same rows cost as much as all of them).
             let (u2, f1) = if n == b {
@@ -537,7 +564,7 @@ pub struct CropExample {
     pub targets: [[f32; 2]; KEYPOINT_COUNT],
     pub mask: [f32; KEYPOINT_COUNT],
     pub class: usize,
-    /// With a mask head and a crop of the first look's kind (around the box), the share of
+    /// For a crop of the first look's kind (around the box), the share of
     /// each mask cell's pixels that are the instrument's (row after row); empty otherwise.
     pub mask_target: Vec<f32>,
 }
@@ -570,11 +597,7 @@ pub fn crop_example(
     };
     // The second and third looks' crops, upright about the true wrist direction give or take
     // the error of the look before (turned freely where there is no such direction).
-    let upright = config
-        .upright_looks
-        .then(|| shaft_turn(&truth.keypoints))
-        .flatten()
-        .map(|turn| turn + gauss(rng, options.upright_turn_deg.to_radians()));
+    let upright = shaft_turn(&truth.keypoints).map(|turn| turn + gauss(rng, options.upright_turn_deg.to_radians()));
     let later_turn = upright.unwrap_or(free_turn);
     let tips = Crop::around_tips(&truth.keypoints, later_turn, size).filter(|_| look < 1.0 / 3.0);
     let span = Crop::around_keypoints(&truth.keypoints, later_turn, size).filter(|_| look < 2.0 / 3.0);
@@ -645,7 +668,7 @@ pub fn crop_example(
             *v /= sum as f32;
         }
     }
-    let mask_target = if config.mask_head && around_box {
+    let mask_target = if around_box {
         mask_target(&truth.mask, &crop, size, mirror)
     } else {
         Vec::new()
@@ -898,7 +921,7 @@ impl<'a> MaskWalk<'a> {
 /// holds a whole shaft, fills the crop), and a crop around the tips and wrist the second look
 /// found. The tips and the wrist come from the third look, `Edge` and `Head` from the second;
 /// the class probabilities are the mean of the last two looks' (the second sees the wrist and
-/// shaft end, the third the jaws or hook in detail); with a mask head, every look's mask.
+/// shaft end, the third the jaws or hook in detail); and every look's mask.
 /// With `mirrored_looks` the second and third crops are read mirrored as well, and each
 /// keypoint they give is the mean of the two readings ([`merge_mirrored`]).
 pub fn read_instruments(
@@ -915,13 +938,7 @@ pub fn read_instruments(
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
             let (coarse, _) = looks(net, image, first, true, false);
-            let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| {
-                if net.upright_looks() {
-                    shaft_turn(keypoints).unwrap_or(0.0)
-                } else {
-                    0.0
-                }
-            };
+            let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| shaft_turn(keypoints).unwrap_or(0.0);
             let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
             let (mut span, mirrored) = looks(net, image, second, true, mirrored_looks);
             if let Some(mirrored) = mirrored {
@@ -1427,26 +1444,20 @@ mod tests {
     }
 
     #[test]
-    fn model_files_from_before_upright_looks_read_as_unturned() {
-        let old: InstrumentConfig = serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96}"#).unwrap();
-        assert!(!old.upright_looks);
-        assert!(InstrumentConfig::default().upright_looks);
-        let net = InstrumentNet::new(&old, &Device::flex());
-        assert_eq!(net.config(), old);
-        assert!(!FastInstrumentNet::new(&net).upright_looks());
-    }
-
-    #[test]
-    fn model_files_from_before_the_mask_head_read_without_one() {
-        let old: InstrumentConfig =
-            serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true}"#).unwrap();
-        assert!(!old.mask_head);
-        assert!(InstrumentConfig::default().mask_head);
-        let net = InstrumentNet::new(&old, &Device::flex());
-        assert_eq!(net.config(), old);
-        let fast = FastInstrumentNet::new(&net);
-        assert!(!fast.has_mask_head());
-        assert!(fast.forward(&vec![0.0; 3 * 96 * 96], true).mask.is_none());
+    fn stages_without_upright_looks_or_a_mask_head_are_refused_and_files_still_name_both() {
+        let old = |json: &str| serde_json::from_str::<InstrumentConfig>(json).unwrap_err().to_string();
+        assert!(old(r#"{"channels":[16,32,48,64],"crop_size":96}"#).contains("upright_looks"));
+        let no_mask = old(r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true}"#);
+        assert!(no_mask.contains("mask_head"), "{no_mask}");
+        let json = serde_json::to_string(&InstrumentConfig::default()).unwrap();
+        assert_eq!(
+            json,
+            r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true,"mask_head":true}"#
+        );
+        assert_eq!(
+            serde_json::from_str::<InstrumentConfig>(&json).unwrap(),
+            InstrumentConfig::default()
+        );
     }
 
     #[test]
@@ -1513,7 +1524,6 @@ mod tests {
         let config = InstrumentConfig {
             channels: [4, 8, 8, 8],
             crop_size: 32,
-            ..InstrumentConfig::default()
         };
         let net = InstrumentNet::new(&config, &device);
         (device, config, net)

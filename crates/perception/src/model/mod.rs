@@ -6,8 +6,7 @@
 //! crops of the full-resolution image (when the model has one, its readings replace the first
 //! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
 //! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]), with the instruments'
-//! masks from the stage's mask head, or else sharpened at full resolution by [`sharpen`];
-//! [`train`] fits both to a
+//! masks from the stage's mask head; [`train`] fits both to a
 //! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
 //!
 //! # Backend
@@ -121,8 +120,8 @@
 //! # Conventions
 //! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
 //! [`jaw_tips_out_of_side_order`], by which the predictor renames the stage's readings). Keypoint
-//! confidences are the spatial probability within a cell of the keypoint (instrument stage) or
-//! the share of votes that agree (whole-image network alone); tissue scores are mean class
+//! confidences are the instrument stage's spatial probability within a cell of the keypoint;
+//! tissue scores are mean class
 //! probabilities, instrument scores the probability of being an instrument times that of the
 //! class.
 
@@ -133,7 +132,6 @@ pub mod infer;
 pub mod instruments;
 pub mod net;
 pub mod sample;
-pub mod sharpen;
 pub mod train;
 pub mod weights;
 

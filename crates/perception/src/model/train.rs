@@ -711,11 +711,7 @@ pub fn train_instruments(
 
     let size = options.net.crop_size;
     let cells = options.net.map_size().pow(2);
-    let mask_cells = if options.net.mask_head {
-        options.net.mask_size().pow(2)
-    } else {
-        0
-    };
+    let mask_cells = options.net.mask_size().pow(2);
     let steps_per_epoch = pairs.len().div_ceil(options.batch_size);
     let total_steps = steps_per_epoch * options.epochs;
     let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
@@ -810,7 +806,7 @@ pub fn train_instruments(
             epoch: epoch + 1,
             class_loss: class_sum / steps_per_epoch as f64,
             keypoint_loss: keypoint_sum / steps_per_epoch as f64,
-            mask_loss: options.net.mask_head.then(|| mask_sum / steps_per_epoch as f64),
+            mask_loss: Some(mask_sum / steps_per_epoch as f64),
             seconds: started.elapsed().as_secs_f64(),
             validation,
             kept,
@@ -842,12 +838,7 @@ pub fn train_instruments(
     Ok(state.history)
 }
 
-/// Predicts every validation image and scores the predictions with COCO AP: the networks'
-/// own output, without the sharpening of instrument masks ([`super::sharpen`]), a colour rule
-/// with no weights that was tuned on their output afterwards. Why: choosing the whole-image
-/// network's epoch by the sharpened figures kept epoch 4 of 4 instead of 3 (validation score
-/// 0.457 against 0.446), and on the 200 test images the model trained on from that epoch did
-/// worse (box AP 0.800 against 0.831, keypoint AP 0.230 against 0.237, both sharpened).
+/// Predicts every validation image and scores the predictions with COCO AP.
 pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
     let predictor = validation_predictor(net, config);
     score_predictions(
@@ -856,12 +847,10 @@ pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Resul
     )
 }
 
-/// The predictor validation runs: the model's own output, unsharpened (see [`validate`]).
+/// The predictor validation runs.
 fn validation_predictor(net: &Net, config: &NetConfig) -> super::Predictor {
     let device = super::default_device();
-    let mut predictor = super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device);
-    predictor.options.sharpen = None;
-    predictor
+    super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device)
 }
 
 /// [`validate`] for the instrument stage as it trains: the whole-image network does not change
