@@ -10,7 +10,7 @@ use burn::prelude::*;
 use perception::model::fast::FastInstrumentNet;
 use perception::model::instruments::{Crop, InstrumentConfig, InstrumentNet};
 use perception::model::train::seeded_net;
-use perception::model::{default_device, NetConfig, Predictor, RgbView, CLASS_COUNT};
+use perception::model::{default_device, Model, NetConfig, Predictor, RgbView, CLASS_COUNT};
 
 fn main() {
     let mut config = NetConfig::default();
@@ -26,7 +26,8 @@ fn main() {
         config.input_size,
         net.num_params()
     );
-    let predictor = Predictor::new(&net, config.clone(), &device);
+    let stage = InstrumentNet::new(&InstrumentConfig::default(), &device);
+    let predictor = Predictor::new(&Model { image: net, stage }, config.clone());
     let image: Vec<u8> = (0..640 * 512 * 3).map(|i| (i * 31 % 251) as u8).collect();
     let view = RgbView::new(640, 512, &image).unwrap();
     let mut totals = Vec::new();
@@ -47,8 +48,7 @@ fn main() {
 
     // The instrument stage's parts, per look: sampling a crop (more taps per crop pixel the
     // more the crop shrinks) and the network on it.
-    let stage = InstrumentNet::new(&InstrumentConfig::default(), &device);
-    let fast = FastInstrumentNet::new(&stage);
+    let fast = FastInstrumentNet::new(predictor.stage());
     let size = fast.crop_size();
     let median = |f: &mut dyn FnMut()| {
         let mut times: Vec<f64> = (0..12)

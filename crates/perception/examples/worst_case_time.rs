@@ -12,7 +12,7 @@
 use std::time::Instant;
 
 use imaging::RgbImage;
-use perception::model::{default_device, shipped_model, Predictor, RgbView};
+use perception::model::{Predictor, RgbView};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -161,13 +161,11 @@ fn main() {
             files.push(a);
         }
     }
-    let device = default_device();
-    let (net, info) = shipped_model(&device).expect("the shipped model loads");
-    let predictor = Predictor::new(&net, info.net, &device);
+    let predictor = Predictor::shipped().expect("the shipped model loads");
     if let Some(out) = dump {
         let mut text = String::new();
         // How many candidates the images have without the bound.
-        let mut unbounded = Predictor::new(&net, predictor.config.clone(), &device);
+        let mut unbounded = Predictor::shipped().expect("the shipped model loads");
         unbounded.options.max_instruments = usize::MAX;
         let mut most = 0;
         for path in &files {

@@ -12,8 +12,8 @@ use perception::model::infer::{
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
 use perception::model::{
-    jaw_tips_out_of_side_order, weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, TissueMasks,
-    NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+    jaw_tips_out_of_side_order, weights, InstrumentKeypoints, Model, NetConfig, Prediction, Predictor, RgbView,
+    TissueMasks, NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
 
@@ -117,21 +117,33 @@ fn a_stray_dropped_into_a_class_already_checked_is_dropped_again() {
     );
 }
 
-/// A tiny seeded network, its shape and device, for the model-file tests.
-fn tiny_net() -> (Device, NetConfig, perception::model::Net) {
+/// A tiny seeded model, its whole-image network's shape and device, for the model-file tests.
+fn tiny_net() -> (Device, NetConfig, Model) {
     let device = perception::model::default_device();
     let config = NetConfig {
         channels: [4, 8, 8, 8],
         input_size: [64, 48],
     };
-    let net = seeded_net(&config, 3, &device);
-    (device, config, net)
+    let image = seeded_net(&config, 3, &device);
+    device.seed(9);
+    let stage = InstrumentNet::new(&tiny_stage_config(), &device);
+    (device, config, Model { image, stage })
+}
+
+fn tiny_stage_config() -> InstrumentConfig {
+    InstrumentConfig {
+        channels: [4, 8, 8, 8],
+        crop_size: 32,
+    }
 }
 
 #[test]
 fn model_files_round_trip_and_bad_ones_are_named() {
     let (device, config, net) = tiny_net();
-    let info = weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}));
+    let info = weights::ModelInfo {
+        instruments: Some(tiny_stage_config()),
+        ..weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}))
+    };
     let dir = std::env::temp_dir().join(format!("dissect-model-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -140,8 +152,8 @@ fn model_files_round_trip_and_bad_ones_are_named() {
     assert_eq!(loaded_info, info);
     let image: Vec<u8> = (0..128 * 96 * 3).map(|i| (i * 7 % 256) as u8).collect();
     let view = RgbView::new(128, 96, &image).unwrap();
-    let a = Predictor::new(&net, config.clone(), &device).raw_output(view).0;
-    let b = Predictor::new(&loaded, config.clone(), &device).raw_output(view).0;
+    let a = Predictor::new(&net, config.clone()).raw_output(view).0;
+    let b = Predictor::new(&loaded, config.clone()).raw_output(view).0;
     assert_eq!(a, b, "loaded weights give the same output");
 
     // Truncated, not a model, wrong shape.
@@ -175,7 +187,10 @@ fn model_files_round_trip_and_bad_ones_are_named() {
 #[test]
 fn a_model_is_written_as_the_same_bytes_every_time() {
     let (device, config, net) = tiny_net();
-    let info = weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}));
+    let info = weights::ModelInfo {
+        instruments: Some(tiny_stage_config()),
+        ..weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}))
+    };
     // burn's writer keeps the metadata (format, producer, version, dissect_model) in a hash map
     // whose order differs between maps; eight writes would almost surely show two orders.
     let first = weights::to_bytes(&net, &info).unwrap();
@@ -207,18 +222,7 @@ fn a_model_is_written_as_the_same_bytes_every_time() {
 
 #[test]
 fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
-    let device = perception::model::default_device();
-    let config = NetConfig {
-        channels: [4, 8, 8, 8],
-        input_size: [64, 48],
-    };
-    let stage_config = InstrumentConfig {
-        channels: [4, 8, 8, 8],
-        crop_size: 32,
-    };
-    device.seed(9);
-    let stage = InstrumentNet::new(&stage_config, &device);
-    let net = seeded_net(&config, 3, &device).with_instruments(Some(stage));
+    let (device, config, net) = tiny_net();
     let dir = std::env::temp_dir().join(format!("dissect-stage-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -230,17 +234,12 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     )
     .unwrap();
     let (loaded, info) = weights::load(&path, &device).unwrap();
-    assert_eq!(info.instruments, Some(stage_config.clone()));
+    assert_eq!(info.instruments, Some(tiny_stage_config()));
     let image: Vec<u8> = (0..200 * 150 * 3).map(|i| (i * 13 % 251) as u8).collect();
     let view = RgbView::new(200, 150, &image).unwrap();
     let boxes = [[20.0, 30.0, 80.0, 40.0], [150.0, 100.0, 60.0, 60.0]];
-    let a = read_instruments(&FastInstrumentNet::new(net.instruments().unwrap()), view, &boxes, true);
-    let b = read_instruments(
-        &FastInstrumentNet::new(loaded.instruments().unwrap()),
-        view,
-        &boxes,
-        true,
-    );
+    let a = read_instruments(&FastInstrumentNet::new(&net.stage), view, &boxes, true);
+    let b = read_instruments(&FastInstrumentNet::new(&loaded.stage), view, &boxes, true);
     assert_eq!(a, b, "loaded weights read the same");
     assert_eq!(a.len(), 2);
     for r in &a {
@@ -256,22 +255,24 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
             .iter()
             .all(|k| k.x.is_finite() && k.y.is_finite() && (0.0..=1.0).contains(&k.v)));
     }
-    // A model without a stage says so; one whose metadata claims a stage it lacks is refused.
-    let plain = seeded_net(&config, 3, &device);
-    weights::save(
+    // A whole-image network alone reads as one, and is no model to predict with; one whose
+    // metadata claims a stage it lacks is refused.
+    weights::save_image_net(
         &path,
-        &plain,
+        &net.image,
         &weights::ModelInfo::new(config.clone(), serde_json::Value::Null),
     )
     .unwrap();
-    let (_, info) = weights::load(&path, &device).unwrap();
+    let (_, info) = weights::load_image_net(&path, &device).unwrap();
     assert_eq!(info.instruments, None);
+    let e = Predictor::load(&path).unwrap_err();
+    assert!(e.to_string().contains("without an instrument stage"), "{e}");
     let bytes = std::fs::read(&path).unwrap();
     let text = String::from_utf8_lossy(&bytes);
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     let header = text[8..8 + n].replace(
         r#"\"training\":null"#,
-        r#"\"instruments\":{\"channels\":[4,8,8,8],\"crop_size\":32},\"training\":null"#,
+        r#"\"instruments\":{\"channels\":[4,8,8,8],\"crop_size\":32,\"upright_looks\":true,\"mask_head\":true},\"training\":null"#,
     );
     assert_ne!(header, text[8..8 + n], "metadata edited");
     let mut edited = (header.len() as u64).to_le_bytes().to_vec();
@@ -287,6 +288,15 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
 }
 
 #[test]
+fn the_shipped_model_writes_the_bytes_of_its_file() {
+    // Tensor names and order as when the stage was a field of the network: the file format
+    // did not change with the model's shape in code.
+    let (model, info) = weights::shipped_model().unwrap();
+    assert!(weights::to_bytes(&model, &info).unwrap() == perception::model::SHIPPED_MODEL);
+    assert!(Predictor::shipped().is_ok());
+}
+
+#[test]
 fn bad_images_are_rejected() {
     let e = RgbView::new(10, 10, &[0u8; 299]).unwrap_err();
     assert!(e.to_string().contains("10x10") && e.to_string().contains("299"), "{e}");
@@ -299,8 +309,9 @@ fn the_fast_path_computes_what_burn_computes() {
         channels: [12, 24, 40, 64],
         input_size: [96, 64],
     };
-    let net = seeded_net(&config, 4, &device);
-    let predictor = Predictor::new(&net, config.clone(), &device);
+    let image = seeded_net(&config, 4, &device);
+    let stage = InstrumentNet::new(&tiny_stage_config(), &device);
+    let predictor = Predictor::new(&Model { image, stage }, config.clone());
     let rgb: Vec<u8> = (0..96 * 64 * 3).map(|i| ((i * 37) % 253) as u8).collect();
     let fast = predictor.raw_output_of_input(&rgb).0;
     let slow = predictor.raw_output_with_burn(&rgb);
@@ -317,8 +328,8 @@ fn the_fast_path_computes_what_burn_computes() {
 fn the_instrument_stage_fast_path_computes_what_burn_computes() {
     // The shipped stage: trained batch-norm statistics, so the folding is exercised.
     let device = perception::model::default_device();
-    let (net, _) = perception::model::shipped_model(&device).unwrap();
-    let stage = net.instruments().expect("the shipped model has a stage");
+    let (model, _) = weights::shipped_model().unwrap();
+    let stage = &model.stage;
     let size = stage.config().crop_size;
     let input: Vec<f32> = (0..3 * size * size)
         .map(|i| ((i * 37 % 253) as f32 / 126.0) - 1.0)

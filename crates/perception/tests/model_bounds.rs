@@ -3,7 +3,7 @@
 //! more: the bound on the time one image can take.
 
 use perception::model::infer::{decode, instrument_candidates, InferOptions};
-use perception::model::{shipped_model, Predictor, RgbView, OUTPUT_CHANNELS};
+use perception::model::{Predictor, RgbView, OUTPUT_CHANNELS};
 
 /// A network output of `ow x oh` cells, liver everywhere but for square PCH blobs of the
 /// given sides (cells) on a grid, three cells apart.
@@ -102,9 +102,7 @@ fn grey_blobs(w: usize, h: usize) -> Vec<u8> {
 
 #[test]
 fn the_shipped_model_reads_at_most_max_instruments_of_many_grey_blobs() {
-    let device = perception::model::default_device();
-    let (net, info) = shipped_model(&device).unwrap();
-    let mut predictor = Predictor::new(&net, info.net, &device);
+    let mut predictor = Predictor::shipped().unwrap();
     let (w, h) = (640, 512);
     let image = grey_blobs(w, h);
     let view = RgbView::new(w, h, &image).unwrap();
@@ -164,9 +162,7 @@ fn the_bound_leaves_the_shipped_models_predictions_on_simulator_frames_as_they_w
     // fixtures' README).
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/frames");
     let expected = std::fs::read_to_string(dir.join("expected.txt")).unwrap();
-    let device = perception::model::default_device();
-    let (net, info) = shipped_model(&device).unwrap();
-    let predictor = Predictor::new(&net, info.net, &device);
+    let predictor = Predictor::shipped().unwrap();
     let mut frames = 0;
     for line in expected.lines() {
         let name = line.split(' ').next().unwrap();

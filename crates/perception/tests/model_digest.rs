@@ -54,9 +54,7 @@ fn digest(p: &Prediction) -> u64 {
 #[test]
 fn the_shipped_models_predictions_on_three_frames_are_those_written_before_pruning() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/frames");
-    let device = perception::model::default_device();
-    let (net, info) = perception::model::shipped_model(&device).unwrap();
-    let predictor = perception::model::Predictor::new(&net, info.net, &device);
+    let predictor = perception::model::Predictor::shipped().unwrap();
     let names = ["sim_000000.png", "sim_000014.png", "sim_000051.png"];
     let got: Vec<String> = names
         .iter()

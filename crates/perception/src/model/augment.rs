@@ -11,6 +11,7 @@
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
+use super::instruments::bilinear_rgb;
 use super::sample::Sample;
 use super::{NetConfig, RgbView, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT, NEAR_RADIUS_CELLS, OFFSET_UNIT_CELLS};
 
@@ -283,10 +284,6 @@ pub fn augment(sample: &Sample, config: &NetConfig, options: &AugmentOptions, rn
 }
 
 /// RGB (0..1) at continuous pixel position `(x, y)` (pixel centres at integers), black outside.
-pub(super) fn bilinear_rgb(image: RgbView<'_>, x: f64, y: f64) -> [f64; 3] {
-    image.bilinear(x, y).map(|v| v / 255.0)
-}
-
 pub(super) fn mul3(m: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|r| m[r][0] * v[0] + m[r][1] * v[1] + m[r][2] * v[2])
 }

@@ -152,6 +152,7 @@ impl Conv {
         .with_blocked_weights()
     }
 
+    #[cfg(feature = "train")]
     /// A `k`x`k` convolution (padding 1 for 3x3) with neither bias nor ReLU (`weight`:
     /// `[cout][cin][k][k]`), as training's forward and backward passes need
     /// ([`super::conv3x3`]).

@@ -29,10 +29,12 @@ use std::time::Instant;
 use burn::prelude::*;
 use rayon::prelude::*;
 
+use super::fast::{FastInstrumentNet, FastNet};
+use super::instruments::InstrumentNet;
 use super::instruments::{
     instrument_pixels, keypoint_point, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS,
 };
-use super::net::{Net, NetConfig};
+use super::net::{Model, NetConfig};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
     KEYPOINT_COUNT,
@@ -170,33 +172,44 @@ pub struct FirstLook {
     pub times: StageTimes,
 }
 
-/// A loaded model, ready to predict.
+/// A loaded model, ready to predict: both networks folded for the CPU ([`super::fast`]).
 #[derive(Debug)]
 pub struct Predictor {
-    pub(crate) net: Net,
-    fast: super::fast::FastNet,
-    fast_instruments: Option<super::fast::FastInstrumentNet>,
+    /// The model as trained (burn's), kept to check the folded networks against.
+    model: Model,
+    image: FastNet,
+    stage: FastInstrumentNet,
     pub config: NetConfig,
     pub options: InferOptions,
-    device: Device,
 }
 
 impl Predictor {
-    /// Wraps a network (switched to inference mode).
-    pub fn new(net: &Net, config: NetConfig, device: &Device) -> Self {
-        let net = net.valid();
+    /// The model built into the crate ([`super::SHIPPED_MODEL`]).
+    pub fn shipped() -> Result<Self> {
+        let (model, info) = super::weights::shipped_model()?;
+        Ok(Self::new(&model, info.net))
+    }
+
+    /// The model in a model file (see [`super::weights`]); it must have an instrument stage.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let (model, info) = super::weights::load(path, &super::default_device())?;
+        Ok(Self::new(&model, info.net))
+    }
+
+    /// Wraps a model (switched to inference mode) whose whole-image network has `config`.
+    pub fn new(model: &Model, config: NetConfig) -> Self {
+        let model = model.valid();
         Self {
-            fast: super::fast::FastNet::new(&net),
-            fast_instruments: net.instruments.as_ref().map(super::fast::FastInstrumentNet::new),
-            net,
+            image: FastNet::new(&model.image),
+            stage: FastInstrumentNet::new(&model.stage),
+            model,
             config,
             options: InferOptions::default(),
-            device: device.clone(),
         }
     }
 
-    /// The network's raw output for one image: `CLASS_COUNT + KEYPOINT_COUNT` planes of
-    /// `output_size` cells.
+    /// The network's raw output for one image: `OUTPUT_CHANNELS` planes of `output_size`
+    /// cells.
     pub fn raw_output(&self, image: RgbView<'_>) -> (Vec<f32>, StageTimes) {
         let start = Instant::now();
         let small = resize_rgb(image, self.config.input_size);
@@ -208,18 +221,7 @@ impl Predictor {
 
     /// The raw output for an RGB image already at the network's input size.
     pub fn raw_output_of_input(&self, rgb: &[u8]) -> (Vec<f32>, StageTimes) {
-        let start = Instant::now();
-        let [w, h] = self.config.input_size;
-        let input = input_planes(rgb, w * h);
-        let prepared = Instant::now();
-        let values = self.fast.forward(&input, w, h);
-        let done = Instant::now();
-        let times = StageTimes {
-            prepare_ms: (prepared - start).as_secs_f64() * 1e3,
-            network_ms: (done - prepared).as_secs_f64() * 1e3,
-            ..StageTimes::default()
-        };
-        (values, times)
+        raw_output_of(&self.image, &self.config, rgb)
     }
 
     /// The same output computed by burn (the training framework); slower, kept to check that
@@ -227,8 +229,10 @@ impl Predictor {
     pub fn raw_output_with_burn(&self, rgb: &[u8]) -> Vec<f32> {
         let [w, h] = self.config.input_size;
         let input = input_planes(rgb, w * h);
-        let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, h, w]), &self.device);
-        self.net
+        let device = super::default_device();
+        let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, h, w]), &device);
+        self.model
+            .image
             .forward(tensor)
             .into_data()
             .try_to_vec::<f32>()
@@ -257,27 +261,18 @@ impl Predictor {
     /// instrument stage reads the instruments (their keypoints at zero, confidence 0). It does
     /// not depend on the stage, so training the stage validates from looks taken once.
     pub fn first_look(&self, small: &[u8], image: RgbView<'_>) -> FirstLook {
-        let (raw, mut times) = self.raw_output_of_input(small);
-        let start = Instant::now();
-        let [ow, oh] = self.config.output_size();
-        let (masks, instruments) = decode(&raw, ow, oh, image.width(), image.height(), &self.options);
-        times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        FirstLook {
-            masks,
-            instruments,
-            times,
-        }
+        first_look_of(&self.image, &self.config, &self.options, small, image)
     }
 
-    /// The instrument stage, if the model has one.
-    pub fn instrument_stage(&self) -> Option<&super::instruments::InstrumentNet> {
-        self.net.instruments()
+    /// The instrument stage.
+    pub fn stage(&self) -> &InstrumentNet {
+        &self.model.stage
     }
 
     /// Replaces the instrument stage (the whole-image network stays as it is).
-    pub fn set_instrument_stage(&mut self, stage: &super::instruments::InstrumentNet) {
-        self.fast_instruments = Some(super::fast::FastInstrumentNet::new(stage));
-        self.net.instruments = Some(stage.clone());
+    pub fn set_stage(&mut self, stage: &InstrumentNet) {
+        self.stage = FastInstrumentNet::new(stage);
+        self.model.stage = stage.clone();
     }
 
     /// The prediction from a [`Predictor::first_look`] at `image`: the instrument stage's
@@ -288,15 +283,11 @@ impl Predictor {
             mut instruments,
             mut times,
         } = first;
-        let stage = self.fast_instruments.as_ref();
         // The stage reads each instrument in crops around the first network's boxes.
-        let readings = stage.map(|stage| {
-            let start = Instant::now();
-            let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
-            let readings = read_instruments(stage, image, &boxes, self.options.mirrored_looks);
-            times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
-            readings
-        });
+        let start = Instant::now();
+        let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
+        let readings = read_instruments(&self.stage, image, &boxes, self.options.mirrored_looks);
+        times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
         // An instrument is the pixels the stage gives it, and a blob to which it gives none
         // is dropped: none of its three looks saw an instrument there (on the validation and
         // test images, 14 such blobs, none touching an instrument). So is one it gives fewer
@@ -305,48 +296,81 @@ impl Predictor {
         // such readings took 7 and 9 detections off the validation and test images with their
         // APs unchanged to the third digit.
         let start = Instant::now();
-        let mut stage_pixels: Vec<Option<InstrumentPixels>> = readings.as_ref().map_or_else(Vec::new, |readings| {
-            readings
-                .par_iter()
-                .map(|r| instrument_pixels(&r.masks, image.width(), image.height()))
-                .collect()
-        });
+        let mut stage_pixels: Vec<Option<InstrumentPixels>> = readings
+            .par_iter()
+            .map(|r| instrument_pixels(&r.masks, image.width(), image.height()))
+            .collect();
         let min_area = self.options.min_instrument_area;
         let seen: Vec<bool> = stage_pixels
             .iter()
             .map(|p| p.as_ref().is_some_and(|p| p.area >= min_area))
             .collect();
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
-        if let Some(readings) = readings {
-            let start = Instant::now();
-            for ((inst, reading), pixels) in instruments.iter_mut().zip(readings).zip(stage_pixels.iter_mut()) {
-                if let Some(pixels) = pixels.take() {
-                    inst.mask = pixels.mask;
-                    inst.area = pixels.area;
-                    inst.bbox = pixels.bbox;
-                }
-                inst.class = reading.class;
-                inst.name = CLASS_NAMES[reading.class];
-                inst.class_probabilities = reading.probabilities;
-                inst.keypoints = reading.keypoints;
-                let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
-                inst.presence = inst.instrument_probability * confidence;
-                inst.score = inst.presence * reading.probability;
-                inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width(), image.height());
+        let start = Instant::now();
+        for ((inst, reading), pixels) in instruments.iter_mut().zip(readings).zip(stage_pixels.iter_mut()) {
+            if let Some(pixels) = pixels.take() {
+                inst.mask = pixels.mask;
+                inst.area = pixels.area;
+                inst.bbox = pixels.bbox;
             }
-            let mut seen = seen.into_iter();
-            instruments.retain(|_| seen.next().unwrap_or(true));
-            instruments = join_shaft_fragments(instruments, image.width());
-            if self.options.name_jaws_by_side {
-                instruments.iter_mut().for_each(name_jaws_by_side);
-            }
-            times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
+            inst.class = reading.class;
+            inst.name = CLASS_NAMES[reading.class];
+            inst.class_probabilities = reading.probabilities;
+            inst.keypoints = reading.keypoints;
+            let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
+            inst.presence = inst.instrument_probability * confidence;
+            inst.score = inst.presence * reading.probability;
+            inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width(), image.height());
         }
+        let mut seen = seen.into_iter();
+        instruments.retain(|_| seen.next().unwrap_or(true));
+        instruments = join_shaft_fragments(instruments, image.width());
+        if self.options.name_jaws_by_side {
+            instruments.iter_mut().for_each(name_jaws_by_side);
+        }
+        times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
         Prediction {
             masks,
             instruments,
             times,
         }
+    }
+}
+
+/// The raw output of the folded whole-image network `net` for an RGB image at its input size.
+fn raw_output_of(net: &FastNet, config: &NetConfig, rgb: &[u8]) -> (Vec<f32>, StageTimes) {
+    let start = Instant::now();
+    let [w, h] = config.input_size;
+    let input = input_planes(rgb, w * h);
+    let prepared = Instant::now();
+    let values = net.forward(&input, w, h);
+    let done = Instant::now();
+    let times = StageTimes {
+        prepare_ms: (prepared - start).as_secs_f64() * 1e3,
+        network_ms: (done - prepared).as_secs_f64() * 1e3,
+        ..StageTimes::default()
+    };
+    (values, times)
+}
+
+/// [`Predictor::first_look`] with the folded whole-image network `net` alone (training
+/// validates the whole-image network before there is a stage).
+pub(crate) fn first_look_of(
+    net: &FastNet,
+    config: &NetConfig,
+    options: &InferOptions,
+    small: &[u8],
+    image: RgbView<'_>,
+) -> FirstLook {
+    let (raw, mut times) = raw_output_of(net, config, small);
+    let start = Instant::now();
+    let [ow, oh] = config.output_size();
+    let (masks, instruments) = decode(&raw, ow, oh, image.width(), image.height(), options);
+    times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
+    FirstLook {
+        masks,
+        instruments,
+        times,
     }
 }
 

@@ -125,18 +125,23 @@
 //! probabilities, instrument scores the probability of being an instrument times that of the
 //! class.
 
+#[cfg(feature = "train")]
 pub mod augment;
+#[cfg(feature = "train")]
 pub mod conv3x3;
+#[cfg(feature = "train")]
+pub mod crops;
 pub mod fast;
 pub mod infer;
 pub mod instruments;
 pub mod net;
 pub mod sample;
+#[cfg(feature = "train")]
 pub mod train;
 pub mod weights;
 
 pub use infer::{InstrumentKeypoints, Prediction, Predictor, TissueMasks};
-pub use net::{Net, NetConfig};
+pub use net::{Model, Net, NetConfig};
 
 /// Per-pixel classes in the network's output order; index 0 is "no tissue, no instrument",
 /// the others are COCO category names of the project's datasets.
@@ -244,6 +249,7 @@ pub fn default_device() -> burn::prelude::Device {
 /// assert!(TrainDevice::Flex.burn_device().is_ok());
 /// # Ok::<(), perception::PerceptionError>(())
 /// ```
+#[cfg(feature = "train")]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum TrainDevice {
     /// burn's pure-Rust CPU backend.
@@ -255,6 +261,7 @@ pub enum TrainDevice {
     Cuda(usize),
 }
 
+#[cfg(feature = "train")]
 impl TrainDevice {
     /// The burn device; an error naming the cargo feature when this build lacks the backend.
     pub fn burn_device(self) -> crate::Result<burn::prelude::Device> {
@@ -296,6 +303,7 @@ impl TrainDevice {
     }
 }
 
+#[cfg(feature = "train")]
 impl std::fmt::Display for TrainDevice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
@@ -306,6 +314,7 @@ impl std::fmt::Display for TrainDevice {
     }
 }
 
+#[cfg(feature = "train")]
 impl std::str::FromStr for TrainDevice {
     type Err = crate::PerceptionError;
 
@@ -344,8 +353,3 @@ pub fn resize_rgb(image: RgbView<'_>, size: [usize; 2]) -> Vec<u8> {
 /// The default model, built into the binary (trained on simulator data of both scenes; the
 /// commands that reproduce it are in this module's docs).
 pub const SHIPPED_MODEL: &[u8] = include_bytes!("../../models/default.safetensors");
-
-/// Loads the built-in default model.
-pub fn shipped_model(device: &burn::prelude::Device) -> crate::Result<(Net, weights::ModelInfo)> {
-    weights::from_bytes(std::path::Path::new("<built-in model>"), SHIPPED_MODEL.to_vec(), device)
-}

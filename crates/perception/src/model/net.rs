@@ -80,9 +80,13 @@ impl ConvBnRelu {
     }
 
     /// With [`super::conv3x3`]'s kernels for the convolution (the weights stay burn's
-    /// `Conv2d`, so model files and the inference path are those of burn's convolution).
+    /// `Conv2d`, so model files and the inference path are those of burn's convolution);
+    /// burn's own in a build without training.
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        #[cfg(feature = "train")]
         let y = super::conv3x3::conv3x3(x, self.conv.weight.val(), self.conv.stride[0]);
+        #[cfg(not(feature = "train"))]
+        let y = self.conv.forward(x);
         relu(self.norm.forward(y))
     }
 }
@@ -137,8 +141,15 @@ pub struct Net {
     pub(crate) project2: Conv2d,
     pub(crate) up1: ConvBnRelu,
     pub(crate) head: Conv2d,
-    /// The second stage, when the model has one (see [`super::instruments`]).
-    pub(crate) instruments: Option<InstrumentNet>,
+}
+
+/// A model: the whole-image network and its instrument stage (see [`super::instruments`]).
+/// In model files the stage's tensors are named `instruments.*` and the image network's have
+/// no prefix (see [`super::weights`]).
+#[derive(Module, Debug)]
+pub struct Model {
+    pub image: Net,
+    pub stage: InstrumentNet,
 }
 
 impl Net {
@@ -162,19 +173,7 @@ impl Net {
             project2: pointwise(c2, c1, device),
             up1: ConvBnRelu::new(c1, c1, 1, device),
             head: pointwise(c1, OUTPUT_CHANNELS, device),
-            instruments: None,
         }
-    }
-
-    /// The network with `stage` as its instrument stage (or without one).
-    pub fn with_instruments(mut self, stage: Option<InstrumentNet>) -> Self {
-        self.instruments = stage;
-        self
-    }
-
-    /// Its instrument stage, if it has one.
-    pub fn instruments(&self) -> Option<&InstrumentNet> {
-        self.instruments.as_ref()
     }
 
     /// `[batch, 3, H, W]` normalised images to `[batch, OUTPUT_CHANNELS, H/2, W/2]`: class

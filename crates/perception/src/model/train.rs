@@ -28,7 +28,6 @@
 //! Adam's moments, `state.json`: epoch, best score, history, options).
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams};
@@ -42,11 +41,12 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::augment::{augment, AugmentOptions};
+use super::crops::{crop_example, CropAugment};
 use super::infer::to_detections;
-use super::instruments::{crop_example, CropAugment, InstrumentConfig, InstrumentNet, CELL_PX, INSTRUMENT_CLASSES};
-use super::net::{Net, NetConfig};
+use super::instruments::{InstrumentConfig, InstrumentNet, CELL_PX, INSTRUMENT_CLASSES};
+use super::net::{Model, Net, NetConfig};
 use super::sample::Sample;
-use super::weights::{self, ModelInfo};
+use super::weights::{self, ModelInfo, INIT};
 use super::{TrainDevice, CLASS_COUNT, KEYPOINT_COUNT, NEAR_PLANE, OFFSET_PLANE};
 use crate::coco::rle::bbox_iou;
 use crate::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
@@ -192,9 +192,6 @@ pub fn state_dir(out: &Path) -> PathBuf {
     out.with_file_name(name)
 }
 
-/// Burn seeds one global generator; this keeps seeding and initialisation together.
-pub(crate) static INIT: Mutex<()> = Mutex::new(());
-
 /// A network initialised from `seed`.
 pub fn seeded_net(config: &NetConfig, seed: u64, device: &Device) -> Net {
     let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
@@ -290,7 +287,7 @@ pub fn train(
     } else {
         let net = match &options.init {
             Some(path) => {
-                let (net, info) = weights::load(path, &device)?;
+                let (net, info) = weights::load_image_net(path, &device)?;
                 if info.net != options.net {
                     return Err(PerceptionError::Training(format!(
                         "{}: a network of {:?}, but training asks for {:?}",
@@ -405,7 +402,7 @@ pub fn train(
                 c + k * options.keypoint_weight,
             ));
         }
-        let validation = validate(&net, &options.net, validation)?;
+        let validation = validate_image_net(&net, &options.net, validation)?;
         let kept = validation.score > state.best_score;
         let report = EpochReport {
             epoch: epoch + 1,
@@ -431,7 +428,7 @@ pub fn train(
                     "validation": report.validation,
                 }),
             );
-            weights::save(out, &net.valid(), &info)?;
+            weights::save_image_net(out, &net.valid(), &info)?;
         }
         state.epochs_done = epoch + 1;
         state.history.push(report.clone());
@@ -629,11 +626,11 @@ pub fn train_instruments(
     }
     options.net.check().map_err(PerceptionError::Training)?;
     let plain = super::default_device();
-    let (mut whole, mut base_info) = weights::load(base, &plain)?;
+    let (image, mut base_info) = weights::load_image_net(base, &plain)?;
     // A model with a stage already (a resumed run's own file, or a stage retrained): the
     // provenance of its whole-image network, not of both (models written before 2026-12-18
     // nest each earlier stage's in it).
-    if whole.instruments.is_some() {
+    if base_info.instruments.is_some() {
         while let Some(w) = base_info.training.get("whole_image") {
             base_info.training = w.clone();
         }
@@ -794,8 +791,11 @@ pub fn train_instruments(
             keypoint_sum += k;
             on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k));
         }
-        whole.instruments = Some(net.valid().to_device(&plain));
-        let validation = stage_validation.validate(&whole, &base_info.net, validation)?;
+        let model = Model {
+            image: image.clone(),
+            stage: net.valid().to_device(&plain),
+        };
+        let validation = stage_validation.validate(&model, &base_info.net, validation)?;
         // The stage is kept by the validation score (the mean of segm, box and keypoint AP),
         // the figures it is for. Until 2026-12-18 it was kept by its keypoints' median error,
         // chosen when its APs were still near zero; with mirrored looks that kept epoch 63 of
@@ -828,7 +828,7 @@ pub fn train_instruments(
                     },
                 }),
             );
-            weights::save(out, &whole, &info)?;
+            weights::save(out, &model, &info)?;
         }
         state.epochs_done = epoch + 1;
         state.history.push(report.clone());
@@ -838,19 +838,31 @@ pub fn train_instruments(
     Ok(state.history)
 }
 
-/// Predicts every validation image and scores the predictions with COCO AP.
-pub fn validate(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
-    let predictor = validation_predictor(net, config);
+/// Predicts every validation image with `model` and scores the predictions with COCO AP.
+pub fn validate(model: &Model, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
+    let predictor = super::Predictor::new(model, config.clone());
     score_predictions(
         set,
         set.samples.iter().map(|s| predictor.predict_input(&s.rgb, s.image())),
     )
 }
 
-/// The predictor validation runs.
-fn validation_predictor(net: &Net, config: &NetConfig) -> super::Predictor {
-    let device = super::default_device();
-    super::Predictor::new(&net.valid().to_device(&device), config.clone(), &device)
+/// [`validate`] for the whole-image network alone, as it trains (its instruments without
+/// keypoints).
+fn validate_image_net(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
+    let fast = super::fast::FastNet::new(&net.valid().to_device(&super::default_device()));
+    let options = super::infer::InferOptions::default();
+    score_predictions(
+        set,
+        set.samples.iter().map(|s| {
+            let look = super::infer::first_look_of(&fast, config, &options, &s.rgb, s.image());
+            super::Prediction {
+                masks: look.masks,
+                instruments: look.instruments,
+                times: look.times,
+            }
+        }),
+    )
 }
 
 /// [`validate`] for the instrument stage as it trains: the whole-image network does not change
@@ -863,14 +875,13 @@ pub struct StageValidation {
 }
 
 impl StageValidation {
-    /// Validates `whole`, whose instrument stage is the one to validate (its whole-image
+    /// Validates `model`, whose instrument stage is the one to validate (its whole-image
     /// network, `config` and `set` must be the same at every call).
-    pub fn validate(&mut self, whole: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
-        let stage = whole.instruments.as_ref().expect("a stage to validate");
+    pub fn validate(&mut self, model: &Model, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
         if let Some(predictor) = &mut self.predictor {
-            predictor.set_instrument_stage(stage);
+            predictor.set_stage(&model.stage);
         } else {
-            let predictor = validation_predictor(whole, config);
+            let predictor = super::Predictor::new(model, config.clone());
             self.first_looks = set
                 .samples
                 .iter()

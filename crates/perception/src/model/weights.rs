@@ -11,7 +11,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use serde::{Deserialize, Serialize};
 
 use super::instruments::{InstrumentConfig, InstrumentNet};
-use super::net::{Net, NetConfig};
+use super::net::{Model, Net, NetConfig};
 use super::{CLASS_NAMES, KEYPOINT_NAMES};
 use crate::{PerceptionError, Result};
 
@@ -52,20 +52,48 @@ fn model_error(path: &Path, problem: impl Into<String>) -> PerceptionError {
     }
 }
 
-/// The model file's bytes.
-pub fn to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
-    let info = ModelInfo {
-        instruments: net.instruments.as_ref().map(InstrumentNet::config),
-        ..info.clone()
-    };
-    let json = serde_json::to_string(&info).expect("model info serialises");
+/// Tensor names in files: the whole-image network's without a prefix, the stage's under
+/// `instruments.` (what the files held when the stage was an optional field of the network).
+const SAVE_NAMES: [(&str, &str); 2] = [(r"^image\.", ""), (r"^stage\.", "instruments.")];
+const LOAD_NAMES: [(&str, &str); 2] = [
+    (r"^instruments\.", "stage."),
+    (r"^(down|level|context|project|up|head)", "image.$1"),
+];
+
+/// The bytes of a model file holding `module` (a [`Model`], or a whole-image [`Net`] alone)
+/// and `info`.
+fn bytes_of<M: ModuleSnapshot>(module: &M, info: &ModelInfo, names: &[(&str, &str)]) -> Result<Vec<u8>> {
+    let json = serde_json::to_string(info).expect("model info serialises");
     let mut store = SafetensorsStore::from_bytes(None).metadata(METADATA_KEY, json);
-    net.save_into(&mut store)
+    for (from, to) in names {
+        store = store.with_key_remapping(from, *to);
+    }
+    module
+        .save_into(&mut store)
         .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))?;
     let bytes = store
         .get_bytes()
         .map_err(|e| model_error(Path::new("<memory>"), format!("cannot serialise: {e}")))?;
     Ok(canonical_header(bytes))
+}
+
+/// The model file's bytes.
+pub fn to_bytes(model: &Model, info: &ModelInfo) -> Result<Vec<u8>> {
+    let info = ModelInfo {
+        instruments: Some(model.stage.config()),
+        ..info.clone()
+    };
+    bytes_of(model, &info, &SAVE_NAMES)
+}
+
+/// The bytes of a file holding a whole-image network alone (what training the stage starts
+/// from).
+pub fn image_net_to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
+    let info = ModelInfo {
+        instruments: None,
+        ..info.clone()
+    };
+    bytes_of(net, &info, &[])
 }
 
 /// The same safetensors file with its JSON header's keys in sorted order. Why: the writer keeps
@@ -98,9 +126,13 @@ fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
 }
 
 /// Writes the model atomically (temporary file, then rename).
-pub fn save(path: &Path, net: &Net, info: &ModelInfo) -> Result<()> {
-    let bytes = to_bytes(net, info)?;
-    Ok(imaging::write_atomic(path, &bytes)?)
+pub fn save(path: &Path, model: &Model, info: &ModelInfo) -> Result<()> {
+    Ok(imaging::write_atomic(path, &to_bytes(model, info)?)?)
+}
+
+/// Writes a whole-image network alone, atomically.
+pub fn save_image_net(path: &Path, net: &Net, info: &ModelInfo) -> Result<()> {
+    Ok(imaging::write_atomic(path, &image_net_to_bytes(net, info)?)?)
 }
 
 /// Reads only the metadata of a safetensors file (its JSON header).
@@ -147,19 +179,13 @@ pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
     Ok(info)
 }
 
-/// Builds a network from a model file's bytes; every tensor must be present and of its shape.
-pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
-    let info = read_info(path, &bytes)?;
-    // Building a network draws from burn's one global generator: under the lock, so that a
-    // model loaded in one thread does not shift a seeded initialisation in another.
-    let mut net = {
-        let _guard = super::train::INIT.lock().unwrap_or_else(|e| e.into_inner());
-        let mut net = Net::new(&info.net, device);
-        net.instruments = info.instruments.as_ref().map(|c| InstrumentNet::new(c, device));
-        net
-    };
+/// Builds a module from a model file's bytes; every tensor must be present and of its shape.
+fn module_from<M: ModuleSnapshot>(path: &Path, bytes: Vec<u8>, mut module: M, names: &[(&str, &str)]) -> Result<M> {
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);
-    let applied = net
+    for (from, to) in names {
+        store = store.with_key_remapping(from, *to);
+    }
+    let applied = module
         .load_from(&mut store)
         .map_err(|e| model_error(path, format!("cannot load tensors: {e}")))?;
     if !applied.missing.is_empty() || !applied.errors.is_empty() || !applied.unused.is_empty() {
@@ -173,14 +199,68 @@ pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, 
             ),
         ));
     }
+    Ok(module)
+}
+
+/// Building a network draws from burn's one global generator: under the lock, so that a model
+/// loaded in one thread does not shift a seeded initialisation in another.
+fn built<M>(build: impl FnOnce() -> M) -> M {
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    build()
+}
+
+/// A model from a model file's bytes; the file must have an instrument stage.
+pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Model, ModelInfo)> {
+    let info = read_info(path, &bytes)?;
+    let Some(stage) = &info.instruments else {
+        return Err(model_error(
+            path,
+            "a whole-image network without an instrument stage: train one on it (`dissect vision train --instrument-epochs N`)",
+        ));
+    };
+    let model = built(|| Model {
+        image: Net::new(&info.net, device),
+        stage: InstrumentNet::new(stage, device),
+    });
+    let model = module_from(path, bytes, model, &LOAD_NAMES)?;
+    Ok((model, info))
+}
+
+/// The whole-image network of a model file's bytes (with or without a stage).
+pub fn image_net_from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
+    if read_info(path, &bytes)?.instruments.is_some() {
+        return from_bytes(path, bytes, device).map(|(model, info)| (model.image, info));
+    }
+    let info = read_info(path, &bytes)?;
+    let net = module_from(path, bytes, built(|| Net::new(&info.net, device)), &[])?;
     Ok((net, info))
 }
 
-/// Reads a model file.
-pub fn load(path: &Path, device: &Device) -> Result<(Net, ModelInfo)> {
-    let bytes = std::fs::read(path).map_err(|source| PerceptionError::Io {
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| PerceptionError::Io {
         path: path.to_path_buf(),
         source,
-    })?;
-    from_bytes(path, bytes, device)
+    })
 }
+
+/// Reads a model file (which must have an instrument stage).
+pub fn load(path: &Path, device: &Device) -> Result<(Model, ModelInfo)> {
+    from_bytes(path, read(path)?, device)
+}
+
+/// Reads the whole-image network of a model file.
+pub fn load_image_net(path: &Path, device: &Device) -> Result<(Net, ModelInfo)> {
+    image_net_from_bytes(path, read(path)?, device)
+}
+
+/// The model built into the crate ([`super::SHIPPED_MODEL`]), on the CPU.
+pub fn shipped_model() -> Result<(Model, ModelInfo)> {
+    from_bytes(
+        Path::new("<built-in model>"),
+        super::SHIPPED_MODEL.to_vec(),
+        &super::default_device(),
+    )
+}
+
+/// Burn seeds one global generator; this keeps seeding and initialisation together.
+pub(crate) static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
