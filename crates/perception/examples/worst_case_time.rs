@@ -177,7 +177,7 @@ fn main() {
                 .masks
                 .tissues
                 .iter()
-                .map(|t| format!("{} {} {:?} {:?}", t.class, t.area, t.bbox, t.score))
+                .map(|t| format!("{} {} {:?} {:?}", t.class as usize, t.area, t.bbox, t.score))
                 .collect();
             let instruments: Vec<String> = p
                 .instruments
@@ -186,7 +186,13 @@ fn main() {
                     let mask: usize = i.mask.iter().enumerate().filter(|(_, &m)| m).map(|(k, _)| k).sum();
                     format!(
                         "{} {} {:?} {:?} {:?} {:?} {}",
-                        i.class, i.area, i.bbox, i.score, i.presence, i.keypoints, mask
+                        i.class as usize,
+                        i.area,
+                        i.bbox,
+                        i.score,
+                        i.presence,
+                        i.points.to_coco(),
+                        mask
                     )
                 })
                 .collect();

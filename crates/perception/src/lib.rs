@@ -8,17 +8,32 @@
 //!
 //! The model in one paragraph: one small encoder-decoder network ([`model::Net`], 16-64
 //! channels, 0.13 M parameters, 320x256 input) outputs per-pixel class logits (nothing, four
-//! tissues, three instruments) and, per instrument keypoint, a nearness logit and an offset, at
-//! a quarter of the image's resolution; decoding ([`model::infer`]) upsamples the classes
-//! bilinearly, drops stray tissue fragments, makes one instance per tissue and one per
-//! connected instrument region. A second network, the instrument stage
-//! ([`model::instruments`], 0.15 M parameters), then reads each instrument's class and five
-//! keypoints from crops of the full-resolution image (without it, keypoints come from the
-//! first network's votes). Both are trained from scratch with burn ([`model::train`]); the
-//! both run on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4.
-//! A default model trained on simulator data of both scenes is built into the crate
-//! ([`model::shipped_model`]); see [`model`] for how it was made and the README for how it
-//! scores (tissue masks meet their target; instrument classes and keypoints do not yet).
+//! tissues, three instruments) at a quarter of the image's resolution; decoding
+//! ([`model::infer`]) upsamples the classes bilinearly, drops stray tissue fragments, makes one
+//! instance per tissue and one per connected instrument region. A second network, the
+//! instrument stage ([`model::instruments`], 0.15 M parameters), then reads each instrument's
+//! class, mask and five keypoints from crops of the full-resolution image. Both are trained
+//! from scratch with burn ([`model::train`], behind the default cargo feature `train`) and run
+//! on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4. A model
+//! trained on simulator data of both scenes is built into the crate: [`model::Predictor::shipped`]
+//! (any other model file: [`model::Predictor::load`]); see [`model`] for how it was made and
+//! the README for how it scores.
+//!
+//! ```
+//! use perception::model::{Class, Predictor, RgbView};
+//!
+//! let predictor = Predictor::shipped()?;
+//! let rgb = vec![128u8; 64 * 48 * 3];
+//! let prediction = predictor.predict(RgbView::new(64, 48, &rgb)?);
+//! assert_eq!(prediction.masks.classes.len(), 64 * 48);
+//! for instrument in &prediction.instruments {
+//!     // Typed classes and named keypoints (pixel centres at integer coordinates).
+//!     if instrument.class == Class::Pch {
+//!         println!("hook tip at {:?}", instrument.points.hook_tip());
+//!     }
+//! }
+//! # Ok::<(), perception::PerceptionError>(())
+//! ```
 //!
 //! Conventions: pixel coordinates as COCO (x right, y down, pixel `(0, 0)` covers
 //! `[0, 1) x [0, 1)`, boxes `[x, y, w, h]`); masks column-major as pycocotools; one error type,
@@ -27,9 +42,10 @@
 //! deterministic (parallel work is collected in a fixed order; ties in scores keep file order
 //! as pycocotools' stable sort does); files are written to a temporary file, then renamed.
 //!
-//! The project's categories are the tissues `chicken_meat`, `chicken_skin`, `pig_liver`,
-//! `pig_gallbladder` (masks only) and the instruments `LND`, `FBF`, `PCH` with five keypoints
-//! each (`TipLeft`, `TipRight`, `TipCenter`, `Edge`, `Head`).
+//! The project's categories ([`model::Class`]) are the tissues `chicken_meat`, `chicken_skin`,
+//! `pig_liver`, `pig_gallbladder` (masks only) and the instruments `LND`, `FBF`, `PCH` with
+//! five keypoints each (`TipLeft`, `TipRight`, `TipCenter`, `Edge`, `Head` in COCO files;
+//! [`model::InstrumentPoints`] in predictions).
 //!
 //! ```
 //! use perception::coco::{evaluate_summary, parse_detections, CocoDataset, EvalParams, IouType};

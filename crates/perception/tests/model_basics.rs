@@ -2,7 +2,6 @@
 //! and the errors a bad dataset or model gets.
 
 use burn::prelude::*;
-use perception::coco::Keypoint;
 use perception::model::fast::FastInstrumentNet;
 use perception::model::infer::StageTimes;
 use perception::model::infer::{
@@ -12,14 +11,14 @@ use perception::model::infer::{
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
 use perception::model::train::seeded_net;
 use perception::model::{
-    jaw_tips_out_of_side_order, weights, InstrumentKeypoints, Model, NetConfig, Prediction, Predictor, RgbView,
-    TissueMasks, NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+    jaw_tips_out_of_side_order, weights, Class, ImagePoint, Instrument, InstrumentPoints, Model, NetConfig, Prediction,
+    Predictor, RgbView, TissueMasks, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
 
 /// A network output of `ow x oh` cells: liver left, gallbladder right, a PCH band across the
-/// middle, and around known sub-cell keypoint positions cells that are "near" and point at them.
-fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
+/// middle (the keypoint planes, which decoding does not read, all at -5).
+fn synthetic_output(ow: usize, oh: usize) -> Vec<f32> {
     let cells = ow * oh;
     let mut raw = vec![-5.0f32; OUTPUT_CHANNELS * cells];
     for j in 0..oh {
@@ -33,12 +32,6 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
                 4
             };
             raw[class * cells + j * ow + i] = 5.0;
-            for (k, &(cx, cy)) in peaks.iter().enumerate() {
-                let near = (cx - i as f64).hypot(cy - j as f64) <= 6.0;
-                raw[(NEAR_PLANE + k) * cells + j * ow + i] = if near { 3.0 } else { -3.0 };
-                raw[(OFFSET_PLANE + 2 * k) * cells + j * ow + i] = ((cx - i as f64) as f32) / OFFSET_UNIT_CELLS;
-                raw[(OFFSET_PLANE + 2 * k + 1) * cells + j * ow + i] = ((cy - j as f64) as f32) / OFFSET_UNIT_CELLS;
-            }
         }
     }
     raw
@@ -47,15 +40,14 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
 #[test]
 fn decoding_finds_tissues_and_the_instrument_and_leaves_its_keypoints_to_the_stage() {
     let (ow, oh) = (160, 128);
-    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
-    let raw = synthetic_output(ow, oh, &peaks);
+    let raw = synthetic_output(ow, oh);
     let (masks, instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
-    let names: Vec<_> = masks.tissues.iter().map(|t| t.name).collect();
-    assert_eq!(names, ["pig_liver", "pig_gallbladder"]);
+    let classes: Vec<_> = masks.tissues.iter().map(|t| t.class).collect();
+    assert_eq!(classes, [Class::PigLiver, Class::PigGallbladder]);
     assert!(masks.tissues.iter().all(|t| t.score > 0.99));
     assert_eq!(instruments.len(), 1);
     let pch = &instruments[0];
-    assert_eq!(pch.name, "PCH");
+    assert_eq!(pch.class, Class::Pch);
     // The band covers cells 60..68 (rows) and 0..120 (columns): pixels 240..272 and 0..480,
     // give or take the half cell the bilinear boundary moves.
     let [x, y, w, h] = pch.bbox;
@@ -63,7 +55,7 @@ fn decoding_finds_tissues_and_the_instrument_and_leaves_its_keypoints_to_the_sta
     assert!((y - 240.0).abs() <= 2.0 && (h - 32.0).abs() <= 4.0, "{:?}", pch.bbox);
     assert!((w - 480.0).abs() <= 2.0, "{:?}", pch.bbox);
     // The whole-image network's keypoint planes are not read: the stage places keypoints.
-    assert!(pch.keypoints.iter().all(|k| k.v == 0.0));
+    assert_eq!(pch.points, InstrumentPoints::default());
 }
 
 /// The synthetic scene decoded with hesitant cells `(i, j)`: the logits of classes `first.0`
@@ -74,8 +66,7 @@ fn decode_with_hesitant_cells(
     second: (usize, f32),
 ) -> TissueMasks {
     let (ow, oh) = (160, 128);
-    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
-    let mut raw = synthetic_output(ow, oh, &peaks);
+    let mut raw = synthetic_output(ow, oh);
     let plane = ow * oh;
     for (i, j) in cells {
         raw[first.0 * plane + j * ow + i] = first.1;
@@ -86,7 +77,7 @@ fn decode_with_hesitant_cells(
 
 /// The liver is the scene's left half: 320 pixels wide, not stretched by strays further right.
 fn assert_the_liver_is_the_left_half(masks: &TissueMasks) {
-    let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
+    let liver = masks.tissues.iter().find(|t| t.class == Class::PigLiver).unwrap();
     assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
 }
 
@@ -96,8 +87,8 @@ fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
     let masks = decode_with_hesitant_cells([(150, 10), (151, 10), (150, 11)], (3, 6.0), (4, 5.5));
     assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
-        masks.classes[42 * 640 + 602],
-        4,
+        masks.class_at(602, 42),
+        Class::PigGallbladder,
         "the stray cells went to the gallbladder"
     );
 }
@@ -111,8 +102,8 @@ fn a_stray_dropped_into_a_class_already_checked_is_dropped_again() {
     let masks = decode_with_hesitant_cells(block, (4, 6.0), (3, 5.8));
     assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
-        masks.classes[(63 * 4 + 2) * 640 + 101 * 4 + 2],
-        7,
+        masks.class_at(101 * 4 + 2, 63 * 4 + 2),
+        Class::Pch,
         "the cells went to the PCH band"
     );
 }
@@ -243,7 +234,7 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     assert_eq!(a, b, "loaded weights read the same");
     assert_eq!(a.len(), 2);
     for r in &a {
-        assert!(perception::model::is_instrument(r.class));
+        assert!(Class::from_index(r.class).is_some_and(Class::is_instrument));
         assert!(r.probability > 0.0 && r.probability <= 1.0);
         let mask = r.masks.first().expect("the mask head's logits");
         assert_eq!(
@@ -370,7 +361,7 @@ fn the_instrument_stage_fast_path_computes_what_burn_computes() {
 #[test]
 fn an_instrument_of_doubtful_class_is_listed_under_each_class_it_may_be() {
     let (ow, oh) = (160, 128);
-    let raw = synthetic_output(ow, oh, &[(100.0, 64.0); 5]);
+    let raw = synthetic_output(ow, oh);
     let (masks, mut instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
     let pch = &mut instruments[0];
     // LND, FBF, PCH: the PCH most probable, the LND possible, the FBF below the floor.
@@ -409,7 +400,7 @@ fn an_instrument_of_doubtful_class_is_listed_under_each_class_it_may_be() {
 
 /// An instrument whose mask is the box `[x, y, w, h]` of a 400x300 image, with `Edge` and `Head`
 /// where given (the rest of its keypoints at `Edge`).
-fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -> InstrumentKeypoints {
+fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -> Instrument {
     let (width, height) = (400, 300);
     let mut mask = vec![false; width * height];
     for v in bbox[1]..bbox[1] + bbox[3] {
@@ -417,14 +408,13 @@ fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -
             mask[v * width + u] = true;
         }
     }
-    let at = |p: [f64; 2]| Keypoint {
+    let at = |p: [f64; 2]| ImagePoint {
         x: p[0],
         y: p[1],
-        v: 0.9,
+        confidence: 0.9,
     };
-    InstrumentKeypoints {
-        class: 7,
-        name: "PCH",
+    Instrument {
+        class: Class::Pch,
         score: presence,
         instrument_probability: 0.9,
         class_probabilities: [0.0, 0.0, 1.0],
@@ -432,7 +422,7 @@ fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -
         area: bbox[2] * bbox[3],
         bbox: bbox.map(|v| v as f64),
         mask,
-        keypoints: [at(edge), at(edge), at(edge), at(edge), at(head)],
+        points: InstrumentPoints::from_array([at(edge), at(edge), at(edge), at(edge), at(head)]),
     }
 }
 
@@ -451,7 +441,7 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
     assert_eq!(joined.bbox, [90.0, 90.0, 220.0, 25.0], "the union of the two boxes");
     assert_eq!(joined.area, 60 * 20 * 2);
     assert_eq!(joined.mask.iter().filter(|&&m| m).count(), 60 * 20 * 2);
-    assert_eq!(joined.keypoints[4].x, 130.0, "the surer piece's reading kept");
+    assert_eq!(joined.points.head.x, 130.0, "the surer piece's reading kept");
     assert_eq!(out[1].bbox, beside.bbox);
     assert_eq!(out[2].bbox, in_front.bbox);
 }
@@ -476,10 +466,14 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
     // there, read with more confidence than the shaft (so the joined instrument keeps their
     // reading). A piece at tips placed with too little confidence, and an instrument
     // elsewhere, stay apart.
-    let with_tips = |mut inst: InstrumentKeypoints, at: [f64; 2], v: f64| {
-        for k in &mut inst.keypoints[..3] {
-            *k = Keypoint { x: at[0], y: at[1], v };
-        }
+    let with_tips = |mut inst: Instrument, at: [f64; 2], confidence: f64| {
+        let tip = ImagePoint {
+            x: at[0],
+            y: at[1],
+            confidence,
+        };
+        let p = &mut inst.points;
+        (p.tip_left, p.tip_right, p.tip_centre) = (tip, tip, tip);
         inst
     };
     let shaft = with_tips(
@@ -507,7 +501,7 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
         .expect("shaft and jaws joined");
     assert_eq!(joined.area, 60 * 20 + 25 * 16);
     assert_eq!(
-        (joined.keypoints[4].x, joined.keypoints[4].y),
+        (joined.points.head.x, joined.points.head.y),
         (80.0, 80.0),
         "the surer reading kept: the jaws'"
     );
@@ -519,24 +513,24 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
 
 #[test]
 fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
-    let kp = |x: f64, y: f64, v: f64| Keypoint { x, y, v };
-    let keypoints = [
+    let kp = |x: f64, y: f64, confidence: f64| ImagePoint { x, y, confidence };
+    let keypoints = InstrumentPoints::from_array([
         kp(40.3, 52.0, 0.9),  // TipLeft beyond the left and the bottom: widens both
         kp(400.0, 5.0, 0.2),  // TipRight unsure: ignored
         kp(639.6, 20.0, 0.8), // TipCenter in the last column: the box reaches the image's edge
         kp(0.0, 0.0, 1.0),    // Edge and Head never widen the box
         kp(700.0, 600.0, 1.0),
-    ];
+    ]);
     let widened = box_holding_tips([50.0, 10.0, 100.0, 40.0], &keypoints, 640, 512);
     assert_eq!(widened, [40.0, 10.0, 600.0, 43.0]);
     // Tips inside the box leave it as it was.
-    let inside = [
+    let inside = InstrumentPoints::from_array([
         kp(60.0, 20.0, 1.0),
         kp(70.0, 30.0, 1.0),
         kp(80.0, 40.0, 1.0),
         kp(0.0, 0.0, 0.0),
         kp(0.0, 0.0, 0.0),
-    ];
+    ]);
     assert_eq!(
         box_holding_tips([50.0, 10.0, 100.0, 40.0], &inside, 640, 512),
         [50.0, 10.0, 100.0, 40.0]
@@ -547,7 +541,11 @@ fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
 fn a_forceps_tips_are_named_by_their_side_of_the_shaft_and_a_hooks_are_not() {
     // A wrist at (100, 100), the shaft's end 20 px behind it along each of four directions;
     // the tip turned a quarter to the left of the shaft's direction is on its left.
-    let kp = |p: [f64; 2], v: f64| Keypoint { x: p[0], y: p[1], v };
+    let kp = |p: [f64; 2], confidence: f64| ImagePoint {
+        x: p[0],
+        y: p[1],
+        confidence,
+    };
     for (dx, dy) in [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.6, -0.8)] {
         let centre = [100.0, 100.0];
         let edge = [centre[0] - 20.0 * dx, centre[1] - 20.0 * dy];
@@ -561,27 +559,25 @@ fn a_forceps_tips_are_named_by_their_side_of_the_shaft_and_a_hooks_are_not() {
         assert!(!jaw_tips_out_of_side_order(&[ahead, ahead, centre, edge]));
 
         let mut forceps = instrument([80, 80, 40, 40], edge, [0.0, 0.0], 0.8);
-        forceps.class = 5;
-        forceps.name = "LND";
-        forceps.keypoints[0] = kp(right, 0.3);
-        forceps.keypoints[1] = kp(left, 0.9);
-        forceps.keypoints[2] = kp(centre, 0.7);
-        let as_read = forceps.keypoints;
+        forceps.class = Class::Lnd;
+        forceps.points.tip_left = kp(right, 0.3);
+        forceps.points.tip_right = kp(left, 0.9);
+        forceps.points.tip_centre = kp(centre, 0.7);
+        let as_read = forceps.points;
         name_jaws_by_side(&mut forceps);
         // The tips swap with their confidences; nothing else moves.
-        assert_eq!(forceps.keypoints[0], as_read[1]);
-        assert_eq!(forceps.keypoints[1], as_read[0]);
-        assert_eq!(forceps.keypoints[2..], as_read[2..]);
+        assert_eq!(forceps.points.tip_left, as_read.tip_right);
+        assert_eq!(forceps.points.tip_right, as_read.tip_left);
+        assert_eq!(forceps.points.to_array()[2..], as_read.to_array()[2..]);
         name_jaws_by_side(&mut forceps);
-        assert_eq!(forceps.keypoints[0], as_read[1], "named once, named for good");
+        assert_eq!(forceps.points.tip_left, as_read.tip_right, "named once, named for good");
         // A hook's tips are its tip and its bend, not sides: they keep their names.
-        let mut hook = InstrumentKeypoints {
-            class: 7,
-            name: "PCH",
-            keypoints: as_read,
+        let mut hook = Instrument {
+            class: Class::Pch,
+            points: as_read,
             ..forceps.clone()
         };
         name_jaws_by_side(&mut hook);
-        assert_eq!(hook.keypoints, as_read);
+        assert_eq!(hook.points, as_read);
     }
 }

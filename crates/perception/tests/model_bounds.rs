@@ -132,15 +132,15 @@ fn prediction_numbers(p: &perception::model::Prediction) -> Vec<f64> {
         .map(|(k, &c)| (k as u64 + 1) * c as u64)
         .sum::<u64>() as f64];
     for t in &p.masks.tissues {
-        out.extend([t.class as f64, t.area as f64]);
+        out.extend([t.class as usize as f64, t.area as f64]);
         out.extend(t.bbox);
         out.push(t.score);
     }
     for i in &p.instruments {
-        out.extend([i.class as f64, i.area as f64]);
+        out.extend([i.class as usize as f64, i.area as f64]);
         out.extend(i.bbox);
         out.extend([i.score, i.presence]);
-        out.extend(i.keypoints.iter().flat_map(|k| [k.x, k.y, k.v]));
+        out.extend(i.points.to_array().iter().flat_map(|k| [k.x, k.y, k.confidence]));
         let mask: usize = i.mask.iter().enumerate().filter(|(_, &m)| m).map(|(k, _)| k).sum();
         out.push(mask as f64);
     }

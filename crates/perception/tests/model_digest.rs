@@ -28,23 +28,23 @@ impl Fnv {
 /// dataset order, the mask).
 fn digest(p: &Prediction) -> u64 {
     let mut h = Fnv(0xcbf2_9ce4_8422_2325);
-    h.bytes(&p.masks.classes);
+    h.bytes(&p.masks.classes.iter().map(|&c| c as u8).collect::<Vec<u8>>());
     for t in &p.masks.tissues {
-        h.usize(t.class);
+        h.usize(t.class as usize);
         h.usize(t.area);
         t.bbox.iter().for_each(|&v| h.f64(v));
         h.f64(t.score);
     }
     for i in &p.instruments {
-        h.usize(i.class);
+        h.usize(i.class as usize);
         h.usize(i.area);
         i.bbox.iter().for_each(|&v| h.f64(v));
         h.f64(i.score);
         h.f64(i.presence);
-        for k in &i.keypoints {
+        for k in i.points.to_array() {
             h.f64(k.x);
             h.f64(k.y);
-            h.f64(k.v);
+            h.f64(k.confidence);
         }
         h.bytes(&i.mask.iter().map(|&m| m as u8).collect::<Vec<u8>>());
     }

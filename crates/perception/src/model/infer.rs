@@ -29,6 +29,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use rayon::prelude::*;
 
+use super::classes::{Class, InstrumentPoints};
 use super::fast::{FastInstrumentNet, FastNet};
 use super::instruments::InstrumentNet;
 use super::instruments::{
@@ -36,8 +37,7 @@ use super::instruments::{
 };
 use super::net::{Model, NetConfig};
 use super::{
-    is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
-    KEYPOINT_COUNT,
+    is_instrument, resize_rgb, RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT,
 };
 use crate::coco::{Detection, Keypoint, Rle, Segmentation};
 use crate::Result;
@@ -87,11 +87,11 @@ impl Default for InferOptions {
 /// One tissue instance; its mask is `TissueMasks::classes == class`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TissueInstance {
-    pub class: usize,
-    pub name: &'static str,
+    /// A tissue ([`Class::is_tissue`]).
+    pub class: Class,
     pub score: f64,
     pub area: usize,
-    /// `[x, y, w, h]`, COCO convention.
+    /// `[x, y, w, h]`: the pixels `x..x + w`, `y..y + h` (see [`ImagePoint`](super::ImagePoint)'s convention).
     pub bbox: [f64; 4],
 }
 
@@ -100,30 +100,35 @@ pub struct TissueInstance {
 pub struct TissueMasks {
     pub width: usize,
     pub height: usize,
-    /// Class per pixel, row after row (indices into [`CLASS_NAMES`]).
-    pub classes: Vec<u8>,
+    /// Class per pixel, row after row.
+    pub classes: Vec<Class>,
     pub tissues: Vec<TissueInstance>,
 }
 
 impl TissueMasks {
     /// The mask of one class, row after row.
-    pub fn mask(&self, class: usize) -> Vec<bool> {
-        self.classes.iter().map(|&c| c as usize == class).collect()
+    pub fn mask(&self, class: Class) -> Vec<bool> {
+        self.classes.iter().map(|&c| c == class).collect()
+    }
+
+    /// The class of pixel `(x, y)` (column, row).
+    pub fn class_at(&self, x: usize, y: usize) -> Class {
+        self.classes[y * self.width + x]
     }
 }
 
-/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the
-/// instrument stage's spatial probability around the keypoint; 0 before the stage has read
-/// it).
+/// One instrument: class, box, mask and its five keypoints by name (pixel convention:
+/// [`ImagePoint`](super::ImagePoint)'s).
 #[derive(Clone, Debug, PartialEq)]
-pub struct InstrumentKeypoints {
-    pub class: usize,
-    pub name: &'static str,
+pub struct Instrument {
+    /// An instrument ([`Class::is_instrument`]).
+    pub class: Class,
     pub score: f64,
     /// The mean probability of its cells being any instrument.
     pub instrument_probability: f64,
-    /// Probability of each instrument class (LND, FBF, PCH), summing to 1: from the instrument
-    /// stage when the model has one, else from the group's cells.
+    /// Probability of each instrument class (in [`Class::INSTRUMENTS`] order: LND, FBF, PCH),
+    /// summing to 1: from the instrument stage, or before it reads the instrument from the
+    /// whole-image network's cells.
     pub class_probabilities: [f64; INSTRUMENT_CLASSES],
     /// How sure the model is that this is an instrument at all (`score` is this times the
     /// class's probability): `instrument_probability`, times, with an instrument stage, the
@@ -135,7 +140,18 @@ pub struct InstrumentKeypoints {
     pub bbox: [f64; 4],
     /// Its pixels, row after row.
     pub mask: Vec<bool>,
-    pub keypoints: [Keypoint; KEYPOINT_COUNT],
+    /// Its keypoints (confidence 0 before the instrument stage has read them).
+    pub points: InstrumentPoints,
+}
+
+impl Instrument {
+    /// The probability of `class` being this instrument's (0 for a tissue).
+    pub fn class_probability(&self, class: Class) -> f64 {
+        Class::INSTRUMENTS
+            .iter()
+            .position(|&c| c == class)
+            .map_or(0.0, |i| self.class_probabilities[i])
+    }
 }
 
 /// Milliseconds spent per stage of one prediction.
@@ -160,7 +176,7 @@ impl StageTimes {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Prediction {
     pub masks: TissueMasks,
-    pub instruments: Vec<InstrumentKeypoints>,
+    pub instruments: Vec<Instrument>,
     pub times: StageTimes,
 }
 
@@ -168,7 +184,7 @@ pub struct Prediction {
 #[derive(Clone, Debug, PartialEq)]
 pub struct FirstLook {
     pub masks: TissueMasks,
-    pub instruments: Vec<InstrumentKeypoints>,
+    pub instruments: Vec<Instrument>,
     pub times: StageTimes,
 }
 
@@ -313,14 +329,13 @@ impl Predictor {
                 inst.area = pixels.area;
                 inst.bbox = pixels.bbox;
             }
-            inst.class = reading.class;
-            inst.name = CLASS_NAMES[reading.class];
+            inst.class = Class::ALL[reading.class];
             inst.class_probabilities = reading.probabilities;
-            inst.keypoints = reading.keypoints;
+            inst.points = InstrumentPoints::from_coco(&reading.keypoints);
             let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
             inst.presence = inst.instrument_probability * confidence;
             inst.score = inst.presence * reading.probability;
-            inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width(), image.height());
+            inst.bbox = box_holding_tips(inst.bbox, &inst.points, image.width(), image.height());
         }
         let mut seen = seen.into_iter();
         instruments.retain(|_| seen.next().unwrap_or(true));
@@ -377,10 +392,11 @@ pub(crate) fn first_look_of(
 /// Swaps a forceps' `TipLeft` and `TipRight` (with their confidences) where they are the wrong
 /// way round for names by side ([`InferOptions::name_jaws_by_side`]); other instruments are
 /// left as they are.
-pub fn name_jaws_by_side(instrument: &mut InstrumentKeypoints) {
-    let points = instrument.keypoints.each_ref().map(keypoint_point);
-    if super::jaws_are_named_by_side(instrument.class) && super::jaw_tips_out_of_side_order(&points) {
-        instrument.keypoints.swap(0, 1);
+pub fn name_jaws_by_side(instrument: &mut Instrument) {
+    let points = instrument.points.to_coco().each_ref().map(keypoint_point);
+    if instrument.class.jaws_are_named_by_side() && super::jaw_tips_out_of_side_order(&points) {
+        let p = &mut instrument.points;
+        std::mem::swap(&mut p.tip_left, &mut p.tip_right);
     }
 }
 
@@ -395,12 +411,8 @@ pub const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
 /// visible silhouette) reaches; the stage places those points a few pixels off. On the
 /// 200-image test set this took the PCH's box AP from 0.60 to 0.63 and the FBF's from 0.58 to
 /// 0.60 (the LND's, 0.44, unchanged).
-pub fn box_holding_tips(
-    bbox: [f64; 4],
-    keypoints: &[Keypoint; KEYPOINT_COUNT],
-    width: usize,
-    height: usize,
-) -> [f64; 4] {
+pub fn box_holding_tips(bbox: [f64; 4], points: &InstrumentPoints, width: usize, height: usize) -> [f64; 4] {
+    let keypoints = points.to_coco();
     let [x, y, w, h] = bbox;
     let (mut x0, mut y0, mut x1, mut y1) = (x, y, x + w, y + h);
     for k in keypoints[..TIP_KEYPOINTS]
@@ -430,7 +442,7 @@ pub fn box_holding_tips(
 /// from 0.327 to 0.323 (at a confidence of 0.3 or more it changed nothing there; keeping the
 /// tips' owner's reading instead gave 0.869 and 0.328), on the test images box AP from 0.859
 /// to 0.863 (PCH 0.72 -> 0.74) and keypoint AP from 0.340 to 0.339.
-pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: usize) -> Vec<InstrumentKeypoints> {
+pub fn join_shaft_fragments(mut instruments: Vec<Instrument>, width: usize) -> Vec<Instrument> {
     const EDGE: usize = 3;
     const HEAD: usize = 4;
     instruments.sort_by(|a, b| b.presence.total_cmp(&a.presence));
@@ -438,7 +450,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         return instruments;
     }
     // The mask's centre, from the rows and columns of its box only (not the whole image).
-    let centre = |inst: &InstrumentKeypoints| {
+    let centre = |inst: &Instrument| {
         let [x, y, w, h] = inst.bbox;
         let (u0, v0) = (x.max(0.0) as usize, y.max(0.0) as usize);
         let (u1, v1) = (((x + w).ceil() as usize).min(width), (y + h).ceil() as usize);
@@ -458,7 +470,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         if joined_into[a].is_some() {
             continue;
         }
-        let (edge, head) = (&instruments[a].keypoints[EDGE], &instruments[a].keypoints[HEAD]);
+        let keypoints = instruments[a].points.to_coco();
+        let (edge, head) = (&keypoints[EDGE], &keypoints[HEAD]);
         // In the continuous coordinates of the pieces' centres.
         let (edge_at, head_at) = (keypoint_point(edge), keypoint_point(head));
         let axis = [head_at[0] - edge_at[0], head_at[1] - edge_at[1]];
@@ -490,7 +503,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         if joined_into[a].is_some() {
             continue;
         }
-        let tips = &instruments[a].keypoints[..TIP_KEYPOINTS];
+        let keypoints = instruments[a].points.to_coco();
+        let tips = &keypoints[..TIP_KEYPOINTS];
         for b in 0..instruments.len() {
             // A piece with pieces of its own stays whole (no chains).
             if b == a || joined_into[b].is_some() || joined_into.contains(&Some(b)) {
@@ -512,7 +526,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         }
     }
     let targets = joined_into.clone();
-    let mut slots: Vec<Option<InstrumentKeypoints>> = instruments.into_iter().map(Some).collect();
+    let mut slots: Vec<Option<Instrument>> = instruments.into_iter().map(Some).collect();
     for (b, a) in targets.into_iter().enumerate() {
         let Some(a) = a else { continue };
         let piece = slots[b].take().expect("a piece is joined once");
@@ -521,9 +535,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             // Its presence and score, as if its instrument probability were the whole's.
             let rescale = whole.instrument_probability / piece.instrument_probability.max(f64::MIN_POSITIVE);
             whole.class = piece.class;
-            whole.name = piece.name;
             whole.class_probabilities = piece.class_probabilities;
-            whole.keypoints = piece.keypoints;
+            whole.points = piece.points;
             whole.presence = piece.presence * rescale;
             whole.score = piece.score * rescale;
         }
@@ -574,7 +587,7 @@ pub fn decode(
     width: usize,
     height: usize,
     options: &InferOptions,
-) -> (TissueMasks, Vec<InstrumentKeypoints>) {
+) -> (TissueMasks, Vec<Instrument>) {
     let cells = ow * oh;
     let logits = |c: usize, i: usize| raw[c * cells + i];
     // Softmax probabilities and the best class per cell.
@@ -622,8 +635,7 @@ pub fn decode(
         }
         let score = if n > 0 { sum / n as f64 } else { 0.0 };
         tissues.push(TissueInstance {
-            class,
-            name: CLASS_NAMES[class],
+            class: Class::ALL[class],
             score,
             area,
             bbox,
@@ -638,7 +650,7 @@ pub fn decode(
     for v in 0..height {
         let j = (((v as f64 + 0.5) / sy) as usize).min(oh - 1);
         for u in 0..width {
-            if !is_instrument(classes[v * width + u] as usize) {
+            if !classes[v * width + u].is_instrument() {
                 continue;
             }
             let i = (((u as f64 + 0.5) / sx) as usize).min(ow - 1);
@@ -695,10 +707,8 @@ pub fn decode(
         let instrument_probability = sums.iter().sum::<f64>() / members.len().max(1) as f64;
         let total = sums.iter().sum::<f64>().max(f64::MIN_POSITIVE);
         let class_probabilities = std::array::from_fn(|c| sums[FIRST_INSTRUMENT_CLASS + c] / total);
-        let keypoints = [Keypoint { x: 0.0, y: 0.0, v: 0.0 }; KEYPOINT_COUNT];
-        instruments.push(InstrumentKeypoints {
-            class,
-            name: CLASS_NAMES[class],
+        instruments.push(Instrument {
+            class: Class::ALL[class],
             score,
             instrument_probability,
             class_probabilities,
@@ -706,7 +716,7 @@ pub fn decode(
             area,
             bbox,
             mask: pixel_group.iter().map(|&p| p == g).collect(),
-            keypoints,
+            points: InstrumentPoints::default(),
         });
     }
     (
@@ -769,11 +779,11 @@ fn drop_stray_tissue(raw: &[f32], best: &mut [u8], ow: usize, oh: usize, min_cel
 }
 
 /// Full-resolution classes from bilinearly interpolated logits.
-fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize, height: usize) -> Vec<u8> {
+fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize, height: usize) -> Vec<Class> {
     use rayon::prelude::*;
     let cells = ow * oh;
     let (sx, sy) = (ow as f32 / width as f32, oh as f32 / height as f32);
-    let mut out = vec![0u8; width * height];
+    let mut out = vec![Class::Background; width * height];
     out.par_chunks_mut(width).enumerate().for_each(|(v, row)| {
         let cy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (oh - 1) as f32);
         let j0 = (cy.floor() as usize).min(oh - 1);
@@ -787,7 +797,7 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
             let corners = [j0 * ow + i0, j0 * ow + i1, j1 * ow + i0, j1 * ow + i1];
             let c0 = best[corners[0]];
             if corners.iter().all(|&k| best[k] == c0) {
-                *out = c0;
+                *out = Class::ALL[c0 as usize];
                 continue;
             }
             let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
@@ -810,14 +820,14 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
                     arg = c;
                 }
             }
-            *out = arg;
+            *out = Class::ALL[arg as usize];
         }
     });
     out
 }
 
 /// Area and COCO box of every class of a class image, in one pass.
-fn class_areas_and_boxes(classes: &[u8], width: usize) -> [(usize, [f64; 4]); CLASS_COUNT] {
+fn class_areas_and_boxes(classes: &[Class], width: usize) -> [(usize, [f64; 4]); CLASS_COUNT] {
     let mut n = [0usize; CLASS_COUNT];
     let mut lo = [[usize::MAX; 2]; CLASS_COUNT];
     let mut hi = [[0usize; 2]; CLASS_COUNT];
@@ -912,9 +922,11 @@ pub fn to_detections(
     };
     let mut out = Vec::new();
     for t in &prediction.masks.tissues {
-        let Some(id) = category_id(t.name) else { continue };
+        let Some(id) = category_id(t.class.name()) else {
+            continue;
+        };
         let classes = &prediction.masks.classes;
-        let mask = column_major(&|k| classes[k] as usize == t.class);
+        let mask = column_major(&|k| classes[k] == t.class);
         out.push(Detection {
             image_id,
             category_id: id,
@@ -933,17 +945,17 @@ pub fn to_detections(
         // lower (as Mask R-CNN gives one detection per class above a score floor): COCO AP
         // ranks each category's detections, so an LND the model half takes for an FBF is
         // found in both lists rather than lost from one.
-        let alternatives = (FIRST_INSTRUMENT_CLASS..CLASS_COUNT).filter(|&c| {
-            c != inst.class && inst.class_probabilities[c - FIRST_INSTRUMENT_CLASS] >= ALTERNATIVE_CLASS_PROBABILITY
-        });
+        let alternatives = Class::INSTRUMENTS
+            .into_iter()
+            .filter(|&c| c != inst.class && inst.class_probability(c) >= ALTERNATIVE_CLASS_PROBABILITY);
         for class in std::iter::once(inst.class).chain(alternatives) {
-            let Some(id) = category_id(CLASS_NAMES[class]) else {
+            let Some(id) = category_id(class.name()) else {
                 continue;
             };
             let score = if class == inst.class {
                 inst.score
             } else {
-                inst.presence * inst.class_probabilities[class - FIRST_INSTRUMENT_CLASS]
+                inst.presence * inst.class_probability(class)
             };
             out.push(Detection {
                 image_id,
@@ -954,7 +966,7 @@ pub fn to_detections(
                     rle: rle.clone(),
                     compressed: true,
                 }),
-                keypoints: Some(inst.keypoints.to_vec()),
+                keypoints: Some(inst.points.to_coco().to_vec()),
             });
         }
     }

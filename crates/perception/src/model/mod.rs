@@ -1,13 +1,16 @@
-//! The tissue-and-instrument model, two networks in one file: a small fully convolutional
-//! whole-image network ([`net::Net`]) that gives, for a rectified left image, per-pixel classes
-//! (the four tissues, the three instruments, nothing) and, for each instrument keypoint,
-//! whether it is near each pixel and the pixel's offset to it; and an instrument stage
-//! ([`instruments::InstrumentNet`]) that reads each instrument's class and five keypoints from
-//! crops of the full-resolution image (when the model has one, its readings replace the first
-//! network's instrument classes and keypoint votes). [`infer`] turns the outputs into scored
-//! COCO-style instances ([`TissueMasks`], [`InstrumentKeypoints`]), with the instruments'
-//! masks from the stage's mask head; [`train`] fits both to a
-//! COCO dataset from scratch; [`weights`] stores them as safetensors; [`fast`] runs both.
+//! The tissue-and-instrument model ([`Model`]), two networks in one file: a small fully
+//! convolutional whole-image network ([`net::Net`]) that gives, for a rectified left image,
+//! per-pixel classes ([`Class`]: the four tissues, the three instruments, nothing); and an
+//! instrument stage ([`instruments::InstrumentNet`]) that reads each instrument's class, mask
+//! and five keypoints ([`InstrumentPoints`]) from crops of the full-resolution image.
+//! [`Predictor`] ([`Predictor::shipped`], [`Predictor::load`]) runs both and [`infer`] turns
+//! their outputs into scored instances ([`TissueMasks`], [`Instrument`]); [`train`] (cargo
+//! feature `train`, on by default) fits both to a COCO dataset from scratch; [`weights`]
+//! stores them as safetensors; [`fast`] runs both.
+//!
+//! Pixel convention of every result: COCO's for keypoints, as the renderer writes them: pixel
+//! `(u, v)` has its centre at `(u, v)`; a box `[x, y, w, h]` holds the pixels `x..x + w`,
+//! `y..y + h` ([`ImagePoint`]).
 //!
 //! # Backend
 //! Training uses burn 0.22 with its pure-Rust `flex` CPU backend (autodiff, Adam, batch norm),
@@ -118,7 +121,7 @@
 //! 100-epoch stage; they need checking again on the validation images with the new one.
 //!
 //! # Conventions
-//! The forceps' jaw tips are named by side (see [`jaws_are_named_by_side`] and
+//! The forceps' jaw tips are named by side (see [`Class::jaws_are_named_by_side`] and
 //! [`jaw_tips_out_of_side_order`], by which the predictor renames the stage's readings). Keypoint
 //! confidences are the instrument stage's spatial probability within a cell of the keypoint;
 //! tissue scores are mean class
@@ -127,6 +130,7 @@
 
 #[cfg(feature = "train")]
 pub mod augment;
+pub mod classes;
 #[cfg(feature = "train")]
 pub mod conv3x3;
 #[cfg(feature = "train")]
@@ -140,12 +144,13 @@ pub mod sample;
 pub mod train;
 pub mod weights;
 
-pub use infer::{InstrumentKeypoints, Prediction, Predictor, TissueMasks};
+pub use classes::{Class, ImagePoint, InstrumentPoints};
+pub use infer::{Instrument, Prediction, Predictor, TissueMasks};
 pub use net::{Model, Net, NetConfig};
 
 /// Per-pixel classes in the network's output order; index 0 is "no tissue, no instrument",
 /// the others are COCO category names of the project's datasets.
-pub const CLASS_NAMES: [&str; 8] = [
+pub(crate) const CLASS_NAMES: [&str; 8] = [
     "none",
     "chicken_meat",
     "chicken_skin",
@@ -158,7 +163,7 @@ pub const CLASS_NAMES: [&str; 8] = [
 /// Number of per-pixel classes.
 pub const CLASS_COUNT: usize = CLASS_NAMES.len();
 /// The first instrument class; classes `1..FIRST_INSTRUMENT_CLASS` are tissues.
-pub const FIRST_INSTRUMENT_CLASS: usize = 5;
+pub(crate) const FIRST_INSTRUMENT_CLASS: usize = 5;
 /// Instrument keypoints in dataset order (the seed paper's names).
 pub const KEYPOINT_NAMES: [&str; 5] = ["TipLeft", "TipRight", "TipCenter", "Edge", "Head"];
 /// Number of keypoints per instrument.
@@ -168,16 +173,16 @@ pub const KEYPOINT_COUNT: usize = KEYPOINT_NAMES.len();
 /// the keypoint, in units of [`OFFSET_UNIT_CELLS`] output cells.
 pub const OUTPUT_CHANNELS: usize = CLASS_COUNT + 3 * KEYPOINT_COUNT;
 /// The first "near" plane.
-pub const NEAR_PLANE: usize = CLASS_COUNT;
+pub(crate) const NEAR_PLANE: usize = CLASS_COUNT;
 /// The first offset plane (`dx` of keypoint `k` is `OFFSET_PLANE + 2k`, `dy` the next).
-pub const OFFSET_PLANE: usize = CLASS_COUNT + KEYPOINT_COUNT;
+pub(crate) const OFFSET_PLANE: usize = CLASS_COUNT + KEYPOINT_COUNT;
 /// Cells this close to a keypoint (in output cells) are "near" it and learn its offset.
-pub const NEAR_RADIUS_CELLS: f64 = 12.0;
+pub(crate) const NEAR_RADIUS_CELLS: f64 = 12.0;
 /// Offsets are predicted in units of this many output cells (keeps them near 1).
 pub const OFFSET_UNIT_CELLS: f32 = 16.0;
 
 /// Whether class `c` is an instrument.
-pub fn is_instrument(class: usize) -> bool {
+pub(crate) fn is_instrument(class: usize) -> bool {
     (FIRST_INSTRUMENT_CLASS..CLASS_COUNT).contains(&class)
 }
 
@@ -185,13 +190,13 @@ pub fn is_instrument(class: usize) -> bool {
 /// forceps' (LND, FBF) two jaws look alike, so datasets name the jaw tip on the left when
 /// looking along the shaft towards the tip `TipLeft` (what an image can tell); a mirrored image
 /// swaps them. The hook's are different points (tip and bend) and keep their names.
-pub fn jaws_are_named_by_side(class: usize) -> bool {
+pub(crate) fn jaws_are_named_by_side(class: usize) -> bool {
     matches!(CLASS_NAMES.get(class), Some(&"LND") | Some(&"FBF"))
 }
 
 /// Whether an instrument's first two keypoints (`TipLeft`, `TipRight`; then `TipCenter`,
 /// `Edge`, as image points) are the wrong way round for names by side
-/// ([`jaws_are_named_by_side`]): `TipLeft` is the one on the left when looking from `Edge`
+/// ([`Class::jaws_are_named_by_side`]): `TipLeft` is the one on the left when looking from `Edge`
 /// towards `TipCenter` (image `y` pointing down; a tie keeps the order). The one definition
 /// the dataset writer and the predictor both use. Panics with fewer than four points.
 ///
@@ -212,7 +217,7 @@ pub fn jaw_tips_out_of_side_order(points: &[[f64; 2]]) -> bool {
 }
 
 /// The class index of a COCO category name, if the model knows it.
-pub fn class_of(name: &str) -> Option<usize> {
+pub(crate) fn class_of(name: &str) -> Option<usize> {
     CLASS_NAMES.iter().skip(1).position(|&n| n == name).map(|i| i + 1)
 }
 
