@@ -173,10 +173,13 @@ pub const KEYPOINT_COUNT: usize = KEYPOINT_NAMES.len();
 /// the keypoint, in units of [`OFFSET_UNIT_CELLS`] output cells.
 pub const OUTPUT_CHANNELS: usize = CLASS_COUNT + 3 * KEYPOINT_COUNT;
 /// The first "near" plane.
+#[cfg(feature = "train")]
 pub(crate) const NEAR_PLANE: usize = CLASS_COUNT;
 /// The first offset plane (`dx` of keypoint `k` is `OFFSET_PLANE + 2k`, `dy` the next).
+#[cfg(feature = "train")]
 pub(crate) const OFFSET_PLANE: usize = CLASS_COUNT + KEYPOINT_COUNT;
 /// Cells this close to a keypoint (in output cells) are "near" it and learn its offset.
+#[cfg(feature = "train")]
 pub(crate) const NEAR_RADIUS_CELLS: f64 = 12.0;
 /// Offsets are predicted in units of this many output cells (keeps them near 1).
 pub const OFFSET_UNIT_CELLS: f32 = 16.0;
@@ -190,6 +193,7 @@ pub(crate) fn is_instrument(class: usize) -> bool {
 /// forceps' (LND, FBF) two jaws look alike, so datasets name the jaw tip on the left when
 /// looking along the shaft towards the tip `TipLeft` (what an image can tell); a mirrored image
 /// swaps them. The hook's are different points (tip and bend) and keep their names.
+#[cfg(feature = "train")]
 pub(crate) fn jaws_are_named_by_side(class: usize) -> bool {
     matches!(CLASS_NAMES.get(class), Some(&"LND") | Some(&"FBF"))
 }
