@@ -106,7 +106,7 @@ impl ImagePoint {
     }
 
     /// From a COCO keypoint (`v` taken for the confidence).
-    pub fn from_coco(k: &Keypoint) -> Self {
+    pub(crate) fn from_coco(k: &Keypoint) -> Self {
         Self {
             x: k.x,
             y: k.y,
@@ -165,7 +165,7 @@ impl InstrumentPoints {
     }
 
     /// From COCO keypoints in dataset order.
-    pub fn from_coco(keypoints: &[Keypoint; 5]) -> Self {
+    pub(crate) fn from_coco(keypoints: &[Keypoint; 5]) -> Self {
         Self::from_array(keypoints.each_ref().map(ImagePoint::from_coco))
     }
 }

@@ -81,7 +81,7 @@ pub trait Conv3x3Grads: Conv3x3Ops {
 /// Output pixels below which burn's convolution is the faster (`conv_speed`, 2026-12-18: with
 /// the stage's outputs of 12x12 and 6x6 pixels ours took 0.9-2.1 times burn's time, with
 /// 16x20 and larger 0.4-1.0 times).
-pub const MIN_OUTPUT_PIXELS: usize = 256;
+pub(crate) const MIN_OUTPUT_PIXELS: usize = 256;
 
 /// A 3x3 convolution with padding 1 and no bias, differentiable: this module's kernels on the
 /// flex backend for the shapes they handle (stride 1, or 2 on an even-sized input; `f32`) with

@@ -286,7 +286,7 @@ impl Predictor {
     }
 
     /// Replaces the instrument stage (the whole-image network stays as it is).
-    pub fn set_stage(&mut self, stage: &InstrumentNet) {
+    pub(crate) fn set_stage(&mut self, stage: &InstrumentNet) {
         self.stage = FastInstrumentNet::new(stage);
         self.model.stage = stage.clone();
     }
@@ -402,7 +402,7 @@ pub fn name_jaws_by_side(instrument: &mut Instrument) {
 
 /// Least confidence at which a tip or the wrist the instrument stage placed widens the
 /// instrument's box to hold it.
-pub const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
+pub(crate) const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
 
 /// The box `[x, y, w, h]` widened to hold the tips and the wrist (`TipLeft`, `TipRight`,
 /// `TipCenter`) placed with confidence at least [`TIP_IN_BOX_CONFIDENCE`], within the image.
@@ -563,9 +563,9 @@ pub fn join_shaft_fragments(mut instruments: Vec<Instrument>, width: usize) -> V
 
 /// Least confidence at which a tip placed in another instrument's box joins that piece to the
 /// instrument ([`join_shaft_fragments`]).
-pub const JOIN_TIP_CONFIDENCE: f64 = 0.1;
+pub(crate) const JOIN_TIP_CONFIDENCE: f64 = 0.1;
 /// How far outside a piece's box a tip may lie and still count as held by it.
-pub const JOIN_TIP_MARGIN_PX: f64 = 3.0;
+pub(crate) const JOIN_TIP_MARGIN_PX: f64 = 3.0;
 
 /// Normalised channel planes of an RGB image of `pixels` pixels.
 fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {

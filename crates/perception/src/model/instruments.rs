@@ -60,17 +60,17 @@ use crate::coco::Keypoint;
 /// Number of instrument classes (LND, FBF, PCH: classes `FIRST_INSTRUMENT_CLASS..`).
 pub const INSTRUMENT_CLASSES: usize = CLASS_COUNT - FIRST_INSTRUMENT_CLASS;
 /// The crop side over the box's longer side.
-pub const CROP_MARGIN: f64 = 1.3;
+pub(crate) const CROP_MARGIN: f64 = 1.3;
 /// The second look's crop side over the longer side of the keypoints' span.
-pub const SPAN_MARGIN: f64 = 1.6;
+pub(crate) const SPAN_MARGIN: f64 = 1.6;
 /// The second look's smallest crop side, image pixels.
-pub const MIN_SPAN_SIDE: f64 = 48.0;
+pub(crate) const MIN_SPAN_SIDE: f64 = 48.0;
 /// The keypoints the third look places: `TipLeft`, `TipRight`, `TipCenter` (the end effector).
-pub const TIP_KEYPOINTS: usize = 3;
+pub(crate) const TIP_KEYPOINTS: usize = 3;
 /// The third look's crop side over the longer side of the tips' span.
-pub const TIP_MARGIN: f64 = 1.6;
+pub(crate) const TIP_MARGIN: f64 = 1.6;
 /// The third look's smallest crop side, image pixels.
-pub const MIN_TIP_SIDE: f64 = 32.0;
+pub(crate) const MIN_TIP_SIDE: f64 = 32.0;
 /// Crop pixels per keypoint-map cell.
 pub const CELL_PX: usize = 4;
 /// Crop pixels per mask cell.
@@ -140,12 +140,12 @@ impl From<InstrumentConfig> for InstrumentConfigFile {
 
 impl InstrumentConfig {
     /// Side of the keypoint maps, in cells.
-    pub fn map_size(&self) -> usize {
+    pub(crate) fn map_size(&self) -> usize {
         self.crop_size / CELL_PX
     }
 
     /// Side of the mask, in cells ([`MASK_CELL_PX`] crop pixels each).
-    pub fn mask_size(&self) -> usize {
+    pub(crate) fn mask_size(&self) -> usize {
         self.crop_size / MASK_CELL_PX
     }
 
@@ -261,7 +261,7 @@ impl InstrumentNet {
     /// [`Self::forward`] with the mask logits of only the first `masked` crops (training puts
     /// those of the first look's kind first, the only kind it masks, and saves the rest of the
     /// mask head's cost: a quarter of a step's time with all 24 crops masked).
-    pub fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
+    pub(crate) fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
         let f1 = self.level1.forward(self.down1.forward(crops));
         let f2 = self.level2.forward(self.down2.forward(f1.clone()));
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
@@ -348,7 +348,7 @@ pub fn keypoint_point(k: &Keypoint) -> [f64; 2] {
 }
 
 /// The keypoint at continuous image point `q` (the inverse of [`keypoint_point`]).
-pub fn point_keypoint(q: [f64; 2], v: f64) -> Keypoint {
+pub(crate) fn point_keypoint(q: [f64; 2], v: f64) -> Keypoint {
     Keypoint {
         x: q[0] - 0.5,
         y: q[1] - 0.5,
@@ -365,14 +365,14 @@ impl Crop {
 
     /// The crop around the span of keypoints (the second look, where the end effector fills
     /// the crop), its axes turned by `angle`; `None` with fewer than two of them labelled.
-    pub fn around_keypoints(keypoints: &[Keypoint], angle: f64, size: usize) -> Option<Self> {
+    pub(crate) fn around_keypoints(keypoints: &[Keypoint], angle: f64, size: usize) -> Option<Self> {
         Self::around_span(keypoints, SPAN_MARGIN, MIN_SPAN_SIDE, angle, size)
     }
 
     /// The crop around the tips and the wrist (keypoints `TipLeft`, `TipRight`, `TipCenter`:
     /// the third look, at two to three times the second's resolution, where the tips are
     /// placed), its axes turned by `angle`; `None` with fewer than two of them labelled.
-    pub fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], angle: f64, size: usize) -> Option<Self> {
+    pub(crate) fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], angle: f64, size: usize) -> Option<Self> {
         Self::around_span(&keypoints[..TIP_KEYPOINTS], TIP_MARGIN, MIN_TIP_SIDE, angle, size)
     }
 
@@ -412,7 +412,7 @@ impl Crop {
     }
 
     /// Image coordinates of crop coordinates.
-    pub fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
+    pub(crate) fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
         self.to_image_turned(self.angle.sin_cos(), p)
     }
 
@@ -426,7 +426,7 @@ impl Crop {
     }
 
     /// Crop coordinates of image coordinates.
-    pub fn to_crop(&self, q: [f64; 2]) -> [f64; 2] {
+    pub(crate) fn to_crop(&self, q: [f64; 2]) -> [f64; 2] {
         let (c, s) = (self.angle.cos(), self.angle.sin());
         let (dx, dy) = (
             (q[0] - self.origin[0]) / self.scale,
@@ -471,14 +471,14 @@ impl Crop {
 }
 
 /// Shortest wrist link, image pixels, whose direction [`shaft_turn`] trusts.
-pub const MIN_WRIST_PX: f64 = 2.0;
+pub(crate) const MIN_WRIST_PX: f64 = 2.0;
 
 /// The turn of an upright crop: the one that makes the wrist's direction (from `Edge` to
 /// `TipCenter`, the direction by which datasets name the forceps' jaw tips by side) point up
 /// in the crop, so the jaw tip on the crop's left is `TipLeft` and a look need not work out
 /// the sides from a shaft at any angle; from `Head` to `TipCenter` where `Edge` is missing or
 /// too close to `TipCenter`. `None` where neither is labelled and long enough.
-pub fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
+pub(crate) fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
     let centre = &keypoints[2];
     if centre.v <= 0.0 {
         return None;
@@ -607,7 +607,7 @@ impl CropMask {
 /// 0.895 to 0.913 on the test images, with the stage shipped then; measured on validation
 /// before the dropping, the third look's alone gave 0.893, and a pixel kept where any look's
 /// mask was positive 0.889.
-pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
+pub(crate) fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
     let walks: Vec<MaskWalk<'_>> = masks.iter().map(|m| MaskWalk::new(m, width, height)).collect();
     let rows = walks.iter().fold((usize::MAX, 0), |(a, b), w| {
         (a.min(w.footprint[2]), b.max(w.footprint[3]))
@@ -800,7 +800,7 @@ fn distance(a: Keypoint, b: Keypoint) -> f64 {
 /// no longer joined, and 0.917 unchanged on test).
 /// Tried for the third look (with the confidences averaged too): an unweighted mean 0.374,
 /// the mirrored forceps' tips named by side instead of matched by place 0.343.
-pub fn merge_mirrored(keypoints: &mut [Keypoint], mirrored: &[Keypoint]) {
+pub(crate) fn merge_mirrored(keypoints: &mut [Keypoint], mirrored: &[Keypoint]) {
     for (k, m) in keypoints.iter_mut().zip(mirrored) {
         let w = k.v / (k.v + m.v).max(f64::MIN_POSITIVE);
         k.x = w * k.x + (1.0 - w) * m.x;
@@ -892,10 +892,10 @@ pub fn read_maps(maps: &InstrumentMaps, cells: usize) -> (Vec<Vec<f32>>, Vec<f32
 
 /// `TipLeft` and `TipRight` peaks closer than this many keypoint-map cells are taken for one
 /// tip read twice (`separate_tips`).
-pub const SAME_TIP_CELLS: f64 = 3.0;
+pub(crate) const SAME_TIP_CELLS: f64 = 3.0;
 /// Least mass, over its peak's, of a tip map's best mode away from the other tip for
 /// `separate_tips` to move the tip there.
-pub const SECOND_TIP_MASS_RATIO: f64 = 0.4;
+pub(crate) const SECOND_TIP_MASS_RATIO: f64 = 0.4;
 
 /// Moves one of the two jaw tips (`peaks[0]`, `peaks[1]`, read from `maps[0]`, `maps[1]`) off
 /// the other's peak when both maps peak at the same place: a jaw's two tips are two points,

@@ -40,7 +40,7 @@ impl Default for NetConfig {
 
 impl NetConfig {
     /// The output map's size `[width, height]` (half the input).
-    pub fn output_size(&self) -> [usize; 2] {
+    pub(crate) fn output_size(&self) -> [usize; 2] {
         [self.input_size[0] / 2, self.input_size[1] / 2]
     }
 

@@ -113,7 +113,7 @@ pub fn load_dataset(dataset_dir: &Path, input_size: [usize; 2]) -> Result<(CocoD
 }
 
 /// Builds the samples of a dataset whose image files lie in `images_dir`.
-pub fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -> Result<Vec<Sample>> {
+pub(crate) fn samples_of(gt: &CocoDataset, images_dir: &Path, input_size: [usize; 2]) -> Result<Vec<Sample>> {
     let mut class_by_category = std::collections::HashMap::new();
     for c in &gt.categories {
         let class = class_of(&c.name).ok_or_else(|| PerceptionError::InvalidField {

@@ -186,7 +186,7 @@ pub fn stage_state_exists(out: &Path) -> bool {
 }
 
 /// The folder holding the resumable state of a model written to `out`.
-pub fn state_dir(out: &Path) -> PathBuf {
+pub(crate) fn state_dir(out: &Path) -> PathBuf {
     let mut name = out.file_name().map(|n| n.to_os_string()).unwrap_or_default();
     name.push(".train");
     out.with_file_name(name)
@@ -849,7 +849,7 @@ pub fn validate(model: &Model, config: &NetConfig, set: &ValidationSet<'_>) -> R
 
 /// [`validate`] for the whole-image network alone, as it trains (its instruments without
 /// keypoints).
-fn validate_image_net(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
+pub fn validate_image_net(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
     let fast = super::fast::FastNet::new(&net.valid().to_device(&super::default_device()));
     let options = super::infer::InferOptions::default();
     score_predictions(

@@ -16,7 +16,7 @@ use super::{CLASS_NAMES, KEYPOINT_NAMES};
 use crate::{PerceptionError, Result};
 
 /// The metadata key holding [`ModelInfo`].
-pub const METADATA_KEY: &str = "dissect_model";
+pub(crate) const METADATA_KEY: &str = "dissect_model";
 
 /// What a model file says about itself.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -88,7 +88,7 @@ pub fn to_bytes(model: &Model, info: &ModelInfo) -> Result<Vec<u8>> {
 
 /// The bytes of a file holding a whole-image network alone (what training the stage starts
 /// from).
-pub fn image_net_to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
+pub(crate) fn image_net_to_bytes(net: &Net, info: &ModelInfo) -> Result<Vec<u8>> {
     let info = ModelInfo {
         instruments: None,
         ..info.clone()
@@ -136,7 +136,7 @@ pub fn save_image_net(path: &Path, net: &Net, info: &ModelInfo) -> Result<()> {
 }
 
 /// Reads only the metadata of a safetensors file (its JSON header).
-pub fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
+pub(crate) fn read_info(path: &Path, bytes: &[u8]) -> Result<ModelInfo> {
     if bytes.len() < 8 {
         return Err(model_error(path, "too short for a safetensors file"));
     }
@@ -210,7 +210,7 @@ fn built<M>(build: impl FnOnce() -> M) -> M {
 }
 
 /// A model from a model file's bytes; the file must have an instrument stage.
-pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Model, ModelInfo)> {
+pub(crate) fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Model, ModelInfo)> {
     let info = read_info(path, &bytes)?;
     let Some(stage) = &info.instruments else {
         return Err(model_error(
@@ -227,7 +227,7 @@ pub fn from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Model
 }
 
 /// The whole-image network of a model file's bytes (with or without a stage).
-pub fn image_net_from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
+pub(crate) fn image_net_from_bytes(path: &Path, bytes: Vec<u8>, device: &Device) -> Result<(Net, ModelInfo)> {
     if read_info(path, &bytes)?.instruments.is_some() {
         return from_bytes(path, bytes, device).map(|(model, info)| (model.image, info));
     }
