@@ -286,6 +286,7 @@ impl Predictor {
     }
 
     /// Replaces the instrument stage (the whole-image network stays as it is).
+    #[cfg(feature = "train")]
     pub(crate) fn set_stage(&mut self, stage: &InstrumentNet) {
         self.stage = FastInstrumentNet::new(stage);
         self.model.stage = stage.clone();

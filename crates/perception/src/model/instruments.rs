@@ -140,11 +140,13 @@ impl From<InstrumentConfig> for InstrumentConfigFile {
 
 impl InstrumentConfig {
     /// Side of the keypoint maps, in cells.
+    #[cfg(feature = "train")]
     pub(crate) fn map_size(&self) -> usize {
         self.crop_size / CELL_PX
     }
 
     /// Side of the mask, in cells ([`MASK_CELL_PX`] crop pixels each).
+    #[cfg(feature = "train")]
     pub(crate) fn mask_size(&self) -> usize {
         self.crop_size / MASK_CELL_PX
     }
@@ -412,7 +414,7 @@ impl Crop {
     }
 
     /// Image coordinates of crop coordinates.
-    pub(crate) fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
+    pub fn to_image(&self, p: [f64; 2]) -> [f64; 2] {
         self.to_image_turned(self.angle.sin_cos(), p)
     }
 
@@ -426,7 +428,7 @@ impl Crop {
     }
 
     /// Crop coordinates of image coordinates.
-    pub(crate) fn to_crop(&self, q: [f64; 2]) -> [f64; 2] {
+    pub fn to_crop(&self, q: [f64; 2]) -> [f64; 2] {
         let (c, s) = (self.angle.cos(), self.angle.sin());
         let (dx, dy) = (
             (q[0] - self.origin[0]) / self.scale,
