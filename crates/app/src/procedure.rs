@@ -38,7 +38,7 @@ use devices::{wait_while_busy, Arm, Clock, EnergyMode, EnergySwitch, StereoCamer
 use geometry::{Pose, Vector3};
 use imaging::{GrayImage, RgbImage};
 use kinematics::{IkOptions, PoeModel};
-use perception::model::{Prediction, Predictor};
+use perception::model::{Class, Prediction, Predictor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -709,12 +709,12 @@ pub fn plan_frame(
 /// image, pixels (a hook pointing at the camera shows them on top of each other).
 const MIN_BEND_APART_PX: f64 = 8.0;
 
-/// The model's class ids of the scene's two tissues.
-fn tissue_classes(config: &RunConfig) -> Result<[usize; 2]> {
+/// The model's classes of the scene's two tissues.
+fn tissue_classes(config: &RunConfig) -> Result<[Class; 2]> {
     Ok(config
         .scene_kind()?
         .categories()
-        .map(|name| perception::model::class_of(name).expect("the model knows the scene's tissues")))
+        .map(|name| Class::from_name(name).expect("the model knows the scene's tissues")))
 }
 
 /// The world's PSM enabled and homed, with the model the loop uses for it: the dVRK's nominal
@@ -779,8 +779,8 @@ fn true_tissue_shift_c(truth: &mut dyn GroundTruth, g_sim_c: &Pose, g_tissue_sim
 }
 
 /// The mean score of the two tissues the boundary runs between (0 when one is missing).
-fn tissue_confidence(prediction: &Prediction, classes: &[usize; 2]) -> f64 {
-    let score = |class: usize| {
+fn tissue_confidence(prediction: &Prediction, classes: &[Class; 2]) -> f64 {
+    let score = |class: Class| {
         prediction
             .masks
             .tissues
@@ -794,7 +794,7 @@ fn tissue_confidence(prediction: &Prediction, classes: &[usize; 2]) -> f64 {
 
 /// The instrument the loop takes for the hook: the most confident one (the simulated scene
 /// holds one instrument).
-fn hook(prediction: &Prediction) -> Option<&perception::model::infer::InstrumentKeypoints> {
+fn hook(prediction: &Prediction) -> Option<&perception::model::Instrument> {
     prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score))
 }
 
@@ -803,7 +803,7 @@ struct Session<'a> {
     config: &'a RunConfig,
     endoscope: &'a Endoscope,
     predictor: &'a Predictor,
-    tissue_classes: [usize; 2],
+    tissue_classes: [Class; 2],
     model: PoeModel,
     tip_match: crate::tip_match::TipMatch,
     times: StageMs,
@@ -816,7 +816,7 @@ impl<'a> Session<'a> {
         config: &'a RunConfig,
         endoscope: &'a Endoscope,
         predictor: &'a Predictor,
-        tissue_classes: [usize; 2],
+        tissue_classes: [Class; 2],
         model: PoeModel,
     ) -> Self {
         Session {
@@ -876,19 +876,19 @@ impl<'a> Session<'a> {
         let Some(instrument) = hook(prediction) else {
             return HookKeypoints::default();
         };
-        let k = |i: usize| {
-            let kp = &instrument.keypoints[i];
-            (kp.v > 0.0 && kp.x.is_finite() && kp.y.is_finite()).then_some(Keypoint {
+        let k = |kp: perception::model::ImagePoint| {
+            (kp.confidence > 0.0 && kp.x.is_finite() && kp.y.is_finite()).then_some(Keypoint {
                 px: [kp.x, kp.y],
-                confidence: kp.v.clamp(0.0, 1.0),
+                confidence: kp.confidence.clamp(0.0, 1.0),
             })
         };
+        let p = &instrument.points;
         HookKeypoints {
-            tip_left: k(0),
-            tip_right: k(1),
-            tip_center: k(2),
-            edge: k(3),
-            head: k(4),
+            tip_left: k(p.hook_tip()),
+            tip_right: k(p.hook_bend()),
+            tip_center: k(p.tip_centre),
+            edge: k(p.edge),
+            head: k(p.head),
         }
     }
 
@@ -1203,7 +1203,7 @@ impl<'a> Session<'a> {
         let mut labels = Vec::with_capacity(w * h);
         for y in y0..y0 + h {
             for x in x0..x0 + w {
-                labels.push(match prediction.masks.classes[y * full_w + x] as usize {
+                labels.push(match prediction.masks.classes[y * full_w + x] {
                     _ if x - x0 < blind_columns => 0,
                     c if c == a => 1,
                     c if c == b => 2,
@@ -1235,10 +1235,7 @@ impl<'a> Session<'a> {
                 (v - half).max(0.0) as usize,
                 ((v + half) as usize).min(masks.height - 1),
             );
-            (y0..=y1).any(|y| {
-                (x0..=x1)
-                    .any(|x| masks.classes[y * masks.width + x] as usize >= perception::model::FIRST_INSTRUMENT_CLASS)
-            })
+            (y0..=y1).any(|y| (x0..=x1).any(|x| masks.class_at(x, y).is_instrument()))
         };
         let half = self.config.track.texture_half_px as f64;
         let (mut dx, mut dy) = (Vec::new(), Vec::new());

@@ -808,7 +808,7 @@ pub fn replay(
                     .tissues
                     .iter()
                     .map(|t| Detection {
-                        name: t.name,
+                        name: t.class.name(),
                         score: t.score,
                         area_px: Some(t.area),
                     })
@@ -817,7 +817,7 @@ pub fn replay(
                     .instruments
                     .iter()
                     .map(|i| Detection {
-                        name: i.name,
+                        name: i.class.name(),
                         score: i.score,
                         area_px: None,
                     })
@@ -826,7 +826,7 @@ pub fn replay(
                     let name = format!("replay_{index:04}.png");
                     let picture = crate::report_plots::overlay_png_image(
                         &left,
-                        &prediction.masks.classes,
+                        &prediction.masks.classes.iter().map(|&c| c as u8).collect::<Vec<u8>>(),
                         &path.boundary_pixels,
                         &path.goal_pixels,
                         None,

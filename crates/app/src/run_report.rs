@@ -532,7 +532,8 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
             .as_ref()
             .map(|p| (p.boundary_pixels.clone(), p.goal_pixels.clone()))
             .unwrap_or_default();
-        let overlay = overlay_png_image(left, &prediction.masks.classes, &boundary_px, &path_px, None)?;
+        let classes: Vec<u8> = prediction.masks.classes.iter().map(|&c| c as u8).collect();
+        let overlay = overlay_png_image(left, &classes, &boundary_px, &path_px, None)?;
         imaging::write_png(out.join("overlay.png"), &overlay)?;
         figures.push(HtmlFigure::Png {
             file: "overlay.png".into(),

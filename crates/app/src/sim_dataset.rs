@@ -10,7 +10,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use perception::coco::{Annotation, Category, CocoDataset, Image, Keypoint, Rle, Segmentation};
-use perception::model::{class_of, jaw_tips_out_of_side_order, jaws_are_named_by_side};
+use perception::model::{jaw_tips_out_of_side_order, Class};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -127,7 +127,7 @@ pub fn world_options(req: &DatasetRequest, k: usize) -> WorldOptions {
 /// tips (its tip and its bend) keep their physical names.
 fn named_by_side(instrument: &str, uv: &[[f64; 2]], visible: &[bool]) -> (Vec<[f64; 2]>, Vec<bool>) {
     let (mut uv, mut visible) = (uv.to_vec(), visible.to_vec());
-    let by_side = class_of(instrument).is_some_and(jaws_are_named_by_side);
+    let by_side = Class::from_name(instrument).is_some_and(Class::jaws_are_named_by_side);
     if by_side && uv.len() == 5 && jaw_tips_out_of_side_order(&uv) {
         uv.swap(0, 1);
         visible.swap(0, 1);

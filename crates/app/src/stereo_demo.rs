@@ -59,10 +59,10 @@ pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(Percepti
         (sim::render::BACKGROUND_TISSUE_ID, background),
         (sim::render::RAISED_TISSUE_ID, raised),
     ] {
-        let class = perception::model::class_of(name).expect("a tissue the model knows");
+        let class = perception::model::Class::from_name(name).expect("a tissue the model knows");
         let (mut both, mut either) = (0usize, 0usize);
         for (&truth, &predicted) in frame.labels.iter().zip(&prediction.masks.classes) {
-            let (t, p) = (truth == id, predicted as usize == class);
+            let (t, p) = (truth == id, predicted == class);
             both += (t && p) as usize;
             either += (t || p) as usize;
         }
@@ -80,7 +80,7 @@ pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(Percepti
         Some((t, p)) => {
             t.uv.iter()
                 .zip(&t.visible)
-                .zip(&p.keypoints)
+                .zip(p.points.to_array())
                 .map(|((uv, &visible), kp)| visible.then(|| ((kp.x - uv[0]).powi(2) + (kp.y - uv[1]).powi(2)).sqrt()))
                 .collect()
         }
@@ -92,7 +92,7 @@ pub fn perceive(frame: &sim::render::Frame, kind: SceneKind) -> Result<(Percepti
             predict_ms,
             tissue_iou,
             instrument: truth.map(|t| t.instrument.to_string()),
-            predicted_instrument: found.map(|(_, p)| p.name.to_string()),
+            predicted_instrument: found.map(|(_, p)| p.class.name().to_string()),
             keypoint_error_px,
         },
         overlay,

@@ -11,7 +11,7 @@ use perception::model::train::{
     stage_state_exists, train, train_instruments, EpochReport, InstrumentTrainOptions, TrainEvent, TrainOptions,
     ValidationSet,
 };
-use perception::model::{weights, Prediction, Predictor, CLASS_NAMES};
+use perception::model::{Class, Prediction, Predictor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -151,12 +151,10 @@ fn progress<'a>(label: &'a str, epochs: usize, what: &'a str, unit: f64) -> impl
 
 /// Where a model comes from: a file, or the one built into the binary.
 pub fn load_predictor(model: Option<&Path>) -> Result<Predictor> {
-    let device = perception::model::default_device();
-    let (net, info) = match model {
-        Some(path) => weights::load(path, &device)?,
-        None => perception::model::shipped_model(&device)?,
-    };
-    Ok(Predictor::new(&net, info.net, &device))
+    Ok(match model {
+        Some(path) => Predictor::load(path)?,
+        None => Predictor::shipped()?,
+    })
 }
 
 /// What `dissect vision predict` did.
@@ -256,7 +254,7 @@ pub fn run_prediction(
 }
 
 /// Colours of the classes in overlays (none, tissues, instruments).
-const CLASS_COLOURS: [[u8; 3]; CLASS_NAMES.len()] = [
+const CLASS_COLOURS: [[u8; 3]; Class::ALL.len()] = [
     [0, 0, 0],
     [230, 120, 120],
     [250, 220, 170],
@@ -272,7 +270,7 @@ pub fn draw_overlay(rgb: &[u8], prediction: &Prediction) -> Vec<u8> {
     let (w, h) = (prediction.masks.width, prediction.masks.height);
     let mut out = rgb.to_vec();
     for (k, &c) in prediction.masks.classes.iter().enumerate() {
-        if c == 0 {
+        if c == Class::Background {
             continue;
         }
         let colour = CLASS_COLOURS[c as usize];
@@ -298,7 +296,7 @@ pub fn draw_overlay(rgb: &[u8], prediction: &Prediction) -> Vec<u8> {
             put(x0, v, [255, 255, 255]);
             put(x1, v, [255, 255, 255]);
         }
-        for (i, kp) in inst.keypoints.iter().enumerate() {
+        for (i, kp) in inst.points.to_array().iter().enumerate() {
             let colour = [[255, 0, 0], [255, 0, 255], [0, 255, 0], [0, 0, 255], [255, 128, 0]][i];
             let (cx, cy) = (kp.x.floor() as i64, kp.y.floor() as i64);
             for d in -5..=5 {

@@ -7,13 +7,14 @@ use std::path::{Path, PathBuf};
 use app::sim_dataset::{write_dataset, DatasetRequest, SceneChoice};
 use perception::coco::rle::bbox_iou;
 use perception::coco::{evaluate_summary, CocoDataset, EvalParams, IouType};
-use perception::model::instruments::{keypoint_point, CropAugment, InstrumentConfig};
-use perception::model::jaw_tips_out_of_side_order;
+use perception::model::crops::CropAugment;
+use perception::model::instruments::{keypoint_point, InstrumentConfig};
 use perception::model::sample::{load_dataset, Sample};
 use perception::model::train::{
-    relative_keypoint_error, seeded_net, train, train_instruments, validate, InstrumentTrainOptions, StageValidation,
-    TrainOptions, ValidationSet,
+    relative_keypoint_error, seeded_net, train, train_instruments, validate, validate_image_net,
+    InstrumentTrainOptions, StageValidation, TrainOptions, ValidationSet,
 };
+use perception::model::{jaw_tips_out_of_side_order, Class};
 use perception::model::{weights, NetConfig};
 
 fn temp(name: &str) -> PathBuf {
@@ -42,7 +43,7 @@ fn stage_fixture(dir: &Path, count: usize, seed: u64) -> (NetConfig, CocoDataset
     };
     let (gt, samples) = load_dataset(&dir.join("data"), net.input_size).unwrap();
     let base = dir.join("base.safetensors");
-    weights::save(
+    weights::save_image_net(
         &base,
         &seeded_net(&net, 1, &perception::model::default_device()),
         &weights::ModelInfo::new(net.clone(), serde_json::Value::Null),
@@ -56,8 +57,6 @@ fn tiny_stage() -> InstrumentConfig {
     InstrumentConfig {
         channels: [8, 8, 16, 16],
         crop_size: 48,
-        upright_looks: true,
-        mask_head: true,
     }
 }
 
@@ -93,7 +92,7 @@ fn a_short_training_run_improves_ap_on_a_tiny_dataset() {
         samples: &val_set,
     };
     let device = perception::model::default_device();
-    let before = validate(&seeded_net(&net, options.seed, &device), &net, &set).unwrap();
+    let before = validate_image_net(&seeded_net(&net, options.seed, &device), &net, &set).unwrap();
     let out = dir.join("model.safetensors");
     let reports = train(&train_set, &set, &options, &out, false, &mut |_| {}).unwrap();
     // Tissue segmentation is what a few dozen steps can learn.
@@ -301,18 +300,21 @@ const FRESH_FRAMES: usize = 8;
 fn validating_the_stage_from_first_looks_gives_the_figures_of_validating_afresh() {
     let dir = fresh_frames("stage-validation", 777_003, FRESH_FRAMES);
     let device = perception::model::default_device();
-    let (whole, info) = perception::model::shipped_model(&device).unwrap();
+    let (whole, info) = weights::shipped_model().unwrap();
     let (gt, samples) = load_dataset(&dir, info.net.input_size).unwrap();
     let set = ValidationSet {
         gt: &gt,
         samples: &samples,
     };
-    let shipped = whole.instruments().cloned().expect("the shipped model has a stage");
+    let shipped = whole.stage.clone();
     let untrained = perception::model::instruments::InstrumentNet::new(&InstrumentConfig::default(), &device);
     let mut from_first_looks = StageValidation::default();
     let mut figures = Vec::new();
     for stage in [&shipped, &untrained, &shipped] {
-        let whole = whole.clone().with_instruments(Some(stage.clone()));
+        let whole = perception::model::Model {
+            image: whole.image.clone(),
+            stage: stage.clone(),
+        };
         let cached = from_first_looks.validate(&whole, &info.net, &set).unwrap();
         assert_eq!(cached, validate(&whole, &info.net, &set).unwrap());
         figures.push(cached);
@@ -380,86 +382,6 @@ fn the_shipped_model_meets_its_floor_on_fresh_images() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Adds, for each true instrument that one of `reference`'s boxes finds (IoU at least 0.5),
-/// the best box IoU of `candidate`'s and of `reference`'s to `sums`, and counts it.
-fn add_best_box_ious(
-    candidate: &perception::model::Prediction,
-    reference: &perception::model::Prediction,
-    truths: &[perception::model::sample::InstrumentTruth],
-    sums: &mut (f64, f64, usize),
-) {
-    let best = |p: &perception::model::Prediction, truth: &[f64; 4]| {
-        p.instruments
-            .iter()
-            .map(|i| bbox_iou(&i.bbox, truth, false))
-            .fold(0.0, f64::max)
-    };
-    for truth in truths {
-        let (c, r) = (best(candidate, &truth.bbox), best(reference, &truth.bbox));
-        if r >= 0.5 {
-            sums.0 += c;
-            sums.1 += r;
-            sums.2 += 1;
-        }
-    }
-}
-
-#[test]
-fn the_shipped_stages_masks_box_the_instruments_closer_than_sharpening() {
-    let dir = fresh_frames("stage-masks", 779_001, FRESH_FRAMES);
-    let staged = app::vision::load_predictor(None).unwrap();
-    assert!(staged.options.stage_masks, "on by default");
-    let stage = staged.instrument_stage().expect("a stage");
-    assert!(stage.config().mask_head, "the shipped stage has a mask head");
-    let mut sharpened = app::vision::load_predictor(None).unwrap();
-    sharpened.options.stage_masks = false;
-    let (_, samples) = load_dataset(&dir, staged.config.input_size).unwrap();
-    let fast_stage = perception::model::fast::FastInstrumentNet::new(stage);
-    // Each true instrument's best box IoU either way, where the sharpened one finds it.
-    let mut ious = (0.0, 0.0, 0usize);
-    for sample in &samples {
-        // Sharpened masks or not, the instruments carry the stage's readings.
-        let first = sharpened.first_look(&sample.rgb, sample.image());
-        let boxes: Vec<[f64; 4]> = first.instruments.iter().map(|i| i.bbox).collect();
-        let readings = perception::model::instruments::read_instruments(
-            &fast_stage,
-            sample.image(),
-            &boxes,
-            sharpened.options.mirrored_looks,
-        );
-        for inst in &sharpened.finish(sample.image(), first).instruments {
-            // (A forceps' jaw tips possibly renamed by side.)
-            let swapped = |k: &[perception::coco::Keypoint; 5]| [k[1], k[0], k[2], k[3], k[4]];
-            assert!(
-                readings.iter().any(|r| r.class == inst.class
-                    && (r.keypoints == inst.keypoints || swapped(&r.keypoints) == inst.keypoints)),
-                "image {}: an instrument without the stage's reading",
-                sample.image_id
-            );
-        }
-        let a = staged.predict_input(&sample.rgb, sample.image());
-        let b = sharpened.predict_input(&sample.rgb, sample.image());
-        for inst in &a.instruments {
-            assert_eq!(
-                inst.area,
-                inst.mask.iter().filter(|&&m| m).count(),
-                "area is the mask's"
-            );
-        }
-        add_best_box_ious(&a, &b, &sample.instruments, &mut ious);
-    }
-    let (iou_staged, iou_sharpened, matched) = ious;
-    let n = matched.max(1) as f64;
-    eprintln!(
-        "{matched} instruments: mean box IoU {:.3} from the stage's masks, {:.3} sharpened",
-        iou_staged / n,
-        iou_sharpened / n
-    );
-    assert!(matched >= 4, "{matched} instruments found");
-    assert!(iou_staged > iou_sharpened, "{iou_staged:.3} vs {iou_sharpened:.3}");
-    std::fs::remove_dir_all(&dir).ok();
-}
-
 #[test]
 fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them() {
     // (96 frames: about one in three shows a forceps the stage reads, and the stage shipped on
@@ -471,7 +393,7 @@ fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them()
     let mut as_read = app::vision::load_predictor(None).unwrap();
     as_read.options.name_jaws_by_side = false;
     let (_, samples) = load_dataset(&dir, named.config.input_size).unwrap();
-    let points = |i: &perception::model::InstrumentKeypoints| i.keypoints.each_ref().map(keypoint_point);
+    let points = |i: &perception::model::Instrument| i.points.to_coco().each_ref().map(keypoint_point);
     // Of the renamed forceps that match a true one: how far their two tips are from the
     // truth's, renamed and as read, summed (a count of those closer against those farther
     // weighs a swap of two tips a pixel apart as much as one that puts both on the right
@@ -485,29 +407,32 @@ fn the_shipped_stages_forceps_tips_are_named_by_side_as_the_datasets_name_them()
         let b = as_read.finish(sample.image(), first);
         assert_eq!(a.instruments.len(), b.instruments.len());
         for (x, y) in a.instruments.iter().zip(&b.instruments) {
-            let forceps = perception::model::jaws_are_named_by_side(x.class);
+            let forceps = x.class.jaws_are_named_by_side();
             if forceps {
                 assert!(!jaw_tips_out_of_side_order(&points(x)), "image {}", sample.image_id);
             }
-            if x.keypoints == y.keypoints {
+            if x.points == y.points {
                 continue;
             }
-            let tips_swapped = x.keypoints[0] == y.keypoints[1] && x.keypoints[1] == y.keypoints[0];
+            let (xk, yk) = (x.points.to_coco(), y.points.to_coco());
+            let tips_swapped = xk[0] == yk[1] && xk[1] == yk[0];
             assert!(
                 forceps && tips_swapped,
                 "image {}: only a forceps' tips are renamed",
                 sample.image_id
             );
-            assert_eq!(x.keypoints[2..], y.keypoints[2..]);
+            assert_eq!(xk[2..], yk[2..]);
             renamed += 1;
             let truth = sample.instruments.iter().find(|t| {
-                perception::model::jaws_are_named_by_side(t.class) && bbox_iou(&t.bbox, &x.bbox, false) >= 0.5
+                Class::from_index(t.class).is_some_and(Class::jaws_are_named_by_side)
+                    && bbox_iou(&t.bbox, &x.bbox, false) >= 0.5
             });
             if let Some(t) = truth {
-                let error = |i: &perception::model::InstrumentKeypoints| -> f64 {
+                let error = |i: &perception::model::Instrument| -> f64 {
+                    let ik = i.points.to_coco();
                     (0..2)
                         .filter(|&k| t.keypoints[k].v > 0.0)
-                        .map(|k| (i.keypoints[k].x - t.keypoints[k].x).hypot(i.keypoints[k].y - t.keypoints[k].y))
+                        .map(|k| (ik[k].x - t.keypoints[k].x).hypot(ik[k].y - t.keypoints[k].y))
                         .sum()
                 };
                 matched += 1;
@@ -550,7 +475,7 @@ fn the_shipped_stages_mirrored_looks_place_the_keypoints_closer_to_the_truth() {
                 p.instruments
                     .iter()
                     .find(|i| bbox_iou(&i.bbox, &t.bbox, false) >= 0.5)
-                    .map(|i| i.keypoints)
+                    .map(|i| i.points.to_coco())
             };
             let (Some(x), Some(y)) = (found(&a), found(&b)) else {
                 continue;
@@ -582,8 +507,6 @@ fn the_shipped_stages_mirrored_looks_place_the_keypoints_closer_to_the_truth() {
 fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
     let dir = fresh_frames("stage-drops", 779_101, FRESH_FRAMES);
     let predictor = app::vision::load_predictor(None).unwrap();
-    let mut sharpening = app::vision::load_predictor(None).unwrap();
-    sharpening.options.stage_masks = false;
     let (_, samples) = load_dataset(&dir, predictor.config.input_size).unwrap();
     let side = 40;
     let mut tried = 0;
@@ -598,7 +521,8 @@ fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
             (y0.saturating_sub(side)..(y0 + 2 * side).min(h)).all(|y| {
                 (x0.saturating_sub(side)..(x0 + 2 * side).min(w)).all(|x| {
                     let class = sample.classes[y * w + x] as usize;
-                    !perception::model::is_instrument(class) && (class != 0 || !(x0..x0 + side).contains(&x))
+                    !Class::from_index(class).is_some_and(Class::is_instrument)
+                        && (class != 0 || !(x0..x0 + side).contains(&x))
                 })
             })
         };
@@ -630,60 +554,9 @@ fn a_blob_in_which_the_shipped_stage_sees_no_instrument_is_dropped() {
             sample.image_id
         );
         assert!(got.instruments == expected.instruments, "image {}", sample.image_id);
-        // Sharpened rather than masked by the stage, the blob stays an instrument.
-        let sharpened = sharpening.finish(sample.image(), with_blob);
-        let (lo, hi) = ([x0 as f64, y0 as f64], [(x0 + side) as f64, (y0 + side) as f64]);
-        assert!(
-            sharpened.instruments.iter().any(
-                |i| (0..2).all(|k| i.bbox[k] >= lo[k] && i.bbox[k] + i.bbox[k + 2] <= hi[k] && i.bbox[k + 2] > 0.0)
-            ),
-            "image {}",
-            sample.image_id
-        );
         tried += 1;
     }
     assert!(tried >= 4, "{tried} frames with a clear square");
-    std::fs::remove_dir_all(&dir).ok();
-}
-
-#[test]
-fn sharpening_shrinks_the_shipped_models_instrument_masks_towards_the_truth() {
-    let dir = fresh_frames("sharpen", 778_001, FRESH_FRAMES);
-    // Sharpening alone: the stage's mask head, which replaces sharpened masks, left out.
-    let mut sharp = app::vision::load_predictor(None).unwrap();
-    assert!(sharp.options.sharpen.is_some(), "on by default");
-    sharp.options.stage_masks = false;
-    let mut blunt = app::vision::load_predictor(None).unwrap();
-    blunt.options.sharpen = None;
-    blunt.options.stage_masks = false;
-    let (_, samples) = load_dataset(&dir, sharp.config.input_size).unwrap();
-    // Box IoU of each true instrument with the best predicted box, with and without sharpening.
-    let (mut ious, mut removed) = ((0.0, 0.0, 0usize), 0usize);
-    for sample in &samples {
-        let a = sharp.predict_input(&sample.rgb, sample.image());
-        let b = blunt.predict_input(&sample.rgb, sample.image());
-        assert_eq!(a.instruments.len(), b.instruments.len());
-        // The same instruments in the same order (sharpening comes before the shaft pieces are
-        // joined and reorders nothing): each sharpened mask lies within its blob.
-        for (x, y) in a.instruments.iter().zip(&b.instruments) {
-            assert!(
-                x.mask.iter().zip(&y.mask).all(|(&s, &u)| !s || u),
-                "a sharpened mask grew"
-            );
-            removed += y.area - x.area;
-        }
-        add_best_box_ious(&a, &b, &sample.instruments, &mut ious);
-    }
-    let (iou_sharp, iou_blunt, matched) = ious;
-    let n = matched.max(1) as f64;
-    eprintln!(
-        "{matched} instruments: mean box IoU {:.3} sharpened, {:.3} not; {removed} px removed",
-        iou_sharp / n,
-        iou_blunt / n
-    );
-    assert!(matched >= 4, "{matched} instruments found");
-    assert!(removed > 0, "sharpening removed nothing");
-    assert!(iou_sharp > iou_blunt, "{iou_sharp:.3} vs {iou_blunt:.3}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

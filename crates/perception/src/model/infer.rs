@@ -19,7 +19,7 @@
 //!   ([`super::instruments::read_instruments`]), takes the instrument's mask and box from the
 //!   stage's looks ([`super::instruments::instrument_pixels`]; a blob given too few pixels is
 //!   dropped), scores it by how sure the stage is of its keypoints too
-//!   ([`InstrumentKeypoints::presence`]), and joins the pieces the first network cut one
+//!   ([`Instrument::presence`]), and joins the pieces the first network cut one
 //!   instrument into ([`join_shaft_fragments`]);
 //! - COCO results ([`to_detections`]) list an instrument under its class and under any other
 //!   class it has a fair chance of being ([`ALTERNATIVE_CLASS_PROBABILITY`]), scored lower.

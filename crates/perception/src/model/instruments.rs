@@ -529,7 +529,7 @@ pub struct CropMask {
     pub logits: Vec<f32>,
 }
 
-/// An instrument's pixels in an image (from the mask head, or sharpened).
+/// An instrument's pixels in an image (from the mask head).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentPixels {
     /// Row after row.
