@@ -7,8 +7,8 @@ use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
-use perception::model::fast::FastInstrumentNet;
 use perception::model::instruments::{Crop, InstrumentConfig, InstrumentNet};
+use perception::model::kernels::FastInstrumentNet;
 use perception::model::train::seeded_net;
 use perception::model::{default_device, Model, NetConfig, Predictor, RgbView, CLASS_COUNT};
 

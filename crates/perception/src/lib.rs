@@ -14,7 +14,7 @@
 //! instrument stage ([`model::instruments`], 0.15 M parameters), then reads each instrument's
 //! class, mask and five keypoints from crops of the full-resolution image. Both are trained
 //! from scratch with burn ([`model::train`], behind the default cargo feature `train`) and run
-//! on plain folded convolutions ([`model::fast`]) that give burn's numbers to 1e-4. A model
+//! on plain folded convolutions ([`model::kernels`]) that give burn's numbers to 1e-4. A model
 //! trained on simulator data of both scenes is built into the crate: [`model::Predictor::shipped`]
 //! (any other model file: [`model::Predictor::load`]); see [`model`] for how it was made and
 //! the README for how it scores.

@@ -2,13 +2,13 @@
 //! and the errors a bad dataset or model gets.
 
 use burn::prelude::*;
-use perception::model::fast::FastInstrumentNet;
 use perception::model::infer::StageTimes;
 use perception::model::infer::{
     box_holding_tips, decode, join_shaft_fragments, name_jaws_by_side, to_detections, InferOptions,
     ALTERNATIVE_CLASS_PROBABILITY,
 };
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
+use perception::model::kernels::FastInstrumentNet;
 use perception::model::train::seeded_net;
 use perception::model::{
     jaw_tips_out_of_side_order, weights, Class, ImagePoint, Instrument, InstrumentPoints, Model, NetConfig, Prediction,

@@ -55,7 +55,7 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_autodiff::{Autodiff, NodeId};
 use rayon::prelude::*;
 
-use super::fast::{Conv, Map};
+use super::kernels::{Conv, Map};
 
 /// The operation, on a backend's primitives.
 #[backend_extension(Flex, Autodiff)]
@@ -270,7 +270,7 @@ fn weight_grad_of_channel(maps: &[Map], g: &[f32], ci: usize, shape: GradShape) 
     let mut lanes = vec![[0f32; LANES]; cout * 9];
     let mut taps = vec![0f32; 9 * rows_per_pass * gw];
     #[cfg(target_arch = "x86_64")]
-    let avx2 = super::fast::avx2_available();
+    let avx2 = super::kernels::avx2_available();
     for (b, map) in maps.iter().enumerate() {
         for oy0 in (0..gh).step_by(rows_per_pass) {
             let rows = rows_per_pass.min(gh - oy0);
@@ -491,7 +491,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_portable_weight_gradient_sums_what_the_avx2_one_sums() {
-        if !super::super::fast::avx2_available() {
+        if !super::super::kernels::avx2_available() {
             return;
         }
         // 29 pixels: three vectors and a tail.

@@ -30,11 +30,11 @@ use burn::prelude::*;
 use rayon::prelude::*;
 
 use super::classes::{Class, InstrumentPoints};
-use super::fast::{FastInstrumentNet, FastNet};
 use super::instruments::InstrumentNet;
 use super::instruments::{
     instrument_pixels, keypoint_point, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS,
 };
+use super::kernels::{FastInstrumentNet, FastNet};
 use super::net::{Model, NetConfig};
 use super::{
     is_instrument, resize_rgb, RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT,

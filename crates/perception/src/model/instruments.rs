@@ -52,7 +52,7 @@ use burn::tensor::activation::log_softmax;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::fast::{FastInstrumentNet, InstrumentMaps};
+use super::kernels::{FastInstrumentNet, InstrumentMaps};
 use super::net::{apply_pointwise, pointwise, upsample2, ConvBnRelu};
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
 use crate::coco::Keypoint;

@@ -6,7 +6,7 @@
 //! [`Predictor`] ([`Predictor::shipped`], [`Predictor::load`]) runs both and [`infer`] turns
 //! their outputs into scored instances ([`TissueMasks`], [`Instrument`]); [`train`] (cargo
 //! feature `train`, on by default) fits both to a COCO dataset from scratch; [`weights`]
-//! stores them as safetensors; [`fast`] runs both.
+//! stores them as safetensors; [`kernels`] runs both without burn.
 //!
 //! Pixel convention of every result: COCO's for keypoints, as the renderer writes them: pixel
 //! `(u, v)` has its centre at `(u, v)`; a box `[x, y, w, h]` holds the pixels `x..x + w`,
@@ -18,7 +18,7 @@
 //! products (`net::apply_pointwise`), because burn's convolutions, forward and backward, took
 //! most of a training step. The crate's `cuda` and `wgpu` features add burn's GPU backends for
 //! larger models, chosen by [`TrainDevice`] (`dissect vision train --device`). Inference runs
-//! on [`fast::FastNet`] and [`fast::FastInstrumentNet`] (batch norm folded, direct AVX2
+//! on [`kernels::FastNet`] and [`kernels::FastInstrumentNet`] (batch norm folded, direct AVX2
 //! convolutions), numerically equal to burn's output (test
 //! `the_fast_path_computes_what_burn_computes`), because burn's forward pass of one image
 //! (35-100 ms) does not fit the 30 ms frame budget.
@@ -135,9 +135,10 @@ pub mod classes;
 pub mod conv3x3;
 #[cfg(feature = "train")]
 pub mod crops;
-pub mod fast;
+mod fold;
 pub mod infer;
 pub mod instruments;
+pub mod kernels;
 pub mod net;
 pub mod sample;
 #[cfg(feature = "train")]

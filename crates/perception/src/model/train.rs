@@ -850,7 +850,7 @@ pub fn validate(model: &Model, config: &NetConfig, set: &ValidationSet<'_>) -> R
 /// [`validate`] for the whole-image network alone, as it trains (its instruments without
 /// keypoints).
 pub fn validate_image_net(net: &Net, config: &NetConfig, set: &ValidationSet<'_>) -> Result<Validation> {
-    let fast = super::fast::FastNet::new(&net.valid().to_device(&super::default_device()));
+    let fast = super::kernels::FastNet::new(&net.valid().to_device(&super::default_device()));
     let options = super::infer::InferOptions::default();
     score_predictions(
         set,

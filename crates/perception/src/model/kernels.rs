@@ -1,4 +1,5 @@
-//! Inference without a tensor framework: the trained [`Net`] with each batch norm folded into
+//! Inference without a tensor framework (no burn type in this module; [`super::fold`] turns
+//! burn's trained networks into these): the trained [`super::Net`] with each batch norm folded into
 //! its convolution (`w' = w g / sqrt(v + e)`, `b' = b - m g / sqrt(v + e)`), ReLU applied as
 //! results are stored, and the 3x3 convolutions computed directly, sixteen columns by four
 //! output channels at a time in AVX2 registers (four columns in SSE ones for rows narrower
@@ -18,11 +19,7 @@
 //! is `data[((y + 1) * c_n + c) * (w + 2) + (x + 1)]`, so one output row of every channel is
 //! contiguous (a unit of work for one thread) and 3x3 reads need no bounds checks.
 
-use burn::prelude::*;
 use rayon::prelude::*;
-
-use super::instruments::InstrumentNet;
-use super::net::{ConvBnRelu, Net};
 
 /// A feature map with a one-pixel zero border (see the module docs for the layout).
 #[derive(Clone, Debug)]
@@ -99,59 +96,20 @@ const SSE_TX: usize = 4;
 /// A convolution with its batch norm folded in.
 #[derive(Clone, Debug)]
 pub(crate) struct Conv {
-    cin: usize,
-    cout: usize,
+    pub(crate) cin: usize,
+    pub(crate) cout: usize,
     /// 1 or 3.
-    k: usize,
-    stride: usize,
-    relu: bool,
+    pub(crate) k: usize,
+    pub(crate) stride: usize,
+    pub(crate) relu: bool,
     /// `[cout][cin][k][k]`.
-    weight: Vec<f32>,
-    bias: Vec<f32>,
+    pub(crate) weight: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
     /// `weight` regrouped for the kernel (see `blocked_weights`).
-    blocked: Vec<f32>,
-}
-
-fn values(t: Tensor<1>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
-}
-
-fn values4(t: Tensor<4>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 tensor")
+    pub(crate) blocked: Vec<f32>,
 }
 
 impl Conv {
-    fn folded(block: &ConvBnRelu, stride: usize) -> Self {
-        let weight = values4(block.conv.weight.val());
-        let [cout, cin, k, _] = block.conv.weight.val().dims();
-        let gamma = values(block.norm.gamma.val());
-        let beta = values(block.norm.beta.val());
-        let mean = values(block.norm.running_mean.value());
-        let var = values(block.norm.running_var.value());
-        let eps = block.norm.epsilon as f32;
-        let mut w = weight;
-        let mut bias = vec![0f32; cout];
-        let per_out = cin * k * k;
-        for co in 0..cout {
-            let scale = gamma[co] / (var[co] + eps).sqrt();
-            for v in &mut w[co * per_out..(co + 1) * per_out] {
-                *v *= scale;
-            }
-            bias[co] = beta[co] - mean[co] * scale;
-        }
-        Self {
-            cin,
-            cout,
-            k,
-            stride,
-            relu: true,
-            weight: w,
-            bias,
-            blocked: Vec::new(),
-        }
-        .with_blocked_weights()
-    }
-
     #[cfg(feature = "train")]
     /// A `k`x`k` convolution (padding 1 for 3x3) with neither bias nor ReLU (`weight`:
     /// `[cout][cin][k][k]`), as training's forward and backward passes need
@@ -160,18 +118,8 @@ impl Conv {
         Self::linear(weight, vec![0.0; cout], cin, k, stride)
     }
 
-    fn pointwise(conv: &burn::nn::conv::Conv2d) -> Self {
-        let [cout, cin, _, _] = conv.weight.val().dims();
-        let bias = conv
-            .bias
-            .as_ref()
-            .map(|b| values(b.val()))
-            .unwrap_or_else(|| vec![0.0; cout]);
-        Self::linear(values4(conv.weight.val()), bias, cin, 1, 1)
-    }
-
     /// A convolution without ReLU.
-    fn linear(weight: Vec<f32>, bias: Vec<f32>, cin: usize, k: usize, stride: usize) -> Self {
+    pub(crate) fn linear(weight: Vec<f32>, bias: Vec<f32>, cin: usize, k: usize, stride: usize) -> Self {
         let cout = bias.len();
         debug_assert_eq!(weight.len(), cout * cin * k * k);
         Self {
@@ -201,7 +149,7 @@ impl Conv {
             .collect()
     }
 
-    fn with_blocked_weights(mut self) -> Self {
+    pub(crate) fn with_blocked_weights(mut self) -> Self {
         self.blocked = self.blocked_weights();
         self
     }
@@ -524,11 +472,6 @@ fn upsample_add(low: &Map, skip: &Map) -> Map {
     out
 }
 
-/// An encoder of four levels, each a stride-2 convolution then a stride-1 one, folded.
-fn folded_encoder(blocks: [&ConvBnRelu; 8]) -> [Conv; 8] {
-    std::array::from_fn(|i| Conv::folded(blocks[i], if i % 2 == 0 { 2 } else { 1 }))
-}
-
 /// Which kernel computes a row of output.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum RowKernel {
@@ -568,36 +511,18 @@ pub(crate) fn avx2_available() -> bool {
 /// The network as plain folded convolutions.
 #[derive(Clone, Debug)]
 pub struct FastNet {
-    encoder: [Conv; 8],
-    context: Conv,
-    project4: Conv,
-    up3: Conv,
-    project3: Conv,
-    up2: Conv,
-    project2: Conv,
-    up1: Conv,
-    head: Conv,
+    pub(crate) encoder: [Conv; 8],
+    pub(crate) context: Conv,
+    pub(crate) project4: Conv,
+    pub(crate) up3: Conv,
+    pub(crate) project3: Conv,
+    pub(crate) up2: Conv,
+    pub(crate) project2: Conv,
+    pub(crate) up1: Conv,
+    pub(crate) head: Conv,
 }
 
 impl FastNet {
-    /// Folds a trained network (its running batch-norm statistics) into plain convolutions.
-    pub fn new(net: &Net) -> Self {
-        let n = net;
-        Self {
-            encoder: folded_encoder([
-                &n.down1, &n.level1, &n.down2, &n.level2, &n.down3, &n.level3, &n.down4, &n.level4,
-            ]),
-            context: Conv::pointwise(&n.context),
-            project4: Conv::pointwise(&n.project4),
-            up3: Conv::folded(&n.up3, 1),
-            project3: Conv::pointwise(&n.project3),
-            up2: Conv::folded(&n.up2, 1),
-            project2: Conv::pointwise(&n.project2),
-            up1: Conv::folded(&n.up1, 1),
-            head: Conv::pointwise(&n.head),
-        }
-    }
-
     /// `f4 + relu(W mean(f4) + b)`, the context vector added at every position.
     fn add_context(&self, mut f4: Map) -> Map {
         let vector: Vec<f32> = self
@@ -633,22 +558,22 @@ impl FastNet {
     }
 }
 
-/// The instrument stage ([`InstrumentNet`]) as plain folded convolutions, for one crop at a
+/// The instrument stage ([`super::instruments::InstrumentNet`]) as plain folded convolutions, for one crop at a
 /// time: burn's forward pass took about 5 ms per look at 96x96 (most of it per-operation
 /// overhead on such small tensors), this one 1.8 ms (2 cores).
 #[derive(Clone, Debug)]
 pub struct FastInstrumentNet {
-    encoder: [Conv; 8],
-    project4: Conv,
-    up3: Conv,
-    project3: Conv,
-    up2: Conv,
-    keypoints: Conv,
-    class: Conv,
-    class_global: Conv,
+    pub(crate) encoder: [Conv; 8],
+    pub(crate) project4: Conv,
+    pub(crate) up3: Conv,
+    pub(crate) project3: Conv,
+    pub(crate) up2: Conv,
+    pub(crate) keypoints: Conv,
+    pub(crate) class: Conv,
+    pub(crate) class_global: Conv,
     /// The mask head's `project2`, `up1` and `logits`.
-    mask: [Conv; 3],
-    crop_size: usize,
+    pub(crate) mask: [Conv; 3],
+    pub(crate) crop_size: usize,
 }
 
 /// What [`FastInstrumentNet::forward`] gives for one crop: maps at a quarter of its side and
@@ -665,29 +590,6 @@ pub struct InstrumentMaps {
 }
 
 impl FastInstrumentNet {
-    /// Folds a trained instrument stage (its running batch-norm statistics).
-    pub fn new(net: &InstrumentNet) -> Self {
-        let n = net;
-        Self {
-            encoder: folded_encoder([
-                &n.down1, &n.level1, &n.down2, &n.level2, &n.down3, &n.level3, &n.down4, &n.level4,
-            ]),
-            project4: Conv::pointwise(&n.project4),
-            up3: Conv::folded(&n.up3, 1),
-            project3: Conv::pointwise(&n.project3),
-            up2: Conv::folded(&n.up2, 1),
-            keypoints: Conv::pointwise(&n.keypoints),
-            class: Conv::pointwise(&n.class),
-            class_global: Conv::pointwise(&n.class_global),
-            mask: [
-                Conv::pointwise(&n.mask.project2),
-                Conv::folded(&n.mask.up1, 1),
-                Conv::pointwise(&n.mask.logits),
-            ],
-            crop_size: n.crop_size,
-        }
-    }
-
     /// Crop side in pixels.
     pub fn crop_size(&self) -> usize {
         self.crop_size
