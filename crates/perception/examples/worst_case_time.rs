@@ -12,7 +12,7 @@
 use std::time::Instant;
 
 use imaging::RgbImage;
-use perception::model::{default_device, shipped_model, Predictor, RgbView};
+use perception::model::{Predictor, RgbView};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -161,13 +161,11 @@ fn main() {
             files.push(a);
         }
     }
-    let device = default_device();
-    let (net, info) = shipped_model(&device).expect("the shipped model loads");
-    let predictor = Predictor::new(&net, info.net, &device);
+    let predictor = Predictor::shipped().expect("the shipped model loads");
     if let Some(out) = dump {
         let mut text = String::new();
         // How many candidates the images have without the bound.
-        let mut unbounded = Predictor::new(&net, predictor.config.clone(), &device);
+        let mut unbounded = Predictor::shipped().expect("the shipped model loads");
         unbounded.options.max_instruments = usize::MAX;
         let mut most = 0;
         for path in &files {
@@ -179,7 +177,7 @@ fn main() {
                 .masks
                 .tissues
                 .iter()
-                .map(|t| format!("{} {} {:?} {:?}", t.class, t.area, t.bbox, t.score))
+                .map(|t| format!("{} {} {:?} {:?}", t.class as usize, t.area, t.bbox, t.score))
                 .collect();
             let instruments: Vec<String> = p
                 .instruments
@@ -188,7 +186,13 @@ fn main() {
                     let mask: usize = i.mask.iter().enumerate().filter(|(_, &m)| m).map(|(k, _)| k).sum();
                     format!(
                         "{} {} {:?} {:?} {:?} {:?} {}",
-                        i.class, i.area, i.bbox, i.score, i.presence, i.keypoints, mask
+                        i.class as usize,
+                        i.area,
+                        i.bbox,
+                        i.score,
+                        i.presence,
+                        i.points.to_coco(),
+                        mask
                     )
                 })
                 .collect();

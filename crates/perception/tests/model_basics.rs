@@ -2,24 +2,23 @@
 //! and the errors a bad dataset or model gets.
 
 use burn::prelude::*;
-use perception::coco::Keypoint;
-use perception::model::fast::FastInstrumentNet;
 use perception::model::infer::StageTimes;
 use perception::model::infer::{
     box_holding_tips, decode, join_shaft_fragments, name_jaws_by_side, to_detections, InferOptions,
     ALTERNATIVE_CLASS_PROBABILITY,
 };
 use perception::model::instruments::{read_instruments, read_maps, InstrumentConfig, InstrumentNet, CELL_PX};
+use perception::model::kernels::FastInstrumentNet;
 use perception::model::train::seeded_net;
 use perception::model::{
-    jaw_tips_out_of_side_order, weights, InstrumentKeypoints, NetConfig, Prediction, Predictor, RgbView, TissueMasks,
-    NEAR_PLANE, OFFSET_PLANE, OFFSET_UNIT_CELLS, OUTPUT_CHANNELS,
+    jaw_tips_out_of_side_order, weights, Class, ImagePoint, Instrument, InstrumentPoints, Model, NetConfig, Prediction,
+    Predictor, RgbView, TissueMasks, OUTPUT_CHANNELS,
 };
 use perception::PerceptionError;
 
 /// A network output of `ow x oh` cells: liver left, gallbladder right, a PCH band across the
-/// middle, and around known sub-cell keypoint positions cells that are "near" and point at them.
-fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
+/// middle (the keypoint planes, which decoding does not read, all at -5).
+fn synthetic_output(ow: usize, oh: usize) -> Vec<f32> {
     let cells = ow * oh;
     let mut raw = vec![-5.0f32; OUTPUT_CHANNELS * cells];
     for j in 0..oh {
@@ -33,46 +32,30 @@ fn synthetic_output(ow: usize, oh: usize, peaks: &[(f64, f64)]) -> Vec<f32> {
                 4
             };
             raw[class * cells + j * ow + i] = 5.0;
-            for (k, &(cx, cy)) in peaks.iter().enumerate() {
-                let near = (cx - i as f64).hypot(cy - j as f64) <= 6.0;
-                raw[(NEAR_PLANE + k) * cells + j * ow + i] = if near { 3.0 } else { -3.0 };
-                raw[(OFFSET_PLANE + 2 * k) * cells + j * ow + i] = ((cx - i as f64) as f32) / OFFSET_UNIT_CELLS;
-                raw[(OFFSET_PLANE + 2 * k + 1) * cells + j * ow + i] = ((cy - j as f64) as f32) / OFFSET_UNIT_CELLS;
-            }
         }
     }
     raw
 }
 
 #[test]
-fn decoding_finds_tissues_the_instrument_and_keypoints_from_votes() {
+fn decoding_finds_tissues_and_the_instrument_and_leaves_its_keypoints_to_the_stage() {
     let (ow, oh) = (160, 128);
-    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
-    let raw = synthetic_output(ow, oh, &peaks);
+    let raw = synthetic_output(ow, oh);
     let (masks, instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
-    let names: Vec<_> = masks.tissues.iter().map(|t| t.name).collect();
-    assert_eq!(names, ["pig_liver", "pig_gallbladder"]);
+    let classes: Vec<_> = masks.tissues.iter().map(|t| t.class).collect();
+    assert_eq!(classes, [Class::PigLiver, Class::PigGallbladder]);
     assert!(masks.tissues.iter().all(|t| t.score > 0.99));
     assert_eq!(instruments.len(), 1);
     let pch = &instruments[0];
-    assert_eq!(pch.name, "PCH");
+    assert_eq!(pch.class, Class::Pch);
     // The band covers cells 60..68 (rows) and 0..120 (columns): pixels 240..272 and 0..480,
     // give or take the half cell the bilinear boundary moves.
     let [x, y, w, h] = pch.bbox;
     assert_eq!(x, 0.0);
     assert!((y - 240.0).abs() <= 2.0 && (h - 32.0).abs() <= 4.0, "{:?}", pch.bbox);
     assert!((w - 480.0).abs() <= 2.0, "{:?}", pch.bbox);
-    for (kp, &(cx, cy)) in pch.keypoints.iter().zip(&peaks) {
-        // Cell c covers pixels [4c, 4c + 4): its centre is 4c + 2.
-        let (ex, ey) = (4.0 * cx + 2.0, 4.0 * cy + 2.0);
-        assert!(
-            (kp.x - ex).abs() < 0.05 && (kp.y - ey).abs() < 0.05,
-            "{kp:?} vs ({ex}, {ey})"
-        );
-        // Every vote agrees; confidence = the near cells' probability, sigmoid(3).
-        let p = 1.0 / (1.0 + (-3.0f64).exp());
-        assert!((kp.v - p).abs() < 1e-6, "confidence {}", kp.v);
-    }
+    // The whole-image network's keypoint planes are not read: the stage places keypoints.
+    assert_eq!(pch.points, InstrumentPoints::default());
 }
 
 /// The synthetic scene decoded with hesitant cells `(i, j)`: the logits of classes `first.0`
@@ -83,8 +66,7 @@ fn decode_with_hesitant_cells(
     second: (usize, f32),
 ) -> TissueMasks {
     let (ow, oh) = (160, 128);
-    let peaks = [(100.3, 64.2), (95.0, 62.7), (80.45, 64.0), (40.0, 63.6), (20.2, 64.4)];
-    let mut raw = synthetic_output(ow, oh, &peaks);
+    let mut raw = synthetic_output(ow, oh);
     let plane = ow * oh;
     for (i, j) in cells {
         raw[first.0 * plane + j * ow + i] = first.1;
@@ -95,7 +77,7 @@ fn decode_with_hesitant_cells(
 
 /// The liver is the scene's left half: 320 pixels wide, not stretched by strays further right.
 fn assert_the_liver_is_the_left_half(masks: &TissueMasks) {
-    let liver = masks.tissues.iter().find(|t| t.name == "pig_liver").unwrap();
+    let liver = masks.tissues.iter().find(|t| t.class == Class::PigLiver).unwrap();
     assert!((liver.bbox[2] - 320.0).abs() <= 4.0, "{:?}", liver.bbox);
 }
 
@@ -105,8 +87,8 @@ fn stray_tissue_cells_do_not_stretch_a_tissue_over_the_image() {
     let masks = decode_with_hesitant_cells([(150, 10), (151, 10), (150, 11)], (3, 6.0), (4, 5.5));
     assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
-        masks.classes[42 * 640 + 602],
-        4,
+        masks.class_at(602, 42),
+        Class::PigGallbladder,
         "the stray cells went to the gallbladder"
     );
 }
@@ -120,27 +102,39 @@ fn a_stray_dropped_into_a_class_already_checked_is_dropped_again() {
     let masks = decode_with_hesitant_cells(block, (4, 6.0), (3, 5.8));
     assert_the_liver_is_the_left_half(&masks);
     assert_eq!(
-        masks.classes[(63 * 4 + 2) * 640 + 101 * 4 + 2],
-        7,
+        masks.class_at(101 * 4 + 2, 63 * 4 + 2),
+        Class::Pch,
         "the cells went to the PCH band"
     );
 }
 
-/// A tiny seeded network, its shape and device, for the model-file tests.
-fn tiny_net() -> (Device, NetConfig, perception::model::Net) {
+/// A tiny seeded model, its whole-image network's shape and device, for the model-file tests.
+fn tiny_net() -> (Device, NetConfig, Model) {
     let device = perception::model::default_device();
     let config = NetConfig {
         channels: [4, 8, 8, 8],
         input_size: [64, 48],
     };
-    let net = seeded_net(&config, 3, &device);
-    (device, config, net)
+    let image = seeded_net(&config, 3, &device);
+    device.seed(9);
+    let stage = InstrumentNet::new(&tiny_stage_config(), &device);
+    (device, config, Model { image, stage })
+}
+
+fn tiny_stage_config() -> InstrumentConfig {
+    InstrumentConfig {
+        channels: [4, 8, 8, 8],
+        crop_size: 32,
+    }
 }
 
 #[test]
 fn model_files_round_trip_and_bad_ones_are_named() {
     let (device, config, net) = tiny_net();
-    let info = weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}));
+    let info = weights::ModelInfo {
+        instruments: Some(tiny_stage_config()),
+        ..weights::ModelInfo::new(config.clone(), serde_json::json!({"note": "test"}))
+    };
     let dir = std::env::temp_dir().join(format!("dissect-model-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -149,8 +143,8 @@ fn model_files_round_trip_and_bad_ones_are_named() {
     assert_eq!(loaded_info, info);
     let image: Vec<u8> = (0..128 * 96 * 3).map(|i| (i * 7 % 256) as u8).collect();
     let view = RgbView::new(128, 96, &image).unwrap();
-    let a = Predictor::new(&net, config.clone(), &device).raw_output(view).0;
-    let b = Predictor::new(&loaded, config.clone(), &device).raw_output(view).0;
+    let a = Predictor::new(&net, config.clone()).raw_output(view).0;
+    let b = Predictor::new(&loaded, config.clone()).raw_output(view).0;
     assert_eq!(a, b, "loaded weights give the same output");
 
     // Truncated, not a model, wrong shape.
@@ -184,7 +178,10 @@ fn model_files_round_trip_and_bad_ones_are_named() {
 #[test]
 fn a_model_is_written_as_the_same_bytes_every_time() {
     let (device, config, net) = tiny_net();
-    let info = weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}));
+    let info = weights::ModelInfo {
+        instruments: Some(tiny_stage_config()),
+        ..weights::ModelInfo::new(config, serde_json::json!({"seed": 3, "epoch": 1}))
+    };
     // burn's writer keeps the metadata (format, producer, version, dissect_model) in a hash map
     // whose order differs between maps; eight writes would almost surely show two orders.
     let first = weights::to_bytes(&net, &info).unwrap();
@@ -216,20 +213,7 @@ fn a_model_is_written_as_the_same_bytes_every_time() {
 
 #[test]
 fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
-    let device = perception::model::default_device();
-    let config = NetConfig {
-        channels: [4, 8, 8, 8],
-        input_size: [64, 48],
-    };
-    let stage_config = InstrumentConfig {
-        channels: [4, 8, 8, 8],
-        crop_size: 32,
-        upright_looks: true,
-        mask_head: true,
-    };
-    device.seed(9);
-    let stage = InstrumentNet::new(&stage_config, &device);
-    let net = seeded_net(&config, 3, &device).with_instruments(Some(stage));
+    let (device, config, net) = tiny_net();
     let dir = std::env::temp_dir().join(format!("dissect-stage-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
@@ -241,21 +225,16 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
     )
     .unwrap();
     let (loaded, info) = weights::load(&path, &device).unwrap();
-    assert_eq!(info.instruments, Some(stage_config.clone()));
+    assert_eq!(info.instruments, Some(tiny_stage_config()));
     let image: Vec<u8> = (0..200 * 150 * 3).map(|i| (i * 13 % 251) as u8).collect();
     let view = RgbView::new(200, 150, &image).unwrap();
     let boxes = [[20.0, 30.0, 80.0, 40.0], [150.0, 100.0, 60.0, 60.0]];
-    let a = read_instruments(&FastInstrumentNet::new(net.instruments().unwrap()), view, &boxes, true);
-    let b = read_instruments(
-        &FastInstrumentNet::new(loaded.instruments().unwrap()),
-        view,
-        &boxes,
-        true,
-    );
+    let a = read_instruments(&FastInstrumentNet::new(&net.stage), view, &boxes, true);
+    let b = read_instruments(&FastInstrumentNet::new(&loaded.stage), view, &boxes, true);
     assert_eq!(a, b, "loaded weights read the same");
     assert_eq!(a.len(), 2);
     for r in &a {
-        assert!(perception::model::is_instrument(r.class));
+        assert!(Class::from_index(r.class).is_some_and(Class::is_instrument));
         assert!(r.probability > 0.0 && r.probability <= 1.0);
         let mask = r.masks.first().expect("the mask head's logits");
         assert_eq!(
@@ -267,22 +246,24 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
             .iter()
             .all(|k| k.x.is_finite() && k.y.is_finite() && (0.0..=1.0).contains(&k.v)));
     }
-    // A model without a stage says so; one whose metadata claims a stage it lacks is refused.
-    let plain = seeded_net(&config, 3, &device);
-    weights::save(
+    // A whole-image network alone reads as one, and is no model to predict with; one whose
+    // metadata claims a stage it lacks is refused.
+    weights::save_image_net(
         &path,
-        &plain,
+        &net.image,
         &weights::ModelInfo::new(config.clone(), serde_json::Value::Null),
     )
     .unwrap();
-    let (_, info) = weights::load(&path, &device).unwrap();
+    let (_, info) = weights::load_image_net(&path, &device).unwrap();
     assert_eq!(info.instruments, None);
+    let e = Predictor::load(&path).unwrap_err();
+    assert!(e.to_string().contains("without an instrument stage"), "{e}");
     let bytes = std::fs::read(&path).unwrap();
     let text = String::from_utf8_lossy(&bytes);
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     let header = text[8..8 + n].replace(
         r#"\"training\":null"#,
-        r#"\"instruments\":{\"channels\":[4,8,8,8],\"crop_size\":32},\"training\":null"#,
+        r#"\"instruments\":{\"channels\":[4,8,8,8],\"crop_size\":32,\"upright_looks\":true,\"mask_head\":true},\"training\":null"#,
     );
     assert_ne!(header, text[8..8 + n], "metadata edited");
     let mut edited = (header.len() as u64).to_le_bytes().to_vec();
@@ -298,6 +279,15 @@ fn a_model_with_an_instrument_stage_round_trips_and_reads_the_same() {
 }
 
 #[test]
+fn the_shipped_model_writes_the_bytes_of_its_file() {
+    // Tensor names and order as when the stage was a field of the network: the file format
+    // did not change with the model's shape in code.
+    let (model, info) = weights::shipped_model().unwrap();
+    assert!(weights::to_bytes(&model, &info).unwrap() == perception::model::SHIPPED_MODEL);
+    assert!(Predictor::shipped().is_ok());
+}
+
+#[test]
 fn bad_images_are_rejected() {
     let e = RgbView::new(10, 10, &[0u8; 299]).unwrap_err();
     assert!(e.to_string().contains("10x10") && e.to_string().contains("299"), "{e}");
@@ -310,8 +300,9 @@ fn the_fast_path_computes_what_burn_computes() {
         channels: [12, 24, 40, 64],
         input_size: [96, 64],
     };
-    let net = seeded_net(&config, 4, &device);
-    let predictor = Predictor::new(&net, config.clone(), &device);
+    let image = seeded_net(&config, 4, &device);
+    let stage = InstrumentNet::new(&tiny_stage_config(), &device);
+    let predictor = Predictor::new(&Model { image, stage }, config.clone());
     let rgb: Vec<u8> = (0..96 * 64 * 3).map(|i| ((i * 37) % 253) as u8).collect();
     let fast = predictor.raw_output_of_input(&rgb).0;
     let slow = predictor.raw_output_with_burn(&rgb);
@@ -328,8 +319,8 @@ fn the_fast_path_computes_what_burn_computes() {
 fn the_instrument_stage_fast_path_computes_what_burn_computes() {
     // The shipped stage: trained batch-norm statistics, so the folding is exercised.
     let device = perception::model::default_device();
-    let (net, _) = perception::model::shipped_model(&device).unwrap();
-    let stage = net.instruments().expect("the shipped model has a stage");
+    let (model, _) = weights::shipped_model().unwrap();
+    let stage = &model.stage;
     let size = stage.config().crop_size;
     let input: Vec<f32> = (0..3 * size * size)
         .map(|i| ((i * 37 % 253) as f32 / 126.0) - 1.0)
@@ -370,7 +361,7 @@ fn the_instrument_stage_fast_path_computes_what_burn_computes() {
 #[test]
 fn an_instrument_of_doubtful_class_is_listed_under_each_class_it_may_be() {
     let (ow, oh) = (160, 128);
-    let raw = synthetic_output(ow, oh, &[(100.0, 64.0); 5]);
+    let raw = synthetic_output(ow, oh);
     let (masks, mut instruments) = decode(&raw, ow, oh, 640, 512, &InferOptions::default());
     let pch = &mut instruments[0];
     // LND, FBF, PCH: the PCH most probable, the LND possible, the FBF below the floor.
@@ -409,7 +400,7 @@ fn an_instrument_of_doubtful_class_is_listed_under_each_class_it_may_be() {
 
 /// An instrument whose mask is the box `[x, y, w, h]` of a 400x300 image, with `Edge` and `Head`
 /// where given (the rest of its keypoints at `Edge`).
-fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -> InstrumentKeypoints {
+fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -> Instrument {
     let (width, height) = (400, 300);
     let mut mask = vec![false; width * height];
     for v in bbox[1]..bbox[1] + bbox[3] {
@@ -417,14 +408,13 @@ fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -
             mask[v * width + u] = true;
         }
     }
-    let at = |p: [f64; 2]| Keypoint {
+    let at = |p: [f64; 2]| ImagePoint {
         x: p[0],
         y: p[1],
-        v: 0.9,
+        confidence: 0.9,
     };
-    InstrumentKeypoints {
-        class: 7,
-        name: "PCH",
+    Instrument {
+        class: Class::Pch,
         score: presence,
         instrument_probability: 0.9,
         class_probabilities: [0.0, 0.0, 1.0],
@@ -432,7 +422,7 @@ fn instrument(bbox: [usize; 4], edge: [f64; 2], head: [f64; 2], presence: f64) -
         area: bbox[2] * bbox[3],
         bbox: bbox.map(|v| v as f64),
         mask,
-        keypoints: [at(edge), at(edge), at(edge), at(edge), at(head)],
+        points: InstrumentPoints::from_array([at(edge), at(edge), at(edge), at(edge), at(head)]),
     }
 }
 
@@ -451,7 +441,7 @@ fn pieces_of_one_shaft_are_joined_and_other_instruments_are_not() {
     assert_eq!(joined.bbox, [90.0, 90.0, 220.0, 25.0], "the union of the two boxes");
     assert_eq!(joined.area, 60 * 20 * 2);
     assert_eq!(joined.mask.iter().filter(|&&m| m).count(), 60 * 20 * 2);
-    assert_eq!(joined.keypoints[4].x, 130.0, "the surer piece's reading kept");
+    assert_eq!(joined.points.head.x, 130.0, "the surer piece's reading kept");
     assert_eq!(out[1].bbox, beside.bbox);
     assert_eq!(out[2].bbox, in_front.bbox);
 }
@@ -476,10 +466,14 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
     // there, read with more confidence than the shaft (so the joined instrument keeps their
     // reading). A piece at tips placed with too little confidence, and an instrument
     // elsewhere, stay apart.
-    let with_tips = |mut inst: InstrumentKeypoints, at: [f64; 2], v: f64| {
-        for k in &mut inst.keypoints[..3] {
-            *k = Keypoint { x: at[0], y: at[1], v };
-        }
+    let with_tips = |mut inst: Instrument, at: [f64; 2], confidence: f64| {
+        let tip = ImagePoint {
+            x: at[0],
+            y: at[1],
+            confidence,
+        };
+        let p = &mut inst.points;
+        (p.tip_left, p.tip_right, p.tip_centre) = (tip, tip, tip);
         inst
     };
     let shaft = with_tips(
@@ -507,7 +501,7 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
         .expect("shaft and jaws joined");
     assert_eq!(joined.area, 60 * 20 + 25 * 16);
     assert_eq!(
-        (joined.keypoints[4].x, joined.keypoints[4].y),
+        (joined.points.head.x, joined.points.head.y),
         (80.0, 80.0),
         "the surer reading kept: the jaws'"
     );
@@ -519,24 +513,24 @@ fn a_piece_holding_an_instruments_tips_is_joined_to_it() {
 
 #[test]
 fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
-    let kp = |x: f64, y: f64, v: f64| Keypoint { x, y, v };
-    let keypoints = [
+    let kp = |x: f64, y: f64, confidence: f64| ImagePoint { x, y, confidence };
+    let keypoints = InstrumentPoints::from_array([
         kp(40.3, 52.0, 0.9),  // TipLeft beyond the left and the bottom: widens both
         kp(400.0, 5.0, 0.2),  // TipRight unsure: ignored
         kp(639.6, 20.0, 0.8), // TipCenter in the last column: the box reaches the image's edge
         kp(0.0, 0.0, 1.0),    // Edge and Head never widen the box
         kp(700.0, 600.0, 1.0),
-    ];
+    ]);
     let widened = box_holding_tips([50.0, 10.0, 100.0, 40.0], &keypoints, 640, 512);
     assert_eq!(widened, [40.0, 10.0, 600.0, 43.0]);
     // Tips inside the box leave it as it was.
-    let inside = [
+    let inside = InstrumentPoints::from_array([
         kp(60.0, 20.0, 1.0),
         kp(70.0, 30.0, 1.0),
         kp(80.0, 40.0, 1.0),
         kp(0.0, 0.0, 0.0),
         kp(0.0, 0.0, 0.0),
-    ];
+    ]);
     assert_eq!(
         box_holding_tips([50.0, 10.0, 100.0, 40.0], &inside, 640, 512),
         [50.0, 10.0, 100.0, 40.0]
@@ -547,7 +541,11 @@ fn a_box_is_widened_to_hold_the_confident_tips_and_stays_in_the_image() {
 fn a_forceps_tips_are_named_by_their_side_of_the_shaft_and_a_hooks_are_not() {
     // A wrist at (100, 100), the shaft's end 20 px behind it along each of four directions;
     // the tip turned a quarter to the left of the shaft's direction is on its left.
-    let kp = |p: [f64; 2], v: f64| Keypoint { x: p[0], y: p[1], v };
+    let kp = |p: [f64; 2], confidence: f64| ImagePoint {
+        x: p[0],
+        y: p[1],
+        confidence,
+    };
     for (dx, dy) in [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.6, -0.8)] {
         let centre = [100.0, 100.0];
         let edge = [centre[0] - 20.0 * dx, centre[1] - 20.0 * dy];
@@ -561,27 +559,25 @@ fn a_forceps_tips_are_named_by_their_side_of_the_shaft_and_a_hooks_are_not() {
         assert!(!jaw_tips_out_of_side_order(&[ahead, ahead, centre, edge]));
 
         let mut forceps = instrument([80, 80, 40, 40], edge, [0.0, 0.0], 0.8);
-        forceps.class = 5;
-        forceps.name = "LND";
-        forceps.keypoints[0] = kp(right, 0.3);
-        forceps.keypoints[1] = kp(left, 0.9);
-        forceps.keypoints[2] = kp(centre, 0.7);
-        let as_read = forceps.keypoints;
+        forceps.class = Class::Lnd;
+        forceps.points.tip_left = kp(right, 0.3);
+        forceps.points.tip_right = kp(left, 0.9);
+        forceps.points.tip_centre = kp(centre, 0.7);
+        let as_read = forceps.points;
         name_jaws_by_side(&mut forceps);
         // The tips swap with their confidences; nothing else moves.
-        assert_eq!(forceps.keypoints[0], as_read[1]);
-        assert_eq!(forceps.keypoints[1], as_read[0]);
-        assert_eq!(forceps.keypoints[2..], as_read[2..]);
+        assert_eq!(forceps.points.tip_left, as_read.tip_right);
+        assert_eq!(forceps.points.tip_right, as_read.tip_left);
+        assert_eq!(forceps.points.to_array()[2..], as_read.to_array()[2..]);
         name_jaws_by_side(&mut forceps);
-        assert_eq!(forceps.keypoints[0], as_read[1], "named once, named for good");
+        assert_eq!(forceps.points.tip_left, as_read.tip_right, "named once, named for good");
         // A hook's tips are its tip and its bend, not sides: they keep their names.
-        let mut hook = InstrumentKeypoints {
-            class: 7,
-            name: "PCH",
-            keypoints: as_read,
+        let mut hook = Instrument {
+            class: Class::Pch,
+            points: as_read,
             ..forceps.clone()
         };
         name_jaws_by_side(&mut hook);
-        assert_eq!(hook.keypoints, as_read);
+        assert_eq!(hook.points, as_read);
     }
 }

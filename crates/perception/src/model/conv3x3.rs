@@ -55,7 +55,7 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_autodiff::{Autodiff, NodeId};
 use rayon::prelude::*;
 
-use super::fast::{Conv, Map};
+use super::kernels::{Conv, Map};
 
 /// The operation, on a backend's primitives.
 #[backend_extension(Flex, Autodiff)]
@@ -81,7 +81,7 @@ pub trait Conv3x3Grads: Conv3x3Ops {
 /// Output pixels below which burn's convolution is the faster (`conv_speed`, 2026-12-18: with
 /// the stage's outputs of 12x12 and 6x6 pixels ours took 0.9-2.1 times burn's time, with
 /// 16x20 and larger 0.4-1.0 times).
-pub const MIN_OUTPUT_PIXELS: usize = 256;
+pub(crate) const MIN_OUTPUT_PIXELS: usize = 256;
 
 /// A 3x3 convolution with padding 1 and no bias, differentiable: this module's kernels on the
 /// flex backend for the shapes they handle (stride 1, or 2 on an even-sized input; `f32`) with
@@ -270,7 +270,7 @@ fn weight_grad_of_channel(maps: &[Map], g: &[f32], ci: usize, shape: GradShape) 
     let mut lanes = vec![[0f32; LANES]; cout * 9];
     let mut taps = vec![0f32; 9 * rows_per_pass * gw];
     #[cfg(target_arch = "x86_64")]
-    let avx2 = super::fast::avx2_available();
+    let avx2 = super::kernels::avx2_available();
     for (b, map) in maps.iter().enumerate() {
         for oy0 in (0..gh).step_by(rows_per_pass) {
             let rows = rows_per_pass.min(gh - oy0);
@@ -491,7 +491,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_portable_weight_gradient_sums_what_the_avx2_one_sums() {
-        if !super::super::fast::avx2_available() {
+        if !super::super::kernels::avx2_available() {
             return;
         }
         // 29 pixels: three vectors and a tail.

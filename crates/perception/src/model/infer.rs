@@ -11,22 +11,16 @@
 //! - instruments: connected groups of instrument cells, at most
 //!   [`InferOptions::max_instruments`] of them, the largest ([`instrument_candidates`]: what
 //!   bounds the time of an image that shows many instrument-coloured patches), classed by
-//!   their summed probabilities, boxed at full resolution; around a group, every cell the network calls near a keypoint
-//!   votes for it with its predicted offset, and the keypoint is the weighted mean of the votes
-//!   close to their median (short offsets count more: they are the precise ones). Hidden
-//!   keypoints (a hook tip under tissue) get votes from the tissue cells around them;
-//! - each instrument's mask is sharpened at full resolution: its pixels that have the colour
-//!   of the surroundings just outside it, or of one tissue's part of them, go
-//!   ([`super::sharpen`]; the first network's masks are
-//!   blobs 10-15 px wider than a thin instrument), and its box is the sharpened mask's;
-//! - with an instrument stage in the model, [`Predictor::predict`] replaces each instrument's
-//!   class, score and keypoints by what the stage reads from crops of the image
-//!   ([`super::instruments::read_instruments`]), with a mask head takes the instrument's mask
-//!   and box from the stage's looks ([`super::instruments::instrument_pixels`]; a blob given
-//!   no pixels is dropped, and none is sharpened), scores
-//!   it by how sure the stage is of its
-//!   keypoints too ([`InstrumentKeypoints::presence`]), and joins the pieces the first network
-//!   cut one instrument into ([`join_shaft_fragments`]);
+//!   their summed probabilities, boxed at full resolution (the whole-image network's keypoint
+//!   planes are not read: they were trained, and still are, as an aid to its features, and
+//!   the instrument stage places the keypoints);
+//! - [`Predictor::predict`] replaces each instrument's class, score and keypoints by what the
+//!   instrument stage reads from crops of the image
+//!   ([`super::instruments::read_instruments`]), takes the instrument's mask and box from the
+//!   stage's looks ([`super::instruments::instrument_pixels`]; a blob given too few pixels is
+//!   dropped), scores it by how sure the stage is of its keypoints too
+//!   ([`Instrument::presence`]), and joins the pieces the first network cut one
+//!   instrument into ([`join_shaft_fragments`]);
 //! - COCO results ([`to_detections`]) list an instrument under its class and under any other
 //!   class it has a fair chance of being ([`ALTERNATIVE_CLASS_PROBABILITY`]), scored lower.
 
@@ -35,14 +29,15 @@ use std::time::Instant;
 use burn::prelude::*;
 use rayon::prelude::*;
 
+use super::classes::{Class, InstrumentPoints};
+use super::instruments::InstrumentNet;
 use super::instruments::{
     instrument_pixels, keypoint_point, read_instruments, InstrumentPixels, INSTRUMENT_CLASSES, TIP_KEYPOINTS,
 };
-use super::net::{Net, NetConfig};
-use super::sharpen::{sharpen_instrument_masks_where, SharpenOptions};
+use super::kernels::{FastInstrumentNet, FastNet};
+use super::net::{Model, NetConfig};
 use super::{
-    is_instrument, resize_rgb, RgbView, CLASS_COUNT, CLASS_NAMES, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE,
-    KEYPOINT_COUNT, NEAR_PLANE, NEAR_RADIUS_CELLS, OFFSET_PLANE, OFFSET_UNIT_CELLS,
+    is_instrument, resize_rgb, RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT,
 };
 use crate::coco::{Detection, Keypoint, Rle, Segmentation};
 use crate::Result;
@@ -54,14 +49,6 @@ pub struct InferOptions {
     pub min_tissue_area: usize,
     /// Smallest instrument instance kept, full-resolution pixels.
     pub min_instrument_area: usize,
-    /// Votes within this many output cells of their median are averaged into a keypoint.
-    pub vote_radius_cells: f64,
-    /// How instrument masks are sharpened at full resolution (`None`: the first network's
-    /// masks as they are).
-    pub sharpen: Option<SharpenOptions>,
-    /// Whether an instrument stage with a mask head gives the instruments' masks and boxes
-    /// (else they are the first network's, sharpened).
-    pub stage_masks: bool,
     /// Whether the forceps' jaw tips the instrument stage read are renamed by side as the
     /// datasets name them ([`super::jaw_tips_out_of_side_order`]), from the stage's own
     /// `TipCenter` and `Edge`. The stage places the two tips well more often than it tells
@@ -90,9 +77,6 @@ impl Default for InferOptions {
         Self {
             min_tissue_area: 400,
             min_instrument_area: 200,
-            vote_radius_cells: 2.0,
-            sharpen: Some(SharpenOptions::default()),
-            stage_masks: true,
             name_jaws_by_side: true,
             mirrored_looks: true,
             max_instruments: 4,
@@ -103,11 +87,11 @@ impl Default for InferOptions {
 /// One tissue instance; its mask is `TissueMasks::classes == class`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TissueInstance {
-    pub class: usize,
-    pub name: &'static str,
+    /// A tissue ([`Class::is_tissue`]).
+    pub class: Class,
     pub score: f64,
     pub area: usize,
-    /// `[x, y, w, h]`, COCO convention.
+    /// `[x, y, w, h]`: the pixels `x..x + w`, `y..y + h` (see [`ImagePoint`](super::ImagePoint)'s convention).
     pub bbox: [f64; 4],
 }
 
@@ -116,30 +100,35 @@ pub struct TissueInstance {
 pub struct TissueMasks {
     pub width: usize,
     pub height: usize,
-    /// Class per pixel, row after row (indices into [`CLASS_NAMES`]).
-    pub classes: Vec<u8>,
+    /// Class per pixel, row after row.
+    pub classes: Vec<Class>,
     pub tissues: Vec<TissueInstance>,
 }
 
 impl TissueMasks {
     /// The mask of one class, row after row.
-    pub fn mask(&self, class: usize) -> Vec<bool> {
-        self.classes.iter().map(|&c| c as usize == class).collect()
+    pub fn mask(&self, class: Class) -> Vec<bool> {
+        self.classes.iter().map(|&c| c == class).collect()
+    }
+
+    /// The class of pixel `(x, y)` (column, row).
+    pub fn class_at(&self, x: usize, y: usize) -> Class {
+        self.classes[y * self.width + x]
     }
 }
 
-/// One instrument: class, box, mask and the five keypoints (`v` = confidence in 0..1: the
-/// instrument stage's spatial probability around the keypoint, or without a stage the mean
-/// nearness probability of the votes that agree on it).
+/// One instrument: class, box, mask and its five keypoints by name (pixel convention:
+/// [`ImagePoint`](super::ImagePoint)'s).
 #[derive(Clone, Debug, PartialEq)]
-pub struct InstrumentKeypoints {
-    pub class: usize,
-    pub name: &'static str,
+pub struct Instrument {
+    /// An instrument ([`Class::is_instrument`]).
+    pub class: Class,
     pub score: f64,
     /// The mean probability of its cells being any instrument.
     pub instrument_probability: f64,
-    /// Probability of each instrument class (LND, FBF, PCH), summing to 1: from the instrument
-    /// stage when the model has one, else from the group's cells.
+    /// Probability of each instrument class (in [`Class::INSTRUMENTS`] order: LND, FBF, PCH),
+    /// summing to 1: from the instrument stage, or before it reads the instrument from the
+    /// whole-image network's cells.
     pub class_probabilities: [f64; INSTRUMENT_CLASSES],
     /// How sure the model is that this is an instrument at all (`score` is this times the
     /// class's probability): `instrument_probability`, times, with an instrument stage, the
@@ -151,7 +140,18 @@ pub struct InstrumentKeypoints {
     pub bbox: [f64; 4],
     /// Its pixels, row after row.
     pub mask: Vec<bool>,
-    pub keypoints: [Keypoint; KEYPOINT_COUNT],
+    /// Its keypoints (confidence 0 before the instrument stage has read them).
+    pub points: InstrumentPoints,
+}
+
+impl Instrument {
+    /// The probability of `class` being this instrument's (0 for a tissue).
+    pub fn class_probability(&self, class: Class) -> f64 {
+        Class::INSTRUMENTS
+            .iter()
+            .position(|&c| c == class)
+            .map_or(0.0, |i| self.class_probabilities[i])
+    }
 }
 
 /// Milliseconds spent per stage of one prediction.
@@ -159,7 +159,7 @@ pub struct InstrumentKeypoints {
 pub struct StageTimes {
     pub prepare_ms: f64,
     pub network_ms: f64,
-    /// Decoding the network's output, with the sharpening of the instrument masks.
+    /// Decoding the network's output.
     pub decode_ms: f64,
     /// The instrument stage (crops, network, keypoints), when the model has one.
     pub instruments_ms: f64,
@@ -176,7 +176,7 @@ impl StageTimes {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Prediction {
     pub masks: TissueMasks,
-    pub instruments: Vec<InstrumentKeypoints>,
+    pub instruments: Vec<Instrument>,
     pub times: StageTimes,
 }
 
@@ -184,37 +184,48 @@ pub struct Prediction {
 #[derive(Clone, Debug, PartialEq)]
 pub struct FirstLook {
     pub masks: TissueMasks,
-    pub instruments: Vec<InstrumentKeypoints>,
+    pub instruments: Vec<Instrument>,
     pub times: StageTimes,
 }
 
-/// A loaded model, ready to predict.
+/// A loaded model, ready to predict: both networks folded for the CPU ([`super::fast`]).
 #[derive(Debug)]
 pub struct Predictor {
-    pub(crate) net: Net,
-    fast: super::fast::FastNet,
-    fast_instruments: Option<super::fast::FastInstrumentNet>,
+    /// The model as trained (burn's), kept to check the folded networks against.
+    model: Model,
+    image: FastNet,
+    stage: FastInstrumentNet,
     pub config: NetConfig,
     pub options: InferOptions,
-    device: Device,
 }
 
 impl Predictor {
-    /// Wraps a network (switched to inference mode).
-    pub fn new(net: &Net, config: NetConfig, device: &Device) -> Self {
-        let net = net.valid();
+    /// The model built into the crate ([`super::SHIPPED_MODEL`]).
+    pub fn shipped() -> Result<Self> {
+        let (model, info) = super::weights::shipped_model()?;
+        Ok(Self::new(&model, info.net))
+    }
+
+    /// The model in a model file (see [`super::weights`]); it must have an instrument stage.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let (model, info) = super::weights::load(path, &super::default_device())?;
+        Ok(Self::new(&model, info.net))
+    }
+
+    /// Wraps a model (switched to inference mode) whose whole-image network has `config`.
+    pub fn new(model: &Model, config: NetConfig) -> Self {
+        let model = model.valid();
         Self {
-            fast: super::fast::FastNet::new(&net),
-            fast_instruments: net.instruments.as_ref().map(super::fast::FastInstrumentNet::new),
-            net,
+            image: FastNet::new(&model.image),
+            stage: FastInstrumentNet::new(&model.stage),
+            model,
             config,
             options: InferOptions::default(),
-            device: device.clone(),
         }
     }
 
-    /// The network's raw output for one image: `CLASS_COUNT + KEYPOINT_COUNT` planes of
-    /// `output_size` cells.
+    /// The network's raw output for one image: `OUTPUT_CHANNELS` planes of `output_size`
+    /// cells.
     pub fn raw_output(&self, image: RgbView<'_>) -> (Vec<f32>, StageTimes) {
         let start = Instant::now();
         let small = resize_rgb(image, self.config.input_size);
@@ -226,18 +237,7 @@ impl Predictor {
 
     /// The raw output for an RGB image already at the network's input size.
     pub fn raw_output_of_input(&self, rgb: &[u8]) -> (Vec<f32>, StageTimes) {
-        let start = Instant::now();
-        let [w, h] = self.config.input_size;
-        let input = input_planes(rgb, w * h);
-        let prepared = Instant::now();
-        let values = self.fast.forward(&input, w, h);
-        let done = Instant::now();
-        let times = StageTimes {
-            prepare_ms: (prepared - start).as_secs_f64() * 1e3,
-            network_ms: (done - prepared).as_secs_f64() * 1e3,
-            ..StageTimes::default()
-        };
-        (values, times)
+        raw_output_of(&self.image, &self.config, rgb)
     }
 
     /// The same output computed by burn (the training framework); slower, kept to check that
@@ -245,8 +245,10 @@ impl Predictor {
     pub fn raw_output_with_burn(&self, rgb: &[u8]) -> Vec<f32> {
         let [w, h] = self.config.input_size;
         let input = input_planes(rgb, w * h);
-        let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, h, w]), &self.device);
-        self.net
+        let device = super::default_device();
+        let tensor = Tensor::<4>::from_data(TensorData::new(input, [1, 3, h, w]), &device);
+        self.model
+            .image
             .forward(tensor)
             .into_data()
             .try_to_vec::<f32>()
@@ -272,121 +274,77 @@ impl Predictor {
 
     /// The whole-image network's look at an image (`small`, at the network's input size, and
     /// the image itself): its output decoded into tissues and instruments, before the
-    /// instrument stage reads the instruments. It does not depend on the stage's weights, only
-    /// on whether there is a stage (without one the instruments' keypoints come from the
-    /// network's votes), so training the stage validates from looks taken once.
+    /// instrument stage reads the instruments (their keypoints at zero, confidence 0). It does
+    /// not depend on the stage, so training the stage validates from looks taken once.
     pub fn first_look(&self, small: &[u8], image: RgbView<'_>) -> FirstLook {
-        let (raw, mut times) = self.raw_output_of_input(small);
-        let start = Instant::now();
-        let [ow, oh] = self.config.output_size();
-        let (masks, instruments) = decode_with(
-            &raw,
-            ow,
-            oh,
-            image.width(),
-            image.height(),
-            &self.options,
-            self.fast_instruments.is_none(),
-        );
-        times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        FirstLook {
-            masks,
-            instruments,
-            times,
-        }
+        first_look_of(&self.image, &self.config, &self.options, small, image)
     }
 
-    /// The instrument stage, if the model has one.
-    pub fn instrument_stage(&self) -> Option<&super::instruments::InstrumentNet> {
-        self.net.instruments()
+    /// The instrument stage.
+    pub fn stage(&self) -> &InstrumentNet {
+        &self.model.stage
     }
 
     /// Replaces the instrument stage (the whole-image network stays as it is).
-    pub fn set_instrument_stage(&mut self, stage: &super::instruments::InstrumentNet) {
-        self.fast_instruments = Some(super::fast::FastInstrumentNet::new(stage));
-        self.net.instruments = Some(stage.clone());
+    #[cfg(feature = "train")]
+    pub(crate) fn set_stage(&mut self, stage: &InstrumentNet) {
+        self.stage = FastInstrumentNet::new(stage);
+        self.model.stage = stage.clone();
     }
 
     /// The prediction from a [`Predictor::first_look`] at `image`: the instrument stage's
-    /// readings, the masks' sharpening and the joining of pieces.
+    /// readings and the joining of pieces.
     pub fn finish(&self, image: RgbView<'_>, first: FirstLook) -> Prediction {
         let FirstLook {
             masks,
             mut instruments,
             mut times,
         } = first;
-        let stage = self.fast_instruments.as_ref();
-        // The stage reads each instrument in crops around the first network's boxes (what it
-        // was validated on: given the sharpened boxes, the stage before upright looks fell from
-        // keypoint AP 0.24 to 0.22 on the test set); the sharpened boxes are what the
-        // detections report.
-        let readings = stage.map(|stage| {
-            let start = Instant::now();
-            let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
-            let readings = read_instruments(stage, image, &boxes, self.options.mirrored_looks);
-            times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
-            readings
-        });
-        // With a mask head, an instrument is the pixels the stage gives it, and a blob to
-        // which it gives none is dropped: none of its three looks saw an instrument there (on
-        // the validation and test images, 14 such blobs, none touching an instrument; kept
-        // and sharpened, joining took one into a true instrument's box). So is one it gives
-        // fewer pixels than the smallest instrument kept (`min_instrument_area`): the stage
-        // trained on 2026-12-18 gave a single pixel to a blob moved onto bare tissue, and
-        // dropping such readings took 7 and 9 detections off the validation and test images
-        // with their APs unchanged to the third digit. Without a mask head instruments are
-        // sharpened.
+        // The stage reads each instrument in crops around the first network's boxes.
         let start = Instant::now();
-        let masked_by_stage = |i: usize| {
-            readings
-                .as_ref()
-                .is_some_and(|r| self.options.stage_masks && !r[i].masks.is_empty())
-        };
-        // One entry per reading (`None` where the stage gives no mask), so that the readings
-        // below are taken whether or not its masks are.
-        let mut stage_pixels: Vec<Option<InstrumentPixels>> = (0..readings.as_ref().map_or(0, Vec::len))
-            .into_par_iter()
-            .map(|i| {
-                let masks = &readings.as_ref().expect("readings")[i].masks;
-                masked_by_stage(i)
-                    .then(|| instrument_pixels(masks, image.width(), image.height()))
-                    .flatten()
-            })
+        let boxes: Vec<[f64; 4]> = instruments.iter().map(|i| i.bbox).collect();
+        let readings = read_instruments(&self.stage, image, &boxes, self.options.mirrored_looks);
+        times.instruments_ms = start.elapsed().as_secs_f64() * 1e3;
+        // An instrument is the pixels the stage gives it, and a blob to which it gives none
+        // is dropped: none of its three looks saw an instrument there (on the validation and
+        // test images, 14 such blobs, none touching an instrument). So is one it gives fewer
+        // pixels than the smallest instrument kept (`min_instrument_area`): the stage trained
+        // on 2026-12-18 gave a single pixel to a blob moved onto bare tissue, and dropping
+        // such readings took 7 and 9 detections off the validation and test images with their
+        // APs unchanged to the third digit.
+        let start = Instant::now();
+        let mut stage_pixels: Vec<Option<InstrumentPixels>> = readings
+            .par_iter()
+            .map(|r| instrument_pixels(&r.masks, image.width(), image.height()))
             .collect();
-        if let Some(sharpen) = &self.options.sharpen {
-            let wanted = |i: usize| !masked_by_stage(i);
-            sharpen_instrument_masks_where(image, &masks.classes, &mut instruments, wanted, sharpen);
-        }
         let min_area = self.options.min_instrument_area;
-        let seen: Vec<bool> = (0..instruments.len())
-            .map(|i| !masked_by_stage(i) || stage_pixels[i].as_ref().is_some_and(|p| p.area >= min_area))
+        let seen: Vec<bool> = stage_pixels
+            .iter()
+            .map(|p| p.as_ref().is_some_and(|p| p.area >= min_area))
             .collect();
         times.decode_ms += start.elapsed().as_secs_f64() * 1e3;
-        if let Some(readings) = readings {
-            let start = Instant::now();
-            for ((inst, reading), pixels) in instruments.iter_mut().zip(readings).zip(stage_pixels.iter_mut()) {
-                if let Some(pixels) = pixels.take() {
-                    inst.mask = pixels.mask;
-                    inst.area = pixels.area;
-                    inst.bbox = pixels.bbox;
-                }
-                inst.class = reading.class;
-                inst.name = CLASS_NAMES[reading.class];
-                inst.class_probabilities = reading.probabilities;
-                inst.keypoints = reading.keypoints;
-                let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
-                inst.presence = inst.instrument_probability * confidence;
-                inst.score = inst.presence * reading.probability;
-                inst.bbox = box_holding_tips(inst.bbox, &inst.keypoints, image.width(), image.height());
+        let start = Instant::now();
+        for ((inst, reading), pixels) in instruments.iter_mut().zip(readings).zip(stage_pixels.iter_mut()) {
+            if let Some(pixels) = pixels.take() {
+                inst.mask = pixels.mask;
+                inst.area = pixels.area;
+                inst.bbox = pixels.bbox;
             }
-            let mut seen = seen.into_iter();
-            instruments.retain(|_| seen.next().unwrap_or(true));
-            instruments = join_shaft_fragments(instruments, image.width());
-            if self.options.name_jaws_by_side {
-                instruments.iter_mut().for_each(name_jaws_by_side);
-            }
-            times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
+            inst.class = Class::ALL[reading.class];
+            inst.class_probabilities = reading.probabilities;
+            inst.points = InstrumentPoints::from_coco(&reading.keypoints);
+            let confidence = reading.keypoints.iter().map(|k| k.v).sum::<f64>() / KEYPOINT_COUNT as f64;
+            inst.presence = inst.instrument_probability * confidence;
+            inst.score = inst.presence * reading.probability;
+            inst.bbox = box_holding_tips(inst.bbox, &inst.points, image.width(), image.height());
         }
+        let mut seen = seen.into_iter();
+        instruments.retain(|_| seen.next().unwrap_or(true));
+        instruments = join_shaft_fragments(instruments, image.width());
+        if self.options.name_jaws_by_side {
+            instruments.iter_mut().for_each(name_jaws_by_side);
+        }
+        times.instruments_ms += start.elapsed().as_secs_f64() * 1e3;
         Prediction {
             masks,
             instruments,
@@ -395,19 +353,57 @@ impl Predictor {
     }
 }
 
+/// The raw output of the folded whole-image network `net` for an RGB image at its input size.
+fn raw_output_of(net: &FastNet, config: &NetConfig, rgb: &[u8]) -> (Vec<f32>, StageTimes) {
+    let start = Instant::now();
+    let [w, h] = config.input_size;
+    let input = input_planes(rgb, w * h);
+    let prepared = Instant::now();
+    let values = net.forward(&input, w, h);
+    let done = Instant::now();
+    let times = StageTimes {
+        prepare_ms: (prepared - start).as_secs_f64() * 1e3,
+        network_ms: (done - prepared).as_secs_f64() * 1e3,
+        ..StageTimes::default()
+    };
+    (values, times)
+}
+
+/// [`Predictor::first_look`] with the folded whole-image network `net` alone (training
+/// validates the whole-image network before there is a stage).
+pub(crate) fn first_look_of(
+    net: &FastNet,
+    config: &NetConfig,
+    options: &InferOptions,
+    small: &[u8],
+    image: RgbView<'_>,
+) -> FirstLook {
+    let (raw, mut times) = raw_output_of(net, config, small);
+    let start = Instant::now();
+    let [ow, oh] = config.output_size();
+    let (masks, instruments) = decode(&raw, ow, oh, image.width(), image.height(), options);
+    times.decode_ms = start.elapsed().as_secs_f64() * 1e3;
+    FirstLook {
+        masks,
+        instruments,
+        times,
+    }
+}
+
 /// Swaps a forceps' `TipLeft` and `TipRight` (with their confidences) where they are the wrong
 /// way round for names by side ([`InferOptions::name_jaws_by_side`]); other instruments are
 /// left as they are.
-pub fn name_jaws_by_side(instrument: &mut InstrumentKeypoints) {
-    let points = instrument.keypoints.each_ref().map(keypoint_point);
-    if super::jaws_are_named_by_side(instrument.class) && super::jaw_tips_out_of_side_order(&points) {
-        instrument.keypoints.swap(0, 1);
+pub fn name_jaws_by_side(instrument: &mut Instrument) {
+    let points = instrument.points.to_coco().each_ref().map(keypoint_point);
+    if instrument.class.jaws_are_named_by_side() && super::jaw_tips_out_of_side_order(&points) {
+        let p = &mut instrument.points;
+        std::mem::swap(&mut p.tip_left, &mut p.tip_right);
     }
 }
 
 /// Least confidence at which a tip or the wrist the instrument stage placed widens the
 /// instrument's box to hold it.
-pub const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
+pub(crate) const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
 
 /// The box `[x, y, w, h]` widened to hold the tips and the wrist (`TipLeft`, `TipRight`,
 /// `TipCenter`) placed with confidence at least [`TIP_IN_BOX_CONFIDENCE`], within the image.
@@ -416,12 +412,8 @@ pub const TIP_IN_BOX_CONFIDENCE: f64 = 0.5;
 /// visible silhouette) reaches; the stage places those points a few pixels off. On the
 /// 200-image test set this took the PCH's box AP from 0.60 to 0.63 and the FBF's from 0.58 to
 /// 0.60 (the LND's, 0.44, unchanged).
-pub fn box_holding_tips(
-    bbox: [f64; 4],
-    keypoints: &[Keypoint; KEYPOINT_COUNT],
-    width: usize,
-    height: usize,
-) -> [f64; 4] {
+pub fn box_holding_tips(bbox: [f64; 4], points: &InstrumentPoints, width: usize, height: usize) -> [f64; 4] {
+    let keypoints = points.to_coco();
     let [x, y, w, h] = bbox;
     let (mut x0, mut y0, mut x1, mut y1) = (x, y, x + w, y + h);
     for k in keypoints[..TIP_KEYPOINTS]
@@ -451,7 +443,7 @@ pub fn box_holding_tips(
 /// from 0.327 to 0.323 (at a confidence of 0.3 or more it changed nothing there; keeping the
 /// tips' owner's reading instead gave 0.869 and 0.328), on the test images box AP from 0.859
 /// to 0.863 (PCH 0.72 -> 0.74) and keypoint AP from 0.340 to 0.339.
-pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: usize) -> Vec<InstrumentKeypoints> {
+pub fn join_shaft_fragments(mut instruments: Vec<Instrument>, width: usize) -> Vec<Instrument> {
     const EDGE: usize = 3;
     const HEAD: usize = 4;
     instruments.sort_by(|a, b| b.presence.total_cmp(&a.presence));
@@ -459,7 +451,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         return instruments;
     }
     // The mask's centre, from the rows and columns of its box only (not the whole image).
-    let centre = |inst: &InstrumentKeypoints| {
+    let centre = |inst: &Instrument| {
         let [x, y, w, h] = inst.bbox;
         let (u0, v0) = (x.max(0.0) as usize, y.max(0.0) as usize);
         let (u1, v1) = (((x + w).ceil() as usize).min(width), (y + h).ceil() as usize);
@@ -479,7 +471,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         if joined_into[a].is_some() {
             continue;
         }
-        let (edge, head) = (&instruments[a].keypoints[EDGE], &instruments[a].keypoints[HEAD]);
+        let keypoints = instruments[a].points.to_coco();
+        let (edge, head) = (&keypoints[EDGE], &keypoints[HEAD]);
         // In the continuous coordinates of the pieces' centres.
         let (edge_at, head_at) = (keypoint_point(edge), keypoint_point(head));
         let axis = [head_at[0] - edge_at[0], head_at[1] - edge_at[1]];
@@ -511,7 +504,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         if joined_into[a].is_some() {
             continue;
         }
-        let tips = &instruments[a].keypoints[..TIP_KEYPOINTS];
+        let keypoints = instruments[a].points.to_coco();
+        let tips = &keypoints[..TIP_KEYPOINTS];
         for b in 0..instruments.len() {
             // A piece with pieces of its own stays whole (no chains).
             if b == a || joined_into[b].is_some() || joined_into.contains(&Some(b)) {
@@ -533,7 +527,7 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
         }
     }
     let targets = joined_into.clone();
-    let mut slots: Vec<Option<InstrumentKeypoints>> = instruments.into_iter().map(Some).collect();
+    let mut slots: Vec<Option<Instrument>> = instruments.into_iter().map(Some).collect();
     for (b, a) in targets.into_iter().enumerate() {
         let Some(a) = a else { continue };
         let piece = slots[b].take().expect("a piece is joined once");
@@ -542,9 +536,8 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
             // Its presence and score, as if its instrument probability were the whole's.
             let rescale = whole.instrument_probability / piece.instrument_probability.max(f64::MIN_POSITIVE);
             whole.class = piece.class;
-            whole.name = piece.name;
             whole.class_probabilities = piece.class_probabilities;
-            whole.keypoints = piece.keypoints;
+            whole.points = piece.points;
             whole.presence = piece.presence * rescale;
             whole.score = piece.score * rescale;
         }
@@ -571,9 +564,9 @@ pub fn join_shaft_fragments(mut instruments: Vec<InstrumentKeypoints>, width: us
 
 /// Least confidence at which a tip placed in another instrument's box joins that piece to the
 /// instrument ([`join_shaft_fragments`]).
-pub const JOIN_TIP_CONFIDENCE: f64 = 0.1;
+pub(crate) const JOIN_TIP_CONFIDENCE: f64 = 0.1;
 /// How far outside a piece's box a tip may lie and still count as held by it.
-pub const JOIN_TIP_MARGIN_PX: f64 = 3.0;
+pub(crate) const JOIN_TIP_MARGIN_PX: f64 = 3.0;
 
 /// Normalised channel planes of an RGB image of `pixels` pixels.
 fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {
@@ -586,7 +579,8 @@ fn input_planes(rgb: &[u8], pixels: usize) -> Vec<f32> {
     input
 }
 
-/// Decodes the network output (`ow x oh` cells) for an image of `width x height`.
+/// Decodes the network output (`ow x oh` cells) for an image of `width x height`; the
+/// instruments' keypoints are left at zero (the instrument stage reads them).
 pub fn decode(
     raw: &[f32],
     ow: usize,
@@ -594,21 +588,7 @@ pub fn decode(
     width: usize,
     height: usize,
     options: &InferOptions,
-) -> (TissueMasks, Vec<InstrumentKeypoints>) {
-    decode_with(raw, ow, oh, width, height, options, true)
-}
-
-/// [`decode`]; without `votes` the instruments' keypoints are left at zero (an instrument
-/// stage reads them instead, so counting the votes would be work thrown away).
-fn decode_with(
-    raw: &[f32],
-    ow: usize,
-    oh: usize,
-    width: usize,
-    height: usize,
-    options: &InferOptions,
-    votes: bool,
-) -> (TissueMasks, Vec<InstrumentKeypoints>) {
+) -> (TissueMasks, Vec<Instrument>) {
     let cells = ow * oh;
     let logits = |c: usize, i: usize| raw[c * cells + i];
     // Softmax probabilities and the best class per cell.
@@ -656,8 +636,7 @@ fn decode_with(
         }
         let score = if n > 0 { sum / n as f64 } else { 0.0 };
         tissues.push(TissueInstance {
-            class,
-            name: CLASS_NAMES[class],
+            class: Class::ALL[class],
             score,
             area,
             bbox,
@@ -672,7 +651,7 @@ fn decode_with(
     for v in 0..height {
         let j = (((v as f64 + 0.5) / sy) as usize).min(oh - 1);
         for u in 0..width {
-            if !is_instrument(classes[v * width + u] as usize) {
+            if !classes[v * width + u].is_instrument() {
                 continue;
             }
             let i = (((u as f64 + 0.5) / sx) as usize).min(ow - 1);
@@ -729,41 +708,8 @@ fn decode_with(
         let instrument_probability = sums.iter().sum::<f64>() / members.len().max(1) as f64;
         let total = sums.iter().sum::<f64>().max(f64::MIN_POSITIVE);
         let class_probabilities = std::array::from_fn(|c| sums[FIRST_INSTRUMENT_CLASS + c] / total);
-        // Votes come from the group's surroundings (keypoints may lie outside its cells).
-        let margin = NEAR_RADIUS_CELLS.ceil() as usize + 2;
-        let (mut i0, mut i1, mut j0, mut j1) = (ow, 0, oh, 0);
-        for &c in &members {
-            let (i, j) = (c % ow, c / ow);
-            (i0, i1, j0, j1) = (i0.min(i), i1.max(i), j0.min(j), j1.max(j));
-        }
-        let window = [
-            i0.saturating_sub(margin),
-            (i1 + margin).min(ow - 1),
-            j0.saturating_sub(margin),
-            (j1 + margin).min(oh - 1),
-        ];
-        let keypoints = std::array::from_fn(|k| {
-            if !votes {
-                return Keypoint { x: 0.0, y: 0.0, v: 0.0 };
-            }
-            let plane = |p: usize| &raw[p * cells..(p + 1) * cells];
-            let (cx, cy, confidence) = vote(
-                plane(NEAR_PLANE + k),
-                plane(OFFSET_PLANE + 2 * k),
-                plane(OFFSET_PLANE + 2 * k + 1),
-                ow,
-                window,
-                options.vote_radius_cells,
-            );
-            Keypoint {
-                x: (cx + 0.5) * sx,
-                y: (cy + 0.5) * sy,
-                v: confidence,
-            }
-        });
-        instruments.push(InstrumentKeypoints {
-            class,
-            name: CLASS_NAMES[class],
+        instruments.push(Instrument {
+            class: Class::ALL[class],
             score,
             instrument_probability,
             class_probabilities,
@@ -771,7 +717,7 @@ fn decode_with(
             area,
             bbox,
             mask: pixel_group.iter().map(|&p| p == g).collect(),
-            keypoints,
+            points: InstrumentPoints::default(),
         });
     }
     (
@@ -834,11 +780,11 @@ fn drop_stray_tissue(raw: &[f32], best: &mut [u8], ow: usize, oh: usize, min_cel
 }
 
 /// Full-resolution classes from bilinearly interpolated logits.
-fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize, height: usize) -> Vec<u8> {
+fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize, height: usize) -> Vec<Class> {
     use rayon::prelude::*;
     let cells = ow * oh;
     let (sx, sy) = (ow as f32 / width as f32, oh as f32 / height as f32);
-    let mut out = vec![0u8; width * height];
+    let mut out = vec![Class::Background; width * height];
     out.par_chunks_mut(width).enumerate().for_each(|(v, row)| {
         let cy = ((v as f32 + 0.5) * sy - 0.5).clamp(0.0, (oh - 1) as f32);
         let j0 = (cy.floor() as usize).min(oh - 1);
@@ -852,7 +798,7 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
             let corners = [j0 * ow + i0, j0 * ow + i1, j1 * ow + i0, j1 * ow + i1];
             let c0 = best[corners[0]];
             if corners.iter().all(|&k| best[k] == c0) {
-                *out = c0;
+                *out = Class::ALL[c0 as usize];
                 continue;
             }
             let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
@@ -875,14 +821,14 @@ fn upsample_classes(raw: &[f32], best: &[u8], ow: usize, oh: usize, width: usize
                     arg = c;
                 }
             }
-            *out = arg;
+            *out = Class::ALL[arg as usize];
         }
     });
     out
 }
 
 /// Area and COCO box of every class of a class image, in one pass.
-fn class_areas_and_boxes(classes: &[u8], width: usize) -> [(usize, [f64; 4]); CLASS_COUNT] {
+fn class_areas_and_boxes(classes: &[Class], width: usize) -> [(usize, [f64; 4]); CLASS_COUNT] {
     let mut n = [0usize; CLASS_COUNT];
     let mut lo = [[usize::MAX; 2]; CLASS_COUNT];
     let mut hi = [[0usize; 2]; CLASS_COUNT];
@@ -952,58 +898,6 @@ pub(crate) fn label_groups(cells: &[u8], w: usize, h: usize, keep: impl Fn(u8) -
     imaging::label_components(w, h, imaging::Connectivity::Eight, |i| keep(cells[i]), |_, _| true).labels
 }
 
-/// One keypoint from the cells of `[i0, i1, j0, j1]` whose nearness logit is positive (or
-/// the most confident cell, if none is): `(x, y)` in cells and the mean nearness
-/// probability of the votes within `radius` cells of it.
-fn vote(near: &[f32], dx: &[f32], dy: &[f32], ow: usize, [i0, i1, j0, j1]: [usize; 4], radius: f64) -> (f64, f64, f64) {
-    let unit = OFFSET_UNIT_CELLS as f64;
-    let sigmoid = |z: f32| 1.0 / (1.0 + (-(z as f64)).exp());
-    let mut votes: Vec<[f64; 4]> = Vec::new();
-    let mut best = (f32::NEG_INFINITY, 0usize);
-    for j in j0..=j1 {
-        for i in i0..=i1 {
-            let c = j * ow + i;
-            if near[c] > best.0 {
-                best = (near[c], c);
-            }
-            if near[c] > 0.0 {
-                votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
-            }
-        }
-    }
-    if votes.is_empty() {
-        let c = best.1;
-        votes.push(cast(c, ow, dx[c] as f64 * unit, dy[c] as f64 * unit, sigmoid(near[c])));
-    }
-    let median = |axis: usize| {
-        let mut v: Vec<f64> = votes.iter().map(|p| p[axis]).collect();
-        let mid = v.len() / 2;
-        *v.select_nth_unstable_by(mid, f64::total_cmp).1
-    };
-    let (mx, my) = (median(0), median(1));
-    let (mut sx, mut sy, mut sw, mut sp, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
-    for p in &votes {
-        if (p[0] - mx).powi(2) + (p[1] - my).powi(2) <= radius * radius {
-            sx += p[0] * p[2];
-            sy += p[1] * p[2];
-            sw += p[2];
-            sp += p[3];
-            n += 1;
-        }
-    }
-    if sw == 0.0 {
-        return (mx, my, 0.0);
-    }
-    (sx / sw, sy / sw, sp / n as f64)
-}
-
-/// A vote of cell `c` with offset `(ox, oy)` cells and nearness probability `p`:
-/// `[x, y, weight, p]`; short offsets weigh more.
-fn cast(c: usize, ow: usize, ox: f64, oy: f64, p: f64) -> [f64; 4] {
-    let (i, j) = ((c % ow) as f64, (c / ow) as f64);
-    [i + ox, j + oy, p / (1.0 + (ox * ox + oy * oy).sqrt() / 4.0), p]
-}
-
 /// Least class probability at which [`to_detections`] lists an instrument under a class other
 /// than its most probable one.
 pub const ALTERNATIVE_CLASS_PROBABILITY: f64 = 0.1;
@@ -1029,9 +923,11 @@ pub fn to_detections(
     };
     let mut out = Vec::new();
     for t in &prediction.masks.tissues {
-        let Some(id) = category_id(t.name) else { continue };
+        let Some(id) = category_id(t.class.name()) else {
+            continue;
+        };
         let classes = &prediction.masks.classes;
-        let mask = column_major(&|k| classes[k] as usize == t.class);
+        let mask = column_major(&|k| classes[k] == t.class);
         out.push(Detection {
             image_id,
             category_id: id,
@@ -1050,17 +946,17 @@ pub fn to_detections(
         // lower (as Mask R-CNN gives one detection per class above a score floor): COCO AP
         // ranks each category's detections, so an LND the model half takes for an FBF is
         // found in both lists rather than lost from one.
-        let alternatives = (FIRST_INSTRUMENT_CLASS..CLASS_COUNT).filter(|&c| {
-            c != inst.class && inst.class_probabilities[c - FIRST_INSTRUMENT_CLASS] >= ALTERNATIVE_CLASS_PROBABILITY
-        });
+        let alternatives = Class::INSTRUMENTS
+            .into_iter()
+            .filter(|&c| c != inst.class && inst.class_probability(c) >= ALTERNATIVE_CLASS_PROBABILITY);
         for class in std::iter::once(inst.class).chain(alternatives) {
-            let Some(id) = category_id(CLASS_NAMES[class]) else {
+            let Some(id) = category_id(class.name()) else {
                 continue;
             };
             let score = if class == inst.class {
                 inst.score
             } else {
-                inst.presence * inst.class_probabilities[class - FIRST_INSTRUMENT_CLASS]
+                inst.presence * inst.class_probability(class)
             };
             out.push(Detection {
                 image_id,
@@ -1071,7 +967,7 @@ pub fn to_detections(
                     rle: rle.clone(),
                     compressed: true,
                 }),
-                keypoints: Some(inst.keypoints.to_vec()),
+                keypoints: Some(inst.points.to_coco().to_vec()),
             });
         }
     }

@@ -26,7 +26,7 @@
 //! 200 test images 47% of the forceps had their two tips placed less than 30% of the true
 //! distance apart, 29% with upright looks (which took keypoint AP from 0.24 to 0.34). Training
 //! turns these crops upright about the true wrist, give or take
-//! [`CropAugment::upright_turn_deg`].
+//! `CropAugment::upright_turn_deg` (in training's crops).
 //!
 //! Keypoints: each has a map of cell logits at a quarter of the crop, trained on the
 //! cross-entropy of its spatial softmax against a one-cell Gaussian at the keypoint (as Mask
@@ -37,67 +37,56 @@
 //! class is read from per-cell class logits under the tips' and wrist's maps, plus crop-wide
 //! logits from the deepest features.
 //!
-//! Mask (with [`InstrumentConfig::mask_head`]): one more decoder level, at half the crop,
+//! Mask: one more decoder level, at half the crop,
 //! gives per cell the logit of its being the instrument's ([`MASK_CELL_PX`] crop pixels a
 //! cell), trained on the binary cross-entropy against the share of the cell's pixels that are
 //! the instrument's. Training masks only the first look's kind of crop (around the box: the
 //! mask head runs on the crops of that kind alone); inference masks all three looks and takes
 //! the pixels of positive logit, bilinear between cell centres, each pixel from the finest
 //! look that holds it ([`instrument_pixels`]), for the instrument's mask and box: the
-//! whole-image network's blob is at a quarter of the camera's resolution, and sharpening it by
-//! colour left tissue in and could not add the parts of a shaft the blob missed.
+//! whole-image network's blob is at a quarter of the camera's resolution.
 
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
-use rand::Rng;
-use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::augment::{bilinear_rgb, colour_matrix, mul3};
-use super::fast::{FastInstrumentNet, InstrumentMaps};
+use super::kernels::{FastInstrumentNet, InstrumentMaps};
 use super::net::{apply_pointwise, pointwise, upsample2, ConvBnRelu};
-use super::sample::{InstanceMask, Sample};
 use super::{RgbView, CLASS_COUNT, FIRST_INSTRUMENT_CLASS, INPUT_MEAN, INPUT_SCALE, KEYPOINT_COUNT};
 use crate::coco::Keypoint;
 
 /// Number of instrument classes (LND, FBF, PCH: classes `FIRST_INSTRUMENT_CLASS..`).
 pub const INSTRUMENT_CLASSES: usize = CLASS_COUNT - FIRST_INSTRUMENT_CLASS;
 /// The crop side over the box's longer side.
-pub const CROP_MARGIN: f64 = 1.3;
+pub(crate) const CROP_MARGIN: f64 = 1.3;
 /// The second look's crop side over the longer side of the keypoints' span.
-pub const SPAN_MARGIN: f64 = 1.6;
+pub(crate) const SPAN_MARGIN: f64 = 1.6;
 /// The second look's smallest crop side, image pixels.
-pub const MIN_SPAN_SIDE: f64 = 48.0;
+pub(crate) const MIN_SPAN_SIDE: f64 = 48.0;
 /// The keypoints the third look places: `TipLeft`, `TipRight`, `TipCenter` (the end effector).
-pub const TIP_KEYPOINTS: usize = 3;
+pub(crate) const TIP_KEYPOINTS: usize = 3;
 /// The third look's crop side over the longer side of the tips' span.
-pub const TIP_MARGIN: f64 = 1.6;
+pub(crate) const TIP_MARGIN: f64 = 1.6;
 /// The third look's smallest crop side, image pixels.
-pub const MIN_TIP_SIDE: f64 = 32.0;
+pub(crate) const MIN_TIP_SIDE: f64 = 32.0;
 /// Crop pixels per keypoint-map cell.
 pub const CELL_PX: usize = 4;
 /// Crop pixels per mask cell.
 pub const MASK_CELL_PX: usize = 2;
 
-/// The instrument network's shape, stored in the model file's metadata.
+/// The instrument network's shape, stored in the model file's metadata. Its second and third
+/// looks are turned upright ([`shaft_turn`]) and it has a mask head
+/// ([`InstrumentOutput::mask_logits`]); the file still says so (`"upright_looks": true,
+/// "mask_head": true`), and files of stages without either (before 2026-12) are refused.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "InstrumentConfigFile", into = "InstrumentConfigFile")]
 pub struct InstrumentConfig {
     /// Channels of the four levels (1/2 .. 1/16 of the crop).
     pub channels: [usize; 4],
     /// Crop side in pixels (a multiple of 16).
     pub crop_size: usize,
-    /// Whether the second and third looks are turned upright ([`shaft_turn`]); model files
-    /// written before there was a choice lack the field and read as `false`, the unturned
-    /// crops they were trained on.
-    #[serde(default)]
-    pub upright_looks: bool,
-    /// Whether it has a mask head: the instrument's pixels in each look's crop, at half its
-    /// resolution ([`InstrumentOutput::mask_logits`]); model files written before it lack the
-    /// field and read as `false`.
-    #[serde(default)]
-    pub mask_head: bool,
 }
 
 impl Default for InstrumentConfig {
@@ -105,6 +94,44 @@ impl Default for InstrumentConfig {
         Self {
             channels: [16, 32, 48, 64],
             crop_size: 96,
+        }
+    }
+}
+
+/// [`InstrumentConfig`] as model files write it (with the two switches older stages lacked).
+#[derive(Serialize, Deserialize)]
+struct InstrumentConfigFile {
+    channels: [usize; 4],
+    crop_size: usize,
+    #[serde(default)]
+    upright_looks: bool,
+    #[serde(default)]
+    mask_head: bool,
+}
+
+impl TryFrom<InstrumentConfigFile> for InstrumentConfig {
+    type Error = String;
+
+    fn try_from(file: InstrumentConfigFile) -> Result<Self, String> {
+        for (field, on) in [("upright_looks", file.upright_looks), ("mask_head", file.mask_head)] {
+            if !on {
+                return Err(format!(
+                    "{field}: false or missing, a stage from before upright looks and its mask head, which this build no longer reads"
+                ));
+            }
+        }
+        Ok(Self {
+            channels: file.channels,
+            crop_size: file.crop_size,
+        })
+    }
+}
+
+impl From<InstrumentConfig> for InstrumentConfigFile {
+    fn from(config: InstrumentConfig) -> Self {
+        Self {
+            channels: config.channels,
+            crop_size: config.crop_size,
             upright_looks: true,
             mask_head: true,
         }
@@ -113,12 +140,14 @@ impl Default for InstrumentConfig {
 
 impl InstrumentConfig {
     /// Side of the keypoint maps, in cells.
-    pub fn map_size(&self) -> usize {
+    #[cfg(feature = "train")]
+    pub(crate) fn map_size(&self) -> usize {
         self.crop_size / CELL_PX
     }
 
     /// Side of the mask, in cells ([`MASK_CELL_PX`] crop pixels each).
-    pub fn mask_size(&self) -> usize {
+    #[cfg(feature = "train")]
+    pub(crate) fn mask_size(&self) -> usize {
         self.crop_size / MASK_CELL_PX
     }
 
@@ -158,12 +187,10 @@ pub struct InstrumentNet {
     /// Class logits from the mean of the deepest features over the crop, added to those read
     /// at the end effector (a direct path for the class into the shared layers).
     pub(crate) class_global: Conv2d,
-    /// The mask head (with [`InstrumentConfig::mask_head`]): a decoder level at half the crop.
-    pub(crate) mask: Option<MaskHead>,
+    /// The mask head: a decoder level at half the crop.
+    pub(crate) mask: MaskHead,
     /// Crop side in pixels (a constant of the module, not a parameter).
     pub(crate) crop_size: usize,
-    /// [`InstrumentConfig::upright_looks`] (a constant of the module).
-    pub(crate) upright_looks: bool,
 }
 
 /// The decoder's last level, at half the crop's resolution, and the mask logits read from it.
@@ -183,7 +210,7 @@ pub struct InstrumentOutput {
     pub log_probabilities: Tensor<3>,
     /// `[batch, INSTRUMENT_CLASSES]`.
     pub class_logits: Tensor<2>,
-    /// `[masked crops, cells]` with a mask head: the logit of each mask cell (row after row)
+    /// `[masked crops, cells]`, where crops were masked: the logit of each mask cell (row after row)
     /// being the instrument's.
     pub mask_logits: Option<Tensor<2>>,
 }
@@ -208,13 +235,12 @@ impl InstrumentNet {
             keypoints: pointwise(c2, KEYPOINT_COUNT, device),
             class: pointwise(c2, INSTRUMENT_CLASSES, device),
             class_global: pointwise(c4, INSTRUMENT_CLASSES, device),
-            mask: config.mask_head.then(|| MaskHead {
+            mask: MaskHead {
                 project2: pointwise(c2, c1, device),
                 up1: ConvBnRelu::new(c1, c1, 1, device),
                 logits: pointwise(c1, 1, device),
-            }),
+            },
             crop_size: config.crop_size,
-            upright_looks: config.upright_looks,
         }
     }
 
@@ -224,13 +250,11 @@ impl InstrumentNet {
         InstrumentConfig {
             channels: [out(&self.down1), out(&self.down2), out(&self.down3), out(&self.down4)],
             crop_size: self.crop_size,
-            upright_looks: self.upright_looks,
-            mask_head: self.mask.is_some(),
         }
     }
 
-    /// `[batch, 3, S, S]` normalised crops to keypoint positions, class logits and, with a
-    /// mask head, every crop's mask logits.
+    /// `[batch, 3, S, S]` normalised crops to keypoint positions, class logits and every
+    /// crop's mask logits.
     pub fn forward(&self, crops: Tensor<4>) -> InstrumentOutput {
         let b = crops.dims()[0];
         self.forward_masking(crops, b)
@@ -239,7 +263,7 @@ impl InstrumentNet {
     /// [`Self::forward`] with the mask logits of only the first `masked` crops (training puts
     /// those of the first look's kind first, the only kind it masks, and saves the rest of the
     /// mask head's cost: a quarter of a step's time with all 24 crops masked).
-    pub fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
+    pub(crate) fn forward_masking(&self, crops: Tensor<4>, masked: usize) -> InstrumentOutput {
         let f1 = self.level1.forward(self.down1.forward(crops));
         let f2 = self.level2.forward(self.down2.forward(f1.clone()));
         let f3 = self.level3.forward(self.down3.forward(f2.clone()));
@@ -249,7 +273,8 @@ impl InstrumentNet {
             apply_pointwise(&self.class_global, f4.clone().mean_dim(3).mean_dim(2)).reshape([b, INSTRUMENT_CLASSES]);
         let u3 = self.up3.forward(upsample2(apply_pointwise(&self.project4, f4)) + f3);
         let u2 = self.up2.forward(upsample2(apply_pointwise(&self.project3, u3)) + f2);
-        let mask_logits = self.mask.as_ref().filter(|_| masked > 0).map(|head| {
+        let mask_logits = (masked > 0).then(|| {
+            let head = &self.mask;
             let n = masked.min(b);
             // A slice of the batch (`select` of the same rows cost as much as all of them).
             let (u2, f1) = if n == b {
@@ -325,7 +350,7 @@ pub fn keypoint_point(k: &Keypoint) -> [f64; 2] {
 }
 
 /// The keypoint at continuous image point `q` (the inverse of [`keypoint_point`]).
-pub fn point_keypoint(q: [f64; 2], v: f64) -> Keypoint {
+pub(crate) fn point_keypoint(q: [f64; 2], v: f64) -> Keypoint {
     Keypoint {
         x: q[0] - 0.5,
         y: q[1] - 0.5,
@@ -342,14 +367,14 @@ impl Crop {
 
     /// The crop around the span of keypoints (the second look, where the end effector fills
     /// the crop), its axes turned by `angle`; `None` with fewer than two of them labelled.
-    pub fn around_keypoints(keypoints: &[Keypoint], angle: f64, size: usize) -> Option<Self> {
+    pub(crate) fn around_keypoints(keypoints: &[Keypoint], angle: f64, size: usize) -> Option<Self> {
         Self::around_span(keypoints, SPAN_MARGIN, MIN_SPAN_SIDE, angle, size)
     }
 
     /// The crop around the tips and the wrist (keypoints `TipLeft`, `TipRight`, `TipCenter`:
     /// the third look, at two to three times the second's resolution, where the tips are
     /// placed), its axes turned by `angle`; `None` with fewer than two of them labelled.
-    pub fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], angle: f64, size: usize) -> Option<Self> {
+    pub(crate) fn around_tips(keypoints: &[Keypoint; KEYPOINT_COUNT], angle: f64, size: usize) -> Option<Self> {
         Self::around_span(&keypoints[..TIP_KEYPOINTS], TIP_MARGIN, MIN_TIP_SIDE, angle, size)
     }
 
@@ -448,14 +473,14 @@ impl Crop {
 }
 
 /// Shortest wrist link, image pixels, whose direction [`shaft_turn`] trusts.
-pub const MIN_WRIST_PX: f64 = 2.0;
+pub(crate) const MIN_WRIST_PX: f64 = 2.0;
 
 /// The turn of an upright crop: the one that makes the wrist's direction (from `Edge` to
 /// `TipCenter`, the direction by which datasets name the forceps' jaw tips by side) point up
 /// in the crop, so the jaw tip on the crop's left is `TipLeft` and a look need not work out
 /// the sides from a shaft at any angle; from `Head` to `TipCenter` where `Edge` is missing or
 /// too close to `TipCenter`. `None` where neither is labelled and long enough.
-pub fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
+pub(crate) fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
     let centre = &keypoints[2];
     if centre.v <= 0.0 {
         return None;
@@ -466,220 +491,17 @@ pub fn shaft_turn(keypoints: &[Keypoint; KEYPOINT_COUNT]) -> Option<f64> {
     })
 }
 
+/// The image's colour at continuous pixel-index point `(x, y)` (pixel `k`'s centre at `k`),
+/// bilinear, in 0..1.
+pub(crate) fn bilinear_rgb(image: RgbView<'_>, x: f64, y: f64) -> [f64; 3] {
+    image.bilinear(x, y).map(|v| v / 255.0)
+}
+
 /// Channel planes of crop values, normalised as the network's input.
 pub(crate) fn crop_planes(rgb: &[[f64; 3]], out: &mut Vec<f32>) {
     for c in 0..3 {
         out.extend(rgb.iter().map(|px| (px[c] as f32 - INPUT_MEAN) * INPUT_SCALE));
     }
-}
-
-/// How training crops are varied: where a box from the first stage may fall, and how the
-/// instrument may look.
-#[derive(Clone, Debug, PartialEq)]
-pub struct CropAugment {
-    /// Standard deviation of the crop centre's shift, as a fraction of the crop side.
-    pub shift: f64,
-    /// Standard deviation of the log of the crop side's scale.
-    pub log_scale: f64,
-    /// Largest turn of a crop around the box, or of any crop where looks are not upright,
-    /// degrees (uniform in +-).
-    pub rotation_deg: f64,
-    /// Standard deviation of an upright crop's turn about the wrist's true direction, degrees
-    /// (the error of the direction the look before gives: after the second look a median
-    /// 2.3 degrees, a tenth more than 13.6, on the test images).
-    pub upright_turn_deg: f64,
-    /// Probability of a mirrored crop.
-    pub flip: f64,
-    /// Brightness range and per-channel gain spread.
-    pub brightness: (f64, f64),
-    pub channel_gain: f64,
-    /// Largest sensor-noise standard deviation (0..1 scale).
-    pub noise: f64,
-}
-
-impl CropAugment {
-    /// What training uses.
-    pub fn training() -> Self {
-        Self {
-            shift: 0.06,
-            log_scale: 0.12,
-            rotation_deg: 45.0,
-            upright_turn_deg: 12.0,
-            flip: 0.5,
-            brightness: (0.6, 1.3),
-            channel_gain: 0.1,
-            noise: 0.03,
-        }
-    }
-
-    /// The crop exactly as inference takes it.
-    pub fn none() -> Self {
-        Self {
-            shift: 0.0,
-            log_scale: 0.0,
-            rotation_deg: 0.0,
-            upright_turn_deg: 0.0,
-            flip: 0.0,
-            brightness: (1.0, 1.0),
-            channel_gain: 0.0,
-            noise: 0.0,
-        }
-    }
-}
-
-/// One training crop: input planes, keypoint targets in crop pixels with a mask of those that
-/// count (labelled and inside the crop), and the instrument class (0-based among instruments).
-pub struct CropExample {
-    pub input: Vec<f32>,
-    /// `[KEYPOINT_COUNT][cells]`: where each keypoint is, as a distribution over the map's
-    /// cells (a normalised Gaussian of one cell around it; zeros when it does not count).
-    pub maps: Vec<f32>,
-    pub targets: [[f32; 2]; KEYPOINT_COUNT],
-    pub mask: [f32; KEYPOINT_COUNT],
-    pub class: usize,
-    /// With a mask head and a crop of the first look's kind (around the box), the share of
-    /// each mask cell's pixels that are the instrument's (row after row); empty otherwise.
-    pub mask_target: Vec<f32>,
-}
-
-/// The training crop of instrument `index` of `sample`.
-pub fn crop_example(
-    sample: &Sample,
-    index: usize,
-    config: &InstrumentConfig,
-    options: &CropAugment,
-    rng: &mut impl Rng,
-) -> CropExample {
-    let size = config.crop_size;
-    let truth = &sample.instruments[index];
-    // A third of the crops as each look takes them: around the box, around the keypoints,
-    // around the tips (where a look has too few labelled keypoints, the one before it).
-    let gauss = |rng: &mut dyn rand::RngCore, s: f64| {
-        if s > 0.0 {
-            Normal::new(0.0, s).expect("finite").sample(rng)
-        } else {
-            0.0
-        }
-    };
-    let look: f64 = rng.random();
-    let free_turn = if options.rotation_deg > 0.0 {
-        rng.random_range(-options.rotation_deg..options.rotation_deg)
-            .to_radians()
-    } else {
-        0.0
-    };
-    // The second and third looks' crops, upright about the true wrist direction give or take
-    // the error of the look before (turned freely where there is no such direction).
-    let upright = config
-        .upright_looks
-        .then(|| shaft_turn(&truth.keypoints))
-        .flatten()
-        .map(|turn| turn + gauss(rng, options.upright_turn_deg.to_radians()));
-    let later_turn = upright.unwrap_or(free_turn);
-    let tips = Crop::around_tips(&truth.keypoints, later_turn, size).filter(|_| look < 1.0 / 3.0);
-    let span = Crop::around_keypoints(&truth.keypoints, later_turn, size).filter(|_| look < 2.0 / 3.0);
-    let (base, angle, around_box) = match tips.or(span) {
-        Some(crop) => (crop, later_turn, false),
-        None => (Crop::around(truth.bbox, size), free_turn, true),
-    };
-    let side = base.scale * size as f64;
-    let base_centre = base.to_image([size as f64 / 2.0; 2]);
-    let centre = [
-        base_centre[0] + gauss(rng, options.shift) * side,
-        base_centre[1] + gauss(rng, options.shift) * side,
-    ];
-    let crop = Crop::centred(centre, side * gauss(rng, options.log_scale).exp(), angle, size);
-    let mirror = rng.random::<f64>() < options.flip;
-    let mut rgb = crop.sample(sample.image(), size, mirror);
-    let (lo, hi) = options.brightness;
-    let brightness = if hi > lo { rng.random_range(lo..hi) } else { lo };
-    let gains: [f64; 3] = std::array::from_fn(|_| {
-        let g = options.channel_gain;
-        brightness * (1.0 + if g > 0.0 { rng.random_range(-g..g) } else { 0.0 })
-    });
-    let colour = colour_matrix(gains, 1.0, 0.0);
-    let noise = rng.random::<f64>() * options.noise;
-    for px in &mut rgb {
-        let v = mul3(&colour, *px);
-        *px = std::array::from_fn(|c| (v[c] + gauss(rng, noise)).clamp(0.0, 1.0));
-    }
-    let mut input = Vec::with_capacity(3 * size * size);
-    crop_planes(&rgb, &mut input);
-
-    let mut keypoints = truth.keypoints;
-    if mirror && super::jaws_are_named_by_side(truth.class) {
-        keypoints.swap(0, 1);
-    }
-    let mut targets = [[0f32; 2]; KEYPOINT_COUNT];
-    let mut mask = [0f32; KEYPOINT_COUNT];
-    for (k, kp) in keypoints.iter().enumerate() {
-        let mut p = crop.to_crop(keypoint_point(kp));
-        if mirror {
-            p[0] = size as f64 - p[0];
-        }
-        let inside = (0.0..size as f64).contains(&p[0]) && (0.0..size as f64).contains(&p[1]);
-        if kp.v > 0.0 && inside {
-            targets[k] = [p[0] as f32, p[1] as f32];
-            mask[k] = 1.0;
-        }
-    }
-    let m = config.map_size();
-    let mut maps = vec![0f32; KEYPOINT_COUNT * m * m];
-    for k in 0..KEYPOINT_COUNT {
-        if mask[k] == 0.0 {
-            continue;
-        }
-        let (ci, cj) = (
-            targets[k][0] as f64 / CELL_PX as f64 - 0.5,
-            targets[k][1] as f64 / CELL_PX as f64 - 0.5,
-        );
-        let map = &mut maps[k * m * m..(k + 1) * m * m];
-        let mut sum = 0.0;
-        for (c, v) in map.iter_mut().enumerate() {
-            let d2 = ((c % m) as f64 - ci).powi(2) + ((c / m) as f64 - cj).powi(2);
-            let g = if d2 < 16.0 { (-d2 / 2.0).exp() } else { 0.0 };
-            *v = g as f32;
-            sum += g;
-        }
-        for v in map.iter_mut() {
-            *v /= sum as f32;
-        }
-    }
-    let mask_target = if config.mask_head && around_box {
-        mask_target(&truth.mask, &crop, size, mirror)
-    } else {
-        Vec::new()
-    };
-    CropExample {
-        input,
-        maps,
-        targets,
-        mask,
-        class: truth.class - FIRST_INSTRUMENT_CLASS,
-        mask_target,
-    }
-}
-
-/// The share of each mask cell's crop pixels whose centres fall in `instance` (a crop of
-/// `size` pixels, `mirror`ed as [`Crop::sample`] mirrors it).
-fn mask_target(instance: &InstanceMask, crop: &Crop, size: usize, mirror: bool) -> Vec<f32> {
-    let cells = size / MASK_CELL_PX;
-    let mut out = vec![0f32; cells * cells];
-    let share = 1.0 / (MASK_CELL_PX * MASK_CELL_PX) as f32;
-    for (c, v) in out.iter_mut().enumerate() {
-        let (i, j) = (c % cells, c / cells);
-        for b in j * MASK_CELL_PX..(j + 1) * MASK_CELL_PX {
-            for a in i * MASK_CELL_PX..(i + 1) * MASK_CELL_PX {
-                // Mirrored, crop pixel `a` shows what pixel `size - 1 - a` shows unmirrored.
-                let x = if mirror { size - 1 - a } else { a } as f64 + 0.5;
-                let q = crop.to_image([x, b as f64 + 0.5]);
-                if instance.contains(q[0], q[1]) {
-                    *v += share;
-                }
-            }
-        }
-    }
-    out
 }
 
 /// Class and keypoints of one instrument, from the instrument network.
@@ -707,7 +529,7 @@ pub struct CropMask {
     pub logits: Vec<f32>,
 }
 
-/// An instrument's pixels in an image (from the mask head, or sharpened).
+/// An instrument's pixels in an image (from the mask head).
 #[derive(Clone, Debug, PartialEq)]
 pub struct InstrumentPixels {
     /// Row after row.
@@ -787,7 +609,7 @@ impl CropMask {
 /// 0.895 to 0.913 on the test images, with the stage shipped then; measured on validation
 /// before the dropping, the third look's alone gave 0.893, and a pixel kept where any look's
 /// mask was positive 0.889.
-pub fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
+pub(crate) fn instrument_pixels(masks: &[CropMask], width: usize, height: usize) -> Option<InstrumentPixels> {
     let walks: Vec<MaskWalk<'_>> = masks.iter().map(|m| MaskWalk::new(m, width, height)).collect();
     let rows = walks.iter().fold((usize::MAX, 0), |(a, b), w| {
         (a.min(w.footprint[2]), b.max(w.footprint[3]))
@@ -898,7 +720,7 @@ impl<'a> MaskWalk<'a> {
 /// holds a whole shaft, fills the crop), and a crop around the tips and wrist the second look
 /// found. The tips and the wrist come from the third look, `Edge` and `Head` from the second;
 /// the class probabilities are the mean of the last two looks' (the second sees the wrist and
-/// shaft end, the third the jaws or hook in detail); with a mask head, every look's mask.
+/// shaft end, the third the jaws or hook in detail); and every look's mask.
 /// With `mirrored_looks` the second and third crops are read mirrored as well, and each
 /// keypoint they give is the mean of the two readings ([`merge_mirrored`]).
 pub fn read_instruments(
@@ -915,13 +737,7 @@ pub fn read_instruments(
         .map(|&bbox| {
             let first = Crop::around(bbox, size);
             let (coarse, _) = looks(net, image, first, true, false);
-            let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| {
-                if net.upright_looks() {
-                    shaft_turn(keypoints).unwrap_or(0.0)
-                } else {
-                    0.0
-                }
-            };
+            let turn = |keypoints: &[Keypoint; KEYPOINT_COUNT]| shaft_turn(keypoints).unwrap_or(0.0);
             let second = Crop::around_keypoints(&coarse.keypoints, turn(&coarse.keypoints), size).unwrap_or(first);
             let (mut span, mirrored) = looks(net, image, second, true, mirrored_looks);
             if let Some(mirrored) = mirrored {
@@ -986,7 +802,7 @@ fn distance(a: Keypoint, b: Keypoint) -> f64 {
 /// no longer joined, and 0.917 unchanged on test).
 /// Tried for the third look (with the confidences averaged too): an unweighted mean 0.374,
 /// the mirrored forceps' tips named by side instead of matched by place 0.343.
-pub fn merge_mirrored(keypoints: &mut [Keypoint], mirrored: &[Keypoint]) {
+pub(crate) fn merge_mirrored(keypoints: &mut [Keypoint], mirrored: &[Keypoint]) {
     for (k, m) in keypoints.iter_mut().zip(mirrored) {
         let w = k.v / (k.v + m.v).max(f64::MIN_POSITIVE);
         k.x = w * k.x + (1.0 - w) * m.x;
@@ -1078,10 +894,10 @@ pub fn read_maps(maps: &InstrumentMaps, cells: usize) -> (Vec<Vec<f32>>, Vec<f32
 
 /// `TipLeft` and `TipRight` peaks closer than this many keypoint-map cells are taken for one
 /// tip read twice (`separate_tips`).
-pub const SAME_TIP_CELLS: f64 = 3.0;
+pub(crate) const SAME_TIP_CELLS: f64 = 3.0;
 /// Least mass, over its peak's, of a tip map's best mode away from the other tip for
 /// `separate_tips` to move the tip there.
-pub const SECOND_TIP_MASS_RATIO: f64 = 0.4;
+pub(crate) const SECOND_TIP_MASS_RATIO: f64 = 0.4;
 
 /// Moves one of the two jaw tips (`peaks[0]`, `peaks[1]`, read from `maps[0]`, `maps[1]`) off
 /// the other's peak when both maps peak at the same place: a jaw's two tips are two points,
@@ -1164,7 +980,11 @@ fn local_peak(map: &[f32], m: usize) -> ([f64; 2], f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    #[cfg(feature = "train")]
+    use crate::model::crops::{crop_example, mask_target, CropAugment};
+    #[cfg(feature = "train")]
+    use crate::model::sample::{InstanceMask, Sample};
+    use rand::{Rng, SeedableRng};
 
     #[test]
     fn crop_coordinates_round_trip_and_cover_the_box_with_a_margin() {
@@ -1187,6 +1007,7 @@ mod tests {
         assert!((back[0] - p[0]).abs() < 1e-9 && (back[1] - p[1]).abs() < 1e-9);
     }
 
+    #[cfg(feature = "train")]
     fn sample_with_a_hook() -> Sample {
         let kp = |x, y, v| Keypoint { x, y, v };
         Sample {
@@ -1212,6 +1033,7 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn a_training_crop_has_its_keypoints_where_the_crop_puts_them() {
         let config = InstrumentConfig::default();
@@ -1266,6 +1088,7 @@ mod tests {
         assert!(looks[2].scale < looks[0].scale && looks[2].scale < looks[1].scale);
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn a_mirrored_crop_mirrors_the_keypoints_and_swaps_the_forceps_jaw_tips() {
         let config = InstrumentConfig::default();
@@ -1427,26 +1250,20 @@ mod tests {
     }
 
     #[test]
-    fn model_files_from_before_upright_looks_read_as_unturned() {
-        let old: InstrumentConfig = serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96}"#).unwrap();
-        assert!(!old.upright_looks);
-        assert!(InstrumentConfig::default().upright_looks);
-        let net = InstrumentNet::new(&old, &Device::flex());
-        assert_eq!(net.config(), old);
-        assert!(!FastInstrumentNet::new(&net).upright_looks());
-    }
-
-    #[test]
-    fn model_files_from_before_the_mask_head_read_without_one() {
-        let old: InstrumentConfig =
-            serde_json::from_str(r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true}"#).unwrap();
-        assert!(!old.mask_head);
-        assert!(InstrumentConfig::default().mask_head);
-        let net = InstrumentNet::new(&old, &Device::flex());
-        assert_eq!(net.config(), old);
-        let fast = FastInstrumentNet::new(&net);
-        assert!(!fast.has_mask_head());
-        assert!(fast.forward(&vec![0.0; 3 * 96 * 96], true).mask.is_none());
+    fn stages_without_upright_looks_or_a_mask_head_are_refused_and_files_still_name_both() {
+        let old = |json: &str| serde_json::from_str::<InstrumentConfig>(json).unwrap_err().to_string();
+        assert!(old(r#"{"channels":[16,32,48,64],"crop_size":96}"#).contains("upright_looks"));
+        let no_mask = old(r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true}"#);
+        assert!(no_mask.contains("mask_head"), "{no_mask}");
+        let json = serde_json::to_string(&InstrumentConfig::default()).unwrap();
+        assert_eq!(
+            json,
+            r#"{"channels":[16,32,48,64],"crop_size":96,"upright_looks":true,"mask_head":true}"#
+        );
+        assert_eq!(
+            serde_json::from_str::<InstrumentConfig>(&json).unwrap(),
+            InstrumentConfig::default()
+        );
     }
 
     #[test]
@@ -1513,7 +1330,6 @@ mod tests {
         let config = InstrumentConfig {
             channels: [4, 8, 8, 8],
             crop_size: 32,
-            ..InstrumentConfig::default()
         };
         let net = InstrumentNet::new(&config, &device);
         (device, config, net)
@@ -1736,6 +1552,7 @@ mod tests {
         assert_eq!(after[0].0, at(4.0, 10.0));
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn a_mask_target_is_the_instruments_share_of_each_cell_mirrored_with_the_crop() {
         // An L-shaped instance: a bar and a foot at its right end.
