@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use perception::coco::{evaluate_summary, read_detections, CocoDataset, EvalParams, IouType};
+use perception::coco::{evaluate_summary, keypoint_pixel_errors, read_detections, CocoDataset, EvalParams, IouType};
 use perception::model::train::{InstrumentTrainOptions, TrainOptions};
 use perception::model::TrainDevice;
 
@@ -29,6 +29,24 @@ pub enum VisionCommand {
         #[arg(long)]
         kpt_sigmas: Option<String>,
         /// Print {"stats":[...],"per_category":{"name":ap,...}}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Keypoint errors in pixels: each true instrument matched to a detection of its class
+    /// (box IoU >= --min-iou, as COCO matches), every keypoint the truth marks visible scored
+    /// by its distance, the forceps' jaw tips matched either way; instruments no detection of
+    /// their class matched are missed.
+    ///
+    /// Prints per class and keypoint the count, median, 95th percentile and largest error,
+    /// and per class the instruments missed.
+    Keypoints {
+        #[arg(long)]
+        gt: PathBuf,
+        #[arg(long)]
+        dt: PathBuf,
+        #[arg(long, default_value_t = 0.5)]
+        min_iou: f64,
+        /// Print the errors per class and keypoint as JSON (sorted lists, pixels).
         #[arg(long)]
         json: bool,
     },
@@ -100,8 +118,46 @@ pub enum VisionCommand {
     },
 }
 
+/// The forceps' jaws look alike: their tips (`TipLeft`, `TipRight`) count either way.
+const JAW_TIPS: [(&str, [usize; 2]); 2] = [("LND", [0, 1]), ("FBF", [0, 1])];
+
 pub fn run(cmd: VisionCommand) -> Result<()> {
     match cmd {
+        VisionCommand::Keypoints { gt, dt, min_iou, json } => {
+            let gt_set = CocoDataset::read(&gt)?;
+            let detections = read_detections(&dt, &gt_set)?;
+            let errors = keypoint_pixel_errors(&gt_set, &detections, min_iou, &JAW_TIPS).context("--min-iou")?;
+            if json {
+                println!("{}", serde_json::to_string(&errors)?);
+                return Ok(());
+            }
+            println!("| class | keypoint | scored | median (px) | p95 (px) | max (px) |");
+            println!("|---|---|---|---|---|---|");
+            for c in &errors {
+                for k in &c.keypoints {
+                    println!(
+                        "| {} | {} | {} | {:.2} | {:.2} | {:.2} |",
+                        c.category,
+                        k.name,
+                        k.errors_px.len(),
+                        k.quantile(0.5),
+                        k.quantile(0.95),
+                        k.quantile(1.0)
+                    );
+                }
+            }
+            println!();
+            for c in &errors {
+                println!(
+                    "{}: {} of {} instruments missed or classed as another ({:.1}%)",
+                    c.category,
+                    c.missed,
+                    c.instances,
+                    100.0 * c.missed as f64 / c.instances.max(1) as f64
+                );
+            }
+            Ok(())
+        }
         VisionCommand::Eval {
             gt,
             dt,

@@ -53,6 +53,15 @@ fn digest(p: &Prediction) -> u64 {
 
 #[test]
 fn the_shipped_models_predictions_on_three_frames_are_those_written_before_pruning() {
+    // The digests are the AVX2/FMA kernels' bits; the scalar fallback rounds differently.
+    #[cfg(target_arch = "x86_64")]
+    let same_kernels = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    let same_kernels = false;
+    if !same_kernels {
+        eprintln!("skipped: the digests were written with the AVX2/FMA kernels, which this CPU lacks");
+        return;
+    }
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/frames");
     let predictor = perception::model::Predictor::shipped().unwrap();
     let names = ["sim_000000.png", "sim_000014.png", "sim_000051.png"];
