@@ -126,7 +126,7 @@ pub fn run(cmd: VisionCommand) -> Result<()> {
         VisionCommand::Keypoints { gt, dt, min_iou, json } => {
             let gt_set = CocoDataset::read(&gt)?;
             let detections = read_detections(&dt, &gt_set)?;
-            let errors = keypoint_pixel_errors(&gt_set, &detections, min_iou, &JAW_TIPS).context("--min-iou")?;
+            let errors = keypoint_pixel_errors(&gt_set, &detections, min_iou, &JAW_TIPS)?;
             if json {
                 println!("{}", serde_json::to_string(&errors)?);
                 return Ok(());

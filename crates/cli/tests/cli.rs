@@ -826,6 +826,50 @@ fn vision_train_then_predict_through_files() {
         "--json",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // Keypoint errors in pixels: one entry per instrument class, every true instrument with a
+    // visible keypoint counted once, found or missed.
+    let keypoints = |extra: &[&str]| {
+        let mut args = vec![
+            "vision",
+            "keypoints",
+            "--gt",
+            gt.to_str().unwrap(),
+            "--dt",
+            dt.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        dissect(&args)
+    };
+    let o = keypoints(&["--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let errors: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let classes: Vec<&str> = errors
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["category"].as_str().unwrap())
+        .collect();
+    assert_eq!(classes, ["LND", "FBF", "PCH"]);
+    let truth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&gt).unwrap()).unwrap();
+    let shown = truth["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| {
+            a["keypoints"]
+                .as_array()
+                .is_some_and(|k| k.chunks(3).any(|p| p[2].as_f64() == Some(2.0)))
+        })
+        .count();
+    let counted: u64 = errors
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["instances"].as_u64().unwrap())
+        .sum();
+    assert_eq!(counted as usize, shown);
+    let o = keypoints(&["--min-iou", "0"]);
+    assert!(!o.status.success() && stderr(&o).contains("min_iou"), "{}", stderr(&o));
 
     // Bad inputs are named and fail.
     let o = dissect(&[
