@@ -1171,7 +1171,7 @@ impl<'a> Session<'a> {
         );
         let disparity = SgmMatcher::new(params)?.compute(&frame.left_grey, &frame.right_grey)?;
         let (w, h) = (frame.left.width(), frame.left.height());
-        let labels = self.tissue_labels(prediction, [0, 0, w, h], 0)?;
+        let labels = self.snap_labels(self.tissue_labels(prediction, [0, 0, w, h], 0)?, &frame.left)?;
         let boundary = planning::extract_boundary_refined(
             &labels,
             [1, 2],
@@ -1253,6 +1253,16 @@ impl<'a> Session<'a> {
             tracked_px,
             plan_ms,
         })
+    }
+
+    /// `labels` with their boundary band decided again by the colours of `left` (its crop
+    /// the labels cover), when `procedure.colour_band_px` asks for it.
+    fn snap_labels(&self, labels: GrayImage, left: &RgbImage) -> Result<GrayImage> {
+        let band = self.config.procedure.colour_band_px;
+        if band == 0 {
+            return Ok(labels);
+        }
+        Ok(planning::snap_to_colour(&labels, [1, 2], left, band)?.0)
     }
 
     /// The two tissues as the planner wants them (1 and 2, everything else 0) over the
@@ -1382,6 +1392,7 @@ impl<'a> Session<'a> {
         let shift = (|| {
             let disparity = disparity.ok()?;
             let labels = self.tissue_labels(prediction, [x0, y0, cw, ch], blind).ok()?;
+            let labels = self.snap_labels(labels, &frame.left.crop(x0, y0, cw, ch)).ok()?;
             let window_cam = RectifiedStereo {
                 cx_px: cam.cx_px - x0 as f64,
                 cy_px: cam.cy_px - y0 as f64,

@@ -181,6 +181,12 @@ pub struct ProcedureConfig {
     pub min_path_points: usize,
     /// At most this many goal points are followed (0: all of them).
     pub max_path_points: usize,
+    /// The model's tissue labels within this many pixels of their boundary are decided again
+    /// by the two tissues' local colours (`planning::snap_to_colour`; 0: as the model gives
+    /// them): the masks' edge can sit a few pixels to one side of the visible edge. On the
+    /// validation seeds 8 and 16 both took chicken 103's deliveries from 2.6 mm to 0.8-0.9 mm
+    /// off the true boundary; 8 did no worse on the others.
+    pub colour_band_px: usize,
     /// Goal points nearer than this to the image's border are left out, pixels: the camera
     /// must see the hook around its tip there (the tip's window, `tip_window_px`), and at the
     /// left border the right camera does not see what the left one does.
@@ -236,6 +242,7 @@ impl Default for ProcedureConfig {
             contact_height_m: 0.0008,
             min_path_points: 3,
             max_path_points: 0,
+            colour_band_px: 8,
             goal_margin_px: 40.0,
             energy: true,
             max_duration_s: 120.0,

@@ -75,12 +75,14 @@ mod index;
 pub mod params;
 mod path;
 mod refine;
+mod snap;
 pub mod track;
 mod window;
 
 pub use error::{PlanningError, Result};
 pub use params::BoundaryParams;
 pub use refine::RectifiedPair;
+pub use snap::snap_to_colour;
 use stereo::{Disparity, GrayImage, RectifiedStereo};
 pub use track::{boundary_shift, BoundaryShift, ShiftFilter, ShiftParams};
 
