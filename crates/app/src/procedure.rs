@@ -113,6 +113,8 @@ pub struct CycleRecord {
     /// What the tip filter did with this cycle's vision.
     pub vision: String,
     pub tip_confidence: f64,
+    /// The fused tip less the kinematic one (the tip filter's offset), C, metres.
+    pub tip_offset_c: [f64; 3],
     pub pipeline_ms: f64,
     /// An injected fault ([`crate::faults`]) had struck by this cycle.
     pub fault: bool,
@@ -354,6 +356,7 @@ pub fn run(
 
     events(Event::Stage("planning the boundary"));
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
+    let max_tip_offset_m = config.procedure.max_tip_offset_m.max(4.0 * registration.rms_m);
     let frame = session.acquire(devices.camera, clock, None)?;
     // GROUND TRUTH for the report: the boundary at rest, and where the tissue was.
     let plan_shift_c = truth_source.as_deref_mut().map_or(Vector3::zeros(), |t| {
@@ -530,6 +533,16 @@ pub fn run(
         if estimate.used_vision {
             tip_seen_s = Some(frame.stamp_s);
         }
+        let tip_offset_c = localiser.offset_c();
+        if tip_offset_c.norm() > max_tip_offset_m {
+            abort_reason = Some(format!(
+                "the fused tip is {:.2} mm from where the arm's kinematics put it (limit {:.2} mm, \
+                 procedure.max_tip_offset_m or 4 times the registration's rms): camera and arm disagree",
+                tip_offset_c.norm() * 1e3,
+                max_tip_offset_m * 1e3
+            ));
+            break;
+        }
         let tip_seen_recently =
             tip_seen_s.is_some_and(|t| frame.stamp_s - t <= config.procedure.energy_vision_max_age_s);
         let step = pbvs.step(&estimate.tip_c)?;
@@ -576,6 +589,7 @@ pub fn run(
             holding: true,
             vision: format!("{:?}", estimate.vision),
             tip_confidence: estimate.confidence,
+            tip_offset_c: tip_offset_c.into(),
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
             fault: injector.struck_at_cycle.is_some(),
             path_offset_c: path_offset_c.into(),

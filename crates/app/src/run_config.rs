@@ -170,6 +170,13 @@ pub struct ProcedureConfig {
     pub registration_inlier_m: f64,
     /// A registration whose residual RMS is above this is refused, metres.
     pub max_registration_rms_m: f64,
+    /// The run ends (energy off, the arm holding) when the fused tip is further than this
+    /// from where the arm's kinematics put it through the registration, or 4 times the
+    /// registration's rms residual if that is more, metres: camera and arm disagree, and the
+    /// supervisor, which reads the fused tip, cannot tell which is right. Seen: the camera's
+    /// tip depth biased 1 mm towards it, the arm sent deeper, the tip under the surface and the
+    /// camera seeing the hook where it leaves the tissue, 5 mm nearer.
+    pub max_tip_offset_m: f64,
     /// The tip first goes this far above the first boundary point (towards the camera), and
     /// leaves the last one the same way, metres.
     pub approach_height_m: f64,
@@ -238,6 +245,7 @@ impl Default for ProcedureConfig {
             registration_spread_m: [0.012, 0.012, 0.006],
             registration_inlier_m: 0.001,
             max_registration_rms_m: 0.003,
+            max_tip_offset_m: 0.002,
             approach_height_m: 0.004,
             contact_height_m: 0.0008,
             min_path_points: 3,
@@ -328,6 +336,7 @@ impl RunConfig {
         }
         self.arm_calibration.validate("arm_calibration")?;
         positive("max_registration_rms_m", p.max_registration_rms_m)?;
+        positive("max_tip_offset_m", p.max_tip_offset_m)?;
         positive("registration_inlier_m", p.registration_inlier_m)?;
         positive("approach_height_m", p.approach_height_m)?;
         if !(p.contact_height_m.is_finite() && (0.0..0.002).contains(&p.contact_height_m)) {
@@ -434,6 +443,9 @@ mod tests {
         let config = RunConfig::from_toml("[procedure]\nperiod_s = -1.0\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("procedure.period_s") && err.contains("-1"), "{err}");
+        let config = RunConfig::from_toml("[procedure]\nmax_tip_offset_m = 0.0\n").unwrap();
+        let err = format!("{:#}", config.validate().unwrap_err());
+        assert!(err.contains("procedure.max_tip_offset_m"), "{err}");
         let config = RunConfig::from_toml("scene = \"kidney\"\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("kidney"), "{err}");

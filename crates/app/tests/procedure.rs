@@ -102,6 +102,16 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("trace.json")).unwrap()).unwrap();
     let cycles = trace["cycles"].as_array().unwrap();
     assert_eq!(cycles.len(), report.cycles);
+    // Camera and arm agree on this run: the tip filter's offset stays well inside the limit
+    // that would end it (0.4-0.8 mm at most on the validation seeds).
+    for c in cycles {
+        let offset = vector(&c["tip_offset_c"]).norm();
+        assert!(
+            offset < 0.5 * config.procedure.max_tip_offset_m,
+            "offset {offset} at {}",
+            c["t_s"]
+        );
+    }
     // Energy only on the boundary, with the measured tip within tolerance of the path.
     let path = &trace["path"];
     let (a, b) = (
