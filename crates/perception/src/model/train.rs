@@ -235,6 +235,196 @@ fn learning_rate(peak: f64, warmup: usize, step: usize, total: usize) -> f64 {
     floor + 0.5 * (peak - floor) * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
 }
 
+/// The schedule of a run, in either network's options.
+struct Schedule {
+    epochs: usize,
+    batch_size: usize,
+    learning_rate: f64,
+    warmup_steps: usize,
+    stop_after: Option<usize>,
+}
+
+impl Schedule {
+    /// Refuses an empty schedule; `what` names the network ("" or "instrument ").
+    fn check(&self, what: &str) -> Result<()> {
+        if self.batch_size == 0 || self.epochs == 0 {
+            return Err(PerceptionError::Training(format!(
+                "{what}epochs {} and batch size {} must both be positive",
+                self.epochs, self.batch_size
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One training step's losses, on the autodiff device.
+struct StepLoss {
+    /// What is differentiated.
+    total: Tensor<1>,
+    /// The class loss reported (unweighted).
+    class: Tensor<1>,
+    /// The keypoint loss reported (unweighted).
+    keypoint: Tensor<1>,
+    /// The mask loss reported, already read (with a mask head).
+    mask: Option<f64>,
+}
+
+/// The lock on [`INIT`] that a fresh run may hold until its first step is done.
+type InitLock = std::sync::MutexGuard<'static, ()>;
+
+/// What a run trains: the parts in which the whole-image network ([`WholeImage`]) and the
+/// instrument stage ([`Stage`]) differ. [`run`] is the loop they share: resuming or
+/// initialising, each epoch's seeded order, each example's seeded augmentation, Adam's steps on
+/// the [`learning_rate`] schedule, validation, the best epoch kept and the state saved.
+trait Trainee: Sync {
+    /// The network trained (on the autodiff device).
+    type Net: Module + ModuleSnapshot;
+    /// The options the state records.
+    type Options: Clone + Serialize + serde::de::DeserializeOwned;
+    /// One augmented training example.
+    type Example: Send;
+    /// What an epoch's validation ran on, written out when the epoch is kept.
+    type Validated;
+    /// The state's files in `OUT.train/`.
+    const FILES: StateFiles;
+    /// Whether its epoch reports have a mask loss.
+    const MASK_LOSS: bool;
+
+    fn options(&self) -> &Self::Options;
+    fn schedule(&self) -> Schedule;
+    /// The seed of the epochs' orders and of the examples' augmentation.
+    fn stream_seed(&self) -> u64;
+    /// Training examples per epoch.
+    fn example_count(&self) -> usize;
+    /// Refuses a saved state (read from `path`) that this run cannot continue.
+    fn check_resumed(&self, saved: &State<Self::Options>, path: &Path) -> Result<()>;
+    /// A network of the options' shape to read a saved state's weights into (called under
+    /// [`INIT`]).
+    fn resumed_net(&self, device: &Device) -> Self::Net;
+    /// The initial network of a fresh run on `device` (the autodiff device of `target`), with
+    /// the lock on [`INIT`] when it must be held until the first step is done.
+    fn initial_net(&self, target: &Device, device: &Device) -> Result<(Self::Net, Option<InitLock>)>;
+    /// Example `k`, augmented with `rng`.
+    fn example(&self, k: usize, rng: &mut ChaCha8Rng) -> Self::Example;
+    /// The losses of one batch (its examples in the epoch's order).
+    fn loss(&self, net: &Self::Net, examples: Vec<Self::Example>, device: &Device) -> StepLoss;
+    /// The loss a [`TrainEvent::Step`] reports, from the step's class and keypoint losses.
+    fn step_loss(&self, class: f64, keypoint: f64) -> f64;
+    /// Validates the network after an epoch.
+    fn validate(&mut self, net: &Self::Net) -> Result<(Validation, Self::Validated)>;
+    /// Writes the model of the best epoch so far (1-based `epoch`) to the run's output.
+    fn save_best(
+        &self,
+        net: &Self::Net,
+        validated: Self::Validated,
+        epoch: usize,
+        validation: &Validation,
+    ) -> Result<()>;
+}
+
+/// Trains `trainee` on `target`, writing its best epoch to `out` and its state next to it;
+/// with `resume`, continues from that state.
+fn run<T: Trainee>(
+    mut trainee: T,
+    target: &Device,
+    out: &Path,
+    resume: bool,
+    on_event: &mut dyn FnMut(TrainEvent<'_>),
+) -> Result<Vec<EpochReport>> {
+    let device = target.clone().autodiff();
+    let dir = state_dir(out);
+    let mut first_step_lock = None;
+    let (mut net, mut optimizer, mut state) = if resume {
+        let state: State<T::Options> = read_state(&dir, &T::FILES)?;
+        trainee.check_resumed(&state, &dir.join(T::FILES.state))?;
+        let mut net = {
+            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+            trainee.resumed_net(&device)
+        };
+        let optimizer = load_weights(&dir, &T::FILES, &mut net)?;
+        (net, optimizer, state)
+    } else {
+        let (net, lock) = trainee.initial_net(target, &device)?;
+        first_step_lock = lock;
+        let state = State {
+            options: trainee.options().clone(),
+            epochs_done: 0,
+            best_score: f64::NEG_INFINITY,
+            kept_by: Some(KeptBy::ValidationScore),
+            history: Vec::new(),
+        };
+        (net, AdamConfig::new().init(), state)
+    };
+
+    let schedule = trainee.schedule();
+    let seed = trainee.stream_seed();
+    let count = trainee.example_count();
+    let steps_per_epoch = count.div_ceil(schedule.batch_size);
+    let total_steps = steps_per_epoch * schedule.epochs;
+    let last_epoch = schedule.stop_after.map_or(schedule.epochs, |n| n.min(schedule.epochs));
+    for epoch in state.epochs_done..last_epoch {
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..count).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, 0)));
+        let (mut class_sum, mut keypoint_sum, mut mask_sum) = (0.0, 0.0, 0.0);
+        for (step, batch) in order.chunks(schedule.batch_size).enumerate() {
+            let trainee = &trainee;
+            let examples: Vec<_> = batch
+                .par_iter()
+                .map(|&k| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64 + 1, k as u64 + 1));
+                    trainee.example(k, &mut rng)
+                })
+                .collect();
+            let loss = trainee.loss(&net, examples, &device);
+            if let Some(m) = loss.mask {
+                mask_sum += m;
+            }
+            let grads = GradientsParams::from_grads(loss.total.backward(), &net);
+            let lr = learning_rate(
+                schedule.learning_rate,
+                schedule.warmup_steps,
+                epoch * steps_per_epoch + step,
+                total_steps,
+            );
+            net = optimizer.step(lr, net, grads);
+            drop(first_step_lock.take());
+            let (c, k) = (
+                loss.class.into_scalar::<f32>() as f64,
+                loss.keypoint.into_scalar::<f32>() as f64,
+            );
+            class_sum += c;
+            keypoint_sum += k;
+            on_event(TrainEvent::Step(
+                epoch + 1,
+                step + 1,
+                steps_per_epoch,
+                trainee.step_loss(c, k),
+            ));
+        }
+        let (validation, validated) = trainee.validate(&net)?;
+        let kept = validation.score > state.best_score;
+        let report = EpochReport {
+            epoch: epoch + 1,
+            class_loss: class_sum / steps_per_epoch as f64,
+            keypoint_loss: keypoint_sum / steps_per_epoch as f64,
+            mask_loss: T::MASK_LOSS.then(|| mask_sum / steps_per_epoch as f64),
+            seconds: started.elapsed().as_secs_f64(),
+            validation,
+            kept,
+        };
+        if kept {
+            state.best_score = report.validation.score;
+            trainee.save_best(&net, validated, epoch + 1, &report.validation)?;
+        }
+        state.epochs_done = epoch + 1;
+        state.history.push(report.clone());
+        save_state(&dir, T::FILES, &net, &optimizer, &state)?;
+        on_event(TrainEvent::Epoch(&report));
+    }
+    Ok(state.history)
+}
+
 /// Trains on `train`, validating on `validation` after each epoch, writing the best model to
 /// `out`. With `resume`, continues from the state saved next to `out` (which must have been
 /// made with the same options).
@@ -249,45 +439,87 @@ pub fn train(
     if train.is_empty() {
         return Err(PerceptionError::Training("no training images".into()));
     }
-    if options.batch_size == 0 || options.epochs == 0 {
-        return Err(PerceptionError::Training(format!(
-            "epochs {} and batch size {} must both be positive",
-            options.epochs, options.batch_size
-        )));
-    }
+    let trainee = WholeImage {
+        train,
+        validation,
+        options,
+        out,
+    };
+    trainee.schedule().check("")?;
     options.net.check().map_err(PerceptionError::Training)?;
     let target = options.device.burn_device()?;
-    let device = target.clone().autodiff();
-    let dir = state_dir(out);
-    let state_path = dir.join("state.json");
-    let (mut net, mut optimizer, mut state) = if resume {
-        let state: State<TrainOptions> = read_state(&dir, &MAIN_FILES)?;
-        if state.options.seed != options.seed
-            || state.options.net != options.net
-            || state.options.batch_size != options.batch_size
-            || state.options.learning_rate != options.learning_rate
-            || state.options.epochs != options.epochs
+    run(trainee, &target, out, resume, on_event)
+}
+
+/// The whole-image network, as [`train`] trains it.
+struct WholeImage<'a> {
+    train: &'a [Sample],
+    validation: &'a ValidationSet<'a>,
+    options: &'a TrainOptions,
+    out: &'a Path,
+}
+
+impl Trainee for WholeImage<'_> {
+    type Net = Net;
+    type Options = TrainOptions;
+    type Example = super::augment::Example;
+    type Validated = ();
+    const FILES: StateFiles = MAIN_FILES;
+    const MASK_LOSS: bool = false;
+
+    fn options(&self) -> &TrainOptions {
+        self.options
+    }
+
+    fn schedule(&self) -> Schedule {
+        let o = self.options;
+        Schedule {
+            epochs: o.epochs,
+            batch_size: o.batch_size,
+            learning_rate: o.learning_rate,
+            warmup_steps: o.warmup_steps,
+            stop_after: o.stop_after,
+        }
+    }
+
+    fn stream_seed(&self) -> u64 {
+        self.options.seed
+    }
+
+    fn example_count(&self) -> usize {
+        self.train.len()
+    }
+
+    fn check_resumed(&self, saved: &State<TrainOptions>, path: &Path) -> Result<()> {
+        let (state, options) = (&saved.options, self.options);
+        if state.seed != options.seed
+            || state.net != options.net
+            || state.batch_size != options.batch_size
+            || state.learning_rate != options.learning_rate
+            || state.epochs != options.epochs
         {
             return Err(PerceptionError::Training(format!(
                 "{}: was made with other options (seed {}, epochs {}, batch {}, learning rate {}, net {:?}); resume with the same ones",
-                state_path.display(),
-                state.options.seed,
-                state.options.epochs,
-                state.options.batch_size,
-                state.options.learning_rate,
-                state.options.net
+                path.display(),
+                state.seed,
+                state.epochs,
+                state.batch_size,
+                state.learning_rate,
+                state.net
             )));
         }
-        let mut net = {
-            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-            Net::new(&options.net, &device)
-        };
-        let optimizer = load_weights(&dir, &MAIN_FILES, &mut net)?;
-        (net, optimizer, state)
-    } else {
+        Ok(())
+    }
+
+    fn resumed_net(&self, device: &Device) -> Net {
+        Net::new(&self.options.net, device)
+    }
+
+    fn initial_net(&self, target: &Device, device: &Device) -> Result<(Net, Option<InitLock>)> {
+        let options = self.options;
         let net = match &options.init {
             Some(path) => {
-                let (net, info) = weights::load_image_net(path, &device)?;
+                let (net, info) = weights::load_image_net(path, device)?;
                 if info.net != options.net {
                     return Err(PerceptionError::Training(format!(
                         "{}: a network of {:?}, but training asks for {:?}",
@@ -299,143 +531,103 @@ pub fn train(
                 net
             }
             // On another device the weights are drawn on the CPU and moved, as the stage's
-            // are (see `train_instruments`): one seed, one initial network on every device.
+            // are (see `Stage::initial_net`): one seed, one initial network on every device.
             None if options.device != TrainDevice::Flex => {
                 seeded_net(&options.net, options.seed, &super::default_device())
-                    .to_device(&target)
+                    .to_device(target)
                     .train()
             }
-            None => seeded_net(&options.net, options.seed, &device),
+            None => seeded_net(&options.net, options.seed, device),
         };
-        let state = State {
-            options: options.clone(),
-            epochs_done: 0,
-            best_score: f64::NEG_INFINITY,
-            kept_by: Some(KeptBy::ValidationScore),
-            history: Vec::new(),
-        };
-        (net, AdamConfig::new().init(), state)
-    };
-
-    let [w, h] = options.net.input_size;
-    let [ow, oh] = options.net.output_size();
-    let steps_per_epoch = train.len().div_ceil(options.batch_size);
-    let total_steps = steps_per_epoch * options.epochs;
-    let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
-    for epoch in state.epochs_done..last_epoch {
-        let started = Instant::now();
-        let mut order: Vec<usize> = (0..train.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(options.seed, epoch as u64, 0)));
-        let (mut class_sum, mut keypoint_sum) = (0.0, 0.0);
-        for (step, batch) in order.chunks(options.batch_size).enumerate() {
-            let examples: Vec<_> = batch
-                .par_iter()
-                .map(|&k| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(mix(options.seed, epoch as u64 + 1, k as u64 + 1));
-                    augment(&train[k], &options.net, &options.augment, &mut rng)
-                })
-                .collect();
-            let b = examples.len();
-            let mut input = Vec::with_capacity(b * 3 * w * h);
-            // One-hot targets scaled by the class weight.
-            let mut onehot = vec![0f32; b * CLASS_COUNT * ow * oh];
-            let mut near = Vec::with_capacity(b * KEYPOINT_COUNT * ow * oh);
-            let mut offsets = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
-            let mut offset_mask = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
-            for (n, ex) in examples.iter().enumerate() {
-                input.extend_from_slice(&ex.input);
-                for (i, &c) in ex.classes.iter().enumerate() {
-                    let weight = if super::is_instrument(c as usize) {
-                        options.instrument_weight
-                    } else {
-                        1.0
-                    };
-                    onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = weight as f32;
-                }
-                near.extend_from_slice(&ex.near);
-                offsets.extend_from_slice(&ex.offsets);
-                offset_mask.extend_from_slice(&ex.offset_mask);
-            }
-            let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, h, w]), &device);
-            let onehot = Tensor::<4>::from_data(TensorData::new(onehot, [b, CLASS_COUNT, oh, ow]), &device);
-            let shape = [b, 2 * KEYPOINT_COUNT, oh, ow];
-            let offsets = Tensor::<4>::from_data(TensorData::new(offsets, shape), &device);
-            let offset_mask = Tensor::<4>::from_data(TensorData::new(offset_mask, shape), &device);
-
-            let near = Tensor::<4>::from_data(TensorData::new(near, [b, KEYPOINT_COUNT, oh, ow]), &device);
-
-            let out = net.forward(x);
-            let class_logits = out.clone().narrow(1, 0, CLASS_COUNT);
-            let near_logits = out.clone().narrow(1, NEAR_PLANE, KEYPOINT_COUNT);
-            let predicted = out.narrow(1, OFFSET_PLANE, 2 * KEYPOINT_COUNT);
-            let class_loss = (log_softmax(class_logits, 1) * onehot).sum_dim(1).mean().neg();
-            // Nearness: binary cross-entropy, near cells (a few percent) weighted up.
-            let bce = (near.clone() * log_sigmoid(near_logits.clone())
-                + (near.clone().neg() + 1.0) * log_sigmoid(near_logits.neg()))
-            .neg();
-            let weight = near * 4.0 + 1.0;
-            let near_loss = (bce * weight.clone()).sum() / weight.sum();
-            // Mean absolute offset error over the cells that have a target.
-            let labelled = offset_mask.clone().sum().clamp_min(1.0);
-            let keypoint_loss = ((predicted - offsets).abs() * offset_mask).sum() / labelled;
-            let loss =
-                class_loss.clone() + near_loss * options.near_weight + keypoint_loss.clone() * options.keypoint_weight;
-
-            let grads = GradientsParams::from_grads(loss.backward(), &net);
-            let lr = learning_rate(
-                options.learning_rate,
-                options.warmup_steps,
-                epoch * steps_per_epoch + step,
-                total_steps,
-            );
-            net = optimizer.step(lr, net, grads);
-            let (c, k) = (
-                class_loss.into_scalar::<f32>() as f64,
-                keypoint_loss.into_scalar::<f32>() as f64,
-            );
-            class_sum += c;
-            keypoint_sum += k;
-            on_event(TrainEvent::Step(
-                epoch + 1,
-                step + 1,
-                steps_per_epoch,
-                c + k * options.keypoint_weight,
-            ));
-        }
-        let validation = validate_image_net(&net, &options.net, validation)?;
-        let kept = validation.score > state.best_score;
-        let report = EpochReport {
-            epoch: epoch + 1,
-            class_loss: class_sum / steps_per_epoch as f64,
-            keypoint_loss: keypoint_sum / steps_per_epoch as f64,
-            mask_loss: None,
-            seconds: started.elapsed().as_secs_f64(),
-            validation,
-            kept,
-        };
-        if kept {
-            state.best_score = report.validation.score;
-            let info = ModelInfo::new(
-                options.net.clone(),
-                serde_json::json!({
-                    "seed": options.seed,
-                    "epoch": epoch + 1,
-                    "epochs": options.epochs,
-                    "batch_size": options.batch_size,
-                    "learning_rate": options.learning_rate,
-                    "training_images": train.len(),
-                    "init": options.init.as_ref().map(|p| p.display().to_string()),
-                    "validation": report.validation,
-                }),
-            );
-            weights::save_image_net(out, &net.valid(), &info)?;
-        }
-        state.epochs_done = epoch + 1;
-        state.history.push(report.clone());
-        save_state(&dir, MAIN_FILES, &net, &optimizer, &state)?;
-        on_event(TrainEvent::Epoch(&report));
+        Ok((net, None))
     }
-    Ok(state.history)
+
+    fn example(&self, k: usize, rng: &mut ChaCha8Rng) -> super::augment::Example {
+        augment(&self.train[k], &self.options.net, &self.options.augment, rng)
+    }
+
+    fn loss(&self, net: &Net, examples: Vec<super::augment::Example>, device: &Device) -> StepLoss {
+        let options = self.options;
+        let [w, h] = options.net.input_size;
+        let [ow, oh] = options.net.output_size();
+        let b = examples.len();
+        let mut input = Vec::with_capacity(b * 3 * w * h);
+        // One-hot targets scaled by the class weight.
+        let mut onehot = vec![0f32; b * CLASS_COUNT * ow * oh];
+        let mut near = Vec::with_capacity(b * KEYPOINT_COUNT * ow * oh);
+        let mut offsets = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
+        let mut offset_mask = Vec::with_capacity(b * 2 * KEYPOINT_COUNT * ow * oh);
+        for (n, ex) in examples.iter().enumerate() {
+            input.extend_from_slice(&ex.input);
+            for (i, &c) in ex.classes.iter().enumerate() {
+                let weight = if super::is_instrument(c as usize) {
+                    options.instrument_weight
+                } else {
+                    1.0
+                };
+                onehot[(n * CLASS_COUNT + c as usize) * ow * oh + i] = weight as f32;
+            }
+            near.extend_from_slice(&ex.near);
+            offsets.extend_from_slice(&ex.offsets);
+            offset_mask.extend_from_slice(&ex.offset_mask);
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, h, w]), device);
+        let onehot = Tensor::<4>::from_data(TensorData::new(onehot, [b, CLASS_COUNT, oh, ow]), device);
+        let shape = [b, 2 * KEYPOINT_COUNT, oh, ow];
+        let offsets = Tensor::<4>::from_data(TensorData::new(offsets, shape), device);
+        let offset_mask = Tensor::<4>::from_data(TensorData::new(offset_mask, shape), device);
+
+        let near = Tensor::<4>::from_data(TensorData::new(near, [b, KEYPOINT_COUNT, oh, ow]), device);
+
+        let out = net.forward(x);
+        let class_logits = out.clone().narrow(1, 0, CLASS_COUNT);
+        let near_logits = out.clone().narrow(1, NEAR_PLANE, KEYPOINT_COUNT);
+        let predicted = out.narrow(1, OFFSET_PLANE, 2 * KEYPOINT_COUNT);
+        let class_loss = (log_softmax(class_logits, 1) * onehot).sum_dim(1).mean().neg();
+        // Nearness: binary cross-entropy, near cells (a few percent) weighted up.
+        let bce = (near.clone() * log_sigmoid(near_logits.clone())
+            + (near.clone().neg() + 1.0) * log_sigmoid(near_logits.neg()))
+        .neg();
+        let weight = near * 4.0 + 1.0;
+        let near_loss = (bce * weight.clone()).sum() / weight.sum();
+        // Mean absolute offset error over the cells that have a target.
+        let labelled = offset_mask.clone().sum().clamp_min(1.0);
+        let keypoint_loss = ((predicted - offsets).abs() * offset_mask).sum() / labelled;
+        let total =
+            class_loss.clone() + near_loss * options.near_weight + keypoint_loss.clone() * options.keypoint_weight;
+        StepLoss {
+            total,
+            class: class_loss,
+            keypoint: keypoint_loss,
+            mask: None,
+        }
+    }
+
+    fn step_loss(&self, class: f64, keypoint: f64) -> f64 {
+        class + keypoint * self.options.keypoint_weight
+    }
+
+    fn validate(&mut self, net: &Net) -> Result<(Validation, ())> {
+        Ok((validate_image_net(net, &self.options.net, self.validation)?, ()))
+    }
+
+    fn save_best(&self, net: &Net, _: (), epoch: usize, validation: &Validation) -> Result<()> {
+        let options = self.options;
+        let info = ModelInfo::new(
+            options.net.clone(),
+            serde_json::json!({
+                "seed": options.seed,
+                "epoch": epoch,
+                "epochs": options.epochs,
+                "batch_size": options.batch_size,
+                "learning_rate": options.learning_rate,
+                "training_images": self.train.len(),
+                "init": options.init.as_ref().map(|p| p.display().to_string()),
+                "validation": validation,
+            }),
+        );
+        weights::save_image_net(self.out, &net.valid(), &info)
+    }
 }
 
 fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> PerceptionError + '_ {
