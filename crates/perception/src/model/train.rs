@@ -4,7 +4,9 @@
 //! it (hundreds of cells learn each keypoint, not a few peak cells as with heatmaps, which
 //! did not learn within this training budget), fresh
 //! augmentation of every sample in every epoch, COCO validation after each epoch (segm, bbox
-//! and keypoint AP with this crate's evaluator) and the best epoch kept.
+//! and keypoint AP with this crate's evaluator) and the best epoch kept. The whole-image
+//! network ([`train`]) and the instrument stage ([`train_instruments`]) share that loop (one
+//! private `run` over what differs between them: examples, losses, validation, the model file).
 //!
 //! Determinism: the weights are initialised from the seed, each epoch's order and each
 //! sample's augmentation come from generators seeded by `(seed, epoch, index)`, and batches are
@@ -810,12 +812,7 @@ pub fn train_instruments(
             "no instruments in the training images".into(),
         ));
     }
-    if options.batch_size == 0 || options.epochs == 0 {
-        return Err(PerceptionError::Training(format!(
-            "instrument epochs {} and batch size {} must both be positive",
-            options.epochs, options.batch_size
-        )));
-    }
+    stage_schedule(options).check("instrument ")?;
     options.net.check().map_err(PerceptionError::Training)?;
     let plain = super::default_device();
     let (image, mut base_info) = weights::load_image_net(base, &plain)?;
@@ -828,11 +825,72 @@ pub fn train_instruments(
         }
     }
     let target = options.device.burn_device()?;
-    let device = target.clone().autodiff();
-    let dir = state_dir(out);
-    let mut first_step_lock = None;
-    let (mut net, mut optimizer, mut state) = if resume {
-        let state: State<InstrumentTrainOptions> = read_state(&dir, &INSTRUMENT_FILES)?;
+    let trainee = Stage {
+        train,
+        pairs,
+        validation,
+        options,
+        out,
+        image,
+        base_info,
+        plain,
+        stage_validation: StageValidation::default(),
+    };
+    run(trainee, &target, out, resume, on_event)
+}
+
+fn stage_schedule(o: &InstrumentTrainOptions) -> Schedule {
+    Schedule {
+        epochs: o.epochs,
+        batch_size: o.batch_size,
+        learning_rate: o.learning_rate,
+        warmup_steps: o.warmup_steps,
+        stop_after: o.stop_after,
+    }
+}
+
+/// The instrument stage, as [`train_instruments`] trains it on the crops around `pairs`
+/// (`(sample, instrument)`) under the whole-image network `image`.
+struct Stage<'a> {
+    train: &'a [Sample],
+    pairs: Vec<(usize, usize)>,
+    validation: &'a ValidationSet<'a>,
+    options: &'a InstrumentTrainOptions,
+    out: &'a Path,
+    image: Net,
+    /// The base model's information (the whole-image network's provenance).
+    base_info: ModelInfo,
+    /// The CPU device validation runs on.
+    plain: Device,
+    stage_validation: StageValidation,
+}
+
+impl Trainee for Stage<'_> {
+    type Net = InstrumentNet;
+    type Options = InstrumentTrainOptions;
+    type Example = super::crops::CropExample;
+    type Validated = Model;
+    const FILES: StateFiles = INSTRUMENT_FILES;
+    const MASK_LOSS: bool = true;
+
+    fn options(&self) -> &InstrumentTrainOptions {
+        self.options
+    }
+
+    fn schedule(&self) -> Schedule {
+        stage_schedule(self.options)
+    }
+
+    fn stream_seed(&self) -> u64 {
+        // A stream of its own, apart from the whole-image network's.
+        self.options.seed ^ 0x1257_0000_0000_0001
+    }
+
+    fn example_count(&self) -> usize {
+        self.pairs.len()
+    }
+
+    fn check_resumed(&self, state: &State<InstrumentTrainOptions>, path: &Path) -> Result<()> {
         // What the state file records (augmentation and stopping point are not part of it).
         let recorded = |o: &InstrumentTrainOptions| {
             (
@@ -846,10 +904,10 @@ pub fn train_instruments(
                 o.net.clone(),
             )
         };
-        if recorded(&state.options) != recorded(options) {
+        if recorded(&state.options) != recorded(self.options) {
             return Err(PerceptionError::Training(format!(
                 "{}: was made with other options ({:?}); resume with the same ones",
-                dir.join(INSTRUMENT_FILES.state).display(),
+                path.display(),
                 state.options
             )));
         }
@@ -857,177 +915,144 @@ pub fn train_instruments(
             return Err(PerceptionError::Training(format!(
                 "{}: kept its best epoch by the keypoints' median error (best_score {}), as the stage was until 2026-12-18; \
                  it is now kept by the validation score, which cannot be compared with it: train afresh, without resuming",
-                dir.join(INSTRUMENT_FILES.state).display(),
+                path.display(),
                 state.best_score
             )));
         }
-        let mut net = {
-            let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-            InstrumentNet::new(&options.net, &device)
-        };
-        let optimizer = load_weights(&dir, &INSTRUMENT_FILES, &mut net)?;
-        (net, optimizer, state)
-    } else {
-        // Seeded; burn draws the weights at the first training step below (in the order its
-        // forward pass uses them), under the lock until that step is done.
+        Ok(())
+    }
+
+    fn resumed_net(&self, device: &Device) -> InstrumentNet {
+        InstrumentNet::new(&self.options.net, device)
+    }
+
+    fn initial_net(&self, target: &Device, device: &Device) -> Result<(InstrumentNet, Option<InitLock>)> {
+        let options = self.options;
+        // Seeded; burn draws the weights at the first training step (in the order its forward
+        // pass uses them), under the lock until that step is done.
         let guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        let net = if options.device == TrainDevice::Flex {
+        if options.device == TrainDevice::Flex {
             device.seed(options.seed);
-            let net = InstrumentNet::new(&options.net, &device);
-            first_step_lock = Some(guard);
-            net
+            let net = InstrumentNet::new(&options.net, device);
+            Ok((net, Some(guard)))
         } else {
             // On another device the weights are drawn on the CPU as a flex run draws them (a
             // forward pass of the plain network draws them in the same order, and leaves
             // batch norm's statistics alone), then moved: one seed gives one initial stage on
             // every device, as a whole-image network's `--init` file does.
+            let plain = &self.plain;
             plain.seed(options.seed);
-            let drawn = InstrumentNet::new(&options.net, &plain);
+            let drawn = InstrumentNet::new(&options.net, plain);
             let s = options.net.crop_size;
-            drawn.forward(Tensor::<4>::zeros([1, 3, s, s], &plain));
+            drawn.forward(Tensor::<4>::zeros([1, 3, s, s], plain));
             drop(guard);
-            drawn.to_device(&target).train()
-        };
-        let state = State {
-            options: options.clone(),
-            epochs_done: 0,
-            best_score: f64::NEG_INFINITY,
-            kept_by: Some(KeptBy::ValidationScore),
-            history: Vec::new(),
-        };
-        (net, AdamConfig::new().init(), state)
-    };
-
-    let size = options.net.crop_size;
-    let cells = options.net.map_size().pow(2);
-    let mask_cells = options.net.mask_size().pow(2);
-    let steps_per_epoch = pairs.len().div_ceil(options.batch_size);
-    let total_steps = steps_per_epoch * options.epochs;
-    let last_epoch = options.stop_after.map_or(options.epochs, |n| n.min(options.epochs));
-    // A stream of its own, apart from the whole-image network's.
-    let seed = options.seed ^ 0x1257_0000_0000_0001;
-    let mut stage_validation = StageValidation::default();
-    for epoch in state.epochs_done..last_epoch {
-        let started = Instant::now();
-        let mut order: Vec<usize> = (0..pairs.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, 0)));
-        let (mut class_sum, mut keypoint_sum, mut mask_sum) = (0.0, 0.0, 0.0);
-        for (step, batch) in order.chunks(options.batch_size).enumerate() {
-            let mut examples: Vec<_> = batch
-                .par_iter()
-                .map(|&k| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64 + 1, k as u64 + 1));
-                    let (s, i) = pairs[k];
-                    crop_example(&train[s], i, &options.net, &options.augment, &mut rng)
-                })
-                .collect();
-            // The crops with a mask target first: the mask head runs on the first of the batch.
-            examples.sort_by_key(|ex| ex.mask_target.is_empty());
-            let b = examples.len();
-            let mut input = Vec::with_capacity(b * 3 * size * size);
-            let mut targets = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
-            let mut mask = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
-            let mut onehot = vec![0f32; b * INSTRUMENT_CLASSES];
-            let mut maps = Vec::with_capacity(b * KEYPOINT_COUNT * cells);
-            let mut mask_targets = Vec::with_capacity(b * mask_cells);
-            let mut n_masked = 0;
-            for (n, ex) in examples.iter().enumerate() {
-                input.extend_from_slice(&ex.input);
-                maps.extend_from_slice(&ex.maps);
-                if !ex.mask_target.is_empty() {
-                    mask_targets.extend_from_slice(&ex.mask_target);
-                    n_masked += 1;
-                }
-                for k in 0..KEYPOINT_COUNT {
-                    targets.extend_from_slice(&ex.targets[k]);
-                    mask.extend_from_slice(&[ex.mask[k]; 2]);
-                }
-                onehot[n * INSTRUMENT_CLASSES + ex.class] = 1.0;
-            }
-            let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, size, size]), &device);
-            let targets = Tensor::<3>::from_data(TensorData::new(targets, [b, KEYPOINT_COUNT, 2]), &device);
-            let mask = Tensor::<3>::from_data(TensorData::new(mask, [b, KEYPOINT_COUNT, 2]), &device);
-            let onehot = Tensor::<2>::from_data(TensorData::new(onehot, [b, INSTRUMENT_CLASSES]), &device);
-            let maps = Tensor::<3>::from_data(TensorData::new(maps, [b, KEYPOINT_COUNT, cells]), &device);
-            let output = net.forward_masking(x, n_masked);
-            let class_loss = (log_softmax(output.class_logits, 1) * onehot).sum_dim(1).mean().neg();
-            let labelled = mask.clone().sum().clamp_min(1.0);
-            // Where each keypoint is: cross-entropy of its spatial softmax against the target
-            // distribution (strong gradients from the first step, as Mask R-CNN's keypoint
-            // head), plus the soft-argmax's distance, which asks for sub-cell precision.
-            let map_loss = (output.log_probabilities * maps).sum().neg() / labelled.clone() * 2.0;
-            let keypoint_loss = ((output.positions - targets).abs() * mask).sum() / labelled * (2.0 / CELL_PX as f64);
-            let mut loss = class_loss.clone() * options.class_weight + map_loss + keypoint_loss.clone() * 0.5;
-            if let Some(z) = output.mask_logits {
-                let t = Tensor::<2>::from_data(TensorData::new(mask_targets, [n_masked, mask_cells]), &device);
-                let bce = (log_sigmoid(z.clone()) * t.clone() + log_sigmoid(z.neg()) * (t.neg() + 1.0))
-                    .neg()
-                    .mean();
-                mask_sum += bce.clone().into_scalar::<f32>() as f64;
-                loss = loss + bce * options.mask_weight;
-            }
-            let grads = GradientsParams::from_grads(loss.backward(), &net);
-            let lr = learning_rate(
-                options.learning_rate,
-                options.warmup_steps,
-                epoch * steps_per_epoch + step,
-                total_steps,
-            );
-            net = optimizer.step(lr, net, grads);
-            drop(first_step_lock.take());
-            let (c, k) = (
-                class_loss.into_scalar::<f32>() as f64,
-                keypoint_loss.into_scalar::<f32>() as f64,
-            );
-            class_sum += c;
-            keypoint_sum += k;
-            on_event(TrainEvent::Step(epoch + 1, step + 1, steps_per_epoch, c + k));
+            Ok((drawn.to_device(target).train(), None))
         }
+    }
+
+    fn example(&self, k: usize, rng: &mut ChaCha8Rng) -> super::crops::CropExample {
+        let (s, i) = self.pairs[k];
+        crop_example(&self.train[s], i, &self.options.net, &self.options.augment, rng)
+    }
+
+    fn loss(&self, net: &InstrumentNet, mut examples: Vec<super::crops::CropExample>, device: &Device) -> StepLoss {
+        let options = self.options;
+        let size = options.net.crop_size;
+        let cells = options.net.map_size().pow(2);
+        let mask_cells = options.net.mask_size().pow(2);
+        // The crops with a mask target first: the mask head runs on the first of the batch.
+        examples.sort_by_key(|ex| ex.mask_target.is_empty());
+        let b = examples.len();
+        let mut input = Vec::with_capacity(b * 3 * size * size);
+        let mut targets = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
+        let mut mask = Vec::with_capacity(b * KEYPOINT_COUNT * 2);
+        let mut onehot = vec![0f32; b * INSTRUMENT_CLASSES];
+        let mut maps = Vec::with_capacity(b * KEYPOINT_COUNT * cells);
+        let mut mask_targets = Vec::with_capacity(b * mask_cells);
+        let mut n_masked = 0;
+        for (n, ex) in examples.iter().enumerate() {
+            input.extend_from_slice(&ex.input);
+            maps.extend_from_slice(&ex.maps);
+            if !ex.mask_target.is_empty() {
+                mask_targets.extend_from_slice(&ex.mask_target);
+                n_masked += 1;
+            }
+            for k in 0..KEYPOINT_COUNT {
+                targets.extend_from_slice(&ex.targets[k]);
+                mask.extend_from_slice(&[ex.mask[k]; 2]);
+            }
+            onehot[n * INSTRUMENT_CLASSES + ex.class] = 1.0;
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(input, [b, 3, size, size]), device);
+        let targets = Tensor::<3>::from_data(TensorData::new(targets, [b, KEYPOINT_COUNT, 2]), device);
+        let mask = Tensor::<3>::from_data(TensorData::new(mask, [b, KEYPOINT_COUNT, 2]), device);
+        let onehot = Tensor::<2>::from_data(TensorData::new(onehot, [b, INSTRUMENT_CLASSES]), device);
+        let maps = Tensor::<3>::from_data(TensorData::new(maps, [b, KEYPOINT_COUNT, cells]), device);
+        let output = net.forward_masking(x, n_masked);
+        let class_loss = (log_softmax(output.class_logits, 1) * onehot).sum_dim(1).mean().neg();
+        let labelled = mask.clone().sum().clamp_min(1.0);
+        // Where each keypoint is: cross-entropy of its spatial softmax against the target
+        // distribution (strong gradients from the first step, as Mask R-CNN's keypoint
+        // head), plus the soft-argmax's distance, which asks for sub-cell precision.
+        let map_loss = (output.log_probabilities * maps).sum().neg() / labelled.clone() * 2.0;
+        let keypoint_loss = ((output.positions - targets).abs() * mask).sum() / labelled * (2.0 / CELL_PX as f64);
+        let mut total = class_loss.clone() * options.class_weight + map_loss + keypoint_loss.clone() * 0.5;
+        let mut mask_loss = None;
+        if let Some(z) = output.mask_logits {
+            let t = Tensor::<2>::from_data(TensorData::new(mask_targets, [n_masked, mask_cells]), device);
+            let bce = (log_sigmoid(z.clone()) * t.clone() + log_sigmoid(z.neg()) * (t.neg() + 1.0))
+                .neg()
+                .mean();
+            mask_loss = Some(bce.clone().into_scalar::<f32>() as f64);
+            total = total + bce * options.mask_weight;
+        }
+        StepLoss {
+            total,
+            class: class_loss,
+            keypoint: keypoint_loss,
+            mask: mask_loss,
+        }
+    }
+
+    fn step_loss(&self, class: f64, keypoint: f64) -> f64 {
+        class + keypoint
+    }
+
+    fn validate(&mut self, net: &InstrumentNet) -> Result<(Validation, Model)> {
         let model = Model {
-            image: image.clone(),
-            stage: net.valid().to_device(&plain),
+            image: self.image.clone(),
+            stage: net.valid().to_device(&self.plain),
         };
-        let validation = stage_validation.validate(&model, &base_info.net, validation)?;
+        let validation = self
+            .stage_validation
+            .validate(&model, &self.base_info.net, self.validation)?;
+        Ok((validation, model))
+    }
+
+    fn save_best(&self, _: &InstrumentNet, model: Model, epoch: usize, validation: &Validation) -> Result<()> {
         // The stage is kept by the validation score (the mean of segm, box and keypoint AP),
         // the figures it is for. Until 2026-12-18 it was kept by its keypoints' median error,
         // chosen when its APs were still near zero; with mirrored looks that kept epoch 63 of
         // 80 (validation box AP 0.901, keypoint AP 0.369) where the score keeps 79 (0.913,
         // 0.405): a median over a few hundred keypoints moves by noise from epoch to epoch.
-        let kept = validation.score > state.best_score;
-        let report = EpochReport {
-            epoch: epoch + 1,
-            class_loss: class_sum / steps_per_epoch as f64,
-            keypoint_loss: keypoint_sum / steps_per_epoch as f64,
-            mask_loss: Some(mask_sum / steps_per_epoch as f64),
-            seconds: started.elapsed().as_secs_f64(),
-            validation,
-            kept,
-        };
-        if kept {
-            state.best_score = report.validation.score;
-            let info = ModelInfo::new(
-                base_info.net.clone(),
-                serde_json::json!({
-                    "whole_image": base_info.training,
-                    "instruments": {
-                        "seed": options.seed,
-                        "epoch": epoch + 1,
-                        "epochs": options.epochs,
-                        "batch_size": options.batch_size,
-                        "learning_rate": options.learning_rate,
-                        "training_crops": pairs.len(),
-                        "validation": report.validation,
-                    },
-                }),
-            );
-            weights::save(out, &model, &info)?;
-        }
-        state.epochs_done = epoch + 1;
-        state.history.push(report.clone());
-        save_state(&dir, INSTRUMENT_FILES, &net, &optimizer, &state)?;
-        on_event(TrainEvent::Epoch(&report));
+        let options = self.options;
+        let info = ModelInfo::new(
+            self.base_info.net.clone(),
+            serde_json::json!({
+                "whole_image": self.base_info.training,
+                "instruments": {
+                    "seed": options.seed,
+                    "epoch": epoch,
+                    "epochs": options.epochs,
+                    "batch_size": options.batch_size,
+                    "learning_rate": options.learning_rate,
+                    "training_crops": self.pairs.len(),
+                    "validation": validation,
+                },
+            }),
+        );
+        weights::save(self.out, &model, &info)
     }
-    Ok(state.history)
 }
 
 /// Predicts every validation image with `model` and scores the predictions with COCO AP.
