@@ -32,8 +32,12 @@ pub struct DeliveryRecord {
     pub xyz_c: [f64; 3],
     /// Time energy dwelt there, seconds.
     pub duration_s: f64,
-    /// Distance to the true tissue boundary, millimetres.
+    /// Distance to the true tissue boundary, millimetres (the tip's height above the surface
+    /// included: the loop follows the boundary `procedure.contact_height_m` above it).
     pub to_boundary_mm: f64,
+    /// Distance along the tissue from the mark (the tip's footprint on the surface, where the
+    /// simulator burns it) to the true boundary, millimetres: where on the tissue energy went.
+    pub on_tissue_to_boundary_mm: f64,
 }
 
 /// `report.json`.
@@ -55,6 +59,8 @@ pub struct RunReport {
     pub true_tip_to_path_mm: MeanStd,
     pub delivery_to_true_boundary_mm: MeanMax,
     pub deliveries_off_boundary_1mm: usize,
+    /// The marks on the tissue to the true boundary along it (`DeliveryRecord::on_tissue_to_boundary_mm`).
+    pub mark_on_tissue_to_boundary_mm: MeanMax,
     pub energy_on_s: f64,
     /// The energy switch itself reported off once the run ended (completed or not).
     pub energy_off_at_end: bool,
@@ -184,6 +190,15 @@ impl RunReport {
             }
         }
         let g_sim_tissue = outcome.truth.g_tissue_sim.inverse();
+        // The true boundary seen from above the tissue (its frame's x, y: the surface is a
+        // height field over them), where the marks are burnt.
+        let flat = |p: &Vector3<f64>| Vector3::new(p.x, p.y, 0.0);
+        let boundary_flat: Vec<[f64; 3]> = outcome
+            .truth
+            .boundary_sim
+            .iter()
+            .map(|b| flat(&outcome.truth.g_tissue_sim.transform_point(&Vector3::from(*b))).into())
+            .collect();
         let deliveries: Vec<DeliveryRecord> = outcome
             .truth
             .marks_tissue
@@ -197,6 +212,11 @@ impl RunReport {
                         f64::NAN
                     } else {
                         1e3 * distance_to_polyline(&p, &outcome.truth.boundary_sim)
+                    },
+                    on_tissue_to_boundary_mm: if boundary_flat.is_empty() {
+                        f64::NAN
+                    } else {
+                        1e3 * distance_to_polyline(&flat(&Vector3::from(*p_tissue)), &boundary_flat)
                     },
                 }
             })
@@ -266,6 +286,12 @@ impl RunReport {
             true_tip_to_path_mm: mean_std(&true_err),
             delivery_to_true_boundary_mm: mean_max(&to_boundary),
             deliveries_off_boundary_1mm: to_boundary.iter().filter(|d| **d > 1.0).count(),
+            mark_on_tissue_to_boundary_mm: mean_max(
+                &deliveries
+                    .iter()
+                    .map(|d| d.on_tissue_to_boundary_mm)
+                    .collect::<Vec<_>>(),
+            ),
             energy_on_s: outcome.truth.energy_on_s,
             energy_off_at_end: outcome.truth.energy_off_at_end,
             duration_sim_s: outcome.duration_sim_s,
@@ -307,6 +333,10 @@ impl RunReport {
             [
                 "energy deliveries to the true boundary, mean / max".to_string(),
                 mean_max(&self.delivery_to_true_boundary_mm),
+            ],
+            [
+                "marks on the tissue to the true boundary along it (the tip's height left out), mean / max".to_string(),
+                mean_max(&self.mark_on_tissue_to_boundary_mm),
             ],
             [
                 "deliveries more than 1 mm off".to_string(),

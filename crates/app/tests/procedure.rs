@@ -89,6 +89,14 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     if let Some(first) = json["deliveries"].as_array().unwrap().first() {
         assert_eq!(first["xyz_c"].as_array().unwrap().len(), 3);
     }
+    // Where the mark is on the tissue, seen from above it, is never further from the boundary
+    // than the tip itself was (the height left out).
+    for d in &report.deliveries {
+        assert!(
+            d.on_tissue_to_boundary_mm.is_finite() && d.on_tissue_to_boundary_mm <= d.to_boundary_mm + 1e-9,
+            "{d:?}"
+        );
+    }
     assert!(std::fs::read_to_string(dir.join("report.md"))
         .unwrap()
         .contains("planned path"));
