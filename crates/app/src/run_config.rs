@@ -57,7 +57,10 @@ impl Default for RunConfig {
                 // px on validation seeds 101-102 of both scenes, 0.3-0.5 mm too near), but
                 // the planned surface is nearer too: correcting the tip alone (0.18 px) made the
                 // tip estimate better (0.18-0.35 mm) and the deliveries worse (0.50-1.17 mm
-                // from the boundary, against 0.20-0.75), so it is left uncorrected.
+                // from the boundary, against 0.20-0.75), so it is left uncorrected. Again on
+                // 2026-12-21 with the marks measured on the tissue (the tip's height left out),
+                // 0.08 px on seeds 101-103: true tip to path 0.20-0.50 mm against 0.25-0.56,
+                // marks 0.05-0.40 mm from the boundary against 0.07-0.35: no clear gain.
                 disparity_bias_px: 0.0,
                 // With the calibrated PSM (0.1 mm against the markers) what is left between
                 // kinematics and camera is the registration's error: 0.2-0.5 mm rms residual
