@@ -165,7 +165,10 @@ pub struct ProcedureConfig {
     pub registration_poses: usize,
     /// Frames averaged (median) at each registration pose.
     pub frames_per_pose: usize,
-    /// How far the registration poses spread around the start (x, y, depth), metres.
+    /// How far the registration poses spread around the start (x, y, depth), metres. A
+    /// registration fitted within 12 mm of the start was 2 mm off 40-50 mm along the path
+    /// (benchmark liver 2, chicken 3); 24 mm brought the marks on validation seeds 101-103 to
+    /// 0.08-0.23 mm from the boundary, against 0.07-0.35.
     pub registration_spread_m: [f64; 3],
     /// Poses whose tip is further than this from the registration the others agree on are
     /// left out (a keypoint on the wrong part of the hook), metres. With the nominal arm model
@@ -245,7 +248,7 @@ impl Default for ProcedureConfig {
             depth_range_m: [0.04, 0.16],
             registration_poses: 12,
             frames_per_pose: 3,
-            registration_spread_m: [0.012, 0.012, 0.006],
+            registration_spread_m: [0.024, 0.024, 0.006],
             registration_inlier_m: 0.001,
             max_registration_rms_m: 0.003,
             max_tip_offset_m: 0.002,
