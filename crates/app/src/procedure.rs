@@ -1219,12 +1219,8 @@ impl<'a> Session<'a> {
         // room to spare) and where the camera sees around them: the longest run of such goals
         // along the boundary.
         let margin = p.goal_margin_px;
-        let room = Vector3::repeat(GOAL_ROOM_M);
-        let inside = |x: [f64; 3]| {
-            let box_c = &self.config.supervisor.workspace_c;
-            let x = Vector3::from(x);
-            (0..3).all(|k| x[k] >= box_c.min_m[k] + room[k] && x[k] <= box_c.max_m[k] - room[k])
-        };
+        let room_box = self.config.supervisor.workspace_c.inset(GOAL_ROOM_M);
+        let inside = |x: [f64; 3]| room_box.contains(&Vector3::from(x));
         let usable = |g: &planning::GoalPoint| {
             let [u, v] = g.pixel;
             u >= margin

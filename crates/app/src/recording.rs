@@ -826,7 +826,7 @@ pub fn replay(
                     let name = format!("replay_{index:04}.png");
                     let picture = crate::report_plots::overlay_png_image(
                         &left,
-                        &prediction.masks.classes.iter().map(|&c| c as u8).collect::<Vec<u8>>(),
+                        &crate::report_plots::class_ids(&prediction.masks.classes),
                         &path.boundary_pixels,
                         &path.goal_pixels,
                         None,

@@ -93,7 +93,7 @@ pub mod colours {
     pub const OVERLAY_PATH: [u8; 3] = [0, 255, 255];
     /// Overlay: the tip marker.
     pub const OVERLAY_TIP: [u8; 3] = [255, 0, 255];
-    /// Overlay tints of classes 1..=4 (tissues in `perception::model::CLASS_NAMES` order:
+    /// Overlay tints of classes 1..=4 (tissues in `perception::model::Class` order:
     /// chicken meat, chicken skin, pig liver, pig gallbladder).
     pub const TISSUE_TINTS: [[u8; 3]; 4] = [[230, 60, 60], [240, 200, 60], [60, 90, 230], [40, 200, 80]];
     /// Overlay tint of the instrument classes (5 and up).
@@ -768,11 +768,16 @@ fn goal_arc_lengths_mm(path_c: &[[f64; 3]]) -> Vec<f64> {
 /// How strongly a class tint covers the image (the tissue stays readable underneath).
 const TINT_ALPHA: f64 = 0.4;
 
+/// The model's classes as the overlay's class ids (its `classes`).
+pub fn class_ids(classes: &[perception::model::Class]) -> Vec<u8> {
+    classes.iter().map(|&c| c as u8).collect()
+}
+
 /// The first frame with the perception result on it: tissues tinted by class (semi-transparent),
 /// boundary pixels, the planned path as a polyline with its goal points marked (a filled circle
 /// at the start, a ring every tenth goal, a filled square at the end, dots between), and the
 /// tip as a cross in a circle. `classes` holds one class per pixel, row-major (0 = none,
-/// 1..=4 tissues, 5.. instruments as `perception::model::CLASS_NAMES`). Non-finite pixel
+/// 1..=4 tissues, 5.. instruments as `perception::model::Class`). Non-finite pixel
 /// coordinates are skipped; anything outside the image is clipped.
 pub fn overlay_png_image(
     left: &imaging::RgbImage,

@@ -523,8 +523,8 @@ fn trace(outcome: &RunOutcome, report: &RunReport) -> crate::report_plots::RunTr
 /// Writes `report.html` and its pictures (`overlay.png`; the charts are inline SVG) into `out`.
 pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Result<()> {
     use crate::report_plots::{
-        energy_along_path_svg, error_over_time_svg, html_page, overlay_png_image, path_views_svg, HtmlFigure,
-        HtmlSection, HtmlTable,
+        class_ids, energy_along_path_svg, error_over_time_svg, html_page, overlay_png_image, path_views_svg,
+        HtmlFigure, HtmlSection, HtmlTable,
     };
     let status = format!("The procedure {}.", report.status());
     let mut sections = vec![HtmlSection {
@@ -563,8 +563,13 @@ pub fn write_html(out: &Path, report: &RunReport, outcome: &RunOutcome) -> Resul
             .as_ref()
             .map(|p| (p.boundary_pixels.clone(), p.goal_pixels.clone()))
             .unwrap_or_default();
-        let classes: Vec<u8> = prediction.masks.classes.iter().map(|&c| c as u8).collect();
-        let overlay = overlay_png_image(left, &classes, &boundary_px, &path_px, None)?;
+        let overlay = overlay_png_image(
+            left,
+            &class_ids(&prediction.masks.classes),
+            &boundary_px,
+            &path_px,
+            None,
+        )?;
         imaging::write_png(out.join("overlay.png"), &overlay)?;
         figures.push(HtmlFigure::Png {
             file: "overlay.png".into(),

@@ -128,14 +128,10 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     );
     let boundary: Vec<nalgebra::Vector3<f64>> = (a..=b).map(|k| vector(&path["waypoints_c"][k])).collect();
     // Every goal where the supervisor lets the tip go and the camera sees around it.
-    let room = 0.001;
+    let room_box = config.supervisor.workspace_c.inset(0.001);
     for k in a - 1..=b + 1 {
         let p = vector(&path["waypoints_c"][k]);
-        let ws = &config.supervisor.workspace_c;
-        assert!(
-            (0..3).all(|i| p[i] >= ws.min_m[i] + room && p[i] <= ws.max_m[i] - room),
-            "waypoint {k} {p:?} outside the workspace box"
-        );
+        assert!(room_box.contains(&p), "waypoint {k} {p:?} outside the workspace box");
     }
     let margin = config.procedure.goal_margin_px;
     for px in path["goal_pixels"].as_array().unwrap() {

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use perception::coco::{evaluate_summary, keypoint_pixel_errors, read_detections, CocoDataset, EvalParams, IouType};
 use perception::model::train::{InstrumentTrainOptions, TrainOptions};
-use perception::model::TrainDevice;
+use perception::model::{Class, InstrumentPoints, TrainDevice};
 
 use crate::parse;
 
@@ -118,15 +118,18 @@ pub enum VisionCommand {
     },
 }
 
-/// The forceps' jaws look alike: their tips (`TipLeft`, `TipRight`) count either way.
-const JAW_TIPS: [(&str, [usize; 2]); 2] = [("LND", [0, 1]), ("FBF", [0, 1])];
-
 pub fn run(cmd: VisionCommand) -> Result<()> {
     match cmd {
         VisionCommand::Keypoints { gt, dt, min_iou, json } => {
             let gt_set = CocoDataset::read(&gt)?;
             let detections = read_detections(&dt, &gt_set)?;
-            let errors = keypoint_pixel_errors(&gt_set, &detections, min_iou, &JAW_TIPS)?;
+            // The forceps' jaws look alike: their tips count either way.
+            let jaw_tips: Vec<(&str, [usize; 2])> = Class::INSTRUMENTS
+                .into_iter()
+                .filter(|c| c.jaws_are_named_by_side())
+                .map(|c| (c.name(), InstrumentPoints::TIP_PAIR))
+                .collect();
+            let errors = keypoint_pixel_errors(&gt_set, &detections, min_iou, &jaw_tips)?;
             if json {
                 println!("{}", serde_json::to_string(&errors)?);
                 return Ok(());

@@ -50,6 +50,15 @@ impl WorkspaceBox {
     pub fn contains(&self, p: &Vector3<f64>) -> bool {
         (0..3).all(|i| p[i] >= self.min_m[i] && p[i] <= self.max_m[i])
     }
+
+    /// The box with `room_m` taken off every side: where a point keeps that much room from
+    /// the walls.
+    pub fn inset(&self, room_m: f64) -> WorkspaceBox {
+        WorkspaceBox {
+            min_m: self.min_m.map(|v| v + room_m),
+            max_m: self.max_m.map(|v| v - room_m),
+        }
+    }
 }
 
 /// The supervisor's limits. Defaults suit a PSM servoed in 0.5 mm steps at 15-30 Hz with the

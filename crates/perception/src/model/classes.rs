@@ -133,6 +133,10 @@ pub struct InstrumentPoints {
 }
 
 impl InstrumentPoints {
+    /// The dataset indices of `tip_left` and `tip_right`: the forceps' jaw tips, which
+    /// [`Class::jaws_are_named_by_side`] says are matched either way.
+    pub const TIP_PAIR: [usize; 2] = [0, 1];
+
     /// The hook's working tip.
     pub fn hook_tip(&self) -> ImagePoint {
         self.tip_left
