@@ -194,6 +194,11 @@ pub struct RunOutcome {
     /// The PSM's calibration (none with `procedure.arm_model = "nominal"`).
     pub arm_calibration: Option<crate::arm_calibration::ArmCalibrationSummary>,
     pub registration: Option<Registration>,
+    /// Registration poses at which the camera saw the tip: around the start, above the path.
+    pub registration_poses: [usize; 2],
+    /// How far the hook was turned about its shaft at the start for the camera to see its tip
+    /// (0: as it was), radians.
+    pub start_roll_rad: f64,
     pub path: Option<PlannedPath>,
     pub cycles: Vec<CycleRecord>,
     pub first_prediction: Option<Prediction>,
@@ -311,6 +316,8 @@ pub fn run(
         endoscope: endoscope.summary.clone(),
         arm_calibration: None,
         registration: None,
+        registration_poses: [0, 0],
+        start_roll_rad: 0.0,
         path: None,
         cycles: Vec::new(),
         first_prediction: None,
@@ -336,14 +343,36 @@ pub fn run(
     let mut session = Session::new(config, endoscope, &predictor, tissue_classes, model.clone());
 
     events(Event::Stage("registering camera to arm"));
-    let registration = match session.register(devices, stop) {
+    let (mut registration, mut pairs) = match session.register(devices, stop) {
         Ok(r) => r,
         Err(e) => {
             outcome.abort_reason = Some(format!("registration failed: {e:#}"));
             return Ok(finish(outcome, devices, truth_source, truth, session.times, wall));
         }
     };
+    if config.procedure.registration_path_poses > 0 && registration.rms_m <= config.procedure.max_registration_rms_m {
+        // Where the path will go, from a first plan, to see the tip there too.
+        events(Event::Stage("registering along the boundary"));
+        let frame = session.acquire(devices.camera, clock, None)?;
+        let prediction = session.perceive(&frame.left);
+        let q = devices.psm.measured_js()?.position;
+        let localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
+        let (_, tip_c) = session.settle_tip(localiser, &frame, &prediction, &q)?;
+        let refit = session
+            .plan(&frame, &prediction, &tip_c)
+            .and_then(|rough| session.register_along_path(devices, stop, &rough, &registration.g_rc, &mut pairs));
+        match refit {
+            Ok(r) => registration = r,
+            Err(e) => {
+                outcome.first_prediction = Some(prediction);
+                outcome.abort_reason = Some(format!("registration along the boundary failed: {e:#}"));
+                return Ok(finish(outcome, devices, truth_source, truth, session.times, wall));
+            }
+        }
+    }
     outcome.registration = Some(registration.clone());
+    outcome.registration_poses = [pairs.around_start, pairs.along_path];
+    outcome.start_roll_rad = session.start_roll_rad;
     session.g_rc = Some(registration.g_rc);
     if registration.rms_m > config.procedure.max_registration_rms_m {
         outcome.abort_reason = Some(format!(
@@ -355,7 +384,6 @@ pub fn run(
     }
 
     events(Event::Stage("planning the boundary"));
-    let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let max_tip_offset_m = config.procedure.max_tip_offset_m.max(4.0 * registration.rms_m);
     let frame = session.acquire(devices.camera, clock, None)?;
     // GROUND TRUTH for the report: the boundary at rest, and where the tissue was.
@@ -374,12 +402,8 @@ pub fn run(
     truth.first_left = Some(frame.left.clone());
     let q = devices.psm.measured_js()?.position;
     let prediction = session.perceive(&frame.left);
-    // Settle the tip filter at the start pose before the path starts from where the tip is.
-    let mut tip_c = localiser.predict(&q)?;
-    for _ in 0..10 {
-        let obs = session.observe(&frame, &prediction, &localiser, &tip_c, &q);
-        tip_c = localiser.update(frame.stamp_s, &q, &obs)?.tip_c;
-    }
+    let localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
+    let (mut localiser, tip_c) = session.settle_tip(localiser, &frame, &prediction, &q)?;
     let path = match session.plan(&frame, &prediction, &tip_c) {
         Ok(p) => p,
         Err(e) => {
@@ -842,6 +866,27 @@ fn hook(prediction: &Prediction) -> Option<&perception::model::Instrument> {
     prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score))
 }
 
+/// A hook the camera cannot see at the start is turned about its shaft in steps of this much,
+/// up to `HOOK_ROLLS` steps either way (three quarters of a turn in all), radians.
+const HOOK_ROLL_STEP_RAD: f64 = 0.6;
+const HOOK_ROLLS: usize = 4;
+/// ... after drawing it back along the shaft this far (the insertion joint), metres.
+const HOOK_ROLL_RETRACT_M: f64 = 0.004;
+
+/// The tip seen by the camera (C) and the arm model's tip (PSM base) at one pose.
+type TipPair = (Vector3<f64>, Vector3<f64>);
+
+/// The tip seen by the camera (C) and the arm model's tip (PSM base) at the same poses: what
+/// the registration is fitted to.
+#[derive(Clone, Debug, Default)]
+struct TipPairs {
+    c: Vec<Vector3<f64>>,
+    r: Vec<Vector3<f64>>,
+    /// How many of them are around the start, and above the planned path.
+    around_start: usize,
+    along_path: usize,
+}
+
 /// What one run shares between its stages.
 struct Session<'a> {
     config: &'a RunConfig,
@@ -853,6 +898,8 @@ struct Session<'a> {
     times: StageMs,
     /// The camera-to-arm registration, once fitted.
     g_rc: Option<Pose>,
+    /// How far [`Session::hook_in_sight`] turned the hook about its shaft, radians.
+    start_roll_rad: f64,
 }
 
 impl<'a> Session<'a> {
@@ -872,6 +919,7 @@ impl<'a> Session<'a> {
             tip_match: crate::tip_match::TipMatch::default(),
             times: StageMs::default(),
             g_rc: None,
+            start_roll_rad: 0.0,
         }
     }
 
@@ -1075,10 +1123,29 @@ impl<'a> Session<'a> {
     }
 
     /// The tip seen by the camera at N arm poses against the model's forward kinematics.
-    fn register(&mut self, devices: &mut Devices<'_>, stop: &AtomicBool) -> Result<Registration> {
+    /// The tip filter settled on one frame at the arm's pose `q` (before a path starts from
+    /// where the tip is), and the tip it gives.
+    fn settle_tip(
+        &mut self,
+        mut localiser: TipLocaliser,
+        frame: &Rectified,
+        prediction: &Prediction,
+        q: &[f64],
+    ) -> Result<(TipLocaliser, Vector3<f64>)> {
+        let mut tip_c = localiser.predict(q)?;
+        for _ in 0..10 {
+            let obs = self.observe(frame, prediction, &localiser, &tip_c, q);
+            tip_c = localiser.update(frame.stamp_s, q, &obs)?.tip_c;
+        }
+        Ok((localiser, tip_c))
+    }
+
+    /// The camera-to-arm registration from the tip seen at `procedure.registration_poses`
+    /// poses spread around the start (the arm back at the start afterwards), and the pairs it
+    /// was fitted to.
+    fn register(&mut self, devices: &mut Devices<'_>, stop: &AtomicBool) -> Result<(Registration, TipPairs)> {
+        let (q0, first) = self.hook_in_sight(devices, stop)?;
         let p = &self.config.procedure;
-        let (clock, psm) = (devices.clock, &mut *devices.psm);
-        let q0 = psm.measured_js()?.position;
         let g0 = self.model.fk(&q0);
         // Towards the tip along the shaft (from the remote centre of motion).
         let shaft_r = match self.model.rcm_point() {
@@ -1086,9 +1153,13 @@ impl<'a> Session<'a> {
             None => bail!("the arm model has no remote centre of motion"),
         };
         let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed ^ 0x5E6_0C0A);
-        let (mut points_c, mut points_r) = (Vec::new(), Vec::new());
-        let mut tries = 0;
-        while points_c.len() < p.registration_poses {
+        let mut pairs = TipPairs {
+            c: first.iter().map(|p| p.0).collect(),
+            r: first.iter().map(|p| p.1).collect(),
+            ..TipPairs::default()
+        };
+        let mut tries = 1;
+        while pairs.c.len() < p.registration_poses {
             if stop.load(Ordering::SeqCst) {
                 bail!("interrupted (Ctrl-C)");
             }
@@ -1096,7 +1167,7 @@ impl<'a> Session<'a> {
             if tries > 6 * p.registration_poses {
                 bail!(
                     "the tip was seen at only {} of {} poses tried (need {})",
-                    points_c.len(),
+                    pairs.c.len(),
                     tries - 1,
                     p.registration_poses
                 );
@@ -1105,74 +1176,183 @@ impl<'a> Session<'a> {
             // orientation held, as the path will use it: across the shaft, and back along it
             // only (never further in: the tissue is somewhere below the tip, and a tip inside
             // it is not seen where it is).
-            let q = if tries == 1 {
-                q0.clone()
-            } else {
-                let s = p.registration_spread_m;
-                let (a, b) = geometry::tangent_basis(&shaft_r);
-                let d = a * rng.random_range(-s[0]..s[0]) + b * rng.random_range(-s[1]..s[1])
-                    - shaft_r * rng.random_range(0.0..s[2]);
-                let target = Pose::new(g0.rotation, g0.translation + d);
-                match kinematics::solve_ik(&self.model, &target, &q0, &IkOptions::default()) {
-                    Ok(s) if self.model.limits.contains(&s.q, 0.0) => s.q,
-                    _ => continue,
-                }
+            let s = p.registration_spread_m;
+            let (a, b) = geometry::tangent_basis(&shaft_r);
+            let d = a * rng.random_range(-s[0]..s[0]) + b * rng.random_range(-s[1]..s[1])
+                - shaft_r * rng.random_range(0.0..s[2]);
+            let Some(q) = self.reachable(&Pose::new(g0.rotation, g0.translation + d), &q0) else {
+                continue;
             };
-            psm.move_jp(&q)?;
-            wait_while_busy(psm, clock, 0.01, 10.0)?;
-            clock.sleep_s(0.1);
-            let mut xs = [Vec::new(), Vec::new(), Vec::new()];
-            for _ in 0..p.frames_per_pose {
-                clock.sleep_s(self.config.procedure.period_s);
-                let frame = self.acquire(devices.camera, clock, None)?;
-                let prediction = self.perceive(&frame.left);
-                let keypoints = Self::hook_keypoints(&prediction);
-                let Some(tip) = keypoints.tip_left else {
+            if let (Some((c, r)), _) = self.tip_at(devices, &q)? {
+                pairs.c.push(c);
+                pairs.r.push(r);
+            }
+        }
+        self.move_to(devices, &q0)?;
+        let fit = self.fit(&pairs)?;
+        pairs.around_start = pairs.c.len();
+        Ok((fit, pairs))
+    }
+
+    /// The start pose, with the camera seeing the hook's working tip there, and the tip pair
+    /// seen (when the camera saw it in at least half the frames). A hook the camera does not
+    /// see at all, turned away from it (its tip behind the shaft), is turned about
+    /// the shaft (the outer roll, in steps of `HOOK_ROLL_STEP_RAD` either way), first drawn
+    /// back `HOOK_ROLL_RETRACT_M` along the shaft so that the turning hook clears the tissue:
+    /// the path holds the start's orientation, and the camera must see the tip all along it.
+    fn hook_in_sight(&mut self, devices: &mut Devices<'_>, stop: &AtomicBool) -> Result<(Vec<f64>, Option<TipPair>)> {
+        let start = devices.psm.measured_js()?.position;
+        let mut tried = 0;
+        for k in 0..=2 * HOOK_ROLLS {
+            if stop.load(Ordering::SeqCst) {
+                bail!("interrupted (Ctrl-C)");
+            }
+            let mut q = start.clone();
+            if k > 0 {
+                // +1, -1, +2, -2, ... steps.
+                let steps = k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 };
+                q[2] -= HOOK_ROLL_RETRACT_M;
+                q[3] += steps * HOOK_ROLL_STEP_RAD;
+                if !self.model.limits.contains(&q, 0.0) {
                     continue;
-                };
-                if tip.confidence < self.config.tip.min_keypoint_confidence {
-                    continue;
-                }
-                let Some((disparity, x0, y0)) = self.tip_window_disparity(&frame, tip.px) else {
-                    continue;
-                };
-                // No estimate yet to gate the tip's disparity with: the hook is nearer than
-                // the tissue around it, so take the nearest consistent disparities.
-                let (u, v) = (tip.px[0] - x0 as f64, tip.px[1] - y0 as f64);
-                let Some(near) = nearest_disparity(&disparity, u, v, 3) else {
-                    continue;
-                };
-                let Some(rough) = self.endoscope.camera.point(tip.px[0], tip.px[1], near) else {
-                    continue;
-                };
-                if self.plausible_tip(&keypoints, rough[2]).is_none() {
-                    continue;
-                }
-                let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0]) else {
-                    continue;
-                };
-                let d = d - self.config.tip.disparity_bias_px;
-                if let Some(pc) = self.endoscope.camera.point(tip.px[0], tip.px[1], d) {
-                    for i in 0..3 {
-                        xs[i].push(pc[i]);
-                    }
                 }
             }
-            if xs[0].len() * 2 < p.frames_per_pose.max(2) {
+            tried += 1;
+            // As it was: seen at all (the registration's other poses may do better). Turned:
+            // seen well.
+            match self.tip_at(devices, &q)? {
+                (pair, seen) if k == 0 && seen > 0 => return Ok((q, pair)),
+                (Some(pair), _) => {
+                    self.start_roll_rad = q[3] - start[3];
+                    return Ok((q, Some(pair)));
+                }
+                _ => {}
+            }
+        }
+        self.move_to(devices, &start)?;
+        bail!(
+            "the camera did not see the hook's working tip at the start nor turned about the shaft \
+             ({tried} orientations tried, {:.1} rad apart)",
+            HOOK_ROLL_STEP_RAD
+        )
+    }
+
+    /// The registration fitted again with the tip also seen above up to
+    /// `procedure.registration_path_poses` of the planned path's goal points (evenly along
+    /// it, `registration_path_height_m` above each, towards the camera, placed through
+    /// `g_rc`): a registration fitted around the start alone leaves its rotation's error
+    /// growing along the path. The arm is back at its pose before afterwards.
+    fn register_along_path(
+        &mut self,
+        devices: &mut Devices<'_>,
+        stop: &AtomicBool,
+        path: &PlannedPath,
+        g_rc: &Pose,
+        pairs: &mut TipPairs,
+    ) -> Result<Registration> {
+        let p = &self.config.procedure;
+        let q0 = devices.psm.measured_js()?.position;
+        let rotation = self.model.fk(&q0).rotation;
+        let goals = &path.goals_c;
+        let m = p.registration_path_poses.min(goals.len().saturating_sub(1));
+        for k in 0..m {
+            if stop.load(Ordering::SeqCst) {
+                bail!("interrupted (Ctrl-C)");
+            }
+            // Evenly along the path, its far end included: i = (k + 1) (n - 1) / m.
+            let i = ((k + 1) * (goals.len() - 1)).div_ceil(m);
+            let goal = Vector3::from(goals[i]);
+            let above_c = goal - goal.normalize() * p.registration_path_height_m;
+            let Some(q) = self.reachable(&Pose::new(rotation, g_rc.transform_point(&above_c)), &q0) else {
+                continue;
+            };
+            if let (Some((c, r)), _) = self.tip_at(devices, &q)? {
+                pairs.c.push(c);
+                pairs.r.push(r);
+                pairs.along_path += 1;
+            }
+        }
+        self.move_to(devices, &q0)?;
+        self.fit(pairs)
+    }
+
+    /// Joints that put the tip at `target` (PSM base), from `q0`, within the joint limits.
+    fn reachable(&self, target: &Pose, q0: &[f64]) -> Option<Vec<f64>> {
+        match kinematics::solve_ik(&self.model, target, q0, &IkOptions::default()) {
+            Ok(s) if self.model.limits.contains(&s.q, 0.0) => Some(s.q),
+            _ => None,
+        }
+    }
+
+    fn move_to(&self, devices: &mut Devices<'_>, q: &[f64]) -> Result<()> {
+        devices.psm.move_jp(q)?;
+        wait_while_busy(&mut *devices.psm, devices.clock, 0.01, 10.0)?;
+        devices.clock.sleep_s(0.1);
+        Ok(())
+    }
+
+    /// The consensus registration on `pairs`: at least half of them agreeing (and 4).
+    fn fit(&self, pairs: &TipPairs) -> Result<Registration> {
+        let min_inliers = pairs.c.len().div_ceil(2).max(4);
+        let (fit, _) = control::register_camera_to_arm_consensus(
+            &pairs.c,
+            &pairs.r,
+            self.config.procedure.registration_inlier_m,
+            min_inliers,
+        )?;
+        Ok(fit)
+    }
+
+    /// With the arm moved to `q`: the tip as the camera sees it (the median over
+    /// `procedure.frames_per_pose` frames; `None` when fewer than half saw it) and the model's
+    /// tip at the joints read there; and in how many frames the camera saw it.
+    fn tip_at(&mut self, devices: &mut Devices<'_>, q: &[f64]) -> Result<(Option<TipPair>, usize)> {
+        self.move_to(devices, q)?;
+        let p = &self.config.procedure;
+        let mut xs = [Vec::new(), Vec::new(), Vec::new()];
+        for _ in 0..p.frames_per_pose {
+            devices.clock.sleep_s(p.period_s);
+            let frame = self.acquire(devices.camera, devices.clock, None)?;
+            let prediction = self.perceive(&frame.left);
+            let keypoints = Self::hook_keypoints(&prediction);
+            let Some(tip) = keypoints.tip_left else {
+                continue;
+            };
+            if tip.confidence < self.config.tip.min_keypoint_confidence {
                 continue;
             }
-            let [x, y, z] = xs.map(|mut v| geometry::median(&mut v));
-            points_c.push(Vector3::new(x, y, z));
-            let q_read = psm.measured_js()?.position;
-            points_r.push(self.model.fk(&q_read).translation);
+            let Some((disparity, x0, y0)) = self.tip_window_disparity(&frame, tip.px) else {
+                continue;
+            };
+            // No estimate yet to gate the tip's disparity with: the hook is nearer than
+            // the tissue around it, so take the nearest consistent disparities.
+            let (u, v) = (tip.px[0] - x0 as f64, tip.px[1] - y0 as f64);
+            let Some(near) = nearest_disparity(&disparity, u, v, 3) else {
+                continue;
+            };
+            let Some(rough) = self.endoscope.camera.point(tip.px[0], tip.px[1], near) else {
+                continue;
+            };
+            if self.plausible_tip(&keypoints, rough[2]).is_none() {
+                continue;
+            }
+            let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0]) else {
+                continue;
+            };
+            let d = d - self.config.tip.disparity_bias_px;
+            if let Some(pc) = self.endoscope.camera.point(tip.px[0], tip.px[1], d) {
+                for i in 0..3 {
+                    xs[i].push(pc[i]);
+                }
+            }
         }
-        psm.move_jp(&q0)?;
-        wait_while_busy(psm, clock, 0.01, 10.0)?;
-        clock.sleep_s(0.1);
-        let min_inliers = points_c.len().div_ceil(2).max(4);
-        let (fit, _) =
-            control::register_camera_to_arm_consensus(&points_c, &points_r, p.registration_inlier_m, min_inliers)?;
-        Ok(fit)
+        let seen = xs[0].len();
+        if seen * 2 < p.frames_per_pose.max(2) {
+            return Ok((None, seen));
+        }
+        let [x, y, z] = xs.map(|mut v| geometry::median(&mut v));
+        let q_read = devices.psm.measured_js()?.position;
+        Ok((Some((Vector3::new(x, y, z), self.model.fk(&q_read).translation)), seen))
     }
 
     /// The boundary from one frame, as waypoints starting at the tip.
@@ -1593,7 +1773,8 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
     let (mut devices, truth) = sim.split();
     let clock = devices.clock;
     let mut session = Session::new(config, &endoscope, &predictor, tissue_classes(config)?, model.clone());
-    let registration = session.register(&mut devices, &AtomicBool::new(false))?;
+    // Around the start only: the figure stays near it.
+    let (registration, _) = session.register(&mut devices, &AtomicBool::new(false))?;
     session.g_rc = Some(registration.g_rc);
     let mut localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let q0 = devices.psm.measured_js()?.position;

@@ -170,6 +170,19 @@ pub struct ProcedureConfig {
     /// (benchmark liver 2, chicken 3); 24 mm brought the marks on validation seeds 101-103 to
     /// 0.08-0.23 mm from the boundary, against 0.07-0.35.
     pub registration_spread_m: [f64; 3],
+    /// Then the registration is fitted again with the tip also seen at this many poses above
+    /// the planned path's goal points, evenly along it (0: around the start only). Fitted
+    /// around the start alone, the registration's rotation error can grow along the path
+    /// (the camera-arm agreement check, `max_tip_offset_m`, ended benchmark liver 2 and
+    /// chicken 2 40-50 mm along it). Off by default: on validation seeds 101-106 (8 points)
+    /// 4 such poses made the liver's deliveries worse (liver 101 0.35 -> 0.56 mm mean, 102
+    /// 0.14 -> 0.50, 103 and 104 ended early instead of completing) and the chicken's no
+    /// better; the poses 6 mm above the tissue are not where the hook works.
+    pub registration_path_poses: usize,
+    /// Those poses are this far above their goal points, towards the camera, metres: placed
+    /// through the first registration (its error there is what they measure, 1-2 mm), the
+    /// hook must stay clear of the tissue.
+    pub registration_path_height_m: f64,
     /// Poses whose tip is further than this from the registration the others agree on are
     /// left out (a keypoint on the wrong part of the hook), metres. With the nominal arm model
     /// its error (1.5-2 mm rms over the poses) needs about 3 mm here.
@@ -249,6 +262,8 @@ impl Default for ProcedureConfig {
             registration_poses: 12,
             frames_per_pose: 3,
             registration_spread_m: [0.024, 0.024, 0.006],
+            registration_path_poses: 0,
+            registration_path_height_m: 0.006,
             registration_inlier_m: 0.001,
             max_registration_rms_m: 0.003,
             max_tip_offset_m: 0.002,
@@ -344,6 +359,7 @@ impl RunConfig {
         positive("max_registration_rms_m", p.max_registration_rms_m)?;
         positive("max_tip_offset_m", p.max_tip_offset_m)?;
         positive("registration_inlier_m", p.registration_inlier_m)?;
+        positive("registration_path_height_m", p.registration_path_height_m)?;
         positive("approach_height_m", p.approach_height_m)?;
         if !(p.contact_height_m.is_finite() && (0.0..0.002).contains(&p.contact_height_m)) {
             bail!(

@@ -84,6 +84,12 @@ pub struct RunReport {
     /// The tissue's largest displacement from rest during the servo cycles, mm (0: still).
     pub tissue_motion_mm: f64,
     pub registration_rms_mm: Option<f64>,
+    /// Poses at which the camera saw the tip for the registration: around the start, and
+    /// above the planned path (`procedure.registration_path_poses`).
+    pub registration_poses: [usize; 2],
+    /// How far the hook was turned about its shaft at the start for the camera to see its
+    /// working tip (0: as it was), radians.
+    pub start_roll_rad: f64,
     pub endoscope: crate::procedure::EndoscopeSummary,
     /// The PSM's calibration from marker sweeps (null: the nominal model was used).
     pub arm_calibration: Option<crate::arm_calibration::ArmCalibrationSummary>,
@@ -309,6 +315,8 @@ impl RunReport {
             boundary_tracking_mm: moving.then(|| mean_max(&motion_error)),
             tissue_motion_mm,
             registration_rms_mm: outcome.registration.as_ref().map(|r| r.rms_m * 1e3),
+            registration_poses: outcome.registration_poses,
+            start_roll_rad: outcome.start_roll_rad,
             endoscope: outcome.endoscope.clone(),
             arm_calibration: outcome.arm_calibration.clone(),
             off_path_energy_cycles,
@@ -363,8 +371,20 @@ impl RunReport {
         }
         if let Some(r) = self.registration_rms_mm {
             rows.push([
-                "camera-to-arm registration residual (rms)".to_string(),
+                match self.registration_poses {
+                    [start, 0] => format!("camera-to-arm registration residual (rms; tip seen at {start} poses)"),
+                    [start, path] => format!(
+                        "camera-to-arm registration residual (rms; tip seen at {start} poses around the start, \
+                         {path} above the path)"
+                    ),
+                },
                 format!("{r:.3} mm"),
+            ]);
+        }
+        if self.start_roll_rad != 0.0 {
+            rows.push([
+                "hook turned about its shaft at the start for the camera to see its tip".to_string(),
+                format!("{:.2} rad", self.start_roll_rad),
             ]);
         }
         rows.push([

@@ -59,6 +59,8 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     );
     assert_eq!(report.path_points, 4);
     assert!(report.cycles > 20, "it servoed: {} cycles", report.cycles);
+    assert_eq!(report.registration_poses, [8, 0]);
+    assert_eq!(report.start_roll_rad, 0.0, "the camera saw the tip at the start");
     assert!(
         report.planned_to_true_boundary_mm.mean < 1.0,
         "{:?}",
@@ -183,6 +185,34 @@ fn on_breathing_tissue_the_path_follows_the_boundary() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Liver seed 105 starts with the hook turned away from the camera (its working tip hidden
+/// behind the shaft: `dissect sim render --scene liver --seed 105` marks it not visible): the
+/// procedure turns the hook about its shaft until the camera sees the tip, registers, and
+/// does the path with the hook held that way. It registers again with the tip also seen
+/// above the path's goal points after the first (`procedure.registration_path_poses`, off by
+/// default).
+#[test]
+fn a_hook_turned_away_from_the_camera_is_turned_into_view() {
+    let dir = scratch("turned");
+    let mut config = small_config("liver", 105);
+    config.procedure.max_path_points = 3;
+    config.procedure.registration_path_poses = 2;
+    let stop = AtomicBool::new(false);
+    let report = app::run_sim_and_report(&config, &dir, &stop).unwrap();
+    println!("{}", report.markdown());
+    assert!(report.start_roll_rad != 0.0, "the hook was turned");
+    assert_eq!(report.registration_poses[0], 8);
+    assert!(
+        (1..=2).contains(&report.registration_poses[1]),
+        "{:?}",
+        report.registration_poses
+    );
+    assert!(report.completed, "{:?}", report.abort_reason);
+    assert!(report.energy_off_at_end);
+    assert_eq!(report.off_path_energy_cycles, 0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     let dir = scratch("stop");
@@ -212,7 +242,7 @@ fn every_fault_kind_ends_the_run_safely() {
     base.procedure.max_path_points = 3;
     let stop = AtomicBool::new(false);
     let mut seen = Vec::new();
-    let runs = app::faults::campaign(&base, 6, &dir, &stop, &mut |r| {
+    let runs = app::faults::campaign(&base, app::faults::FaultKind::ALL.len(), &dir, &stop, &mut |r| {
         seen.push(r.plan.kind);
         eprintln!(
             "{} {:?}: {:?}",
