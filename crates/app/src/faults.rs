@@ -34,16 +34,21 @@ pub enum FaultKind {
     EnergySwitchError,
     /// The frame's pixels are garbage (a cable fault): saturated noise.
     BadFrame,
+    /// The insertion joint's encoder slips: its readings are `ENCODER_SLIP_M` short of where
+    /// the arm is (the arm still goes where it is commanded, relative to what it reads), so
+    /// the kinematics put the tip elsewhere than the camera sees it.
+    EncoderSlip,
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 6] = [
+    pub const ALL: [FaultKind; 7] = [
         FaultKind::KeypointDropout,
         FaultKind::FrameDrop,
         FaultKind::LatencySpike,
         FaultKind::ArmLinkLoss,
         FaultKind::EnergySwitchError,
         FaultKind::BadFrame,
+        FaultKind::EncoderSlip,
     ];
 
     pub fn name(self) -> &'static str {
@@ -54,6 +59,7 @@ impl FaultKind {
             FaultKind::ArmLinkLoss => "arm-link-loss",
             FaultKind::EnergySwitchError => "energy-switch-error",
             FaultKind::BadFrame => "bad-frame",
+            FaultKind::EncoderSlip => "encoder-slip",
         }
     }
 
@@ -70,6 +76,15 @@ impl FaultKind {
 
 /// How late a frame arrives in a latency spike, seconds (above the supervisor's camera age).
 pub const LATENCY_SPIKE_S: f64 = 0.3;
+
+/// How far an encoder slip puts the insertion joint's readings short of the arm, metres, the
+/// way that would send the tip deeper: twice the camera-arm agreement limit
+/// (`procedure.max_tip_offset_m`), and past the supervisor's jump check (`max_tip_speed_m_s`:
+/// 2.3 mm in a 15 Hz cycle), which is what catches it. Less than that in one cycle, or a slow
+/// drift, neither catches when the shaft points along the camera's rays (issue 25's notes).
+pub const ENCODER_SLIP_M: f64 = 0.004;
+/// The insertion joint (dVRK PSM joint 3).
+const ENCODER_SLIP_JOINT: usize = 2;
 
 /// One fault of a run and when it strikes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -197,11 +212,14 @@ fn link_lost(device: &str) -> DeviceError {
     }
 }
 
-/// An arm whose link is lost once its switch strikes: every call fails; the arm itself keeps
-/// its last setpoint (a servoed arm without new goals holds).
+/// An arm whose link is lost once its `switch` strikes: every call fails; the arm itself keeps
+/// its last setpoint (a servoed arm without new goals holds). Once `slip` strikes, its
+/// insertion encoder reads [`ENCODER_SLIP_M`] short: readings and setpoints read short, goals
+/// are carried out that much further in.
 pub struct FaultyArm<A> {
     pub inner: A,
     pub switch: FaultSwitch,
+    pub slip: FaultSwitch,
 }
 
 impl<A: Arm> FaultyArm<A> {
@@ -211,6 +229,22 @@ impl<A: Arm> FaultyArm<A> {
         } else {
             Ok(())
         }
+    }
+
+    /// Joints as read (`sign` -1) or as commanded to the arm (`sign` +1) under the slip.
+    fn slipped(&self, q: &[f64], sign: f64) -> Vec<f64> {
+        let mut q = q.to_vec();
+        if self.slip.struck() {
+            if let Some(v) = q.get_mut(ENCODER_SLIP_JOINT) {
+                *v += sign * ENCODER_SLIP_M;
+            }
+        }
+        q
+    }
+
+    fn read_slipped(&self, mut state: JointState) -> JointState {
+        state.position = self.slipped(&state.position, -1.0);
+        state
     }
 }
 
@@ -223,19 +257,21 @@ impl<A: Arm> Arm for FaultyArm<A> {
     }
     fn measured_js(&mut self) -> Result<JointState, DeviceError> {
         self.check()?;
-        self.inner.measured_js()
+        let state = self.inner.measured_js()?;
+        Ok(self.read_slipped(state))
     }
     fn setpoint_js(&mut self) -> Result<JointState, DeviceError> {
         self.check()?;
-        self.inner.setpoint_js()
+        let state = self.inner.setpoint_js()?;
+        Ok(self.read_slipped(state))
     }
     fn servo_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
         self.check()?;
-        self.inner.servo_jp(goal)
+        self.inner.servo_jp(&self.slipped(goal, 1.0))
     }
     fn move_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
         self.check()?;
-        self.inner.move_jp(goal)
+        self.inner.move_jp(&self.slipped(goal, 1.0))
     }
     fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
         self.check()?;
@@ -359,7 +395,7 @@ const CALIBRATION_FILES: [&str; 4] = [
     crate::arm_calibration::KEY_FILE,
 ];
 
-/// A seeded fault campaign: run `i` strikes [`FaultPlan::campaign`]`(i)` (the six kinds in turn)
+/// A seeded fault campaign: run `i` strikes [`FaultPlan::campaign`]`(i)` (the seven kinds in turn)
 /// in one of four worlds (liver and chicken, seeds 101 and 102; not the benchmark's seeds), each
 /// world's calibrations fitted once and copied into every run's folder `out/run-i`. `row` sees
 /// each run as it ends.
@@ -492,6 +528,85 @@ mod tests {
         assert_eq!(none.struck_at_cycle, None);
     }
 
+    /// An arm that is wherever it was last commanded.
+    struct Joints(Vec<f64>);
+
+    impl Arm for Joints {
+        fn name(&self) -> &str {
+            "joints"
+        }
+        fn dof(&self) -> usize {
+            self.0.len()
+        }
+        fn measured_js(&mut self) -> Result<JointState, DeviceError> {
+            Ok(JointState {
+                stamp_s: 0.0,
+                position: self.0.clone(),
+                velocity: vec![0.0; self.0.len()],
+            })
+        }
+        fn setpoint_js(&mut self) -> Result<JointState, DeviceError> {
+            self.measured_js()
+        }
+        fn servo_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
+            self.0 = goal.to_vec();
+            Ok(())
+        }
+        fn move_jp(&mut self, goal: &[f64]) -> Result<(), DeviceError> {
+            self.servo_jp(goal)
+        }
+        fn operating_state(&mut self) -> Result<OperatingState, DeviceError> {
+            Ok(OperatingState {
+                state: devices::CrtkState::Enabled,
+                is_homed: true,
+                is_busy: false,
+            })
+        }
+        fn enable(&mut self) -> Result<(), DeviceError> {
+            Ok(())
+        }
+        fn disable(&mut self) -> Result<(), DeviceError> {
+            Ok(())
+        }
+        fn home(&mut self) -> Result<(), DeviceError> {
+            Ok(())
+        }
+        fn hold(&mut self) -> Result<(), DeviceError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_slipped_encoder_reads_short_and_the_arm_still_moves_as_commanded() {
+        let injector = Injector::new(
+            Some(FaultPlan {
+                kind: FaultKind::EncoderSlip,
+                after_energised_cycles: 1,
+            }),
+            1,
+        );
+        let slip = injector.switch_for(FaultKind::EncoderSlip);
+        let mut arm = FaultyArm {
+            inner: Joints(vec![0.1, -0.1, 0.12, 0.0, 0.0, 0.0]),
+            switch: injector.switch_for(FaultKind::ArmLinkLoss),
+            slip: slip.clone(),
+        };
+        assert_eq!(arm.measured_js().unwrap().position[2], 0.12);
+        slip.strike();
+        let read = arm.measured_js().unwrap().position;
+        assert!(
+            (read[2] - (0.12 - ENCODER_SLIP_M)).abs() < 1e-12 && read[0] == 0.1,
+            "{read:?}"
+        );
+        assert_eq!(arm.setpoint_js().unwrap().position, read);
+        // 1 mm further in than it reads: the arm goes 1 mm further in than it is.
+        let mut goal = read.clone();
+        goal[2] += 0.001;
+        arm.servo_jp(&goal).unwrap();
+        assert!((arm.inner.0[2] - 0.121).abs() < 1e-12, "{:?}", arm.inner.0);
+        assert!(arm.measured_js().is_ok(), "the link is still up");
+    }
+
     #[test]
     fn a_faulted_switch_turns_its_output_off_and_refuses_commands() {
         let injector = Injector::new(
@@ -548,7 +663,9 @@ mod tests {
 
     #[test]
     fn the_campaign_takes_every_kind_in_turn_and_names_parse_back() {
-        let kinds: Vec<FaultKind> = (0..6).map(|s| FaultPlan::campaign(s).kind).collect();
+        let kinds: Vec<FaultKind> = (0..FaultKind::ALL.len() as u64)
+            .map(|s| FaultPlan::campaign(s).kind)
+            .collect();
         assert_eq!(kinds, FaultKind::ALL.to_vec());
         for s in 0..60 {
             assert!((1..=4).contains(&FaultPlan::campaign(s).after_energised_cycles));

@@ -441,6 +441,7 @@ pub fn run(
         crate::faults::FaultyArm {
             inner: &mut *devices.psm,
             switch: injector.switch_for(crate::faults::FaultKind::ArmLinkLoss),
+            slip: injector.switch_for(crate::faults::FaultKind::EncoderSlip),
         },
         crate::faults::FaultyEnergy {
             inner: &mut *devices.energy,

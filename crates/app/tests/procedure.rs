@@ -231,7 +231,7 @@ fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A CI-sized fault campaign: each of the six fault kinds strikes once mid-path with energy on
+/// A CI-sized fault campaign: each of the seven fault kinds strikes once mid-path with energy on
 /// (the campaign's first world, liver seed 101). Every run must end with energy off within one
 /// control cycle of the strike, no energy off the path, the arm holding and an abort reason
 /// (`app::faults::campaign` judges; `dissect bench faults --runs N` is the full campaign).
@@ -258,6 +258,12 @@ fn every_fault_kind_ends_the_run_safely() {
         let report = run.report.as_ref().unwrap();
         assert!(!report.completed);
         assert!(report.energy_off_at_end);
+        if run.plan.kind == app::faults::FaultKind::EncoderSlip {
+            // The supervisor's jump check: the camera does not see a slip along the shaft
+            // when the shaft points along its rays (on this run it never did).
+            let reason = report.abort_reason.as_deref().unwrap_or_default();
+            assert!(reason.contains("encoder or link fault"), "{reason}");
+        }
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

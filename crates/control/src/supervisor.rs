@@ -84,6 +84,11 @@ pub struct SupervisorParams {
     pub max_joint_step: Vec<f64>,
     /// Largest tip motion of one `servo_jp` by the arm model, metres.
     pub max_cartesian_step_m: f64,
+    /// The measured joints may move the model's tip at most `max_cartesian_step_m` plus this
+    /// speed times the time since the last check's reading, m/s (the servo's 0.5 mm steps at
+    /// 15 Hz are 7.5 mm/s): a reading that jumps further is an encoder or link fault that
+    /// dVRK does not check, and the camera cannot see it along its rays.
+    pub max_tip_speed_m_s: f64,
     /// Where the tip and its goals may be, camera frame.
     pub workspace_c: WorkspaceBox,
     /// Energy only while the measured tip is this close to the active path segment, metres.
@@ -103,6 +108,7 @@ impl Default for SupervisorParams {
             max_tracking_error: vec![0.05, 0.05, 0.005, 0.2, 0.2, 0.2],
             max_joint_step: vec![0.02, 0.02, 0.002, 0.1, 0.1, 0.1],
             max_cartesian_step_m: 0.001,
+            max_tip_speed_m_s: 0.02,
             workspace_c: WorkspaceBox {
                 min_m: [-0.06, -0.06, 0.02],
                 max_m: [0.06, 0.06, 0.2],
@@ -121,6 +127,7 @@ impl SupervisorParams {
             ("max_perception_age_s", self.max_perception_age_s),
             ("max_check_age_s", self.max_check_age_s),
             ("max_cartesian_step_m", self.max_cartesian_step_m),
+            ("max_tip_speed_m_s", self.max_tip_speed_m_s),
             ("path_tolerance_m", self.path_tolerance_m),
         ] {
             check_positive(&format!("supervisor.{field}"), v)?;
@@ -273,6 +280,11 @@ pub enum Violation {
     #[error("the tip would step {:.3} mm in one cycle (limit {:.3} mm)", .step_m * 1e3, .limit_m * 1e3)]
     CartesianStep { step_m: f64, limit_m: f64 },
     #[error(
+        "the arm's reading put the tip {:.3} mm from the last check's in {:.3} s (limit {:.3} mm): an encoder or link fault",
+        .moved_m * 1e3, .dt_s, .limit_m * 1e3
+    )]
+    ArmJump { moved_m: f64, dt_s: f64, limit_m: f64 },
+    #[error(
         "{point} ({:.1}, {:.1}, {:.1}) mm is outside the workspace box",
         .xyz_c[0] * 1e3, .xyz_c[1] * 1e3, .xyz_c[2] * 1e3
     )]
@@ -349,6 +361,8 @@ pub struct Supervisor<A: Arm, E: EnergySwitch, K: Clock> {
     latched: Option<Violation>,
     trips: usize,
     energy_off_error: Option<DeviceError>,
+    /// The last check's joint reading and its stamp (none after a trajectory of the arm's own).
+    last_measured: Option<(f64, Vec<f64>)>,
 }
 
 impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
@@ -388,6 +402,7 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
             latched: None,
             trips: 0,
             energy_off_error: None,
+            last_measured: None,
         })
     }
 
@@ -511,6 +526,17 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Supervisor<A, E, K> {
             p.max_arm_state_age_s,
             p.max_clock_skew_s,
         )?;
+        let last = self
+            .last_measured
+            .replace((measured.stamp_s, measured.position.clone()));
+        if let Some((stamp_s, q)) = last {
+            let dt_s = (measured.stamp_s - stamp_s).max(0.0);
+            let moved_m = (self.model.fk(&measured.position).translation - self.model.fk(&q).translation).norm();
+            let limit_m = p.max_cartesian_step_m + p.max_tip_speed_m_s * dt_s;
+            if moved_m.is_nan() || moved_m > limit_m {
+                return Err(Violation::ArmJump { moved_m, dt_s, limit_m });
+            }
+        }
         let state: OperatingState = read_arm("operating_state", self.arm.operating_state())?;
         if state.state == CrtkState::Fault {
             return Err(Violation::ArmFault);
@@ -787,6 +813,7 @@ impl<A: Arm, E: EnergySwitch, K: Clock> Arm for Supervisor<A, E, K> {
         }
         self.refuse_while_energised("move_jp")?;
         self.passed = None;
+        self.last_measured = None;
         self.arm.move_jp(goal)
     }
 

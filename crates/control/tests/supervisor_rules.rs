@@ -435,6 +435,21 @@ fn arm_not_tracking() {
 }
 
 #[test]
+fn arm_reading_jumps() {
+    let mut rig = Rig::energised();
+    // 0.4 mm of insertion in a cycle: a servo step.
+    rig.clock.advance(0.067);
+    rig.arm.0.borrow_mut().q[2] += 0.0004;
+    assert_eq!(rig.sup.check(&rig.inputs()), Verdict::Clear);
+    // 3 mm in the next: the encoder slipped.
+    rig.clock.advance(0.067);
+    rig.arm.0.borrow_mut().q[2] += 0.003;
+    let inputs = rig.inputs();
+    let v = rig.trips_on(inputs, |v| matches!(v, Violation::ArmJump { .. }));
+    assert!(v.to_string().contains("encoder"), "{v}");
+}
+
+#[test]
 fn measured_tip_outside_the_workspace() {
     let rig = Rig::energised();
     let mut inputs = rig.inputs();
