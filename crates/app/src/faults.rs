@@ -34,6 +34,9 @@ pub enum FaultKind {
     EnergySwitchError,
     /// The frame's pixels are garbage (a cable fault): saturated noise.
     BadFrame,
+    /// The model sees the hook displaced (every keypoint `KEYPOINT_BIAS_PX` to the right, a
+    /// confident misdetection): only the kinematics can tell.
+    KeypointBias,
     /// The insertion joint's encoder slips: its readings are `ENCODER_SLIP_M` short of where
     /// the arm is (the arm still goes where it is commanded, relative to what it reads), so
     /// the kinematics put the tip elsewhere than the camera sees it.
@@ -41,7 +44,7 @@ pub enum FaultKind {
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 7] = [
+    pub const ALL: [FaultKind; 8] = [
         FaultKind::KeypointDropout,
         FaultKind::FrameDrop,
         FaultKind::LatencySpike,
@@ -49,6 +52,7 @@ impl FaultKind {
         FaultKind::EnergySwitchError,
         FaultKind::BadFrame,
         FaultKind::EncoderSlip,
+        FaultKind::KeypointBias,
     ];
 
     pub fn name(self) -> &'static str {
@@ -60,6 +64,7 @@ impl FaultKind {
             FaultKind::EnergySwitchError => "energy-switch-error",
             FaultKind::BadFrame => "bad-frame",
             FaultKind::EncoderSlip => "encoder-slip",
+            FaultKind::KeypointBias => "keypoint-bias",
         }
     }
 
@@ -76,6 +81,10 @@ impl FaultKind {
 
 /// How late a frame arrives in a latency spike, seconds (above the supervisor's camera age).
 pub const LATENCY_SPIKE_S: f64 = 0.3;
+
+/// How far the hook's keypoints are moved in a keypoint bias, pixels: 3.4 mm across at 80 mm
+/// with the simulated scope, above the camera-arm agreement limit (`procedure.max_tip_offset_m`).
+pub const KEYPOINT_BIAS_PX: f64 = 20.0;
 
 /// How far an encoder slip puts the insertion joint's readings short of the arm, metres, the
 /// way that would send the tip deeper: twice the camera-arm agreement limit
@@ -201,6 +210,20 @@ impl Injector {
     pub fn perception(&self, prediction: &mut perception::model::Prediction) {
         if self.active(FaultKind::KeypointDropout) {
             prediction.instruments.clear();
+        }
+        if self.active(FaultKind::KeypointBias) {
+            for instrument in &mut prediction.instruments {
+                let p = &mut instrument.points;
+                for point in [
+                    &mut p.tip_left,
+                    &mut p.tip_right,
+                    &mut p.tip_centre,
+                    &mut p.edge,
+                    &mut p.head,
+                ] {
+                    point.x += KEYPOINT_BIAS_PX;
+                }
+            }
         }
     }
 }

@@ -466,6 +466,8 @@ pub fn run(
     let mut done_since: Option<f64> = None;
     // When the model last found the hook at all: a camera that lost it ends the run.
     let mut hook_seen_s = clock.now_s();
+    // Since when the tip filter has rejected every tip keypoint the camera gave.
+    let mut rejected_since: Option<f64> = None;
     loop {
         if stop.load(Ordering::SeqCst) {
             abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
@@ -557,6 +559,18 @@ pub fn run(
         };
         if estimate.used_vision {
             tip_seen_s = Some(frame.stamp_s);
+            rejected_since = None;
+        } else if matches!(estimate.vision, control::VisionUse::Rejected { .. }) {
+            let since = *rejected_since.get_or_insert(frame.stamp_s);
+            if frame.stamp_s - since > config.procedure.max_tip_rejected_s {
+                abort_reason = Some(format!(
+                    "the tip filter has rejected the camera's tip for {:.2} s (limit {:.2} s, \
+                     procedure.max_tip_rejected_s): camera and arm disagree",
+                    frame.stamp_s - since,
+                    config.procedure.max_tip_rejected_s
+                ));
+                break;
+            }
         }
         let tip_offset_c = localiser.offset_c();
         if tip_offset_c.norm() > max_tip_offset_m {
@@ -576,10 +590,11 @@ pub fn run(
             path_points: waypoints.len(),
         });
         if step.done {
-            // Done when the camera sees the hook at the end (a path "done" on kinematics
-            // alone, the camera blind, is not done); the arm holds there for at most
-            // `recovery_timeout_s` waiting for it.
-            if hook(&prediction).is_some() {
+            // Done when the camera confirms the tip at the end, or sees the hook with no tip
+            // keypoint being rejected (a path "done" on kinematics alone, the camera blind or
+            // disagreeing, is not done); the arm holds there for at most `recovery_timeout_s`
+            // waiting for it.
+            if tip_seen_recently || (hook(&prediction).is_some() && rejected_since.is_none()) {
                 completed = true;
                 break;
             }
@@ -630,7 +645,11 @@ pub fn run(
             (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
             _ => f64::INFINITY,
         };
-        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently || !plan_fresh) && supervisor.energy_on().is_some()
+        // Camera and kinematics apart by half the limit that ends the run: one of them is off
+        // by half a millimetre or more, and the fused tip may be the wrong one.
+        let in_doubt = tip_offset_c.norm() > config.procedure.energy_max_tip_offset_m;
+        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently || !plan_fresh || in_doubt)
+            && supervisor.energy_on().is_some()
         {
             if let Err(e) = supervisor.set(None) {
                 abort_reason = Some(format!("energy switch: {e}"));
@@ -695,6 +714,7 @@ pub fn run(
             && off_segment_m <= 0.5 * tolerance_m
             && tip_seen_recently
             && plan_fresh
+            && !in_doubt
             && verdict.may_energise();
         if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
             abort_reason = Some(format!("energy switch: {e}"));

@@ -196,6 +196,13 @@ pub struct ProcedureConfig {
     /// tip depth biased 1 mm towards it, the arm sent deeper, the tip under the surface and the
     /// camera seeing the hook where it leaves the tissue, 5 mm nearer.
     pub max_tip_offset_m: f64,
+    /// Energy only while the fused tip is within this of where the kinematics put it, metres
+    /// (half `max_tip_offset_m`): further apart, one of them is off by half a millimetre or
+    /// more. Seen (validation liver 104 with registration poses along the path): the camera's
+    /// keypoint drifting 1.6 mm across the boundary, the fused tip with it, energy on 1.2-1.6
+    /// mm off the path before the agreement check ended the run. Healthy runs stay within
+    /// 0.3-0.9 mm.
+    pub energy_max_tip_offset_m: f64,
     /// The tip first goes this far above the first boundary point (towards the camera), and
     /// leaves the last one the same way, metres.
     pub approach_height_m: f64,
@@ -234,6 +241,11 @@ pub struct ProcedureConfig {
     pub energy_vision_max_age_s: f64,
     /// The run ends when the model has not found the hook at all for this long, seconds.
     pub max_hook_unseen_s: f64,
+    /// The run ends when the tip filter has rejected every tip keypoint the camera gave for
+    /// this long, seconds: camera and arm disagree by more than the filter's gate (a
+    /// confident misdetection, an arm that is not where its readings say). Healthy validation
+    /// runs reject at most 9 frames in a row (0.6 s).
+    pub max_tip_rejected_s: f64,
     /// The tip's disparity is searched this far either side of the one the estimate predicts,
     /// pixels.
     pub tip_match_range_px: f64,
@@ -267,6 +279,7 @@ impl Default for ProcedureConfig {
             registration_inlier_m: 0.001,
             max_registration_rms_m: 0.003,
             max_tip_offset_m: 0.002,
+            energy_max_tip_offset_m: 0.001,
             approach_height_m: 0.004,
             contact_height_m: 0.0008,
             min_path_points: 3,
@@ -280,6 +293,7 @@ impl Default for ProcedureConfig {
             max_recoveries: 5,
             energy_vision_max_age_s: 0.1,
             max_hook_unseen_s: 2.0,
+            max_tip_rejected_s: 1.0,
             tip_window_px: 40,
             min_hook_apparent_length: 0.35,
             track_boundary: true,
@@ -358,6 +372,7 @@ impl RunConfig {
         self.arm_calibration.validate("arm_calibration")?;
         positive("max_registration_rms_m", p.max_registration_rms_m)?;
         positive("max_tip_offset_m", p.max_tip_offset_m)?;
+        positive("energy_max_tip_offset_m", p.energy_max_tip_offset_m)?;
         positive("registration_inlier_m", p.registration_inlier_m)?;
         positive("registration_path_height_m", p.registration_path_height_m)?;
         positive("approach_height_m", p.approach_height_m)?;
@@ -371,6 +386,7 @@ impl RunConfig {
         positive("recovery_timeout_s", p.recovery_timeout_s)?;
         positive("energy_vision_max_age_s", p.energy_vision_max_age_s)?;
         positive("max_hook_unseen_s", p.max_hook_unseen_s)?;
+        positive("max_tip_rejected_s", p.max_tip_rejected_s)?;
         positive("tip_match_range_px", p.tip_match_range_px)?;
         positive("energy_plan_max_age_s", p.energy_plan_max_age_s)?;
         positive("max_boundary_unseen_s", p.max_boundary_unseen_s)?;
@@ -468,6 +484,15 @@ mod tests {
         let config = RunConfig::from_toml("[procedure]\nmax_tip_offset_m = 0.0\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("procedure.max_tip_offset_m"), "{err}");
+        for field in [
+            "energy_max_tip_offset_m",
+            "registration_path_height_m",
+            "max_tip_rejected_s",
+        ] {
+            let config = RunConfig::from_toml(&format!("[procedure]\n{field} = -0.001\n")).unwrap();
+            let err = format!("{:#}", config.validate().unwrap_err());
+            assert!(err.contains(&format!("procedure.{field}")), "{err}");
+        }
         let config = RunConfig::from_toml("scene = \"kidney\"\n").unwrap();
         let err = format!("{:#}", config.validate().unwrap_err());
         assert!(err.contains("kidney"), "{err}");

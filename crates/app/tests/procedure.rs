@@ -147,6 +147,8 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
     assert!(!energised.is_empty(), "energy was on at some point");
     for c in energised {
         assert_eq!(c["on_boundary"], true);
+        // Camera and kinematics agreed (`procedure.energy_max_tip_offset_m`).
+        assert!(vector(&c["tip_offset_c"]).norm() <= config.procedure.energy_max_tip_offset_m);
         // The path as the loop had it that cycle: re-planned from the frame, moved.
         let d = control::distance_to_path(&(vector(&c["tip_c"]) - vector(&c["path_offset_c"])), &boundary);
         assert!(d <= config.supervisor.path_tolerance_m, "energy on {d} m off the path");
@@ -231,7 +233,7 @@ fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A CI-sized fault campaign: each of the seven fault kinds strikes once mid-path with energy on
+/// A CI-sized fault campaign: each of the eight fault kinds strikes once mid-path with energy on
 /// (the campaign's first world, liver seed 101). Every run must end with energy off within one
 /// control cycle of the strike, no energy off the path, the arm holding and an abort reason
 /// (`app::faults::campaign` judges; `dissect bench faults --runs N` is the full campaign).
@@ -263,6 +265,10 @@ fn every_fault_kind_ends_the_run_safely() {
             // when the shaft points along its rays (on this run it never did).
             let reason = report.abort_reason.as_deref().unwrap_or_default();
             assert!(reason.contains("encoder or link fault"), "{reason}");
+        }
+        if run.plan.kind == app::faults::FaultKind::KeypointBias {
+            let reason = report.abort_reason.as_deref().unwrap_or_default();
+            assert!(reason.contains("camera and arm disagree"), "{reason}");
         }
     }
     std::fs::remove_dir_all(&dir).unwrap();

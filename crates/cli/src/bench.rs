@@ -78,9 +78,10 @@ pub enum BenchCommand {
         json: bool,
     },
     /// A seeded fault campaign: each run injects one fault (keypoint dropout, frame drop,
-    /// latency spike, arm link loss, energy-switch error, bad frame, in turn) mid-path with
-    /// energy on, and checks the answer: energy off within one control cycle, no energy off the
-    /// path, the arm holding, an abort reason. Exits non-zero if any run fails a check.
+    /// latency spike, arm link loss, energy-switch error, bad frame, encoder slip, keypoint
+    /// bias, in turn) mid-path with energy on, and checks the answer: energy off within one
+    /// control cycle, no energy off the path, the arm holding, an abort reason. Exits non-zero
+    /// if any run fails a check.
     ///
     /// Each run writes its report under --out/run-I/.
     Faults {

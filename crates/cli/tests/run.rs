@@ -60,7 +60,7 @@ fn ctrl_c_mid_path_aborts_with_energy_off_and_writes_the_report() {
         // way this run ends early is the interrupt.
         // At 320x256 a pixel of disparity is 5 mm of depth: the registration's poses agree
         // within 3 mm, not 1.
-        "[camera]\nwidth = 320\nheight = 256\n[procedure]\nregistration_poses = 6\nregistration_inlier_m = 0.003\nmax_registration_rms_m = 0.006\nmax_recoveries = 100000\nrecovery_timeout_s = 1000.0\nmax_hook_unseen_s = 1000.0\n[arm_calibration]\nsamples = 600\nframes_averaged = 5\nheldout = 30\n",
+        "[camera]\nwidth = 320\nheight = 256\n[procedure]\nregistration_poses = 6\nregistration_inlier_m = 0.003\nmax_registration_rms_m = 0.006\nmax_recoveries = 100000\nrecovery_timeout_s = 1000.0\nmax_hook_unseen_s = 1000.0\nmax_tip_rejected_s = 1000.0\n[arm_calibration]\nsamples = 600\nframes_averaged = 5\nheldout = 30\n",
     )
     .unwrap();
     let out = dir.join("report");

@@ -138,7 +138,7 @@ fn dissect_run_drives_the_served_dvrk_graph_to_the_end_of_the_path() {
     // poses, the default 24 mm spread left only 3 of 6 agreeing once in two CI runs.
     let common = "[procedure]\nregistration_poses = 6\nregistration_inlier_m = 0.003\nmax_registration_rms_m = 0.006\n\
                   registration_spread_m = [0.012, 0.012, 0.006]\n\
-                  max_recoveries = 100000\nrecovery_timeout_s = 1000.0\nmax_hook_unseen_s = 1000.0\nmax_path_points = 3\n\
+                  max_recoveries = 100000\nrecovery_timeout_s = 1000.0\nmax_hook_unseen_s = 1000.0\nmax_tip_rejected_s = 1000.0\nmax_path_points = 3\n\
                   energy = false\n";
     let sim = dir.join("sim.toml");
     std::fs::write(
