@@ -466,8 +466,9 @@ pub fn run(
     let mut done_since: Option<f64> = None;
     // When the model last found the hook at all: a camera that lost it ends the run.
     let mut hook_seen_s = clock.now_s();
-    // Since when the tip filter has rejected every tip keypoint the camera gave.
-    let mut rejected_since: Option<f64> = None;
+    // Since when (and from which goal on) the tip filter has rejected every tip keypoint the
+    // camera gave.
+    let mut rejected_since: Option<(f64, usize)> = None;
     loop {
         if stop.load(Ordering::SeqCst) {
             abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
@@ -561,7 +562,7 @@ pub fn run(
             tip_seen_s = Some(frame.stamp_s);
             rejected_since = None;
         } else if matches!(estimate.vision, control::VisionUse::Rejected { .. }) {
-            let since = *rejected_since.get_or_insert(frame.stamp_s);
+            let (since, _) = *rejected_since.get_or_insert((frame.stamp_s, pbvs.goal_index()));
             if frame.stamp_s - since > config.procedure.max_tip_rejected_s {
                 abort_reason = Some(format!(
                     "the tip filter has rejected the camera's tip for {:.2} s (limit {:.2} s, \
@@ -590,11 +591,12 @@ pub fn run(
             path_points: waypoints.len(),
         });
         if step.done {
-            // Done when the camera confirms the tip at the end, or sees the hook with no tip
-            // keypoint being rejected (a path "done" on kinematics alone, the camera blind or
-            // disagreeing, is not done); the arm holds there for at most `recovery_timeout_s`
-            // waiting for it.
-            if tip_seen_recently || (hook(&prediction).is_some() && rejected_since.is_none()) {
+            // Done when the camera sees the hook at the end, unless its tip keypoints have
+            // been rejected since before the boundary's last goal (a path "done" on
+            // kinematics alone, the camera blind or disagreeing while energy was due, is not
+            // done); the arm holds there for at most `recovery_timeout_s` waiting for it.
+            let disagreed_on_boundary = rejected_since.is_some_and(|(_, goal)| goal <= path.boundary.1);
+            if tip_seen_recently || (hook(&prediction).is_some() && !disagreed_on_boundary) {
                 completed = true;
                 break;
             }
@@ -891,7 +893,7 @@ fn hook(prediction: &Prediction) -> Option<&perception::model::Instrument> {
 /// up to `HOOK_ROLLS` steps either way (three quarters of a turn in all), radians.
 const HOOK_ROLL_STEP_RAD: f64 = 0.6;
 const HOOK_ROLLS: usize = 4;
-/// ... after drawing it back along the shaft this far (the insertion joint), metres.
+/// It is first drawn back along its shaft (the insertion joint) this far, metres.
 const HOOK_ROLL_RETRACT_M: f64 = 0.004;
 
 /// The tip seen by the camera (C) and the arm model's tip (PSM base) at one pose.
