@@ -637,22 +637,18 @@ pub fn run(
             path_offset_c: path_offset_c.into(),
             true_tissue_shift_c: true_shift_c,
         };
-        // The loop's own, tighter rules inside the supervisor's: energy goes off before the
-        // check when the tip leaves the boundary's segments or drifts towards the tolerance
-        // (the supervisor would trip on energy left on there, and end the run), or when the
-        // camera has not confirmed the tip lately (the arm may go on with the calibrated
-        // kinematics, energy may not), or no recent frame placed the boundary.
-        let tolerance_m = config.supervisor.path_tolerance_m;
-        let off_segment_m = match (on_boundary, pbvs.active_segment_c()) {
-            (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
-            _ => f64::INFINITY,
+        let rules = EnergyRules {
+            off_segment_m: match (on_boundary, pbvs.active_segment_c()) {
+                (true, Some([a, b])) => control::distance_to_segment(&estimate.tip_c, &a, &b),
+                _ => f64::INFINITY,
+            },
+            tolerance_m: config.supervisor.path_tolerance_m,
+            tip_seen_recently,
+            plan_fresh,
+            tip_offset_m: tip_offset_c.norm(),
+            max_tip_offset_m: config.procedure.energy_max_tip_offset_m,
         };
-        // Camera and kinematics apart by half the limit that ends the run: one of them is off
-        // by half a millimetre or more, and the fused tip may be the wrong one.
-        let in_doubt = tip_offset_c.norm() > config.procedure.energy_max_tip_offset_m;
-        if (off_segment_m > 0.75 * tolerance_m || !tip_seen_recently || !plan_fresh || in_doubt)
-            && supervisor.energy_on().is_some()
-        {
+        if rules.must_stop() && supervisor.energy_on().is_some() {
             if let Err(e) = supervisor.set(None) {
                 abort_reason = Some(format!("energy switch: {e}"));
                 break;
@@ -711,13 +707,7 @@ pub fn run(
             abort_reason = Some(format!("servo command refused: {e}"));
             break;
         }
-        let want_energy = config.procedure.energy
-            && on_boundary
-            && off_segment_m <= 0.5 * tolerance_m
-            && tip_seen_recently
-            && plan_fresh
-            && !in_doubt
-            && verdict.may_energise();
+        let want_energy = config.procedure.energy && on_boundary && rules.may_start() && verdict.may_energise();
         if let Err(e) = supervisor.set(want_energy.then_some(EnergyMode::Monopolar)) {
             abort_reason = Some(format!("energy switch: {e}"));
             break;
@@ -887,6 +877,43 @@ fn tissue_confidence(prediction: &Prediction, classes: &[Class; 2]) -> f64 {
 /// holds one instrument).
 fn hook(prediction: &Prediction) -> Option<&perception::model::Instrument> {
     prediction.instruments.iter().max_by(|a, b| a.score.total_cmp(&b.score))
+}
+
+/// The loop's own energy rules, tighter than the supervisor's (which trips, and ends the run,
+/// on energy left on where its rules fail).
+#[derive(Clone, Copy, Debug)]
+struct EnergyRules {
+    /// The fused tip from the active boundary segment (infinite off the boundary), metres.
+    off_segment_m: f64,
+    /// The supervisor's path tolerance, metres.
+    tolerance_m: f64,
+    /// The camera confirmed the tip lately (`procedure.energy_vision_max_age_s`): the arm may
+    /// go on with the calibrated kinematics, energy may not.
+    tip_seen_recently: bool,
+    /// A recent frame placed the boundary (`procedure.energy_plan_max_age_s`).
+    plan_fresh: bool,
+    /// Camera and kinematics apart (the tip filter's offset), and how far they may be for
+    /// energy (`procedure.energy_max_tip_offset_m`): further, one of them is off by half a
+    /// millimetre or more, and the fused tip may be the wrong one.
+    tip_offset_m: f64,
+    max_tip_offset_m: f64,
+}
+
+impl EnergyRules {
+    /// Energy that is on goes off before the supervisor's check: the tip drifting towards
+    /// the tolerance (three quarters of it), or any other rule failing.
+    fn must_stop(&self) -> bool {
+        self.off_segment_m > 0.75 * self.tolerance_m || !self.others_hold()
+    }
+
+    /// Energy may go on: the tip within half the tolerance, and every other rule holding.
+    fn may_start(&self) -> bool {
+        self.off_segment_m <= 0.5 * self.tolerance_m && self.others_hold()
+    }
+
+    fn others_hold(&self) -> bool {
+        self.tip_seen_recently && self.plan_fresh && self.tip_offset_m <= self.max_tip_offset_m
+    }
 }
 
 /// A hook the camera cannot see at the start is turned about its shaft in steps of this much,
@@ -1854,7 +1881,52 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
 
 #[cfg(test)]
 mod tests {
-    use super::longest_run;
+    use super::{longest_run, EnergyRules};
+
+    #[test]
+    fn energy_needs_every_rule_and_stops_before_the_tolerance() {
+        let ok = EnergyRules {
+            off_segment_m: 0.0002,
+            tolerance_m: 0.001,
+            tip_seen_recently: true,
+            plan_fresh: true,
+            tip_offset_m: 0.0004,
+            max_tip_offset_m: 0.001,
+        };
+        assert!(ok.may_start() && !ok.must_stop());
+        // Between half and three quarters of the tolerance: on stays on, off stays off.
+        let drifting = EnergyRules {
+            off_segment_m: 0.0006,
+            ..ok
+        };
+        assert!(!drifting.may_start() && !drifting.must_stop());
+        let off_path = EnergyRules {
+            off_segment_m: 0.0008,
+            ..ok
+        };
+        assert!(off_path.must_stop());
+        for failing in [
+            EnergyRules {
+                tip_seen_recently: false,
+                ..ok
+            },
+            EnergyRules {
+                plan_fresh: false,
+                ..ok
+            },
+            // Camera and kinematics 1.2 mm apart.
+            EnergyRules {
+                tip_offset_m: 0.0012,
+                ..ok
+            },
+            EnergyRules {
+                off_segment_m: f64::INFINITY,
+                ..ok
+            },
+        ] {
+            assert!(!failing.may_start() && failing.must_stop(), "{failing:?}");
+        }
+    }
 
     #[test]
     fn the_longest_run_of_usable_goals_is_kept() {
