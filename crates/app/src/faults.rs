@@ -90,7 +90,7 @@ pub const KEYPOINT_BIAS_PX: f64 = 20.0;
 /// way that would send the tip deeper: twice the camera-arm agreement limit
 /// (`procedure.max_tip_offset_m`), and past the supervisor's jump check (`max_tip_speed_m_s`:
 /// 2.3 mm in a 15 Hz cycle), which is what catches it. Less than that in one cycle, or a slow
-/// drift, neither catches when the shaft points along the camera's rays (issue 25's notes).
+/// drift, neither check catches when the shaft points along the camera's rays (issue 25's notes).
 pub const ENCODER_SLIP_M: f64 = 0.004;
 /// The insertion joint (dVRK PSM joint 3).
 const ENCODER_SLIP_JOINT: usize = 2;
@@ -418,7 +418,7 @@ const CALIBRATION_FILES: [&str; 4] = [
     crate::arm_calibration::KEY_FILE,
 ];
 
-/// A seeded fault campaign: run `i` strikes [`FaultPlan::campaign`]`(i)` (the seven kinds in turn)
+/// A seeded fault campaign: run `i` strikes [`FaultPlan::campaign`]`(i)` (the kinds in turn)
 /// in one of four worlds (liver and chicken, seeds 101 and 102; not the benchmark's seeds), each
 /// world's calibrations fitted once and copied into every run's folder `out/run-i`. `row` sees
 /// each run as it ends.
