@@ -371,7 +371,7 @@ pub fn run(
         }
     }
     outcome.registration = Some(registration.clone());
-    outcome.registration_poses = [pairs.around_start, pairs.along_path];
+    outcome.registration_poses = [pairs.c.len() - pairs.along_path, pairs.along_path];
     outcome.start_roll_rad = session.start_roll_rad;
     session.g_rc = Some(registration.g_rc);
     if registration.rms_m > config.procedure.max_registration_rms_m {
@@ -932,8 +932,8 @@ type TipPair = (Vector3<f64>, Vector3<f64>);
 struct TipPairs {
     c: Vec<Vector3<f64>>,
     r: Vec<Vector3<f64>>,
-    /// How many of them are around the start, and above the planned path.
-    around_start: usize,
+    /// How many of them (the last ones) are above the planned path; the others are around
+    /// the start.
     along_path: usize,
 }
 
@@ -1240,7 +1240,6 @@ impl<'a> Session<'a> {
         }
         self.move_to(devices, &q0)?;
         let fit = self.fit(&pairs)?;
-        pairs.around_start = pairs.c.len();
         Ok((fit, pairs))
     }
 
@@ -1258,11 +1257,11 @@ impl<'a> Session<'a> {
                 bail!("interrupted (Ctrl-C)");
             }
             let mut q = start.clone();
+            // 0, +1, -1, +2, -2, ... steps.
+            let roll_rad = k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 } * HOOK_ROLL_STEP_RAD;
             if k > 0 {
-                // +1, -1, +2, -2, ... steps.
-                let steps = k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 };
                 q[2] -= HOOK_ROLL_RETRACT_M;
-                q[3] += steps * HOOK_ROLL_STEP_RAD;
+                q[3] += roll_rad;
                 if !self.model.limits.contains(&q, 0.0) {
                     continue;
                 }
@@ -1273,7 +1272,7 @@ impl<'a> Session<'a> {
             match self.tip_at(devices, &q)? {
                 (pair, seen) if k == 0 && seen > 0 => return Ok((q, pair)),
                 (Some(pair), _) => {
-                    self.start_roll_rad = q[3] - start[3];
+                    self.start_roll_rad = roll_rad;
                     return Ok((q, Some(pair)));
                 }
                 _ => {}

@@ -174,10 +174,12 @@ pub struct ProcedureConfig {
     /// the planned path's goal points, evenly along it (0: around the start only). Fitted
     /// around the start alone, the registration's rotation error can grow along the path
     /// (the camera-arm agreement check, `max_tip_offset_m`, ended benchmark liver 2 and
-    /// chicken 2 40-50 mm along it). Off by default: on validation seeds 101-106 (8 points)
-    /// 4 such poses made the liver's deliveries worse (liver 101 0.35 -> 0.56 mm mean, 102
-    /// 0.14 -> 0.50, 103 and 104 ended early instead of completing) and the chicken's no
-    /// better; the poses 6 mm above the tissue are not where the hook works.
+    /// chicken 2 40-50 mm along it). Off by default, the evidence mixed: on validation seeds
+    /// 101-106 (8 points) with 4 such poses the kinematic tip came nearer the true one (liver
+    /// 102 0.65 -> 0.55 mm, 104 0.49 -> 0.38) but the liver's deliveries did worse (101 0.35
+    /// -> 0.56 mm mean, 102 0.14 -> 0.50: the direction of a 0.6 mm tip error against the
+    /// boundary), liver 103 lost the boundary and liver 104 ended on the camera's keypoint
+    /// drifting 1.6 mm; the chicken's no worse.
     pub registration_path_poses: usize,
     /// Those poses are this far above their goal points, towards the camera, metres: placed
     /// through the first registration (its error there is what they measure, 1-2 mm), the
