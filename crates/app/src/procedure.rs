@@ -208,6 +208,9 @@ pub struct RunOutcome {
     pub supervisor_trips: usize,
     /// Holds waiting for the tip to be seen again, the run going on after.
     pub recoveries: usize,
+    /// Times the tip filter's offset was re-anchored to the kinematics (camera and arm agreed,
+    /// the filter did not).
+    pub tip_reanchors: usize,
     pub truth: Truth,
     pub g_sim_c: Pose,
     /// The injected fault and the servo cycle it struck at (none struck: `None`).
@@ -326,6 +329,7 @@ pub fn run(
         wall_s: 0.0,
         supervisor_trips: 0,
         recoveries: 0,
+        tip_reanchors: 0,
         truth: Truth::default(),
         g_sim_c,
         fault: config.fault.map(|plan| (plan, None)),
@@ -558,6 +562,7 @@ pub fn run(
                 break;
             }
         };
+        outcome.tip_reanchors = localiser.reanchors();
         if estimate.used_vision {
             tip_seen_s = Some(frame.stamp_s);
             rejected_since = None;
@@ -926,6 +931,13 @@ const HOOK_ROLL_RETRACT_M: f64 = 0.004;
 /// The tip seen by the camera (C) and the arm model's tip (PSM base) at one pose.
 type TipPair = (Vector3<f64>, Vector3<f64>);
 
+/// Which point of the hook a keypoint marks.
+#[derive(Clone, Copy, Debug)]
+enum HookPoint {
+    Tip,
+    Bend,
+}
+
 /// The tip seen by the camera (C) and the arm model's tip (PSM base) at the same poses: what
 /// the registration is fitted to.
 #[derive(Clone, Debug, Default)]
@@ -1085,9 +1097,16 @@ impl<'a> Session<'a> {
         if plausible.is_some() || keypoints.tip_left.is_none() {
             keypoints.tip_left = plausible;
             let tip_disparity_px = keypoints.tip_left.and_then(|k| {
+                let surface = self.hook_surface(k.px, HookPoint::Tip, predicted_c, q)?;
                 // Wide enough that a wrong depth in the estimate cannot lock its own correction
                 // out (the filter gates the result against its uncertainty).
-                self.match_tip(frame, prediction, k.px, [predicted_d - range, predicted_d + range])
+                self.match_tip(
+                    frame,
+                    prediction,
+                    k.px,
+                    [predicted_d - range, predicted_d + range],
+                    &|x, y| surface.offset_px(x, y),
+                )
             });
             return TipObservation {
                 keypoints,
@@ -1095,8 +1114,7 @@ impl<'a> Session<'a> {
             };
         }
         keypoints.tip_left = None;
-        let (Some(bend), Some((tip_px, bend_px, bend_c))) =
-            (keypoints.tip_right, self.drawn_tip_and_bend(predicted_c, q))
+        let (Some(bend), Some((tip_px, bend_px, _))) = (keypoints.tip_right, self.drawn_tip_and_bend(predicted_c, q))
         else {
             return TipObservation {
                 keypoints,
@@ -1104,15 +1122,25 @@ impl<'a> Session<'a> {
             };
         };
         let shift = [tip_px[0] - bend_px[0], tip_px[1] - bend_px[1]];
-        let bend_d = localiser.predicted_disparity_px(&bend_c);
-        let bend_disparity = self.match_tip(frame, prediction, bend.px, [bend_d - range, bend_d + range]);
+        // The pixels around the bend, each at its own offset from the working point's disparity.
+        let tip_disparity_px = self
+            .hook_surface(bend.px, HookPoint::Bend, predicted_c, q)
+            .and_then(|surface| {
+                self.match_tip(
+                    frame,
+                    prediction,
+                    bend.px,
+                    [predicted_d - range, predicted_d + range],
+                    &|x, y| surface.offset_px(x, y),
+                )
+            });
         keypoints.tip_left = Some(Keypoint {
             px: [bend.px[0] + shift[0], bend.px[1] + shift[1]],
             confidence: bend.confidence,
         });
         TipObservation {
             keypoints,
-            tip_disparity_px: bend_disparity.map(|d| d + predicted_d - bend_d),
+            tip_disparity_px,
         }
     }
 
@@ -1130,8 +1158,45 @@ impl<'a> Session<'a> {
         Some((pixel(predicted_c), pixel(&bend_c), bend_c))
     }
 
-    /// The tip's disparity matched on the hook's own pixels ([`crate::tip_match`]).
-    fn match_tip(&mut self, frame: &Rectified, prediction: &Prediction, px: [f64; 2], range: [f64; 2]) -> Option<f64> {
+    /// The hook's wire drawn at the model's orientation (arm at `q`, through the registration)
+    /// with `point` on the ray through `px` at the depth the estimate `predicted_c` gives it.
+    /// `None` before the registration.
+    fn hook_surface(
+        &self,
+        px: [f64; 2],
+        point: HookPoint,
+        predicted_c: &Vector3<f64>,
+        q: &[f64],
+    ) -> Option<crate::tip_match::HookSurface> {
+        let g_rc = self.g_rc?;
+        let r_c = g_rc.rotation.transpose() * self.model.fk(q).rotation;
+        let wp = Vector3::from(kinematics::HOOK_WORKING_POINT_M);
+        let to_bend = r_c * (Vector3::from(kinematics::HOOK_BEND_M) - wp);
+        let to_stem = r_c * -wp;
+        let cam = &self.endoscope.camera;
+        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0);
+        let tip_c = match point {
+            HookPoint::Tip => ray * predicted_c.z,
+            HookPoint::Bend => ray * (predicted_c + to_bend).z - to_bend,
+        };
+        Some(crate::tip_match::HookSurface::new(
+            cam,
+            tip_c,
+            tip_c + to_bend,
+            tip_c + to_stem,
+        ))
+    }
+
+    /// The working point's disparity matched on the hook's own pixels around `px`, each at its
+    /// surface's `offset_px` ([`crate::tip_match`]).
+    fn match_tip(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        px: [f64; 2],
+        range: [f64; 2],
+        offset_px: &dyn Fn(f64, f64) -> f64,
+    ) -> Option<f64> {
         let start = Instant::now();
         let instrument = hook(prediction)?;
         let d = crate::tip_match::match_tip(
@@ -1141,6 +1206,7 @@ impl<'a> Session<'a> {
             px,
             range,
             &self.tip_match,
+            offset_px,
         );
         self.times.stereo += start.elapsed().as_secs_f64() * 1e3;
         d
@@ -1385,7 +1451,10 @@ impl<'a> Session<'a> {
             if self.plausible_tip(&keypoints, rough[2]).is_none() {
                 continue;
             }
-            let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0]) else {
+            // The hook's orientation in C is not known yet: its surface as a side-on wire's.
+            let side_on =
+                crate::tip_match::side_on_offset_px(&self.endoscope.camera, rough[2], kinematics::HOOK_TIP_RADIUS_M);
+            let Some(d) = self.match_tip(&frame, &prediction, tip.px, [near - 3.0, near + 3.0], &|_, _| side_on) else {
                 continue;
             };
             let d = d - self.config.tip.disparity_bias_px;
@@ -1785,6 +1854,20 @@ pub struct TipBench {
     pub kinematic_mm: ErrorMm,
     /// Frames whose vision the filter used.
     pub vision_used: usize,
+    /// The vision estimate's mean signed error in C (x right, y down, z depth), mm: a bias
+    /// that the registration, fitted on the same camera, inherits.
+    pub vision_bias_mm: Option<[f64; 3]>,
+    /// The kinematic estimate's mean signed error in C, mm.
+    pub kinematic_bias_mm: [f64; 3],
+}
+
+/// The mean of signed errors, millimetres; `None` for none.
+fn mean_mm(errors_m: &[Vector3<f64>]) -> Option<[f64; 3]> {
+    if errors_m.is_empty() {
+        return None;
+    }
+    let mean = errors_m.iter().sum::<Vector3<f64>>() / errors_m.len() as f64 * 1e3;
+    Some([mean.x, mean.y, mean.z])
 }
 
 /// Distances to the truth, millimetres.
@@ -1853,28 +1936,31 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         let predicted = localiser.predict(&q)?;
         let obs = session.observe(&rectified, &prediction, &localiser, &predicted, &q);
         let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
-        if frame < warmup {
-            continue;
-        }
         // GROUND TRUTH, for the errors only.
         let truth = endoscope
             .g_sim_c
             .inverse()
             .transform_point(&truth.tip_sim().context("the simulator has no tip")?);
+        if frame < warmup {
+            continue;
+        }
         fused.push((estimate.tip_c - truth).norm());
-        kinematic.push((estimate.kinematic_c - truth).norm());
+        kinematic.push(estimate.kinematic_c - truth);
         if let Some(v) = estimate.vision_c {
-            vision.push((v - truth).norm());
+            vision.push(v - truth);
         }
         used += usize::from(estimate.used_vision);
     }
+    let norms = |e: &[Vector3<f64>]| e.iter().map(|v| v.norm()).collect::<Vec<_>>();
     Ok(TipBench {
         frames,
         registration_rms_mm: registration.rms_m * 1e3,
         fused_mm: ErrorMm::of(&fused).context("no frames")?,
-        vision_mm: ErrorMm::of(&vision),
-        kinematic_mm: ErrorMm::of(&kinematic).context("no frames")?,
+        vision_mm: ErrorMm::of(&norms(&vision)),
+        kinematic_mm: ErrorMm::of(&norms(&kinematic)).context("no frames")?,
         vision_used: used,
+        vision_bias_mm: mean_mm(&vision),
+        kinematic_bias_mm: mean_mm(&kinematic).context("no frames")?,
     })
 }
 

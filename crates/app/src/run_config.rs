@@ -53,14 +53,12 @@ impl Default for RunConfig {
                 // The shipped model's working-tip keypoint on the simulator's frames, when the
                 // tip is in sight: 0.2-0.6 px off (measured at the registration poses).
                 pixel_sd_px: 0.5,
-                // The hook's disparity matched on its own pixels comes out high (+0.11 to +0.23
-                // px on validation seeds 101-102 of both scenes, 0.3-0.5 mm too near), but
-                // the planned surface is nearer too: correcting the tip alone (0.18 px) made the
-                // tip estimate better (0.18-0.35 mm) and the deliveries worse (0.50-1.17 mm
-                // from the boundary, against 0.20-0.75), so it is left uncorrected. Again on
-                // 2026-12-21 with the marks measured on the tissue (the tip's height left out),
-                // 0.08 px on seeds 101-103: true tip to path 0.20-0.50 mm against 0.25-0.56,
-                // marks 0.05-0.40 mm from the boundary against 0.07-0.35: no clear gain.
+                // The hook's disparity matched as one over its pixels came out high (0.2-1.4 mm
+                // too near on validation seeds 101-108): the pixels are the wire's surface, a
+                // radius nearer than its axis and slanting behind the tip. The match now gives
+                // each pixel its surface's offset from the drawing (`tip_match::HookSurface`),
+                // which leaves nothing to subtract. (A constant here had made deliveries worse
+                // only because the bias had been hiding the hook 0.5 mm in the tissue.)
                 disparity_bias_px: 0.0,
                 // With the calibrated PSM (0.1 mm against the markers) what is left between
                 // kinematics and camera is the registration's error: 0.2-0.5 mm rms residual
@@ -208,9 +206,13 @@ pub struct ProcedureConfig {
     /// The tip first goes this far above the first boundary point (towards the camera), and
     /// leaves the last one the same way, metres.
     pub approach_height_m: f64,
-    /// The hook follows the boundary this far above the surface (towards the camera), metres:
-    /// a tip pressed into the tissue hides from the camera (and the simulated switch delivers
-    /// within 1 mm of the surface).
+    /// The hook's working point follows the boundary this far above the surface (towards the
+    /// camera), metres. The working point is the wire's axis, a radius (0.6 mm) inside its
+    /// surface: 0.3 mm presses the wire half its radius into the tissue, as a hook is drawn
+    /// along it, with the tip still in sight (pressed deeper it hides from the camera; the
+    /// simulated switch delivers within 1 mm of the surface). On validation seeds 101-105
+    /// with the wire's surface modelled: at 0.6 mm (touching) deliveries were 0.63-0.72 mm from
+    /// the boundary on liver 101-102, at 0.3 mm 0.33-0.39.
     pub contact_height_m: f64,
     /// Fewer goal points than this on the boundary: nothing to do, the run stops.
     pub min_path_points: usize,
@@ -283,7 +285,7 @@ impl Default for ProcedureConfig {
             max_tip_offset_m: 0.002,
             energy_max_tip_offset_m: 0.001,
             approach_height_m: 0.004,
-            contact_height_m: 0.0008,
+            contact_height_m: 0.0003,
             min_path_points: 3,
             max_path_points: 0,
             colour_band_px: 8,

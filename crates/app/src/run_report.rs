@@ -105,6 +105,9 @@ pub struct RunReport {
     pub supervisor_trips: usize,
     /// Times the arm held with energy off until the tip was seen again.
     pub recoveries: usize,
+    /// Times the tip filter was re-anchored to the kinematics: camera and arm agreed, the
+    /// filter's offset did not (`tip.reanchor_after`).
+    pub tip_reanchors: usize,
     /// Mean milliseconds per cycle of each stage.
     pub stage_ms: crate::procedure::StageMs,
     pub plan_ms: Option<f64>,
@@ -325,6 +328,7 @@ impl RunReport {
             cycles: outcome.cycles.len(),
             supervisor_trips: outcome.supervisor_trips,
             recoveries: outcome.recoveries,
+            tip_reanchors: outcome.tip_reanchors,
             stage_ms: per_cycle,
             plan_ms: outcome.path.as_ref().map(|p| p.plan_ms),
         }
@@ -410,6 +414,10 @@ impl RunReport {
         rows.push([
             "supervisor trips (holds until the tip was seen again)".to_string(),
             format!("{} ({})", self.supervisor_trips, self.recoveries),
+        ]);
+        rows.push([
+            "tip filter re-anchored to the kinematics".to_string(),
+            self.tip_reanchors.to_string(),
         ]);
         rows
     }

@@ -335,6 +335,14 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                 row("fused", Some(&bench.fused_mm));
                 row("vision only", bench.vision_mm.as_ref());
                 row("kinematics only", Some(&bench.kinematic_mm));
+                let bias = |name: &str, b: Option<[f64; 3]>| match b {
+                    Some([x, y, z]) => {
+                        println!("{name:<16} mean signed error x {x:+.3}  y {y:+.3}  z (depth) {z:+.3} mm")
+                    }
+                    None => println!("{name:<16} no frame"),
+                };
+                bias("vision bias", bench.vision_bias_mm);
+                bias("kinematic bias", Some(bench.kinematic_bias_mm));
             }
             Ok(())
         }

@@ -124,8 +124,9 @@ pub struct TipParams {
     pub disparity_sd_px: f64,
     /// Subtracted from every tip disparity, pixels: SGM on the simulator's rendered frames
     /// gives the tip +0.25 px on average (the thin hook's nearer parts win the matching
-    /// window; `examples/tip_disparity_probe.rs`), 0.6-1 mm too near at 80 mm. Measure it on
-    /// the real matcher before setting it.
+    /// window; `examples/tip_disparity_probe.rs`), 0.6-1 mm too near at 80 mm. A matcher that
+    /// models the wire's surface (the app's `tip_match`) needs none. Measure it on the real
+    /// matcher before setting it.
     pub disparity_bias_px: f64,
     /// A disparity further than this many standard deviations (of its predicted innovation)
     /// from the predicted one is dropped before the joint gate.
@@ -153,6 +154,12 @@ pub struct TipParams {
     /// After this many rejected keypoints in a row the offset is re-acquired (prior reset):
     /// the filter was wrong, not the camera.
     pub reacquire_after: usize,
+    /// After this many keypoints in a row rejected against the filter's offset but agreeing
+    /// with the kinematics (offset zero, spread `offset_prior_sd_m`, the same gates), the
+    /// offset is re-anchored to zero: camera and arm agree, the filter alone is off (a keypoint
+    /// that sat on the wrong spot for a second pulled it 2.4 mm away on validation liver 104,
+    /// and every right keypoint after it was rejected).
+    pub reanchor_after: usize,
     /// Confidence halves for every this many seconds without accepted vision.
     pub confidence_half_life_s: f64,
     /// Offset uncertainty across the camera ray at which the confidence is halved, metres.
@@ -175,6 +182,7 @@ impl Default for TipParams {
             offset_drift_sd_m_per_sqrt_s: 0.0001,
             offset_drift_per_m: 0.15,
             reacquire_after: 8,
+            reanchor_after: 5,
             confidence_half_life_s: 0.25,
             confident_sd_m: 0.0005,
         }
@@ -207,12 +215,17 @@ impl TipParams {
                 });
             }
         }
-        if self.reacquire_after == 0 {
-            return Err(ControlError::BadParam {
-                field: "tip.reacquire_after".into(),
-                value: "0".into(),
-                reason: "must be at least 1".into(),
-            });
+        for (field, frames) in [
+            ("tip.reacquire_after", self.reacquire_after),
+            ("tip.reanchor_after", self.reanchor_after),
+        ] {
+            if frames == 0 {
+                return Err(ControlError::BadParam {
+                    field: field.into(),
+                    value: "0".into(),
+                    reason: "must be at least 1".into(),
+                });
+            }
         }
         Ok(())
     }
@@ -266,6 +279,9 @@ pub struct TipLocaliser {
     last_kinematic_c: Option<Vector3<f64>>,
     last_accepted_s: Option<f64>,
     rejected_in_a_row: usize,
+    /// Rejected keypoints in a row that agreed with the kinematics.
+    agreeing_in_a_row: usize,
+    reanchors: usize,
 }
 
 impl TipLocaliser {
@@ -307,6 +323,8 @@ impl TipLocaliser {
             last_kinematic_c: None,
             last_accepted_s: None,
             rejected_in_a_row: 0,
+            agreeing_in_a_row: 0,
+            reanchors: 0,
         })
     }
 
@@ -411,14 +429,27 @@ impl TipLocaliser {
                 .and_then(|d| self.camera.point(k.px[0], k.px[1], d))
                 .map(Vector3::from)
         });
-        let vision = match tip {
+        let mut vision = match tip {
             None => VisionUse::Missing,
             Some(k) => self.correct(&kinematic_c, k.px, disparity),
         };
+        if let (VisionUse::Rejected { .. }, Some(k)) = (vision, tip) {
+            let agrees = self.agrees_with_kinematics(&kinematic_c, k.px, disparity);
+            self.agreeing_in_a_row = if agrees { self.agreeing_in_a_row + 1 } else { 0 };
+            if self.agreeing_in_a_row >= self.params.reanchor_after {
+                let s0 = self.params.offset_prior_sd_m;
+                self.offset_c = Vector3::zeros();
+                self.cov = Matrix3::identity() * (s0 * s0);
+                self.agreeing_in_a_row = 0;
+                self.reanchors += 1;
+                vision = self.correct(&kinematic_c, k.px, disparity);
+            }
+        }
         let used_vision = matches!(vision, VisionUse::Pixel | VisionUse::PixelAndDisparity);
         if used_vision {
             self.last_accepted_s = Some(stamp_s);
             self.rejected_in_a_row = 0;
+            self.agreeing_in_a_row = 0;
         } else if let VisionUse::Rejected { .. } = vision {
             self.rejected_in_a_row += 1;
             if self.rejected_in_a_row >= self.params.reacquire_after {
@@ -446,6 +477,30 @@ impl TipLocaliser {
             offset_sd_m,
             across_ray_sd_m,
         })
+    }
+
+    /// How many times the offset was re-anchored to the kinematics ([`TipParams::reanchor_after`]).
+    pub fn reanchors(&self) -> usize {
+        self.reanchors
+    }
+
+    /// Whether the keypoint (and its disparity, when there is one) passes the gates with the
+    /// offset at zero and the registration's spread: the camera agrees with the arm.
+    fn agrees_with_kinematics(&self, kinematic_c: &Vector3<f64>, px: [f64; 2], disparity: Option<f64>) -> bool {
+        let s0 = self.params.offset_prior_sd_m;
+        let anchored = Self {
+            offset_c: Vector3::zeros(),
+            cov: Matrix3::identity() * (s0 * s0),
+            ..self.clone()
+        };
+        let gate = if disparity.is_some() {
+            self.params.gate_chi2_pixel_disparity
+        } else {
+            self.params.gate_chi2_pixel
+        };
+        anchored
+            .innovation(kinematic_c, px, disparity)
+            .is_some_and(|i| i.nis.is_finite() && i.nis <= gate)
     }
 
     /// The measurement update: pixel and disparity if both pass the gate, else the pixel alone.
@@ -490,34 +545,15 @@ impl TipLocaliser {
         gate: f64,
     ) -> Result<(), f64> {
         let cam = self.camera;
-        let p = kinematic_c + self.offset_c;
-        if p.z <= 1e-6 {
-            return Err(f64::INFINITY);
-        }
-        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0).normalize();
-        let (e1, e2) = geometry::tangent_basis(&ray);
-        let range = p.dot(&ray).max(1e-6);
-        let m = if disparity.is_some() { 3 } else { 2 };
-        let mut h = DMatrix::<f64>::zeros(m, 3);
-        let mut innovation = DVector::<f64>::zeros(m);
-        let mut r = DMatrix::<f64>::zeros(m, m);
-        for (row, e) in [e1, e2].iter().enumerate() {
-            for j in 0..3 {
-                h[(row, j)] = e[j];
-            }
-            innovation[row] = -e.dot(&p);
-            r[(row, row)] = (self.params.pixel_sd_px * range / cam.fx_px.min(cam.fy_px)).powi(2);
-        }
-        if let Some(d) = disparity {
-            let fb = cam.fx_px * cam.baseline_m;
-            h[(2, 2)] = -fb / (p.z * p.z);
-            innovation[2] = d - (fb / p.z - cam.doffs_px);
-            r[(2, 2)] = self.params.disparity_sd_px.powi(2);
-        }
-        let cov = DMatrix::from_column_slice(3, 3, self.cov.as_slice());
-        let s = &h * &cov * h.transpose() + &r;
-        let s_inv = s.try_inverse().ok_or(f64::INFINITY)?;
-        let nis = (innovation.transpose() * &s_inv * &innovation)[(0, 0)];
+        let Innovation {
+            ray,
+            e1,
+            e2,
+            innovation,
+            r_pixel,
+            r_disparity,
+            nis,
+        } = self.innovation(kinematic_c, px, disparity).ok_or(f64::INFINITY)?;
         if !nis.is_finite() || nis > gate {
             return Err(nis);
         }
@@ -527,7 +563,7 @@ impl TipLocaliser {
         // "triangulate" the tip toward the camera.
         let across = Matrix3::identity() - ray * ray.transpose();
         let h2 = nalgebra::Matrix2x3::from_rows(&[e1.transpose(), e2.transpose()]);
-        let r2 = nalgebra::Matrix2::from_diagonal_element(r[(0, 0)]);
+        let r2 = nalgebra::Matrix2::from_diagonal_element(r_pixel);
         let s2 = h2 * self.cov * h2.transpose() + r2;
         let s2_inv = s2.try_inverse().ok_or(f64::INFINITY)?;
         let gain = across * self.cov * across * h2.transpose() * s2_inv;
@@ -538,7 +574,7 @@ impl TipLocaliser {
             let p = kinematic_c + self.offset_c;
             let fb = cam.fx_px * cam.baseline_m;
             let hd = Vector3::new(0.0, 0.0, -fb / (p.z * p.z));
-            let rd = r[(2, 2)];
+            let rd = r_disparity;
             let sd = (hd.transpose() * self.cov * hd)[(0, 0)] + rd;
             let gain = self.cov * hd / sd;
             self.offset_c += gain * (d - (fb / p.z - cam.doffs_px));
@@ -548,7 +584,65 @@ impl TipLocaliser {
     }
 }
 
+/// A measurement's innovation against the current offset: the measured ray's two directions
+/// across it, the innovation (across the ray, then the disparity if any), the noise variances
+/// and the normalised innovation squared.
+struct Innovation {
+    ray: Vector3<f64>,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    innovation: DVector<f64>,
+    r_pixel: f64,
+    r_disparity: f64,
+    nis: f64,
+}
+
 impl TipLocaliser {
+    /// The innovation of the keypoint `px` (and `disparity`) against `kinematic_c` plus the
+    /// offset; `None` where the tip would be behind the camera or the covariance is singular.
+    fn innovation(&self, kinematic_c: &Vector3<f64>, px: [f64; 2], disparity: Option<f64>) -> Option<Innovation> {
+        let cam = self.camera;
+        let p = kinematic_c + self.offset_c;
+        if p.z <= 1e-6 {
+            return None;
+        }
+        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0).normalize();
+        let (e1, e2) = geometry::tangent_basis(&ray);
+        let range = p.dot(&ray).max(1e-6);
+        let m = if disparity.is_some() { 3 } else { 2 };
+        let mut h = DMatrix::<f64>::zeros(m, 3);
+        let mut innovation = DVector::<f64>::zeros(m);
+        let mut r = DMatrix::<f64>::zeros(m, m);
+        let r_pixel = (self.params.pixel_sd_px * range / cam.fx_px.min(cam.fy_px)).powi(2);
+        for (row, e) in [e1, e2].iter().enumerate() {
+            for j in 0..3 {
+                h[(row, j)] = e[j];
+            }
+            innovation[row] = -e.dot(&p);
+            r[(row, row)] = r_pixel;
+        }
+        let r_disparity = self.params.disparity_sd_px.powi(2);
+        if let Some(d) = disparity {
+            let fb = cam.fx_px * cam.baseline_m;
+            h[(2, 2)] = -fb / (p.z * p.z);
+            innovation[2] = d - (fb / p.z - cam.doffs_px);
+            r[(2, 2)] = r_disparity;
+        }
+        let cov = DMatrix::from_column_slice(3, 3, self.cov.as_slice());
+        let s = &h * &cov * h.transpose() + &r;
+        let s_inv = s.try_inverse()?;
+        let nis = (innovation.transpose() * &s_inv * &innovation)[(0, 0)];
+        Some(Innovation {
+            ray,
+            e1,
+            e2,
+            innovation,
+            r_pixel,
+            r_disparity,
+            nis,
+        })
+    }
+
     /// `P = (I - KH) P (I - KH)^T + K R K^T` given `KH` and `K R K^T`: valid for any gain, and
     /// stays symmetric positive definite.
     fn joseph(&mut self, kh: &Matrix3<f64>, krk: &Matrix3<f64>) {
@@ -855,6 +949,51 @@ mod tests {
         }
         let e = e.unwrap();
         assert!((e.tip_c - moved).norm() < 0.5e-3, "{}", (e.tip_c - moved).norm());
+    }
+
+    #[test]
+    fn re_anchors_to_the_kinematics_when_camera_and_arm_agree_and_the_filter_does_not() {
+        // As the loop runs it: the registration leaves the kinematics 0.2 mm off.
+        let params = TipParams {
+            initial_offset_sd_m: 0.001,
+            offset_prior_sd_m: 0.0005,
+            reacquire_after: 1000,
+            ..TipParams::default()
+        };
+        let (loc, _) = setup();
+        let reanchor_after = params.reanchor_after;
+        let mut loc = TipLocaliser::new(loc.camera, loc.model.clone(), loc.g_cr.inverse(), params).unwrap();
+        let kinematic = loc.kinematic_tip_c(&Q).unwrap();
+        let truth = kinematic + Vector3::new(0.0002, 0.0, 0.0001);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut t = 0.0;
+        let mut run = |loc: &mut TipLocaliser, p: &Vector3<f64>, frames: usize| {
+            let mut e = None;
+            for _ in 0..frames {
+                t += 0.05;
+                e = Some(loc.update(t, &Q, &observe(p, &mut rng, true)).unwrap());
+            }
+            e.unwrap()
+        };
+        // The keypoint on the wrong spot, 2.4 mm across, for a second: the filter follows it.
+        let wrong = truth + Vector3::new(0.0017, 0.0017, 0.0);
+        let pulled = run(&mut loc, &wrong, 20);
+        assert!(
+            (pulled.tip_c - truth).norm() > 1.5e-3,
+            "{}",
+            (pulled.tip_c - truth).norm()
+        );
+        // Then right again: rejected against the filter, agreeing with the arm.
+        let back = run(&mut loc, &truth, reanchor_after + 3);
+        assert_eq!(loc.reanchors(), 1);
+        assert!(back.used_vision);
+        assert!((back.tip_c - truth).norm() < 0.3e-3, "{}", (back.tip_c - truth).norm());
+        // A keypoint 6 mm off agrees with neither: never re-anchored.
+        let far = truth + Vector3::new(0.006, 0.0, 0.0);
+        let after = run(&mut loc, &far, 40);
+        assert_eq!(loc.reanchors(), 1);
+        assert!(!after.used_vision);
+        assert!((after.tip_c - truth).norm() < 0.3e-3);
     }
 
     #[test]

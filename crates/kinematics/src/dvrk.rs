@@ -64,6 +64,13 @@ pub const HOOK_WORKING_POINT_M: [f64; 3] = [0.002, -0.0035, 0.015];
 /// [`HOOK_WORKING_POINT_M`], 4.5 mm.
 pub const HOOK_BEND_M: [f64; 3] = [0.0, 0.0, 0.013];
 
+/// Radius of the hook's wire from [`HOOK_BEND_M`] to [`HOOK_WORKING_POINT_M`] (metres): the
+/// working point is the wire's axis, so a camera sees the hook's surface up to this much nearer.
+pub const HOOK_TIP_RADIUS_M: f64 = 0.0006;
+
+/// Radius of the hook's wire from the tip frame's origin to [`HOOK_BEND_M`] (metres).
+pub const HOOK_STEM_RADIUS_M: f64 = 0.0008;
+
 fn joint(
     name: &'static str,
     kind: crate::JointKind,

@@ -32,7 +32,8 @@ mod poe;
 
 pub use dh::{DhChain, DhJoint};
 pub use dvrk::{
-    calibration_sweep_ranges, ecm_nominal, psm_nominal, EcmScope, PsmTool, HOOK_BEND_M, HOOK_WORKING_POINT_M,
+    calibration_sweep_ranges, ecm_nominal, psm_nominal, EcmScope, PsmTool, HOOK_BEND_M, HOOK_STEM_RADIUS_M,
+    HOOK_TIP_RADIUS_M, HOOK_WORKING_POINT_M,
 };
 pub use error::KinematicsError;
 pub use ik::{effective_bounds, solve_ik, IkObjective, IkOptions, IkSolution};

@@ -245,13 +245,13 @@ impl Instrument {
                 parts.push(Capsule {
                     a: g_wt.translation,
                     b: bend,
-                    radius_m: 0.0008,
+                    radius_m: kinematics::HOOK_STEM_RADIUS_M,
                     material: PartMaterial::Metal,
                 });
                 parts.push(Capsule {
                     a: bend,
                     b: tip,
-                    radius_m: 0.0006,
+                    radius_m: kinematics::HOOK_TIP_RADIUS_M,
                     material: PartMaterial::Metal,
                 });
                 (tip, bend)
