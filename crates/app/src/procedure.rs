@@ -554,7 +554,7 @@ pub fn run(
             }
         };
         let predicted = localiser.predict(&q)?;
-        let obs = session.observe(&frame, &prediction, &localiser, &predicted, &q);
+        let obs = session.observe(&frame, &prediction, &predicted, &q);
         let estimate = match localiser.update(frame.stamp_s, &q, &obs) {
             Ok(e) => e,
             Err(e) => {
@@ -1071,7 +1071,6 @@ impl<'a> Session<'a> {
         &mut self,
         frame: &Rectified,
         prediction: &Prediction,
-        localiser: &TipLocaliser,
         predicted_c: &Vector3<f64>,
         q: &[f64],
     ) -> TipObservation {
@@ -1092,21 +1091,12 @@ impl<'a> Session<'a> {
                 plausible = Some(tip);
             }
         }
-        let range = self.config.procedure.tip_match_range_px;
-        let predicted_d = localiser.predicted_disparity_px(predicted_c);
         if plausible.is_some() || keypoints.tip_left.is_none() {
             keypoints.tip_left = plausible;
             let tip_disparity_px = keypoints.tip_left.and_then(|k| {
-                let surface = self.hook_surface(k.px, HookPoint::Tip, predicted_c, q)?;
                 // Wide enough that a wrong depth in the estimate cannot lock its own correction
                 // out (the filter gates the result against its uncertainty).
-                self.match_tip(
-                    frame,
-                    prediction,
-                    k.px,
-                    [predicted_d - range, predicted_d + range],
-                    &|x, y| surface.offset_px(x, y),
-                )
+                self.match_on_surface(frame, prediction, k.px, HookPoint::Tip, predicted_c, q)
             });
             return TipObservation {
                 keypoints,
@@ -1123,17 +1113,7 @@ impl<'a> Session<'a> {
         };
         let shift = [tip_px[0] - bend_px[0], tip_px[1] - bend_px[1]];
         // The pixels around the bend, each at its own offset from the working point's disparity.
-        let tip_disparity_px = self
-            .hook_surface(bend.px, HookPoint::Bend, predicted_c, q)
-            .and_then(|surface| {
-                self.match_tip(
-                    frame,
-                    prediction,
-                    bend.px,
-                    [predicted_d - range, predicted_d + range],
-                    &|x, y| surface.offset_px(x, y),
-                )
-            });
+        let tip_disparity_px = self.match_on_surface(frame, prediction, bend.px, HookPoint::Bend, predicted_c, q);
         keypoints.tip_left = Some(Keypoint {
             px: [bend.px[0] + shift[0], bend.px[1] + shift[1]],
             confidence: bend.confidence,
@@ -1156,6 +1136,31 @@ impl<'a> Session<'a> {
         let cam = &self.endoscope.camera;
         let pixel = |p: &Vector3<f64>| [cam.fx_px * p.x / p.z + cam.cx_px, cam.fy_px * p.y / p.z + cam.cy_px];
         Some((pixel(predicted_c), pixel(&bend_c), bend_c))
+    }
+
+    /// The working point's disparity from the hook's pixels around `px` (where `point` is),
+    /// each at its surface's offset, searched `procedure.tip_match_range_px` either side of the
+    /// estimate's. `None` before the registration or without a match.
+    fn match_on_surface(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        px: [f64; 2],
+        point: HookPoint,
+        predicted_c: &Vector3<f64>,
+        q: &[f64],
+    ) -> Option<f64> {
+        let surface = self.hook_surface(px, point, predicted_c, q)?;
+        let cam = &self.endoscope.camera;
+        let predicted_d = cam.fx_px * cam.baseline_m / predicted_c.z - cam.doffs_px;
+        let range = self.config.procedure.tip_match_range_px;
+        self.match_tip(
+            frame,
+            prediction,
+            px,
+            [predicted_d - range, predicted_d + range],
+            &|x, y| surface.offset_px(x, y),
+        )
     }
 
     /// The hook's wire drawn at the model's orientation (arm at `q`, through the registration)
@@ -1250,7 +1255,7 @@ impl<'a> Session<'a> {
     ) -> Result<(TipLocaliser, Vector3<f64>)> {
         let mut tip_c = localiser.predict(q)?;
         for _ in 0..10 {
-            let obs = self.observe(frame, prediction, &localiser, &tip_c, q);
+            let obs = self.observe(frame, prediction, &tip_c, q);
             tip_c = localiser.update(frame.stamp_s, q, &obs)?.tip_c;
         }
         Ok((localiser, tip_c))
@@ -1934,7 +1939,7 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         let prediction = session.perceive(&rectified.left);
         let q = devices.psm.measured_js()?.position;
         let predicted = localiser.predict(&q)?;
-        let obs = session.observe(&rectified, &prediction, &localiser, &predicted, &q);
+        let obs = session.observe(&rectified, &prediction, &predicted, &q);
         let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
         // GROUND TRUTH, for the errors only.
         let truth = endoscope

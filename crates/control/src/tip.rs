@@ -545,6 +545,10 @@ impl TipLocaliser {
         gate: f64,
     ) -> Result<(), f64> {
         let cam = self.camera;
+        let measured = self.innovation(kinematic_c, px, disparity).ok_or(f64::INFINITY)?;
+        if !measured.nis.is_finite() || measured.nis > gate {
+            return Err(measured.nis);
+        }
         let Innovation {
             ray,
             e1,
@@ -552,11 +556,8 @@ impl TipLocaliser {
             innovation,
             r_pixel,
             r_disparity,
-            nis,
-        } = self.innovation(kinematic_c, px, disparity).ok_or(f64::INFINITY)?;
-        if !nis.is_finite() || nis > gate {
-            return Err(nis);
-        }
+            ..
+        } = measured;
         // Across the ray: a gain that moves the offset only across the measured ray. The
         // optimal gain would also move it along the ray where the covariance is long and
         // tilted from it, and rays that all pass through the camera centre would then
