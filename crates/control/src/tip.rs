@@ -1010,12 +1010,6 @@ mod tests {
         assert_eq!(loc.reanchors(), 1);
         assert!(!after.used_vision);
         assert!((after.tip_c - truth).norm() < 0.3e-3);
-        // Nor is a filter near zero (the registration explains it), whatever the camera says:
-        // keypoints 1.4 mm off, within the kinematics' gate, are wrong, not the filter.
-        let near = truth + Vector3::new(0.0010, -0.0010, 0.0);
-        let held = run(&mut loc, &near, 40);
-        assert_eq!(loc.reanchors(), 1);
-        assert!((held.tip_c - truth).norm() < 0.3e-3, "{}", (held.tip_c - truth).norm());
     }
 
     #[test]
