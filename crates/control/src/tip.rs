@@ -155,9 +155,8 @@ pub struct TipParams {
     /// the filter was wrong, not the camera.
     pub reacquire_after: usize,
     /// After this many keypoints in a row rejected against the filter's offset but agreeing
-    /// with the kinematics (offset zero, spread `offset_prior_sd_m`, the same gates, and
-    /// likelier there), while the offset is more than three times that spread, the offset is
-    /// re-anchored to zero: camera and arm agree, the filter alone is off (a keypoint
+    /// with the kinematics (offset zero, spread `offset_prior_sd_m`, the same gates), the
+    /// offset is re-anchored to zero: camera and arm agree, the filter alone is off (a keypoint
     /// that sat on the wrong spot for a second pulled it 2.4 mm away on validation liver 104,
     /// and every right keypoint after it was rejected).
     pub reanchor_after: usize,
@@ -434,11 +433,7 @@ impl TipLocaliser {
             None => VisionUse::Missing,
             Some(k) => self.correct(&kinematic_c, k.px, disparity),
         };
-        // Only an offset the registration cannot explain (three times its spread) is suspect: a
-        // filter near zero that rejects a keypoint is right to (chicken 102: keypoints 1.4 mm
-        // off, within the kinematics' gate, re-anchored a filter 0.2 mm from the truth).
-        let wandered = self.offset_c.norm() > 3.0 * self.params.offset_prior_sd_m;
-        if let (VisionUse::Rejected { .. }, Some(k), true) = (vision, tip, wandered) {
+        if let (VisionUse::Rejected { .. }, Some(k)) = (vision, tip) {
             let agrees = self.agrees_with_kinematics(&kinematic_c, k.px, disparity);
             self.agreeing_in_a_row = if agrees { self.agreeing_in_a_row + 1 } else { 0 };
             if self.agreeing_in_a_row >= self.params.reanchor_after {
@@ -490,8 +485,7 @@ impl TipLocaliser {
     }
 
     /// Whether the keypoint (and its disparity, when there is one) passes the gates with the
-    /// offset at zero and the registration's spread, and is likelier so than at the filter's
-    /// offset and covariance: the camera agrees with the arm rather than with the filter.
+    /// offset at zero and the registration's spread: the camera agrees with the arm.
     fn agrees_with_kinematics(&self, kinematic_c: &Vector3<f64>, px: [f64; 2], disparity: Option<f64>) -> bool {
         let s0 = self.params.offset_prior_sd_m;
         let anchored = Self {
@@ -504,14 +498,9 @@ impl TipLocaliser {
         } else {
             self.params.gate_chi2_pixel
         };
-        let (Some(a), Some(f)) = (
-            anchored.innovation(kinematic_c, px, disparity),
-            self.innovation(kinematic_c, px, disparity),
-        ) else {
-            return false;
-        };
-        // Within the gate of the kinematics, and likelier there than at the filter's offset.
-        a.nis.is_finite() && a.nis <= gate && a.nis + a.log_det_s < f.nis + f.log_det_s
+        anchored
+            .innovation(kinematic_c, px, disparity)
+            .is_some_and(|i| i.nis.is_finite() && i.nis <= gate)
     }
 
     /// The measurement update: pixel and disparity if both pass the gate, else the pixel alone.
@@ -607,8 +596,6 @@ struct Innovation {
     r_pixel: f64,
     r_disparity: f64,
     nis: f64,
-    /// ln det of the innovation's covariance: with `nis`, minus twice the log-likelihood.
-    log_det_s: f64,
 }
 
 impl TipLocaliser {
@@ -644,7 +631,6 @@ impl TipLocaliser {
         }
         let cov = DMatrix::from_column_slice(3, 3, self.cov.as_slice());
         let s = &h * &cov * h.transpose() + &r;
-        let log_det_s = s.determinant().ln();
         let s_inv = s.try_inverse()?;
         let nis = (innovation.transpose() * &s_inv * &innovation)[(0, 0)];
         Some(Innovation {
@@ -655,7 +641,6 @@ impl TipLocaliser {
             r_pixel,
             r_disparity,
             nis,
-            log_det_s,
         })
     }
 
