@@ -1152,7 +1152,7 @@ impl<'a> Session<'a> {
     ) -> Option<f64> {
         let surface = self.hook_surface(px, point, predicted_c, q)?;
         let cam = &self.endoscope.camera;
-        let predicted_d = cam.fx_px * cam.baseline_m / predicted_c.z - cam.doffs_px;
+        let predicted_d = cam.disparity_px(predicted_c.z);
         let range = self.config.procedure.tip_match_range_px;
         self.match_tip(
             frame,
@@ -1179,7 +1179,7 @@ impl<'a> Session<'a> {
         let to_bend = r_c * (Vector3::from(kinematics::HOOK_BEND_M) - wp);
         let to_stem = r_c * -wp;
         let cam = &self.endoscope.camera;
-        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0);
+        let ray = Vector3::from(cam.ray(px[0], px[1]));
         let tip_c = match point {
             HookPoint::Tip => ray * predicted_c.z,
             HookPoint::Bend => ray * (predicted_c + to_bend).z - to_bend,
@@ -1941,14 +1941,14 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         let predicted = localiser.predict(&q)?;
         let obs = session.observe(&rectified, &prediction, &predicted, &q);
         let estimate = localiser.update(rectified.stamp_s, &q, &obs)?;
+        if frame < warmup {
+            continue;
+        }
         // GROUND TRUTH, for the errors only.
         let truth = endoscope
             .g_sim_c
             .inverse()
             .transform_point(&truth.tip_sim().context("the simulator has no tip")?);
-        if frame < warmup {
-            continue;
-        }
         fused.push((estimate.tip_c - truth).norm());
         kinematic.push(estimate.kinematic_c - truth);
         if let Some(v) = estimate.vision_c {

@@ -70,7 +70,7 @@ impl HookSurface {
     /// takes the nearest axis point, brought a side-on wire's mean (pi/4 radius) nearer.
     pub fn offset_px(&self, x: f64, y: f64) -> f64 {
         let c = &self.camera;
-        let ray = Vector3::new((x - c.cx_px) / c.fx_px, (y - c.cy_px) / c.fy_px, 1.0);
+        let ray = Vector3::from(c.ray(x, y));
         let depth = self
             .hit_depth_m(&ray)
             .unwrap_or_else(|| self.nearest_axis_depth_m(&ray));

@@ -368,7 +368,7 @@ impl TipLocaliser {
 
     /// The disparity the current estimate predicts at `tip_c` (for [`tip_disparity`]).
     pub fn predicted_disparity_px(&self, tip_c: &Vector3<f64>) -> f64 {
-        self.camera.fx_px * self.camera.baseline_m / tip_c.z - self.camera.doffs_px
+        self.camera.disparity_px(tip_c.z)
     }
 
     /// The fused tip now (no vision this cycle): the kinematic tip at `q` plus the offset.
@@ -607,7 +607,7 @@ impl TipLocaliser {
         if p.z <= 1e-6 {
             return None;
         }
-        let ray = Vector3::new((px[0] - cam.cx_px) / cam.fx_px, (px[1] - cam.cy_px) / cam.fy_px, 1.0).normalize();
+        let ray = Vector3::from(cam.ray(px[0], px[1])).normalize();
         let (e1, e2) = geometry::tangent_basis(&ray);
         let range = p.dot(&ray).max(1e-6);
         let m = if disparity.is_some() { 3 } else { 2 };

@@ -48,6 +48,17 @@ impl RectifiedStereo {
         let z = self.fx_px * self.baseline_m / d;
         Some([(u - self.cx_px) * z / self.fx_px, (v - self.cy_px) * z / self.fy_px, z])
     }
+
+    /// The ray through pixel `(u, v)` in frame C, scaled to depth 1 (`[x/z, y/z, 1]`).
+    pub fn ray(&self, u: f64, v: f64) -> [f64; 3] {
+        [(u - self.cx_px) / self.fx_px, (v - self.cy_px) / self.fy_px, 1.0]
+    }
+
+    /// The disparity (pixels) of a point at depth `z_m` in frame C: the inverse of
+    /// [`RectifiedStereo::point`]'s depth.
+    pub fn disparity_px(&self, z_m: f64) -> f64 {
+        self.fx_px * self.baseline_m / z_m - self.doffs_px
+    }
 }
 
 /// A 3D point per pixel of the left view (frame C, metres); `None` where unknown.

@@ -48,6 +48,17 @@ fn points_lie_on_the_plane_and_project_back() {
 }
 
 #[test]
+fn a_point_lies_on_its_pixel_ray_at_its_disparity_depth() {
+    let cam = RectifiedStereo { doffs_px: 3.0, ..CAM };
+    let (u, v, z) = (101.5, 377.0, 0.083);
+    let p = cam.point(u, v, cam.disparity_px(z)).unwrap();
+    let ray = cam.ray(u, v);
+    for i in 0..3 {
+        assert!((p[i] - ray[i] * z).abs() < 1e-12, "{p:?} against {ray:?} at {z}");
+    }
+}
+
+#[test]
 fn invalid_and_non_positive_disparities_give_no_point() {
     let d = Disparity::new(3, 1, vec![f32::INFINITY, 0.0, -2.0]).unwrap();
     let pts = reconstruct(&d, &CAM).unwrap();
