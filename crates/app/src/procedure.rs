@@ -178,7 +178,7 @@ pub struct Truth {
     /// The planning frame's left rectified image, for the report's picture.
     pub first_left: Option<RgbImage>,
     /// Energy marks (true positions of delivery, tissue frame) and their dwell.
-    pub marks_tissue: Vec<([f64; 3], f64)>,
+    pub marks_tissue: Vec<TrueMark>,
     pub energy_on_s: f64,
     /// The switch reported energy off after the run.
     pub energy_off_at_end: bool,
@@ -282,9 +282,19 @@ pub trait GroundTruth {
     fn let_time_pass(&mut self, dt_s: f64);
     /// The switch's true output is off.
     fn energy_off(&mut self) -> bool;
-    /// The energy marks on the tissue (tissue frame, metres) with their dwell, seconds, and
-    /// the total time energy was on.
-    fn energy_marks(&mut self) -> (Vec<([f64; 3], f64)>, f64);
+    /// The energy marks on the tissue and the total time energy was on, seconds.
+    fn energy_marks(&mut self) -> (Vec<TrueMark>, f64);
+}
+
+/// GROUND TRUTH: one energy mark on the tissue.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrueMark {
+    /// The true tip where the mark was made, the tissue's frame, metres.
+    pub center_tissue: [f64; 3],
+    /// Time energy dwelt there, seconds.
+    pub dwell_s: f64,
+    /// The tip's height above the surface there (negative: pressed in), metres.
+    pub height_m: f64,
 }
 
 /// Runs the procedure on `devices`: the PSM enabled and homed, the endoscope's calibration

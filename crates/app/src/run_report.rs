@@ -38,6 +38,24 @@ pub struct DeliveryRecord {
     /// Distance along the tissue from the mark (the tip's footprint on the surface, where the
     /// simulator burns it) to the true boundary, millimetres: where on the tissue energy went.
     pub on_tissue_to_boundary_mm: f64,
+    /// The tip's height above the surface there (negative: pressed in), millimetres; the
+    /// loop aims at `procedure.contact_height_m`.
+    pub height_above_tissue_mm: f64,
+}
+
+/// One planned goal point against the true boundary (ground truth).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PlannedPointRecord {
+    /// The goal in the simulator's left rectified camera frame of the starting view, metres.
+    pub xyz_c: [f64; 3],
+    /// The planner's confidence in it.
+    pub confidence: f64,
+    /// Distance to the true boundary line, millimetres.
+    pub to_true_boundary_mm: f64,
+    /// Its part along the line of sight (positive beyond the boundary), millimetres.
+    pub depth_mm: f64,
+    /// Its part across the line of sight, millimetres.
+    pub across_view_mm: f64,
 }
 
 /// `report.json`.
@@ -74,6 +92,13 @@ pub struct RunReport {
     pub deliveries: Vec<DeliveryRecord>,
     /// Planned boundary points against the true boundary line, millimetres.
     pub planned_to_true_boundary_mm: MeanMax,
+    /// That error's part along each point's line of sight (signed: positive beyond the true
+    /// boundary; the max is of its size): what the disparity got wrong.
+    pub planned_depth_error_mm: MeanMax,
+    /// That error's part across the line of sight: where in the image the boundary was put.
+    pub planned_across_view_mm: MeanMax,
+    /// Each planned goal point against the truth, in the path's order.
+    pub planned_points: Vec<PlannedPointRecord>,
     /// Fused tip estimate against the true tip over the servo cycles, millimetres.
     pub tip_error_mm: MeanMax,
     /// How far the path as the loop moved it (re-planned from each frame) was from where the
@@ -126,6 +151,19 @@ fn mean_std(values: &[f64]) -> MeanStd {
     MeanStd { mean, std: var.sqrt() }
 }
 
+fn field<T>(records: &[T], value: impl Fn(&T) -> f64) -> Vec<f64> {
+    records.iter().map(value).collect()
+}
+
+/// The mean of signed values and the largest size among them (NaN when there are none).
+fn signed_mean_max(values: &[f64]) -> MeanMax {
+    let sizes: Vec<f64> = values.iter().map(|v| v.abs()).collect();
+    MeanMax {
+        max: mean_max(&sizes).max,
+        ..mean_max(values)
+    }
+}
+
 fn mean_max(values: &[f64]) -> MeanMax {
     if values.is_empty() {
         return MeanMax {
@@ -162,7 +200,7 @@ impl RunReport {
         let measured = |c: &CycleRecord| Vector3::from(c.tip_c) - Vector3::from(c.path_offset_c);
         let plan_shift_c = Vector3::from(outcome.truth.plan_shift_c);
         let (mut tracking, mut true_err, mut tip_err) = (Vec::new(), Vec::new(), Vec::new());
-        let mut planned = Vec::new();
+        let mut planned_points = Vec::new();
         let mut off_path_energy_cycles = 0;
         if let Some(path) = &outcome.path {
             let boundary: Vec<Vector3<f64>> = path.boundary_c().iter().map(|p| Vector3::from(*p)).collect();
@@ -181,16 +219,22 @@ impl RunReport {
                 .count();
             if !outcome.truth.boundary_sim.is_empty() {
                 // The goal points on the surface, not the waypoints the tip follows above them.
-                planned = path
-                    .goals_c
-                    .iter()
-                    .map(|p| {
-                        1e3 * distance_to_polyline(
-                            &to_sim(&(Vector3::from(*p) - plan_shift_c).into()),
-                            &outcome.truth.boundary_sim,
-                        )
-                    })
-                    .collect();
+                let truth: Vec<Vector3<f64>> = outcome.truth.boundary_sim.iter().map(|p| Vector3::from(*p)).collect();
+                for (p, confidence) in path.goals_c.iter().zip(&path.confidence) {
+                    let p = to_sim(&(Vector3::from(*p) - plan_shift_c).into());
+                    let Some(q) = control::nearest_on_path(&p, &truth) else {
+                        continue;
+                    };
+                    let (error, sight) = (p - q, p.normalize());
+                    let along = error.dot(&sight);
+                    planned_points.push(PlannedPointRecord {
+                        xyz_c: p.into(),
+                        confidence: *confidence,
+                        to_true_boundary_mm: 1e3 * error.norm(),
+                        depth_mm: 1e3 * along,
+                        across_view_mm: 1e3 * (error - sight * along).norm(),
+                    });
+                }
             }
         }
         for c in &outcome.cycles {
@@ -212,11 +256,13 @@ impl RunReport {
             .truth
             .marks_tissue
             .iter()
-            .map(|(p_tissue, dwell_s)| {
+            .map(|mark| {
+                let p_tissue = &mark.center_tissue;
                 let p = g_sim_tissue.transform_point(&Vector3::from(*p_tissue));
                 DeliveryRecord {
                     xyz_c: p.into(),
-                    duration_s: *dwell_s,
+                    duration_s: mark.dwell_s,
+                    height_above_tissue_mm: 1e3 * mark.height_m,
                     to_boundary_mm: if outcome.truth.boundary_sim.is_empty() {
                         f64::NAN
                     } else {
@@ -313,7 +359,10 @@ impl RunReport {
             sim_render_ms: per_cycle.render,
             path_points: outcome.path.as_ref().map_or(0, |p| p.boundary_c().len()),
             deliveries,
-            planned_to_true_boundary_mm: mean_max(&planned),
+            planned_to_true_boundary_mm: mean_max(&field(&planned_points, |p| p.to_true_boundary_mm)),
+            planned_depth_error_mm: signed_mean_max(&field(&planned_points, |p| p.depth_mm)),
+            planned_across_view_mm: mean_max(&field(&planned_points, |p| p.across_view_mm)),
+            planned_points,
             tip_error_mm: mean_max(&tip_err),
             boundary_tracking_mm: moving.then(|| mean_max(&motion_error)),
             tissue_motion_mm,
@@ -334,6 +383,11 @@ impl RunReport {
         }
     }
 
+    /// The tip's mean height above the tissue at the deliveries, millimetres (NaN without any).
+    pub fn delivery_height_mm(&self) -> f64 {
+        mean_max(&field(&self.deliveries, |d| d.height_above_tissue_mm)).mean
+    }
+
     /// The ground-truth table's rows (figure, value), for the Markdown and the HTML report.
     pub fn truth_rows(&self) -> Vec<[String; 2]> {
         let mean_max = |m: &MeanMax| format!("{:.3} / {:.3} mm", m.mean, m.max);
@@ -343,12 +397,25 @@ impl RunReport {
                 mean_max(&self.planned_to_true_boundary_mm),
             ],
             [
+                "their error along the line of sight (+ beyond the boundary), mean / largest".to_string(),
+                mean_max(&self.planned_depth_error_mm),
+            ],
+            [
+                "their error across the line of sight, mean / max".to_string(),
+                mean_max(&self.planned_across_view_mm),
+            ],
+            [
                 "energy deliveries to the true boundary, mean / max".to_string(),
                 mean_max(&self.delivery_to_true_boundary_mm),
             ],
             [
                 "marks on the tissue to the true boundary along it (the tip's height left out), mean / max".to_string(),
                 mean_max(&self.mark_on_tissue_to_boundary_mm),
+            ],
+            [
+                "the tip's height above the tissue at the deliveries (procedure.contact_height_m aimed), mean"
+                    .to_string(),
+                format!("{:+.3} mm", self.delivery_height_mm()),
             ],
             [
                 "deliveries more than 1 mm off".to_string(),

@@ -12,7 +12,7 @@ use devices::{DeviceError, EnergySwitch, StereoCamera, StereoFrame};
 use geometry::{Pose, Vector3};
 use sim::world::{SharedArm, SharedEnergy, SimCamera, SimWorld};
 
-use crate::procedure::{Devices, GroundTruth};
+use crate::procedure::{Devices, GroundTruth, TrueMark};
 
 /// The simulated endoscope, shared between the loop and the truth.
 struct SharedCamera(Rc<RefCell<SimCamera>>);
@@ -57,11 +57,23 @@ impl GroundTruth for SimTruth {
         self.camera.borrow_mut().tick_energy();
         self.energy.with(|e| matches!(EnergySwitch::state(e), Ok(None)))
     }
-    fn energy_marks(&mut self) -> (Vec<([f64; 3], f64)>, f64) {
+    fn energy_marks(&mut self) -> (Vec<TrueMark>, f64) {
         // One more tick so the switch logs the last interval.
         self.camera.borrow_mut().tick_energy();
+        let camera = self.camera.borrow();
         self.energy.with(|e| {
-            let marks = e.marks().iter().map(|m| (m.center_tissue, m.dwell_s)).collect();
+            let marks = e
+                .marks()
+                .iter()
+                .map(|m| {
+                    let [x, y, z] = m.center_tissue;
+                    TrueMark {
+                        center_tissue: m.center_tissue,
+                        dwell_s: m.dwell_s,
+                        height_m: z - camera.scene().shape.height(x, y),
+                    }
+                })
+                .collect();
             (marks, e.on_s())
         })
     }

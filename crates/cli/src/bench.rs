@@ -144,8 +144,8 @@ fn bench_run(
     let stop = std::sync::atomic::AtomicBool::new(false);
     let mut reports = Vec::new();
     if !json {
-        println!("| scene | seed | completed | boundary points | tracking mean / std (mm) | true tip to path (mm) | deliveries to true boundary mean / max (mm) | > 1 mm off | energy on (s) | tissue motion (mm) | path motion error mean / max (mm) | duration (s) | pipeline (Hz) | abort reason |");
-        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("| scene | seed | completed | boundary points | tracking mean / std (mm) | true tip to path (mm) | planned to true boundary mean / max (mm) | its depth error mean (mm) | deliveries to true boundary mean / max (mm) | > 1 mm off | tip height at deliveries mean (mm) | energy on (s) | tissue motion (mm) | path motion error mean / max (mm) | duration (s) | pipeline (Hz) | abort reason |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     }
     for scene in ["liver", "chicken"] {
         for seed in 1..=seeds {
@@ -158,16 +158,20 @@ fn bench_run(
             let report = app::run_sim_and_report(&config, &out.join(format!("{scene}-{seed}")), &stop)?;
             if !json {
                 println!(
-                    "| {scene} | {seed} | {} | {} | {:.3} / {:.3} | {:.3} | {:.3} / {:.3} | {} of {} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {} |",
+                    "| {scene} | {seed} | {} | {} | {:.3} / {:.3} | {:.3} | {:.3} / {:.3} | {:+.3} | {:.3} / {:.3} | {} of {} | {:+.3} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {} |",
                     if report.completed { "yes" } else { "no" },
                     report.path_points,
                     report.tracking_mm.mean,
                     report.tracking_mm.std,
                     report.true_tip_to_path_mm.mean,
+                    report.planned_to_true_boundary_mm.mean,
+                    report.planned_to_true_boundary_mm.max,
+                    report.planned_depth_error_mm.mean,
                     report.delivery_to_true_boundary_mm.mean,
                     report.delivery_to_true_boundary_mm.max,
                     report.deliveries_off_boundary_1mm,
                     report.deliveries.len(),
+                    report.delivery_height_mm(),
                     report.energy_on_s,
                     report.tissue_motion_mm,
                     report

@@ -91,7 +91,9 @@ pub mod supervisor;
 pub mod tip;
 
 pub use error::ControlError;
-pub use pbvs::{distance_to_path, distance_to_segment, Pbvs, PbvsParams, PbvsStep};
+pub use pbvs::{
+    distance_to_path, distance_to_segment, nearest_on_path, nearest_on_segment, Pbvs, PbvsParams, PbvsStep,
+};
 pub use registration::{register_camera_to_arm, register_camera_to_arm_consensus, Registration};
 pub use servo::{JointGoal, TipServo};
 pub use supervisor::{CycleInputs, Supervisor, SupervisorParams, Verdict, Violation, WorkspaceBox};

@@ -160,8 +160,8 @@ fn check_path(path_c: &[Vector3<f64>]) -> Result<(), ControlError> {
     Ok(())
 }
 
-/// Distance from `p` to the segment from `a` to `b` (to `a` if the segment is a point).
-pub fn distance_to_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+/// The point of the segment from `a` to `b` nearest to `p` (`a` if the segment is a point).
+pub fn nearest_on_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> Vector3<f64> {
     let ab = b - a;
     let len2 = ab.norm_squared();
     let t = if len2 > 0.0 {
@@ -169,20 +169,31 @@ pub fn distance_to_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>)
     } else {
         0.0
     };
-    (a + ab * t - p).norm()
+    a + ab * t
+}
+
+/// Distance from `p` to the segment from `a` to `b` (to `a` if the segment is a point).
+pub fn distance_to_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    (nearest_on_segment(p, a, b) - p).norm()
+}
+
+/// The point of the piecewise-linear path through `path` nearest to `p`; `None` for an
+/// empty path.
+pub fn nearest_on_path(p: &Vector3<f64>, path: &[Vector3<f64>]) -> Option<Vector3<f64>> {
+    match path {
+        [] => None,
+        [only] => Some(*only),
+        _ => path
+            .windows(2)
+            .map(|w| nearest_on_segment(p, &w[0], &w[1]))
+            .min_by(|x, y| (x - p).norm_squared().total_cmp(&(y - p).norm_squared())),
+    }
 }
 
 /// Distance from `p` to the piecewise-linear path through `path` (the paper's tracking
 /// metric); infinite for an empty path.
 pub fn distance_to_path(p: &Vector3<f64>, path: &[Vector3<f64>]) -> f64 {
-    match path {
-        [] => f64::INFINITY,
-        [only] => (only - p).norm(),
-        _ => path
-            .windows(2)
-            .map(|w| distance_to_segment(p, &w[0], &w[1]))
-            .fold(f64::INFINITY, f64::min),
-    }
+    nearest_on_path(p, path).map_or(f64::INFINITY, |q| (q - p).norm())
 }
 
 #[cfg(test)]
@@ -292,5 +303,9 @@ mod tests {
         assert!((distance_to_path(&v(-1.0, 0.0, 0.0), &path) - 1.0).abs() < 1e-12);
         assert!((distance_to_path(&v(1.3, 0.5, 0.0), &path) - 0.3).abs() < 1e-12);
         assert!((distance_to_segment(&v(0.0, 3.0, 4.0), &v(0.0, 0.0, 0.0), &v(0.0, 0.0, 0.0)) - 5.0).abs() < 1e-12);
+        // The nearest point itself: on the second segment, and the corner from outside it.
+        assert!((nearest_on_path(&v(1.3, 0.5, 0.0), &path).unwrap() - v(1.0, 0.5, 0.0)).norm() < 1e-12);
+        assert!((nearest_on_path(&v(1.5, -0.5, 0.0), &path).unwrap() - v(1.0, 0.0, 0.0)).norm() < 1e-12);
+        assert_eq!(nearest_on_path(&v(1.0, 2.0, 3.0), &[]), None);
     }
 }
