@@ -152,6 +152,12 @@ pub struct PlannedPath {
     pub tracked_c: Vec<[f64; 3]>,
     /// Their pixels in the plan's frame (where the texture patches are cut).
     pub tracked_px: Vec<[f64; 2]>,
+    /// The boundary as the tracker extracts it (in its window, `Session::window_boundary`)
+    /// from the plan's frame: what later frames' boundaries are registered to, so that
+    /// whatever the window's matching does differently from the whole frame's is no motion
+    /// (validation liver 104, still tissue: a false shift of 0.26 mm in depth on average
+    /// against `tracked_c`, 0.03 against this). Empty: the tracker registers to `tracked_c`.
+    pub shift_reference_c: Vec<[f64; 3]>,
     pub plan_ms: f64,
 }
 
@@ -419,6 +425,16 @@ pub fn run(
     let localiser = TipLocaliser::new(endoscope.camera, model.clone(), registration.g_rc, config.tip.clone())?;
     let (mut localiser, tip_c) = session.settle_tip(localiser, &frame, &prediction, &q)?;
     let path = match session.plan(&frame, &prediction, &tip_c) {
+        Ok(mut p) if config.procedure.track_boundary => {
+            // Part of planning, not of the cycles' stage times.
+            let times = session.times;
+            p.shift_reference_c = session
+                .window_boundary(&frame, &prediction, &p, &Vector3::zeros())
+                .map(|points| points.iter().map(|g| g.xyz_c).collect())
+                .unwrap_or_default();
+            session.times = times;
+            p
+        }
         Ok(p) => p,
         Err(e) => {
             outcome.first_prediction = Some(prediction);
@@ -1574,6 +1590,7 @@ impl<'a> Session<'a> {
             confidence: goals.iter().map(|g| g.confidence).collect(),
             tracked_c,
             tracked_px,
+            shift_reference_c: Vec::new(),
             plan_ms,
         })
     }
@@ -1680,6 +1697,31 @@ impl<'a> Session<'a> {
         plan: &PlannedPath,
         guess_c: &Vector3<f64>,
     ) -> Option<planning::BoundaryShift> {
+        let points = self.window_boundary(frame, prediction, plan, guess_c)?;
+        let start = Instant::now();
+        let reference = if plan.shift_reference_c.len() >= 2 {
+            &plan.shift_reference_c
+        } else {
+            &plan.tracked_c
+        };
+        let observed: Vec<[f64; 3]> = points.iter().map(|g| g.xyz_c).collect();
+        let shift = planning::boundary_shift(reference, &observed, (*guess_c).into(), &self.config.track)
+            .ok()
+            .flatten();
+        self.times.planning += start.elapsed().as_secs_f64() * 1e3;
+        shift
+    }
+
+    /// The boundary extracted again in a window around the plan's, moved by `guess_c`
+    /// (pixels of the whole frame); `None` where the window leaves the frame or no boundary
+    /// is found in it.
+    fn window_boundary(
+        &mut self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        plan: &PlannedPath,
+        guess_c: &Vector3<f64>,
+    ) -> Option<Vec<planning::GoalPoint>> {
         let start = Instant::now();
         let cam = self.endoscope.camera;
         let params = sgm_params_for(&cam, self.config.procedure.depth_range_m, &self.config.stereo);
@@ -1712,7 +1754,7 @@ impl<'a> Session<'a> {
         self.times.stereo += (sgm_done - start).as_secs_f64() * 1e3;
         // The columns left of the boundary's own window are there for their matches only.
         let blind = ((lo[0] - margin).max(0.0) as usize).saturating_sub(x0);
-        let shift = (|| {
+        let points = (|| {
             let disparity = disparity.ok()?;
             let labels = self.tissue_labels(prediction, [x0, y0, cw, ch], blind).ok()?;
             let labels = self.snap_labels(labels, &frame.left.crop(x0, y0, cw, ch)).ok()?;
@@ -1733,13 +1775,20 @@ impl<'a> Session<'a> {
                 &self.config.planning,
             )
             .ok()?;
-            let observed: Vec<[f64; 3]> = boundary.points.iter().map(|g| g.xyz_c).collect();
-            planning::boundary_shift(&plan.tracked_c, &observed, (*guess_c).into(), &self.config.track)
-                .ok()
-                .flatten()
+            let (dx, dy) = (x0 as f64, y0 as f64);
+            Some(
+                boundary
+                    .points
+                    .into_iter()
+                    .map(|g| planning::GoalPoint {
+                        pixel: [g.pixel[0] + dx, g.pixel[1] + dy],
+                        ..g
+                    })
+                    .collect(),
+            )
         })();
         self.times.planning += sgm_done.elapsed().as_secs_f64() * 1e3;
-        shift
+        points
     }
 }
 

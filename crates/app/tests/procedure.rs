@@ -132,8 +132,23 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
             c["t_s"]
         );
     }
-    // Energy only on the boundary, with the measured tip within tolerance of the path.
     let path = &trace["path"];
+    // Re-planning registers each frame's boundary to its own window's extraction on the plan's
+    // frame: the same boundary as the plan's whole-frame extraction, point for point within
+    // half a millimetre.
+    let planned: Vec<nalgebra::Vector3<f64>> = path["tracked_c"].as_array().unwrap().iter().map(vector).collect();
+    let reference = path["shift_reference_c"].as_array().unwrap();
+    assert!(
+        reference.len() >= planned.len() / 2,
+        "{} of {}",
+        reference.len(),
+        planned.len()
+    );
+    for p in reference {
+        let d = control::distance_to_path(&vector(p), &planned);
+        assert!(d < 5e-4, "{d} m from the plan's boundary");
+    }
+    // Energy only on the boundary, with the measured tip within tolerance of the path.
     let (a, b) = (
         path["boundary"][0].as_u64().unwrap() as usize,
         path["boundary"][1].as_u64().unwrap() as usize,
