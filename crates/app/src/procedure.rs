@@ -299,7 +299,7 @@ pub struct TrueMark {
     pub center_tissue: [f64; 3],
     /// Time energy dwelt there, seconds.
     pub dwell_s: f64,
-    /// The tip's height above the surface there (negative: pressed in), metres.
+    /// The tip's distance to the surface there (negative: pressed in), metres.
     pub height_m: f64,
 }
 
@@ -1712,9 +1712,9 @@ impl<'a> Session<'a> {
         shift
     }
 
-    /// The boundary extracted again in a window around the plan's, moved by `guess_c`
-    /// (pixels of the whole frame); `None` where the window leaves the frame or no boundary
-    /// is found in it.
+    /// The boundary extracted again in a window around the plan's, moved by `guess_c`, its
+    /// points' pixels in the whole frame; `None` where the window leaves the frame or no
+    /// boundary is found in it.
     fn window_boundary(
         &mut self,
         frame: &Rectified,

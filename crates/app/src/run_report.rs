@@ -38,7 +38,7 @@ pub struct DeliveryRecord {
     /// Distance along the tissue from the mark (the tip's footprint on the surface, where the
     /// simulator burns it) to the true boundary, millimetres: where on the tissue energy went.
     pub on_tissue_to_boundary_mm: f64,
-    /// The tip's height above the surface there (negative: pressed in), millimetres; the
+    /// The tip's distance to the surface there (negative: pressed in), millimetres; the
     /// loop aims at `procedure.contact_height_m`.
     pub height_above_tissue_mm: f64,
 }

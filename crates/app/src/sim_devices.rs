@@ -70,7 +70,7 @@ impl GroundTruth for SimTruth {
                     TrueMark {
                         center_tissue: m.center_tissue,
                         dwell_s: m.dwell_s,
-                        height_m: z - camera.scene().shape.height(x, y),
+                        height_m: camera.scene().shape.distance_to_surface(x, y, z),
                     }
                 })
                 .collect();

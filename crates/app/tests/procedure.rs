@@ -98,8 +98,10 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
             d.on_tissue_to_boundary_mm.is_finite() && d.on_tissue_to_boundary_mm <= d.to_boundary_mm + 1e-9,
             "{d:?}"
         );
-        // The simulator delivers only with the tip within its contact distance of the surface.
-        assert!(d.height_above_tissue_mm.abs() <= 1.0 + 1e-9, "{d:?}");
+        // The simulator delivers only with the tip within its contact distance of the surface
+        // (or in it).
+        let contact_mm = 1e3 * sim::robot::SimEnergyConfig::default().contact_distance_m;
+        assert!(d.height_above_tissue_mm <= contact_mm + 1e-9, "{d:?}");
     }
     // Each goal's error, split along and across its line of sight, adds up to the whole.
     assert_eq!(report.planned_points.len(), report.path_points);
@@ -107,7 +109,8 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
         let whole = p.depth_mm.hypot(p.across_view_mm);
         assert!((whole - p.to_true_boundary_mm).abs() < 1e-9, "{p:?}");
     }
-    let mean = report.planned_points.iter().map(|p| p.to_true_boundary_mm).sum::<f64>() / 4.0;
+    let mean =
+        report.planned_points.iter().map(|p| p.to_true_boundary_mm).sum::<f64>() / report.planned_points.len() as f64;
     assert!((mean - report.planned_to_true_boundary_mm.mean).abs() < 1e-12);
     assert!(std::fs::read_to_string(dir.join("report.md"))
         .unwrap()

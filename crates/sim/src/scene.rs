@@ -120,6 +120,16 @@ impl Shape {
         self.height_and_signed_distance(x, y).0
     }
 
+    /// Distance of the point `(x, y, z)` to the surface (negative below it), metres: the
+    /// height above it scaled by the surface's normal there (near enough for points within
+    /// a few millimetres of it).
+    pub fn distance_to_surface(&self, x: f64, y: f64, z: f64) -> f64 {
+        let e = 1e-4;
+        let dx = (self.height(x + e, y) - self.height(x - e, y)) / (2.0 * e);
+        let dy = (self.height(x, y + e) - self.height(x, y - e)) / (2.0 * e);
+        (z - self.height(x, y)) / (1.0 + dx * dx + dy * dy).sqrt()
+    }
+
     /// Height and signed distance to the boundary at `(x, y)`, evaluated together.
     pub fn height_and_signed_distance(&self, x: f64, y: f64) -> (f64, f64) {
         let mut z = -0.5 * (self.curvature[0] * x * x + self.curvature[1] * y * y);

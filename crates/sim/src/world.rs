@@ -515,13 +515,7 @@ impl SimCamera {
     pub fn tick_energy(&mut self) {
         let now = devices::Clock::now_s(&self.clock);
         if let Some(tip) = self.tip_in_tissue() {
-            let h = self.scene.shape.height(tip.x, tip.y);
-            let e = 1e-4;
-            let dx =
-                (self.scene.shape.height(tip.x + e, tip.y) - self.scene.shape.height(tip.x - e, tip.y)) / (2.0 * e);
-            let dy =
-                (self.scene.shape.height(tip.x, tip.y + e) - self.scene.shape.height(tip.x, tip.y - e)) / (2.0 * e);
-            let distance = (tip.z - h) / (1.0 + dx * dx + dy * dy).sqrt();
+            let distance = self.scene.shape.distance_to_surface(tip.x, tip.y, tip.z);
             self.energy.with(|e| e.tick(now, tip, distance));
             let marks = self.energy.with(|e| e.marks().to_vec());
             for (k, mark) in marks.iter().enumerate() {
