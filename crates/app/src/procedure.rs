@@ -121,6 +121,9 @@ pub struct CycleRecord {
     /// How far the loop has moved the path since the plan (re-planned from this frame or an
     /// earlier one; zero when not tracking), C, metres.
     pub path_offset_c: [f64; 3],
+    /// This frame's own measure of that, from its boundary alone (before the filter; none when
+    /// the frame did not place the boundary or the loop does not track it), C, metres.
+    pub boundary_shift_c: Option<[f64; 3]>,
     /// GROUND TRUTH: how far the tissue has moved since the plan's frame, C, metres.
     pub true_tissue_shift_c: Option<[f64; 3]>,
 }
@@ -535,9 +538,11 @@ pub fn run(
             ));
             break;
         }
+        let mut boundary_shift_c = None;
         if config.procedure.track_boundary {
             let guess = Vector3::from(shift_filter.predict(frame.stamp_s));
             let shift = session.track(&frame, &prediction, &path, &guess);
+            boundary_shift_c = shift.as_ref().map(|s| s.offset_c);
             if shift.is_some() {
                 boundary_seen_s = frame.stamp_s;
             }
@@ -666,6 +671,7 @@ pub fn run(
             pipeline_ms: session.times.pipeline() - times_before.pipeline(),
             fault: injector.struck_at_cycle.is_some(),
             path_offset_c: path_offset_c.into(),
+            boundary_shift_c,
             true_tissue_shift_c: true_shift_c,
         };
         let rules = EnergyRules {

@@ -135,6 +135,13 @@ fn a_short_run_delivers_along_the_true_boundary_and_writes_its_report() {
             c["t_s"]
         );
     }
+    // Most frames placed the boundary again (still tissue, the hook beside it).
+    let placed = cycles.iter().filter(|c| c["boundary_shift_c"].is_array()).count();
+    assert!(
+        2 * placed > cycles.len(),
+        "{placed} of {} frames placed the boundary",
+        cycles.len()
+    );
     let path = &trace["path"];
     // Re-planning registers each frame's boundary to its own window's extraction on the plan's
     // frame: the same boundary as the plan's whole-frame extraction, point for point within
