@@ -366,11 +366,6 @@ impl TipLocaliser {
         Ok(self.g_cr.transform_point(&self.model.fk(q).translation))
     }
 
-    /// The disparity the current estimate predicts at `tip_c` (for [`tip_disparity`]).
-    pub fn predicted_disparity_px(&self, tip_c: &Vector3<f64>) -> f64 {
-        self.camera.disparity_px(tip_c.z)
-    }
-
     /// The fused tip now (no vision this cycle): the kinematic tip at `q` plus the offset.
     pub fn predict(&self, q: &[f64]) -> Result<Vector3<f64>, ControlError> {
         Ok(self.kinematic_tip_c(q)? + self.offset_c)
@@ -848,7 +843,7 @@ mod tests {
         let before = loc.predict(&Q).unwrap();
         // The tissue 30 mm behind the tip (8 px less disparity): dropped, the pixel kept.
         let mut obs = observe(&truth, &mut rng, true);
-        obs.tip_disparity_px = Some(loc.predicted_disparity_px(&(truth * ((truth.z + 0.03) / truth.z))));
+        obs.tip_disparity_px = Some(camera().disparity_px(truth.z + 0.03));
         t += 0.05;
         let estimate = loc.update(t, &Q, &obs).unwrap();
         assert_eq!(estimate.vision, VisionUse::Pixel);
@@ -859,7 +854,7 @@ mod tests {
         );
         // 8 mm behind (2.4 px) passes the gate, but one such frame moves the depth little.
         let mut obs = observe(&truth, &mut rng, true);
-        obs.tip_disparity_px = Some(loc.predicted_disparity_px(&(truth * ((truth.z + 0.008) / truth.z))));
+        obs.tip_disparity_px = Some(camera().disparity_px(truth.z + 0.008));
         t += 0.05;
         let estimate = loc.update(t, &Q, &obs).unwrap();
         assert!(
