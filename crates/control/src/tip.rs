@@ -784,10 +784,8 @@ mod tests {
     fn observe(p: &Vector3<f64>, rng: &mut ChaCha8Rng, with_disparity: bool) -> TipObservation {
         let c = camera();
         let n = Normal::new(0.0, 1.0).unwrap();
-        let px = [
-            c.fx_px * p.x / p.z + c.cx_px + n.sample(rng),
-            c.fy_px * p.y / p.z + c.cy_px + n.sample(rng),
-        ];
+        let [u, v] = c.pixel((*p).into());
+        let px = [u + n.sample(rng), v + n.sample(rng)];
         TipObservation {
             keypoints: HookKeypoints {
                 tip_left: Some(Keypoint { px, confidence: 0.9 }),

@@ -270,18 +270,12 @@ pub fn extract_boundary_refined(
         confidence.remove(i);
     }
     path::smooth(&mut ordered, params.smoothing_passes);
-    let project = |p: &[f64; 3]| {
-        [
-            camera.fx_px * p[0] / p[2] + camera.cx_px,
-            camera.fy_px * p[1] / p[2] + camera.cy_px,
-        ]
-    };
     let points = ordered
         .iter()
         .zip(&confidence)
         .map(|(p, &c)| GoalPoint {
             xyz_c: *p,
-            pixel: project(p),
+            pixel: camera.pixel(*p),
             confidence: c,
         })
         .collect();

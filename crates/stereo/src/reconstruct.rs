@@ -54,6 +54,15 @@ impl RectifiedStereo {
         [(u - self.cx_px) / self.fx_px, (v - self.cy_px) / self.fy_px, 1.0]
     }
 
+    /// The left view's pixel `[u, v]` of a point `p_c` in frame C (in front of the camera): the
+    /// projection [`RectifiedStereo::ray`] inverts.
+    pub fn pixel(&self, p_c: [f64; 3]) -> [f64; 2] {
+        [
+            self.fx_px * p_c[0] / p_c[2] + self.cx_px,
+            self.fy_px * p_c[1] / p_c[2] + self.cy_px,
+        ]
+    }
+
     /// The disparity (pixels) of a point at depth `z_m` in frame C: the inverse of
     /// [`RectifiedStereo::point`]'s depth.
     pub fn disparity_px(&self, z_m: f64) -> f64 {

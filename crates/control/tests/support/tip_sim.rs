@@ -136,7 +136,7 @@ impl Rig {
         if p.z < 0.01 {
             return None;
         }
-        let (u, v) = (c.fx_px * p.x / p.z + c.cx_px, c.fy_px * p.y / p.z + c.cy_px);
+        let [u, v] = c.pixel((*p).into());
         (u >= 0.0 && v >= 0.0 && u < self.width && v < self.height).then_some([u, v])
     }
 
