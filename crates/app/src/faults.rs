@@ -34,8 +34,8 @@ pub enum FaultKind {
     EnergySwitchError,
     /// The frame's pixels are garbage (a cable fault): saturated noise.
     BadFrame,
-    /// The model sees the hook displaced (every keypoint `KEYPOINT_BIAS_PX` to the right, a
-    /// confident misdetection): only the kinematics can tell.
+    /// The model sees the hook displaced (every keypoint and its mask `KEYPOINT_BIAS_PX` to
+    /// the right, a confident misdetection): only the kinematics can tell.
     KeypointBias,
     /// The insertion joint's encoder slips: its readings are `ENCODER_SLIP_M` short of where
     /// the arm is (the arm still goes where it is commanded, relative to what it reads), so
@@ -212,7 +212,17 @@ impl Injector {
             prediction.instruments.clear();
         }
         if self.active(FaultKind::KeypointBias) {
+            let width = prediction.masks.width;
+            let shift = KEYPOINT_BIAS_PX.round() as usize;
             for instrument in &mut prediction.instruments {
+                if width > 0 {
+                    for row in instrument.mask.chunks_exact_mut(width) {
+                        row.rotate_right(shift.min(width));
+                        row[..shift.min(width)].fill(false);
+                    }
+                }
+                // `[x, y, w, h]`.
+                instrument.bbox[0] += KEYPOINT_BIAS_PX;
                 let p = &mut instrument.points;
                 for point in [
                     &mut p.tip_left,

@@ -33,6 +33,7 @@ pub mod stereo_demo;
 pub mod stereo_files;
 pub mod tip_match;
 pub mod vision;
+pub mod wire_end;
 
 /// Runs the procedure on the simulator and writes its report into `out` (also when it
 /// aborted); returns the report.

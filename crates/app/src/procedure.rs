@@ -15,8 +15,9 @@
 //! 4. **Plan**: one frame at the start pose, rectified, matched (SGM), perceived (tissue masks),
 //!    and the boundary extracted (`planning`) as ordered goal points; the tip approaches the
 //!    first from above and leaves the last the same way.
-//! 5. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints, the
-//!    tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
+//! 5. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints and
+//!    mask, the tip's pixel is its keypoint or where its wire ends on the mask
+//!    ([`crate::wire_end`]), whichever is nearer the estimate, the tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
 //!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
 //!    goal at most one step along the path, and the joint goal goes to the arm through the
 //!    safety supervisor, which alone switches energy, only along boundary segments.
@@ -47,6 +48,7 @@ use stereo::rectify::Rectification;
 use stereo::{Disparity, RectifiedStereo, SgmMatcher, SgmParams};
 
 use crate::run_config::RunConfig;
+use crate::wire_end::WireEndSearch;
 
 /// What the procedure tells whoever shows its progress.
 #[derive(Clone, Debug, PartialEq)]
@@ -1094,11 +1096,14 @@ impl<'a> Session<'a> {
         (apart_px >= self.config.procedure.min_hook_apparent_length * across_px).then_some(tip)
     }
 
-    /// The tip's observation this cycle: its keypoint and its own disparity, matched near the
-    /// one `predicted_c` implies. When the model put the working tip on the bend
-    /// ([`Session::plausible_tip`]) but found the bend, the tip is observed through the bend:
-    /// the bend's keypoint and disparity moved by where the hook's drawing (the bend to the
-    /// working point, 4.5 mm) puts the tip relative to the bend at the arm's pose `q`.
+    /// The tip's observation this cycle: its pixel and its own disparity, matched near the one
+    /// `predicted_c` implies. The pixel is the model's working-tip keypoint, checked against
+    /// the bend ([`Session::keypoint_reading`]), or where the hook's wire ends on its mask
+    /// ([`Session::wire_end_tip`]), whichever lies nearer the estimate's pixel: each fails
+    /// where the other holds (the keypoint stops on the stem of a hook seen side-on, 10-70 px
+    /// short for a dozen frames; the wire's end is not seen where the hook's last piece is
+    /// hidden, and is searched from the estimate, so that a wrong one could lead the estimate
+    /// away a pixel a frame).
     fn observe(
         &mut self,
         frame: &Rectified,
@@ -1107,7 +1112,43 @@ impl<'a> Session<'a> {
         q: &[f64],
     ) -> TipObservation {
         let mut keypoints = Self::hook_keypoints(prediction);
-        let mut plausible = self.plausible_tip(&keypoints, predicted_c.z);
+        let reading = self.keypoint_reading(&keypoints, predicted_c, q);
+        let wire = self.wire_end_tip(frame, prediction, predicted_c, q).map(|px| {
+            let confidence = keypoints
+                .tip_left
+                .map_or_else(|| hook(prediction).map_or(0.0, |h| h.presence), |k| k.confidence);
+            (Keypoint { px, confidence }, px, HookPoint::Tip)
+        });
+        let [pu, pv] = self.endoscope.camera.pixel((*predicted_c).into());
+        let off = |k: &Keypoint| (k.px[0] - pu).hypot(k.px[1] - pv);
+        let chosen = match (reading, wire) {
+            (Some(r), Some(w)) => Some(if off(&w.0) < off(&r.0) { w } else { r }),
+            (r, w) => r.or(w),
+        };
+        keypoints.tip_left = chosen.map(|(tip, _, _)| tip);
+        let tip_disparity_px = chosen.and_then(|(_, centre_px, point)| {
+            // Wide enough that a wrong depth in the estimate cannot lock its own correction
+            // out (the filter gates the result against its uncertainty).
+            self.match_on_surface(frame, prediction, centre_px, point, predicted_c, q)
+        });
+        TipObservation {
+            keypoints,
+            tip_disparity_px,
+        }
+    }
+
+    /// The working tip as the model's keypoints give it: its keypoint where it is plausible
+    /// ([`Session::plausible_tip`]); where the model put it on the bend but found the bend, the
+    /// bend's keypoint moved by where the hook's drawing (the bend to the working point, 4.5
+    /// mm) puts the tip relative to the bend at the arm's pose `q`. With the pixel whose
+    /// surroundings give its disparity and which point of the hook that is.
+    fn keypoint_reading(
+        &self,
+        keypoints: &HookKeypoints,
+        predicted_c: &Vector3<f64>,
+        q: &[f64],
+    ) -> Option<(Keypoint, [f64; 2], HookPoint)> {
+        let mut plausible = self.plausible_tip(keypoints, predicted_c.z);
         // Both tips on one spot: the model put them on the bend, or on the working tip (seen
         // on chicken 103 of the validation seeds, 4.5 mm wrong when taken for the bend): which
         // one, the hook's drawing at the estimate says (4.5 mm apart, 20-30 px across the view).
@@ -1123,37 +1164,44 @@ impl<'a> Session<'a> {
                 plausible = Some(tip);
             }
         }
-        if plausible.is_some() || keypoints.tip_left.is_none() {
-            keypoints.tip_left = plausible;
-            let tip_disparity_px = keypoints.tip_left.and_then(|k| {
-                // Wide enough that a wrong depth in the estimate cannot lock its own correction
-                // out (the filter gates the result against its uncertainty).
-                self.match_on_surface(frame, prediction, k.px, HookPoint::Tip, predicted_c, q)
-            });
-            return TipObservation {
-                keypoints,
-                tip_disparity_px,
-            };
+        if let Some(tip) = plausible {
+            return Some((tip, tip.px, HookPoint::Tip));
         }
-        keypoints.tip_left = None;
-        let (Some(bend), Some((tip_px, bend_px, _))) = (keypoints.tip_right, self.drawn_tip_and_bend(predicted_c, q))
-        else {
-            return TipObservation {
-                keypoints,
-                tip_disparity_px: None,
-            };
-        };
-        let shift = [tip_px[0] - bend_px[0], tip_px[1] - bend_px[1]];
-        // The pixels around the bend, each at its own offset from the working point's disparity.
-        let tip_disparity_px = self.match_on_surface(frame, prediction, bend.px, HookPoint::Bend, predicted_c, q);
-        keypoints.tip_left = Some(Keypoint {
-            px: [bend.px[0] + shift[0], bend.px[1] + shift[1]],
+        let bend = keypoints.tip_right.filter(|_| keypoints.tip_left.is_some())?;
+        let (tip_px, bend_px, _) = self.drawn_tip_and_bend(predicted_c, q)?;
+        let tip = Keypoint {
+            px: [bend.px[0] + tip_px[0] - bend_px[0], bend.px[1] + tip_px[1] - bend_px[1]],
             confidence: bend.confidence,
-        });
-        TipObservation {
-            keypoints,
-            tip_disparity_px,
+        };
+        // The pixels around the bend, each at its own offset from the working point's disparity.
+        Some((tip, bend.px, HookPoint::Bend))
+    }
+
+    /// The working tip's pixel where the hook's wire ends on its mask ([`crate::wire_end`]),
+    /// in `frame`, searched along the hook's drawing at the estimate `predicted_c` (arm at `q`); `None`
+    /// when `procedure.tip_from_wire_end` is off, before the registration, or where the search
+    /// finds no end.
+    fn wire_end_tip(
+        &self,
+        frame: &Rectified,
+        prediction: &Prediction,
+        predicted_c: &Vector3<f64>,
+        q: &[f64],
+    ) -> Option<[f64; 2]> {
+        if !self.config.procedure.tip_from_wire_end {
+            return None;
         }
+        let (tip_px, bend_px, _) = self.drawn_tip_and_bend(predicted_c, q)?;
+        let radius_px = self.endoscope.camera.fx_px * kinematics::HOOK_TIP_RADIUS_M / predicted_c.z.max(1e-3);
+        let mask = &hook(prediction)?.mask;
+        crate::wire_end::wire_end(
+            mask,
+            &frame.left_grey,
+            tip_px,
+            bend_px,
+            radius_px,
+            &WireEndSearch::default(),
+        )
     }
 
     /// Where the hook's drawing puts the working tip and the bend in the image when the tip is
@@ -1166,8 +1214,7 @@ impl<'a> Session<'a> {
         let r_c = g_rc.rotation.transpose() * self.model.fk(q).rotation;
         let bend_c = predicted_c + r_c * wp_to_bend;
         let cam = &self.endoscope.camera;
-        let pixel = |p: &Vector3<f64>| [cam.fx_px * p.x / p.z + cam.cx_px, cam.fy_px * p.y / p.z + cam.cy_px];
-        Some((pixel(predicted_c), pixel(&bend_c), bend_c))
+        Some((cam.pixel((*predicted_c).into()), cam.pixel(bend_c.into()), bend_c))
     }
 
     /// The working point's disparity from the hook's pixels around `px` (where `point` is),
@@ -1659,11 +1706,8 @@ impl<'a> Session<'a> {
         for patch in patches {
             let p = Vector3::from(patch.xyz_c);
             let moved = p + offset_c;
-            let predicted = [
-                cam.fx_px * moved.x / moved.z + cam.cx_px - patch.center_px[0],
-                cam.fy_px * moved.y / moved.z + cam.cy_px - patch.center_px[1],
-            ];
-            let (u, v) = (patch.center_px[0] + predicted[0], patch.center_px[1] + predicted[1]);
+            let [u, v] = cam.pixel(moved.into());
+            let predicted = [u - patch.center_px[0], v - patch.center_px[1]];
             if covered(u, v, half + 4.0) {
                 continue;
             }
@@ -1922,6 +1966,14 @@ pub struct TipBench {
     pub vision_mm: Option<ErrorMm>,
     /// The model's tip through the registration alone.
     pub kinematic_mm: ErrorMm,
+    /// The model's working-tip keypoint against the true tip's pixel, over the frames it
+    /// gave one (pixels, in `median`/`p95`/`max`).
+    pub keypoint_px: Option<ErrorMm>,
+    /// Frames whose prediction had no working-tip keypoint (no hook, or none on it).
+    pub keypoint_missed: usize,
+    /// The working tip's pixel the filter was given (where the wire ends on the mask, or the
+    /// keypoint checked against the bend: [`Session::observe`]) against the true tip's, pixels.
+    pub observed_px: Option<ErrorMm>,
     /// Frames whose vision the filter used.
     pub vision_used: usize,
     /// The vision estimate's mean signed error in C (x right, y down, z depth), mm: a bias
@@ -1940,7 +1992,7 @@ fn mean_mm(errors_m: &[Vector3<f64>]) -> Option<[f64; 3]> {
     Some([mean.x, mean.y, mean.z])
 }
 
-/// Distances to the truth, millimetres.
+/// Distances to the truth, millimetres (pixels in the fields named `_px`).
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct ErrorMm {
     pub n: usize,
@@ -1951,11 +2003,16 @@ pub struct ErrorMm {
 
 impl ErrorMm {
     fn of(errors_m: &[f64]) -> Option<ErrorMm> {
-        control::ErrorStats::from_errors(errors_m).map(|s| ErrorMm {
+        Self::scaled(errors_m, 1e3)
+    }
+
+    /// The statistics of `errors` times `scale` (1 for errors already in the unit shown).
+    fn scaled(errors: &[f64], scale: f64) -> Option<ErrorMm> {
+        control::ErrorStats::from_errors(errors).map(|s| ErrorMm {
             n: s.n,
-            median: s.median_m * 1e3,
-            p95: s.p95_m * 1e3,
-            max: s.max_m * 1e3,
+            median: s.median_m * scale,
+            p95: s.p95_m * scale,
+            max: s.max_m * scale,
         })
     }
 }
@@ -1991,6 +2048,7 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         Pose::new(g0.rotation, g0.translation + d)
     };
     let (mut fused, mut vision, mut kinematic, mut used) = (Vec::new(), Vec::new(), Vec::new(), 0);
+    let (mut keypoint_px, mut keypoint_missed, mut observed_px) = (Vec::new(), 0, Vec::new());
     let mut q_goal = q0.clone();
     let warmup = 20;
     for frame in 0..warmup + frames {
@@ -2016,6 +2074,13 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
             .transform_point(&truth.tip_sim().context("the simulator has no tip")?);
         fused.push((estimate.tip_c - truth).norm());
         kinematic.push(estimate.kinematic_c - truth);
+        let [u, v] = endoscope.camera.pixel(truth.into());
+        let off_px = |k: Keypoint| (k.px[0] - u).hypot(k.px[1] - v);
+        match Session::hook_keypoints(&prediction).tip_left {
+            Some(k) => keypoint_px.push(off_px(k)),
+            None => keypoint_missed += 1,
+        }
+        observed_px.extend(obs.keypoints.tip_left.map(off_px));
         if let Some(v) = estimate.vision_c {
             vision.push(v - truth);
         }
@@ -2028,6 +2093,9 @@ pub fn bench_tip(config: &RunConfig, frames: usize, out: &Path) -> Result<TipBen
         fused_mm: ErrorMm::of(&fused).context("no frames")?,
         vision_mm: ErrorMm::of(&norms(&vision)),
         kinematic_mm: ErrorMm::of(&norms(&kinematic)).context("no frames")?,
+        keypoint_px: ErrorMm::scaled(&keypoint_px, 1.0),
+        keypoint_missed,
+        observed_px: ErrorMm::scaled(&observed_px, 1.0),
         vision_used: used,
         vision_bias_mm: mean_mm(&vision),
         kinematic_bias_mm: mean_mm(&kinematic).context("no frames")?,

@@ -258,6 +258,10 @@ pub struct ProcedureConfig {
     /// The working tip's keypoint is used only when it is at least this fraction of the
     /// hook's length (as seen across the view at the tip's depth) from the bend's keypoint.
     pub min_hook_apparent_length: f64,
+    /// The working tip's pixel is where the hook's wire ends on the instrument's mask
+    /// ([`crate::wire_end`]), searched along the hook's drawing at the tip filter's estimate,
+    /// wherever that finds it; the model's keypoint otherwise.
+    pub tip_from_wire_end: bool,
     /// Re-plan from every frame: the boundary extracted again around where it was, and the
     /// path moved by how far it moved (`track`), so that the cut follows moving tissue.
     pub track_boundary: bool,
@@ -300,6 +304,7 @@ impl Default for ProcedureConfig {
             max_tip_rejected_s: 1.0,
             tip_window_px: 40,
             min_hook_apparent_length: 0.35,
+            tip_from_wire_end: true,
             track_boundary: true,
             track_margin_px: 12,
             energy_plan_max_age_s: 0.2,

@@ -250,6 +250,28 @@ fn a_hook_turned_away_from_the_camera_is_turned_into_view() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The loop's tip localisation against the true tip on frames of the hook moving near the
+/// tissue (`dissect bench tip`): on liver seed 101 the model's working-tip keypoint stops on
+/// the stem of the hook, seen side-on, 10-70 px short for a dozen frames (from about frame 60);
+/// the pixel the filter is given (where the wire ends on the model's mask, or the keypoint,
+/// whichever lies nearer the estimate) stays within 3 px, and the fused tip within 0.3 mm.
+#[test]
+fn the_tip_is_found_where_the_hooks_wire_ends_when_its_keypoint_strays() {
+    let dir = scratch("tip");
+    let config = small_config("liver", 101);
+    let bench = app::procedure::bench_tip(&config, 60, &dir).unwrap();
+    println!("{}", serde_json::to_string_pretty(&bench).unwrap());
+    let used = bench.observed_px.expect("a tip pixel in every frame");
+    assert_eq!(used.n, 60);
+    assert!(used.median < 1.5 && used.p95 < 3.0, "{used:?}");
+    assert!(
+        bench.fused_mm.median < 0.3 && bench.fused_mm.p95 < 0.5,
+        "{:?}",
+        bench.fused_mm
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     let dir = scratch("stop");

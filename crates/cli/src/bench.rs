@@ -339,6 +339,15 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                 row("fused", Some(&bench.fused_mm));
                 row("vision only", bench.vision_mm.as_ref());
                 row("kinematics only", Some(&bench.kinematic_mm));
+                let pixels = |name: &str, e: Option<&app::procedure::ErrorMm>| match e {
+                    Some(e) => println!(
+                        "{name:<16} median {:.2} px  p95 {:.2} px  max {:.2} px  (n = {})",
+                        e.median, e.p95, e.max, e.n
+                    ),
+                    None => println!("{name:<16} no frame"),
+                };
+                pixels("model keypoint", bench.keypoint_px.as_ref());
+                pixels("tip pixel used", bench.observed_px.as_ref());
                 let bias = |name: &str, b: Option<[f64; 3]>| match b {
                     Some([x, y, z]) => {
                         println!("{name:<16} mean signed error x {x:+.3}  y {y:+.3}  z (depth) {z:+.3} mm")
