@@ -258,9 +258,9 @@ pub struct ProcedureConfig {
     /// The working tip's keypoint is used only when it is at least this fraction of the
     /// hook's length (as seen across the view at the tip's depth) from the bend's keypoint.
     pub min_hook_apparent_length: f64,
-    /// The working tip's pixel is where the hook's wire ends on the instrument's mask
-    /// ([`crate::wire_end`]), searched along the hook's drawing at the tip filter's estimate,
-    /// wherever that finds it; the model's keypoint otherwise.
+    /// The working tip's pixel may be where the hook's wire ends on the instrument's mask
+    /// ([`crate::wire_end`], searched along the hook's drawing at the tip filter's estimate):
+    /// that or the model's keypoint, whichever lies nearer the estimate. Off: the keypoint.
     pub tip_from_wire_end: bool,
     /// Re-plan from every frame: the boundary extracted again around where it was, and the
     /// path moved by how far it moved (`track`), so that the cut follows moving tissue.

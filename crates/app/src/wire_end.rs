@@ -57,9 +57,9 @@ const STEP_PX: f64 = 0.5;
 /// The working point's pixel on `mask` (row after row, the size of `grey`, the image it was
 /// predicted on): walking from midway between the drawn `bend_px` and `tip_px` towards the
 /// tip, within the band across the wire, to where the mask (as bright as wire) stops, then
-/// back by the wire's apparent `radius_px` and to the middle of the mask across it there. `None` when the hook is drawn too short, its mid-point has no
-/// mask, the mask does not stop within `reach_px` past the drawn tip, or it stops short of
-/// `min_along` of the drawn hook.
+/// back by the wire's apparent `radius_px` and to the middle of the mask across it there.
+/// `None` when the hook is drawn too short, its mid-point has no mask, the mask does not stop
+/// within `reach_px` past the drawn tip, or it stops short of `min_along` of the drawn hook.
 pub fn wire_end(
     mask: &[bool],
     grey: &GrayImage,
