@@ -20,7 +20,9 @@
 //!    ([`crate::wire_end`]), whichever is nearer the estimate, the tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
 //!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
 //!    goal at most one step along the path, and the joint goal goes to the arm through the
-//!    safety supervisor, which alone switches energy, only along boundary segments.
+//!    safety supervisor, which alone switches energy, only along boundary segments. A tip the
+//!    camera loses holds the arm, energy off; one hidden behind the instrument's own wrist is
+//!    brought back into view by drawing the hook back and turning it about its shaft.
 //! 6. **End**: energy off, the arm holding, whether the path was done or the run aborted.
 //!
 //! Ground truth ([`GroundTruth`], the simulator's only) is read only into [`Truth`] records for
@@ -219,6 +221,8 @@ pub struct RunOutcome {
     pub supervisor_trips: usize,
     /// Holds waiting for the tip to be seen again, the run going on after.
     pub recoveries: usize,
+    /// Times the hook was turned about its shaft during such a hold, its tip hidden.
+    pub hidden_tip_turns: usize,
     /// Times the tip filter's offset was re-anchored to the kinematics (camera and arm agreed,
     /// the filter did not).
     pub tip_reanchors: usize,
@@ -350,6 +354,7 @@ pub fn run(
         wall_s: 0.0,
         supervisor_trips: 0,
         recoveries: 0,
+        hidden_tip_turns: 0,
         tip_reanchors: 0,
         truth: Truth::default(),
         g_sim_c,
@@ -504,6 +509,9 @@ pub fn run(
     // Since when (and from which goal on) the tip filter has rejected every tip keypoint the
     // camera gave.
     let mut rejected_since: Option<(f64, usize)> = None;
+    // While the tip is hidden with the hook in sight: the insertion and roll where it was
+    // lost and how many orientations have been tried since ([`HOOK_ROLL_STEP_RAD`] apart).
+    let mut hidden_turns: Option<(f64, f64, usize)> = None;
     loop {
         if stop.load(Ordering::SeqCst) {
             abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
@@ -599,6 +607,7 @@ pub fn run(
         if estimate.used_vision {
             tip_seen_s = Some(frame.stamp_s);
             rejected_since = None;
+            hidden_turns = None;
         } else if matches!(estimate.vision, control::VisionUse::Rejected { .. }) {
             let (since, _) = *rejected_since.get_or_insert((frame.stamp_s, pbvs.goal_index()));
             if frame.stamp_s - since > config.procedure.max_tip_rejected_s {
@@ -720,9 +729,42 @@ pub fn run(
                     // A little above the supervisor's floor, so that one good frame does not
                     // resume motion that the next frame stops again.
                     let recovered = estimate.confidence >= config.supervisor.min_tip_confidence + 0.05;
+                    let turn_after_s = config.procedure.turn_hidden_tip_after_s;
                     if recovered {
                         supervisor.acknowledge();
                         holding_since = None;
+                    } else if turn_after_s > 0.0
+                        && clock.now_s() - since >= turn_after_s
+                        && matches!(estimate.vision, control::VisionUse::Missing)
+                        && hook(&prediction).is_some()
+                    {
+                        // The model finds the hook but no trace of its tip: seen from the
+                        // camera the hook has turned behind its own wrist (validation chicken
+                        // 102, liver and chicken 107, on the approach to the first goal). Drawn
+                        // back along the shaft and turned about it, as at the start, energy
+                        // off; the path goes on from there once the camera sees the tip.
+                        let (insertion, roll, tried) = hidden_turns.get_or_insert((q[2], q[3], 0));
+                        let mut goal = None;
+                        while goal.is_none() && *tried < 2 * HOOK_ROLLS {
+                            *tried += 1;
+                            let mut g = q.clone();
+                            g[2] = *insertion - HOOK_ROLL_RETRACT_M;
+                            g[3] = *roll + hook_roll_rad(*tried);
+                            goal = model.limits.contains(&g, 0.0).then_some(g);
+                        }
+                        if let Some(goal) = goal {
+                            supervisor.acknowledge();
+                            let turned = supervisor
+                                .move_jp(&goal)
+                                .and_then(|()| wait_while_busy(&mut supervisor, clock, 0.01, 10.0));
+                            if let Err(e) = turned {
+                                abort_reason = Some(format!("turning the hook to see its tip: {e}"));
+                                break;
+                            }
+                            outcome.hidden_tip_turns += 1;
+                            // The wait starts again at the new orientation.
+                            holding_since = Some(clock.now_s());
+                        }
                     }
                     outcome.cycles.push(cycle_record);
                     continue;
@@ -961,6 +1003,12 @@ const HOOK_ROLL_STEP_RAD: f64 = 0.6;
 const HOOK_ROLLS: usize = 4;
 /// It is first drawn back along its shaft (the insertion joint) this far, metres.
 const HOOK_ROLL_RETRACT_M: f64 = 0.004;
+
+/// The `k`th orientation tried about the shaft: 0, +1, -1, +2, -2, ... steps of
+/// [`HOOK_ROLL_STEP_RAD`], radians.
+fn hook_roll_rad(k: usize) -> f64 {
+    k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 } * HOOK_ROLL_STEP_RAD
+}
 
 /// The tip seen by the camera (C) and the arm model's tip (PSM base) at one pose.
 type TipPair = (Vector3<f64>, Vector3<f64>);
@@ -1407,8 +1455,7 @@ impl<'a> Session<'a> {
                 bail!("interrupted (Ctrl-C)");
             }
             let mut q = start.clone();
-            // 0, +1, -1, +2, -2, ... steps.
-            let roll_rad = k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 } * HOOK_ROLL_STEP_RAD;
+            let roll_rad = hook_roll_rad(k);
             if k > 0 {
                 q[2] -= HOOK_ROLL_RETRACT_M;
                 q[3] += roll_rad;

@@ -239,6 +239,11 @@ pub struct ProcedureConfig {
     pub recovery_timeout_s: f64,
     /// At most this many such holds per run.
     pub max_recoveries: usize,
+    /// While such a hold has waited this long, seconds, for a tip the model finds no trace of
+    /// (the hook in sight, its tip not: hidden behind the instrument's own wrist as seen from
+    /// the camera), the hook is drawn back along its shaft and turned about it, as at the
+    /// start, one orientation per wait (0 for never).
+    pub turn_hidden_tip_after_s: f64,
     /// Energy only while the camera confirmed the tip (an accepted keypoint) within this
     /// long, seconds (0.1: this frame or the one before); the arm may move on its kinematics
     /// for longer (see `tip`).
@@ -299,6 +304,7 @@ impl Default for ProcedureConfig {
             recovery_timeout_s: 1.5,
             tip_match_range_px: 4.0,
             max_recoveries: 5,
+            turn_hidden_tip_after_s: 0.5,
             energy_vision_max_age_s: 0.1,
             max_hook_unseen_s: 2.0,
             max_tip_rejected_s: 1.0,
@@ -393,6 +399,12 @@ impl RunConfig {
         }
         positive("max_duration_s", p.max_duration_s)?;
         positive("recovery_timeout_s", p.recovery_timeout_s)?;
+        if !(p.turn_hidden_tip_after_s.is_finite() && p.turn_hidden_tip_after_s >= 0.0) {
+            bail!(
+                "procedure.turn_hidden_tip_after_s: {} must be a number of seconds, at least 0",
+                p.turn_hidden_tip_after_s
+            );
+        }
         positive("energy_vision_max_age_s", p.energy_vision_max_age_s)?;
         positive("max_hook_unseen_s", p.max_hook_unseen_s)?;
         positive("max_tip_rejected_s", p.max_tip_rejected_s)?;
@@ -497,6 +509,7 @@ mod tests {
             "energy_max_tip_offset_m",
             "registration_path_height_m",
             "max_tip_rejected_s",
+            "turn_hidden_tip_after_s",
         ] {
             let config = RunConfig::from_toml(&format!("[procedure]\n{field} = -0.001\n")).unwrap();
             let err = format!("{:#}", config.validate().unwrap_err());

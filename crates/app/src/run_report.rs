@@ -130,6 +130,9 @@ pub struct RunReport {
     pub supervisor_trips: usize,
     /// Times the arm held with energy off until the tip was seen again.
     pub recoveries: usize,
+    /// Times the hook was drawn back and turned about its shaft during such a hold, the model
+    /// finding no tip (hidden behind the instrument's wrist) with the hook in sight.
+    pub hidden_tip_turns: usize,
     /// Times the tip filter was re-anchored to the kinematics: camera and arm agreed, the
     /// filter's offset did not (`tip.reanchor_after`).
     pub tip_reanchors: usize,
@@ -377,6 +380,7 @@ impl RunReport {
             cycles: outcome.cycles.len(),
             supervisor_trips: outcome.supervisor_trips,
             recoveries: outcome.recoveries,
+            hidden_tip_turns: outcome.hidden_tip_turns,
             tip_reanchors: outcome.tip_reanchors,
             stage_ms: per_cycle,
             plan_ms: outcome.path.as_ref().map(|p| p.plan_ms),
@@ -481,6 +485,10 @@ impl RunReport {
         rows.push([
             "supervisor trips (holds until the tip was seen again)".to_string(),
             format!("{} ({})", self.supervisor_trips, self.recoveries),
+        ]);
+        rows.push([
+            "hook turned about its shaft, its tip hidden".to_string(),
+            self.hidden_tip_turns.to_string(),
         ]);
         rows.push([
             "tip filter re-anchored to the kinematics".to_string(),

@@ -272,6 +272,25 @@ fn the_tip_is_found_where_the_hooks_wire_ends_when_its_keypoint_strays() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Liver seed 107: on the approach to the first goal the hook turns behind its own wrist as
+/// the camera sees it; the model finds the hook but no trace of its tip, the arm holds with
+/// energy off, and the hook is drawn back and turned about its shaft until the camera sees the
+/// tip again (`procedure.turn_hidden_tip_after_s`); the path then goes on and completes (it
+/// ended on the tip filter's confidence before).
+#[test]
+fn a_tip_hidden_behind_the_wrist_mid_path_is_turned_into_view() {
+    let dir = scratch("hidden");
+    let config = small_config("liver", 107);
+    let stop = AtomicBool::new(false);
+    let report = app::run_sim_and_report(&config, &dir, &stop).unwrap();
+    println!("{}", report.markdown());
+    assert!(report.hidden_tip_turns >= 1, "the hook was turned mid-path");
+    assert!(report.completed, "{:?}", report.abort_reason);
+    assert!(report.energy_off_at_end);
+    assert_eq!(report.off_path_energy_cycles, 0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn a_raised_stop_flag_aborts_with_energy_off_and_a_report() {
     let dir = scratch("stop");
