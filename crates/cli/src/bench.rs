@@ -70,6 +70,10 @@ pub enum BenchCommand {
         seed: u64,
         #[arg(long, default_value = "liver")]
         scene: String,
+        /// The run's settings (`dissect run --print-config`; its `scene` and `seed` are
+        /// --scene's and --seed's): the tip filter's, the procedure's, the camera's.
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
         /// Folder for the endoscope calibration's cache.
         #[arg(long, default_value = "dissect-bench-tip")]
         out: std::path::PathBuf,
@@ -310,17 +314,18 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             frames,
             seed,
             scene,
+            config,
             out,
             json,
         } => {
             if frames == 0 {
                 anyhow::bail!("--frames: 0 (at least 1)");
             }
-            let config = app::run_config::RunConfig {
-                scene,
-                seed,
-                ..app::run_config::RunConfig::default()
+            let base = match config {
+                Some(path) => app::run_config::RunConfig::load(&path)?,
+                None => app::run_config::RunConfig::default(),
             };
+            let config = app::run_config::RunConfig { scene, seed, ..base };
             let bench = app::procedure::bench_tip(&config, frames, &out)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&bench)?);

@@ -86,7 +86,7 @@ fn fk_json_matches_the_dvrk_check_value_with_negative_values() {
 
 #[test]
 fn bad_arguments_are_named_and_fail() {
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
         (&["kin", "fk", "--arm", "psm", "--q", "0,0"], "expected 6 joint values"),
         (&["kin", "fk", "--arm", "mtm", "--q", "0"], "--arm: 'mtm'"),
         (
@@ -103,6 +103,10 @@ fn bad_arguments_are_named_and_fail() {
                 "/tmp/m.json",
             ],
             "/nonexistent/data.json",
+        ),
+        (
+            &["bench", "tip", "--frames", "3", "--config", "/nonexistent/run.toml"],
+            "/nonexistent/run.toml",
         ),
     ];
     for (args, message) in cases {
