@@ -17,12 +17,13 @@
 //!    first from above and leaves the last the same way.
 //! 5. **Servo**: every cycle a new frame is rectified, the model finds the hook's keypoints and
 //!    mask, the tip's pixel is its keypoint or where its wire ends on the mask
-//!    ([`crate::wire_end`]), whichever is nearer the estimate, the tip's disparity is matched on the hook's own pixels ([`crate::tip_match`]), the tip
-//!    localiser fuses keypoint and disparity with the kinematics, the step law moves the tip
-//!    goal at most one step along the path, and the joint goal goes to the arm through the
-//!    safety supervisor, which alone switches energy, only along boundary segments. A tip the
-//!    camera loses holds the arm, energy off; one hidden behind the instrument's own wrist is
-//!    brought back into view by drawing the hook back and turning it about its shaft.
+//!    ([`crate::wire_end`]), whichever is nearer the estimate, the tip's disparity is matched
+//!    on the hook's own pixels ([`crate::tip_match`]), the tip localiser fuses keypoint and
+//!    disparity with the kinematics, the step law moves the tip goal at most one step along
+//!    the path, and the joint goal goes to the arm through the safety supervisor, which alone
+//!    switches energy, only along boundary segments. A tip the camera loses holds the arm,
+//!    energy off; one hidden behind the instrument's own wrist is brought back into view by
+//!    drawing the hook back and turning it about its shaft.
 //! 6. **End**: energy off, the arm holding, whether the path was done or the run aborted.
 //!
 //! Ground truth ([`GroundTruth`], the simulator's only) is read only into [`Truth`] records for
@@ -509,9 +510,8 @@ pub fn run(
     // Since when (and from which goal on) the tip filter has rejected every tip keypoint the
     // camera gave.
     let mut rejected_since: Option<(f64, usize)> = None;
-    // While the tip is hidden with the hook in sight: the insertion and roll where it was
-    // lost and how many orientations have been tried since ([`HOOK_ROLL_STEP_RAD`] apart).
-    let mut hidden_turns: Option<(f64, f64, usize)> = None;
+    // The orientations tried since the tip was hidden with the hook in sight.
+    let mut hidden_turns: Option<HiddenTipTurns> = None;
     loop {
         if stop.load(Ordering::SeqCst) {
             abort_reason = Some("interrupted (Ctrl-C): energy off, arm holding".to_string());
@@ -743,16 +743,8 @@ pub fn run(
                         // 102, liver and chicken 107, on the approach to the first goal). Drawn
                         // back along the shaft and turned about it, as at the start, energy
                         // off; the path goes on from there once the camera sees the tip.
-                        let (insertion, roll, tried) = hidden_turns.get_or_insert((q[2], q[3], 0));
-                        let mut goal = None;
-                        while goal.is_none() && *tried < 2 * HOOK_ROLLS {
-                            *tried += 1;
-                            let mut g = q.clone();
-                            g[2] = *insertion - HOOK_ROLL_RETRACT_M;
-                            g[3] = *roll + hook_roll_rad(*tried);
-                            goal = model.limits.contains(&g, 0.0).then_some(g);
-                        }
-                        if let Some(goal) = goal {
+                        let turns = hidden_turns.get_or_insert_with(|| HiddenTipTurns::from(&q));
+                        if let Some(goal) = turns.next_goal(&q, &model.limits) {
                             supervisor.acknowledge();
                             let turned = supervisor
                                 .move_jp(&goal)
@@ -1010,6 +1002,41 @@ fn hook_roll_rad(k: usize) -> f64 {
     k.div_ceil(2) as f64 * if k % 2 == 1 { 1.0 } else { -1.0 } * HOOK_ROLL_STEP_RAD
 }
 
+/// The orientations tried for a tip hidden mid-path: from the insertion and roll where it was
+/// lost, drawn back [`HOOK_ROLL_RETRACT_M`] and turned by [`hook_roll_rad`] `1, 2, ...` (the
+/// start's order without the first, where it was hidden), up to `2 * HOOK_ROLLS`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct HiddenTipTurns {
+    insertion_m: f64,
+    roll_rad: f64,
+    tried: usize,
+}
+
+impl HiddenTipTurns {
+    fn from(q: &[f64]) -> Self {
+        Self {
+            insertion_m: q[2],
+            roll_rad: q[3],
+            tried: 0,
+        }
+    }
+
+    /// The next joint goal within `limits` (the other joints as in `q`); `None` when every
+    /// orientation has been tried.
+    fn next_goal(&mut self, q: &[f64], limits: &kinematics::JointLimits) -> Option<Vec<f64>> {
+        while self.tried < 2 * HOOK_ROLLS {
+            self.tried += 1;
+            let mut goal = q.to_vec();
+            goal[2] = self.insertion_m - HOOK_ROLL_RETRACT_M;
+            goal[3] = self.roll_rad + hook_roll_rad(self.tried);
+            if limits.contains(&goal, 0.0) {
+                return Some(goal);
+            }
+        }
+        None
+    }
+}
+
 /// The tip seen by the camera (C) and the arm model's tip (PSM base) at one pose.
 type TipPair = (Vector3<f64>, Vector3<f64>);
 
@@ -1225,10 +1252,10 @@ impl<'a> Session<'a> {
         Some((tip, bend.px, HookPoint::Bend))
     }
 
-    /// The working tip's pixel where the hook's wire ends on its mask ([`crate::wire_end`]),
-    /// in `frame`, searched along the hook's drawing at the estimate `predicted_c` (arm at `q`); `None`
-    /// when `procedure.tip_from_wire_end` is off, before the registration, or where the search
-    /// finds no end.
+    /// The working tip's pixel where the hook's wire ends on its mask ([`crate::wire_end`]) in
+    /// `frame`, searched along the hook's drawing at the estimate `predicted_c` (arm at `q`);
+    /// `None` when `procedure.tip_from_wire_end` is off, before the registration, or where the
+    /// search finds no end.
     fn wire_end_tip(
         &self,
         frame: &Rectified,
@@ -2196,6 +2223,29 @@ mod tests {
         ] {
             assert!(!failing.may_start() && failing.must_stop(), "{failing:?}");
         }
+    }
+
+    #[test]
+    fn a_hidden_tip_is_turned_through_each_orientation_once_within_the_limits() {
+        use super::{hook_roll_rad, HiddenTipTurns, HOOK_ROLLS, HOOK_ROLL_RETRACT_M};
+        let model = kinematics::psm_nominal(kinematics::PsmTool::Hook).to_poe();
+        let q = vec![0.1, -0.1, 0.12, 0.2, 0.0, 0.0];
+        let mut turns = HiddenTipTurns::from(&q);
+        // Measured elsewhere after the first turn: the goals stay relative to where it was lost.
+        let moved = vec![0.1, -0.1, 0.115, 0.8, 0.0, 0.0];
+        let mut rolls = Vec::new();
+        while let Some(goal) = turns.next_goal(&moved, &model.limits) {
+            assert!((goal[2] - (q[2] - HOOK_ROLL_RETRACT_M)).abs() < 1e-12);
+            assert!(model.limits.contains(&goal, 0.0));
+            rolls.push(goal[3] - q[3]);
+        }
+        assert!(!rolls.is_empty() && rolls.len() <= 2 * HOOK_ROLLS);
+        assert!((rolls[0] - hook_roll_rad(1)).abs() < 1e-12 && rolls[0] > 0.0);
+        assert!(
+            rolls.iter().all(|r| r.abs() > 1e-9),
+            "never the orientation it was lost at"
+        );
+        assert_eq!(turns.next_goal(&moved, &model.limits), None);
     }
 
     #[test]
